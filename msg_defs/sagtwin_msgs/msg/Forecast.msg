@@ -1,0 +1,11 @@
+# A multi-step forecast made at instant k (header.stamp = time of instant k).
+# Trajectories hold steps + 1 entries, i = 0..N (i = 0 is instant k itself).
+std_msgs/Header header
+
+float64 step_s              # time between consecutive trajectory steps, s
+uint32 steps                # forecast horizon N, in steps
+ControlledVariables[] cv    # predicted CVs, i = 0..N
+ManipulatedVariables[] mv   # MVs used for the prediction, i = 0..N
+Setpoints[] sp              # setpoints used for the prediction, i = 0..N
+Limits limits               # limits in force at instant k
+uint32 model_version        # version of the model that made the forecast

@@ -1,0 +1,96 @@
+"""Locating and loading the project's YAML configuration files.
+
+The defaults ship as YAML files in ``config/`` (in a source checkout, beside the package) and are
+installed to ``share/sagtwin_ros/config`` by ``setup.py`` (ament_python / colcon). The lookup
+order is:
+
+1. the directory named by the environment variable ``SAGTWIN_CONFIG_DIR``;
+2. ``<checkout>/config`` next to the ``sagtwin_ros`` package;
+3. ``<prefix>/share/sagtwin_ros/config`` found through the ament index.
+
+Every loader raises :class:`~sagtwin_ros.errors.SagtwinError` with a one-line message on a
+missing, unreadable or malformed file.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from sagtwin_ros.errors import SagtwinError
+
+PACKAGE = "sagtwin_ros"
+
+
+def config_dir() -> Path:
+    """Return the directory that holds the default configuration files."""
+    env = os.environ.get("SAGTWIN_CONFIG_DIR")
+    if env:
+        path = Path(env)
+        if not path.is_dir():
+            raise SagtwinError(f"SAGTWIN_CONFIG_DIR={env} is not a directory")
+        return path
+    checkout = Path(__file__).resolve().parent.parent / "config"
+    if checkout.is_dir():
+        return checkout
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        share = Path(get_package_share_directory(PACKAGE)) / "config"
+        if share.is_dir():
+            return share
+    except Exception:  # noqa: BLE001 - ament index absent or package not installed
+        pass
+    raise SagtwinError(
+        "cannot find the sagtwin_ros config directory; set SAGTWIN_CONFIG_DIR to the 'config' folder"
+    )
+
+
+def default_config_path(name: str) -> Path:
+    """Return the path of a default config file, e.g. ``default_config_path("plant.yaml")``."""
+    return config_dir() / name
+
+
+def load_yaml(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Load a YAML mapping from ``path``, with one-line errors for every failure."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SagtwinError(f"{p}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SagtwinError(f"{p}: cannot read: {exc}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise SagtwinError(f"{p}: malformed YAML{where}: {problem}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, Mapping):
+        raise SagtwinError(f"{p}: expected a YAML mapping at the top level, got {type(data).__name__}")
+    return dict(data)
+
+
+def load_config(name: str, path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """Load config file ``path`` if given, else the default file ``name`` from :func:`config_dir`."""
+    return load_yaml(path if path is not None else default_config_path(name))
+
+
+def require(mapping: Mapping[str, Any], key: str, kind: type | tuple[type, ...], where: str) -> Any:
+    """Return ``mapping[key]`` checked against ``kind``; a one-line error names ``where.key``."""
+    if key not in mapping:
+        raise SagtwinError(f"{where}: missing key '{key}'")
+    value = mapping[key]
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
+        want = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
+        raise SagtwinError(f"{where}.{key}: expected {want}, got {value!r}")
+    return value

@@ -1,0 +1,31 @@
+"""ament_python package definition of sagtwin_ros (works with colcon and with pip)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "sagtwin_ros"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["tests", "tests.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", sorted(glob("config/*.yaml"))),
+        ("share/" + package_name + "/launch", sorted(glob("launch/*"))),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="sagtwin_ros maintainers",
+    maintainer_email="sagtwin@example.com",
+    description="Digital twin of an expert-controlled SAG mill as a ROS 2 node graph",
+    license="Apache-2.0",
+    python_requires=">=3.11",
+    entry_points={
+        "console_scripts": [
+            "sagtwin = sagtwin_ros.cli:main",
+        ],
+    },
+)
