@@ -1,0 +1,781 @@
+"""The historian CSV: the schema shared by ``sagtwin simulate`` output and real plant exports.
+
+One row per sample. Columns (units in the names):
+
+========================  ========  ===========================================================
+column                    required  meaning
+========================  ========  ===========================================================
+``time``                  yes       ISO 8601 UTC (``2026-01-01T00:00:05Z``) or epoch seconds
+``bearing_pressure_kpa``  yes       CV y1, bearing (trunnion oil) pressure, kPa
+``motor_power_kw``        yes       CV y2, mill motor power, kW
+``feed_tph``              yes       MV u1, fresh ore feed (belt scale), t/h
+``solids_pct``            yes       MV u2, feed solids concentration, % by mass
+``speed_rpm``             yes       MV u3, mill speed, rpm
+``feed_sp_tph``           no        setpoint of u1, t/h
+``solids_sp_pct``         no        setpoint of u2, %
+``speed_sp_rpm``          no        setpoint of u3, rpm
+``expert_online``         no        1 when the expert system drives the setpoints, else 0
+``mill_running``          no        1 when the mill runs, else 0
+``bp_limit_kpa``          no        y^LIM_1, the expert's bearing-pressure upper limit, kPa
+``power_limit_kw``        no        y^LIM_2, the expert's motor-power upper limit, kW
+========================  ========  ===========================================================
+
+Blank fields, ``nan`` and ``NaN`` are missing values. Extra columns are ignored.
+
+Reading (:func:`read_csv`)
+--------------------------
+A header row is required; row ``i`` (0-based) of the data is line ``i + 2`` of the file, and every
+error names the file and the line or the column. ``time`` may be ISO 8601 (``2026-01-01T00:00:05Z``,
+with or without fractional seconds, with ``Z``, a ``+HH:MM`` offset (converted to UTC) or no zone
+(taken as UTC), ``T`` or a space between date and time) or epoch seconds; the format is detected
+from the first row. Fields must not contain commas (double quotes are removed). CRLF line ends and
+a UTF-8 byte-order mark are accepted; trailing blank lines are ignored, a blank line inside the data
+is an error.
+
+A *tag map* (:func:`load_tag_map`, ``--tags FILE``) maps a plant's own column names and units onto
+the schema: ``value = raw * scale + offset`` (see ``config/tags_example.yaml``). Unmapped schema
+columns are looked up under their own names.
+
+Bad input raises :class:`~sagtwin_ros.errors.SagtwinError` with a one-line message: wrong field
+count or non-numeric text (line and column), missing required columns (named), an empty file,
+non-increasing or duplicate times (line and both times), an infinite value (line and column), a
+required column that is entirely missing, or a column whose median is off by a factor 1000 (or
+100 for a percentage given as a fraction) from its plausible range in ``config/prepare.yaml``.
+Isolated NaN are normal sensor dropouts, not errors; :meth:`HistorianData.nan_counts` counts them.
+
+Missing optional columns are allowed:
+
+* no ``mill_running`` / ``expert_online``: ``sagtwin prepare`` skips that criterion and its
+  summary lists it under ``skipped_criteria``;
+* no setpoints (``*_sp_*``): the prepared data sets have no setpoint columns; only the regulatory
+  (state-space) model needs them;
+* no limits (``*_limit_*``): the prepared data sets have no limit columns.
+
+A tag map that names an optional column explicitly makes it mandatory (a typo is an error).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import re
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sagtwin_ros.errors import SagtwinError
+
+TIME = "time"
+CV_COLUMNS: tuple[str, ...] = ("bearing_pressure_kpa", "motor_power_kw")
+MV_COLUMNS: tuple[str, ...] = ("feed_tph", "solids_pct", "speed_rpm")
+SP_COLUMNS: tuple[str, ...] = ("feed_sp_tph", "solids_sp_pct", "speed_sp_rpm")
+FLAG_COLUMNS: tuple[str, ...] = ("expert_online", "mill_running")
+LIMIT_COLUMNS: tuple[str, ...] = ("bp_limit_kpa", "power_limit_kw")
+
+REQUIRED_COLUMNS: tuple[str, ...] = (TIME, *CV_COLUMNS, *MV_COLUMNS)
+OPTIONAL_COLUMNS: tuple[str, ...] = (*SP_COLUMNS, *FLAG_COLUMNS, *LIMIT_COLUMNS)
+ALL_COLUMNS: tuple[str, ...] = (*REQUIRED_COLUMNS, *OPTIONAL_COLUMNS)
+
+#: Units of every data column, for reports and plots.
+UNITS: dict[str, str] = {
+    "bearing_pressure_kpa": "kPa",
+    "motor_power_kw": "kW",
+    "feed_tph": "t/h",
+    "solids_pct": "%",
+    "speed_rpm": "rpm",
+    "feed_sp_tph": "t/h",
+    "solids_sp_pct": "%",
+    "speed_sp_rpm": "rpm",
+    "expert_online": "0/1",
+    "mill_running": "0/1",
+    "bp_limit_kpa": "kPa",
+    "power_limit_kw": "kW",
+}
+
+#: printf formats used when writing (resolution well below the sensors' noise).
+WRITE_FORMATS: dict[str, str] = {
+    "bearing_pressure_kpa": "%.2f",
+    "motor_power_kw": "%.1f",
+    "feed_tph": "%.2f",
+    "solids_pct": "%.3f",
+    "speed_rpm": "%.4f",
+    "feed_sp_tph": "%.2f",
+    "solids_sp_pct": "%.3f",
+    "speed_sp_rpm": "%.4f",
+    "expert_online": "%d",
+    "mill_running": "%d",
+    "bp_limit_kpa": "%.1f",
+    "power_limit_kw": "%.1f",
+}
+
+
+def iso_times(epoch_s: np.ndarray) -> np.ndarray:
+    """Format epoch seconds (UTC) as ISO 8601 strings ``YYYY-MM-DDTHH:MM:SSZ``."""
+    stamps = np.asarray(epoch_s, dtype=np.int64).astype("datetime64[s]")
+    return np.strings.add(stamps.astype("U19"), "Z")
+
+
+def write_csv(
+    path: str | os.PathLike[str],
+    epoch_s: np.ndarray,
+    columns: Mapping[str, np.ndarray],
+    chunk_rows: int = 100_000,
+    progress: object | None = None,
+) -> None:
+    """Write a historian CSV atomically (a ``.part`` file renamed when complete).
+
+    ``columns`` maps column names of :data:`ALL_COLUMNS` (any subset, in schema order when
+    written) to arrays as long as ``epoch_s``. NaN is written as an empty field.
+    ``progress``, if given, is called with the number of rows written so far.
+    """
+    names = [c for c in ALL_COLUMNS if c in columns and c != TIME]
+    unknown = set(columns) - set(ALL_COLUMNS)
+    if unknown:
+        raise ValueError(f"unknown historian columns: {sorted(unknown)}")
+    n = len(epoch_s)
+    for name in names:
+        if len(columns[name]) != n:
+            raise ValueError(f"column {name} has {len(columns[name])} rows, expected {n}")
+    times = iso_times(epoch_s)
+    row_fmt = "%s," + ",".join(WRITE_FORMATS[c] for c in names) + "\n"
+    flags = [c for c in names if c in FLAG_COLUMNS]
+    data = np.column_stack([np.asarray(columns[c], dtype=np.float64) for c in names])
+    out = Path(path)
+    part = out.with_name(out.name + ".part")
+    try:
+        with open(part, "w", encoding="utf-8", newline="") as fh:
+            fh.write(",".join([TIME, *names]) + "\n")
+            for start in range(0, n, chunk_rows):
+                block = data[start : start + chunk_rows].tolist()
+                stamps = times[start : start + chunk_rows].tolist()
+                if flags:  # %d needs ints; the flags are 0/1 without NaN
+                    idx = [names.index(c) for c in flags]
+                    for row in block:
+                        for j in idx:
+                            row[j] = int(row[j])
+                text = "".join([row_fmt % (s, *r) for s, r in zip(stamps, block, strict=True)])
+                fh.write(text.replace("nan", ""))
+                if progress is not None:
+                    progress(min(start + chunk_rows, n))
+        os.replace(part, out)
+    except BaseException:
+        part.unlink(missing_ok=True)
+        raise
+
+
+# --------------------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------------------
+
+#: The unit a column is probably in when its values are 1000x too small / 1000x too large.
+_UNIT_MISTAKES: dict[str, tuple[str, str]] = {
+    "kPa": ("MPa", "Pa"),
+    "kW": ("MW", "W"),
+    "t/h": ("kt/h", "kg/h"),
+}
+
+#: Longest time field accepted, characters.
+_MAX_TIME_CHARS = 64
+
+_LOADTXT_ERROR = re.compile(r"could not convert string (.*) to float64 at row (\d+), column (\d+)")
+
+
+@dataclass(frozen=True)
+class ColumnMap:
+    """Where one schema column comes from: ``value_schema = raw * scale + offset``.
+
+    ``column`` is the plant's column name in the CSV header; ``scale`` and ``offset`` convert the
+    plant's unit to the schema unit (e.g. ``scale: 6.894757`` for psi -> kPa).
+    """
+
+    column: str
+    scale: float = 1.0
+    offset: float = 0.0
+
+    @property
+    def is_identity(self) -> bool:
+        """True when no unit conversion is applied."""
+        return self.scale == 1.0 and self.offset == 0.0
+
+
+@dataclass(frozen=True)
+class TagMap:
+    """Mapping from the schema onto a plant's CSV columns (see ``config/tags_example.yaml``).
+
+    ``columns`` holds only the explicitly mapped schema columns; :meth:`lookup` falls back to the
+    schema name itself (identity) for the others.
+    """
+
+    time_column: str = TIME
+    columns: Mapping[str, ColumnMap] = field(default_factory=dict)
+    source: str = "<default: schema names>"
+
+    def lookup(self, name: str) -> ColumnMap:
+        """Return the mapping of schema column ``name`` (identity when not mapped)."""
+        return self.columns.get(name) or ColumnMap(name)
+
+    def is_explicit(self, name: str) -> bool:
+        """True when the tag map names schema column ``name`` explicitly."""
+        return name in self.columns
+
+
+@dataclass
+class HistorianData:
+    """A historian CSV in memory, in schema names and units.
+
+    ``epoch_s`` is the time of each row, float64 seconds since 1970-01-01 UTC, strictly increasing.
+    ``columns`` maps each schema column present in the file (or mapped by a tag map) to a float64
+    array as long as ``epoch_s``, in the unit of :data:`UNITS`; missing values are NaN. Row ``i``
+    is line ``i + 2`` of the file. ``raw_names`` gives the file's column name of each schema column;
+    ``warnings`` holds one-line notes (e.g. a median outside its plausible range).
+    """
+
+    epoch_s: np.ndarray
+    columns: dict[str, np.ndarray]
+    source: str
+    raw_names: dict[str, str] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def n_rows(self) -> int:
+        """Number of data rows."""
+        return int(len(self.epoch_s))
+
+    @property
+    def missing_optional(self) -> tuple[str, ...]:
+        """Optional schema columns absent from the data, in schema order."""
+        return tuple(c for c in OPTIONAL_COLUMNS if c not in self.columns)
+
+    def nan_counts(self) -> dict[str, int]:
+        """Number of missing (NaN) values per column, in schema order."""
+        return {c: int(np.count_nonzero(np.isnan(self.columns[c]))) for c in ALL_COLUMNS if c in self.columns}
+
+
+def _number(value: Any, where: str) -> float:
+    """Return ``value`` as a finite float, or raise a one-line error naming ``where``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SagtwinError(f"{where}: expected a number, got {value!r}")
+    if not math.isfinite(value):
+        raise SagtwinError(f"{where}: expected a finite number, got {value!r}")
+    return float(value)
+
+
+def tag_map_from_mapping(data: Mapping[str, Any], source: str = "<tag map>") -> TagMap:
+    """Validate a tag-map mapping (the parsed YAML) and return a :class:`TagMap`.
+
+    Raises :class:`SagtwinError` naming ``source`` and the offending key on unknown keys, unknown
+    schema columns, a missing or empty ``column``, or a non-numeric / zero ``scale`` or ``offset``.
+    """
+    if not isinstance(data, Mapping):
+        raise SagtwinError(
+            f"{source}: expected a mapping with 'time' and 'columns', got {type(data).__name__}"
+        )
+    unknown = sorted(set(data) - {"time", "columns"})
+    if unknown:
+        raise SagtwinError(
+            f"{source}: unknown top-level key(s) {', '.join(map(str, unknown))}; expected time, columns"
+        )
+    time_column = TIME
+    if data.get("time") is not None:
+        entry = data["time"]
+        if not isinstance(entry, Mapping):
+            raise SagtwinError(
+                f"{source}: time: expected a mapping like {{column: Timestamp}}, got {entry!r}"
+            )
+        extra = sorted(set(entry) - {"column"})
+        if extra:
+            raise SagtwinError(f"{source}: time: unknown key(s) {', '.join(map(str, extra))}; only 'column'")
+        time_column = _column_name(entry, f"{source}: time")
+    columns: dict[str, ColumnMap] = {}
+    raw_columns = data.get("columns")
+    if raw_columns is None:
+        raw_columns = {}
+    if not isinstance(raw_columns, Mapping):
+        raise SagtwinError(f"{source}: columns: expected a mapping of schema column -> {{column, scale}}")
+    known = [c for c in ALL_COLUMNS if c != TIME]
+    for name, entry in raw_columns.items():
+        where = f"{source}: columns.{name}"
+        if name not in known:
+            if name == TIME:
+                raise SagtwinError(f"{where}: map the time column under the top-level 'time' key")
+            raise SagtwinError(f"{where}: unknown schema column; known: {', '.join(known)}")
+        if not isinstance(entry, Mapping):
+            raise SagtwinError(
+                f"{where}: expected a mapping like {{column: NAME, scale: 1.0}}, got {entry!r}"
+            )
+        extra = sorted(set(entry) - {"column", "scale", "offset"})
+        if extra:
+            raise SagtwinError(
+                f"{where}: unknown key(s) {', '.join(map(str, extra))}; expected column, scale, offset"
+            )
+        scale = _number(entry.get("scale", 1.0), f"{where}.scale")
+        if scale == 0.0:
+            raise SagtwinError(f"{where}.scale: must not be zero")
+        offset = _number(entry.get("offset", 0.0), f"{where}.offset")
+        columns[name] = ColumnMap(_column_name(entry, where), scale, offset)
+    return TagMap(time_column=time_column, columns=columns, source=source)
+
+
+def _column_name(entry: Mapping[str, Any], where: str) -> str:
+    if "column" not in entry:
+        raise SagtwinError(f"{where}: missing key 'column' (the plant's column name)")
+    name = entry["column"]
+    if isinstance(name, bool) or not isinstance(name, (str, int)) or not str(name).strip():
+        raise SagtwinError(f"{where}.column: expected a column name, got {name!r}")
+    return str(name).strip()
+
+
+def load_tag_map(tags: str | os.PathLike[str] | Mapping[str, Any] | TagMap | None) -> TagMap:
+    """Return the tag map from a YAML file, an already parsed mapping, a :class:`TagMap` or ``None``.
+
+    ``None`` is the identity map (schema names, schema units).
+    """
+    if tags is None:
+        return TagMap()
+    if isinstance(tags, TagMap):
+        return tags
+    if isinstance(tags, Mapping):
+        return tag_map_from_mapping(tags)
+    from sagtwin_ros.config import load_yaml
+
+    return tag_map_from_mapping(load_yaml(tags), str(tags))
+
+
+def default_ranges() -> dict[str, tuple[float, float]]:
+    """Plausible ``(low, high)`` range of each column's median, from ``config/prepare.yaml``."""
+    from sagtwin_ros.config import load_config
+
+    data = load_config("prepare.yaml").get("plausible_ranges") or {}
+    return {str(k): (float(v[0]), float(v[1])) for k, v in dict(data).items()}
+
+
+def read_csv(
+    path: str | os.PathLike[str],
+    tags: str | os.PathLike[str] | Mapping[str, Any] | TagMap | None = None,
+    *,
+    ranges: Mapping[str, tuple[float, float]] | None = None,
+    check_units: bool = True,
+) -> HistorianData:
+    """Read and validate a historian CSV (schema in the module docstring).
+
+    ``tags`` is a tag map (YAML path, mapping or :class:`TagMap`) from the plant's column names and
+    units; ``None`` reads schema names. ``ranges`` maps columns to the plausible ``(low, high)``
+    range of their median in schema units, used to catch values off by a factor 1000; ``None``
+    takes ``plausible_ranges`` from the default ``config/prepare.yaml``. ``check_units=False``
+    skips that check. Returns a :class:`HistorianData`; raises :class:`SagtwinError` with a
+    one-line message naming the file and the line or column on bad input.
+
+    Speed: about 0.55-0.75 M rows/s (a 3.1 M-row, 270 MB file in 4-6 s) with numpy's C parser.
+    """
+    src = str(path)
+    tagmap = load_tag_map(tags)
+    raw = _read_bytes(Path(path))
+    raw = _normalise_bytes(raw, src)
+    hdr_end = raw.find(b"\n")
+    header = _decode(raw[:hdr_end])
+    names = [h.strip() for h in header.split(",")]
+    index = _header_index(names, tagmap, src)
+    if hdr_end + 1 >= len(raw):
+        raise SagtwinError(f"{src}: no data rows (only the header line)")
+    arr = np.frombuffer(raw, dtype=np.uint8, offset=hdr_end + 1)
+    bounds = _FieldBounds(arr, len(names), src)
+    n = bounds.n_rows
+    time_raw = tagmap.time_column
+    tj = index[TIME]
+
+    # ---- time: ISO 8601 or epoch seconds, detected from the first row
+    ts, te = bounds.field(tj)
+    lens = te - ts
+    blank = np.flatnonzero(lens == 0)
+    if blank.size:
+        raise SagtwinError(f"{src}: line {int(blank[0]) + 2}, column '{time_raw}': blank time")
+    first = bytes(arr[ts[0] : te[0]]).strip()
+    epoch_mode = _is_number(first)
+
+    # ---- numeric columns with numpy's C parser (blank fields filled with nan first)
+    value_names = [c for c in ALL_COLUMNS if c != TIME and c in index]
+    usecols = sorted({index[c] for c in value_names} | ({tj} if epoch_mode else set()))
+    table = _parse_numeric(raw, usecols, names, bounds, src)
+    col_of = {j: table[:, i] for i, j in enumerate(usecols)}
+
+    if epoch_mode:
+        epoch = np.ascontiguousarray(col_of[tj], dtype=np.float64)
+        bad = np.flatnonzero(~np.isfinite(epoch))
+        if bad.size:
+            i = int(bad[0])
+            raise SagtwinError(
+                f"{src}: line {i + 2}, column '{time_raw}': bad epoch time {_field_text(arr, ts, te, i)!r}"
+            )
+        bad = np.flatnonzero((epoch < 0) | (epoch > 1e10))
+        if bad.size:  # after 2286: milliseconds or microseconds, not seconds
+            i = int(bad[0])
+            raise SagtwinError(
+                f"{src}: line {i + 2}, column '{time_raw}': epoch time {_field_text(arr, ts, te, i)} is not "
+                "in seconds since 1970 (milliseconds?); convert it to seconds or ISO 8601"
+            )
+    else:
+        epoch = _parse_iso(arr, ts, lens, src, time_raw)
+
+    # ---- values: Inf, scaling, entirely missing required columns
+    columns: dict[str, np.ndarray] = {}
+    raw_names: dict[str, str] = {TIME: time_raw}
+    first_inf: tuple[int, str] | None = None
+    for name in value_names:
+        m = tagmap.lookup(name)
+        x = np.array(col_of[index[name]], dtype=np.float64)  # contiguous copy
+        inf = np.flatnonzero(np.isinf(x))
+        if inf.size and (first_inf is None or inf[0] < first_inf[0]):
+            first_inf = (int(inf[0]), name)
+        if not m.is_identity:
+            x *= m.scale
+            x += m.offset
+        columns[name] = x
+        raw_names[name] = m.column
+    if first_inf is not None:
+        row, name = first_inf
+        raise SagtwinError(f"{src}: line {row + 2}, column {_label(name, raw_names)}: infinite value")
+    for name in REQUIRED_COLUMNS[1:]:
+        if np.isnan(columns[name]).all():
+            raise SagtwinError(
+                f"{src}: column {_label(name, raw_names)} has no values (blank or NaN on all {n} rows)"
+            )
+
+    # ---- strictly increasing time
+    steps = np.diff(epoch)
+    bad = np.flatnonzero(~(steps > 0))
+    if bad.size:
+        i = int(bad[0]) + 1
+        now, before = _field_text(arr, ts, te, i), _field_text(arr, ts, te, i - 1)
+        if steps[i - 1] == 0:
+            raise SagtwinError(
+                f"{src}: line {i + 2}: duplicate timestamp {now} (same as line {i + 1}, {before})"
+            )
+        raise SagtwinError(
+            f"{src}: line {i + 2}: time {now} is before {before} on line {i + 1}; times must increase"
+        )
+
+    data = HistorianData(epoch_s=epoch, columns=columns, source=src, raw_names=raw_names)
+    if check_units:
+        data.warnings.extend(check_unit_scale(data, default_ranges() if ranges is None else ranges))
+    return data
+
+
+def check_unit_scale(data: HistorianData, ranges: Mapping[str, tuple[float, float]]) -> list[str]:
+    """Raise :class:`SagtwinError` when a column looks like it is in the wrong unit.
+
+    For each column of ``ranges`` (schema name -> plausible ``(low, high)`` of the median, schema
+    units) the median of its finite non-zero values (zeros are a stopped mill) is compared with the
+    range; if it is outside but ``median * 1000`` or ``median / 1000`` (for ``%`` columns
+    ``median * 100``, a fraction) is inside, the unit is wrong. Other out-of-range medians are
+    returned as one-line warnings.
+    """
+    notes: list[str] = []
+    for name, (low, high) in ranges.items():
+        x = data.columns.get(name)
+        if x is None:
+            continue
+        if len(x) > 400_000:  # a systematic subsample is plenty for a unit check
+            x = x[:: len(x) // 200_000]
+        x = x[np.isfinite(x) & (x != 0)]
+        if x.size == 0:
+            continue
+        med = float(np.median(x))
+        if low <= med <= high:
+            continue
+        unit = UNITS.get(name, "")
+        small, large = _UNIT_MISTAKES.get(unit, ("values 1000x too small", "values 1000x too large"))
+        if unit == "%":
+            guess = "a fraction" if low <= med * 100 <= high else None
+        elif low <= med * 1000 <= high:
+            guess = small
+        elif low <= med / 1000 <= high:
+            guess = large
+        else:
+            guess = None
+        if guess is not None:
+            raise SagtwinError(
+                f"{data.source}: column {_label(name, data.raw_names)} median {med:.4g} looks like {guess}, "
+                f"expected {unit} ({low:g}-{high:g}); map it with a tag map scale"
+            )
+        notes.append(
+            f"column {_label(name, data.raw_names)} median {med:.4g} is outside its plausible range "
+            f"{low:g}-{high:g} {unit}"
+        )
+    return notes
+
+
+# --------------------------------------------------------------------------------------------------
+# reading helpers
+# --------------------------------------------------------------------------------------------------
+
+
+def _label(name: str, raw_names: Mapping[str, str]) -> str:
+    raw = raw_names.get(name, name)
+    return f"'{name}'" if raw == name else f"'{name}' (file column '{raw}')"
+
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise SagtwinError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise SagtwinError(f"{path}: is a directory, expected a CSV file") from None
+    except OSError as exc:
+        raise SagtwinError(f"{path}: cannot read: {exc.strerror or exc}") from None
+
+
+def _normalise_bytes(raw: bytes, src: str) -> bytes:
+    """Strip a BOM, convert CR/CRLF to LF, drop double quotes and trailing blank lines."""
+    if raw.startswith(b"\xef\xbb\xbf"):
+        raw = raw[3:]
+    if b"\r" in raw:
+        raw = raw.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+    if b'"' in raw:
+        raw = raw.replace(b'"', b"")
+    if not raw or raw.isspace():
+        raise SagtwinError(f"{src}: empty file (a header row and data rows are required)")
+    if b"\x00" in raw[:65536]:
+        raise SagtwinError(f"{src}: binary file, expected a CSV text file")
+    end = len(raw)
+    while raw[end - 1] in b"\n\t ":  # cheap scan of the tail; copy only when it must change
+        end -= 1
+    if end != len(raw) - 1 or raw[-1] != 10:
+        raw = raw[:end] + b"\n"
+    return raw
+
+
+def _decode(data: bytes) -> str:
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        return data.decode("latin-1")
+
+
+def _is_number(text: bytes) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _header_index(names: list[str], tagmap: TagMap, src: str) -> dict[str, int]:
+    """Return ``{schema name: field index}`` of the columns found in the header."""
+    if names and (_is_number(names[0].encode()) or re.match(r"^\d{4}-\d{2}-\d{2}", names[0])):
+        raise SagtwinError(
+            f"{src}: line 1 looks like data ({names[0]!r}); a header row with column names is required"
+        )
+    positions: dict[str, list[int]] = {}
+    for i, name in enumerate(names):
+        positions.setdefault(name, []).append(i)
+
+    wanted = {TIME: tagmap.time_column} | {c: tagmap.lookup(c).column for c in ALL_COLUMNS if c != TIME}
+    index: dict[str, int] = {}
+    missing: list[str] = []
+    for schema, rawname in wanted.items():
+        found = positions.get(rawname)
+        if found is None:
+            required = schema in REQUIRED_COLUMNS or tagmap.is_explicit(schema)
+            required = required or (schema == TIME and tagmap.time_column != TIME)
+            if required:
+                missing.append(schema if rawname == schema else f"{schema} (as '{rawname}')")
+            continue
+        if len(found) > 1:
+            raise SagtwinError(f"{src}: column '{rawname}' appears {len(found)} times in the header (line 1)")
+        index[schema] = found[0]
+    if missing:
+        have = ", ".join(n for n in names if n)
+        if len(have) > 160:
+            have = have[:157] + "..."
+        what = "column" if len(missing) == 1 else "columns"
+        hint = "" if tagmap.columns or tagmap.time_column != TIME else "; map plant names with --tags"
+        raise SagtwinError(f"{src}: missing required {what} {', '.join(missing)} (header: {have}){hint}")
+    return index
+
+
+class _FieldBounds:
+    """Byte offsets of every line and comma of the data part of a CSV (after the header)."""
+
+    def __init__(self, arr: np.ndarray, n_fields: int, src: str) -> None:
+        self.arr = arr
+        self.k = n_fields
+        self.nl = np.flatnonzero(arr == 10)
+        n = len(self.nl)
+        self.n_rows = n
+        self.line_start = np.empty(n, dtype=np.int64)
+        self.line_start[0] = 0
+        self.line_start[1:] = self.nl[:-1] + 1
+        commas = np.flatnonzero(arr == 44)
+        per_line = np.diff(np.searchsorted(commas, self.nl), prepend=0)
+        bad = np.flatnonzero(per_line != n_fields - 1)
+        if bad.size:
+            i = int(bad[0])
+            if self.nl[i] == self.line_start[i]:
+                raise SagtwinError(
+                    f"{src}: line {i + 2} is empty; expected {n_fields} fields as in the header"
+                )
+            got = int(per_line[i]) + 1
+            raise SagtwinError(f"{src}: line {i + 2}: expected {n_fields} fields as in the header, got {got}")
+        self.commas = commas.reshape(n, n_fields - 1)
+
+    def field(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Return (start, end) byte offsets (end exclusive) of field ``j`` on every line."""
+        start = self.line_start if j == 0 else self.commas[:, j - 1] + 1
+        end = self.nl if j == self.k - 1 else self.commas[:, j]
+        return start, end
+
+
+def _field_text(arr: np.ndarray, ts: np.ndarray, te: np.ndarray, i: int) -> str:
+    return _decode(bytes(arr[ts[i] : te[i]])).strip()
+
+
+def _parse_numeric(
+    raw: bytes, usecols: list[int], names: list[str], bounds: _FieldBounds, src: str
+) -> np.ndarray:
+    """Parse the columns ``usecols`` of the data lines as float64, blanks as NaN; shape (n, len).
+
+    numpy's C parser (``np.loadtxt``) rejects empty fields, so blanks are first filled with
+    ``nan`` by ``bytes.replace``; the field bounds tell which replacements are needed at all.
+    """
+    n = bounds.n_rows
+    blank = []
+    for j in range(bounds.k):
+        start, end = bounds.field(j)
+        blank.append(end == start)
+    middle = any(blank[j].any() for j in range(1, bounds.k - 1))
+    adjacent = any((blank[j] & blank[j + 1]).any() for j in range(1, bounds.k - 1))
+    filled = raw
+    for _ in range(2 if adjacent else 1 if middle else 0):  # ",,," needs two passes (no overlap)
+        filled = filled.replace(b",,", b",nan,")
+    if bounds.k > 1 and blank[-1].any():
+        filled = filled.replace(b",\n", b",nan\n")
+    if bounds.k > 1 and blank[0].any():
+        filled = filled.replace(b"\n,", b"\nnan,")
+    for attempt in range(2):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                table = np.loadtxt(
+                    io.BytesIO(filled),
+                    delimiter=",",
+                    skiprows=1,
+                    usecols=usecols,
+                    dtype=np.float64,
+                    comments=None,
+                    ndmin=2,
+                    encoding="latin-1",
+                    quotechar=None,
+                )
+            break
+        except ValueError as exc:
+            m = _LOADTXT_ERROR.search(str(exc))
+            if m is None:
+                raise SagtwinError(f"{src}: malformed CSV: {str(exc).splitlines()[0]}") from None
+            text, row, col = m.group(1).strip("'\""), int(m.group(2)), int(m.group(3))
+            if attempt == 0 and not text.strip():
+                # whitespace-only fields are blanks too; slow path only when they occur
+                filled = re.sub(rb"(?<=[,\n])[ \t]+(?=[,\n])", b"nan", filled)
+                continue
+            name = names[col - 1] if 0 < col <= len(names) else f"#{col}"
+            raise SagtwinError(f"{src}: line {row + 2}, column '{name}': not a number: {text!r}") from None
+    if table.shape[0] != n:  # cannot happen after the field-count check; guard anyway
+        raise SagtwinError(f"{src}: malformed CSV: parsed {table.shape[0]} rows, expected {n}")
+    return table
+
+
+def _parse_iso(arr: np.ndarray, ts: np.ndarray, lens: np.ndarray, src: str, column: str) -> np.ndarray:
+    """Parse ISO 8601 time fields (vectorised with datetime64) into float64 epoch seconds UTC."""
+    n = len(ts)
+    width = int(lens.max())
+    if width > _MAX_TIME_CHARS:
+        i = int(np.argmax(lens > _MAX_TIME_CHARS))
+        raise SagtwinError(
+            f"{src}: line {i + 2}, column '{column}': time field too long ({int(lens[i])} chars)"
+        )
+    # gather each field into a fixed-width byte matrix (zero-copy windows, then one fancy index)
+    padded = arr if int(ts.max()) + width <= len(arr) else np.concatenate([arr, np.zeros(width, np.uint8)])
+    b = np.lib.stride_tricks.sliding_window_view(padded, width)[ts].copy()
+    lens = lens.astype(np.int64)
+    if (lens == width).all() and width in (19, 20) and (width == 19 or (b[:, 19] == ord("Z")).all()):
+        # fast path: every field is YYYY-MM-DDTHH:MM:SS[Z] (what write_csv writes)
+        core = np.ascontiguousarray(b[:, :19]).view("S19").ravel()
+        return _to_datetime(core, src, column).astype(np.int64).astype(np.float64) / 1e6
+    rows = np.arange(n)
+    if not (lens == width).all():
+        b[np.arange(width)[None, :] >= lens[:, None]] = 0
+    if (b == 32).any() or (b == 9).any():  # surrounding blanks ("T" may also be a space)
+        stripped = np.strings.strip(b.view(f"S{width}").ravel())
+        b = np.zeros((n, width), dtype=np.uint8)
+        b[:] = stripped.astype(f"S{width}").view(np.uint8).reshape(n, width)
+        lens = np.strings.str_len(stripped).astype(np.int64)
+        blank = np.flatnonzero(lens == 0)
+        if blank.size:
+            raise SagtwinError(f"{src}: line {int(blank[0]) + 2}, column '{column}': blank time")
+    # zone: "Z" (UTC), "+HH:MM" / "-HH:MM" / "+HHMM" offsets; none means UTC
+    last = b[rows, lens - 1]
+    z = (last == ord("Z")) | (last == ord("z"))
+    b[rows[z], lens[z] - 1] = 0
+    lens = lens - z
+    offset_min = np.zeros(n, dtype=np.int64)
+    for size, colon in ((6, True), (5, False)):
+        pos = np.maximum(lens - size, 0)
+        sign = b[rows, pos]
+        cand = ((sign == ord("+")) | (sign == ord("-"))) & (lens - size >= 16)
+        if colon:
+            cand &= b[rows, np.minimum(pos + 3, width - 1)] == ord(":")
+        if not cand.any():
+            continue
+        r = rows[cand]
+        p = pos[cand]
+        dig = [
+            b[r, np.minimum(p + d, width - 1)].astype(np.int64) - 48
+            for d in (1, 2, 4 if colon else 3, 5 if colon else 4)
+        ]
+        if any(((d < 0) | (d > 9)).any() for d in dig):
+            bad = r[np.flatnonzero(np.any([(d < 0) | (d > 9) for d in dig], axis=0))[0]]
+            raise SagtwinError(f"{src}: line {int(bad) + 2}, column '{column}': bad UTC offset in time")
+        minutes = (dig[0] * 10 + dig[1]) * 60 + dig[2] * 10 + dig[3]
+        offset_min[r] = np.where(b[r, p] == ord("-"), -minutes, minutes)
+        for d in range(size):
+            b[r, np.minimum(p + d, width - 1)] = 0
+        lens[cand] = p
+    strings = b.view(f"S{width}").ravel()
+    stamps = _to_datetime(strings, src, column)
+    epoch = stamps.astype(np.int64).astype(np.float64) / 1e6 - offset_min * 60.0
+    return epoch
+
+
+def _to_datetime(strings: np.ndarray, src: str, column: str) -> np.ndarray:
+    """``strings`` (bytes array) -> datetime64[us]; errors name the first bad line."""
+
+    def bad(i: int) -> SagtwinError:
+        text = _decode(bytes(strings[i]))
+        return SagtwinError(
+            f"{src}: line {i + 2}, column '{column}': cannot parse time {text!r} "
+            "(expected ISO 8601 UTC like 2026-01-01T00:00:05Z, or epoch seconds as in the first row)"
+        )
+
+    try:
+        stamps = strings.astype("datetime64[us]")
+    except ValueError:
+        chunk = 65536
+        for start in range(0, len(strings), chunk):
+            try:
+                strings[start : start + chunk].astype("datetime64[us]")
+            except ValueError:
+                for i in range(start, min(start + chunk, len(strings))):
+                    try:
+                        strings[i : i + 1].astype("datetime64[us]")
+                    except ValueError:
+                        raise bad(i) from None
+        raise SagtwinError(f"{src}: column '{column}': cannot parse the times") from None
+    nat = np.flatnonzero(np.isnat(stamps))
+    if nat.size:
+        raise bad(int(nat[0]))
+    return stamps

@@ -1,0 +1,1 @@
+"""The simulated real process: mechanistic SAG mill, DCS loops, disturbances, sensors, historian."""

@@ -1,0 +1,444 @@
+"""The simulated real process: the expert-controlled industrial SAG mill and its 5-s historian.
+
+Data flow of one 5-s sample ``k`` (all in :func:`simulate`)::
+
+    disturbances[k] --> mill physics (mill.MillModel) --> true CVs/MVs --> sensors --> measured
+         ^                                                                             |
+         |            every 30 s: 30-s median of the last 6 measured samples           v
+    DCS PI loops (dcs) <-- setpoints <-- expert system (expert.ExpertSystem) <---- instants
+                                     <-- operator (manual, restarts)
+
+The expert runs at instants aligned to multiples of ``cycle_s`` on the epoch, on the median of
+the samples of the window that just ended, exactly as ``sagtwin prepare`` filters the
+historian; a setpoint it writes holds from the next window on.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sagtwin_ros import __version__
+from sagtwin_ros.config import load_config
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.expert import ExpertSystem
+from sagtwin_ros.historian import write_csv
+from sagtwin_ros.plant import disturbances as dist_mod
+from sagtwin_ros.plant import sensors as sensor_mod
+from sagtwin_ros.plant.dcs import FirstOrderLag, LoopConfig, RampLimiter, TransportDelay
+from sagtwin_ros.plant.mill import MillModel, nominal_state, params_from_config, water_for_solids
+
+_NAN = float("nan")
+
+
+@dataclass
+class SimulationResult:
+    """A simulated historian (``columns``, measured, per 5-s row) and the hidden truth.
+
+    Attributes:
+        epoch_s: time of every row, s since 1970 UTC.
+        columns: historian columns (see :mod:`sagtwin_ros.historian`).
+        logged: False for rows lost in a historian communication outage (not written).
+        truth: hidden states per row: ``hardness``, ``rock_fraction``, ``liner_wear``,
+            ``filling`` (J_T), ``bearing_pressure_kpa``, ``motor_power_kw``, ``feed_tph``,
+            ``water_m3h``, ``speed_rpm``, ``solids_pct`` (true values).
+        expert_states: state index chosen at every expert cycle (-1 hold, -2 offline).
+        events: ``(kind, start_epoch_s, end_epoch_s)``.
+    """
+
+    epoch_s: np.ndarray
+    columns: dict[str, np.ndarray]
+    logged: np.ndarray
+    truth: dict[str, np.ndarray]
+    expert_states: np.ndarray
+    events: list[tuple[str, float, float]]
+
+
+def _median(buf: list[float], min_count: int) -> float:
+    v = sorted([x for x in buf if x == x])
+    m = len(v)
+    if m < min_count:
+        return _NAN
+    h = m // 2
+    return v[h] if m % 2 else 0.5 * (v[h - 1] + v[h])
+
+
+def _parse_start(text: Any) -> float:
+    try:
+        t = np.datetime64(str(text).rstrip("Z"), "s")
+    except ValueError:
+        raise SagtwinError(f"plant.start_time: not an ISO 8601 time: {text!r}") from None
+    return float(t.astype("int64"))
+
+
+def simulate(
+    cfg: Mapping[str, Any],
+    expert: ExpertSystem,
+    days: float,
+    seed: int,
+    progress: bool = False,
+) -> SimulationResult:
+    """Run the closed loop for ``days`` days (after a discarded warm-up) and return the historian."""
+    dt = float(cfg.get("sample_s", 5.0))
+    cycle = expert.cycle_s
+    per_cycle = int(round(cycle / dt))
+    if dt <= 0 or abs(per_cycle * dt - cycle) > 1e-9:
+        raise SagtwinError(f"plant.sample_s={dt} must divide the expert cycle ({cycle} s)")
+    start = _parse_start(cfg.get("start_time", "2026-01-01T00:00:00Z"))
+    if start % cycle:
+        raise SagtwinError(f"plant.start_time must be aligned to {cycle:g} s")
+    n_warm = int(round(float(cfg.get("warmup_h", 6.0)) * 3600.0 / dt / per_cycle)) * per_cycle
+    n_rec = int(round(days * 86400.0 / dt))
+    if n_rec < per_cycle:
+        raise SagtwinError(f"--days {days} is shorter than one expert cycle")
+    n = n_warm + n_rec
+    t0 = start - n_warm * dt
+
+    rng = np.random.default_rng(seed)
+    p, nom = params_from_config(cfg.get("mill"), cfg.get("nominal"))
+    mill = MillModel(p)
+    d = dist_mod.generate(cfg, n, dt, rng)
+    sn = sensor_mod.generate(cfg.get("sensors", {}), n, dt, rng)
+    # Warm-up: nominal ore, no events.
+    for arr in (d.running, d.expert_online, d.logged):
+        arr[:n_warm] = True
+    d.available_tph[:n_warm] = np.inf
+    d.valve_fault[:n_warm] = False
+    d.stuck[:n_warm] = False
+    d.hardness[:n_warm] = d.hardness[n_warm]
+    d.rock_fraction[:n_warm] = d.rock_fraction[n_warm]
+
+    dcs = cfg.get("dcs", {})
+    lf = LoopConfig.from_mapping(dcs.get("feed", {}), "plant.dcs.feed", ("feeder_lag_s", "transport_delay_s"))
+    lw = LoopConfig.from_mapping(dcs.get("water", {}), "plant.dcs.water", ("valve_lag_s",))
+    ls = LoopConfig.from_mapping(
+        dcs.get("speed", {}), "plant.dcs.speed", ("ramp_rpm_per_min", "motor_lag_s", "coast_s")
+    )
+    ev = cfg.get("events", {})
+    restart_feed = float(ev.get("operator_feed_sp_tph", 2400.0))
+    op = cfg.get("operator", {})
+    try:
+        op_every = max(1, int(round(float(op.get("period_min", 5.0)) * 60.0 / dt)))
+        op_cut = float(op.get("cut_tph", 150.0))
+        op_raise = float(op.get("raise_tph", 100.0))
+        op_margin = float(op.get("raise_below_kpa", 400.0))
+        op_min, op_max = (float(v) for v in op.get("feed_sp_range_tph", [1500.0, 3400.0]))
+    except (TypeError, ValueError):
+        raise SagtwinError("plant.operator: expected numbers (see config/plant.yaml)") from None
+    op_every = int(math.ceil(op_every / per_cycle)) * per_cycle  # on expert-cycle boundaries
+
+    feed_sp, solids_sp, speed_sp = nom.feed_tph, nom.solids_pct, nom.speed_rpm
+    water0 = water_for_solids(nom.feed_tph, nom.solids_pct)
+    pi_feed = lf.controller(dt, nom.feed_tph)
+    feeder = FirstOrderLag(lf.extra["feeder_lag_s"], dt, nom.feed_tph)
+    belt = TransportDelay(lf.extra["transport_delay_s"], dt, nom.feed_tph)
+    pi_water = lw.controller(dt, water0)
+    valve = FirstOrderLag(lw.extra["valve_lag_s"], dt, water0)
+    ramp = RampLimiter(ls.extra["ramp_rpm_per_min"] / 60.0, dt, nom.speed_rpm)
+    pi_speed = ls.controller(dt, nom.speed_rpm)
+    motor = FirstOrderLag(ls.extra["motor_lag_s"], dt, nom.speed_rpm)
+    coast = math.exp(-dt / ls.extra["coast_s"])
+    x = nominal_state(p, nom)
+    feed_mill, water, speed = nom.feed_tph, water0, nom.speed_rpm
+    ball_feed = nom.ball_feed_tph
+    dt_h = dt / 3600.0
+
+    # Per-sample inputs as Python lists (fast scalar indexing).
+    hard = d.hardness.tolist()
+    rock = d.rock_fraction.tolist()
+    wear = d.wear.tolist()
+    running = d.running.tolist()
+    online = d.expert_online.tolist()
+    avail = d.available_tph.tolist()
+    vfault = d.valve_fault.tolist()
+    stuck = [d.stuck[:, j].tolist() for j in range(5)]
+    gain = [sn.gain[j].tolist() for j in range(5)]
+    noise = [sn.noise[j].tolist() for j in range(5)]
+    bp_lim = d.bp_limit_kpa.tolist()
+    pw_lim = d.power_limit_kw.tolist()
+
+    out_bp = [0.0] * n
+    out_pw = [0.0] * n
+    out_feed = [0.0] * n
+    out_solids = [0.0] * n
+    out_speed = [0.0] * n
+    out_fsp = [0.0] * n
+    out_ssp = [0.0] * n
+    out_nsp = [0.0] * n
+    tr_bp = [0.0] * n
+    tr_pw = [0.0] * n
+    tr_jt = [0.0] * n
+    tr_water = [0.0] * n
+    tr_feed = [0.0] * n
+    tr_speed = [0.0] * n
+    states: list[int] = []
+
+    last = [0.0, 0.0, nom.feed_tph, water0, nom.speed_rpm]  # last readings (for stuck sensors)
+    win = [[_NAN] * per_cycle for _ in range(5)]  # bp, pw, feed, solids, speed (measured)
+    hist: deque[list[float]] = deque(maxlen=expert.slope_instants + 1)
+    slope_den = expert.slope_instants * cycle / 60.0  # min
+    min_count = (per_cycle + 1) // 2
+    was_running = True
+    restart_t = -1.0
+    bar = _progress(n, progress)
+
+    for k in range(n):
+        run = running[k]
+        hk = hard[k]
+        wk = wear[k]
+        power, brg, jt, phi = mill.evaluate(x, speed, hk, wk)
+
+        # --- sensors ---------------------------------------------------------------------
+        meas = (brg, power, feed_mill, water, speed)
+        mv = [0.0] * 5
+        for j in range(5):
+            if stuck[j][k]:
+                mv[j] = last[j]
+            else:
+                v = meas[j] * gain[j][k] + noise[j][k]
+                mv[j] = v if v > 0.0 or v != v else 0.0
+                last[j] = mv[j]
+        m_bp, m_pw, m_feed, m_water, m_speed = mv
+        tot = m_feed + m_water
+        m_solids = 100.0 * m_feed / tot if tot > 1.0 else (0.0 if tot == tot else _NAN)
+
+        # --- expert / operator, every cycle ------------------------------------------------
+        slot = k % per_cycle
+        if slot == 0:
+            inst = [_median(win[j], min_count) for j in range(5)]
+            hist.append(inst)
+            if run and online[k]:
+                if len(hist) > expert.slope_instants:
+                    old = hist[0]
+                    sl = [(inst[j] - old[j]) / slope_den for j in range(5)]
+                else:
+                    sl = [0.0] * 5
+                z = np.array(
+                    [
+                        inst[0], inst[1], sl[0], sl[1],
+                        inst[2], inst[3], inst[4], sl[2], sl[3], sl[4],
+                        feed_sp, solids_sp, speed_sp, bp_lim[k], pw_lim[k],
+                    ]
+                )  # fmt: skip
+                dec = expert.decide_raw(z)
+                feed_sp, solids_sp, speed_sp = dec.setpoints.tolist()
+                states.append(int(dec.state))
+            else:
+                states.append(-2)
+                if run and restart_t >= 0.0:  # operator ramps the feed up after a restart
+                    minutes = (k * dt - restart_t) / 60.0
+                    feed_sp = min(restart_feed, 1000.0 + 50.0 * minutes)
+                elif run and k % op_every == 0 and inst[0] == inst[0]:
+                    # operator in manual: coarse feed moves on the pressure, every few minutes
+                    if inst[0] > bp_lim[k]:
+                        feed_sp = max(op_min, feed_sp - op_cut)
+                    elif inst[0] < bp_lim[k] - op_margin and inst[2] > feed_sp - 100.0:
+                        feed_sp = min(op_max, feed_sp + op_raise)
+        for j, val in enumerate((m_bp, m_pw, m_feed, m_solids, m_speed)):
+            win[j][slot] = val
+
+        # --- mill stop / restart -------------------------------------------------------------
+        if run and not was_running:
+            restart_t = k * dt
+            feed_sp, solids_sp, speed_sp = 1000.0, 74.0, 9.0
+        elif run and restart_t >= 0.0 and online[k]:
+            restart_t = -1.0
+        was_running = run
+
+        # --- DCS loops ---------------------------------------------------------------------
+        if run:
+            cmd = pi_feed.update(feed_sp, m_feed)
+            a_k = avail[k]
+            out = feeder.update(cmd if cmd < a_k else a_k)
+            feed_mill = belt.update(out)
+            if vfault[k]:
+                wcmd = lw.out_max
+                pi_water.reset(wcmd)
+            else:
+                wcmd = pi_water.update(solids_sp, m_solids)
+            water = valve.update(wcmd)
+            ref = ramp.update(speed_sp)
+            speed = motor.update(pi_speed.update(ref, m_speed))
+        else:
+            feed_sp = 0.0
+            pi_feed.reset(0.0)
+            feeder.y = 0.0
+            feed_mill = 0.0
+            pi_water.reset(lw.out_min)
+            valve.y = 0.0
+            water = 0.0
+            speed *= coast
+            ramp.y = speed
+            pi_speed.reset(speed)
+            motor.y = speed
+            speed_sp = 0.0
+
+        # --- record ------------------------------------------------------------------------
+        out_bp[k] = m_bp
+        out_pw[k] = m_pw
+        out_feed[k] = m_feed
+        out_solids[k] = m_solids
+        out_speed[k] = m_speed
+        out_fsp[k] = feed_sp
+        out_ssp[k] = solids_sp
+        out_nsp[k] = speed_sp
+        tr_bp[k] = brg
+        tr_pw[k] = power
+        tr_jt[k] = jt
+        tr_water[k] = water
+        tr_feed[k] = feed_mill
+        tr_speed[k] = speed
+
+        # --- mill physics (explicit Euler over one sample) ---------------------------------
+        if speed > 0.5:
+            dx = mill.derivatives(
+                x, feed_mill, water, ball_feed if run else 0.0, rock[k], power, phi, jt, hk, wk, True
+            )
+            x = [xi + dt_h * di if xi + dt_h * di > 0.0 else 0.0 for xi, di in zip(x, dx, strict=True)]
+        if bar is not None and k % 17280 == 17279:
+            bar.update(17280)
+    if bar is not None:
+        bar.close()
+
+    sl = slice(n_warm, n)
+    f = lambda a: np.asarray(a[n_warm:], dtype=np.float64)  # noqa: E731
+    running_arr = d.running[sl].astype(np.float64)
+    columns = {
+        "bearing_pressure_kpa": f(out_bp),
+        "motor_power_kw": f(out_pw),
+        "feed_tph": f(out_feed),
+        "solids_pct": f(out_solids),
+        "speed_rpm": f(out_speed),
+        "feed_sp_tph": f(out_fsp),
+        "solids_sp_pct": f(out_ssp),
+        "speed_sp_rpm": f(out_nsp),
+        "expert_online": d.expert_online[sl].astype(np.float64),
+        "mill_running": running_arr,
+        "bp_limit_kpa": d.bp_limit_kpa[sl].copy(),
+        "power_limit_kw": d.power_limit_kw[sl].copy(),
+    }
+    tw = f(tr_water)
+    tf = f(tr_feed)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        solids_true = np.where(tf + tw > 1.0, 100.0 * tf / (tf + tw), 0.0)
+    truth = {
+        "hardness": d.hardness[sl].copy(),
+        "rock_fraction": d.rock_fraction[sl].copy(),
+        "liner_wear": d.wear[sl].copy(),
+        "filling": f(tr_jt),
+        "bearing_pressure_kpa": f(tr_bp),
+        "motor_power_kw": f(tr_pw),
+        "feed_tph": tf,
+        "water_m3h": tw,
+        "speed_rpm": f(tr_speed),
+        "solids_pct": solids_true,
+    }
+    warm_cycles = n_warm // per_cycle
+    epoch = start + np.arange(n_rec) * dt
+    events = [(kind, t0 + a, t0 + b) for kind, a, b in d.events if t0 + b > start]
+    return SimulationResult(
+        epoch_s=epoch,
+        columns=columns,
+        logged=d.logged[sl].copy(),
+        truth=truth,
+        expert_states=np.array(states[warm_cycles:], dtype=np.int16),
+        events=events,
+    )
+
+
+def _progress(total: int, enabled: bool) -> Any:
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="sample", unit_scale=True, desc="simulate", mininterval=1.0, leave=False)
+
+
+def operating_ranges(result: SimulationResult) -> dict[str, dict[str, float]]:
+    """Median and 1-99 % of each measured variable while the mill runs under the expert."""
+    c = result.columns
+    sel = (c["mill_running"] > 0.5) & (c["expert_online"] > 0.5) & result.logged
+    out: dict[str, dict[str, float]] = {}
+    for name in ("bearing_pressure_kpa", "motor_power_kw", "feed_tph", "solids_pct", "speed_rpm"):
+        v = c[name][sel]
+        v = v[np.isfinite(v)]
+        if v.size == 0:
+            continue
+        p1, med, p99 = np.percentile(v, [1, 50, 99])
+        out[name] = {"p01": float(p1), "median": float(med), "p99": float(p99)}
+    return out
+
+
+def run_simulate(
+    days: float,
+    seed: int,
+    out: str | os.PathLike[str],
+    plant_config: str | os.PathLike[str] | None = None,
+    expert_config: str | os.PathLike[str] | None = None,
+    truth: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """``sagtwin simulate``: simulate and write the historian CSV (and optionally the truth)."""
+    if not math.isfinite(days) or days <= 0:
+        raise SagtwinError(f"--days must be a positive number, got {days}")
+    out_p = Path(out)
+    if out_p.parent and not out_p.parent.exists():
+        raise SagtwinError(f"{out_p.parent}: output directory does not exist")
+    cfg = load_config("plant.yaml", plant_config)
+    expert = ExpertSystem.from_yaml(expert_config)
+    t_start = time.perf_counter()
+    res = simulate(cfg, expert, days, seed, progress=progress)
+    t_sim = time.perf_counter() - t_start
+    keep = res.logged
+    cols = {k: v[keep] for k, v in res.columns.items()}
+    write_csv(out_p, res.epoch_s[keep], cols)
+    t_total = time.perf_counter() - t_start
+    if truth is not None:
+        tp = Path(truth)
+        part = tp.with_name(tp.name + ".part.npz")
+        np.savez_compressed(
+            part,
+            epoch_s=res.epoch_s,
+            logged=res.logged,
+            expert_states=res.expert_states,
+            expert_state_names=np.array(expert.state_names),
+            **{f"truth_{k}": v.astype(np.float32) for k, v in res.truth.items()},
+        )
+        os.replace(part, tp)
+    ranges = operating_ranges(res)
+    counts: dict[str, int] = {}
+    for kind, _, _ in res.events:
+        key = "stuck_sensor" if kind.startswith("stuck_") else kind
+        counts[key] = counts.get(key, 0) + 1
+    rows = int(keep.sum())
+    summary: dict[str, Any] = {
+        "out": str(out_p),
+        "days": days,
+        "seed": seed,
+        "rows": rows,
+        "rows_lost_comm_outage": int((~keep).sum()),
+        "simulate_s": round(t_sim, 2),
+        "total_s": round(t_total, 2),
+        "rows_per_s": round(len(res.epoch_s) / t_total, 1),
+        "events": counts,
+        "operating_ranges": ranges,
+        "version": __version__,
+    }
+    lines = [
+        f"simulated {days:g} days (seed {seed}): {rows:,} rows -> {out_p}  "
+        f"[{t_total:.1f} s, {summary['rows_per_s']:,.0f} rows/s]",
+        "events: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())),
+        "operating ranges (mill running, expert online):  p01 / median / p99",
+    ]
+    for name, r in ranges.items():
+        lines.append(f"  {name:22s} {r['p01']:10.1f} {r['median']:10.1f} {r['p99']:10.1f}")
+    summary["text"] = "\n".join(lines)
+    return summary
