@@ -1,0 +1,161 @@
+"""The ``sagtwin`` command line (also ``python -m sagtwin_ros``).
+
+Every subcommand is a thin wrapper over a ROS-free module. User mistakes raise
+:class:`~sagtwin_ros.errors.SagtwinError`; they are printed as one line ``sagtwin: error: ...``
+and the command exits with status 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from typing import NoReturn
+
+from sagtwin_ros import __version__
+from sagtwin_ros.errors import SagtwinError
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line (with a pointer to --help)."""
+
+    def error(self, message: str) -> NoReturn:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
+    return value
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from sagtwin_ros.plant.simulate import run_simulate
+
+    summary = run_simulate(
+        days=args.days,
+        seed=args.seed,
+        out=args.out,
+        plant_config=args.plant_config,
+        expert_config=args.expert_config,
+        truth=args.truth,
+        progress=not args.quiet,
+    )
+    _print_summary(summary, args.json)
+    return 0
+
+
+def _cmd_prepare(args: argparse.Namespace) -> int:
+    from sagtwin_ros.prepare import run_prepare
+
+    summary = run_prepare(
+        history=args.history,
+        out=args.out,
+        tags=args.tags,
+        config_path=args.config,
+        progress=not args.quiet,
+    )
+    _print_summary(summary, args.json)
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from sagtwin_ros.pipeline import run_main_job
+
+    summary = run_main_job(out_dir=args.out_dir, days=args.days, seed=args.seed, progress=not args.quiet)
+    _print_summary(summary, args.json)
+    return 0
+
+
+def _print_summary(summary: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(summary, indent=2, sort_keys=True))
+        return
+    text = summary.get("text")
+    if text:
+        print(text)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the argument parser with all subcommands."""
+    parser = _Parser(
+        prog="sagtwin",
+        description="Digital twin of an expert-controlled SAG mill (ROS 2). "
+        "Each subcommand has its own --help.",
+    )
+    parser.add_argument("--version", action="version", version=f"sagtwin_ros {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    common = _Parser(add_help=False)
+    common.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    common.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+    p = sub.add_parser(
+        "simulate",
+        parents=[common],
+        help="simulate the expert-controlled industrial SAG mill and write its historian CSV",
+        description="Simulate the 'real process': a mechanistic industrial SAG mill (le Roux et "
+        "al. 2013, scaled), its DCS PI loops, the real fuzzy expert system, sensors, "
+        "disturbances and events; write a 5-s historian CSV.",
+    )
+    p.add_argument("--days", type=_positive_float, default=180.0, help="simulated days (default 180)")
+    p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    p.add_argument("--out", required=True, help="historian CSV to write (written atomically)")
+    p.add_argument("--plant-config", default=None, help="plant YAML (default config/plant.yaml)")
+    p.add_argument("--expert-config", default=None, help="expert rule base (default config/expert.yaml)")
+    p.add_argument(
+        "--truth", default=None, help="also write hidden states (hardness, liner wear, load) to this .npz"
+    )
+    p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser(
+        "prepare",
+        parents=[common],
+        help="filter a historian CSV into 30-s training and test sets (paper section 2.2)",
+        description="Keep rows where the mill runs, feed and solids are above their operating "
+        "minimum and the expert is online; take a 30-s median; split into contiguous segments; "
+        "write the largest as train.csv, the next as test.csv, and summary.json.",
+    )
+    p.add_argument("--history", required=True, help="historian CSV (schema in the README)")
+    p.add_argument("--out", required=True, help="output directory (replaced atomically)")
+    p.add_argument("--tags", default=None, help="YAML tag map from plant column names and units")
+    p.add_argument("--config", default=None, help="prepare YAML (default config/prepare.yaml)")
+    p.set_defaults(func=_cmd_prepare)
+
+    p = sub.add_parser(
+        "run",
+        parents=[common],
+        help="the main job on embedded defaults (what 'make run' does)",
+        description="Simulate (or reuse the cached history), prepare, and print a summary.",
+    )
+    p.add_argument("--out-dir", default="runs/default", help="work directory (default runs/default)")
+    p.add_argument("--days", type=_positive_float, default=180.0, help="simulated days (default 180)")
+    p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    p.set_defaults(func=_cmd_run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``sagtwin`` console script; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args))
+    except SagtwinError as exc:
+        print(f"sagtwin: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("sagtwin: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

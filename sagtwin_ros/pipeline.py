@@ -1,0 +1,130 @@
+"""The main job (``sagtwin run``, ``make run``): simulate -> prepare, with caching, and a summary.
+
+Each stage writes into the work directory (default ``runs/default``) and stores a key file
+(sha256 of everything the stage's output depends on: arguments, config files and the source of
+the modules that compute it). A stage whose key matches is skipped, so a second run with nothing
+changed takes seconds.
+
+Later stages (identification, evaluation, the ROS graph) extend this job.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+from sagtwin_ros import __version__
+from sagtwin_ros.config import default_config_path
+
+_PKG = Path(__file__).resolve().parent
+
+
+def _digest(parts: Iterable[bytes]) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(hashlib.sha256(p).digest())
+    return h.hexdigest()
+
+
+def _sources(*names: str) -> list[bytes]:
+    out: list[bytes] = []
+    for name in names:
+        path = _PKG / name
+        files = sorted(path.rglob("*.py")) if path.is_dir() else [path]
+        out.extend(f.read_bytes() for f in files)
+    return out
+
+
+def _cached(
+    stage: str, key: str, work: Path, outputs: list[Path], build: Callable[[], dict[str, Any]]
+) -> tuple[dict[str, Any], bool]:
+    """Run ``build`` unless ``work/<stage>.key`` holds ``key`` and the outputs exist."""
+    key_file = work / f"{stage}.key"
+    summary_file = work / f"{stage}.summary.json"
+    if key_file.is_file() and key_file.read_text().strip() == key and all(p.exists() for p in outputs):
+        if summary_file.is_file():
+            return json.loads(summary_file.read_text()), True
+    key_file.unlink(missing_ok=True)
+    summary = build()
+    summary_file.write_text(json.dumps({k: v for k, v in summary.items()}, indent=2, sort_keys=True))
+    key_file.write_text(key + "\n")
+    return summary, False
+
+
+def run_main_job(
+    out_dir: str | os.PathLike[str], days: float, seed: int, progress: bool = True
+) -> dict[str, Any]:
+    """Simulate (or reuse) the historian, prepare the data sets, and summarise."""
+    from sagtwin_ros.plant.simulate import run_simulate
+    from sagtwin_ros.prepare import run_prepare
+
+    work = Path(out_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    history = work / "history.csv"
+    dataset = work / "dataset"
+
+    def say(msg: str) -> None:
+        if progress:
+            print(msg, flush=True)
+
+    plant_cfg = default_config_path("plant.yaml").read_bytes()
+    expert_cfg = default_config_path("expert.yaml").read_bytes()
+    sim_key = _digest(
+        [
+            f"{days!r}|{seed!r}|{__version__}".encode(),
+            plant_cfg,
+            expert_cfg,
+            *_sources("plant", "expert.py", "historian.py"),
+        ]
+    )
+    say(f"[1/2] simulate {days:g} days (seed {seed}) -> {history}")
+    sim, sim_cached = _cached(
+        "simulate",
+        sim_key,
+        work,
+        [history],
+        lambda: run_simulate(days=days, seed=seed, out=history, progress=progress),
+    )
+    say(
+        "      reused the cached history"
+        if sim_cached
+        else f"      {sim['rows']:,} rows in {sim['total_s']:.1f} s"
+    )
+
+    prep_cfg = default_config_path("prepare.yaml").read_bytes()
+    prep_key = _digest([sim_key.encode(), prep_cfg, *_sources("prepare.py", "historian.py")])
+    say(f"[2/2] prepare -> {dataset}")
+    prep, prep_cached = _cached(
+        "prepare",
+        prep_key,
+        work,
+        [dataset / "train.csv", dataset / "test.csv"],
+        lambda: run_prepare(history=history, out=dataset, progress=progress),
+    )
+    say("      reused the cached data sets" if prep_cached else "      done")
+
+    elapsed = time.perf_counter() - t0
+    reused = ", cached stages reused" if sim_cached or prep_cached else ""
+    lines = [
+        "",
+        "== sagtwin main job ==",
+        sim.get("text", ""),
+        "",
+        prep.get("text", ""),
+        "",
+        f"work directory: {work}  ({elapsed:.1f} s{reused})",
+    ]
+    return {
+        "work_dir": str(work),
+        "simulate": {k: v for k, v in sim.items() if k != "text"},
+        "prepare": {k: v for k, v in prep.items() if k != "text"},
+        "cached": {"simulate": sim_cached, "prepare": prep_cached},
+        "elapsed_s": round(elapsed, 2),
+        "text": "\n".join(lines),
+    }
