@@ -1,0 +1,34 @@
+# Automatic disturbance detection (paper section 2.3, Algorithm 1): one detector per CV
+# (bearing pressure, motor power). See sagtwin_ros/detector.py for the tests and their semantics.
+#
+# At each 30-s instant the detector compares the window P of the last n_d valid prediction errors
+# (percent, 100 (yhat - y) / y) with the training errors T through four two-sided tests at
+# significance alpha: error correlation with each explanatory variable (Fisher z, Bonferroni over
+# the variables), PDF (two-sample Kolmogorov-Smirnov, asymptotic method of scipy's ks_2samp),
+# variance (F-test or Brown-Forsythe) and mean (Welch's t-test). Counter: M = 0 when no test
+# rejects, M + 1 otherwise; M > M_D signals a retrain on the last N_E = M_D + n_e_plus instants.
+#
+# Every key is required (copy this file and edit it for --config). Counts are in 30-s instants.
+
+n_d: 30                 # instants, window size N_D (valid instants; the paper uses 30 = 15 min)
+alpha: 0.01             # probability, significance of each two-sided test (0.05 is the other usual
+                        # choice; with 4 tests an instant rejects by chance with probability <= 4 alpha)
+min_valid: 20           # instants, fewer valid samples than this in the window -> "insufficient
+                        # data": no test, M unchanged, never a retrain (NaN/Inf inputs are skipped)
+horizon_step: 1         # instants ahead (1 = 30 s .. 5 = 2.5 min): whose prediction errors feed the
+                        # detector; must be within the twin's forecast horizon
+n_e_plus: 60            # instants, N_E^+ >= 0: extra data of the retraining horizon N_E = M_D + N_E^+
+variance_test: f        # "f": F-test s_P^2 / s_T^2 (exact for normal errors); "brown_forsythe":
+                        # Levene's test about the medians, robust to heavy-tailed errors
+
+explanatory:            # explanatory variables whose correlation with the error is tested
+  - cv                  # the measured value of the detector's own CV: bearing_pressure_kpa (kPa)
+                        # for the bearing-pressure detector, motor_power_kw (kW) for the power one
+  - feed_tph            # t/h, fresh feed (tonnage) u1
+  - solids_pct          # %, feed solids u2
+  - speed_rpm           # rpm, mill speed u3
+
+m_d:                    # instants, retrain threshold M_D per CV; null = calibrate it with
+                        # Algorithm 1 on the nominal test errors (the paper found 103 and 181)
+  bearing_pressure_kpa: null
+  motor_power_kw: null

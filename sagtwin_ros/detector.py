@@ -1,0 +1,1247 @@
+"""Automatic disturbance detection for one controlled variable (paper section 2.3, Algorithm 1).
+
+One :class:`DisturbanceDetector` watches the prediction errors of one CV (bearing pressure or motor
+power). At each instant ``k`` the caller gives
+
+* the prediction error ``e_k`` of one horizon step, in percent: ``100 (yhat - y) / y``;
+* the explanatory variables at ``k`` (a small vector, e.g. the measured CV in kPa or kW and the
+  three MVs in t/h, % and rpm; see ``config/detector.yaml``).
+
+The fixed reference is the training set T: its errors and their explanatory variables, summarised
+once by :class:`TrainingReference` (sorted errors, mean, variance, per-variable Pearson correlation
+of the error with each explanatory variable, ...). Over the window P of the last ``n_d`` valid
+instants the detector runs four two-sided tests of P against T at significance ``alpha``:
+
+``correlation``
+    Fisher z-test of the Pearson correlation of the error with each explanatory variable ``j``:
+    ``z_j = (atanh r_P,j - atanh r_T,j) / sqrt(1 / (n_P - 3) + 1 / (n_T - 3))``, two-sided normal
+    p-value ``p_j``. The variables are combined with a **Bonferroni** correction: the test's p-value
+    is ``min(1, J * min_j p_j)`` with ``J`` the number of explanatory variables, so the family-wise
+    false rejection rate of the correlation test is at most ``alpha`` even though the variables
+    (the CV and the MVs move together under the expert control) are strongly dependent, where
+    Sidak's or Fisher's combination would assume independence. A variable that is constant in the
+    window has no correlation: its ``p_j`` is NaN and it cannot reject (``J`` stays the same, which
+    keeps the bound).
+``pdf``
+    Two-sample Kolmogorov-Smirnov, with the **asymptotic** method of ``scipy.stats.ks_2samp(P, T,
+    method="asymp")``: ``p = kstwo.sf(D, round(n_P n_T / (n_P + n_T)))``, the exact law of the
+    one-sample KS statistic of size ``round(en)`` (``en`` is ~ ``n_P`` since ``n_T`` >> ``n_P``, so
+    the approximation is in the comparison of P with the empirical CDF of T only). The "exact" method
+    of ``ks_2samp`` (which its default ``method="auto"`` picks for ``n_T <= 10,000``) is not used: it
+    costs 0.5-8 ms per instant with thousands of training errors, and its p-value differs from the
+    asymptotic one by a few percent of its value (0.082 vs 0.079 at ``n_T = 3,000``), which moves
+    a decision only when the p-value is within a few percent of ``alpha``. ``D`` is computed
+    exactly in integers (``D n_P n_T``) from the sorted window and ``searchsorted`` into the
+    presorted T. The decision ``p < alpha`` is taken by comparing ``D n_P n_T`` with a critical
+    integer found once per window size by bisection on ``kstwo.sf`` (the same decision as comparing
+    the p-value, without the 100-400 us that ``kstwo.sf`` takes per call); the p-value itself is
+    computed on access (:attr:`DetectorStatus.p_pdf`, memoised).
+``variance``
+    F-test ``F = s_P^2 / s_T^2`` with ``(n_P - 1, n_T - 1)`` degrees of freedom, two-sided
+    ``p = min(1, 2 min(F_cdf, F_sf))`` (``variance_test="f"``, the default and the classical test).
+    ``variance_test="brown_forsythe"`` selects the robust Brown-Forsythe test instead (Levene's test
+    about the medians, ``scipy.stats.levene(P, T, center="median")``), for error streams whose tails
+    are heavier than Gaussian: the F-test is exact only for normal errors.
+``mean``
+    Welch's t-test, ``scipy.stats.ttest_ind(P, T, equal_var=False)``.
+
+The statistics are computed from the precomputed T summaries and the window (two-pass centred sums
+of the ``n_d`` x ``(1 + J)`` window: with ``n_d = 30`` this costs the same as running sums, which
+lose digits to cancellation on values such as a feed of ~2,000 t/h); the p-values come from
+``scipy.special`` (``stdtr``, ``fdtr``/``fdtrc``, ``ndtr``) and ``scipy.stats.kstwo``. The tests
+in ``tests/test_detector.py`` check them against ``scipy.stats.ttest_ind(equal_var=False)``,
+``ks_2samp(method="asymp")``, ``levene(center="median")`` and the F / Fisher-z formulas evaluated
+with ``scipy.stats`` distributions and ``pearsonr``.
+
+Significance
+------------
+``alpha`` is per test (default 0.01, the paper does not give it; 0.05 is the other common choice).
+Under the null hypothesis each instant rejects at least one of the four tests with probability at
+most ``4 alpha`` (union bound; less in practice since the tests are correlated). Consecutive windows
+share ``n_d - 1`` samples, so rejections come in runs; the threshold ``M_D`` absorbs them (below).
+Measured on 40,000 independent Gaussian windows of 30 (``alpha = 0.01``, 4 explanatory variables,
+one of them correlated with the error at 0.3): correlation 1.2 %, pdf 1.0 %, variance 1.0 %, mean
+1.05 %, any 3.8 %. The Fisher z approximation (variance ``1 / (n - 3)``) is slightly liberal in the
+far tail at ``n_P = 30``, where Bonferroni puts each variable's test (``alpha / J``).
+
+Counter (Algorithm 1, section 2.3)
+----------------------------------
+At each evaluated instant: if no test rejects ``M = 0``, otherwise ``M = M + 1``. When ``M``
+exceeds ``M_D`` (``M > M_D``) the status carries ``retrain=True`` once; the caller retrains the
+mill model on the most recent ``N_E = M_D + N_E^+`` instants that meet the training criteria and
+confirms with :meth:`DisturbanceDetector.reset`, which sets ``M = 0``. Until then
+``retrain_pending`` stays True and ``M`` keeps counting, but ``retrain`` is not raised again.
+
+Bad input and time
+------------------
+Each :meth:`~DisturbanceDetector.update` call is one instant (``k`` advances by one on every call).
+An instant whose error or any explanatory value is NaN or +-Inf (a sensor dropout) is *skipped*:
+it is counted (``n_nan``), the window is left as it was, no test is run and ``M`` is unchanged
+(neither a rejection nor a pass). The window is therefore the last ``n_d`` *valid* instants however
+far back they go, and ``M`` counts evaluated instants, not clock time. (After a long outage the
+caller may drop the stale samples with :meth:`~DisturbanceDetector.clear_window`.) A window with
+fewer than ``min_valid`` valid samples gives ``insufficient=True``: no test, ``M`` unchanged, never
+a retrain. Training data with fewer than ``min_samples`` finite rows, constant errors or a constant
+explanatory variable, and arrays of mismatched shapes raise :class:`~sagtwin_ros.errors.SagtwinError`.
+
+Calibration (Algorithm 1)
+-------------------------
+:func:`calibrate` runs the detector (no retraining) over the nominal test errors with ``M_D = N_D +
+1``, ``N_D + 2``, ... until ``M`` stays below ``M_D`` for the whole run. Without a retrain the
+``M`` trajectory does not depend on ``M_D``, so one run gives the answer ``M_D = max(N_D + 1,
+max M + 1)``; ``method="literal"`` runs the loop as written (the tests check they agree).
+
+This module does not import ROS; the detector node and the CLI call it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from scipy import special, stats
+
+from sagtwin_ros.config import default_config_path, load_config, require
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS
+
+#: The four tests, in the order of the paper and of every ``reject`` array column.
+TESTS: tuple[str, ...] = ("correlation", "pdf", "variance", "mean")
+#: Variance tests: the F-test and the robust Brown-Forsythe (Levene about the medians) test.
+VARIANCE_TESTS: tuple[str, ...] = ("f", "brown_forsythe")
+#: Default minimum number of finite training rows for a :class:`TrainingReference`.
+MIN_TRAINING_SAMPLES = 100
+#: Smallest window the tests accept (the Fisher z-test needs ``n_P - 3 > 0``).
+MIN_WINDOW = 4
+#: Placeholder in ``explanatory`` of the config for the measured value of the detector's own CV.
+CV_PLACEHOLDER = "cv"
+CONFIG_NAME = "detector.yaml"
+
+_R_MAX = 1.0 - 1e-15  # |r| is clipped here so that atanh stays finite (z ~ +-100: p = 0)
+_CHUNK = 4096  # windows per vectorised batch in run()
+
+
+# --------------------------------------------------------------------------------------------------
+# input checks
+# --------------------------------------------------------------------------------------------------
+
+
+def _as_1d(values: Any, what: str) -> np.ndarray:
+    try:
+        arr = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SagtwinError(f"{what}: expected numbers, got {type(values).__name__}") from None
+    if arr.ndim != 1:
+        raise SagtwinError(f"{what}: expected a 1-D array, got shape {arr.shape}")
+    return arr
+
+
+def _as_2d(values: Any, what: str, rows: int, cols: int | None = None) -> np.ndarray:
+    try:
+        arr = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SagtwinError(f"{what}: expected numbers, got {type(values).__name__}") from None
+    if arr.ndim != 2:
+        raise SagtwinError(f"{what}: expected a 2-D array (instants x variables), got shape {arr.shape}")
+    if arr.shape[0] != rows:
+        raise SagtwinError(f"{what}: {arr.shape[0]} rows for {rows} errors; the lengths must match")
+    if cols is not None and arr.shape[1] != cols:
+        raise SagtwinError(f"{what}: {arr.shape[1]} columns, the training reference has {cols}")
+    if arr.shape[1] < 1:
+        raise SagtwinError(f"{what}: needs at least one explanatory variable (column)")
+    return arr
+
+
+def _check_int(value: Any, what: str, low: int, high: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise SagtwinError(f"{what}: expected an integer, got {value!r}")
+    if value < low or (high is not None and value > high):
+        bound = f">= {low}" if high is None else f"in {low}..{high}"
+        raise SagtwinError(f"{what}: must be an integer {bound}, got {value}")
+    return int(value)
+
+
+def _check_alpha(alpha: Any) -> float:
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float, np.floating)):
+        raise SagtwinError(f"alpha: expected a number, got {alpha!r}")
+    alpha = float(alpha)
+    if not (0.0 < alpha < 1.0):
+        raise SagtwinError(f"alpha: must be in (0, 1), got {alpha}")
+    return alpha
+
+
+# --------------------------------------------------------------------------------------------------
+# Kolmogorov-Smirnov p-values (scipy.stats.kstwo, as ks_2samp(method="asymp"))
+# --------------------------------------------------------------------------------------------------
+
+
+def ks_effective_n(n_p: int, n_t: int) -> int:
+    """Sample size of the KS law used by ``ks_2samp(method="asymp")``: ``round(n_P n_T / (n_P + n_T))``.
+
+    Computed exactly as scipy does (floats, larger size first, ``np.round``: half to even).
+    """
+    m, n = sorted([float(n_p), float(n_t)], reverse=True)
+    return int(np.round(m * n / (m + n)))
+
+
+@lru_cache(maxsize=1 << 15)
+def ks_pvalue(d: float, n_en: int) -> float:
+    """Two-sided KS p-value ``scipy.stats.kstwo.sf(d, n_en)`` clipped to [0, 1] (memoised).
+
+    Parameters
+    ----------
+    d : float
+        KS statistic, sup |F_P - F_T| (dimensionless, 0..1).
+    n_en : int
+        Effective sample size, :func:`ks_effective_n`.
+
+    Returns
+    -------
+    float
+        The p-value; NaN if ``d`` is NaN or ``n_en`` < 1.
+    """
+    if not (n_en >= 1 and math.isfinite(d)):
+        return math.nan
+    return float(np.clip(stats.kstwo.sf(d, n_en), 0.0, 1.0))
+
+
+@lru_cache(maxsize=4096)
+def _ks_q_critical(n_p: int, n_t: int, alpha: float) -> int:
+    """Smallest integer ``q`` with ``ks_pvalue(q / (n_P n_T)) < alpha``: reject iff ``D n_P n_T >= q``."""
+    n_en = ks_effective_n(n_p, n_t)
+    scale = float(n_p * n_t)
+    lo, hi = 0, n_p * n_t  # p(lo) = 1 >= alpha, p(hi) = p(D = 1) = 0 < alpha
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if ks_pvalue(mid / scale, n_en) < alpha:
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+# --------------------------------------------------------------------------------------------------
+# the training reference
+# --------------------------------------------------------------------------------------------------
+
+
+class TrainingReference:
+    """Precomputed summaries of the fixed training errors T and their explanatory variables.
+
+    Parameters
+    ----------
+    errors : array_like, shape (n,)
+        Training prediction errors, percent (``100 (yhat - y) / y``).
+    explanatory : array_like, shape (n, J)
+        Explanatory variables at the same instants, in their own units (kPa, kW, t/h, %, rpm).
+    names : sequence of str, optional
+        Names of the ``J`` explanatory variables (default ``x0``, ``x1``, ...).
+    min_samples : int
+        Minimum number of finite rows (default :data:`MIN_TRAINING_SAMPLES`).
+
+    Notes
+    -----
+    Rows whose error or any explanatory value is NaN/Inf are dropped, as the detector skips such
+    instants. Raises :class:`SagtwinError` with fewer than ``min_samples`` finite rows, mismatched
+    shapes, constant errors, or an explanatory variable that is constant over the finite rows.
+
+    Attributes
+    ----------
+    n : int
+        Number of finite training rows ``n_T``.
+    sorted_errors : numpy.ndarray
+        The finite training errors, sorted (percent).
+    mean, var : float
+        Mean (percent) and sample variance (ddof 1, percent^2) of the training errors.
+    r : numpy.ndarray, shape (J,)
+        Pearson correlation ``r_T,j`` of the error with each explanatory variable.
+    z : numpy.ndarray, shape (J,)
+        ``atanh(r_T,j)``.
+    bf_mean, bf_ss : float
+        Mean and centred sum of squares of ``|e_T - median(e_T)|`` (Brown-Forsythe).
+    """
+
+    def __init__(
+        self,
+        errors: Any,
+        explanatory: Any,
+        names: Sequence[str] | None = None,
+        *,
+        min_samples: int = MIN_TRAINING_SAMPLES,
+    ) -> None:
+        min_samples = _check_int(min_samples, "min_samples", MIN_WINDOW)
+        e = _as_1d(errors, "training errors")
+        x = _as_2d(explanatory, "training explanatory variables", len(e))
+        n_vars = x.shape[1]
+        if names is None:
+            names = tuple(f"x{j}" for j in range(n_vars))
+        names = tuple(str(s) for s in names)
+        if len(names) != n_vars:
+            raise SagtwinError(f"training explanatory variables: {len(names)} names for {n_vars} columns")
+        valid = np.isfinite(e) & np.isfinite(x).all(axis=1)
+        n = int(valid.sum())
+        if n < min_samples:
+            raise SagtwinError(
+                f"training errors: only {n} of {len(e)} rows are finite (error and every explanatory"
+                f" variable); need at least {min_samples}"
+            )
+        ev = e[valid]
+        xv = x[valid]
+        centred = ev - ev.mean()
+        ss = float(centred @ centred)
+        if not ss > 0.0:
+            raise SagtwinError("training errors: constant over the finite rows; their variance must be > 0")
+        xc = xv - xv.mean(axis=0)
+        sxx = np.einsum("ij,ij->j", xc, xc)
+        flat = [names[j] for j in range(n_vars) if not sxx[j] > 0.0]
+        if flat:
+            raise SagtwinError(
+                f"training explanatory variables: {', '.join(flat)} constant over the finite rows;"
+                " their correlation with the error is undefined"
+            )
+        self.names: tuple[str, ...] = names
+        self.n: int = n
+        self.n_vars: int = n_vars
+        self.sorted_errors: np.ndarray = np.sort(ev)
+        self.mean: float = float(ev.mean())
+        self.var: float = ss / (n - 1)
+        self.r: np.ndarray = np.clip((xc.T @ centred) / np.sqrt(sxx * ss), -_R_MAX, _R_MAX)
+        self.z: np.ndarray = np.arctanh(self.r)
+        dev = np.abs(ev - np.median(ev))
+        self.bf_mean: float = float(dev.mean())
+        self.bf_ss: float = float(((dev - self.bf_mean) ** 2).sum())
+
+    def __repr__(self) -> str:
+        r = ", ".join(f"{s}={v:+.3f}" for s, v in zip(self.names, self.r))
+        return f"TrainingReference(n={self.n}, mean={self.mean:.4g} %, var={self.var:.4g} %^2, r_T: {r})"
+
+
+# --------------------------------------------------------------------------------------------------
+# results
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class DetectorStatus:
+    """The detector's state after one instant (the result of :meth:`DisturbanceDetector.update`).
+
+    Attributes
+    ----------
+    k : int
+        Instant index: number of :meth:`~DisturbanceDetector.update` calls before this one.
+    m : int
+        Counter ``M`` of consecutive evaluated instants with at least one rejection.
+    m_d : int
+        Threshold ``M_D``; a retrain is signalled when ``m > m_d``.
+    retrain : bool
+        True only at the instant ``M`` first exceeds ``M_D`` (since construction or ``reset()``).
+    retrain_pending : bool
+        A retrain was signalled and the caller has not yet confirmed it with ``reset()``.
+    insufficient : bool
+        The window holds fewer than ``min_valid`` valid samples: no test ran, ``M`` unchanged.
+    skipped : bool
+        This instant's error or an explanatory value was NaN/Inf: skipped, ``M`` unchanged.
+    n_valid : int
+        Valid samples in the window (``<= n_d``).
+    n_nan : int
+        Instants skipped for NaN/Inf input since construction.
+    p_correlation : float
+        Bonferroni-combined p-value of the Fisher z-tests, ``min(1, J min_j p_j)``.
+    p_correlation_each : tuple of float
+        Per-variable Fisher z-test p-values ``p_j`` (NaN for a variable constant in the window).
+    p_variance, p_mean : float
+        P-values of the variance test (F or Brown-Forsythe) and of Welch's t-test.
+    ks_statistic : float
+        KS statistic ``D`` (dimensionless).
+    ks_n : int
+        Effective size of the KS law, ``round(n_P n_T / (n_P + n_T))`` (0 if not evaluated).
+    reject_correlation, reject_pdf, reject_variance, reject_mean : bool
+        Whether each test rejected at ``alpha``.
+
+    All p-values are NaN and all rejections False at a skipped or insufficient instant. The KS
+    p-value :attr:`p_pdf` is computed on access (memoised, 0.1-0.5 ms per new value).
+    """
+
+    k: int
+    m: int
+    m_d: int
+    retrain: bool
+    retrain_pending: bool
+    insufficient: bool
+    skipped: bool
+    n_valid: int
+    n_nan: int
+    p_correlation: float = math.nan
+    p_correlation_each: tuple[float, ...] = ()
+    p_variance: float = math.nan
+    p_mean: float = math.nan
+    ks_statistic: float = math.nan
+    ks_n: int = 0
+    reject_correlation: bool = False
+    reject_pdf: bool = False
+    reject_variance: bool = False
+    reject_mean: bool = False
+
+    @property
+    def evaluated(self) -> bool:
+        """True when the tests ran at this instant (neither skipped nor insufficient)."""
+        return not (self.skipped or self.insufficient)
+
+    @property
+    def p_pdf(self) -> float:
+        """Two-sided KS p-value, ``kstwo.sf(ks_statistic, ks_n)`` (NaN if not evaluated)."""
+        return ks_pvalue(self.ks_statistic, self.ks_n)
+
+    @property
+    def p_values(self) -> dict[str, float]:
+        """P-values of the four tests by name (:data:`TESTS`)."""
+        return {
+            "correlation": self.p_correlation,
+            "pdf": self.p_pdf,
+            "variance": self.p_variance,
+            "mean": self.p_mean,
+        }
+
+    @property
+    def rejected(self) -> tuple[str, ...]:
+        """Names of the tests that rejected at this instant."""
+        flags = (self.reject_correlation, self.reject_pdf, self.reject_variance, self.reject_mean)
+        return tuple(name for name, flag in zip(TESTS, flags) if flag)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Every field plus ``p_pdf``, ``evaluated`` and ``rejected`` (lists for tuples; JSON-ready)."""
+        out: dict[str, Any] = {name: getattr(self, name) for name in self.__dataclass_fields__}
+        out["p_correlation_each"] = list(self.p_correlation_each)
+        out["p_pdf"] = self.p_pdf
+        out["evaluated"] = self.evaluated
+        out["rejected"] = list(self.rejected)
+        return out
+
+
+@dataclass(frozen=True)
+class DetectorRun:
+    """Per-instant results of :meth:`DisturbanceDetector.run` over a whole stream (length ``n``).
+
+    Each array holds, at index ``k``, the field of the same name of the :class:`DetectorStatus`
+    that ``update`` would have returned at instant ``k``; ``reject`` has one column per test of
+    :data:`TESTS`, ``p_correlation_each`` one per explanatory variable. ``p_pdf`` is NaN everywhere
+    when the run was made with ``ks_pvalues=False``.
+    """
+
+    m_d: int
+    m: np.ndarray
+    retrain: np.ndarray
+    retrain_pending: np.ndarray
+    insufficient: np.ndarray
+    skipped: np.ndarray
+    n_valid: np.ndarray
+    n_nan: np.ndarray
+    p_correlation: np.ndarray
+    p_correlation_each: np.ndarray
+    p_pdf: np.ndarray
+    p_variance: np.ndarray
+    p_mean: np.ndarray
+    ks_statistic: np.ndarray
+    ks_n: np.ndarray
+    reject: np.ndarray
+
+    @property
+    def evaluated(self) -> np.ndarray:
+        """Instants at which the tests ran."""
+        return ~(self.skipped | self.insufficient)
+
+    @property
+    def any_reject(self) -> np.ndarray:
+        """Instants at which at least one test rejected."""
+        return self.reject.any(axis=1)
+
+    def rejection_rates(self) -> dict[str, float]:
+        """Fraction of evaluated instants at which each test (and ``any``) rejected."""
+        ev = self.evaluated
+        count = int(ev.sum())
+        if count == 0:
+            return {name: math.nan for name in (*TESTS, "any")}
+        rates = {name: float(self.reject[ev, j].mean()) for j, name in enumerate(TESTS)}
+        rates["any"] = float(self.reject[ev].any(axis=1).mean())
+        return rates
+
+
+@dataclass
+class _Batch:
+    """Test results for ``K`` windows of equal size (internal)."""
+
+    p_correlation: np.ndarray
+    p_correlation_each: np.ndarray
+    p_variance: np.ndarray
+    p_mean: np.ndarray
+    ks_q: np.ndarray
+    ks_statistic: np.ndarray
+    reject: np.ndarray
+
+
+# --------------------------------------------------------------------------------------------------
+# the detector
+# --------------------------------------------------------------------------------------------------
+
+
+class DisturbanceDetector:
+    """Disturbance detector of one CV: four tests of the recent error window against training.
+
+    Parameters
+    ----------
+    reference : TrainingReference
+        The fixed training errors T and their explanatory variables.
+    n_d : int
+        Window size ``N_D``, valid instants (default 30; at least :data:`MIN_WINDOW`).
+    alpha : float
+        Significance level of each two-sided test (default 0.01).
+    min_valid : int, optional
+        Minimum valid samples in the window for the tests to run (``MIN_WINDOW..n_d``; default
+        ``round(2 n_d / 3)``, 20 for 30).
+    m_d : int, optional
+        Retrain threshold ``M_D`` (``>= 0``; default ``n_d + 1``, the start of Algorithm 1: use
+        :func:`calibrate` for the real value).
+    variance_test : {"f", "brown_forsythe"}
+        Variance test (default ``"f"``).
+    """
+
+    def __init__(
+        self,
+        reference: TrainingReference,
+        *,
+        n_d: int = 30,
+        alpha: float = 0.01,
+        min_valid: int | None = None,
+        m_d: int | None = None,
+        variance_test: str = "f",
+    ) -> None:
+        if not isinstance(reference, TrainingReference):
+            raise SagtwinError(f"reference: expected a TrainingReference, got {type(reference).__name__}")
+        self.reference = reference
+        self.n_d = _check_int(n_d, "n_d", MIN_WINDOW)
+        self.alpha = _check_alpha(alpha)
+        if min_valid is None:
+            min_valid = max(MIN_WINDOW, round(2 * self.n_d / 3))
+        self.min_valid = _check_int(min_valid, "min_valid", MIN_WINDOW, self.n_d)
+        self.m_d = self.n_d + 1 if m_d is None else _check_int(m_d, "m_d", 0)
+        if variance_test not in VARIANCE_TESTS:
+            raise SagtwinError(
+                f"variance_test: expected one of {', '.join(VARIANCE_TESTS)}, got {variance_test!r}"
+            )
+        self.variance_test = variance_test
+        n_t = reference.n
+        self._n_vars = reference.n_vars
+        self._ks_q_crit = {n: _ks_q_critical(n, n_t, self.alpha) for n in range(self.min_valid, self.n_d + 1)}
+        self._ks_n_en = {n: ks_effective_n(n, n_t) for n in range(self.min_valid, self.n_d + 1)}
+        self._fisher_scale = {n: 1.0 / math.sqrt(1.0 / (n - 3) + 1.0 / (n_t - 3)) for n in self._ks_n_en}
+        self._ks_i = {n: np.arange(1, n + 1, dtype=np.int64) * n_t for n in self._ks_n_en}
+        self._b = reference.var / n_t  # Welch: s_T^2 / n_T
+        self._b2 = self._b * self._b / (n_t - 1)
+        self._z_t = reference.z.tolist()
+        self._nan_each = (math.nan,) * self._n_vars
+        # state: a doubled ring buffer keeps the window chronological and contiguous
+        self._buf = np.empty((2 * self.n_d, 1 + self._n_vars))
+        self._pos = 0
+        self._count = 0
+        self._m = 0
+        self._pending = False
+        self._k = 0
+        self._n_nan = 0
+
+    @classmethod
+    def from_config(
+        cls,
+        reference: TrainingReference,
+        cfg: DetectorConfig,
+        *,
+        cv: str | None = None,
+        m_d: int | None = None,
+    ) -> DisturbanceDetector:
+        """Build a detector with the settings of a :class:`DetectorConfig`.
+
+        ``M_D`` is ``m_d`` if given, else ``cfg.m_d[cv]`` if ``cv`` (a CV column) is given and
+        configured, else ``n_d + 1`` (calibrate it with :func:`calibrate`).
+        """
+        if m_d is None and cv is not None:
+            cfg.explanatory_columns(cv)  # checks the CV name
+            m_d = cfg.m_d.get(cv)
+        return cls(
+            reference,
+            n_d=cfg.n_d,
+            alpha=cfg.alpha,
+            min_valid=cfg.min_valid,
+            m_d=m_d,
+            variance_test=cfg.variance_test,
+        )
+
+    # ---- state --------------------------------------------------------------------------------
+
+    @property
+    def m(self) -> int:
+        """Current counter ``M``."""
+        return self._m
+
+    @property
+    def retrain_pending(self) -> bool:
+        """A retrain was signalled and not yet confirmed with :meth:`reset`."""
+        return self._pending
+
+    @property
+    def n_valid(self) -> int:
+        """Valid samples in the window."""
+        return self._count
+
+    def window(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copy of the window, oldest first: errors ``(n,)`` (percent) and explanatory ``(n, J)``."""
+        w = self._buf[self._pos + self.n_d - self._count : self._pos + self.n_d]
+        return w[:, 0].copy(), w[:, 1:].copy()
+
+    def reset(self, *, clear_window: bool = False) -> None:
+        """Confirm a retrain: ``M = 0`` and the pending flag cleared.
+
+        Parameters
+        ----------
+        clear_window : bool
+            Also empty the window (e.g. when the errors that follow come from the retrained
+            model; the next ``min_valid - 1`` valid instants are then insufficient).
+        """
+        self._m = 0
+        self._pending = False
+        if clear_window:
+            self.clear_window()
+
+    def clear_window(self) -> None:
+        """Empty the window, keeping ``M`` and the pending flag (e.g. after a long outage)."""
+        self._pos = 0
+        self._count = 0
+
+    # ---- the tests ----------------------------------------------------------------------------
+
+    def _evaluate(self, w: np.ndarray) -> _Batch:
+        """Run the four tests on ``K`` windows ``w`` of shape ``(K, n, 1 + J)`` (column 0: errors)."""
+        ref = self.reference
+        n = w.shape[1]
+        n_t = ref.n
+        mean = w.mean(axis=1)
+        c = w - mean[:, None, :]
+        ss = np.einsum("kni,kni->ki", c, c)
+        e = w[:, :, 0]
+        # mean: Welch's t-test
+        var_p = ss[:, 0] / (n - 1)
+        a = var_p / n
+        b = ref.var / n_t
+        s = a + b
+        t = (mean[:, 0] - ref.mean) / np.sqrt(s)
+        df = s * s / (a * a / (n - 1) + b * b / (n_t - 1))
+        p_mean = 2.0 * special.stdtr(df, -np.abs(t))
+        # pdf: two-sample KS, D n n_T in integers
+        srt = np.sort(e, axis=1)
+        right = np.searchsorted(ref.sorted_errors, srt, side="right")
+        left = np.searchsorted(ref.sorted_errors, srt, side="left")
+        i_nt = self._ks_i[n]
+        q_plus = (i_nt - right * n).max(axis=1)  # F_P - F_T at the window points
+        q_minus = (left * n - (i_nt - n_t)).max(axis=1)  # F_T - F_P just below them
+        q = np.maximum(np.maximum(q_plus, q_minus), 0)
+        ks_d = q / float(n * n_t)
+        # variance
+        if self.variance_test == "f":
+            f = var_p / ref.var
+            d1, d2 = n - 1, n_t - 1
+            p_var = np.minimum(1.0, 2.0 * np.minimum(special.fdtr(d1, d2, f), special.fdtrc(d1, d2, f)))
+        else:
+            if n % 2:
+                med = srt[:, n // 2]
+            else:
+                med = (srt[:, n // 2 - 1] + srt[:, n // 2]) / 2.0
+            dev = np.abs(e - med[:, None])
+            dev_mean = dev.mean(axis=1)
+            dev_ss = ((dev - dev_mean[:, None]) ** 2).sum(axis=1)
+            n_tot = n + n_t
+            grand = (n * dev_mean + n_t * ref.bf_mean) / n_tot
+            between = n * (dev_mean - grand) ** 2 + n_t * (ref.bf_mean - grand) ** 2
+            stat = (n_tot - 2) * between / (dev_ss + ref.bf_ss)
+            p_var = special.fdtrc(1, n_tot - 2, stat)
+        # correlation: Fisher z per explanatory variable, Bonferroni
+        sxy = np.einsum("kn,knj->kj", c[:, :, 0], c[:, :, 1:])
+        den = np.sqrt(ss[:, :1] * ss[:, 1:])
+        r = np.clip(sxy / np.where(den > 0.0, den, np.nan), -_R_MAX, _R_MAX)
+        z = (np.arctanh(r) - ref.z) * self._fisher_scale[n]
+        p_each = 2.0 * special.ndtr(-np.abs(z))
+        p_corr = np.minimum(1.0, self._n_vars * np.fmin.reduce(p_each, axis=1))
+        alpha = self.alpha
+        reject = np.empty((w.shape[0], 4), dtype=bool)
+        reject[:, 0] = p_corr < alpha
+        reject[:, 1] = q >= self._ks_q_crit[n]
+        reject[:, 2] = p_var < alpha
+        reject[:, 3] = p_mean < alpha
+        return _Batch(p_corr, p_each, p_var, p_mean, q, ks_d, reject)
+
+    # ---- online -------------------------------------------------------------------------------
+
+    def _evaluate_one(self, w: np.ndarray) -> tuple[Any, ...]:
+        """The four tests on one window ``w`` ``(n, 1 + J)``: the scalar twin of :meth:`_evaluate`.
+
+        Same formulas, in Python floats and scalar ``scipy.special`` calls (a third of the cost of
+        the batch code on a batch of one). Returns ``(p_corr, p_each, p_var, p_mean, ks_d, reject)``.
+        """
+        ref = self.reference
+        n = w.shape[0]
+        n_t = ref.n
+        mean = np.add.reduce(w, axis=0) / n
+        c = w - mean
+        gram = (c.T @ c).tolist()
+        ss0 = gram[0][0]
+        # mean: Welch's t-test
+        var_p = ss0 / (n - 1)
+        a = var_p / n
+        b = self._b
+        s = a + b
+        t = (float(mean[0]) - ref.mean) / math.sqrt(s)
+        df = s * s / (a * a / (n - 1) + self._b2)
+        p_mean = 2.0 * float(special.stdtr(df, -abs(t)))
+        # pdf: two-sample KS, D n n_T in integers
+        srt = np.sort(w[:, 0])
+        right = np.searchsorted(ref.sorted_errors, srt, side="right")
+        left = np.searchsorted(ref.sorted_errors, srt, side="left")
+        i_nt = self._ks_i[n]
+        q = max(
+            int(np.maximum.reduce(i_nt - right * n)),
+            int(np.maximum.reduce(left * n - (i_nt - n_t))),
+            0,
+        )
+        # variance
+        if self.variance_test == "f":
+            f = var_p / ref.var
+            d1, d2 = n - 1, n_t - 1
+            p_var = min(1.0, 2.0 * float(min(special.fdtr(d1, d2, f), special.fdtrc(d1, d2, f))))
+        else:
+            e = w[:, 0]
+            med = float(srt[n // 2]) if n % 2 else (float(srt[n // 2 - 1]) + float(srt[n // 2])) / 2.0
+            dev = np.abs(e - med)
+            dev_mean = float(np.add.reduce(dev)) / n
+            dd = dev - dev_mean
+            dev_ss = float(dd @ dd)
+            n_tot = n + n_t
+            grand = (n * dev_mean + n_t * ref.bf_mean) / n_tot
+            between = n * (dev_mean - grand) ** 2 + n_t * (ref.bf_mean - grand) ** 2
+            p_var = float(special.fdtrc(1, n_tot - 2, (n_tot - 2) * between / (dev_ss + ref.bf_ss)))
+        # correlation: Fisher z per explanatory variable, Bonferroni
+        row = gram[0]
+        scale = self._fisher_scale[n]
+        zs = []
+        for j, z_t in enumerate(self._z_t, start=1):
+            den = math.sqrt(ss0 * gram[j][j])
+            if den > 0.0:
+                r = min(_R_MAX, max(-_R_MAX, row[j] / den))
+                zs.append(-abs((math.atanh(r) - z_t) * scale))
+            else:
+                zs.append(math.nan)
+        p_each = (2.0 * special.ndtr(zs)).tolist()
+        finite = [p for p in p_each if p == p]
+        p_corr = min(1.0, self._n_vars * min(finite)) if finite else math.nan
+        alpha = self.alpha
+        reject = (p_corr < alpha, q >= self._ks_q_crit[n], p_var < alpha, p_mean < alpha)
+        return p_corr, tuple(p_each), p_var, p_mean, q / float(n * n_t), reject
+
+    def update(self, error: float, explanatory: Any) -> DetectorStatus:
+        """Process one instant.
+
+        Parameters
+        ----------
+        error : float
+            Prediction error at this instant, percent (``100 (yhat - y) / y``); NaN/Inf = dropout.
+        explanatory : array_like, shape (J,)
+            Explanatory variables at this instant, in the units of the training reference.
+
+        Returns
+        -------
+        DetectorStatus
+            Counter, threshold, retrain flags, p-values and rejections of this instant.
+        """
+        try:
+            e = float(error)
+            x = np.asarray(explanatory, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise SagtwinError(
+                f"detector update: expected a number and a vector of {self._n_vars} numbers,"
+                f" got {type(error).__name__} and {type(explanatory).__name__}"
+            ) from None
+        if x.shape != (self._n_vars,):
+            raise SagtwinError(
+                f"detector update: explanatory has shape {x.shape}, expected ({self._n_vars},)"
+            )
+        k = self._k
+        self._k = k + 1
+        if not math.isfinite(e + float(np.add.reduce(x))):  # NaN/Inf anywhere (a finite sum can't hide one)
+            if not (math.isfinite(e) and np.isfinite(x).all()):
+                self._n_nan += 1
+                return DetectorStatus(
+                    k,
+                    self._m,
+                    self.m_d,
+                    False,
+                    self._pending,
+                    self._count < self.min_valid,
+                    True,
+                    self._count,
+                    self._n_nan,
+                    p_correlation_each=self._nan_each,
+                )
+        n_d = self.n_d
+        pos = self._pos
+        buf = self._buf
+        buf[pos, 0] = e
+        buf[pos, 1:] = x
+        buf[pos + n_d] = buf[pos]
+        self._pos = pos = (pos + 1) % n_d
+        count = self._count = min(self._count + 1, n_d)
+        if count < self.min_valid:
+            return DetectorStatus(
+                k,
+                self._m,
+                self.m_d,
+                False,
+                self._pending,
+                True,
+                False,
+                count,
+                self._n_nan,
+                p_correlation_each=self._nan_each,
+            )
+        p_corr, p_each, p_var, p_mean, ks_d, rej = self._evaluate_one(buf[pos + n_d - count : pos + n_d])
+        m = self._m = self._m + 1 if (rej[0] or rej[1] or rej[2] or rej[3]) else 0
+        retrain = m > self.m_d and not self._pending
+        if retrain:
+            self._pending = True
+        return DetectorStatus(
+            k,
+            m,
+            self.m_d,
+            retrain,
+            self._pending,
+            False,
+            False,
+            count,
+            self._n_nan,
+            p_corr,
+            p_each,
+            p_var,
+            p_mean,
+            ks_d,
+            self._ks_n_en[count],
+            rej[0],
+            rej[1],
+            rej[2],
+            rej[3],
+        )
+
+    # ---- offline ------------------------------------------------------------------------------
+
+    def run(
+        self, errors: Any, explanatory: Any, *, auto_reset: bool = False, ks_pvalues: bool = True
+    ) -> DetectorRun:
+        """Vectorised offline run over a whole stream.
+
+        Gives the same results as a fresh detector with these settings (empty window, ``M = 0``)
+        called with :meth:`update` for each instant; this detector's own state is not used or
+        changed.
+
+        Parameters
+        ----------
+        errors : array_like, shape (n,)
+            Prediction errors, percent; NaN/Inf instants are skipped.
+        explanatory : array_like, shape (n, J)
+            Explanatory variables.
+        auto_reset : bool
+            Emulate a caller that confirms every retrain at once (``reset()`` right after the
+            ``update`` that returned ``retrain=True``); otherwise at most one retrain is signalled.
+        ks_pvalues : bool
+            Compute the KS p-values (one ``kstwo.sf`` per distinct statistic, memoised); the
+            decisions do not need them.
+
+        Returns
+        -------
+        DetectorRun
+        """
+        e = _as_1d(errors, "errors")
+        x = _as_2d(explanatory, "explanatory variables", len(e), self._n_vars)
+        n = len(e)
+        n_d = self.n_d
+        n_vars = self._n_vars
+        valid = np.isfinite(e) & np.isfinite(x).all(axis=1)
+        z = np.ascontiguousarray(np.column_stack([e[valid], x[valid]]))
+        nv = len(z)
+        count_v = np.minimum(np.arange(1, nv + 1), n_d)
+        eval_v = count_v >= self.min_valid
+        p_corr_v = np.full(nv, np.nan)
+        p_each_v = np.full((nv, n_vars), np.nan)
+        p_var_v = np.full(nv, np.nan)
+        p_mean_v = np.full(nv, np.nan)
+        ks_d_v = np.full(nv, np.nan)
+        reject_v = np.zeros((nv, 4), dtype=bool)
+
+        def store(at: slice, res: _Batch) -> None:
+            p_corr_v[at] = res.p_correlation
+            p_each_v[at] = res.p_correlation_each
+            p_var_v[at] = res.p_variance
+            p_mean_v[at] = res.p_mean
+            ks_d_v[at] = res.ks_statistic
+            reject_v[at] = res.reject
+
+        for v in range(self.min_valid - 1, min(n_d - 1, nv)):  # the partial windows at the start
+            store(slice(v, v + 1), self._evaluate(z[None, : v + 1]))
+        if nv >= n_d:
+            view = sliding_window_view(z, n_d, axis=0)  # (nv - n_d + 1, 1 + J, n_d)
+            for start in range(0, len(view), _CHUNK):
+                chunk = np.ascontiguousarray(view[start : start + _CHUNK].transpose(0, 2, 1))
+                first = n_d - 1 + start
+                store(slice(first, first + len(chunk)), self._evaluate(chunk))
+
+        # counter over the evaluated instants
+        rej_e = reject_v[eval_v].any(axis=1)
+        ne = len(rej_e)
+        idx = np.arange(ne)
+        last_pass = np.maximum.accumulate(np.where(rej_e, -1, idx)) if ne else idx
+        run_len = idx - last_pass  # consecutive rejections up to and including each instant
+        if auto_reset:
+            m_e = np.where(run_len > 0, (run_len - 1) % (self.m_d + 1) + 1, 0)
+            retrain_e = m_e > self.m_d
+            pending_e = retrain_e.copy()
+            m_after = np.where(retrain_e, 0, m_e)
+            pending_after = np.zeros(ne, dtype=bool)
+        else:
+            m_e = run_len
+            over = m_e > self.m_d
+            retrain_e = np.zeros(ne, dtype=bool)
+            if over.any():
+                retrain_e[int(np.argmax(over))] = True
+            pending_e = np.logical_or.accumulate(retrain_e) if ne else retrain_e
+            m_after = m_e
+            pending_after = pending_e
+
+        # back to the full timeline
+        vidx = np.flatnonzero(valid)
+        eidx = vidx[eval_v]
+        evaluated = np.zeros(n, dtype=bool)
+        evaluated[eidx] = True
+        rank = np.cumsum(evaluated) - 1  # last evaluated instant at or before k (-1: none)
+        has = rank >= 0
+        safe = np.maximum(rank, 0)
+        m = np.where(has, m_after[safe] if ne else 0, 0).astype(np.int64)
+        pending = np.where(has, pending_after[safe] if ne else False, False)
+        m[eidx] = m_e
+        pending[eidx] = pending_e
+        retrain = np.zeros(n, dtype=bool)
+        retrain[eidx] = retrain_e
+        n_valid = np.minimum(np.cumsum(valid), n_d)
+        insufficient = n_valid < self.min_valid
+
+        def spread(values: np.ndarray, fill: float) -> np.ndarray:
+            out = np.full((n, *values.shape[1:]), fill, dtype=values.dtype)
+            out[eidx] = values[eval_v]
+            return out
+
+        ks_statistic = spread(ks_d_v, np.nan)
+        ks_n = np.zeros(n, dtype=np.int64)
+        ks_n[eidx] = [self._ks_n_en[c] for c in count_v[eval_v].tolist()]
+        p_pdf = np.full(n, np.nan)
+        if ks_pvalues and len(eidx):
+            pairs, inverse = np.unique(
+                np.column_stack([ks_statistic[eidx], ks_n[eidx]]), axis=0, return_inverse=True
+            )
+            values = np.array([ks_pvalue(float(d), int(ne_)) for d, ne_ in pairs])
+            p_pdf[eidx] = values[inverse.ravel()]
+        return DetectorRun(
+            m_d=self.m_d,
+            m=m,
+            retrain=retrain,
+            retrain_pending=pending,
+            insufficient=insufficient,
+            skipped=~valid,
+            n_valid=n_valid,
+            n_nan=np.cumsum(~valid),
+            p_correlation=spread(p_corr_v, np.nan),
+            p_correlation_each=spread(p_each_v, np.nan),
+            p_pdf=p_pdf,
+            p_variance=spread(p_var_v, np.nan),
+            p_mean=spread(p_mean_v, np.nan),
+            ks_statistic=ks_statistic,
+            ks_n=ks_n,
+            reject=spread(reject_v, False),
+        )
+
+
+# --------------------------------------------------------------------------------------------------
+# calibration (Algorithm 1)
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """Result of :func:`calibrate` (Algorithm 1).
+
+    Attributes
+    ----------
+    m_d : int
+        Detected threshold ``M_D`` (instants): the first of ``N_D + 1, N_D + 2, ...`` that the
+        counter never reaches over the nominal run.
+    n_d : int
+        Window size ``N_D`` used (instants).
+    n_e_plus : int
+        Extra instants ``N_E^+ >= 0``.
+    n_e : int
+        Retraining horizon ``N_E = M_D + N_E^+`` (instants).
+    iterations : int
+        Algorithm 1's iteration counter ``k`` at exit: the number of threshold increments
+        (``m_d - n_d - 1``; the twin is simulated ``iterations + 1`` times by the literal loop).
+    max_m : int
+        Largest ``M`` over the nominal run.
+    max_m_instant : int
+        First instant (index into the nominal stream) where ``M = max_m``; -1 if ``M`` stayed 0.
+    n_instants, n_evaluated, n_skipped : int
+        Instants in the nominal stream, evaluated by the tests, and skipped for NaN/Inf input.
+    rejection_rates : dict of str to float
+        Fraction of evaluated instants at which each test (and ``any``) rejected.
+    trace : str
+        Human-readable summary of the iterations (a few lines).
+    method : str
+        ``"efficient"`` (one run) or ``"literal"`` (one run per threshold).
+    """
+
+    m_d: int
+    n_d: int
+    n_e_plus: int
+    n_e: int
+    iterations: int
+    max_m: int
+    max_m_instant: int
+    n_instants: int
+    n_evaluated: int
+    n_skipped: int
+    rejection_rates: dict[str, float] = field(default_factory=dict)
+    trace: str = ""
+    method: str = "efficient"
+
+
+def _trace_text(
+    n_d: int, steps: list[tuple[int, int]], m_d: int, max_m: int, max_at: int, n_e_plus: int
+) -> str:
+    """Summarise Algorithm 1's loop: ``steps`` = (threshold, first instant where M >= threshold)."""
+    lines = [f"M_D={thr}: reached (first M>={thr} at instant {at}) -> {thr + 1}" for thr, at in steps]
+    if len(lines) > 6:
+        lines = [*lines[:3], f"... {len(lines) - 5} more thresholds reached ...", *lines[-2:]]
+    where = f" at instant {max_at}" if max_at >= 0 else ""
+    lines.append(f"M_D={m_d}: not reached (max M={max_m}{where})")
+    lines.append(
+        f"=> M_D={m_d} (N_D={n_d}, {len(steps)} iterations); N_E = M_D + N_E^+ = {m_d} + {n_e_plus}"
+        f" = {m_d + n_e_plus}"
+    )
+    return "\n".join(lines)
+
+
+def calibrate(
+    errors_nominal: Any,
+    explanatory_nominal: Any,
+    n_d: int = 30,
+    *,
+    reference: TrainingReference,
+    alpha: float = 0.01,
+    min_valid: int | None = None,
+    n_e_plus: int = 0,
+    variance_test: str = "f",
+    method: str = "efficient",
+) -> CalibrationResult:
+    """Find the retrain threshold ``M_D`` on nominal (disturbance-free) test errors: Algorithm 1.
+
+    Starting at ``M_D = N_D + 1``, the detector (without retraining) is run over the nominal
+    errors; while the counter reaches ``M >= M_D`` somewhere, ``M_D`` is increased by one.
+
+    Parameters
+    ----------
+    errors_nominal : array_like, shape (n,)
+        Prediction errors of the twin on the nominal test set, percent (NaN/Inf skipped).
+    explanatory_nominal : array_like, shape (n, J)
+        Their explanatory variables.
+    n_d : int
+        Window size ``N_D``, instants.
+    reference : TrainingReference
+        The training errors T.
+    alpha, min_valid, variance_test
+        As for :class:`DisturbanceDetector`.
+    n_e_plus : int
+        ``N_E^+ >= 0``, extra instants of the retraining horizon ``N_E = M_D + N_E^+``.
+    method : {"efficient", "literal"}
+        ``"efficient"``: one run; the ``M`` trajectory does not depend on ``M_D`` when no retrain
+        happens, so ``M_D = max(N_D + 1, max M + 1)``. ``"literal"``: one run per threshold, as
+        Algorithm 1 is written (for checking; ``max M - N_D`` runs).
+
+    Returns
+    -------
+    CalibrationResult
+    """
+    n_e_plus = _check_int(n_e_plus, "n_e_plus", 0)
+    if method not in ("efficient", "literal"):
+        raise SagtwinError(f"calibrate: method must be 'efficient' or 'literal', got {method!r}")
+
+    def simulate(threshold: int) -> DetectorRun:
+        detector = DisturbanceDetector(
+            reference, n_d=n_d, alpha=alpha, min_valid=min_valid, m_d=threshold, variance_test=variance_test
+        )
+        return detector.run(errors_nominal, explanatory_nominal, ks_pvalues=False)
+
+    n_d = _check_int(n_d, "n_d", MIN_WINDOW)
+    m_d = n_d + 1
+    run = simulate(m_d)  # checks the other arguments too
+    steps: list[tuple[int, int]] = []
+    if method == "literal":
+        while True:
+            reached = run.m >= m_d  # Step 2: the counter over the moving window of the test errors
+            if reached.any():  # Step 3: increment the threshold and the iteration counter
+                steps.append((m_d, int(np.argmax(reached))))
+                m_d += 1
+                run = simulate(m_d)  # Step 1: simulate the twin on the test set with the new M_D
+            else:  # Step 4: detected threshold
+                break
+    else:
+        max_so_far = np.maximum.accumulate(run.m) if len(run.m) else run.m
+        top = int(max_so_far[-1]) if len(run.m) else 0
+        for threshold in range(m_d, top + 1):
+            steps.append((threshold, int(np.searchsorted(max_so_far, threshold, side="left"))))
+        m_d = max(m_d, top + 1)
+    max_m = int(run.m.max()) if len(run.m) else 0
+    max_at = int(np.argmax(run.m)) if max_m > 0 else -1
+    return CalibrationResult(
+        m_d=m_d,
+        n_d=n_d,
+        n_e_plus=n_e_plus,
+        n_e=m_d + n_e_plus,
+        iterations=len(steps),
+        max_m=max_m,
+        max_m_instant=max_at,
+        n_instants=len(run.m),
+        n_evaluated=int(run.evaluated.sum()),
+        n_skipped=int(run.skipped.sum()),
+        rejection_rates=run.rejection_rates(),
+        trace=_trace_text(n_d, steps, m_d, max_m, max_at, n_e_plus),
+        method=method,
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# configuration
+# --------------------------------------------------------------------------------------------------
+
+_CONFIG_KEYS = (
+    "n_d",
+    "alpha",
+    "min_valid",
+    "horizon_step",
+    "n_e_plus",
+    "variance_test",
+    "explanatory",
+    "m_d",
+)
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Validated ``config/detector.yaml``.
+
+    Attributes
+    ----------
+    n_d : int
+        Window size ``N_D``, valid 30-s instants.
+    alpha : float
+        Significance level of each two-sided test.
+    min_valid : int
+        Minimum valid samples in the window for the tests to run.
+    horizon_step : int
+        Which horizon step's errors feed the detector (1 = 30 s ahead, 5 = 2.5 min ahead).
+    n_e_plus : int
+        ``N_E^+``, extra instants of the retraining horizon ``N_E = M_D + N_E^+``.
+    variance_test : str
+        ``"f"`` or ``"brown_forsythe"``.
+    explanatory : tuple of str
+        Explanatory variables, historian column names; ``"cv"`` is the detector's own CV.
+    m_d : dict of str to int or None
+        Fixed ``M_D`` per CV column; None: calibrate with Algorithm 1 on the nominal test errors.
+    """
+
+    n_d: int = 30
+    alpha: float = 0.01
+    min_valid: int = 20
+    horizon_step: int = 1
+    n_e_plus: int = 60
+    variance_test: str = "f"
+    explanatory: tuple[str, ...] = (CV_PLACEHOLDER, *MV_COLUMNS)
+    m_d: dict[str, int | None] = field(default_factory=lambda: dict.fromkeys(CV_COLUMNS))
+
+    def explanatory_columns(self, cv: str) -> list[str]:
+        """Historian columns of the explanatory variables for the detector of CV column ``cv``."""
+        if cv not in CV_COLUMNS:
+            raise SagtwinError(f"detector: unknown CV {cv!r}; expected one of {', '.join(CV_COLUMNS)}")
+        return [cv if name == CV_PLACEHOLDER else name for name in self.explanatory]
+
+
+def load_detector_config(path: str | os.PathLike[str] | None = None) -> DetectorConfig:
+    """Load and validate ``config/detector.yaml`` (or ``path``); one-line errors name the key.
+
+    Units: ``n_d``, ``min_valid``, ``horizon_step``, ``n_e_plus`` and ``m_d`` in 30-s instants;
+    ``alpha`` a probability in (0, 1).
+    """
+    where = str(path if path is not None else default_config_path(CONFIG_NAME))
+    raw: Mapping[str, Any] = load_config(CONFIG_NAME, path)
+    unknown = sorted(set(raw) - set(_CONFIG_KEYS))
+    if unknown:
+        raise SagtwinError(
+            f"{where}: unknown key(s) {', '.join(map(str, unknown))}; known: {', '.join(_CONFIG_KEYS)}"
+        )
+
+    def integer(key: str, low: int, high: int | None = None) -> int:
+        return _check_int(require(raw, key, int, where), f"{where}.{key}", low, high)
+
+    n_d = integer("n_d", MIN_WINDOW)
+    alpha = require(raw, "alpha", float, where)
+    if not (0.0 < alpha < 1.0):
+        raise SagtwinError(f"{where}.alpha: must be in (0, 1), got {alpha}")
+    min_valid = integer("min_valid", MIN_WINDOW, n_d)
+    horizon_step = integer("horizon_step", 1)
+    n_e_plus = integer("n_e_plus", 0)
+    variance_test = require(raw, "variance_test", str, where)
+    if variance_test not in VARIANCE_TESTS:
+        raise SagtwinError(
+            f"{where}.variance_test: expected one of {', '.join(VARIANCE_TESTS)}, got {variance_test!r}"
+        )
+    names = require(raw, "explanatory", list, where)
+    known = (CV_PLACEHOLDER, *CV_COLUMNS, *MV_COLUMNS)
+    if not names:
+        raise SagtwinError(f"{where}.explanatory: needs at least one variable")
+    for name in names:
+        if name not in known:
+            raise SagtwinError(f"{where}.explanatory: {name!r} is not one of {', '.join(known)}")
+    if len(set(names)) != len(names):
+        raise SagtwinError(f"{where}.explanatory: a variable is listed twice")
+    m_d_raw = require(raw, "m_d", dict, where)
+    m_d: dict[str, int | None] = {}
+    for cv in CV_COLUMNS:
+        value = m_d_raw.get(cv)
+        m_d[cv] = None if value is None else _check_int(value, f"{where}.m_d.{cv}", 0)
+    extra = sorted(set(m_d_raw) - set(CV_COLUMNS))
+    if extra:
+        raise SagtwinError(f"{where}.m_d: unknown CV(s) {', '.join(map(str, extra))}")
+    return DetectorConfig(
+        n_d=n_d,
+        alpha=float(alpha),
+        min_valid=min_valid,
+        horizon_step=horizon_step,
+        n_e_plus=n_e_plus,
+        variance_test=variance_test,
+        explanatory=tuple(str(s) for s in names),
+        m_d=m_d,
+    )
