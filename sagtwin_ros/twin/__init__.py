@@ -1,0 +1,1 @@
+"""The digital twin: mill models (NARX, ARX), regulatory model and the closed-loop forecaster."""
