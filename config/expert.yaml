@@ -13,7 +13,7 @@
 # weighted average of the state's rules, by firing strength.
 
 cycle_s: 30            # s between expert cycles (the 30-s instants of the twin)
-slope_instants: 4      # slopes over the last 4 instants (2 min)
+slope_instants: 8      # least-squares slopes over the last 9 instants (4 min)
 min_activation: 0.05   # below this no state is active: setpoints hold
 
 default_limits:        # y^LIM, the adjustable upper limits (the supervisory degrees of freedom)

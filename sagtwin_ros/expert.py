@@ -7,7 +7,8 @@ One expert cycle (every ``cycle_s`` seconds, 30 s by default):
 
 1. **Features.** :meth:`ExpertSystem.features` turns the filtered values of the CVs (bearing
    pressure ``bp`` in kPa, motor power ``pw`` in kW) and MVs (feed in t/h, solids in %, speed in
-   rpm), their slopes (per minute), the current setpoints and the limits y^LIM into the named
+   rpm), their slopes (per minute; least squares over the last ``slope_instants + 1`` instants,
+   :meth:`ExpertSystem.slopes`), the current setpoints and the limits y^LIM into the named
    inputs of the rule base, e.g. ``bp_margin = bp_lim - bp`` (kPa).
 2. **Fuzzification.** Triangular membership functions ``[a, b, c]`` (``a`` or ``c`` may be
    ``-inf``/``inf`` for a shoulder) over each input give memberships in [0, 1].
@@ -125,6 +126,10 @@ class ExpertSystem:
             raise self._err(f"missing or invalid entry: {exc}") from None
         if self.cycle_s <= 0 or self.slope_instants < 1:
             raise self._err("cycle_s must be > 0 and slope_instants >= 1")
+        # Least-squares slope over the last slope_instants + 1 instants (oldest first), per minute.
+        t_min = np.arange(self.slope_instants + 1) * self.cycle_s / 60.0
+        tc = t_min - t_min.mean()
+        self.slope_weights = tc / float(tc @ tc)
         if np.any(self.sp_min >= self.sp_max) or np.any(self.max_step <= 0):
             raise self._err("setpoint_limits need min < max and max_step > 0")
         if not isinstance(inputs_spec, Mapping) or not inputs_spec:
@@ -223,6 +228,11 @@ class ExpertSystem:
         self._state_term_idx = _pad(state_terms, one_term)
         self._rule_term_idx = _pad(rule_terms, one_term)
         self._const = np.array([0.0, 1.0])
+        width = max(self._state_term_idx.shape[1], self._rule_term_idx.shape[1])
+        self._and_idx = np.full((len(state_terms) + len(rule_terms), width), one_term, dtype=np.intp)
+        self._and_idx[: len(state_terms), : self._state_term_idx.shape[1]] = self._state_term_idx
+        self._and_idx[len(state_terms) :, : self._rule_term_idx.shape[1]] = self._rule_term_idx
+        self._n_states = len(state_terms)
         self._rule_state = np.array(rule_state)
         self._c0 = np.array(c0_rows)  # (n_rules, n_mv)
         self._c1 = np.array(c1_rows)  # (n_rules, n_mv, n_inputs)
@@ -302,6 +312,13 @@ class ExpertSystem:
         """Number of rule-base inputs."""
         return len(self.input_names)
 
+    def slopes(self, window: np.ndarray) -> np.ndarray:
+        """Least-squares slopes (per minute) of ``window`` ``(..., slope_instants + 1, n)``, oldest first.
+
+        The one slope definition used by the plant's expert and by the twin's expert model.
+        """
+        return np.einsum("t,...tn->...n", self.slope_weights, window)
+
     #: Layout of the raw vector ``z`` that :meth:`decide_raw` takes (15 values).
     RAW_LAYOUT: tuple[str, ...] = (
         "bp", "pw", "bp_slope", "pw_slope",
@@ -346,8 +363,11 @@ class ExpertSystem:
             limits: ``(..., 2)`` y^LIM: bearing-pressure and motor-power upper limits (kPa, kW).
         """
         parts = [np.asarray(a, dtype=float) for a in (cv, cv_slope, mv, mv_slope, sp, limits)]
-        lead = np.broadcast_shapes(*(p.shape[:-1] for p in parts))
-        return np.concatenate([np.broadcast_to(p, lead + p.shape[-1:]) for p in parts], axis=-1)
+        lead = parts[0].shape[:-1]
+        if any(p.shape[:-1] != lead for p in parts):
+            lead = np.broadcast_shapes(*(p.shape[:-1] for p in parts))
+            parts = [np.broadcast_to(p, lead + p.shape[-1:]) for p in parts]
+        return np.concatenate(parts, axis=-1)
 
     def features(
         self,
@@ -376,7 +396,7 @@ class ExpertSystem:
     def decide_raw(self, z: np.ndarray) -> ExpertDecision:
         """One cycle from the raw vector ``z`` ``(..., 15)`` (see :attr:`RAW_LAYOUT`)."""
         z = np.asarray(z, dtype=float)
-        finite = np.isfinite(z).all(axis=-1)
+        finite = np.isfinite(z.sum(axis=-1))  # a sum is finite iff every term is (or it overflows)
         return self._infer(z @ self._feat.T, z[..., 10:13], self._mu(z @ self._feat_sets.T), finite)
 
     def decide(self, x: np.ndarray, sp: np.ndarray) -> ExpertDecision:
@@ -391,8 +411,9 @@ class ExpertSystem:
         const = self._const if not lead else np.broadcast_to(self._const, lead + (2,))
         ext = np.concatenate((mu, 1.0 - mu, const), axis=-1)  # [mu, 1 - mu, 0, 1]
         terms = ext[..., self._term_idx].max(axis=-1)  # the last term is the constant 1
-        s_str = terms[..., self._state_term_idx].min(axis=-1)  # (..., n_states)
-        r_str = terms[..., self._rule_term_idx].min(axis=-1)  # (..., n_rules)
+        strengths = terms[..., self._and_idx].min(axis=-1)  # states then rules
+        s_str = strengths[..., : self._n_states]  # (..., n_states)
+        r_str = strengths[..., self._n_states :]  # (..., n_rules)
         state = np.argmax(s_str + self._tie, axis=-1)
         active = (s_str.max(axis=-1) >= self.min_activation) & finite
         w = r_str * self._rule_onehot[state]  # (..., n_rules): only the selected state's rules

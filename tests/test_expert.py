@@ -136,12 +136,14 @@ def _closed_loop_with_limit(expert, bp_limit: float) -> dict[str, float]:
     res = simulate(cfg, expert, days=1.0, seed=5)
     c = res.columns
     half = len(c["feed_tph"]) // 2  # after the loop settles to the new limit
-    return {k: float(np.nanmean(c[k][half:])) for k in ("feed_tph", "bearing_pressure_kpa")}
+    return {k: float(np.nanmean(c[k][half:])) for k in ("feed_tph", "bearing_pressure_kpa", "speed_rpm")}
 
 
 def test_ylim_shift_changes_closed_loop_operation(expert):
-    """In closed loop with the real plant a higher pressure limit gives more tonnage and pressure."""
+    """In closed loop with the real plant a higher pressure limit runs a fuller mill: the expert
+    no longer has to hold the pressure down with speed (and solids), and tonnage does not fall."""
     lo = _closed_loop_with_limit(expert, 6150.0)
-    hi = _closed_loop_with_limit(expert, 6400.0)
-    assert hi["bearing_pressure_kpa"] > lo["bearing_pressure_kpa"] + 80.0
-    assert hi["feed_tph"] > lo["feed_tph"] + 30.0
+    hi = _closed_loop_with_limit(expert, 6500.0)
+    assert hi["bearing_pressure_kpa"] > lo["bearing_pressure_kpa"] + 200.0
+    assert hi["speed_rpm"] < lo["speed_rpm"] - 0.2
+    assert hi["feed_tph"] > lo["feed_tph"]

@@ -19,7 +19,7 @@ import math
 import os
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -85,8 +85,14 @@ def simulate(
     days: float,
     seed: int,
     progress: bool = False,
+    modify: Callable[[dist_mod.Disturbances, float, int], None] | None = None,
 ) -> SimulationResult:
-    """Run the closed loop for ``days`` days (after a discarded warm-up) and return the historian."""
+    """Run the closed loop for ``days`` days (after a discarded warm-up) and return the historian.
+
+    ``modify(disturbances, dt_s, n_warmup)``, if given, edits the generated disturbance arrays in
+    place before the run (the physics scenarios change the mill itself this way: harder ore or
+    faster liner wear from an onset; sample ``n_warmup`` is the first recorded one).
+    """
     dt = float(cfg.get("sample_s", 5.0))
     cycle = expert.cycle_s
     per_cycle = int(round(cycle / dt))
@@ -115,6 +121,8 @@ def simulate(
     d.stuck[:n_warm] = False
     d.hardness[:n_warm] = d.hardness[n_warm]
     d.rock_fraction[:n_warm] = d.rock_fraction[n_warm]
+    if modify is not None:
+        modify(d, dt, n_warm)
 
     dcs = cfg.get("dcs", {})
     lf = LoopConfig.from_mapping(dcs.get("feed", {}), "plant.dcs.feed", ("feeder_lag_s", "transport_delay_s"))
@@ -184,7 +192,6 @@ def simulate(
     last = [0.0, 0.0, nom.feed_tph, water0, nom.speed_rpm]  # last readings (for stuck sensors)
     win = [[_NAN] * per_cycle for _ in range(5)]  # bp, pw, feed, solids, speed (measured)
     hist: deque[list[float]] = deque(maxlen=expert.slope_instants + 1)
-    slope_den = expert.slope_instants * cycle / 60.0  # min
     min_count = (per_cycle + 1) // 2
     was_running = True
     restart_t = -1.0
@@ -217,8 +224,7 @@ def simulate(
             hist.append(inst)
             if run and online[k]:
                 if len(hist) > expert.slope_instants:
-                    old = hist[0]
-                    sl = [(inst[j] - old[j]) / slope_den for j in range(5)]
+                    sl = expert.slopes(np.array(hist)).tolist()
                 else:
                     sl = [0.0] * 5
                 z = np.array(
