@@ -337,13 +337,17 @@ class PrepareResult:
     train: HistorianData
     test: HistorianData
     summary: dict[str, Any]
+    segments: list[HistorianData] | None = None  # every segment, longest first (keep_segments=True)
 
 
-def prepare_data(data: HistorianData, cfg: Mapping[str, Any]) -> PrepareResult:
+def prepare_data(
+    data: HistorianData, cfg: Mapping[str, Any], keep_segments: int | None = None
+) -> PrepareResult:
     """Filter ``data`` into training and test sets following paper section 2.2 (module docstring).
 
     ``cfg`` is a validated config (:func:`load_prepare_config`). Raises :class:`SagtwinError` when
-    no valid instant is left or only one segment exists.
+    no valid instant is left or only one segment exists. With ``keep_segments=L`` every segment of
+    at least ``L`` instants is also returned (``segments``, longest first), e.g. for soak runs.
     """
     t = data.epoch_s
     n = data.n_rows
@@ -487,7 +491,17 @@ def prepare_data(data: HistorianData, cfg: Mapping[str, Any]) -> PrepareResult:
     # counted in the training and test sets (the only segments the filter runs on)
     base["hampel_replacements"] = hampel_counts | {"total": int(sum(hampel_counts.values()))}
     base["config"] = dict(cfg)
-    return PrepareResult(train=sets["train"], test=sets["test"], summary=base)
+    segments = None
+    if keep_segments is not None:
+        segments = []
+        for seg in order:
+            if lengths[seg] < keep_segments:
+                break
+            a, b = int(first[seg]), int(last[seg])
+            out, _ = _materialise(win, vi[a : b + 1], grid[a : b + 1], medians, present, cfg)
+            out.source = f"{data.source} [segment {len(segments)}]"
+            segments.append(out)
+    return PrepareResult(train=sets["train"], test=sets["test"], summary=base, segments=segments)
 
 
 def _materialise(
