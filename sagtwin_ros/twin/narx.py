@@ -1,0 +1,1270 @@
+"""The SAG mill model: a NARX neural network (paper Eq. 3), trained by Eq. 5, with order selection.
+
+Model
+-----
+For each CV ``j`` (0 = bearing pressure kPa, 1 = motor power kW) a separate network with one
+hidden tanh layer and a linear bypass (the standard NARX structure)::
+
+    y_j[k] = g_j(y[k-1], ..., y[k-m], u[k], u[k-1], ..., u[k-n+1]),   m = n = lags
+    g_j(x) = x_n @ L_j + tanh(x_n @ W1_j + b1_j) @ W2_j + b2_j      (x_n, y_j normalised)
+
+with the regressor ``x`` of :mod:`sagtwin_ros.twin.lags` (``5 * lags`` values, newest first) and
+``neurons`` tanh units per CV (``neurons`` counts the hidden tanh units only; the bypass ``L`` is
+the linear term). With ``W2 = 0`` the network *is* the linear ARX: the tanh units model what the
+linear part cannot, and away from the training data the prediction falls back on the linear part
+instead of extrapolating saturating units. *One network per CV* (no shared hidden units): the two
+one-step fits are independent problems (the Eq. 5 sum of squared errors of the normalised CVs
+decomposes into one sum per CV). Inputs and outputs are normalised with the mean and standard
+deviation of the *training* rows, per variable (each of the 2 CVs and 3 MVs has one mean/std,
+shared by all its lags; a constant variable gets std 1); the scaling is stored with the model.
+
+Forward pass
+------------
+:func:`forward` is the single implementation of the network arithmetic (``@``, ``+`` and the given
+``tanh``). Training calls it with torch tensors (autograd) on normalised data; inference
+(:meth:`NarxModel.predict_next`) calls it with numpy arrays and the normalisation folded into the
+weights (``L / std_x * std_y``, ``W1 / std_x``, ``b1 - (mean_x / std_x) @ W1``, ``W2 * std_y``,
+``(b2 - (mean_x / std_x) @ L) * std_y + mean_y``), both CVs at once with their hidden units side
+by side and a block-diagonal output layer, so a prediction is three small matrix products and one
+``tanh``: a few microseconds for one regressor and no torch in the hot path. The regressors are
+multiplied as a stack of ``(1, d)`` rows, which makes every row's arithmetic independent of the
+batch size: batched and one-by-one predictions are bit-identical (a plain ``(B, d) @ (d, h)`` BLAS
+product is not: its kernels depend on ``B``).
+
+Training (Eq. 5)
+----------------
+Minimise the mean squared one-step-ahead error of the normalised CV over the training rows plus
+``weight_decay`` (default 1e-5) times the squared weights of the tanh units, ``|W1|^2 + |W2|^2``
+(not the bypass ``L``, not the biases: the linear part is free, a unit must pay for itself), full
+batch, float64, with L-BFGS (strong-Wolfe line search) in chunks of ``chunk`` iterations. The last
+``val_fraction`` (default 20 %) of the segment's instants is held out: the validation MSE is
+computed at the start and after each chunk, the best parameters are kept, and training stops after
+``patience`` chunks without a relative improvement of ``min_improvement`` or after ``max_iter``
+iterations. ``restarts`` initialisations (default 3) are trained per CV and the one with the
+lowest validation MSE is kept.
+
+Initialisation (``linear_init``, default): ``L`` and ``b2`` are the least-squares ARX solution of
+the training rows (normalised units) and the tanh part is small (``W1 ~ N(0, 1/d)``,
+``b1 ~ N(0, 0.25)``, ``W2 ~ 1e-3 N(0, 1/h)``, off the saddle at zero): every restart starts as the
+ARX, restarts differ in the random directions of their units, and the starting point is a
+candidate of the early stopping. ``linear_init=False`` is *nonlinear first*: a full-scale random
+tanh network (``W2 ~ N(0, 1/h)``) trained with ``L`` held at 0 until early-stopped, then every
+weight; meant for strongly nonlinear plants (on a pure tanh network the linear-first start often
+ends in a local minimum near the ARX). Restart ``r`` of CV ``j`` uses a torch generator seeded from
+``(seed, j, r)``: restart ``r`` is the same whatever the number of restarts.
+
+Pruning (``prune``, default on): the kept network is compared on the validation rows with the
+least-squares ARX of the same training rows; its tanh units are kept only when its validation MSE
+is more than ``tolerance`` (2 %) below the ARX's *and* the improvement is significant
+(Diebold-Mariano, ``p < alpha`` = 0.05: the rule by which order selection admits a larger order).
+Otherwise ``W1``, ``b1``, ``W2`` are set to zero and the CV's model is that ARX. On the default
+data (``runs/default``) the units improve the one-step validation error by < 1 % at 12-16 lags
+and, kept, make the 30-150 s test forecasts worse (the test segment sits at another operating
+point, where tanh units fitted to the training range extrapolate badly): pruned, the NARX is the
+ARX there.
+
+Refit (``refit``; default on in :func:`select_order`, off in :func:`train_narx`): after the
+validated fit, ``L`` and ``b2`` are re-solved by least squares on *all* rows (training and
+validation) with the tanh units fixed (the exact minimiser of Eq. 5 in the bypass). The ARX peer
+is fitted on the whole training segment; without the refit the NARX's linear part would see 20 %
+less data, which on the default data alone costs ~30 % of RMSE at 150 s (the beginning and the end
+of the segment hold the widest operating range).
+
+Refinement (``refine_steps``, default 0 = off; beyond the paper's Eq. 5): after the one-step
+(series-parallel) fit, pruning and refit, both CVs' networks are trained jointly in parallel
+(simulation) mode on the mean squared free-run error over ``refine_steps`` instants with the
+measured MVs, from every instant of the training part whose ``refine_steps`` rows are NaN-free (a
+batch of windows unrolled ``refine_steps`` times in torch, predictions fed back as the newest CV
+values), with the same weight decay and with early stopping on the free-run error of the
+validation windows (the starting point, i.e. the one-step model, is a candidate). On the default
+data it never improved the validation free-run error (the one-step model is kept unchanged), so it
+is off by default.
+
+Determinism: training sets ``torch.use_deterministic_algorithms(True)`` and
+``torch.set_num_threads(threads)`` (both restored afterwards). The default is **one** thread per
+fit: the problems are small (~10^4 rows x 80 inputs), so a second intra-op thread gains at most 2x
+on an idle machine and loses 4-6x as soon as another process competes for a core (OpenMP
+barriers); :func:`select_order` instead fits grid points in ``workers`` (default 2) spawned
+processes, one thread each. Results are bit-identical for the same data, seed, thread count, torch
+version and CPU kind (the number of workers does not matter); another thread count splits the
+reductions differently and gives slightly different, equally good weights.
+
+Order selection
+---------------
+:func:`select_order` trains every ``(lags, neurons)`` of a grid (default lags 2, 4, 6, 8, 12, 16 and
+neurons 1, 2, 4, 8; ``grid_restarts`` = 2 restarts each, pruned, no refit and no refinement) and
+selects **one order for both CVs jointly**, as the paper reports one (lags, neurons) for the mill
+model. The joint loss of an instant is the sum over the CVs of the squared one-step error divided
+by the CV's training variance, on the validation instants common to the whole grid (those valid
+for the largest lag). Combinations are ordered by fewest lags, then fewest neurons; the selected
+one is the first in that order whose validation fit is not significantly worse than the best
+combination's:
+
+* the paired test is a one-sided **Diebold-Mariano** test of ``H0: E[d_t] <= 0`` on the loss
+  differential ``d_t = L_candidate,t - L_best,t``, with a Newey-West (Bartlett kernel, bandwidth
+  ``floor(4 (N/100)^(2/9))``) long-run variance and the Harvey-Leybourne-Newbold small-sample
+  correction, referred to ``scipy.stats.t`` with ``N - 1`` degrees of freedom. DM tests exactly the
+  criterion of Eq. 5 (a difference of *mean* squared errors), and the HAC variance accounts for the
+  strong autocorrelation of one-step errors at 30 s; a Wilcoxon signed-rank test would test a
+  median and assume independent differences, overstating significance. (For nested models the DM
+  distribution is only approximate; it is used here as the usual practical check.)
+* a candidate is accepted when ``p >= alpha`` (default 0.05) **or** its validation loss is within
+  ``tolerance`` (default 2 %) of the best: on months of data every tiny difference is significant,
+  so a practically negligible improvement must not buy a larger model.
+
+The paper compares a combination with the *larger* ones ("whose fit does not significantly improve
+compared to models with larger combinations"); with "larger" meaning later in the order above,
+that is the same as comparing with the overall best: the best is among the larger combinations of
+every combination before it, and it is always accepted itself, so the scan never passes it. When
+pruning has switched a combination's units off, every neuron count of that lag fits alike and the
+scan takes the fewest neurons. After selection the chosen order is retrained with ``restarts``
+restarts (its first ``grid_restarts`` are the grid's), refit and, if asked, refined.
+:func:`select_order` returns the model and a table (one dict per combination, see
+:data:`TABLE_COLUMNS`) for JSON/CSV (:func:`save_table`). "MSE in % of the mean" is reported as the
+RMSE in % of the CV's training mean (``*_rmse_pct_*``), next to the MSE of the normalised CV
+(``*_mse_norm_*``); ``tanh_rms_*`` is the RMS over the training rows of the tanh units'
+contribution in units of the CV's training std (0: pruned, the ARX).
+
+Files
+-----
+:meth:`NarxModel.save` writes ``narx.pt`` (a torch state dict of float64 tensors ``L (2, d)``,
+``W1 (2, d, h)``, ``b1 (2, h)``, ``W2 (2, h)``, ``b2 (2,)``: the per-CV networks on normalised
+data) and ``narx.json`` (format, version 2, lags, neurons, scaling, fit metrics, torch version).
+:meth:`NarxModel.load` uses ``torch.load(weights_only=True)`` and raises
+:class:`~sagtwin_ros.errors.SagtwinError` with a one-line message for a missing, corrupt or
+incompatible model, including a version-1 model (no bypass): retrain it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS
+from sagtwin_ros.twin import lags as lagmod
+
+FORMAT = "sagtwin-narx"
+FORMAT_VERSION = 2
+WEIGHTS_FILE = "narx.pt"
+META_FILE = "narx.json"
+
+DEFAULT_LAGS: tuple[int, ...] = (2, 4, 6, 8, 12, 16)
+DEFAULT_NEURONS: tuple[int, ...] = (1, 2, 4, 8)
+DEFAULT_THREADS = 1
+DEFAULT_WEIGHT_DECAY = 1e-5
+
+#: Short CV names used in metric keys and table columns (same order as ``CV_COLUMNS``).
+CV_KEYS: tuple[str, ...] = ("bp", "power")
+
+#: Columns of the order-selection table (one dict per (lags, neurons)).
+TABLE_COLUMNS: tuple[str, ...] = (
+    "lags",
+    "neurons",
+    "n_params",
+    "train_mse_norm_bp",
+    "train_mse_norm_power",
+    "val_mse_norm_bp",
+    "val_mse_norm_power",
+    "train_rmse_pct_bp",
+    "train_rmse_pct_power",
+    "val_rmse_pct_bp",
+    "val_rmse_pct_power",
+    "tanh_rms_bp",
+    "tanh_rms_power",
+    "val_loss",
+    "p_value",
+    "within_tolerance",
+    "acceptable",
+    "selected",
+    "fit_s",
+)
+
+_TINY_GAIN = 1e-3  # output weights of the initial tanh units (times N(0, 1/h)): a NARX starts as the ARX
+
+
+def forward(x: Any, L: Any, W1: Any, b1: Any, W2: Any, b2: Any, tanh: Callable[[Any], Any]) -> Any:
+    """Linear bypass plus one hidden tanh layer: ``x @ L + tanh(x @ W1 + b1) @ W2 + b2``, any namespace.
+
+    ``x (..., d)``, ``L (d, c)``, ``W1 (d, h)``, ``b1 (h,)``, ``W2 (h, c)``, ``b2 (c,)`` -> ``(..., c)``;
+    numpy arrays with ``tanh=np.tanh`` or torch tensors with ``tanh=torch.tanh``.
+    """
+    return x @ L + tanh(x @ W1 + b1) @ W2 + b2
+
+
+def n_params(lags: int, neurons: int) -> int:
+    """Trainable parameters of the two per-CV networks: ``2 * (d + (d + 1) * h + h + 1)``."""
+    d = lagmod.n_features(lags)
+    return lagmod.N_CV * (d + (d + 1) * neurons + neurons + 1)
+
+
+def check_neurons(neurons: object) -> int:
+    """``neurons`` as an int >= 1, or SagtwinError."""
+    if isinstance(neurons, bool) or not isinstance(neurons, int | np.integer) or int(neurons) < 1:
+        raise SagtwinError(f"neurons must be an integer >= 1, got {neurons!r}")
+    return int(neurons)
+
+
+def check_refine_steps(refine_steps: object) -> int:
+    """``refine_steps`` as an int >= 0 (0: no refinement), or SagtwinError."""
+    if (
+        isinstance(refine_steps, bool)
+        or not isinstance(refine_steps, int | np.integer)
+        or int(refine_steps) < 0
+    ):
+        raise SagtwinError(f"refine_steps must be an integer >= 0 (0: off), got {refine_steps!r}")
+    return int(refine_steps)
+
+
+def _one_line(text: object) -> str:
+    return " ".join(str(text).split())
+
+
+# --------------------------------------------------------------------------------------- the model
+@dataclass
+class NarxModel:
+    """A trained NARX mill model (see the module docstring).
+
+    Attributes:
+        lags: m = n, previous instants of the CVs and MVs.
+        neurons: hidden tanh units per CV.
+        L: ``(2, d)`` linear bypass weights per CV, on normalised regressors (``d = 5 * lags``).
+        W1: ``(2, d, h)`` input weights of the tanh units per CV.
+        b1: ``(2, h)`` hidden biases.
+        W2: ``(2, h)`` output weights of the tanh units.
+        b2: ``(2,)`` output biases (normalised units).
+        y_mean, y_std: ``(2,)`` CV scaling (kPa, kW).
+        u_mean, u_std: ``(3,)`` MV scaling (t/h, %, rpm).
+        metrics: fit summary (training/validation MSE, times, settings); JSON-serialisable.
+    """
+
+    lags: int
+    neurons: int
+    L: np.ndarray
+    W1: np.ndarray
+    b1: np.ndarray
+    W2: np.ndarray
+    b2: np.ndarray
+    y_mean: np.ndarray
+    y_std: np.ndarray
+    u_mean: np.ndarray
+    u_std: np.ndarray
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.lags = lagmod.check_lags(self.lags)
+        self.neurons = check_neurons(self.neurons)
+        c, d, h = lagmod.N_CV, lagmod.n_features(self.lags), self.neurons
+        shapes = {
+            "L": (c, d),
+            "W1": (c, d, h),
+            "b1": (c, h),
+            "W2": (c, h),
+            "b2": (c,),
+            "y_mean": (c,),
+            "y_std": (c,),
+            "u_mean": (lagmod.N_MV,),
+            "u_std": (lagmod.N_MV,),
+        }
+        for name, shape in shapes.items():
+            arr = np.array(getattr(self, name), dtype=float)
+            if arr.shape != shape:
+                raise SagtwinError(
+                    f"NARX {name} has shape {arr.shape}, expected {shape} for lags={self.lags}, neurons={h}"
+                )
+            if not np.isfinite(arr).all():
+                raise SagtwinError(f"NARX {name} contains non-finite values")
+            setattr(self, name, arr)
+        if (self.y_std <= 0).any() or (self.u_std <= 0).any():
+            raise SagtwinError("NARX scaling has a non-positive standard deviation")
+        self._build_inference()
+
+    # -- inference
+    def _build_inference(self) -> None:
+        c, h, d = lagmod.N_CV, self.neurons, self.n_features
+        x_mean, x_std = self.x_scaling()
+        z = x_mean / x_std
+        li = np.empty((d, c))
+        wi = np.empty((d, c * h))
+        bi = np.empty(c * h)
+        wo = np.zeros((c * h, c))
+        bo = np.empty(c)
+        for j in range(c):
+            cols = slice(j * h, (j + 1) * h)
+            li[:, j] = self.L[j] / x_std * self.y_std[j]
+            wi[:, cols] = self.W1[j] / x_std[:, None]
+            bi[cols] = self.b1[j] - z @ self.W1[j]
+            wo[cols, j] = self.W2[j] * self.y_std[j]
+            bo[j] = (self.b2[j] - z @ self.L[j]) * self.y_std[j] + self.y_mean[j]
+        self._li, self._wi, self._bi, self._wo, self._bo = li, wi, bi, wo, bo
+
+    def x_scaling(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and std ``(5 * lags,)`` of every regressor element (the per-variable scaling tiled)."""
+        return _x_scaling(self.lags, self.y_mean, self.y_std, self.u_mean, self.u_std)
+
+    @property
+    def n_features(self) -> int:
+        """Regressor length ``5 * lags``."""
+        return lagmod.n_features(self.lags)
+
+    @property
+    def n_params(self) -> int:
+        """Trainable parameters of both networks."""
+        return n_params(self.lags, self.neurons)
+
+    def predict_next(self, y_hist: np.ndarray, u_hist: np.ndarray) -> np.ndarray:
+        """CVs ``(..., 2)`` of instant k (kPa, kW) from CVs ``(..., m, 2)`` and MVs ``(..., n, 3)``.
+
+        ``y_hist[..., 0, :]`` is ``y[k-1]`` (newest first) and ``u_hist[..., 0, :]`` is ``u[k]``;
+        leading dimensions are a batch. Numpy only; bit-identical batched or one at a time.
+        """
+        x = lagmod.regressor(y_hist, u_hist)
+        if x.shape[-1] != self._wi.shape[0]:
+            raise SagtwinError(
+                f"NARX with lags={self.lags} needs y_hist (..., {self.lags}, 2) and u_hist "
+                f"(..., {self.lags}, 3), got {np.shape(y_hist)} and {np.shape(u_hist)}"
+            )
+        xs = x[..., None, :]
+        return forward(xs, self._li, self._wi, self._bi, self._wo, self._bo, np.tanh)[..., 0, :]
+
+    def tanh_part(self, y_hist: np.ndarray, u_hist: np.ndarray) -> np.ndarray:
+        """The tanh units' contribution ``(..., 2)`` to :meth:`predict_next` (kPa, kW)."""
+        x = lagmod.regressor(y_hist, u_hist)[..., None, :]
+        return (np.tanh(x @ self._wi + self._bi) @ self._wo)[..., 0, :]
+
+    def simulate_one_step(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Series-parallel one-step-ahead predictions ``(T, 2)`` over a segment (NaN where undefined)."""
+        return lagmod.one_step(self.predict_next, y, u, self.lags)
+
+    def multi_step(self, y: np.ndarray, u: np.ndarray, k: int | np.ndarray, steps: int) -> np.ndarray:
+        """``steps`` instants from ``k`` with predictions fed back (see :func:`lags.multi_step`)."""
+        return lagmod.multi_step(self.predict_next, y, u, self.lags, k, steps)
+
+    # -- files
+    def state_dict(self) -> dict[str, Any]:
+        """The weights as a torch state dict (float64 tensors)."""
+        import torch
+
+        return {name: torch.tensor(getattr(self, name), dtype=torch.float64) for name in _WEIGHTS}
+
+    def meta(self) -> dict[str, Any]:
+        """The ``narx.json`` content."""
+        import torch
+
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "structure": "y = x L + tanh(x W1 + b1) W2 + b2 per CV, normalised units",
+            "lags": self.lags,
+            "neurons": self.neurons,
+            "cv_names": list(CV_COLUMNS),
+            "mv_names": list(MV_COLUMNS),
+            "scaling": {name: getattr(self, name).tolist() for name in _SCALING},
+            "metrics": self.metrics,
+            "torch_version": torch.__version__,
+        }
+
+    def save(self, dirpath: str | os.PathLike[str]) -> Path:
+        """Write ``narx.pt`` and ``narx.json`` into ``dirpath`` (created if needed); returns it."""
+        import torch
+
+        out = Path(dirpath)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            tmp = out / (WEIGHTS_FILE + ".tmp")
+            torch.save(self.state_dict(), tmp)
+            os.replace(tmp, out / WEIGHTS_FILE)
+            tmp = out / (META_FILE + ".tmp")
+            tmp.write_text(json.dumps(self.meta(), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+            os.replace(tmp, out / META_FILE)
+        except (OSError, ValueError, TypeError) as exc:  # ValueError/TypeError: metrics not JSON
+            raise SagtwinError(f"cannot write the NARX model to {out}: {_one_line(exc)}") from None
+        return out
+
+    @classmethod
+    def load(cls, dirpath: str | os.PathLike[str]) -> NarxModel:
+        """Read a model written by :meth:`save`; SagtwinError (one line) if missing/corrupt/incompatible."""
+        import torch
+
+        src = Path(dirpath)
+        meta_path, weights_path = src / META_FILE, src / WEIGHTS_FILE
+        for p in (meta_path, weights_path):
+            if not p.is_file():
+                raise SagtwinError(f"no NARX model in {src}: {p.name} is missing")
+        try:
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise SagtwinError(f"{meta_path}: not a valid NARX description ({_one_line(exc)})") from None
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            raise SagtwinError(f"{meta_path}: not a NARX model description (format != {FORMAT!r})")
+        version = meta.get("format_version")
+        if version != FORMAT_VERSION:
+            why = " (version 1 has no linear bypass)" if version == 1 else ""
+            raise SagtwinError(
+                f"{meta_path}: format_version {version!r} is not supported{why} "
+                f"(this version reads {FORMAT_VERSION}); retrain the model with 'sagtwin identify'"
+            )
+        try:
+            state = torch.load(weights_path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # any unpickling / zip / tensor error means a corrupt file
+            raise SagtwinError(
+                f"{weights_path}: corrupt or unreadable weights "
+                f"({type(exc).__name__}: {_one_line(exc)[:120]})"
+            ) from None
+        if not isinstance(state, dict) or set(state) != set(_WEIGHTS):
+            keys = sorted(state) if isinstance(state, dict) else type(state).__name__
+            raise SagtwinError(f"{weights_path}: expected tensors {list(_WEIGHTS)}, got {keys}")
+        arrays: dict[str, Any] = {}
+        for name in _WEIGHTS:
+            t = state[name]
+            if not isinstance(t, torch.Tensor):
+                raise SagtwinError(f"{weights_path}: {name} is not a tensor")
+            arrays[name] = t.detach().to(torch.float64).numpy().copy()
+        scaling = meta.get("scaling")
+        if not isinstance(scaling, dict) or set(scaling) != set(_SCALING):
+            raise SagtwinError(f"{meta_path}: scaling must have {list(_SCALING)}")
+        try:
+            for name in _SCALING:
+                arrays[name] = np.array(scaling[name], dtype=float)
+            model = cls(
+                lags=meta.get("lags"),
+                neurons=meta.get("neurons"),
+                metrics=dict(meta.get("metrics") or {}),
+                **arrays,
+            )
+        except SagtwinError as exc:
+            raise SagtwinError(f"{src}: incompatible NARX model: {exc}") from None
+        except (TypeError, ValueError) as exc:
+            raise SagtwinError(f"{meta_path}: malformed NARX description ({_one_line(exc)})") from None
+        return model
+
+
+_WEIGHTS: tuple[str, ...] = ("L", "W1", "b1", "W2", "b2")
+_SCALING: tuple[str, ...] = ("y_mean", "y_std", "u_mean", "u_std")
+
+
+def _x_scaling(
+    lags: int, y_mean: np.ndarray, y_std: np.ndarray, u_mean: np.ndarray, u_std: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    m = int(lags)
+    mean = np.concatenate((np.tile(y_mean, m), np.tile(u_mean, m)))
+    std = np.concatenate((np.tile(y_std, m), np.tile(u_std, m)))
+    return mean, std
+
+
+# ------------------------------------------------------------------------------------- training
+@contextmanager
+def torch_settings(threads: int) -> Iterator[None]:
+    """Deterministic algorithms and ``threads`` intra-op threads for the block; restored afterwards."""
+    import torch
+
+    prev_threads = torch.get_num_threads()
+    prev_det = torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(max(1, int(threads)))
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(prev_threads)
+        torch.use_deterministic_algorithms(prev_det)
+
+
+@dataclass
+class _Prepared:
+    """A segment turned into normalised regression rows, split into training and validation."""
+
+    lags: int
+    x: np.ndarray  # (R, d) every regression row, normalised (NaN where the row is invalid)
+    y: np.ndarray  # (R, 2) targets, normalised
+    k: np.ndarray  # (R,) target instants
+    valid: np.ndarray  # (R,) NaN-free rows
+    train: np.ndarray  # (R,) valid rows before the split
+    val: np.ndarray  # (R,) valid rows from the split on
+    y_mean: np.ndarray
+    y_std: np.ndarray
+    u_mean: np.ndarray
+    u_std: np.ndarray
+    k_split: int
+    n_instants: int
+
+    @property
+    def x_train(self) -> np.ndarray:
+        return self.x[self.train]
+
+    @property
+    def y_train(self) -> np.ndarray:
+        return self.y[self.train]
+
+    @property
+    def x_val(self) -> np.ndarray:
+        return self.x[self.val]
+
+    @property
+    def y_val(self) -> np.ndarray:
+        return self.y[self.val]
+
+
+def split_index(n_instants: int, val_fraction: float) -> int:
+    """First validation instant: the last ``val_fraction`` of the segment is held out."""
+    return int(round((1.0 - float(val_fraction)) * n_instants))
+
+
+def _safe_std(a: np.ndarray) -> np.ndarray:
+    s = a.std(axis=0)
+    return np.where(s > 1e-12 * np.maximum(1.0, np.abs(a.mean(axis=0))), s, 1.0)
+
+
+def _prepare(y: np.ndarray, u: np.ndarray, lags: int, val_fraction: float) -> _Prepared:
+    if not 0.0 <= float(val_fraction) < 1.0:
+        raise SagtwinError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    reg = lagmod.regression_matrix(y, u, lags)
+    y_arr, u_arr = lagmod.check_series(y, u)
+    t = len(y_arr)
+    k_split = split_index(t, val_fraction)
+    tr = reg.valid & (reg.k < k_split)
+    va = reg.valid & (reg.k >= k_split)
+    need = lagmod.n_features(lags) + 1
+    if tr.sum() < need or (val_fraction > 0 and va.sum() < 1):
+        raise SagtwinError(
+            f"lags={lags} need at least {need} NaN-free regression rows before the validation split and "
+            f"one after; the segment has {t} instants ({int(tr.sum())} and {int(va.sum())} usable rows)"
+        )
+    k_tr = reg.k[tr]
+    y_mean, y_std = y_arr[k_tr].mean(axis=0), _safe_std(y_arr[k_tr])
+    u_mean, u_std = u_arr[k_tr].mean(axis=0), _safe_std(u_arr[k_tr])
+    x_mean, x_std = _x_scaling(lags, y_mean, y_std, u_mean, u_std)
+    return _Prepared(
+        lags=lags,
+        x=(reg.x - x_mean) / x_std,
+        y=(reg.y - y_mean) / y_std,
+        k=reg.k,
+        valid=reg.valid,
+        train=tr,
+        val=va,
+        y_mean=y_mean,
+        y_std=y_std,
+        u_mean=u_mean,
+        u_std=u_std,
+        k_split=k_split,
+        n_instants=t,
+    )
+
+
+def _restart_generator(seed: int, cv: int, restart: int) -> Any:
+    import torch
+
+    state = np.random.SeedSequence([int(seed), int(cv), int(restart)]).generate_state(2, dtype=np.uint32)
+    return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
+
+
+def arx_solution(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares ``(coef (d,), intercept)`` of ``y ~ x @ coef + intercept`` (normalised rows)."""
+    a = np.column_stack((x, np.ones(len(x))))
+    coef = np.linalg.lstsq(a, y, rcond=None)[0]
+    return coef[:-1], float(coef[-1])
+
+
+def _init_params(x: np.ndarray, y: np.ndarray, neurons: int, linear: bool, gen: Any) -> list:
+    """Initial ``[L (d, 1), W1 (d, h), b1 (h,), W2 (h, 1), b2 (1,)]`` (float64 tensors) for one CV.
+
+    ``linear``: the bypass at the least-squares ARX solution of the rows and the tanh part small
+    (output weights ``1e-3 N(0, 1/h)``): the network starts as the ARX. Else ``L = 0`` and a
+    full-scale random tanh part. Either way ``W1 ~ N(0, 1/d)``, ``b1 ~ N(0, 0.25)``, drawn first.
+    """
+    import torch
+
+    d, h = x.shape[1], neurons
+    f64 = torch.float64
+    W1 = torch.randn(d, h, generator=gen, dtype=f64) / math.sqrt(d)
+    b1 = 0.5 * torch.randn(h, generator=gen, dtype=f64)
+    W2 = torch.randn(h, 1, generator=gen, dtype=f64) / math.sqrt(h)
+    if linear:
+        coef, intercept = arx_solution(x, y)
+        L = torch.from_numpy(coef.copy())[:, None]
+        b2 = torch.tensor([intercept], dtype=f64)
+        W2 = W2 * _TINY_GAIN
+    else:
+        L = torch.zeros(d, 1, dtype=f64)
+        b2 = torch.zeros(1, dtype=f64)
+    return [p.requires_grad_() for p in (L, W1, b1, W2, b2)]
+
+
+def _penalty(params: Sequence[Any]) -> Any:
+    """Weight decay of one CV's network: squared W1 and W2 (not the bypass L, not the biases)."""
+    return (params[1] ** 2).sum() + (params[3] ** 2).sum()
+
+
+@dataclass
+class _Optimised:
+    iterations: int  # L-BFGS iterations run
+    best_iteration: int  # iterations at the kept parameters
+    best_val: float  # validation loss of the kept parameters (inf without validation)
+
+
+def _optimise(
+    params: list[Any],
+    objective: Callable[[], Any],
+    validate: Callable[[], float] | None,
+    max_iter: int,
+    chunk: int,
+    patience: int,
+    min_improvement: float,
+) -> _Optimised:
+    """Full-batch L-BFGS on ``objective()`` in chunks, keeping the best parameters (in place).
+
+    With ``validate``: the validation loss is computed at the start and after each chunk, the best
+    parameters are kept and the run stops after ``patience`` chunks without a relative improvement
+    of ``min_improvement``. Without: exactly ``max_iter`` iterations (or until converged).
+    """
+    import torch
+
+    opt = torch.optim.LBFGS(
+        params,
+        lr=1.0,
+        max_iter=chunk,
+        history_size=20,
+        line_search_fn="strong_wolfe",
+        tolerance_grad=1e-10,
+        tolerance_change=1e-14,
+    )
+
+    def closure() -> Any:
+        opt.zero_grad()
+        loss = objective()
+        loss.backward()
+        return loss
+
+    def snapshot() -> list[Any]:
+        return [p.detach().clone() for p in params]
+
+    best_val = validate() if validate is not None else math.inf
+    best, best_iter, bad, iters = snapshot(), 0, 0, 0
+    prev_loss = math.inf
+    while iters < max_iter:
+        opt.param_groups[0]["max_iter"] = min(chunk, max_iter - iters)
+        loss = float(opt.step(closure).detach())
+        iters = int(opt.state[params[0]].get("n_iter", iters + chunk))
+        if not math.isfinite(loss):
+            break
+        if validate is None:
+            best, best_iter = snapshot(), iters
+        else:
+            val = validate()
+            if val < best_val * (1.0 - min_improvement):
+                best_val, best, best_iter, bad = val, snapshot(), iters, 0
+            else:
+                bad += 1
+                if bad >= patience:
+                    break
+        if abs(prev_loss - loss) <= 1e-13 * max(1.0, abs(loss)):
+            break  # L-BFGS converged
+        prev_loss = loss
+    with torch.no_grad():
+        for p, v in zip(params, best):
+            p.copy_(v)
+    return _Optimised(iterations=iters, best_iteration=best_iter, best_val=best_val)
+
+
+@dataclass
+class _CvFit:
+    params: list[np.ndarray]
+    train_mse: float
+    val_mse: float
+    iterations: list[int]  # per phase
+    best_iteration: list[int]  # per phase: iterations at the kept parameters
+    restart: int
+
+
+def _fit_cv(
+    prep: _Prepared,
+    j: int,
+    neurons: int,
+    restart: int,
+    linear_init: bool,
+    gen: Any,
+    weight_decay: float,
+    max_iter: int,
+    chunk: int,
+    patience: int,
+    min_improvement: float,
+) -> _CvFit:
+    """Train one CV's network (Eq. 5) from one initialisation, with validation early stopping.
+
+    ``linear_init``: *linear first*, it starts as the ARX and trains every weight. Else
+    *nonlinear first*: a random tanh network trained with the bypass held at ``L = 0``, then every
+    weight (two early-stopped phases). ``restart`` only labels the fit (``gen`` draws the weights).
+    """
+    import torch
+
+    xt = torch.from_numpy(prep.x_train)
+    yt = torch.from_numpy(np.ascontiguousarray(prep.y_train[:, j : j + 1]))
+    xv = torch.from_numpy(prep.x_val)
+    yv = torch.from_numpy(np.ascontiguousarray(prep.y_val[:, j : j + 1]))
+    has_val = len(xv) > 0
+    linear = bool(linear_init)
+    params = _init_params(prep.x_train, prep.y_train[:, j], neurons, linear, gen)
+
+    def mse(x: Any, y: Any) -> Any:
+        return ((forward(x, *params, torch.tanh) - y) ** 2).mean()
+
+    def objective() -> Any:
+        loss = mse(xt, yt)
+        return loss + weight_decay * _penalty(params) if weight_decay else loss
+
+    def validate() -> float:
+        with torch.no_grad():
+            return float(mse(xv, yv))
+
+    phases = [params] if linear else [params[1:], params]
+    iterations, best = [], []
+    for free in phases:
+        res = _optimise(
+            free, objective, validate if has_val else None, max_iter, chunk, patience, min_improvement
+        )
+        iterations.append(res.iterations)
+        best.append(res.best_iteration)
+    with torch.no_grad():
+        train_mse = float(mse(xt, yt))
+        val_mse = float(mse(xv, yv)) if len(xv) else math.nan
+    return _CvFit(
+        params=[p.detach().numpy().copy() for p in params],
+        train_mse=train_mse,
+        val_mse=val_mse,
+        iterations=iterations,
+        best_iteration=best,
+        restart=restart,
+    )
+
+
+def _windows(prep: _Prepared, steps: int, part: str) -> np.ndarray:
+    """First rows of the free-run windows (``steps`` consecutive valid rows) inside one part."""
+    if len(prep.k) < steps:
+        return np.empty(0, dtype=np.int64)
+    ok = np.lib.stride_tricks.sliding_window_view(prep.valid, steps).all(axis=1)
+    starts = np.flatnonzero(ok)
+    if part == "train":
+        return starts[prep.k[starts + steps - 1] < prep.k_split]
+    return starts[prep.k[starts] >= prep.k_split]
+
+
+def _free_run(nets: Sequence[Sequence[Any]], xw: Any, m: int) -> Any:
+    """Parallel (simulation) mode of both CVs' networks over windows ``xw (B, S, d)`` (torch).
+
+    ``xw[:, s]`` is the measured normalised regressor of the window's instant ``s``. Its CV part is
+    used at ``s = 0`` only: each prediction is shifted in as the newest CV values (the oldest
+    dropped) for the next instant; the MV part is always the measured one. Returns the
+    predictions ``(B, S, 2)``.
+    """
+    import torch
+
+    hist = xw[:, 0, : lagmod.N_CV * m]
+    preds = []
+    for s in range(xw.shape[1]):
+        x = torch.cat((hist, xw[:, s, lagmod.N_CV * m :]), 1)
+        p = torch.cat([forward(x, *net, torch.tanh) for net in nets], 1)
+        preds.append(p)
+        hist = torch.cat((p, hist[:, : -lagmod.N_CV]), 1)
+    return torch.stack(preds, 1)
+
+
+def _refine(
+    prep: _Prepared,
+    nets_in: list[list[np.ndarray]],
+    steps: int,
+    weight_decay: float,
+    max_iter: int,
+    chunk: int,
+    patience: int,
+    min_improvement: float,
+) -> tuple[list[list[np.ndarray]], dict[str, Any]]:
+    """Second stage: both CVs' networks on the multi-step free-run error (parallel mode)."""
+    import torch
+
+    m = prep.lags
+    x = torch.from_numpy(np.nan_to_num(prep.x))
+    y = torch.from_numpy(np.nan_to_num(prep.y))
+    tr = _windows(prep, steps, "train")
+    va = _windows(prep, steps, "val")
+    if len(tr) == 0:
+        raise SagtwinError(f"refine_steps={steps}: no window of {steps} NaN-free rows in the training part")
+    offs = np.arange(steps)
+    xw_tr, yw_tr = x[tr[:, None] + offs], y[tr[:, None] + offs]
+    xw_va, yw_va = x[va[:, None] + offs], y[va[:, None] + offs]
+    params = [torch.from_numpy(a.copy()).requires_grad_() for net in nets_in for a in net]
+    nets = [params[5 * j : 5 * j + 5] for j in range(lagmod.N_CV)]
+
+    def msm(xw: Any, yw: Any) -> Any:  # mean multi-step squared error, summed over the CVs
+        return ((_free_run(nets, xw, m) - yw) ** 2).mean(dim=(0, 1)).sum()
+
+    def objective() -> Any:
+        loss = msm(xw_tr, yw_tr)
+        return loss + weight_decay * sum(_penalty(n) for n in nets) if weight_decay else loss
+
+    def validate() -> float:
+        with torch.no_grad():
+            return float(msm(xw_va, yw_va))
+
+    has_val = len(va) > 0
+    start_val = validate() if has_val else None
+    with torch.no_grad():
+        start_train = float(msm(xw_tr, yw_tr))
+    res = _optimise(
+        params, objective, validate if has_val else None, max_iter, chunk, patience, min_improvement
+    )
+    with torch.no_grad():
+        end_train = float(msm(xw_tr, yw_tr))
+    info = {
+        "steps": int(steps),
+        "train_windows": len(tr),
+        "val_windows": len(va),
+        "train_msm_before": start_train,
+        "train_msm_after": end_train,
+        "val_msm_before": start_val,
+        "val_msm_after": res.best_val if has_val else None,
+        "iterations": res.iterations,
+        "best_iteration": res.best_iteration,
+    }
+    return [[p.detach().numpy().copy() for p in net] for net in nets], info
+
+
+def _refit_bypass(net: Sequence[np.ndarray], x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
+    """One CV's network with ``L`` and ``b2`` re-solved by least squares on rows ``x``, ``y``.
+
+    The tanh units are kept; the bypass is the exact minimiser of the one-step squared error of
+    Eq. 5 given them (it is not weight-decayed).
+    """
+    L, W1, b1, W2, b2 = net
+    coef, intercept = arx_solution(x, y - (np.tanh(x @ W1 + b1) @ W2)[:, 0])
+    return [coef[:, None], W1, b1, W2, np.array([intercept])]
+
+
+def _rmse_pct(mse_norm: float, prep: _Prepared, j: int) -> float | None:
+    """RMSE in % of the CV's training mean, from a normalised MSE (None if undefined)."""
+    if not math.isfinite(mse_norm):
+        return None
+    return 100.0 * math.sqrt(mse_norm) * float(prep.y_std[j]) / float(prep.y_mean[j])
+
+
+def _prune(
+    prep: _Prepared, j: int, net: list[np.ndarray], alpha: float, tolerance: float
+) -> tuple[list[np.ndarray], dict[str, Any]]:
+    """Switch one CV's tanh units off unless they earn their place on the validation rows.
+
+    The network is compared with the least-squares ARX of the same training rows (its own linear
+    part alone): the units are kept only when the network's validation MSE is more than
+    ``tolerance`` below the ARX's **and** significantly so (one-sided Diebold-Mariano
+    ``p < alpha``), the rule by which :func:`select_order` admits a larger order. Otherwise the
+    result is that ARX (``W1``, ``b1``, ``W2`` zero).
+    """
+    coef, intercept = arx_solution(prep.x_train, prep.y_train[:, j])
+    e_lin = (prep.x_val @ coef + intercept - prep.y_val[:, j]) ** 2
+    e_net = (forward(prep.x_val, *net, np.tanh)[:, 0] - prep.y_val[:, j]) ** 2
+    mse_lin, mse_net = float(e_lin.mean()), float(e_net.mean())
+    p = diebold_mariano(e_lin, e_net)
+    keep = mse_net < (1.0 - tolerance) * mse_lin and p < alpha
+    info = {"kept": bool(keep), "val_mse_net": mse_net, "val_mse_arx": mse_lin, "p_value": p}
+    if keep:
+        return net, info
+    L, W1, b1, W2, b2 = net
+    off = [
+        coef[:, None].copy(),
+        np.zeros_like(W1),
+        np.zeros_like(b1),
+        np.zeros_like(W2),
+        np.array([intercept]),
+    ]
+    return off, info
+
+
+def train_narx(
+    y: np.ndarray,
+    u: np.ndarray,
+    lags: int = 12,
+    neurons: int = 2,
+    *,
+    restarts: int = 3,
+    seed: int = 0,
+    val_fraction: float = 0.2,
+    weight_decay: float = DEFAULT_WEIGHT_DECAY,
+    max_iter: int = 2000,
+    chunk: int = 25,
+    patience: int = 4,
+    min_improvement: float = 1e-4,
+    threads: int = DEFAULT_THREADS,
+    linear_init: bool = True,
+    refine_steps: int = 0,
+    refine_max_iter: int = 500,
+    refit: bool = False,
+    prune: bool = True,
+    alpha: float = 0.05,
+    tolerance: float = 0.02,
+) -> NarxModel:
+    """Train the NARX of one segment ``y (T, 2)``, ``u (T, 3)`` (see the module docstring).
+
+    Args:
+        lags: m = n.
+        neurons: tanh units per CV.
+        restarts: initialisations per CV; the lowest validation MSE wins.
+        seed: seeds every restart's torch generator.
+        val_fraction: last fraction of the instants held out for early stopping and selection
+            (0: no validation, train to convergence or ``max_iter``).
+        weight_decay: L2 penalty on the tanh units' weights ``W1`` and ``W2`` (normalised units;
+            not on the linear bypass ``L`` nor the biases).
+        max_iter: L-BFGS iterations per restart at most; ``chunk`` iterations between validations,
+            stop after ``patience`` validations without a relative improvement ``min_improvement``.
+        threads: torch intra-op threads (determinism holds per thread count).
+        linear_init: every restart starts as the ARX (least-squares bypass, small tanh part);
+            else *nonlinear first* (random tanh network with ``L = 0``, then every weight).
+        refine_steps: 0 (default: the paper's Eq. 5 only) or the horizon, in instants, of the
+            second, parallel-mode stage (free-run error with the measured MVs, early stopping on
+            the validation windows); ``refine_max_iter`` L-BFGS iterations at most.
+        refit: re-solve the bypass ``L``, ``b2`` by least squares on all rows (training and
+            validation) with the tanh units fixed, before any refinement; needs ``val_fraction``
+            in (0, 1). The validation metrics are then in-sample for the bypass.
+        prune: switch a CV's tanh units off (the model becomes the ARX of the training rows)
+            unless its validation MSE beats that ARX's by more than ``tolerance`` with one-sided
+            Diebold-Mariano ``p < alpha``.
+
+    Raises SagtwinError for malformed data or a segment too short for ``lags`` (message names both).
+    """
+    lags = lagmod.check_lags(lags)
+    neurons = check_neurons(neurons)
+    refine_steps = check_refine_steps(refine_steps)
+    if restarts < 1:
+        raise SagtwinError(f"restarts must be >= 1, got {restarts}")
+    if refit and not 0.0 < float(val_fraction) < 1.0:
+        raise SagtwinError(f"refit needs a validation fraction in (0, 1), got {val_fraction}")
+    t0 = time.perf_counter()
+    prep = _prepare(y, u, lags, val_fraction)
+    c = lagmod.N_CV
+    fits: list[_CvFit] = []
+    per_restart: list[list[float | None]] = []
+    opt_kw = dict(max_iter=max_iter, chunk=chunk, patience=patience, min_improvement=min_improvement)
+    refine_info: dict[str, Any] | None = None
+    with torch_settings(threads):
+        for j in range(c):
+            cands = [
+                _fit_cv(
+                    prep, j, neurons, r, linear_init, _restart_generator(seed, j, r), weight_decay, **opt_kw
+                )
+                for r in range(int(restarts))
+            ]
+            scores = [f.val_mse if len(prep.x_val) else f.train_mse for f in cands]
+            fits.append(cands[int(np.argmin([v if math.isfinite(v) else math.inf for v in scores]))])
+            per_restart.append([v if math.isfinite(v) else None for v in scores])
+        nets = [f.params for f in fits]
+        prune_info: list[dict[str, Any]] | None = None
+        if prune and len(prep.x_val):
+            pruned = [_prune(prep, j, net, alpha, tolerance) for j, net in enumerate(nets)]
+            nets, prune_info = [p[0] for p in pruned], [p[1] for p in pruned]
+        t1 = time.perf_counter()
+        if refit:
+            rows = prep.valid
+            nets = [_refit_bypass(net, prep.x[rows], prep.y[rows, j]) for j, net in enumerate(nets)]
+        if refine_steps:
+            ref_kw = dict(opt_kw, max_iter=refine_max_iter)
+            nets, refine_info = _refine(prep, nets, refine_steps, weight_decay, **ref_kw)
+    params = {
+        name: np.stack([net[i][..., 0] if name in ("L", "W2") else net[i] for net in nets])
+        for i, name in enumerate(_WEIGHTS)
+    }
+    params["b2"] = params["b2"].reshape(c)
+    for name, arr in params.items():
+        if not np.isfinite(arr).all():
+            raise SagtwinError(f"NARX training diverged (lags={lags}, neurons={neurons}): non-finite {name}")
+    model = NarxModel(
+        lags=lags,
+        neurons=neurons,
+        **params,
+        y_mean=prep.y_mean,
+        y_std=prep.y_std,
+        u_mean=prep.u_mean,
+        u_std=prep.u_std,
+    )
+    # Fit metrics of the final model on the validated split (normalised by the training rows).
+    y_arr, _ = lagmod.check_series(y, u)
+    err = (model.simulate_one_step(y, u) - y_arr)[prep.k] / prep.y_std
+    mse_tr = (err[prep.train] ** 2).mean(axis=0)
+    mse_va = (err[prep.val] ** 2).mean(axis=0) if prep.val.any() else np.full(c, math.nan)
+    y_hist, u_hist = lagmod.windows(*lagmod.check_series(y, u), lags)
+    tanh = model.tanh_part(y_hist[prep.train], u_hist[prep.train]) / prep.y_std
+    model.metrics = {
+        "train_mse_norm": [float(v) for v in mse_tr],
+        "val_mse_norm": [float(v) if math.isfinite(v) else None for v in mse_va],
+        "train_rmse_pct": [_rmse_pct(float(v), prep, j) for j, v in enumerate(mse_tr)],
+        "val_rmse_pct": [_rmse_pct(float(v), prep, j) for j, v in enumerate(mse_va)],
+        "tanh_rms_norm": [float(v) for v in np.sqrt((tanh**2).mean(axis=0))],
+        "restart_scores": per_restart,
+        "chosen_restart": [f.restart for f in fits],
+        "iterations": [f.iterations for f in fits],
+        "best_iteration": [f.best_iteration for f in fits],
+        "n_train_rows": int(prep.train.sum()),
+        "n_val_rows": int(prep.val.sum()),
+        "n_instants": prep.n_instants,
+        "val_start_instant": prep.k_split,
+        "restarts": int(restarts),
+        "seed": int(seed),
+        "val_fraction": float(val_fraction),
+        "weight_decay": float(weight_decay),
+        "threads": int(threads),
+        "linear_init": bool(linear_init),
+        "prune": prune_info,
+        "refine_steps": refine_steps,
+        "refine": refine_info,
+        "refit": bool(refit),
+        "stage1_s": t1 - t0,
+        "train_s": time.perf_counter() - t0,
+    }
+    return model
+
+
+# ------------------------------------------------------------------------------- order selection
+def newey_west_bandwidth(n: int) -> int:
+    """Newey-West (1994) rule of thumb ``floor(4 (n / 100)^(2/9))``."""
+    return int(math.floor(4.0 * (n / 100.0) ** (2.0 / 9.0)))
+
+
+def diebold_mariano(loss_a: np.ndarray, loss_b: np.ndarray, bandwidth: int | None = None) -> float:
+    """One-sided DM p-value of ``H1: E[loss_a - loss_b] > 0`` (b is better), HAC variance, HLN-corrected.
+
+    ``loss_a`` and ``loss_b`` are per-instant losses on the same instants. Returns 1.0 when the
+    differential is identically zero.
+    """
+    from scipy import stats
+
+    d = np.asarray(loss_a, dtype=float) - np.asarray(loss_b, dtype=float)
+    n = d.size
+    if n < 2:
+        return 1.0
+    dbar = float(d.mean())
+    dc = d - dbar
+    lag = newey_west_bandwidth(n) if bandwidth is None else int(bandwidth)
+    lrv = float(dc @ dc) / n
+    for ell in range(1, min(lag, n - 1) + 1):
+        lrv += 2.0 * (1.0 - ell / (lag + 1.0)) * float(dc[ell:] @ dc[:-ell]) / n
+    if not lrv > 0.0:
+        return 1.0 if dbar <= 0.0 else 0.0
+    dm = dbar / math.sqrt(lrv / n)
+    dm *= math.sqrt((n - 1.0) / n)  # Harvey, Leybourne & Newbold (1997) for one-step forecasts
+    return float(stats.t.sf(dm, df=n - 1))
+
+
+def _progress_bar(total: int, enabled: bool) -> Any:
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="NARX order", unit="fit", file=sys.stderr, leave=False)
+
+
+def _grid_fit(job: tuple[np.ndarray, np.ndarray, int, int, dict[str, Any]]) -> tuple[NarxModel, float]:
+    """One grid point (module level so that a spawned worker process can run it)."""
+    y, u, m, h, kw = job
+    t0 = time.perf_counter()
+    model = train_narx(y, u, m, h, **kw)
+    return model, time.perf_counter() - t0
+
+
+def _run_grid(
+    jobs: dict[tuple[int, int], tuple], workers: int, bar: Any
+) -> dict[tuple[int, int], tuple[NarxModel, float]]:
+    """Fit every grid point, serially or in ``workers`` spawned processes (same results either way)."""
+    out: dict[tuple[int, int], tuple[NarxModel, float]] = {}
+
+    def done(key: tuple[int, int], res: tuple[NarxModel, float]) -> None:
+        out[key] = res
+        if bar is not None:
+            bar.set_postfix_str(f"lags={key[0]} neurons={key[1]}")
+            bar.update(1)
+
+    if workers <= 1 or len(jobs) <= 1:
+        for key, job in jobs.items():
+            done(key, _grid_fit(job))
+        return out
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    # spawn, not fork: a forked child of a process whose OpenMP pool is running can hang.
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        # Largest fits first balances the two workers.
+        order = sorted(jobs, key=lambda k: (-k[0] * k[1], k))
+        futures = {pool.submit(_grid_fit, jobs[key]): key for key in order}
+        for fut in as_completed(futures):
+            done(futures[fut], fut.result())
+    return out
+
+
+def select_order(
+    y: np.ndarray,
+    u: np.ndarray,
+    lags_grid: Sequence[int] = DEFAULT_LAGS,
+    neurons_grid: Sequence[int] = DEFAULT_NEURONS,
+    *,
+    alpha: float = 0.05,
+    tolerance: float = 0.02,
+    grid_restarts: int = 2,
+    restarts: int = 3,
+    seed: int = 0,
+    val_fraction: float = 0.2,
+    threads: int = DEFAULT_THREADS,
+    workers: int | None = None,
+    progress: bool = False,
+    refine_steps: int = 0,
+    refit: bool = True,
+    **train_kw: Any,
+) -> tuple[NarxModel, list[dict[str, Any]]]:
+    """Select (lags, neurons) jointly for both CVs and train the chosen order (module docstring).
+
+    Args:
+        lags_grid, neurons_grid: candidate orders.
+        alpha: significance level of the Diebold-Mariano test against the best combination
+            (also used by the pruning of every fit).
+        tolerance: relative validation-loss margin within which a combination is always accepted
+            (also the margin the tanh units must beat the ARX by to be kept).
+        grid_restarts: restarts per grid point; ``max(restarts, grid_restarts)`` for the retrained
+            chosen order.
+        threads: torch threads per fit; workers: processes fitting grid points in parallel
+            (default ``min(2, cpu_count)``; results do not depend on it).
+        progress: tqdm bar on stderr.
+        refine_steps: parallel-mode refinement horizon of the chosen order (default 0: off; the
+            grid is always compared on the one-step fits of Eq. 5). ``refine_steps=5`` matches
+            the twin's horizon.
+        refit: re-solve the chosen order's bypass on all rows (default on, as the ARX peer is
+            fitted on the whole segment).
+        train_kw: further :func:`train_narx` arguments (e.g. ``prune``, ``weight_decay``,
+            ``linear_init``), for the grid and the chosen order.
+
+    Returns the chosen model (trained with ``restarts``) and the grid table (:data:`TABLE_COLUMNS`;
+    ``val_loss`` is the joint normalised validation MSE, ``p_value`` the DM p-value against the
+    best, ``selected`` marks the choice).
+    """
+    if not 0.0 < float(val_fraction) < 1.0:
+        raise SagtwinError(f"order selection needs a validation fraction in (0, 1), got {val_fraction}")
+    refine_steps = check_refine_steps(refine_steps)
+    lags_list = sorted({lagmod.check_lags(v) for v in lags_grid})
+    neurons_list = sorted({int(v) for v in neurons_grid})
+    if not lags_list or not neurons_list or neurons_list[0] < 1:
+        raise SagtwinError("order selection needs non-empty grids of lags >= 1 and neurons >= 1")
+    y_arr, u_arr = lagmod.check_series(y, u)
+    t = len(y_arr)
+    max_lag = lags_list[-1]
+    reg_max = lagmod.regression_matrix(y_arr, u_arr, max_lag)
+    k_split = split_index(t, val_fraction)
+    k_val = reg_max.k[reg_max.valid & (reg_max.k >= k_split)]
+    if k_val.size < 2:
+        raise SagtwinError(
+            f"lags={max_lag} leave {k_val.size} NaN-free validation instants in a segment of {t} instants"
+        )
+    # Common scale of the joint loss: the CVs' spread over the training instants.
+    tr_rows = ~np.isnan(y_arr[:k_split]).any(axis=1)
+    scale = _safe_std(y_arr[:k_split][tr_rows])
+    mean = y_arr[:k_split][tr_rows].mean(axis=0)
+    if workers is None:
+        workers = min(2, os.cpu_count() or 1)
+
+    combos = [(m, h) for m in lags_list for h in neurons_list]
+    kw = dict(
+        train_kw,
+        restarts=grid_restarts,
+        seed=seed,
+        val_fraction=val_fraction,
+        threads=threads,
+        alpha=alpha,
+        tolerance=tolerance,
+    )
+    for m, _ in combos:  # fail early (with the lags and length) rather than in a worker
+        _prepare(y_arr, u_arr, m, val_fraction)
+    bar = _progress_bar(len(combos), progress)
+    try:
+        fitted = _run_grid({c: (y_arr, u_arr, c[0], c[1], kw) for c in combos}, int(workers), bar)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    rows: list[dict[str, Any]] = []
+    losses: dict[tuple[int, int], np.ndarray] = {}
+    for m, h in combos:
+        model, fit_s = fitted[(m, h)]
+        err = (model.simulate_one_step(y_arr, u_arr) - y_arr) / scale
+        k_tr = np.arange(m, k_split)
+        k_tr = k_tr[~np.isnan(err[k_tr]).any(axis=1)]
+        mse_tr = (err[k_tr] ** 2).mean(axis=0)
+        mse_va = (err[k_val] ** 2).mean(axis=0)
+        losses[(m, h)] = (err[k_val] ** 2).sum(axis=1)
+        row: dict[str, Any] = {"lags": m, "neurons": h, "n_params": model.n_params}
+        for prefix, values in (("train_mse_norm", mse_tr), ("val_mse_norm", mse_va)):
+            for j, key in enumerate(CV_KEYS):
+                row[f"{prefix}_{key}"] = float(values[j])
+        for prefix, values in (("train_rmse_pct", mse_tr), ("val_rmse_pct", mse_va)):
+            for j, key in enumerate(CV_KEYS):
+                row[f"{prefix}_{key}"] = float(100.0 * math.sqrt(values[j]) * scale[j] / mean[j])
+        for j, key in enumerate(CV_KEYS):
+            row[f"tanh_rms_{key}"] = float(model.metrics["tanh_rms_norm"][j])
+        row["val_loss"] = float(losses[(m, h)].mean())
+        row["fit_s"] = fit_s
+        rows.append(row)
+
+    best = min(combos, key=lambda c: (losses[c].mean(), c))
+    best_loss = float(losses[best].mean())
+    chosen = None
+    for row, c in zip(rows, combos):
+        p = 1.0 if c == best else diebold_mariano(losses[c], losses[best])
+        within = float(row["val_loss"]) <= (1.0 + tolerance) * best_loss
+        row["p_value"] = p
+        row["within_tolerance"] = bool(within)
+        row["acceptable"] = bool(p >= alpha or within)
+        row["selected"] = False
+        if chosen is None and row["acceptable"]:
+            chosen = c
+            row["selected"] = True
+    assert chosen is not None  # the best is always acceptable
+    rows = [{k: r[k] for k in TABLE_COLUMNS} for r in rows]
+
+    m, h = chosen
+    final_restarts = max(int(restarts), int(grid_restarts))
+    if final_restarts > grid_restarts or refine_steps or refit:
+        final_kw = dict(kw, restarts=final_restarts, refine_steps=refine_steps, refit=bool(refit))
+        model = train_narx(y_arr, u_arr, m, h, **final_kw)
+    else:
+        model = fitted[chosen][0]
+    model.metrics["order_selection"] = {
+        "lags_grid": lags_list,
+        "neurons_grid": neurons_list,
+        "alpha": float(alpha),
+        "tolerance": float(tolerance),
+        "grid_restarts": int(grid_restarts),
+        "best": {"lags": best[0], "neurons": best[1], "val_loss": best_loss},
+        "selected": {"lags": m, "neurons": h},
+        "n_val_instants": int(k_val.size),
+        "test": "one-sided Diebold-Mariano, Newey-West HAC variance, HLN correction, t(N-1)",
+        "final": {"restarts": final_restarts, "refit": bool(refit), "refine_steps": refine_steps},
+    }
+    return model, rows
+
+
+def save_table(table: Sequence[dict[str, Any]], path: str | os.PathLike[str]) -> Path:
+    """Write the order-selection table as JSON (``.json``) or CSV (any other suffix)."""
+    p = Path(path)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        if p.suffix.lower() == ".json":
+            p.write_text(json.dumps(list(table), indent=2) + "\n", encoding="utf-8")
+        else:
+            with p.open("w", newline="", encoding="utf-8") as fh:
+                w = csv.DictWriter(fh, fieldnames=list(TABLE_COLUMNS), extrasaction="ignore")
+                w.writeheader()
+                w.writerows(table)
+    except OSError as exc:
+        raise SagtwinError(f"cannot write the order-selection table {p}: {_one_line(exc)}") from None
+    return p
