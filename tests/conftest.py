@@ -56,3 +56,48 @@ def ros_domain_id(request: pytest.FixtureRequest):
             os.environ.pop("ROS_DOMAIN_ID", None)
         else:
             os.environ["ROS_DOMAIN_ID"] = previous
+
+
+# ---------------------------------------------------------------------------------------------
+# Small real data for the twin and scenario tests (no rclpy: session scope is fine here).
+
+
+@pytest.fixture(scope="session")
+def small_dataset(tmp_path_factory: pytest.TempPathFactory):
+    """2.5 quiet simulated days prepared into train/test sets (a few trips split them)."""
+    from sagtwin_ros.config import load_config
+    from sagtwin_ros.expert import ExpertSystem
+    from sagtwin_ros.historian import write_csv
+    from sagtwin_ros.plant.simulate import simulate
+    from sagtwin_ros.prepare import run_prepare
+
+    d = tmp_path_factory.mktemp("small")
+    cfg = load_config("plant.yaml")
+    for ev in ("manual", "starvation", "valve_fault", "comm_outage", "stuck_sensor"):
+        cfg["events"][ev]["per_day"] = 0.0
+    cfg["events"]["trip"] = {"per_day": 0.6, "median_min": 30, "p90_min": 40}
+    res = simulate(cfg, ExpertSystem.from_yaml(), days=2.5, seed=4)
+    write_csv(d / "h.csv", res.epoch_s, res.columns)
+    run_prepare(history=d / "h.csv", out=d / "ds", progress=False)
+    return d / "ds"
+
+
+@pytest.fixture(scope="session")
+def small_twin_config(tmp_path_factory: pytest.TempPathFactory):
+    """A twin config with small order grids (fast identification)."""
+    p = tmp_path_factory.mktemp("cfg") / "twin.yaml"
+    p.write_text(
+        "steps: 5\nn_e: 60\nregulatory: {orders: [2, 3], alpha: 0.05}\n"
+        "narx: {lags: [4, 6], neurons: [1, 2], restarts: 1, alpha: 0.05, seed: 0}\n"
+    )
+    return p
+
+
+@pytest.fixture(scope="session")
+def small_model(small_dataset, small_twin_config, tmp_path_factory: pytest.TempPathFactory):
+    """A model directory identified on the small data set."""
+    from sagtwin_ros.twin.identify import run_identify
+
+    out = tmp_path_factory.mktemp("model") / "model"
+    run_identify(dataset=small_dataset, out=out, config_path=small_twin_config, progress=False)
+    return out

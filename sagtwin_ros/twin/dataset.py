@@ -1,0 +1,103 @@
+"""Prepared data sets (``sagtwin prepare`` output) as arrays of 30-s instants for the twin.
+
+A :class:`Segment` holds one contiguous segment: ``y`` (T, 2) = [bearing pressure kPa, motor power
+kW], ``u`` (T, 3) = [feed t/h, solids %, speed rpm], ``usp`` (T, 3) their setpoints (``None`` when
+the export had none: the mill model can still be trained, the regulatory model cannot), ``lim``
+(T, 2) = y^LIM [kPa, kW] (the expert rule base's defaults when the export had no limit columns).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.historian import CV_COLUMNS, LIMIT_COLUMNS, MV_COLUMNS, SP_COLUMNS, HistorianData, read_csv
+
+
+@dataclass
+class Segment:
+    """One contiguous segment of 30-s instants (see the module docstring for units)."""
+
+    epoch_s: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    usp: np.ndarray | None
+    lim: np.ndarray
+    source: str
+    sha256: str
+
+    def __len__(self) -> int:
+        return len(self.epoch_s)
+
+    @property
+    def dt_s(self) -> float:
+        """The instant period, s (median step)."""
+        return float(np.median(np.diff(self.epoch_s))) if len(self.epoch_s) > 1 else 30.0
+
+    def slice(self, start: int, stop: int) -> Segment:
+        """Rows ``start:stop`` as a new segment (same source and hash)."""
+        return Segment(
+            epoch_s=self.epoch_s[start:stop],
+            y=self.y[start:stop],
+            u=self.u[start:stop],
+            usp=None if self.usp is None else self.usp[start:stop],
+            lim=self.lim[start:stop],
+            source=self.source,
+            sha256=self.sha256,
+        )
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """sha256 of a file's bytes (hex)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def segment_from_historian(data: HistorianData, default_limits: np.ndarray, sha256: str = "") -> Segment:
+    """A :class:`Segment` from prepared historian data (30-s instants)."""
+    cols = data.columns
+    y = np.column_stack([cols[c] for c in CV_COLUMNS])
+    u = np.column_stack([cols[c] for c in MV_COLUMNS])
+    usp = np.column_stack([cols[c] for c in SP_COLUMNS]) if all(c in cols for c in SP_COLUMNS) else None
+    if all(c in cols for c in LIMIT_COLUMNS):
+        lim = np.column_stack([cols[c] for c in LIMIT_COLUMNS])
+        bad = ~np.isfinite(lim)
+        if bad.any():
+            lim = np.where(bad, np.asarray(default_limits)[None, :], lim)
+    else:
+        lim = np.broadcast_to(np.asarray(default_limits, dtype=float), (len(y), 2)).copy()
+    return Segment(
+        epoch_s=np.asarray(data.epoch_s, dtype=float),
+        y=y,
+        u=u,
+        usp=usp,
+        lim=lim,
+        source=data.source,
+        sha256=sha256,
+    )
+
+
+def load_segment(path: str | os.PathLike[str], default_limits: np.ndarray) -> Segment:
+    """Read a prepared CSV (``train.csv`` / ``test.csv``) as a :class:`Segment`."""
+    p = Path(path)
+    if not p.is_file():
+        raise SagtwinError(f"{p}: no such file (run 'sagtwin prepare' first)")
+    seg = segment_from_historian(read_csv(p, check_units=False), default_limits, file_sha256(p))
+    seg.source = str(p)
+    return seg
+
+
+def load_dataset(directory: str | os.PathLike[str], default_limits: np.ndarray) -> tuple[Segment, Segment]:
+    """``(train, test)`` from a ``sagtwin prepare`` output directory."""
+    d = Path(directory)
+    if not d.is_dir():
+        raise SagtwinError(f"{d}: not a directory (expected the output of 'sagtwin prepare')")
+    return load_segment(d / "train.csv", default_limits), load_segment(d / "test.csv", default_limits)
