@@ -3,14 +3,19 @@
 Part 1, cost. For each CV (bearing pressure, motor power) a :class:`TrainingReference` of
 ``--n-train`` (default 16,000) training errors and 4 explanatory variables, then ``--updates``
 (default 20,000) calls of ``DisturbanceDetector.update`` on a nominal AR(1) error stream, each timed
-with ``perf_counter_ns``: median and p99 in microseconds per update per CV. In the same process a
+with ``perf_counter_ns``: median and p99 in microseconds per update per CV, with the default
+settings (correlation test referenced to the training windows, serial correction of the mean and
+KS tests) for both variance tests and with the classical iid tests (``correlation_reference="global"``,
+``serial_correction=False``). In the same process a
 naive baseline does what a straightforward implementation would do at each instant on the raw
 arrays: ``scipy.stats.ttest_ind(equal_var=False)``, ``ks_2samp`` (which picks its asymptotic
 method for |T| > 10,000), the F-test through ``scipy.stats.f``, ``levene(center="median")`` and
 ``pearsonr`` of P and of T for the Fisher z-tests (``--naive`` instants, default 300); the ratio of
-the medians is the speed-up. The baseline's p-values are checked against the detector's. Also
-timed: the lazy KS p-value (``DetectorStatus.p_pdf``, cold and memoised) and the vectorised
-offline ``DisturbanceDetector.run``.
+the medians is the speed-up. The baseline's p-values are checked against those of the classical
+detector (the same tests). Also timed: the one-off set-up of a default detector on a fresh
+reference (the training windows' ``atanh r`` for every window size, the autocorrelation), the lazy
+KS p-value (``DetectorStatus.p_pdf``, cold and memoised) and the vectorised offline
+``DisturbanceDetector.run``.
 
 Part 2, detection (needs ``river``, a benchmark-only dependency: ``pip install river==0.26.1``).
 A synthetic stream of ``--stream`` instants (default 12,000) with a known change at the middle,
@@ -62,6 +67,12 @@ CVS = {  # name: (mean of the CV in kPa or kW, its std, error std in %)
     "motor_power_kw": (18000.0, 400.0, 1.5),
 }
 AR = 0.5  # lag-1 autocorrelation of the nominal errors
+CLASSIC = {"correlation_reference": "global", "serial_correction": False}  # the iid tests
+SETTINGS = {  # label: (variance test, settings)
+    "default, f": ("f", {}),
+    "default, brown_forsythe": ("brown_forsythe", {}),
+    "classic (global r_T, iid), f": ("f", CLASSIC),
+}
 
 
 def make_stream(rng: np.random.Generator, n: int, cv: str, ar: float = AR) -> tuple[np.ndarray, np.ndarray]:
@@ -109,22 +120,26 @@ def bench_cost(args: argparse.Namespace) -> None:
         f" OPENBLAS_NUM_THREADS={blas}\n"
     )
     table = [
-        "| CV | variance test | updates | median us | p99 us | naive median us | naive p99 us | speed-up |",
+        "| CV | settings, variance test | updates | median us | p99 us | naive median us | naive p99 us"
+        " | speed-up |",
         "|---|---|---|---|---|---|---|---|",
     ]
     extras = [
-        "| CV | naive vs ours: max rel. p-value diff | lazy KS p-value cold us | memoised us"
-        " | run() us/instant | run() with KS p-values us/instant (cold) |",
-        "|---|---|---|---|---|---|",
+        "| CV | naive vs classic: max rel. p-value diff | default set-up ms | lazy KS p-value cold us"
+        " | memoised us | run() us/instant | run() with KS p-values us/instant (cold) |",
+        "|---|---|---|---|---|---|---|",
     ]
     worst = 0.0
     for c, cv in enumerate(CVS):
         rng = np.random.default_rng(args.seed + c)
         t_err, t_x = make_stream(rng, args.n_train, cv)
+        t0 = time.perf_counter()
         ref = TrainingReference(t_err, t_x)
+        DisturbanceDetector(ref)
+        setup_ms = (time.perf_counter() - t0) * 1e3
         errors, explanatory = make_stream(rng, args.updates, cv)
         naive_us = []
-        naive_det = DisturbanceDetector(ref, variance_test="f")
+        naive_det = DisturbanceDetector(ref, variance_test="f", **CLASSIC)
         worst_dp = 0.0
         for k in range(args.naive + 29):
             st = naive_det.update(errors[k], explanatory[k])
@@ -138,8 +153,8 @@ def bench_cost(args: argparse.Namespace) -> None:
             for name in ("correlation", "pdf", "variance", "mean"):
                 worst_dp = max(worst_dp, abs(ours[name] - ref_p[name]) / max(ref_p[name], 1e-300))
         n_med, n_p99 = percentiles(np.array(naive_us))
-        for variant in ("f", "brown_forsythe"):
-            det = DisturbanceDetector(ref, variance_test=variant)
+        for label, (variant, settings) in SETTINGS.items():
+            det = DisturbanceDetector(ref, variance_test=variant, **settings)
             us = np.empty(args.updates)
             update = det.update
             clock = time.perf_counter_ns
@@ -151,7 +166,7 @@ def bench_cost(args: argparse.Namespace) -> None:
             med, p99 = percentiles(us[29:])  # the first 19 are insufficient, cheap
             worst = max(worst, med)
             table.append(
-                f"| {cv} | {variant} | {args.updates} | {med:.1f} | {p99:.1f} | {n_med:.0f} | {n_p99:.0f}"
+                f"| {cv} | {label} | {args.updates} | {med:.1f} | {p99:.1f} | {n_med:.0f} | {n_p99:.0f}"
                 f" | {n_med / med:.0f}x |"
             )
         # the lazy KS p-value and the offline run
@@ -172,7 +187,10 @@ def bench_cost(args: argparse.Namespace) -> None:
         t0 = time.perf_counter()
         DisturbanceDetector(ref).run(errors, explanatory)
         run_ks_us = (time.perf_counter() - t0) / args.updates * 1e6
-        extras.append(f"| {cv} | {worst_dp:.1e} | {cold:.0f} | {warm:.1f} | {run_us:.1f} | {run_ks_us:.0f} |")
+        extras.append(
+            f"| {cv} | {worst_dp:.1e} | {setup_ms:.0f} | {cold:.0f} | {warm:.1f} | {run_us:.1f}"
+            f" | {run_ks_us:.0f} |"
+        )
     print("\n".join(table))
     print(f"\nnaive: {args.naive} instants per CV, every test from scratch on the raw arrays\n")
     print("\n".join(extras))

@@ -5,7 +5,8 @@
 # (percent, 100 (yhat - y) / y) with the training errors T through four two-sided tests at
 # significance alpha: error correlation with each explanatory variable (Fisher z, Bonferroni over
 # the variables), PDF (two-sample Kolmogorov-Smirnov, asymptotic method of scipy's ks_2samp),
-# variance (F-test or Brown-Forsythe) and mean (Welch's t-test). Counter: M = 0 when no test
+# variance (F-test or Brown-Forsythe) and mean (Welch's t-test), with the corrections of the keys
+# correlation_reference and serial_correction below. Counter: M = 0 when no test
 # rejects, M + 1 otherwise; M > M_D signals a retrain on the last N_E = M_D + n_e_plus instants.
 #
 # Every key is required (copy this file and edit it for --config). Counts are in 30-s instants.
@@ -20,6 +21,16 @@ horizon_step: 1         # instants ahead (1 = 30 s .. 5 = 2.5 min): whose predic
 n_e_plus: 60            # instants, N_E^+ >= 0: extra data of the retraining horizon N_E = M_D + N_E^+
 variance_test: f        # "f": F-test s_P^2 / s_T^2 (exact for normal errors); "brown_forsythe":
                         # Levene's test about the medians, robust to heavy-tailed errors
+correlation_reference: windows
+                        # null law of the correlation test's atanh(r_P): "windows" = median and
+                        # 1.4826 MAD of atanh(r) over every window of n_d consecutive training errors
+                        # (accounts for the CV's measurement noise, which the error carries with a
+                        # minus sign, and for serial correlation; needs >= 11 n_d - 1 training rows);
+                        # "global" = classical Fisher z against the global r_T, variance
+                        # 1/(n_P-3) + 1/(n_T-3) (rejects most windows of real twin errors)
+serial_correction: true # true: Welch's t-test and the KS law use the effective window size
+                        # n_eff = n / (1 + 2 sum_k (1 - k/n) rho_k), rho_k the training errors'
+                        # autocorrelation at lags 1..n-1; false: the iid tests (n_eff = n)
 
 explanatory:            # explanatory variables whose correlation with the error is tested
   - cv                  # the measured value of the detector's own CV: bearing_pressure_kpa (kPa)

@@ -9,24 +9,55 @@ power). At each instant ``k`` the caller gives
 
 The fixed reference is the training set T: its errors and their explanatory variables, summarised
 once by :class:`TrainingReference` (sorted errors, mean, variance, per-variable Pearson correlation
-of the error with each explanatory variable, ...). Over the window P of the last ``n_d`` valid
-instants the detector runs four two-sided tests of P against T at significance ``alpha``:
+of the error with each explanatory variable, the null law of the windows' correlations, the
+autocorrelation of the errors, ...). Over the window P of the last ``n_d`` valid instants the
+detector runs four two-sided tests of P against T at significance ``alpha``:
 
 ``correlation``
-    Fisher z-test of the Pearson correlation of the error with each explanatory variable ``j``:
-    ``z_j = (atanh r_P,j - atanh r_T,j) / sqrt(1 / (n_P - 3) + 1 / (n_T - 3))``, two-sided normal
-    p-value ``p_j``. The variables are combined with a **Bonferroni** correction: the test's p-value
+    Fisher z-test of the Pearson correlation ``r_P,j`` of the error with each explanatory variable
+    ``j``: ``z_j = (atanh r_P,j - m_j) / s_j``, two-sided normal p-value ``p_j = 2 ndtr(-|z_j|)``.
+    The reference ``m_j``, ``s_j`` of ``atanh r_P,j`` under the null hypothesis comes from
+    ``correlation_reference``:
+
+    * ``"windows"`` (the default): the **training windows**. ``atanh r`` is computed on every window
+      of ``n_P`` consecutive finite training rows (stride 1; :meth:`TrainingReference.
+      correlation_windows`, once per window size, memoised), and ``m_j`` is their median, ``s_j``
+      their ``1.4826 MAD`` (the standard deviation for normal values, robust to the windows of a
+      transient inside T). This is still a Fisher z-test of Pearson correlations; only the
+      reference mean and variance are those of windows of the same size drawn from T instead of
+      the global ``atanh r_T`` and the iid variance ``1 / (n_P - 3) + 1 / (n_T - 3)``. Why: the
+      explanatory variables include the measured CV itself (and the MVs, which the model also
+      takes as measured inputs). The one-step error ``100 (yhat - y) / y`` carries the CV's
+      measurement noise with a minus sign, so inside a 15-min window, where the CV moves little
+      beyond its noise, ``corr(e, y)`` is strongly negative, while over the hours of T the level
+      changes dominate ``y`` and ``r_T`` is near 0. Measured on a twin error stream (bearing
+      pressure, ``n_P = 30``): ``m = -0.59``, ``s = 0.38`` for the CV against ``atanh r_T = -0.04``,
+      ``sqrt(1/27) = 0.19``; the global test rejected 52 % (bearing pressure) and 89 % (motor
+      power) of the windows of the last 20 % of the training errors against the first 80 %, the
+      windows-referenced one 4.0 % and 0.0 %. The training windows also carry the serial
+      correlation of the error and of the variables, which widens the spread of ``r_P``.
+      Windows in which the error or the variable is constant are left out; a variable with fewer
+      than ``MIN_REFERENCE_WINDOWS * n_P`` usable windows (e.g. a speed held for hours) falls back
+      to the global reference (``CorrelationWindows.fallback``). The detector needs at least
+      ``(MIN_REFERENCE_WINDOWS + 1) n_d - 1`` finite training rows (329 for ``n_d = 30``).
+    * ``"global"``: the classical test against the whole training set, ``m_j = atanh r_T,j`` and
+      ``s_j = sqrt(1 / (n_P - 3) + 1 / (n_T - 3))`` (valid for iid rows only).
+
+    The variables are combined with a **Bonferroni** correction: the test's p-value
     is ``min(1, J * min_j p_j)`` with ``J`` the number of explanatory variables, so the family-wise
     false rejection rate of the correlation test is at most ``alpha`` even though the variables
     (the CV and the MVs move together under the expert control) are strongly dependent, where
     Sidak's or Fisher's combination would assume independence. A variable that is constant in the
-    window has no correlation: its ``p_j`` is NaN and it cannot reject (``J`` stays the same, which
-    keeps the bound).
+    window (centred sum of squares ``<= n (1e-12 mean)^2``, which absorbs the roundoff of the mean
+    of equal floats) has no correlation: its ``p_j`` is NaN and it cannot reject (``J`` stays the
+    same, which keeps the bound).
 ``pdf``
     Two-sample Kolmogorov-Smirnov, with the **asymptotic** method of ``scipy.stats.ks_2samp(P, T,
-    method="asymp")``: ``p = kstwo.sf(D, round(n_P n_T / (n_P + n_T)))``, the exact law of the
-    one-sample KS statistic of size ``round(en)`` (``en`` is ~ ``n_P`` since ``n_T`` >> ``n_P``, so
-    the approximation is in the comparison of P with the empirical CDF of T only). The "exact" method
+    method="asymp")``: ``p = kstwo.sf(D, round(n_eff n_T / (n_eff + n_T)))``, the exact law of the
+    one-sample KS statistic of size ``round(en)`` (``en`` is ~ ``n_eff`` since ``n_T`` >> ``n_P``,
+    so the approximation is in the comparison of P with the empirical CDF of T only); ``n_eff`` is
+    the effective window size below (``n_P`` with ``serial_correction=False``: then this is exactly
+    ``ks_2samp(method="asymp")``). The "exact" method
     of ``ks_2samp`` (which its default ``method="auto"`` picks for ``n_T <= 10,000``) is not used: it
     costs 0.5-8 ms per instant with thousands of training errors, and its p-value differs from the
     asymptotic one by a few percent of its value (0.082 vs 0.079 at ``n_T = 3,000``), which moves
@@ -43,15 +74,39 @@ instants the detector runs four two-sided tests of P against T at significance `
     about the medians, ``scipy.stats.levene(P, T, center="median")``), for error streams whose tails
     are heavier than Gaussian: the F-test is exact only for normal errors.
 ``mean``
-    Welch's t-test, ``scipy.stats.ttest_ind(P, T, equal_var=False)``.
+    Welch's t-test, ``t = (mean_P - mean_T) / sqrt(s_P^2 / n_eff + s_T^2 / n_T)`` with the
+    Welch-Satterthwaite degrees of freedom ``(a + b)^2 / (a^2 / (n_eff - 1) + b^2 / (n_T - 1))``
+    (``a``, ``b`` the two terms under the root): ``scipy.stats.ttest_ind(P, T, equal_var=False)``
+    when ``n_eff = n_P`` (``serial_correction=False``).
+
+Serial correlation (``serial_correction``, default True)
+--------------------------------------------------------
+The twin's errors are close to white at short lags but not exactly: small positive
+autocorrelations at lags 5-29 (slow drifts) make the mean of a window of 30 vary ~2 times more
+than iid theory says (bearing pressure; 1.1 times for the motor power), and Welch's test and the KS
+test, which assume ``n_P`` independent values, then reject too often. The window's **effective
+sample size** ``n_eff = n / (1 + 2 sum_{k=1}^{n-1} (1 - k/n) rho_k)`` is the ``n_eff`` for which
+``var(mean of n consecutive errors) = sigma^2 / n_eff`` exactly (stationary series); ``rho_k`` is
+the sample autocorrelation of the finite training errors in their order (:meth:`TrainingReference.
+autocorrelation`) and the sum runs over **all** lags ``1..n-1`` with the triangular (Bartlett)
+weights ``1 - k/n`` of the formula, without truncating at the first non-positive ``rho_k``: the
+bearing-pressure errors have ``rho_1..rho_4 < 0`` and ``rho_5..rho_29 > 0``, so truncation would
+give ``n_eff = n`` where the measured variance of the training windows' means is 1.97 times the
+iid one (the full sum gives 1.96). The inflation is clipped to ``>= 1`` (never more liberal than
+the iid test) and ``n_eff`` to ``[2, n]``. ``n_eff`` replaces ``n_P`` in Welch's standard error and
+degrees of freedom and in the KS law's size (the sample variance ``s_P^2`` and ``D`` are computed
+on the ``n_P`` values as before). The variance test is not corrected. With white training errors
+``n_eff`` ~ ``n`` and the tests are the iid ones.
 
 The statistics are computed from the precomputed T summaries and the window (two-pass centred sums
 of the ``n_d`` x ``(1 + J)`` window: with ``n_d = 30`` this costs the same as running sums, which
 lose digits to cancellation on values such as a feed of ~2,000 t/h); the p-values come from
 ``scipy.special`` (``stdtr``, ``fdtr``/``fdtrc``, ``ndtr``) and ``scipy.stats.kstwo``. The tests
-in ``tests/test_detector.py`` check them against ``scipy.stats.ttest_ind(equal_var=False)``,
+in ``tests/test_detector.py`` check them, for ``correlation_reference="global"`` and
+``serial_correction=False``, against ``scipy.stats.ttest_ind(equal_var=False)``,
 ``ks_2samp(method="asymp")``, ``levene(center="median")`` and the F / Fisher-z formulas evaluated
-with ``scipy.stats`` distributions and ``pearsonr``.
+with ``scipy.stats`` distributions and ``pearsonr``, and the default variants against the same
+formulas with the training windows' ``pearsonr``, ``median_abs_deviation`` and ``n_eff``.
 
 Significance
 ------------
@@ -60,9 +115,20 @@ Under the null hypothesis each instant rejects at least one of the four tests wi
 most ``4 alpha`` (union bound; less in practice since the tests are correlated). Consecutive windows
 share ``n_d - 1`` samples, so rejections come in runs; the threshold ``M_D`` absorbs them (below).
 Measured on 40,000 independent Gaussian windows of 30 (``alpha = 0.01``, 4 explanatory variables,
-one of them correlated with the error at 0.3): correlation 1.2 %, pdf 1.0 %, variance 1.0 %, mean
-1.05 %, any 3.8 %. The Fisher z approximation (variance ``1 / (n - 3)``) is slightly liberal in the
-far tail at ``n_P = 30``, where Bonferroni puts each variable's test (``alpha / J``).
+one of them correlated with the error at 0.3, iid training errors, ``n_T = 4,000``): with
+``correlation_reference="global"``, ``serial_correction=False``: correlation 1.2 %, pdf 1.0 %,
+variance 1.0 %, mean 0.94 %, any 3.7 %; with the defaults: correlation 1.1 %, the others the same
+(``n_eff = 30.0``). The Fisher z approximation (variance ``1 / (n - 3)``) is slightly liberal in
+the far tail at ``n_P = 30``, where Bonferroni puts each variable's test (``alpha / J``). Both
+corrections are estimated from T and carry its sampling error: on white errors the sample
+autocorrelations give ``n_eff`` 28.9 on average (25.6 at worst of 40 draws) with ``n_T = 3,600``,
+29.5 (28.0) with ``n_T = 16,000``, i.e. slightly conservative mean and KS tests (at ``n_eff = 26.8``:
+mean 0.66 %, pdf 0.59 %). The ``1.4826 MAD`` of the windows' ``atanh r`` has a relative standard
+error of ~``0.73 / sqrt(n_T / n_d)`` (6.8 % at ``n_T = 3,600``, 3.1 % at 16,000; measured over 40
+draws) and lies 2-3 % below the standard deviation ``1 / sqrt(n - 3)`` on iid data (the law of
+``atanh r`` is slightly heavier-tailed than normal), so in the Bonferroni tail the
+windows-referenced correlation test rejects ~1.1-1.4 % at ``alpha = 0.01`` (1.38 % measured with
+``n_T = 16,000``) where its scale estimate is low, less where it is high.
 
 Counter (Algorithm 1, section 2.3)
 ----------------------------------
@@ -123,7 +189,17 @@ MIN_WINDOW = 4
 CV_PLACEHOLDER = "cv"
 CONFIG_NAME = "detector.yaml"
 
+#: Correlation references: the training windows (default) or the global ``r_T`` (classical Fisher z).
+CORRELATION_REFERENCES: tuple[str, ...] = ("windows", "global")
+#: The windows-referenced correlation test needs ``MIN_REFERENCE_WINDOWS * n`` usable training windows
+#: of size ``n`` (stride 1: the span of about this many disjoint windows) per variable.
+MIN_REFERENCE_WINDOWS = 10
+
 _R_MAX = 1.0 - 1e-15  # |r| is clipped here so that atanh stays finite (z ~ +-100: p = 0)
+# A column is constant over n values when its centred sum of squares is <= n (_FLAT mean)^2: the
+# mean of n equal floats is not always exactly their value, and the roundoff left in the centred
+# values (~1e-16 |mean|) would otherwise give a meaningless correlation.
+_FLAT = 1e-12
 _CHUNK = 4096  # windows per vectorised batch in run()
 
 
@@ -181,10 +257,11 @@ def _check_alpha(alpha: Any) -> float:
 # --------------------------------------------------------------------------------------------------
 
 
-def ks_effective_n(n_p: int, n_t: int) -> int:
+def ks_effective_n(n_p: float, n_t: int) -> int:
     """Sample size of the KS law used by ``ks_2samp(method="asymp")``: ``round(n_P n_T / (n_P + n_T))``.
 
-    Computed exactly as scipy does (floats, larger size first, ``np.round``: half to even).
+    Computed exactly as scipy does (floats, larger size first, ``np.round``: half to even). ``n_p``
+    may be the (non-integer) effective size of a serially correlated window.
     """
     m, n = sorted([float(n_p), float(n_t)], reverse=True)
     return int(np.round(m * n / (m + n)))
@@ -212,9 +289,13 @@ def ks_pvalue(d: float, n_en: int) -> float:
 
 
 @lru_cache(maxsize=4096)
-def _ks_q_critical(n_p: int, n_t: int, alpha: float) -> int:
-    """Smallest integer ``q`` with ``ks_pvalue(q / (n_P n_T)) < alpha``: reject iff ``D n_P n_T >= q``."""
-    n_en = ks_effective_n(n_p, n_t)
+def _ks_q_critical(n_p: int, n_t: int, alpha: float, n_en: int | None = None) -> int:
+    """Smallest integer ``q`` with ``ks_pvalue(q / (n_P n_T), n_en) < alpha``: reject iff ``D n_P n_T >= q``.
+
+    ``n_en`` is the size of the KS law (default :func:`ks_effective_n` of the window size ``n_P``).
+    """
+    if n_en is None:
+        n_en = ks_effective_n(n_p, n_t)
     scale = float(n_p * n_t)
     lo, hi = 0, n_p * n_t  # p(lo) = 1 >= alpha, p(hi) = p(D = 1) = 0 < alpha
     while hi - lo > 1:
@@ -295,11 +376,12 @@ class TrainingReference:
         xv = x[valid]
         centred = ev - ev.mean()
         ss = float(centred @ centred)
-        if not ss > 0.0:
+        if not ss > n * (_FLAT * ev.mean()) ** 2:
             raise SagtwinError("training errors: constant over the finite rows; their variance must be > 0")
         xc = xv - xv.mean(axis=0)
         sxx = np.einsum("ij,ij->j", xc, xc)
-        flat = [names[j] for j in range(n_vars) if not sxx[j] > 0.0]
+        flat_tol = n * (_FLAT * xv.mean(axis=0)) ** 2
+        flat = [names[j] for j in range(n_vars) if not sxx[j] > flat_tol[j]]
         if flat:
             raise SagtwinError(
                 f"training explanatory variables: {', '.join(flat)} constant over the finite rows;"
@@ -316,10 +398,126 @@ class TrainingReference:
         dev = np.abs(ev - np.median(ev))
         self.bf_mean: float = float(dev.mean())
         self.bf_ss: float = float(((dev - self.bf_mean) ** 2).sum())
+        # the finite rows in their order: the windows and the autocorrelation are taken over them
+        self._data = np.ascontiguousarray(np.column_stack([ev, xv]))
+        self._windows: dict[int, CorrelationWindows] = {}
+        self._acf = np.empty(0)
 
     def __repr__(self) -> str:
         r = ", ".join(f"{s}={v:+.3f}" for s, v in zip(self.names, self.r))
         return f"TrainingReference(n={self.n}, mean={self.mean:.4g} %, var={self.var:.4g} %^2, r_T: {r})"
+
+    def global_fisher(self, n: int) -> CorrelationWindows:
+        """The classical Fisher reference for windows of ``n``: ``atanh r_T,j``, ``sqrt(1/(n-3)+1/(n_T-3))``.
+
+        ``fallback`` is True for every variable and ``n_windows`` 0.
+        """
+        n = _check_int(n, "window size", MIN_WINDOW)
+        scale = math.sqrt(1.0 / (n - 3) + 1.0 / (self.n - 3))
+        return CorrelationWindows(
+            n=n,
+            loc=self.z.copy(),
+            scale=np.full(self.n_vars, scale),
+            n_windows=np.zeros(self.n_vars, dtype=np.int64),
+            fallback=np.ones(self.n_vars, dtype=bool),
+        )
+
+    def correlation_windows(self, n: int) -> CorrelationWindows:
+        """Null law of ``atanh r_P,j`` over the training windows of ``n`` consecutive finite rows (memoised).
+
+        Every window of ``n`` consecutive finite training rows (stride 1, ``n_T - n + 1`` windows)
+        gives ``atanh r_j`` of the error with each explanatory variable, with the same formula
+        (two-pass centred sums, ``|r|`` clipped below 1) as the detector uses on ``P``. Per variable
+        the location is their median and the scale ``1.4826 MAD`` (the standard deviation for
+        normal values; robust to the few windows of a transient in T). Windows in which the error
+        or the variable is constant are left out. A variable with fewer than
+        ``MIN_REFERENCE_WINDOWS * n`` usable windows, or a zero MAD, falls back to
+        :meth:`global_fisher` (``fallback[j]`` True).
+        """
+        n = _check_int(n, "window size", MIN_WINDOW)
+        cached = self._windows.get(n)
+        if cached is not None:
+            return cached
+        n_win = max(0, self.n - n + 1)
+        z = np.full((n_win, self.n_vars), np.nan)
+        if n_win:
+            view = sliding_window_view(self._data, n, axis=0)  # (n_win, 1 + J, n)
+            for start in range(0, n_win, _CHUNK):
+                w = view[start : start + _CHUNK]
+                mean = w.mean(axis=2)
+                c = w - mean[:, :, None]
+                ss = np.einsum("kin,kin->ki", c, c)
+                sxy = np.einsum("kn,kjn->kj", c[:, 0], c[:, 1:])
+                ok = ss > n * (_FLAT * mean) ** 2
+                den = np.where(ok[:, :1] & ok[:, 1:], np.sqrt(ss[:, :1] * ss[:, 1:]), np.nan)
+                r = np.clip(sxy / den, -_R_MAX, _R_MAX)
+                z[start : start + len(w)] = np.arctanh(r)
+        glob = self.global_fisher(n)
+        loc, scale = glob.loc.copy(), glob.scale.copy()
+        counts = np.isfinite(z).sum(axis=0).astype(np.int64)
+        fallback = np.ones(self.n_vars, dtype=bool)
+        for j in range(self.n_vars):
+            vals = z[:, j][np.isfinite(z[:, j])]
+            if len(vals) < MIN_REFERENCE_WINDOWS * n:
+                continue
+            med = float(np.median(vals))
+            mad = 1.482602218505602 * float(np.median(np.abs(vals - med)))
+            if mad > 0.0:
+                loc[j], scale[j], fallback[j] = med, mad, False
+        out = CorrelationWindows(n=n, loc=loc, scale=scale, n_windows=counts, fallback=fallback)
+        self._windows[n] = out
+        return out
+
+    def autocorrelation(self, max_lag: int) -> np.ndarray:
+        """Sample autocorrelation ``rho_1 .. rho_max_lag`` of the finite training errors (memoised).
+
+        ``rho_k = sum_t c_t c_{t+k} / sum_t c_t^2`` with ``c`` the centred errors, taken over the
+        finite rows in their order (as the detector's window skips NaN instants).
+        """
+        max_lag = _check_int(max_lag, "max_lag", 0)
+        if len(self._acf) < max_lag:
+            c = self._data[:, 0] - self.mean
+            ss = float(c @ c)
+            lags = range(1, min(max_lag, self.n - 1) + 1)
+            acf = np.zeros(max_lag)
+            acf[: len(lags)] = [float(c[:-k] @ c[k:]) / ss for k in lags]
+            self._acf = acf
+        return self._acf[:max_lag].copy()
+
+    def effective_size(self, n: int) -> float:
+        """Effective sample size of a window of ``n`` consecutive errors under T's autocorrelation.
+
+        ``n_eff = n / max(1, 1 + 2 sum_{k=1}^{n-1} (1 - k/n) rho_k)`` (the variance of the mean of
+        ``n`` values of a stationary series is ``sigma^2 / n_eff``), clipped to ``[2, n]``.
+        """
+        n = _check_int(n, "window size", MIN_WINDOW)
+        k = np.arange(1, n)
+        inflation = 1.0 + 2.0 * float(np.sum((1.0 - k / n) * self.autocorrelation(n - 1)))
+        return min(float(n), max(2.0, n / max(1.0, inflation)))
+
+
+@dataclass(frozen=True)
+class CorrelationWindows:
+    """Null law of ``atanh r_P,j`` for windows of one size (:meth:`TrainingReference.correlation_windows`).
+
+    Attributes
+    ----------
+    n : int
+        Window size (instants).
+    loc, scale : numpy.ndarray, shape (J,)
+        Location and scale of ``atanh r_P,j`` under the null: the z statistic is
+        ``(atanh r_P,j - loc_j) / scale_j``.
+    n_windows : numpy.ndarray of int, shape (J,)
+        Training windows in which ``r_j`` is defined (0 for the global reference).
+    fallback : numpy.ndarray of bool, shape (J,)
+        Variables that use the global Fisher reference ``atanh r_T,j``, ``sqrt(1/(n-3) + 1/(n_T-3))``.
+    """
+
+    n: int
+    loc: np.ndarray
+    scale: np.ndarray
+    n_windows: np.ndarray
+    fallback: np.ndarray
 
 
 # --------------------------------------------------------------------------------------------------
@@ -352,15 +550,16 @@ class DetectorStatus:
     n_nan : int
         Instants skipped for NaN/Inf input since construction.
     p_correlation : float
-        Bonferroni-combined p-value of the Fisher z-tests, ``min(1, J min_j p_j)``.
+        Bonferroni-combined p-value of the per-variable z-tests, ``min(1, J min_j p_j)``.
     p_correlation_each : tuple of float
-        Per-variable Fisher z-test p-values ``p_j`` (NaN for a variable constant in the window).
+        Per-variable z-test p-values ``p_j`` (NaN for a variable constant in the window).
     p_variance, p_mean : float
         P-values of the variance test (F or Brown-Forsythe) and of Welch's t-test.
     ks_statistic : float
         KS statistic ``D`` (dimensionless).
     ks_n : int
-        Effective size of the KS law, ``round(n_P n_T / (n_P + n_T))`` (0 if not evaluated).
+        Effective size of the KS law, ``round(n_eff n_T / (n_eff + n_T))`` (0 if not evaluated;
+        ``n_eff = n_P`` without serial correction).
     reject_correlation, reject_pdf, reject_variance, reject_mean : bool
         Whether each test rejected at ``alpha``.
 
@@ -509,6 +708,21 @@ class DisturbanceDetector:
         :func:`calibrate` for the real value).
     variance_test : {"f", "brown_forsythe"}
         Variance test (default ``"f"``).
+    correlation_reference : {"windows", "global"}
+        Null law of the correlation test's ``atanh r_P,j``: its median and ``1.4826 MAD`` over the
+        training windows of the same size (default; needs ``reference.n >= (MIN_REFERENCE_WINDOWS +
+        1) n_d - 1``), or the classical Fisher ``atanh r_T,j`` with variance ``1/(n_P-3) +
+        1/(n_T-3)``.
+    serial_correction : bool
+        Use the effective window size ``n_eff`` (from the training errors' autocorrelation) in
+        Welch's test and in the KS law (default True); False: ``n_eff = n_P``, the iid tests.
+
+    Attributes
+    ----------
+    n_eff : dict of int to float
+        Effective size per window size ``min_valid..n_d`` (:meth:`TrainingReference.effective_size`).
+    correlation_null : dict of int to CorrelationWindows
+        Null law of ``atanh r_P,j`` per window size (the training windows' or the global one).
     """
 
     def __init__(
@@ -520,6 +734,8 @@ class DisturbanceDetector:
         min_valid: int | None = None,
         m_d: int | None = None,
         variance_test: str = "f",
+        correlation_reference: str = "windows",
+        serial_correction: bool = True,
     ) -> None:
         if not isinstance(reference, TrainingReference):
             raise SagtwinError(f"reference: expected a TrainingReference, got {type(reference).__name__}")
@@ -535,15 +751,44 @@ class DisturbanceDetector:
                 f"variance_test: expected one of {', '.join(VARIANCE_TESTS)}, got {variance_test!r}"
             )
         self.variance_test = variance_test
+        if correlation_reference not in CORRELATION_REFERENCES:
+            raise SagtwinError(
+                f"correlation_reference: expected one of {', '.join(CORRELATION_REFERENCES)},"
+                f" got {correlation_reference!r}"
+            )
+        self.correlation_reference = correlation_reference
+        if not isinstance(serial_correction, (bool, np.bool_)):
+            raise SagtwinError(f"serial_correction: expected true or false, got {serial_correction!r}")
+        self.serial_correction = bool(serial_correction)
         n_t = reference.n
+        if correlation_reference == "windows" and n_t - self.n_d + 1 < MIN_REFERENCE_WINDOWS * self.n_d:
+            need = (MIN_REFERENCE_WINDOWS + 1) * self.n_d - 1
+            raise SagtwinError(
+                f"reference: {n_t} finite training rows are too few for correlation_reference='windows'"
+                f" with n_d={self.n_d} (need >= {need}: {MIN_REFERENCE_WINDOWS} x n_d windows); use more"
+                " training data or correlation_reference='global'"
+            )
         self._n_vars = reference.n_vars
-        self._ks_q_crit = {n: _ks_q_critical(n, n_t, self.alpha) for n in range(self.min_valid, self.n_d + 1)}
-        self._ks_n_en = {n: ks_effective_n(n, n_t) for n in range(self.min_valid, self.n_d + 1)}
-        self._fisher_scale = {n: 1.0 / math.sqrt(1.0 / (n - 3) + 1.0 / (n_t - 3)) for n in self._ks_n_en}
-        self._ks_i = {n: np.arange(1, n + 1, dtype=np.int64) * n_t for n in self._ks_n_en}
+        sizes = range(self.min_valid, self.n_d + 1)
+        #: effective window size per window size (float; ``n`` itself without serial correction)
+        self.n_eff: dict[int, float] = {
+            n: reference.effective_size(n) if self.serial_correction else float(n) for n in sizes
+        }
+        self._ks_n_en = {n: ks_effective_n(self.n_eff[n], n_t) for n in sizes}
+        self._ks_q_crit = {n: _ks_q_critical(n, n_t, self.alpha, self._ks_n_en[n]) for n in sizes}
+        self._ks_i = {n: np.arange(1, n + 1, dtype=np.int64) * n_t for n in sizes}
+        #: null law of atanh r_P,j per window size
+        null_law = (
+            reference.correlation_windows if correlation_reference == "windows" else reference.global_fisher
+        )
+        self.correlation_null: dict[int, CorrelationWindows] = {n: null_law(n) for n in sizes}
+        self._corr_loc = {n: w.loc for n, w in self.correlation_null.items()}
+        self._corr_inv = {n: 1.0 / w.scale for n, w in self.correlation_null.items()}
+        self._corr_pairs = {
+            n: list(zip(w.loc.tolist(), self._corr_inv[n].tolist())) for n, w in self.correlation_null.items()
+        }
         self._b = reference.var / n_t  # Welch: s_T^2 / n_T
         self._b2 = self._b * self._b / (n_t - 1)
-        self._z_t = reference.z.tolist()
         self._nan_each = (math.nan,) * self._n_vars
         # state: a doubled ring buffer keeps the window chronological and contiguous
         self._buf = np.empty((2 * self.n_d, 1 + self._n_vars))
@@ -578,6 +823,8 @@ class DisturbanceDetector:
             min_valid=cfg.min_valid,
             m_d=m_d,
             variance_test=cfg.variance_test,
+            correlation_reference=cfg.correlation_reference,
+            serial_correction=cfg.serial_correction,
         )
 
     # ---- state --------------------------------------------------------------------------------
@@ -632,13 +879,14 @@ class DisturbanceDetector:
         c = w - mean[:, None, :]
         ss = np.einsum("kni,kni->ki", c, c)
         e = w[:, :, 0]
-        # mean: Welch's t-test
+        # mean: Welch's t-test (n_eff = n without serial correction)
+        n_eff = self.n_eff[n]
         var_p = ss[:, 0] / (n - 1)
-        a = var_p / n
+        a = var_p / n_eff
         b = ref.var / n_t
         s = a + b
         t = (mean[:, 0] - ref.mean) / np.sqrt(s)
-        df = s * s / (a * a / (n - 1) + b * b / (n_t - 1))
+        df = s * s / (a * a / (n_eff - 1.0) + b * b / (n_t - 1))
         p_mean = 2.0 * special.stdtr(df, -np.abs(t))
         # pdf: two-sample KS, D n n_T in integers
         srt = np.sort(e, axis=1)
@@ -667,11 +915,12 @@ class DisturbanceDetector:
             between = n * (dev_mean - grand) ** 2 + n_t * (ref.bf_mean - grand) ** 2
             stat = (n_tot - 2) * between / (dev_ss + ref.bf_ss)
             p_var = special.fdtrc(1, n_tot - 2, stat)
-        # correlation: Fisher z per explanatory variable, Bonferroni
+        # correlation: Fisher z per explanatory variable against the null law of atanh r, Bonferroni
         sxy = np.einsum("kn,knj->kj", c[:, :, 0], c[:, :, 1:])
-        den = np.sqrt(ss[:, :1] * ss[:, 1:])
-        r = np.clip(sxy / np.where(den > 0.0, den, np.nan), -_R_MAX, _R_MAX)
-        z = (np.arctanh(r) - ref.z) * self._fisher_scale[n]
+        ok = ss > n * (_FLAT * mean) ** 2  # not constant in the window
+        den = np.where(ok[:, :1] & ok[:, 1:], np.sqrt(ss[:, :1] * ss[:, 1:]), np.nan)
+        r = np.clip(sxy / den, -_R_MAX, _R_MAX)
+        z = (np.arctanh(r) - self._corr_loc[n]) * self._corr_inv[n]
         p_each = 2.0 * special.ndtr(-np.abs(z))
         p_corr = np.minimum(1.0, self._n_vars * np.fmin.reduce(p_each, axis=1))
         alpha = self.alpha
@@ -697,13 +946,14 @@ class DisturbanceDetector:
         c = w - mean
         gram = (c.T @ c).tolist()
         ss0 = gram[0][0]
-        # mean: Welch's t-test
+        # mean: Welch's t-test (n_eff = n without serial correction)
+        n_eff = self.n_eff[n]
         var_p = ss0 / (n - 1)
-        a = var_p / n
+        a = var_p / n_eff
         b = self._b
         s = a + b
         t = (float(mean[0]) - ref.mean) / math.sqrt(s)
-        df = s * s / (a * a / (n - 1) + self._b2)
+        df = s * s / (a * a / (n_eff - 1.0) + self._b2)
         p_mean = 2.0 * float(special.stdtr(df, -abs(t)))
         # pdf: two-sample KS, D n n_T in integers
         srt = np.sort(w[:, 0])
@@ -731,15 +981,16 @@ class DisturbanceDetector:
             grand = (n * dev_mean + n_t * ref.bf_mean) / n_tot
             between = n * (dev_mean - grand) ** 2 + n_t * (ref.bf_mean - grand) ** 2
             p_var = float(special.fdtrc(1, n_tot - 2, (n_tot - 2) * between / (dev_ss + ref.bf_ss)))
-        # correlation: Fisher z per explanatory variable, Bonferroni
+        # correlation: Fisher z per explanatory variable against the null law of atanh r, Bonferroni
         row = gram[0]
-        scale = self._fisher_scale[n]
+        flat = (n * (_FLAT * mean) ** 2).tolist()
         zs = []
-        for j, z_t in enumerate(self._z_t, start=1):
-            den = math.sqrt(ss0 * gram[j][j])
-            if den > 0.0:
-                r = min(_R_MAX, max(-_R_MAX, row[j] / den))
-                zs.append(-abs((math.atanh(r) - z_t) * scale))
+        e_ok = ss0 > flat[0]
+        for j, (loc, inv) in enumerate(self._corr_pairs[n], start=1):
+            ss_j = gram[j][j]
+            if e_ok and ss_j > flat[j]:
+                r = min(_R_MAX, max(-_R_MAX, row[j] / math.sqrt(ss0 * ss_j)))
+                zs.append(-abs((math.atanh(r) - loc) * inv))
             else:
                 zs.append(math.nan)
         p_each = (2.0 * special.ndtr(zs)).tolist()
@@ -1055,6 +1306,8 @@ def calibrate(
     min_valid: int | None = None,
     n_e_plus: int = 0,
     variance_test: str = "f",
+    correlation_reference: str = "windows",
+    serial_correction: bool = True,
     method: str = "efficient",
 ) -> CalibrationResult:
     """Find the retrain threshold ``M_D`` on nominal (disturbance-free) test errors: Algorithm 1.
@@ -1072,7 +1325,7 @@ def calibrate(
         Window size ``N_D``, instants.
     reference : TrainingReference
         The training errors T.
-    alpha, min_valid, variance_test
+    alpha, min_valid, variance_test, correlation_reference, serial_correction
         As for :class:`DisturbanceDetector`.
     n_e_plus : int
         ``N_E^+ >= 0``, extra instants of the retraining horizon ``N_E = M_D + N_E^+``.
@@ -1091,7 +1344,14 @@ def calibrate(
 
     def simulate(threshold: int) -> DetectorRun:
         detector = DisturbanceDetector(
-            reference, n_d=n_d, alpha=alpha, min_valid=min_valid, m_d=threshold, variance_test=variance_test
+            reference,
+            n_d=n_d,
+            alpha=alpha,
+            min_valid=min_valid,
+            m_d=threshold,
+            variance_test=variance_test,
+            correlation_reference=correlation_reference,
+            serial_correction=serial_correction,
         )
         return detector.run(errors_nominal, explanatory_nominal, ks_pvalues=False)
 
@@ -1144,6 +1404,8 @@ _CONFIG_KEYS = (
     "horizon_step",
     "n_e_plus",
     "variance_test",
+    "correlation_reference",
+    "serial_correction",
     "explanatory",
     "m_d",
 )
@@ -1167,6 +1429,10 @@ class DetectorConfig:
         ``N_E^+``, extra instants of the retraining horizon ``N_E = M_D + N_E^+``.
     variance_test : str
         ``"f"`` or ``"brown_forsythe"``.
+    correlation_reference : str
+        ``"windows"`` (null law of ``atanh r`` from the training windows) or ``"global"`` (``r_T``).
+    serial_correction : bool
+        Effective window size from the training errors' autocorrelation in the mean and KS tests.
     explanatory : tuple of str
         Explanatory variables, historian column names; ``"cv"`` is the detector's own CV.
     m_d : dict of str to int or None
@@ -1179,6 +1445,8 @@ class DetectorConfig:
     horizon_step: int = 1
     n_e_plus: int = 60
     variance_test: str = "f"
+    correlation_reference: str = "windows"
+    serial_correction: bool = True
     explanatory: tuple[str, ...] = (CV_PLACEHOLDER, *MV_COLUMNS)
     m_d: dict[str, int | None] = field(default_factory=lambda: dict.fromkeys(CV_COLUMNS))
 
@@ -1218,6 +1486,13 @@ def load_detector_config(path: str | os.PathLike[str] | None = None) -> Detector
         raise SagtwinError(
             f"{where}.variance_test: expected one of {', '.join(VARIANCE_TESTS)}, got {variance_test!r}"
         )
+    correlation_reference = require(raw, "correlation_reference", str, where)
+    if correlation_reference not in CORRELATION_REFERENCES:
+        raise SagtwinError(
+            f"{where}.correlation_reference: expected one of {', '.join(CORRELATION_REFERENCES)},"
+            f" got {correlation_reference!r}"
+        )
+    serial_correction = require(raw, "serial_correction", bool, where)
     names = require(raw, "explanatory", list, where)
     known = (CV_PLACEHOLDER, *CV_COLUMNS, *MV_COLUMNS)
     if not names:
@@ -1242,6 +1517,8 @@ def load_detector_config(path: str | os.PathLike[str] | None = None) -> Detector
         horizon_step=horizon_step,
         n_e_plus=n_e_plus,
         variance_test=variance_test,
+        correlation_reference=correlation_reference,
+        serial_correction=serial_correction,
         explanatory=tuple(str(s) for s in names),
         m_d=m_d,
     )

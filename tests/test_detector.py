@@ -12,6 +12,7 @@ from scipy import stats
 from scipy.signal import lfilter
 
 from sagtwin_ros.detector import (
+    CORRELATION_REFERENCES,
     TESTS,
     DetectorConfig,
     DisturbanceDetector,
@@ -28,6 +29,7 @@ MEANS = np.array([6000.0, 2500.0, 72.0, 9.5])  # kPa, t/h, %, rpm
 STDS = np.array([60.0, 120.0, 1.5, 0.2])
 SIGMA = 0.4  # %, error std
 RHO_T = 0.3  # correlation of the training error with the first explanatory variable
+CLASSIC = {"correlation_reference": "global", "serial_correction": False}  # the textbook iid tests
 
 
 def make_data(rng: np.random.Generator, n: int, ar: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -44,6 +46,12 @@ def make_data(rng: np.random.Generator, n: int, ar: float = 0.0) -> tuple[np.nda
 def reference() -> TrainingReference:
     errors, explanatory = make_data(np.random.default_rng(1), 4000)
     return TrainingReference(errors, explanatory, names=("cv", "feed", "solids", "speed"))
+
+
+@pytest.fixture(scope="module")
+def ar_reference() -> TrainingReference:
+    """Training errors with AR(1) phi = 0.6: the serial correction has something to correct."""
+    return TrainingReference(*make_data(np.random.default_rng(7), 4000, ar=0.6))
 
 
 def statuses(detector: DisturbanceDetector, errors: np.ndarray, explanatory: np.ndarray, reset=False):
@@ -100,7 +108,7 @@ def test_pvalues_equal_scipy(case):
     bf = stats.levene(p_err, t_err, center="median").pvalue
     corr, corr_each = fisher_reference(p_err, p_x, t_err, t_x)
     for variance_test, var_p in (("f", f_p), ("brown_forsythe", bf)):
-        det = DisturbanceDetector(ref, n_d=n, min_valid=n, variance_test=variance_test)
+        det = DisturbanceDetector(ref, n_d=n, min_valid=n, variance_test=variance_test, **CLASSIC)
         st = statuses(det, p_err, p_x)[-1]
         assert st.evaluated and st.n_valid == n
         np.testing.assert_allclose(st.p_mean, welch, rtol=1e-9, atol=1e-300)
@@ -129,7 +137,7 @@ def test_ks_ties_with_training_values():
     t_x = MEANS + STDS * rng.standard_normal((2000, 4))
     ref = TrainingReference(t_err, t_x)
     p_err = np.concatenate([t_err[rng.integers(0, 2000, 20)], np.round(rng.normal(0.4, 1, 10), 1)])
-    st = statuses(DisturbanceDetector(ref, n_d=30, min_valid=30), p_err, t_x[:30])[-1]
+    st = statuses(DisturbanceDetector(ref, n_d=30, min_valid=30, **CLASSIC), p_err, t_x[:30])[-1]
     ks = stats.ks_2samp(p_err, t_err, method="asymp")
     assert st.ks_statistic == pytest.approx(ks.statistic, rel=1e-12)
     assert st.p_pdf == pytest.approx(ks.pvalue, rel=1e-9)
@@ -155,8 +163,10 @@ def test_default_alpha_and_config():
         "solids_pct",
         "speed_rpm",
     ]
+    assert (cfg.correlation_reference, cfg.serial_correction) == ("windows", True)
     det = DisturbanceDetector.from_config(TrainingReference(*make_data(np.random.default_rng(0), 500)), cfg)
     assert (det.n_d, det.alpha, det.min_valid, det.m_d, det.variance_test) == (30, 0.01, 20, 31, "f")
+    assert (det.correlation_reference, det.serial_correction) == ("windows", True)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -182,6 +192,156 @@ def test_ar1_stream_gives_long_runs(reference):
     assert run.rejection_rates()["any"] > 0.3
     assert run.m.max() > 5 * 30  # why M_D must be calibrated on the twin's own (correlated) errors
     assert run.retrain.sum() == 1  # M_D = N_D + 1 is crossed, once (no reset in run)
+
+
+# --------------------------------------------------------------------------------------------------
+# the corrections for real twin errors: windows-referenced correlation, serial correction
+# --------------------------------------------------------------------------------------------------
+
+
+def cv_stream(rng: np.random.Generator, n: int, noise_kpa: float = 4.0, sigma_model: float = 0.05):
+    """The twin's situation: the measured CV is an explanatory variable and its noise is in the error.
+
+    ``y = slow + noise`` (a smooth level of std 60 kPa plus white measurement noise), the MVs white;
+    the error is ``e = model error - 100 noise / y_level`` (percent): inside a 15-min window, where
+    ``y`` moves little beyond its noise, ``corr(e, y)`` is strongly negative; over the whole set,
+    where the level changes dominate ``y``, ``r_T`` is near 0.
+    """
+    w = rng.standard_normal(n + 2000)
+    slow = lfilter([1.0], [1.0, -0.995], lfilter([1.0], [1.0, -0.995], w))[2000:]
+    slow *= STDS[0] / slow.std()
+    noise = noise_kpa * rng.standard_normal(n)
+    mvs = MEANS[1:] + STDS[1:] * rng.standard_normal((n, 3))
+    explanatory = np.column_stack([MEANS[0] + slow + noise, mvs])
+    errors = sigma_model * rng.standard_normal(n) - 100.0 * noise / MEANS[0]
+    return errors, explanatory
+
+
+@pytest.fixture(scope="module")
+def cv_reference() -> TrainingReference:
+    return TrainingReference(*cv_stream(np.random.default_rng(71), 6000))
+
+
+def test_windows_reference_accounts_for_cv_measurement_noise(cv_reference):
+    """(a) A stationary continuation: the windows reference rejects at ~alpha, the global r_T most windows."""
+    assert abs(cv_reference.r[0]) < 0.15  # the global correlation with the CV is small ...
+    null = cv_reference.correlation_windows(30)
+    assert null.loc[0] < -0.5  # ... the one inside the windows strongly negative
+    assert not null.fallback.any() and (null.n_windows == 6000 - 29).all()
+    errors, explanatory = cv_stream(np.random.default_rng(72), 12000)
+    rates = {}
+    for ref in CORRELATION_REFERENCES:
+        det = DisturbanceDetector(cv_reference, correlation_reference=ref, serial_correction=False)
+        rates[ref] = det.run(errors, explanatory, ks_pvalues=False).rejection_rates()
+    assert 0.3 * 0.01 <= rates["windows"]["correlation"] <= 2.0 * 0.01, rates
+    assert rates["global"]["correlation"] > 0.5, rates
+    assert rates["windows"]["any"] <= 4 * 0.01 * 1.25, rates
+
+
+def test_windows_reference_still_detects_a_correlation_change(cv_reference):
+    """(b) The error starts depending on an MV (feed solids): the windows-referenced test sees it."""
+    errors, explanatory = cv_stream(np.random.default_rng(73), 1500)
+    onset = 600
+    xz = (explanatory[onset:, 2] - MEANS[2]) / STDS[2]
+    errors[onset:] += 0.08 * xz  # % per standard deviation of the solids: r ~ 0.7 in the windows
+    det = DisturbanceDetector(cv_reference, m_d=40)
+    run = det.run(errors, explanatory, ks_pvalues=False)
+    before = run.reject[det.n_d : onset, 0].mean()
+    after = run.reject[onset + det.n_d :, 0].mean()  # windows entirely after the onset
+    assert before <= 0.05 and after >= 0.95, (before, after)
+    assert (run.p_correlation_each[onset + det.n_d :, 2] < 0.01 / 4).mean() >= 0.95  # through the solids
+    flags = np.flatnonzero(run.retrain)
+    assert len(flags) == 1 and onset + det.m_d < flags[0] < onset + det.n_d + det.m_d + 10
+
+
+def test_serial_correction_on_ar1_errors():
+    """(c) AR(1) phi = 0.5 errors: the corrected mean test's false rejections are near alpha."""
+    phi, n = 0.5, 30
+    ref = TrainingReference(*make_data(np.random.default_rng(81), 8000, ar=phi))
+    k = np.arange(1, n)
+    n_eff_true = n / (1 + 2 * np.sum((1 - k / n) * phi**k))  # 10.5
+    det = DisturbanceDetector(ref, n_d=n)
+    assert det.n_eff[n] == pytest.approx(n_eff_true, rel=0.15)
+    assert DisturbanceDetector(ref, serial_correction=False).n_eff[n] == n
+    errors, explanatory = make_data(np.random.default_rng(82), 20000, ar=phi)
+    rates = {}
+    for corrected in (True, False):
+        run = DisturbanceDetector(ref, serial_correction=corrected).run(errors, explanatory, ks_pvalues=False)
+        rates[corrected] = run.rejection_rates()
+    alpha = det.alpha
+    assert rates[False]["mean"] > 6 * alpha, rates  # iid Welch: ~13 %
+    assert rates[True]["mean"] <= 2.5 * alpha, rates
+    assert abs(rates[True]["mean"] - alpha) < 0.25 * abs(rates[False]["mean"] - alpha), rates
+    assert rates[True]["pdf"] < rates[False]["pdf"], rates
+    # white training errors: (almost) nothing to correct
+    white = TrainingReference(*make_data(np.random.default_rng(83), 8000))
+    assert DisturbanceDetector(white).n_eff[n] > 0.85 * n
+
+
+def test_corrected_pvalues_equal_formulas():
+    """The windows-referenced z-tests and the serially corrected Welch and KS tests, with scipy.stats."""
+    n_d, n_t = 20, 700
+    t_err, t_x = make_data(np.random.default_rng(91), n_t, ar=0.4)
+    ref = TrainingReference(t_err, t_x)
+    # the null law of atanh r over every window of n_d consecutive training rows
+    z_win = np.array(
+        [
+            [np.arctanh(stats.pearsonr(t_err[i : i + n_d], t_x[i : i + n_d, j]).statistic) for j in range(4)]
+            for i in range(n_t - n_d + 1)
+        ]
+    )
+    loc = np.median(z_win, axis=0)
+    scale = stats.median_abs_deviation(z_win, axis=0, scale="normal")
+    null = ref.correlation_windows(n_d)
+    np.testing.assert_allclose(null.loc, loc, rtol=1e-10)
+    np.testing.assert_allclose(null.scale, scale, rtol=1e-10)
+    # the effective size from the sample autocorrelation
+    c = t_err - t_err.mean()
+    rho = np.array([c[:-k] @ c[k:] for k in range(1, n_d)]) / (c @ c)
+    k = np.arange(1, n_d)
+    n_eff = n_d / max(1.0, 1 + 2 * np.sum((1 - k / n_d) * rho))
+    det = DisturbanceDetector(ref, n_d=n_d, min_valid=n_d)
+    assert det.n_eff[n_d] == pytest.approx(n_eff, rel=1e-12) and n_eff < 0.8 * n_d
+    for seed, shift in ((92, 0.0), (93, 0.6), (94, -0.3)):
+        p_err, p_x = make_data(np.random.default_rng(seed), n_d, ar=0.4)
+        p_err = p_err + shift * SIGMA
+        st = statuses(DisturbanceDetector(ref, n_d=n_d, min_valid=n_d), p_err, p_x)[-1]
+        each = [
+            2 * stats.norm.sf(abs(np.arctanh(stats.pearsonr(p_err, p_x[:, j]).statistic) - loc[j]) / scale[j])
+            for j in range(4)
+        ]
+        np.testing.assert_allclose(st.p_correlation_each, each, rtol=1e-9)
+        assert st.p_correlation == pytest.approx(min(1.0, 4 * min(each)), rel=1e-9)
+        a, b = np.var(p_err, ddof=1) / n_eff, np.var(t_err, ddof=1) / n_t
+        t = (p_err.mean() - t_err.mean()) / math.sqrt(a + b)
+        df = (a + b) ** 2 / (a * a / (n_eff - 1) + b * b / (n_t - 1))
+        assert st.p_mean == pytest.approx(2 * stats.t.sf(abs(t), df), rel=1e-9)
+        ks = stats.ks_2samp(p_err, t_err, method="asymp")
+        assert st.ks_n == round(n_eff * n_t / (n_eff + n_t))
+        assert st.ks_statistic == pytest.approx(ks.statistic, rel=1e-12)
+        assert st.p_pdf == pytest.approx(stats.kstwo.sf(ks.statistic, st.ks_n), rel=1e-9)
+        assert st.reject_pdf == (st.p_pdf < det.alpha) and st.reject_mean == (st.p_mean < det.alpha)
+
+
+def test_windows_reference_fallback_and_too_little_training_data():
+    rng = np.random.default_rng(95)
+    errors, explanatory = make_data(rng, 2000)
+    explanatory[:, 3] = 9.5 + 0.2 * np.repeat(rng.standard_normal(4), 500)  # speed steps every 500 rows
+    ref = TrainingReference(errors, explanatory)
+    null = ref.correlation_windows(30)  # the speed is constant in all but 3 x 29 windows
+    assert null.fallback.tolist() == [False, False, False, True] and null.n_windows[3] == 3 * 29
+    glob = ref.global_fisher(30)
+    assert null.loc[3] == glob.loc[3] == ref.z[3] and null.scale[3] == glob.scale[3] == pytest.approx(
+        math.sqrt(1 / 27 + 1 / (ref.n - 3))
+    )
+    assert ref.correlation_windows(30) is null  # memoised
+    small = TrainingReference(*make_data(rng, 300))
+    with pytest.raises(SagtwinError) as exc:
+        DisturbanceDetector(small, n_d=30)
+    assert "need >= 329" in one_line(exc) and "correlation_reference='global'" in one_line(exc)
+    classic = DisturbanceDetector(small, n_d=30, correlation_reference="global")
+    assert classic.correlation_null[30].fallback.all()
+    DisturbanceDetector(small, n_d=25)  # 300 - 24 >= 250 windows
 
 
 # --------------------------------------------------------------------------------------------------
@@ -266,6 +426,22 @@ def test_nan_instants_are_skipped_and_counted(reference):
         assert math.isnan(st.p_mean) and math.isnan(st.p_pdf) and st.n_valid == before.n_valid
 
 
+@pytest.mark.parametrize("settings", ["default", "classic"])
+def test_variable_constant_in_the_window_cannot_reject(reference, settings):
+    """A speed held at 9.7 rpm: the mean of 30 copies is not exactly 9.7, yet r is undefined (NaN)."""
+    kw = CLASSIC if settings == "classic" else {}
+    errors, explanatory = make_data(np.random.default_rng(33), 80)
+    explanatory[:, 3] = 9.7
+    assert np.add.reduce(explanatory[:30, 3]) / 30 != 9.7  # the roundoff the check must absorb
+    det = DisturbanceDetector(reference, **kw)
+    sts = statuses(det, errors, explanatory)
+    run = det.run(errors, explanatory)
+    ev = run.evaluated
+    assert ev.sum() == 61 and np.isnan(run.p_correlation_each[ev, 3]).all()
+    assert all(math.isnan(st.p_correlation_each[3]) for st in sts if st.evaluated)
+    assert np.isfinite(run.p_correlation_each[ev, :3]).all() and np.isfinite(run.p_correlation[ev]).all()
+
+
 def test_insufficient_data_never_retrains(reference):
     errors, explanatory, _ = disturbed("mean", onset=0, n=100)
     det = DisturbanceDetector(reference, n_d=30, min_valid=20, m_d=0)  # any rejection would retrain
@@ -297,15 +473,19 @@ def test_insufficient_data_never_retrains(reference):
 # --------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("settings", ["default", "classic"])
 @pytest.mark.parametrize("auto_reset", [False, True])
 @pytest.mark.parametrize("variance_test", ["f", "brown_forsythe"])
-def test_run_equals_update_loop(reference, auto_reset, variance_test):
+def test_run_equals_update_loop(reference, ar_reference, auto_reset, variance_test, settings):
     rng = np.random.default_rng(41)
     errors, explanatory = make_data(rng, 1500, ar=0.6)
-    errors[700:900] += 0.8 * SIGMA
+    errors[700:900] += 1.5 * SIGMA
     errors[rng.random(1500) < 0.05] = np.nan
     explanatory[rng.random(1500) < 0.02, 3] = -np.inf
-    det = DisturbanceDetector(reference, n_d=30, min_valid=20, m_d=33, variance_test=variance_test)
+    ref, kw = (ar_reference, {}) if settings == "default" else (reference, CLASSIC)
+    det = DisturbanceDetector(ref, n_d=30, min_valid=20, m_d=33, variance_test=variance_test, **kw)
+    if settings == "default":
+        assert det.n_eff[30] < 0.6 * 30 and not det.correlation_null[30].fallback.any()
     run = det.run(errors, explanatory, auto_reset=auto_reset)
     sts = statuses(det, errors, explanatory, reset=auto_reset)
     assert run.retrain.sum() >= (3 if auto_reset else 1)
@@ -427,6 +607,8 @@ def test_bad_detector_arguments_and_updates(reference):
         {"min_valid": 2},
         {"m_d": -1},
         {"variance_test": "levene"},
+        {"correlation_reference": "local"},
+        {"serial_correction": "yes"},
     ):
         with pytest.raises(SagtwinError) as exc:
             DisturbanceDetector(reference, **kwargs)
@@ -462,6 +644,8 @@ def test_bad_detector_arguments_and_updates(reference):
         (("n_e_plus: 60", "n_e_plus: -1"), "n_e_plus: must be an integer >= 0"),
         (("variance_test: f", "variance_test: g"), "variance_test: expected one of"),
         (("horizon_step: 1", "horizon_step: 1\nextra_key: 2"), "unknown key(s) extra_key"),
+        (("correlation_reference: windows", "correlation_reference: no"), "correlation_reference: expected"),
+        (("serial_correction: true", "serial_correction: 1"), "serial_correction: expected bool"),
         (("  motor_power_kw: null", "  motor_power_kw: -3"), "m_d.motor_power_kw"),
     ],
 )
@@ -479,9 +663,10 @@ def test_bad_config(tmp_path: Path, edit, message):
 
 def test_status_api(reference):
     errors, explanatory, _ = disturbed("mean", onset=0, n=40)
-    st = statuses(DisturbanceDetector(reference), errors, explanatory)[-1]
+    det = DisturbanceDetector(reference)
+    st = statuses(det, errors, explanatory)[-1]
     assert st.evaluated and "mean" in st.rejected and set(st.p_values) == set(TESTS)
-    assert st.p_values["mean"] == st.p_mean < 0.01 and st.ks_n == ks_effective_n(30, reference.n)
+    assert st.p_values["mean"] == st.p_mean < 0.01 and st.ks_n == ks_effective_n(det.n_eff[30], reference.n)
     d = st.as_dict()
     assert d["p_pdf"] == st.p_pdf and d["rejected"] == list(st.rejected) and d["m"] == st.m == 21
     assert json.loads(json.dumps(d))["n_valid"] == 30
