@@ -64,6 +64,61 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from sagtwin_ros.twin.identify import run_identify
+
+    summary = run_identify(
+        dataset=args.dataset,
+        out=args.out,
+        expert_config=args.expert_config,
+        config_path=args.config,
+        progress=not args.quiet,
+    )
+    _print_summary(summary, args.json)
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from sagtwin_ros.twin.evaluate import run_evaluate
+
+    summary = run_evaluate(
+        model=args.model,
+        dataset=args.dataset,
+        json_out=args.json_out,
+        plots=args.plots,
+        progress=not args.quiet,
+    )
+    _print_summary(summary, args.json)
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from sagtwin_ros.scenarios import run_calibrate
+
+    summary = run_calibrate(
+        model=args.model, dataset=args.dataset, config=args.config, progress=not args.quiet
+    )
+    _print_summary(summary, args.json)
+    return 0
+
+
+def _cmd_scenario(args: argparse.Namespace) -> int:
+    from sagtwin_ros.scenarios import run_scenario
+
+    summary = run_scenario(
+        args.name,
+        model=args.model,
+        dataset=args.dataset,
+        json_out=args.json_out,
+        plots=args.plots,
+        onset_fraction=args.onset,
+        config=args.config,
+        progress=not args.quiet,
+    )
+    _print_summary(summary, args.json)
+    return 0
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from sagtwin_ros.pipeline import run_main_job
 
@@ -91,8 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"sagtwin_ros {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
-    common = _Parser(add_help=False)
-    common.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    quiet = _Parser(add_help=False)
+    quiet.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    common = _Parser(add_help=False, parents=[quiet])
     common.add_argument("--json", action="store_true", help="print the summary as JSON")
 
     p = sub.add_parser(
@@ -126,6 +182,64 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tags", default=None, help="YAML tag map from plant column names and units")
     p.add_argument("--config", default=None, help="prepare YAML (default config/prepare.yaml)")
     p.set_defaults(func=_cmd_prepare)
+
+    p = sub.add_parser(
+        "identify",
+        parents=[common],
+        help="identify the regulatory (Eq. 4) and NARX mill (Eq. 5) models with order selection",
+        description="Identify the twin's models on DATASET/train.csv and write MODELDIR (weights, "
+        "metadata, the expert rule base, and the tables of orders tried).",
+    )
+    p.add_argument("--dataset", required=True, help="output directory of 'sagtwin prepare'")
+    p.add_argument("--out", required=True, help="model directory to write (replaced atomically)")
+    p.add_argument("--expert-config", default=None, help="expert rule base (default config/expert.yaml)")
+    p.add_argument("--config", default=None, help="twin YAML (default config/twin.yaml)")
+    p.set_defaults(func=_cmd_identify)
+
+    p = sub.add_parser(
+        "evaluate",
+        parents=[quiet],
+        help="forecast steps 1..N from every test instant; errors, baselines, Fig. 2 plots",
+        description="Closed-loop (expert + regulatory + NARX) and plant-only forecasts from every "
+        "instant of DATASET/test.csv, with persistence and ARX peers; error 100 (yhat - y) / y in %.",
+    )
+    p.add_argument("--model", required=True, help="model directory from 'sagtwin identify'")
+    p.add_argument("--dataset", required=True, help="output directory of 'sagtwin prepare'")
+    p.add_argument("--json", dest="json_out", default=None, metavar="FILE", help="write the report JSON here")
+    p.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots into this directory")
+    p.add_argument("--print-json", dest="json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser(
+        "calibrate",
+        parents=[common],
+        help="find the retrain threshold M_D per CV by Algorithm 1 on the nominal test set",
+        description="Run the twin and the detectors over the nominal test errors; M_D starts at "
+        "N_D + 1 and grows until the run no longer reaches it. Stores M_D in MODELDIR/metadata.json.",
+    )
+    p.add_argument("--model", required=True, help="model directory from 'sagtwin identify'")
+    p.add_argument("--dataset", required=True, help="output directory of 'sagtwin prepare'")
+    p.add_argument("--config", default=None, help="detector YAML (default config/detector.yaml)")
+    p.set_defaults(func=_cmd_calibrate)
+
+    from sagtwin_ros.scenarios import SCENARIOS
+
+    p = sub.add_parser(
+        "scenario",
+        parents=[quiet],
+        help="run a disturbance scenario with detection and retraining (paper section 3.2)",
+        description="Track the test set (or a physics simulation) with the twin, the detectors and "
+        "detection-triggered retraining. Scenarios: " + ", ".join(SCENARIOS) + ".",
+    )
+    p.add_argument("name", choices=SCENARIOS, metavar="NAME", help="one of: " + ", ".join(SCENARIOS))
+    p.add_argument("--model", required=True, help="model directory (calibrated)")
+    p.add_argument("--dataset", required=True, help="output directory of 'sagtwin prepare'")
+    p.add_argument("--json", dest="json_out", default=None, metavar="FILE", help="write the report JSON here")
+    p.add_argument("--plots", default=None, metavar="DIR", help="write the Fig. 3 PNG into this directory")
+    p.add_argument("--onset", type=float, default=0.25, help="onset as a fraction of the test set (0.25)")
+    p.add_argument("--config", default=None, help="detector YAML (default config/detector.yaml)")
+    p.add_argument("--print-json", dest="json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=_cmd_scenario)
 
     p = sub.add_parser(
         "run",

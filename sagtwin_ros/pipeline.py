@@ -1,4 +1,5 @@
-"""The main job (``sagtwin run``, ``make run``): simulate -> prepare, with caching, and a summary.
+"""The main job (``sagtwin run``, ``make run``): simulate -> prepare -> identify -> evaluate ->
+calibrate -> the ore-hardness scenario, with cached stages.
 
 Each stage writes into the work directory (default ``runs/default``) and stores a key file
 (sha256 of everything the stage's output depends on: arguments, config files and the source of
@@ -59,9 +60,12 @@ def _cached(
 def run_main_job(
     out_dir: str | os.PathLike[str], days: float, seed: int, progress: bool = True
 ) -> dict[str, Any]:
-    """Simulate (or reuse) the historian, prepare the data sets, and summarise."""
+    """Simulate (or reuse) the historian, prepare, identify (or reuse) the twin and evaluate it."""
     from sagtwin_ros.plant.simulate import run_simulate
     from sagtwin_ros.prepare import run_prepare
+    from sagtwin_ros.scenarios import run_calibrate, run_scenario
+    from sagtwin_ros.twin.evaluate import run_evaluate
+    from sagtwin_ros.twin.identify import run_identify
 
     work = Path(out_dir)
     work.mkdir(parents=True, exist_ok=True)
@@ -83,7 +87,7 @@ def run_main_job(
             *_sources("plant", "expert.py", "historian.py"),
         ]
     )
-    say(f"[1/2] simulate {days:g} days (seed {seed}) -> {history}")
+    say(f"[1/6] simulate {days:g} days (seed {seed}) -> {history}")
     sim, sim_cached = _cached(
         "simulate",
         sim_key,
@@ -99,7 +103,7 @@ def run_main_job(
 
     prep_cfg = default_config_path("prepare.yaml").read_bytes()
     prep_key = _digest([sim_key.encode(), prep_cfg, *_sources("prepare.py", "historian.py")])
-    say(f"[2/2] prepare -> {dataset}")
+    say(f"[2/6] prepare -> {dataset}")
     prep, prep_cached = _cached(
         "prepare",
         prep_key,
@@ -109,8 +113,46 @@ def run_main_job(
     )
     say("      reused the cached data sets" if prep_cached else "      done")
 
+    model = work / "model"
+    twin_cfg = default_config_path("twin.yaml").read_bytes()
+    id_key = _digest([prep_key.encode(), twin_cfg, expert_cfg, *_sources("twin", "expert.py")])
+    say(f"[3/6] identify the twin -> {model}")
+    ident, id_cached = _cached(
+        "identify",
+        id_key,
+        work,
+        [model / "metadata.json"],
+        lambda: run_identify(dataset=dataset, out=model, progress=progress),
+    )
+    say("      reused the cached models" if id_cached else "      done")
+    report_json = work / "evaluation.json"
+    plots = work / "plots"
+    say(f"[4/6] evaluate on the test set -> {report_json}, {plots}/")
+    ev = run_evaluate(model=model, dataset=dataset, json_out=report_json, plots=plots, progress=progress)
+
+    det_cfg = default_config_path("detector.yaml").read_bytes()
+    cal_key = _digest([id_key.encode(), det_cfg, *_sources("detector.py", "scenarios.py")])
+    say("[5/6] calibrate the detectors (Algorithm 1)")
+    cal, cal_cached = _cached(
+        "calibrate",
+        cal_key,
+        work,
+        [model / "metadata.json"],
+        lambda: run_calibrate(model=model, dataset=dataset, progress=progress),
+    )
+    say("      reused the cached calibration" if cal_cached else "      done")
+    say("[6/6] scenario ore_hardness_10: detection and retraining")
+    scen = run_scenario(
+        "ore_hardness_10",
+        model=model,
+        dataset=dataset,
+        json_out=work / "scenario_ore_hardness_10.json",
+        plots=plots,
+        progress=progress,
+    )
+
     elapsed = time.perf_counter() - t0
-    reused = ", cached stages reused" if sim_cached or prep_cached else ""
+    reused = ", cached stages reused" if sim_cached or prep_cached or id_cached or cal_cached else ""
     lines = [
         "",
         "== sagtwin main job ==",
@@ -118,13 +160,25 @@ def run_main_job(
         "",
         prep.get("text", ""),
         "",
+        ident.get("text", ""),
+        "",
+        ev.get("text", ""),
+        "",
+        cal.get("text", ""),
+        "",
+        scen.get("text", ""),
+        "",
         f"work directory: {work}  ({elapsed:.1f} s{reused})",
     ]
     return {
         "work_dir": str(work),
         "simulate": {k: v for k, v in sim.items() if k != "text"},
         "prepare": {k: v for k, v in prep.items() if k != "text"},
-        "cached": {"simulate": sim_cached, "prepare": prep_cached},
+        "identify": {k: v for k, v in ident.items() if k != "text"},
+        "evaluation": {k: v for k, v in ev.items() if k != "text"},
+        "calibration": {k: v for k, v in cal.items() if k != "text"},
+        "scenario_ore_hardness_10": {k: v for k, v in scen.items() if k != "text"},
+        "cached": {"simulate": sim_cached, "prepare": prep_cached, "identify": id_cached},
         "elapsed_s": round(elapsed, 2),
         "text": "\n".join(lines),
     }

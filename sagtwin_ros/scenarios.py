@@ -1,0 +1,518 @@
+"""Disturbance scenarios, calibration of M_D, and detection-triggered retraining (paper section 3.2).
+
+The twin runs in tracking mode over a test segment: at every instant ``k`` it forecasts from the
+measured history (closed loop: expert -> regulatory -> NARX), the error of the configured horizon
+step ``h`` feeds one :class:`~sagtwin_ros.detector.DisturbanceDetector` per CV, and when ``M``
+exceeds ``M_D`` the NARX is retrained (Eq. 5) on the most recent ``N_E = M_D + N_E^+`` instants.
+A candidate replaces the live model only if it is finite and predicts a held-out recent tail
+better; otherwise the refusal is logged with numbers. The detectors keep the original training
+errors T as their reference. Forecasting never stops: in this offline runner the forecasts after a
+swap are simply recomputed with the new model.
+
+Scenarios (onset at ``onset_fraction`` of the test segment, 0.25 by default):
+
+``nominal``
+    the test data as measured.
+``liner_wear_1m``, ``liner_wear_5m``
+    the paper's multiplicative liner-wear disturbance: 2 % per month, compressed so that the
+    months' worth of wear accumulates linearly from the onset to the end of the test set; it is
+    inversely proportional to the bearing pressure and directly proportional to the mill speed:
+    ``bp' = bp / (1 - d(t) * N(t) / N_ref)`` with ``d`` ramping to ``0.02 * months`` and
+    ``N_ref`` the mean speed before the onset. (The paper's Fig. 3A reports that the model then
+    underestimates the pressure, by 10 % after 5 months, which this form reproduces.)
+``ore_hardness_10``
+    +10 % ore hardness, directly proportional to pressure and power: both CVs are multiplied by
+    ``1 + 0.10 r(t)`` with ``r`` ramping from 0 to 1 over one hour from the onset (stockpile blend).
+``physics_liner_wear``, ``physics_ore_hardness`` (beyond the paper)
+    the simulated mill itself changes and the expert reacts in closed loop: a fresh simulation
+    (events off) in which, from the onset, the ore hardness multiplier rises by 10 % (blended over
+    one hour), or the liner wears 30 times faster than normal (a month of wear per simulated day).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from sagtwin_ros.config import load_config
+from sagtwin_ros.detector import DisturbanceDetector, TrainingReference, calibrate, load_detector_config
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.expert import CV_NAMES
+from sagtwin_ros.twin.dataset import Segment, load_dataset, segment_from_historian
+from sagtwin_ros.twin.evaluate import Forecasts, run_forecasts
+from sagtwin_ros.twin.forecast import DigitalTwin
+
+if TYPE_CHECKING:
+    from sagtwin_ros.twin.model_dir import TwinModel
+
+SCENARIOS: tuple[str, ...] = (
+    "nominal",
+    "liner_wear_1m",
+    "liner_wear_5m",
+    "ore_hardness_10",
+    "physics_liner_wear",
+    "physics_ore_hardness",
+)
+
+
+# ---------------------------------------------------------------------------------- error streams
+@dataclass
+class ErrorStream:
+    """Horizon-``h`` errors of forecasts made at ``ks - h + 1`` for instants ``ks``.
+
+    ``err`` (K, 2) percent; ``expl`` (K, 2, J) explanatory variables at the target instants, per CV
+    (in the order of the detector config); ``t_s`` (K,) seconds since the segment's start.
+    """
+
+    ks: np.ndarray
+    err: np.ndarray
+    expl: np.ndarray
+    t_s: np.ndarray
+
+
+def _explanatory(seg: Segment, idx: np.ndarray, names: list[str]) -> np.ndarray:
+    cols = {"feed_tph": seg.u[:, 0], "solids_pct": seg.u[:, 1], "speed_rpm": seg.u[:, 2]}
+    out = np.empty((len(idx), 2, len(names)))
+    for j in range(len(CV_NAMES)):
+        for i, name in enumerate(names):
+            out[:, j, i] = seg.y[idx, j] if name == "cv" else cols[name][idx]
+    return out
+
+
+def error_stream(
+    twin: DigitalTwin, seg: Segment, horizon: int, names: list[str], start: int = 0
+) -> ErrorStream:
+    """The twin's closed-loop errors at ``horizon`` over ``seg`` (targets from ``start`` on)."""
+    fc, _ = run_forecasts(twin, seg, horizon, "closed_loop")
+    keep = fc.ks + horizon - 1 >= start
+    fc = Forecasts(fc.ks[keep], fc.pred[keep], fc.truth[keep], fc.refused)
+    target = fc.ks + horizon - 1
+    err = fc.errors_pct()[:, horizon - 1, :]
+    return ErrorStream(
+        ks=target, err=err, expl=_explanatory(seg, target, names), t_s=seg.epoch_s[target] - seg.epoch_s[0]
+    )
+
+
+# ---------------------------------------------------------------------------------- disturbances
+def disturb(name: str, seg: Segment, onset: int) -> Segment:
+    """A copy of ``seg`` with the paper's multiplicative disturbance of ``name`` from ``onset``."""
+    y = seg.y.copy()
+    t = seg.epoch_s - seg.epoch_s[onset]
+    if name == "nominal":
+        pass
+    elif name in ("liner_wear_1m", "liner_wear_5m"):
+        months = 1.0 if name.endswith("1m") else 5.0
+        span = max(seg.epoch_s[-1] - seg.epoch_s[onset], 1.0)
+        d = np.clip(t / span, 0.0, 1.0) * 0.02 * months
+        n_ref = float(np.nanmean(seg.u[:onset, 2])) if onset > 0 else float(np.nanmean(seg.u[:, 2]))
+        y[:, 0] = y[:, 0] / (1.0 - d * seg.u[:, 2] / n_ref)
+    elif name == "ore_hardness_10":
+        r = np.clip(t / 3600.0, 0.0, 1.0)
+        y *= (1.0 + 0.10 * r)[:, None]
+    else:
+        raise SagtwinError(f"unknown data scenario '{name}'")
+    return Segment(seg.epoch_s, y, seg.u, seg.usp, seg.lim, seg.source + f" [{name}]", seg.sha256)
+
+
+def physics_segment(
+    name: str, days: float, onset_day: float, seed: int, default_limits: np.ndarray
+) -> Segment:
+    """A fresh simulation (events off) where the mill itself changes from ``onset_day``."""
+    from sagtwin_ros.expert import ExpertSystem
+    from sagtwin_ros.historian import HistorianData
+    from sagtwin_ros.plant.simulate import simulate
+    from sagtwin_ros.prepare import load_prepare_config, prepare_data
+
+    cfg = load_config("plant.yaml")
+    for ev in ("trip", "manual", "starvation", "valve_fault", "comm_outage", "stuck_sensor"):
+        cfg["events"][ev]["per_day"] = 0.0
+    cfg["limits"]["change_per_day"] = 0.0
+
+    def modify(d: Any, dt: float, n_warm: int) -> None:
+        k0 = n_warm + int(onset_day * 86400.0 / dt)
+        n = len(d.hardness)
+        ramp = np.clip((np.arange(n) - k0) * dt / 3600.0, 0.0, 1.0)
+        if name == "physics_ore_hardness":
+            d.hardness *= 1.0 + 0.10 * ramp
+        elif name == "physics_liner_wear":
+            extra = np.clip((np.arange(n) - k0) * dt, 0.0, None) * 29.0 / (120.0 * 86400.0)
+            d.wear[:] = np.minimum(d.wear + extra, 1.0)
+        else:
+            raise SagtwinError(f"unknown physics scenario '{name}'")
+
+    res = simulate(cfg, ExpertSystem.from_yaml(), days=days + 1.0, seed=seed, modify=modify)
+    # one planned stop one day before the onset would split the data; there is none: take the
+    # whole run after a day of settling, as prepare would (30-s medians, criteria, Hampel)
+    data = HistorianData(epoch_s=res.epoch_s, columns=res.columns, source=f"simulated [{name}]")
+    segs = prepare_data(data, load_prepare_config(), keep_segments=1).segments
+    if not segs:
+        raise SagtwinError(f"{name}: the simulation left no valid segment")
+    return segment_from_historian(segs[0], default_limits)
+
+
+# ---------------------------------------------------------------------------------- retraining
+@dataclass
+class RetrainResult:
+    """Outcome of one retrain: ``accepted`` with the held-out RMSE (%) of live and candidate."""
+
+    accepted: bool
+    reason: str
+    live_rmse_pct: list[float]
+    candidate_rmse_pct: list[float]
+    model: Any = None
+    train_s: float = 0.0
+
+
+def retrain_narx(
+    live: Any, seg: Segment, end: int, n_e: int, holdout: float = 0.25, seed: int = 0
+) -> RetrainResult:
+    """Retrain the NARX on the ``n_e`` instants before ``end`` and gate it on a held-out tail."""
+    t0 = time.perf_counter()
+    a = max(0, end - n_e)
+    y, u = seg.y[a:end], seg.u[a:end]
+    lags = live.lags
+    n_hold = max(lags + 5, int(round(holdout * len(y))))
+    if len(y) - n_hold < 5 * lags + 10 or not np.isfinite(y).any():
+        return RetrainResult(False, f"too little qualifying data: {len(y)} instants for {lags} lags", [], [])
+    from sagtwin_ros.twin import narx as narx_mod
+
+    kwargs: dict[str, Any] = {"restarts": 1, "seed": seed}
+    try:
+        cand = narx_mod.train_narx(y[:-n_hold], u[:-n_hold], lags=lags, neurons=live.neurons, **kwargs)
+    except SagtwinError as exc:
+        return RetrainResult(False, f"training failed: {exc}", [], [])
+
+    def rmse(model: Any) -> list[float]:
+        pred = model.simulate_one_step(y, u)[-n_hold:]
+        err = 100.0 * (pred - y[-n_hold:]) / y[-n_hold:]
+        return [float(np.sqrt(np.nanmean(err[:, j] ** 2))) for j in range(2)]
+
+    r_live, r_cand = rmse(live), rmse(cand)
+    dt = time.perf_counter() - t0
+    if not all(math.isfinite(v) for v in r_cand):
+        return RetrainResult(False, "candidate predictions are not finite", r_live, r_cand, None, dt)
+    if sum(r_cand) >= sum(r_live):
+        return RetrainResult(
+            False,
+            f"candidate not better on the held-out {n_hold} instants "
+            f"(RMSE {r_cand[0]:.3f}/{r_cand[1]:.3f} % vs live {r_live[0]:.3f}/{r_live[1]:.3f} %)",
+            r_live,
+            r_cand,
+            None,
+            dt,
+        )
+    return RetrainResult(True, "candidate better on the held-out tail", r_live, r_cand, cand, dt)
+
+
+# ---------------------------------------------------------------------------------- the runner
+@dataclass
+class TrackingRun:
+    """What happened over a tracking run: errors, detector indicators, retrain events."""
+
+    t_s: np.ndarray
+    err: np.ndarray
+    m: np.ndarray
+    m_d: np.ndarray
+    events: list[dict[str, Any]] = field(default_factory=list)
+    model_versions: int = 1
+
+
+def references(tm: TwinModel, train: Segment, horizon: int, names: list[str]) -> dict[str, TrainingReference]:
+    """The training errors T of the twin at ``horizon`` and their explanatory variables, per CV."""
+    twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=tm.metadata["twin"]["n_e"], steps=horizon)
+    es = error_stream(twin, train, horizon, names)
+    return {cv: TrainingReference(es.err[:, j], es.expl[:, j, :], names) for j, cv in enumerate(CV_NAMES)}
+
+
+def track(
+    tm: TwinModel,
+    seg: Segment,
+    refs: dict[str, TrainingReference],
+    det_cfg: Any,
+    m_d: dict[str, int],
+    n_e: dict[str, int],
+    retrain: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> TrackingRun:
+    """Tracking mode over ``seg``: forecast, detect, retrain on demand, continue."""
+    horizon = int(det_cfg.horizon_step)
+    names = list(det_cfg.explanatory)
+    n_tw = int(tm.metadata["twin"]["n_e"])
+    detectors = {
+        cv: DisturbanceDetector.from_config(refs[cv], det_cfg, cv=cv, m_d=m_d[cv]) for cv in CV_NAMES
+    }
+    narx = tm.narx
+    twin = DigitalTwin(tm.expert, tm.regulatory, narx, n_e=n_tw, steps=horizon)
+    start = 0
+    t_all, e_all, m_all = [], [], []
+    events: list[dict[str, Any]] = []
+    versions = 1
+    while True:
+        es = error_stream(twin, seg, horizon, names, start=start)
+        if len(es.ks) == 0:
+            break
+        m = np.zeros((len(es.ks), 2), dtype=np.int64)
+        fired: tuple[int, str, Any] | None = None
+        for i in range(len(es.ks)):
+            for j, cv in enumerate(CV_NAMES):
+                st = detectors[cv].update(float(es.err[i, j]), es.expl[i, j])
+                m[i, j] = st.m
+                if st.retrain and fired is None:
+                    fired = (i, cv, st)
+            if fired is not None:
+                break
+        last = len(es.ks) if fired is None else fired[0] + 1
+        t_all.append(es.t_s[:last])
+        e_all.append(es.err[:last])
+        m_all.append(m[:last])
+        if fired is None:
+            break
+        i, cv, st = fired
+        k = int(es.ks[i])
+        ev: dict[str, Any] = {
+            "cv": cv,
+            "t_s": float(es.t_s[i]),
+            "M": int(st.m),
+            "tests_rejected": list(st.rejected),
+            "p_values": {key: float(v) for key, v in st.p_values.items()},
+        }
+        if retrain:
+            res = retrain_narx(narx, seg, k + 1, n_e[cv])
+            ev.update(
+                {
+                    "accepted": res.accepted,
+                    "reason": res.reason,
+                    "live_rmse_pct": res.live_rmse_pct,
+                    "candidate_rmse_pct": res.candidate_rmse_pct,
+                    "train_s": round(res.train_s, 2),
+                }
+            )
+            if res.accepted:
+                narx = res.model
+                versions += 1
+                ev["model_version"] = versions
+                twin = DigitalTwin(tm.expert, tm.regulatory, narx, n_e=n_tw, steps=horizon)
+        if log is not None:
+            log(
+                f"  retrain request: {cv} at t={ev['t_s']:.0f} s, M={ev['M']}, "
+                f"rejected {ev['tests_rejected']}"
+                + (
+                    f" -> {'accepted' if ev.get('accepted') else 'refused'}: {ev.get('reason', '')}"
+                    if retrain
+                    else ""
+                )
+            )
+        events.append(ev)
+        for d in detectors.values():
+            if d.retrain_pending or ev.get("accepted"):
+                d.reset(clear_window=bool(ev.get("accepted")))
+        start = k + 1
+    t = np.concatenate(t_all) if t_all else np.empty(0)
+    return TrackingRun(
+        t_s=t,
+        err=np.concatenate(e_all) if e_all else np.empty((0, 2)),
+        m=np.concatenate(m_all) if m_all else np.empty((0, 2), dtype=np.int64),
+        m_d=np.array([m_d[cv] for cv in CV_NAMES]),
+        events=events,
+        model_versions=versions,
+    )
+
+
+def _detector_setup(
+    tm: TwinModel, config: str | os.PathLike[str] | None
+) -> tuple[Any, dict[str, int], dict[str, int]]:
+    det_cfg = load_detector_config(config)
+    stored = tm.metadata.get("detector", {}).get("m_d", {})
+    m_d = {cv: int(stored.get(cv) or det_cfg.m_d.get(cv) or 0) for cv in CV_NAMES}
+    if not all(m_d.values()):
+        raise SagtwinError(
+            f"{tm.path}: no M_D stored; run 'sagtwin calibrate --model {tm.path} --dataset DIR' first"
+        )
+    n_e = {cv: m_d[cv] + int(det_cfg.n_e_plus) for cv in CV_NAMES}
+    return det_cfg, m_d, n_e
+
+
+def run_calibrate(
+    model: str | os.PathLike[str],
+    dataset: str | os.PathLike[str],
+    config: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """``sagtwin calibrate``: Algorithm 1 on the nominal test errors; M_D stored in the model."""
+    from sagtwin_ros.twin.model_dir import load_model
+
+    tm = load_model(model)
+    det_cfg = load_detector_config(config)
+    train, test = load_dataset(dataset, tm.expert.default_limits)
+    horizon = int(det_cfg.horizon_step)
+    names = list(det_cfg.explanatory)
+    refs = references(tm, train, horizon, names)
+    twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=tm.metadata["twin"]["n_e"], steps=horizon)
+    es = error_stream(twin, test, horizon, names)
+    out: dict[str, Any] = {
+        "n_d": det_cfg.n_d,
+        "alpha": det_cfg.alpha,
+        "horizon_step": horizon,
+        "m_d": {},
+        "n_e": {},
+        "trace": {},
+        "max_m": {},
+        "paper_m_d": {"bearing_pressure_kpa": 103, "motor_power_kw": 181},
+    }
+    for j, cv in enumerate(CV_NAMES):
+        res = calibrate(
+            es.err[:, j],
+            es.expl[:, j, :],
+            det_cfg.n_d,
+            reference=refs[cv],
+            alpha=det_cfg.alpha,
+            min_valid=det_cfg.min_valid,
+            n_e_plus=det_cfg.n_e_plus,
+            variance_test=det_cfg.variance_test,
+            correlation_reference=det_cfg.correlation_reference,
+            serial_correction=det_cfg.serial_correction,
+        )
+        out["m_d"][cv] = int(res.m_d)
+        out["n_e"][cv] = int(res.n_e)
+        out["max_m"][cv] = int(res.max_m)
+        out["trace"][cv] = res.trace
+    meta_p = Path(tm.path) / "metadata.json"
+    meta = json.loads(meta_p.read_text())
+    meta["detector"] = {k: out[k] for k in ("n_d", "alpha", "horizon_step", "m_d", "n_e")} | {
+        "calibrated_on": test.source,
+        "test_instants": len(test),
+    }
+    part = meta_p.with_name(meta_p.name + ".part")
+    part.write_text(json.dumps(meta, indent=2, sort_keys=True, default=float))
+    os.replace(part, meta_p)
+    lines = [
+        f"calibrated M_D on {test.source} ({len(es.ks):,} nominal instants, "
+        f"N_D={det_cfg.n_d}, alpha={det_cfg.alpha})"
+    ]
+    for cv in CV_NAMES:
+        lines.append(
+            f"  {cv}: M_D = {out['m_d'][cv]} (paper: {out['paper_m_d'][cv]}), N_E = {out['n_e'][cv]}"
+        )
+        lines.extend("    " + line for line in str(out["trace"][cv]).splitlines())
+    lines.append(f"  stored in {meta_p}")
+    out["text"] = "\n".join(lines)
+    return out
+
+
+def _stats(err: np.ndarray) -> dict[str, float | None]:
+    v = err[np.isfinite(err)]
+    if v.size < 2:
+        return {"mean": None, "std": None, "p005": None, "p995": None, "n": int(v.size)}
+    p005, p995 = np.percentile(v, [0.5, 99.5])
+    return {
+        "mean": float(v.mean()),
+        "std": float(v.std(ddof=1)),
+        "p005": float(p005),
+        "p995": float(p995),
+        "n": int(v.size),
+    }
+
+
+def run_scenario(
+    name: str,
+    model: str | os.PathLike[str],
+    dataset: str | os.PathLike[str],
+    json_out: str | os.PathLike[str] | None = None,
+    plots: str | os.PathLike[str] | None = None,
+    onset_fraction: float = 0.25,
+    config: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """``sagtwin scenario NAME``: run one scenario in tracking mode and report detection."""
+    if name not in SCENARIOS:
+        raise SagtwinError(f"unknown scenario '{name}' (known: {', '.join(SCENARIOS)})")
+    if not 0.0 < onset_fraction < 1.0:
+        raise SagtwinError("--onset must be a fraction of the test set in (0, 1)")
+    from sagtwin_ros.twin.model_dir import load_model
+
+    t0 = time.perf_counter()
+    tm = load_model(model)
+    det_cfg, m_d, n_e = _detector_setup(tm, config)
+    train, test = load_dataset(dataset, tm.expert.default_limits)
+    names = list(det_cfg.explanatory)
+    refs = references(tm, train, int(det_cfg.horizon_step), names)
+    if name.startswith("physics_"):
+        seg = physics_segment(name, days=3.0, onset_day=1.5, seed=7, default_limits=tm.expert.default_limits)
+        onset = int(np.searchsorted(seg.epoch_s, seg.epoch_s[0] + 0.5 * 86400.0 + 1.5 * 86400.0 - 86400.0))
+    else:
+        onset = int(len(test) * onset_fraction)
+        seg = disturb(name, test, onset)
+    onset_s = float(seg.epoch_s[onset] - seg.epoch_s[0])
+
+    def log(msg: str) -> None:
+        if progress:
+            print(msg, flush=True)
+
+    log(f"scenario {name}: {len(seg):,} instants, onset at {onset_s:.0f} s; M_D {m_d}")
+    run = track(tm, seg, refs, det_cfg, m_d, n_e, retrain=True, log=log)
+    events = run.events
+    first: dict[str, float | None] = {}
+    for cv in CV_NAMES:
+        after = [e["t_s"] for e in events if e["cv"] == cv and e["t_s"] >= onset_s]
+        first[cv] = (after[0] - onset_s) if after and name != "nominal" else None
+    false_retrains = sum(1 for e in events if e["t_s"] < onset_s or name == "nominal")
+    before_after: dict[str, Any] = {}
+    accepted = [e for e in events if e.get("accepted")]
+    if accepted:
+        t_r = accepted[0]["t_s"]
+        sel_b = (run.t_s >= onset_s) & (run.t_s <= t_r)
+        sel_a = run.t_s > t_r
+        for j, cv in enumerate(CV_NAMES):
+            before_after[cv] = {
+                "before": _stats(run.err[sel_b, j]),
+                "after": _stats(run.err[sel_a, j]),
+                "nominal_before_onset": _stats(run.err[run.t_s < onset_s, j]),
+            }
+    report: dict[str, Any] = {
+        "scenario": name,
+        "onset_s": onset_s,
+        "retrain_events": events,
+        "first_detection_delay_s": first,
+        "false_retrains": int(false_retrains),
+        "errors_before_after_retrain": before_after,
+        "instants": int(len(run.t_s)),
+        "m_d": m_d,
+        "model_versions": run.model_versions,
+        "elapsed_s": round(time.perf_counter() - t0, 1),
+    }
+    if json_out is not None:
+        p = Path(json_out)
+        part = p.with_name(p.name + ".part")
+        part.write_text(json.dumps(report, indent=2, default=float))
+        os.replace(part, p)
+    if plots is not None:
+        from sagtwin_ros.twin.plots import figure3
+
+        report["plot"] = str(figure3(run, onset_s, name, Path(plots)))
+    lines = [f"scenario {name}: {report['instants']:,} instants tracked, onset at {onset_s / 3600:.2f} h"]
+    for cv in CV_NAMES:
+        d = first[cv]
+        lines.append(
+            f"  {cv}: M_D {m_d[cv]}, first detection delay " + ("none" if d is None else f"{d:.0f} s")
+        )
+    lines.append(
+        f"  retrain requests {len(events)} (accepted {len(accepted)}), false retrains {false_retrains}"
+    )
+    for cv, ba in before_after.items():
+        lines.append(
+            f"  {cv} error after onset, before -> after the retrain: mean {ba['before']['mean']:+.3f} -> "
+            f"{ba['after']['mean']:+.3f} %, std {ba['before']['std']:.3f} -> {ba['after']['std']:.3f} % "
+            f"(nominal {ba['nominal_before_onset']['mean']:+.3f} / {ba['nominal_before_onset']['std']:.3f} %)"
+            if ba["after"]["mean"] is not None and ba["before"]["mean"] is not None
+            else f"  {cv}: -"
+        )
+    report["text"] = "\n".join(lines)
+    return report
