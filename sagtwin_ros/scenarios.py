@@ -171,22 +171,24 @@ class RetrainResult:
     train_s: float = 0.0
 
 
-def retrain_narx(
-    live: Any, seg: Segment, end: int, n_e: int, holdout: float = 0.25, seed: int = 0
-) -> RetrainResult:
-    """Retrain the NARX on the ``n_e`` instants before ``end`` and gate it on a held-out tail."""
+def retrain_narx(live: Any, seg: Segment, end: int, n_e: int, holdout: float = 0.25) -> RetrainResult:
+    """Retrain the NARX on the ``n_e`` instants before ``end`` (Eq. 5 with a prior at the live
+    model, :meth:`~sagtwin_ros.twin.narx.NarxModel.adapted`) and gate it on a held-out tail.
+
+    The candidate is fitted on the first ``1 - holdout`` of the window and must predict the
+    remaining tail better (sum of the one-step RMSE of both CVs, %) than the live model; the
+    accepted model is then refitted on the whole window.
+    """
     t0 = time.perf_counter()
     a = max(0, end - n_e)
     y, u = seg.y[a:end], seg.u[a:end]
     lags = live.lags
-    n_hold = max(lags + 5, int(round(holdout * len(y))))
-    if len(y) - n_hold < 5 * lags + 10 or not np.isfinite(y).any():
+    n_hold = max(10, int(round(holdout * len(y))))
+    if len(y) - n_hold < lags + 10:
         return RetrainResult(False, f"too little qualifying data: {len(y)} instants for {lags} lags", [], [])
-    from sagtwin_ros.twin import narx as narx_mod
-
-    kwargs: dict[str, Any] = {"restarts": 1, "seed": seed}
+    prior = float(len(y))  # the live model weighs as much as the recent window
     try:
-        cand = narx_mod.train_narx(y[:-n_hold], u[:-n_hold], lags=lags, neurons=live.neurons, **kwargs)
+        cand = live.adapted(y[:-n_hold], u[:-n_hold], prior)
     except SagtwinError as exc:
         return RetrainResult(False, f"training failed: {exc}", [], [])
 
@@ -209,7 +211,10 @@ def retrain_narx(
             None,
             dt,
         )
-    return RetrainResult(True, "candidate better on the held-out tail", r_live, r_cand, cand, dt)
+    final = live.adapted(y, u, prior)
+    return RetrainResult(
+        True, "candidate better on the held-out tail", r_live, r_cand, final, time.perf_counter() - t0
+    )
 
 
 # ---------------------------------------------------------------------------------- the runner
@@ -466,16 +471,19 @@ def run_scenario(
     false_retrains = sum(1 for e in events if e["t_s"] < onset_s or name == "nominal")
     before_after: dict[str, Any] = {}
     accepted = [e for e in events if e.get("accepted")]
-    if accepted:
-        t_r = accepted[0]["t_s"]
-        sel_b = (run.t_s >= onset_s) & (run.t_s <= t_r)
-        sel_a = run.t_s > t_r
-        for j, cv in enumerate(CV_NAMES):
-            before_after[cv] = {
-                "before": _stats(run.err[sel_b, j]),
-                "after": _stats(run.err[sel_a, j]),
-                "nominal_before_onset": _stats(run.err[run.t_s < onset_s, j]),
-            }
+    for j, cv in enumerate(CV_NAMES):
+        mine = [e["t_s"] for e in accepted if e["cv"] == cv and e["t_s"] >= onset_s]
+        if not mine:
+            continue
+        t_first, t_last = mine[0], mine[-1]
+        before_after[cv] = {
+            "first_retrain_t_s": t_first,
+            "last_retrain_t_s": t_last,
+            "nominal_before_onset": _stats(run.err[run.t_s < onset_s, j]),
+            "before": _stats(run.err[(run.t_s >= onset_s) & (run.t_s <= t_first), j]),
+            "after": _stats(run.err[run.t_s > t_first, j]),
+            "after_last_retrain": _stats(run.err[run.t_s > t_last, j]),
+        }
     report: dict[str, Any] = {
         "scenario": name,
         "onset_s": onset_s,

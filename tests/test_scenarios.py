@@ -89,3 +89,24 @@ def test_scenario_needs_calibration(calibrated, small_dataset, tmp_path):
     (m / "metadata.json").write_text(json.dumps(meta))
     with pytest.raises(SagtwinError, match="no M_D stored; run 'sagtwin calibrate"):
         run_scenario("nominal", m, small_dataset, progress=False)
+
+
+def test_retrain_adapts_to_a_level_shift_and_the_gate_refuses_a_useless_candidate(small_model, small_dataset):
+    from sagtwin_ros.scenarios import retrain_narx
+
+    tm = load_model(small_model)
+    _, test = load_dataset(small_dataset, tm.expert.default_limits)
+    shifted = disturb("ore_hardness_10", test, 0)  # +10 % on both CVs after one hour
+    end = len(test) - 1
+    res = retrain_narx(tm.narx, shifted, end, 200)
+    assert res.accepted, res.reason
+    assert sum(res.candidate_rmse_pct) < sum(res.live_rmse_pct)
+    assert res.model.lags == tm.narx.lags and np.isfinite(res.model.L).all()
+    # on undisturbed data a retrained candidate has nothing to gain: often refused, never worse
+    res2 = retrain_narx(tm.narx, test, end, 200)
+    if res2.accepted:
+        assert sum(res2.candidate_rmse_pct) < sum(res2.live_rmse_pct)
+    else:
+        assert "not better" in res2.reason
+    tiny = retrain_narx(tm.narx, test, end, 12)
+    assert not tiny.accepted and "too little qualifying data" in tiny.reason

@@ -343,6 +343,50 @@ class NarxModel:
         x = lagmod.regressor(y_hist, u_hist)[..., None, :]
         return (np.tanh(x @ self._wi + self._bi) @ self._wo)[..., 0, :]
 
+    def adapted(self, y: np.ndarray, u: np.ndarray, prior_rows: float) -> NarxModel:
+        """A copy retrained on a short recent segment: Eq. 5 with a Gaussian prior at this model.
+
+        For each CV the linear bypass ``L`` and the bias ``b2`` are re-estimated by least squares on
+        the regression rows of ``y (T, 2)``, ``u (T, 3)`` (normalised as in training), with the tanh
+        units held fixed and a ridge penalty ``prior_rows * ||L - L_live||^2`` pulling the weights
+        toward the live ones (the bias is not penalised, so a level shift is learnt in full).
+        ``prior_rows`` says how many instants of evidence the live model counts for: the update is
+        well posed with fewer recent instants than weights, as after a detection (N_E = M_D + N_E^+).
+        """
+        reg = lagmod.regression_matrix(y, u, self.lags)
+        rows = reg.valid
+        if int(rows.sum()) < 10:
+            raise SagtwinError(f"retrain: only {int(rows.sum())} valid regression rows (lags {self.lags})")
+        x_mean, x_std = self.x_scaling()
+        xn = (reg.x[rows] - x_mean) / x_std
+        L = self.L.copy()
+        b2 = self.b2.copy()
+        lam = float(prior_rows)
+        for j in range(lagmod.N_CV):
+            hidden = np.tanh(xn @ self.W1[j] + self.b1[j]) @ self.W2[j] if self.neurons else 0.0
+            r = (reg.y[rows, j] - self.y_mean[j]) / self.y_std[j] - hidden
+            a = np.column_stack([xn, np.ones(len(xn))])
+            pen = np.full(a.shape[1], lam)
+            pen[-1] = 0.0
+            theta0 = np.concatenate([self.L[j], [self.b2[j]]])
+            theta = np.linalg.solve(a.T @ a + np.diag(pen), a.T @ r + pen * theta0)
+            L[j], b2[j] = theta[:-1], theta[-1]
+        metrics = dict(self.metrics) | {"adapted_rows": int(rows.sum()), "adapted_prior_rows": lam}
+        return NarxModel(
+            lags=self.lags,
+            neurons=self.neurons,
+            L=L,
+            W1=self.W1.copy(),
+            b1=self.b1.copy(),
+            W2=self.W2.copy(),
+            b2=b2,
+            y_mean=self.y_mean.copy(),
+            y_std=self.y_std.copy(),
+            u_mean=self.u_mean.copy(),
+            u_std=self.u_std.copy(),
+            metrics=metrics,
+        )
+
     def simulate_one_step(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Series-parallel one-step-ahead predictions ``(T, 2)`` over a segment (NaN where undefined)."""
         return lagmod.one_step(self.predict_next, y, u, self.lags)
