@@ -347,7 +347,8 @@ def prepare_data(
 
     ``cfg`` is a validated config (:func:`load_prepare_config`). Raises :class:`SagtwinError` when
     no valid instant is left or only one segment exists. With ``keep_segments=L`` every segment of
-    at least ``L`` instants is also returned (``segments``, longest first), e.g. for soak runs.
+    at least ``L`` instants is also returned (``segments``, longest first), e.g. for soak runs and
+    simulated scenarios; a single segment is then allowed (it is both ``train`` and ``test``).
     """
     t = data.epoch_s
     n = data.n_rows
@@ -465,7 +466,7 @@ def prepare_data(
     base["segment_count"] = int(len(lengths))
     base["segment_lengths"] = [int(v) for v in lengths[order]]
     base["bridged_instants"] = int(bridged_each.sum())
-    if len(lengths) < 2:
+    if len(lengths) < 2 and keep_segments is None:
         raise SagtwinError(
             f"{data.source}: only one segment ({int(lengths[0])} instants) after filtering, need two "
             f"(train and test) ({_counts_text(n, dropped, windows)})"
@@ -473,7 +474,9 @@ def prepare_data(
 
     sets: dict[str, HistorianData] = {}
     hampel_counts: dict[str, int] = dict.fromkeys(VALUE_COLUMNS, 0)
-    for name, seg in (("train", int(order[0])), ("test", int(order[1]))):
+    # with keep_segments a single segment is allowed: it is then both the train and the test set
+    pick = (int(order[0]), int(order[1]) if len(order) > 1 else int(order[0]))
+    for name, seg in zip(("train", "test"), pick, strict=True):
         a, b = int(first[seg]), int(last[seg])
         out, replaced = _materialise(win, vi[a : b + 1], grid[a : b + 1], medians, present, cfg)
         for c, k in replaced.items():

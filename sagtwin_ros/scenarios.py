@@ -124,8 +124,9 @@ def disturb(name: str, seg: Segment, onset: int) -> Segment:
 
 def physics_segment(
     name: str, days: float, onset_day: float, seed: int, default_limits: np.ndarray
-) -> Segment:
-    """A fresh simulation (events off) where the mill itself changes from ``onset_day``."""
+) -> tuple[Segment, float]:
+    """A fresh simulation (events off) where the mill itself changes ``onset_day`` days after its
+    first recorded sample; returns the longest prepared segment and the onset time (epoch s)."""
     from sagtwin_ros.expert import ExpertSystem
     from sagtwin_ros.historian import HistorianData
     from sagtwin_ros.plant.simulate import simulate
@@ -149,13 +150,12 @@ def physics_segment(
             raise SagtwinError(f"unknown physics scenario '{name}'")
 
     res = simulate(cfg, ExpertSystem.from_yaml(), days=days + 1.0, seed=seed, modify=modify)
-    # one planned stop one day before the onset would split the data; there is none: take the
-    # whole run after a day of settling, as prepare would (30-s medians, criteria, Hampel)
+    # events are off, so the whole run is one segment; prepare it as the plant data are prepared
     data = HistorianData(epoch_s=res.epoch_s, columns=res.columns, source=f"simulated [{name}]")
     segs = prepare_data(data, load_prepare_config(), keep_segments=1).segments
     if not segs:
         raise SagtwinError(f"{name}: the simulation left no valid segment")
-    return segment_from_historian(segs[0], default_limits)
+    return segment_from_historian(segs[0], default_limits), float(res.epoch_s[0] + onset_day * 86400.0)
 
 
 # ---------------------------------------------------------------------------------- retraining
@@ -450,8 +450,10 @@ def run_scenario(
     names = list(det_cfg.explanatory)
     refs = references(tm, train, int(det_cfg.horizon_step), names)
     if name.startswith("physics_"):
-        seg = physics_segment(name, days=3.0, onset_day=1.5, seed=7, default_limits=tm.expert.default_limits)
-        onset = int(np.searchsorted(seg.epoch_s, seg.epoch_s[0] + 0.5 * 86400.0 + 1.5 * 86400.0 - 86400.0))
+        seg, onset_epoch = physics_segment(
+            name, days=3.0, onset_day=1.5, seed=7, default_limits=tm.expert.default_limits
+        )
+        onset = int(np.searchsorted(seg.epoch_s, onset_epoch))
     else:
         onset = int(len(test) * onset_fraction)
         seg = disturb(name, test, onset)

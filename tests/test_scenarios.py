@@ -110,3 +110,11 @@ def test_retrain_adapts_to_a_level_shift_and_the_gate_refuses_a_useless_candidat
         assert "not better" in res2.reason
     tiny = retrain_narx(tm.narx, test, end, 12)
     assert not tiny.accepted and "too little qualifying data" in tiny.reason
+
+
+def test_physics_scenario_changes_the_mill_itself(calibrated, small_dataset):
+    model, _ = calibrated
+    rep = run_scenario("physics_ore_hardness", model, small_dataset, progress=False)
+    assert rep["onset_s"] == pytest.approx(1.5 * 86400.0, abs=30.0)
+    assert rep["instants"] > 8000  # three simulated days after the twin's warm-up
+    assert set(rep["first_detection_delay_s"]) == {"bearing_pressure_kpa", "motor_power_kw"}
