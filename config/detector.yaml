@@ -18,6 +18,10 @@ min_valid: 20           # instants, fewer valid samples than this in the window 
                         # data": no test, M unchanged, never a retrain (NaN/Inf inputs are skipped)
 horizon_step: 1         # instants ahead (1 = 30 s .. 5 = 2.5 min): whose prediction errors feed the
                         # detector; must be within the twin's forecast horizon
+error_mode: plant_only  # whose errors: "plant_only" (the NARX fed the measured MVs: the mill model,
+                        # the only model that is retrained) or "closed_loop" (the whole twin: expert ->
+                        # regulatory -> NARX; a disturbance of the measured CVs then also shows up as
+                        # expert-model mismatch, e.g. power retrains in liner_wear_1m)
 n_e_plus: 60            # instants, N_E^+ >= 0: extra data of the retraining horizon N_E = M_D + N_E^+
 variance_test: f        # "f": F-test s_P^2 / s_T^2 (exact for normal errors); "brown_forsythe":
                         # Levene's test about the medians, robust to heavy-tailed errors

@@ -1397,11 +1397,15 @@ def calibrate(
 # configuration
 # --------------------------------------------------------------------------------------------------
 
+#: Which twin errors feed the detector: the full closed loop, or the mill model fed the measured MVs.
+ERROR_MODES: tuple[str, ...] = ("closed_loop", "plant_only")
+
 _CONFIG_KEYS = (
     "n_d",
     "alpha",
     "min_valid",
     "horizon_step",
+    "error_mode",
     "n_e_plus",
     "variance_test",
     "correlation_reference",
@@ -1425,6 +1429,9 @@ class DetectorConfig:
         Minimum valid samples in the window for the tests to run.
     horizon_step : int
         Which horizon step's errors feed the detector (1 = 30 s ahead, 5 = 2.5 min ahead).
+    error_mode : str
+        ``"plant_only"`` (the NARX fed the measured MVs, the model that is retrained; default) or
+        ``"closed_loop"`` (the whole twin).
     n_e_plus : int
         ``N_E^+``, extra instants of the retraining horizon ``N_E = M_D + N_E^+``.
     variance_test : str
@@ -1443,6 +1450,7 @@ class DetectorConfig:
     alpha: float = 0.01
     min_valid: int = 20
     horizon_step: int = 1
+    error_mode: str = "plant_only"
     n_e_plus: int = 60
     variance_test: str = "f"
     correlation_reference: str = "windows"
@@ -1480,6 +1488,11 @@ def load_detector_config(path: str | os.PathLike[str] | None = None) -> Detector
         raise SagtwinError(f"{where}.alpha: must be in (0, 1), got {alpha}")
     min_valid = integer("min_valid", MIN_WINDOW, n_d)
     horizon_step = integer("horizon_step", 1)
+    error_mode = require(raw, "error_mode", str, where)
+    if error_mode not in ERROR_MODES:
+        raise SagtwinError(
+            f"{where}.error_mode: expected one of {', '.join(ERROR_MODES)}, got {error_mode!r}"
+        )
     n_e_plus = integer("n_e_plus", 0)
     variance_test = require(raw, "variance_test", str, where)
     if variance_test not in VARIANCE_TESTS:
@@ -1515,6 +1528,7 @@ def load_detector_config(path: str | os.PathLike[str] | None = None) -> Detector
         alpha=float(alpha),
         min_valid=min_valid,
         horizon_step=horizon_step,
+        error_mode=error_mode,
         n_e_plus=n_e_plus,
         variance_test=variance_test,
         correlation_reference=correlation_reference,

@@ -88,10 +88,11 @@ def _explanatory(seg: Segment, idx: np.ndarray, names: list[str]) -> np.ndarray:
 
 
 def error_stream(
-    twin: DigitalTwin, seg: Segment, horizon: int, names: list[str], start: int = 0
+    twin: DigitalTwin, seg: Segment, horizon: int, names: list[str], start: int = 0, mode: str = "closed_loop"
 ) -> ErrorStream:
-    """The twin's closed-loop errors at ``horizon`` over ``seg`` (targets from ``start`` on)."""
-    fc, _ = run_forecasts(twin, seg, horizon, "closed_loop")
+    """The twin's errors at ``horizon`` over ``seg`` (targets from ``start`` on); ``mode`` is
+    ``closed_loop`` or ``plant_only`` (see ``config/detector.yaml: error_mode``)."""
+    fc, _ = run_forecasts(twin, seg, horizon, mode)
     keep = fc.ks + horizon - 1 >= start
     fc = Forecasts(fc.ks[keep], fc.pred[keep], fc.truth[keep], fc.refused)
     target = fc.ks + horizon - 1
@@ -230,10 +231,12 @@ class TrackingRun:
     model_versions: int = 1
 
 
-def references(tm: TwinModel, train: Segment, horizon: int, names: list[str]) -> dict[str, TrainingReference]:
+def references(
+    tm: TwinModel, train: Segment, horizon: int, names: list[str], mode: str = "closed_loop"
+) -> dict[str, TrainingReference]:
     """The training errors T of the twin at ``horizon`` and their explanatory variables, per CV."""
     twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=tm.metadata["twin"]["n_e"], steps=horizon)
-    es = error_stream(twin, train, horizon, names)
+    es = error_stream(twin, train, horizon, names, mode=mode)
     return {cv: TrainingReference(es.err[:, j], es.expl[:, j, :], names) for j, cv in enumerate(CV_NAMES)}
 
 
@@ -261,7 +264,7 @@ def track(
     events: list[dict[str, Any]] = []
     versions = 1
     while True:
-        es = error_stream(twin, seg, horizon, names, start=start)
+        es = error_stream(twin, seg, horizon, names, start=start, mode=det_cfg.error_mode)
         if len(es.ks) == 0:
             break
         m = np.zeros((len(es.ks), 2), dtype=np.int64)
@@ -359,9 +362,9 @@ def run_calibrate(
     train, test = load_dataset(dataset, tm.expert.default_limits)
     horizon = int(det_cfg.horizon_step)
     names = list(det_cfg.explanatory)
-    refs = references(tm, train, horizon, names)
+    refs = references(tm, train, horizon, names, det_cfg.error_mode)
     twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=tm.metadata["twin"]["n_e"], steps=horizon)
-    es = error_stream(twin, test, horizon, names)
+    es = error_stream(twin, test, horizon, names, mode=det_cfg.error_mode)
     out: dict[str, Any] = {
         "n_d": det_cfg.n_d,
         "alpha": det_cfg.alpha,
@@ -448,7 +451,7 @@ def run_scenario(
     det_cfg, m_d, n_e = _detector_setup(tm, config)
     train, test = load_dataset(dataset, tm.expert.default_limits)
     names = list(det_cfg.explanatory)
-    refs = references(tm, train, int(det_cfg.horizon_step), names)
+    refs = references(tm, train, int(det_cfg.horizon_step), names, det_cfg.error_mode)
     if name.startswith("physics_"):
         seg, onset_epoch = physics_segment(
             name, days=3.0, onset_day=1.5, seed=7, default_limits=tm.expert.default_limits

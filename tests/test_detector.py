@@ -163,7 +163,11 @@ def test_default_alpha_and_config():
         "solids_pct",
         "speed_rpm",
     ]
-    assert (cfg.correlation_reference, cfg.serial_correction) == ("windows", True)
+    assert (cfg.correlation_reference, cfg.serial_correction, cfg.error_mode) == (
+        "windows",
+        True,
+        "plant_only",
+    )
     det = DisturbanceDetector.from_config(TrainingReference(*make_data(np.random.default_rng(0), 500)), cfg)
     assert (det.n_d, det.alpha, det.min_valid, det.m_d, det.variance_test) == (30, 0.01, 20, 31, "f")
     assert (det.correlation_reference, det.serial_correction) == ("windows", True)
