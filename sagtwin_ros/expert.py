@@ -37,7 +37,6 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -241,7 +240,6 @@ class ExpertSystem:
         # Tie-break: among equal memberships the lowest rank (most critical) wins.
         order = np.argsort(np.argsort(ranks))  # 0 for the most critical
         self._tie = (len(ranks) - order) * 1e-9
-        self._input_pos = {n: i for i, n in enumerate(self.input_names)}
         self._feat = self._feature_matrix()  # (n_inputs, 15)
         self._feat_sets = self._feat[self._set_input]  # (n_sets, 15)
         self._ka = self._la - self._a * self._ia
@@ -259,7 +257,7 @@ class ExpertSystem:
             raise self._err(f"{where}: condition must be a mapping input -> label(s)")
         out: list[int] = []
         for inp, labels in cond.items():
-            if inp not in self._input_pos_or_names():
+            if inp not in self.input_names:
                 raise self._err(f"{where}: unknown input '{inp}'")
             alts = labels if isinstance(labels, list) else [labels]
             idxs: list[int] = []
@@ -273,9 +271,6 @@ class ExpertSystem:
             out.append(len(self._terms))
             self._terms.append(idxs)
         return out
-
-    def _input_pos_or_names(self) -> set[str]:
-        return set(self.input_names)
 
     def _compile_consequent(self, then: Any, where: str) -> tuple[np.ndarray, np.ndarray]:
         c0 = np.zeros(len(MV_NAMES))
@@ -458,8 +453,3 @@ def _pad(rows: list[list[int]], fill: int) -> np.ndarray:
     for i, r in enumerate(rows):
         out[i, : len(r)] = r
     return out
-
-
-def load_expert(path: str | os.PathLike[str] | Path | None = None) -> ExpertSystem:
-    """Convenience: :meth:`ExpertSystem.from_yaml`."""
-    return ExpertSystem.from_yaml(path)

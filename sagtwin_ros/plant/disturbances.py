@@ -24,15 +24,9 @@ import numpy as np
 from scipy.signal import lfilter
 
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.plant.sensors import SENSORS
 
-#: Sensors that can stick, in the order of the ``stuck`` array's second axis.
-STUCK_SENSORS: tuple[str, ...] = (
-    "bearing_pressure_kpa",
-    "motor_power_kw",
-    "feed_tph",
-    "water_m3h",
-    "speed_rpm",
-)
+STUCK_SENSORS = SENSORS  #: sensors that can stick: every measured signal, in the same order
 
 
 @dataclass

@@ -101,11 +101,22 @@ def _stack(starts: list[TwinStart]) -> TwinStart:
     )
 
 
+Starts = tuple[np.ndarray, list[TwinStart], dict[str, int]]
+
+
 def run_forecasts(
-    twin: DigitalTwin, seg: Segment, steps: int, mode: str, progress: Callable[[int], None] | None = None
+    twin: DigitalTwin,
+    seg: Segment,
+    steps: int,
+    mode: str,
+    progress: Callable[[int], None] | None = None,
+    starts_of_mode: Starts | None = None,
 ) -> tuple[Forecasts, Forecasts]:
-    """Forecast from every valid instant; returns (CV forecasts, MV forecasts)."""
-    ks, starts, refused = _starts(twin, seg, steps, mode)
+    """Forecast from every valid instant; returns (CV forecasts, MV forecasts).
+
+    ``starts_of_mode``: the initial conditions of this mode from :func:`_starts`, if already built.
+    """
+    ks, starts, refused = starts_of_mode if starts_of_mode is not None else _starts(twin, seg, steps, mode)
     n = len(ks)
     yp = np.empty((n, steps, 2))
     up = np.empty((n, steps, 3))
@@ -135,9 +146,11 @@ def persistence(twin: DigitalTwin, seg: Segment, steps: int) -> Forecasts:
     return Forecasts(ks, pred, seg.y[idx], refused)
 
 
-def regulatory_forecasts(twin: DigitalTwin, seg: Segment, steps: int) -> Forecasts:
+def regulatory_forecasts(
+    twin: DigitalTwin, seg: Segment, steps: int, closed_loop_starts: Starts | None = None
+) -> Forecasts:
     """The regulatory model fed the measured setpoints, from Eq. 6 at every instant."""
-    ks, starts, refused = _starts(twin, seg, steps, "closed_loop")
+    ks, starts, refused = closed_loop_starts or _starts(twin, seg, steps, "closed_loop")
     n = len(ks)
     idx = ks[:, None] + np.arange(steps)[None, :]
     pred = np.empty((n, steps, 3))
@@ -188,9 +201,10 @@ def evaluate(
     def prog(stage: str) -> Callable[[int], None] | None:
         return None if progress is None else (lambda n: progress(stage, n))
 
-    cl_y, cl_u = run_forecasts(twin, seg, steps, "closed_loop", prog("closed_loop"))
+    cl_starts = _starts(twin, seg, steps, "closed_loop")  # Eq. 6 at every instant, done once
+    cl_y, cl_u = run_forecasts(twin, seg, steps, "closed_loop", prog("closed_loop"), cl_starts)
     po_y, _ = run_forecasts(twin, seg, steps, "plant_only", prog("plant_only"))
-    reg = regulatory_forecasts(twin, seg, steps)
+    reg = regulatory_forecasts(twin, seg, steps, cl_starts)
     pers = persistence(twin, seg, steps)
     report: dict[str, Any] = {
         "closed_loop": stats_table(cl_y, CV_NAMES),
