@@ -16,6 +16,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/PredictionError.msg"
   "msg/DetectorStatus.msg"
   "msg/ModelInfo.msg"
+  "msg/RetrainEvent.msg"
   "srv/Retrain.srv"
   DEPENDENCIES std_msgs builtin_interfaces
 )

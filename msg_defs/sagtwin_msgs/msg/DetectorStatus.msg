@@ -1,13 +1,19 @@
-# Result of one run of the model-drift detector for one CV.
+# State of the disturbance detector of one CV at one instant (paper Algorithm 1).
+# header.stamp = time of the instant whose prediction error was tested.
 std_msgs/Header header
 
-string cv                # CV name, e.g. "bearing_pressure" or "motor_power"
-uint32 m                 # size of the reference window, samples
-uint32 m_d               # size of the recent (detection) window, samples
-float64 p_correlation    # p-value of the correlation test, dimensionless (0..1)
-float64 p_pdf            # p-value of the distribution (pdf) test, dimensionless (0..1)
-float64 p_variance       # p-value of the variance test, dimensionless (0..1)
-float64 p_mean           # p-value of the mean test, dimensionless (0..1)
-bool rejected            # the model is rejected (drift detected)
-bool insufficient_data   # too few valid samples to decide
-uint32 valid_samples     # valid samples used, samples
+string cv                  # CV column, "bearing_pressure_kpa" or "motor_power_kw"
+uint32 m                   # counter M: consecutive instants with at least one test rejecting
+uint32 m_d                 # threshold M_D: a retrain is requested when M > M_D
+float64 error_pct          # prediction error tested, percent of the measured value (NaN = dropout)
+float64 p_correlation      # p-value of the error-correlation test (Fisher z), 0..1 (NaN = not run)
+float64 p_pdf              # p-value of the two-sample Kolmogorov-Smirnov test, 0..1
+float64 p_variance         # p-value of the variance test, 0..1
+float64 p_mean             # p-value of Welch's t-test on the mean, 0..1
+string[] tests_rejected    # names of the tests that rejected at significance alpha
+bool retrain_requested     # this instant asked narx_plant for a retrain
+bool retrain_pending       # a retrain was requested and its outcome is not yet known
+bool insufficient_data     # too few valid samples in the window: no test was run
+bool skipped               # the error was NaN/Inf (sensor dropout): skipped and counted
+uint32 valid_samples       # valid samples in the window N_D, instants
+uint32 nan_count           # NaN errors skipped since start, instants
