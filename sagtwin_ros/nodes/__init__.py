@@ -1,0 +1,19 @@
+"""ROS 2 nodes of the twin graph: thin rclpy shells over the ROS-free core modules.
+
+Each node is a module ``sagtwin_ros.nodes.<exec>`` with one node class (its ``__init__`` takes the
+keyword arguments of :class:`rclpy.node.Node`, so the launcher can compose nodes in one process)
+and a ``main(args=None) -> int`` console entry point of the same name as the executable.
+"""
+
+from __future__ import annotations
+
+#: executable name -> "module:Class" of every node (used by ``sagtwin launch --composed``)
+NODES: dict[str, str] = {
+    "expert": "sagtwin_ros.nodes.expert:ExpertNode",
+    "regulatory": "sagtwin_ros.nodes.regulatory:RegulatoryNode",
+    "narx_plant": "sagtwin_ros.nodes.narx_plant:NarxPlantNode",
+    "detector": "sagtwin_ros.nodes.detector:DetectorNode",
+    "process": "sagtwin_ros.nodes.process:ProcessNode",
+    "recorder": "sagtwin_ros.nodes.recorder:RecorderNode",
+    "dcs_bridge": "sagtwin_ros.nodes.dcs_bridge:DcsBridgeNode",
+}

@@ -1,0 +1,429 @@
+"""``narx_plant`` node: the mill model (NARX), its forecasts, the retrain service and model swaps.
+
+Tracking mode (beside a measured process): subscribes ``process/sample``, groups samples into
+30-s instants (:class:`~sagtwin_ros.tracking.InstantBuilder`) and at every instant runs
+:class:`~sagtwin_ros.tracking.PlantTracker`: publishes the instant's one-step prediction error
+(``prediction_error``) and the N-step closed-loop forecast (``forecast``). Serves ``retrain``
+(Retrain): it returns at once; a worker thread trains the candidate while forecasting goes on, and
+the outcome applies at the job's swap instant (``swap_delay`` instants after the detection). If
+the job is not trained by then (faster than real time), the node holds that instant until it is:
+no instant is dropped and the numbers do not depend on the speed. Outcomes go to
+``retrain/events``; the live model's description to ``model_info`` (latched).
+
+With ``detector_sync`` the node processes an instant only after the detector has reported on the
+previous one (and, if that report asked for a retrain, after the request arrived), so detection,
+retrain and swap instants are deterministic.
+
+Simulation mode (the twin alone, what-if runs): :class:`~sagtwin_ros.closed_loop.PlantHop`:
+subscribes ``mv``, publishes ``cv`` and ``/clock`` (it owns sim time), ``steps`` instants from
+instant ``start_index`` of the data set's test set.
+
+Bad input: NaN/Inf/out-of-range fields, out-of-order or duplicated stamps and stale input give a
+diagnostic on ``/diagnostics``; the sample (or field) is skipped, the forecast refused; no NaN
+forecast is ever published.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import numpy as np
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+from sagtwin_msgs.msg import (
+    ControlledVariables,
+    DetectorStatus,
+    Forecast,
+    ManipulatedVariables,
+    ModelInfo,
+    PredictionError,
+    ProcessSample,
+    RetrainEvent,
+)
+from sagtwin_msgs.srv import Retrain
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.nodes import common as c
+from sagtwin_ros.nodes.messages import (
+    cv_msg,
+    forecast_msg,
+    mv_array,
+    mv_msg,
+    sample_values,
+    set_stamp,
+    stamp_s,
+)
+from sagtwin_ros.tracking import CV_NAMES, Instant, InstantBuilder, PlantTracker
+
+
+def load_twin(model_dir: str, steps: int = 0) -> tuple[Any, Any]:
+    """``(TwinModel, DigitalTwin)`` of a model directory (steps 0 = the model's default)."""
+    from sagtwin_ros.twin.forecast import DigitalTwin
+    from sagtwin_ros.twin.model_dir import load_model
+
+    tm = load_model(model_dir)
+    n = int(steps) or int(tm.metadata["twin"].get("steps", 5))
+    return tm, DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=int(tm.metadata["twin"]["n_e"]), steps=n)
+
+
+def declare_sim(node: Node) -> dict[str, Any]:
+    """Parameters of simulation mode shared by the three twin nodes."""
+    return {
+        "dataset": c.declare(
+            node, "dataset", "runs/default/dataset", "data set giving the initial history", read_only=True
+        ),
+        "start_index": c.declare(
+            node,
+            "start_index",
+            -1,
+            "instant of the test set to start from (-1: first possible)",
+            read_only=True,
+        ),
+        "hours": c.declare(node, "hours", 24.0, "simulated hours (30-s steps)", read_only=True),
+    }
+
+
+def sim_setup(node: Node, model_dir: str, steps: int = 0) -> tuple[Any, Any, Any, int]:
+    """``(tm, twin, SimStart, n_steps)`` of simulation mode from the node's parameters."""
+    from sagtwin_ros.closed_loop import sim_start
+    from sagtwin_ros.twin.dataset import load_dataset
+
+    p = declare_sim(node)
+    tm, twin = load_twin(model_dir, steps)
+    _, test = load_dataset(p["dataset"], tm.expert.default_limits)
+    st = sim_start(twin, test, int(p["start_index"]))
+    n = int(round(float(p["hours"]) * 3600.0 / st.dt_s))
+    if n < 1:
+        raise SagtwinError(f"hours {p['hours']} is shorter than one instant")
+    return tm, twin, st, n
+
+
+class NarxPlantNode(Node):
+    """The mill model node (see the module docstring)."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("narx_plant", **kwargs)
+        self.mode = c.declare(self, "mode", "tracking", "tracking or simulation", read_only=True)
+        self.model_dir = c.declare(self, "model_dir", "runs/default/model", "model directory", read_only=True)
+        steps = c.declare(self, "steps", 0, "forecast horizon N, instants (0: the model's)", read_only=True)
+        self.diag = c.Diagnostics(self)
+        self.finished = False
+        self.pub_info = self.create_publisher(ModelInfo, c.MODEL_INFO, c.QOS_LATCHED)
+        if self.mode == "simulation":
+            self._init_simulation(steps)
+        elif self.mode == "tracking":
+            self._init_tracking(steps)
+        else:
+            raise SagtwinError(f"mode must be tracking or simulation, got {self.mode!r}")
+        self._publish_info("loaded")
+        self.create_timer(1.0, self._diag_tick)
+
+    # ================================================================== simulation
+    def _init_simulation(self, steps: int) -> None:
+        from sagtwin_ros.closed_loop import PlantHop
+
+        self.rate = c.declare(self, "rate", 0.0, "x real time; 0 = as fast as possible")
+        self.tm, self.twin, self.start, self.n_steps = sim_setup(self, self.model_dir, steps)
+        self.hop = PlantHop(self.twin, self.start.start, self.n_steps)
+        self.version = 1
+        self.i = 0
+        self._t0_wall: float | None = None
+        self.pub_cv = self.create_publisher(ControlledVariables, c.CV, c.QOS_STREAM)
+        self.pub_clock = self.create_publisher(Clock, c.CLOCK, c.QOS_CLOCK)
+        self.create_subscription(ManipulatedVariables, c.MV, self._on_mv, c.QOS_STREAM)
+
+    def _on_mv(self, msg: ManipulatedVariables) -> None:
+        if self.finished:
+            return
+        t = self.start.t0_s + self.i * self.start.dt_s
+        ts = stamp_s(msg)
+        if abs(ts - t) > 1e-3:
+            self.diag.report("input", c.WARN, f"MV stamped {ts:.1f} s while expecting {t:.1f} s: dropped")
+            return
+        u = mv_array(msg)
+        if not np.isfinite(u).all():
+            self.diag.report("input", c.ERROR, f"non-finite MV at {ts:.1f} s: simulation holds")
+            return
+        if self._t0_wall is None:
+            self._t0_wall = time.monotonic()
+        if self.rate > 0:
+            due = self._t0_wall + (self.i + 1) * self.start.dt_s / self.rate
+            delay = due - time.monotonic()
+            if delay > 0:
+                time.sleep(min(delay, 5.0))
+        y = self.hop.step(u)
+        self.i += 1
+        clk = Clock()
+        c.ns_to_stamp(c.seconds_to_ns(t), clk.clock)
+        self.pub_clock.publish(clk)
+        self.pub_cv.publish(cv_msg(y, t))
+        if self.i >= self.n_steps:
+            self.get_logger().info(f"simulation done: {self.n_steps} steps")
+            self.finished = True
+
+    # ================================================================== tracking
+    def _init_tracking(self, steps: int) -> None:
+        from sagtwin_ros.detector import load_detector_config
+
+        det_path = c.declare(
+            self, "detector_config", "", "detector YAML ('' = config/detector.yaml)", read_only=True
+        )
+        self.swap_delay = c.declare(
+            self, "swap_delay", 4, "instants from detection to model swap", read_only=True
+        )
+        period = c.declare(
+            self, "sample_period_s", 0.0, "sample period of the source, s (0 = learn)", read_only=True
+        )
+        self.detector_sync = c.declare(
+            self, "detector_sync", True, "wait for the detector before each instant"
+        )
+        self.sync_timeout_s = c.declare(
+            self, "detector_sync_timeout_s", 10.0, "give up waiting for it, s (wall)"
+        )
+        self.stale_s = c.declare(self, "stale_timeout_s", 120.0, "no sample for this long is stale, s (wall)")
+        self.versions_dir = c.declare(
+            self, "versions_dir", "", "directory to keep retrained models ('' = none)"
+        )
+        det_cfg = load_detector_config(det_path or None)
+        self.tm, twin = load_twin(self.model_dir, steps)
+        self.n_e = {
+            cv: int(self.tm.metadata.get("detector", {}).get("n_e", {}).get(cv, 0) or 0) for cv in CV_NAMES
+        }
+        self.error_mode = det_cfg.error_mode
+        self.tracker = PlantTracker(self.tm, twin.steps, det_cfg.error_mode, self.swap_delay)
+        self.builder = InstantBuilder(30.0, period)
+        self.queue: deque[Instant] = deque()
+        self.status_seen: dict[str, float] = {cv: -math.inf for cv in CV_NAMES}
+        self.requests_expected: set[float] = set()
+        self.requests_seen: set[float] = set()
+        self.last_t: float | None = None
+        self._wait_since: float | None = None
+        self._last_sample_wall = time.monotonic()
+        self._lock = threading.Lock()
+        self._workers: list[threading.Thread] = []
+        self.counts = {"instants": 0, "forecasts": 0, "refused": 0, "samples": 0, "rejected": 0, "held": 0}
+        self.pub_err = self.create_publisher(PredictionError, c.PREDICTION_ERROR, c.QOS_STREAM)
+        self.pub_fc = self.create_publisher(Forecast, c.FORECAST, c.QOS_STREAM)
+        self.pub_ev = self.create_publisher(RetrainEvent, c.RETRAIN_EVENTS, c.QOS_STREAM)
+        self.create_subscription(ProcessSample, c.SAMPLE, self._on_sample, c.QOS_STREAM)
+        self.create_subscription(DetectorStatus, c.DETECTOR_STATUS, self._on_status, c.QOS_STREAM)
+        self.create_service(Retrain, c.RETRAIN_SERVICE, self._on_retrain)
+        self.create_timer(0.005, self._drain)
+
+    @property
+    def version(self) -> int:
+        return self.tracker.version if self.mode == "tracking" else 1
+
+    def _on_sample(self, msg: ProcessSample) -> None:
+        self.counts["samples"] += 1
+        self._last_sample_wall = time.monotonic()
+        t = stamp_s(msg)
+        v = self.builder.push(t, sample_values(msg), msg.expert_online, msg.mill_running)
+        if v.rejected:
+            self.counts["rejected"] += 1
+            self.diag.report("input", c.WARN, v.rejected, {"stamp_s": f"{t:.3f}"})
+        if v.bad_fields:
+            self.diag.report(
+                "input", c.WARN, f"bad value(s) in {', '.join(v.bad_fields)} at {t:.1f} s: treated as missing"
+            )
+        self.queue.extend(v.instants)
+        self._drain()
+
+    def _on_status(self, msg: DetectorStatus) -> None:
+        t = stamp_s(msg)
+        if msg.cv in self.status_seen:
+            self.status_seen[msg.cv] = max(self.status_seen[msg.cv], t)
+        if msg.retrain_requested:
+            self.requests_expected.add(round(t, 3))
+        self._drain()
+
+    def _on_retrain(self, req: Retrain.Request, resp: Retrain.Response) -> Retrain.Response:
+        t = stamp_s(req)
+        self.requests_seen.add(round(t, 3))
+        with self._lock:
+            k = self.tracker.index_of(t) if t > 0 else (self.tracker.next_k - 1)
+            if k is None:
+                resp.accepted, resp.message = False, f"instant {t:.1f} s is not in the kept history"
+                return resp
+            cv = req.cv if req.cv in CV_NAMES else CV_NAMES[0]
+            n_e = int(req.m) or self.n_e.get(cv) or 240
+            job, message = self.tracker.schedule(req.cv, req.reason, k, n_e)
+        resp.message = message
+        if job is None:
+            resp.accepted = False
+            self.get_logger().info(f"retrain request refused: {message}")
+            return resp
+        resp.accepted, resp.job_id = True, job.job_id
+        t_apply = self.tracker._t[k - self.tracker.base] + (job.k_apply - k) * 30.0
+        c.ns_to_stamp(c.seconds_to_ns(float(t_apply)), resp.effective)
+        self.get_logger().info(
+            f"retrain job {job.job_id} ({req.cv}: {req.reason}) applies at {t_apply:.0f} s"
+        )
+        w = threading.Thread(target=self._train, args=(job,), name=f"retrain-{job.job_id}", daemon=True)
+        self._workers.append(w)
+        w.start()
+        return resp
+
+    def _train(self, job: Any) -> None:
+        t0 = time.perf_counter()
+        try:
+            self.tracker.train(job)
+        except Exception as exc:  # noqa: BLE001 - a failed training must not kill the node
+            from sagtwin_ros.scenarios import RetrainResult
+
+            job.result = RetrainResult(False, f"training failed: {exc}", [], [])
+        job.result.train_s = time.perf_counter() - t0
+
+    def _ready(self, inst: Instant) -> bool:
+        """May ``inst`` be processed now (see detector_sync and the swap rule)?"""
+        due = self.tracker.due(inst.t_s)
+        if due is not None and due.result is None:
+            return False
+        if not self.detector_sync or self.last_t is None:
+            return True
+        lt = self.last_t
+        ok = all(seen >= lt - 1e-6 for seen in self.status_seen.values())
+        if ok and round(lt, 3) in self.requests_expected and round(lt, 3) not in self.requests_seen:
+            ok = False
+        if ok:
+            self._wait_since = None
+            return True
+        now = time.monotonic()
+        if self._wait_since is None:
+            self._wait_since = now
+        if now - self._wait_since > self.sync_timeout_s:
+            self.diag.report(
+                "detector_sync", c.WARN, f"no detector status for {lt:.0f} s: going on without it"
+            )
+            self._wait_since = None
+            return True
+        return False
+
+    def _drain(self) -> None:
+        while self.queue:
+            inst = self.queue[0]
+            if not self._ready(inst):
+                due = self.tracker.due(inst.t_s)
+                if due is not None and due.result is None:
+                    self.counts["held"] += 1
+                return
+            self.queue.popleft()
+            with self._lock:
+                step = self.tracker.push(inst)
+            self._publish_step(step)
+
+    def _publish_step(self, step: Any) -> None:
+        self.last_t = step.t_s
+        self.counts["instants"] += 1
+        if step.swapped is not None:
+            self._publish_event(step.swapped, step.t_s)
+        e = PredictionError(
+            horizon_step=1,
+            mode=self.error_mode,
+            bearing_pressure_pct=float(step.error_pct[0]),
+            motor_power_pct=float(step.error_pct[1]),
+            measured=cv_msg(step.instant.y, step.t_s),
+            measured_mv=mv_msg(step.instant.u, step.t_s),
+            model_version=step.model_version,
+            note=step.note,
+        )
+        self.pub_err.publish(set_stamp(e, step.t_s))
+        if step.forecast is None:
+            self.counts["refused"] += 1
+            if self.tracker.next_k > self.tracker.twin.warmup + self.tracker.base + 1:
+                self.diag.report(
+                    "forecast", c.WARN, f"forecast refused at {step.t_s:.0f} s: {step.forecast_note}"
+                )
+            return
+        fc = step.forecast
+        inst = step.instant
+        self.pub_fc.publish(
+            forecast_msg(
+                step.t_s, 30.0, inst.y, inst.u, inst.sp, fc.y, fc.u, fc.sp, inst.lim, step.model_version
+            )
+        )
+        self.counts["forecasts"] += 1
+
+    def _publish_event(self, job: Any, t_s: float) -> None:
+        res = job.result
+        ev = RetrainEvent(
+            job_id=job.job_id,
+            cv=job.cv,
+            reason=job.reason,
+            instants=len(job.window) if job.window is not None else job.n_e,
+            accepted=bool(res.accepted),
+            message=res.reason,
+            live_rmse_pct=[float(v) for v in res.live_rmse_pct],
+            candidate_rmse_pct=[float(v) for v in res.candidate_rmse_pct],
+            train_s=float(res.train_s),
+            model_version=self.tracker.version,
+        )
+        c.ns_to_stamp(c.seconds_to_ns(job.t_end_s), ev.data_end)
+        self.pub_ev.publish(set_stamp(ev, t_s))
+        self.get_logger().info(
+            f"retrain job {job.job_id} {'accepted' if res.accepted else 'refused'} at {t_s:.0f} s: "
+            f"{res.reason}"
+            f" (live {res.live_rmse_pct}, candidate {res.candidate_rmse_pct} %, {res.train_s:.2f} s)"
+        )
+        if res.accepted:
+            self._publish_info(f"retrained ({job.cv}: {job.reason})")
+            self._save_version()
+
+    def _save_version(self) -> None:
+        if not self.versions_dir:
+            return
+        import json
+        from pathlib import Path
+
+        import torch
+
+        d = Path(self.versions_dir) / f"v{self.tracker.version}"
+        d.mkdir(parents=True, exist_ok=True)
+        torch.save(self.tracker.narx.state_dict(), d / "narx.pt")
+        (d / "narx.json").write_text(json.dumps(self.tracker.narx.meta(), indent=1, default=float))
+
+    def _publish_info(self, reason: str) -> None:
+        tm = self.tm
+        narx = self.tracker.narx if self.mode == "tracking" else tm.narx
+        m = ModelInfo(
+            version=self.version,
+            model_dir=str(tm.path),
+            data_hash=str(tm.metadata.get("training", {}).get("data_sha256", "")),
+            lags=int(narx.lags),
+            neurons=int(getattr(narx, "neurons", 0)),
+            trained_at=str(tm.metadata.get("created_utc", "")),
+            reason=reason,
+        )
+        m.header.stamp = self.get_clock().now().to_msg()
+        self.pub_info.publish(m)
+
+    def _diag_tick(self) -> None:
+        if self.mode == "tracking":
+            stale = time.monotonic() - self._last_sample_wall > self.stale_s
+            self.diag.set(
+                "tracking",
+                c.STALE if stale else c.OK,
+                f"no sample for more than {self.stale_s:g} s" if stale else "tracking",
+                {**self.counts, "model_version": self.version, "queue": len(self.queue)},
+            )
+        else:
+            self.diag.set("simulation", c.OK, "done" if self.finished else "running", {"steps": self.i})
+        self.diag.publish()
+
+    def close(self) -> None:
+        """Wait briefly for running retrain workers (daemon threads) at shutdown."""
+        for w in getattr(self, "_workers", []):
+            w.join(timeout=2.0)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console entry point ``narx_plant``."""
+    return c.spin_node(NarxPlantNode, args, finished=lambda n: bool(getattr(n, "finished", False)))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,174 @@
+"""``process`` node: the simulated real mill, publishing measured samples as a DCS bridge would.
+
+Publishes ``process/sample`` (ProcessSample, stamped with the sample time), ``limits`` (latched,
+whenever y^LIM changes) and ``/clock`` (the sample time, like ``ros2 bag play --clock``). The
+stream comes from :mod:`sagtwin_ros.measurements` (a prepared test set with a scenario, or a fresh
+plant simulation). Pacing: ``rate`` x real time, or 0 for as fast as the graph takes it: then at
+most ``max_in_flight`` instants are published ahead of the last prediction error seen on
+``prediction_error`` (flow control, so no queue overflows and nothing is lost).
+
+The node starts publishing once the nodes named in ``wait_for`` are ready (they publish on
+``/diagnostics`` once configured; plus ``settle_s``), and finishes (``finished``; exit status 0)
+after the last sample has been acknowledged or ``drain_timeout_s`` has passed.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+from sagtwin_msgs.msg import Limits, PredictionError, ProcessSample
+from sagtwin_ros.measurements import load_stream
+from sagtwin_ros.nodes import common as c
+from sagtwin_ros.nodes.messages import limits_msg, sample_msg, stamp_s
+
+
+class ProcessNode(Node):
+    """The simulated mill as a measurement source (see the module docstring)."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("process", **kwargs)
+        p = {
+            "source": c.declare(
+                self, "source", "dataset", "dataset (prepared test set) or simulation", read_only=True
+            ),
+            "dataset": c.declare(
+                self, "dataset", "runs/default/dataset", "sagtwin prepare directory", read_only=True
+            ),
+            "scenario": c.declare(
+                self, "scenario", "nominal", "scenario applied from the onset", read_only=True
+            ),
+            "onset_fraction": c.declare(self, "onset_fraction", 0.25, "scenario onset, fraction of the run"),
+            "hours": c.declare(
+                self, "hours", 24.0, "hours of plant time to publish (0 = all)", read_only=True
+            ),
+            "seed": c.declare(self, "seed", 11, "seed of the simulation source", read_only=True),
+            "rate": c.declare(self, "rate", 0.0, "x real time; 0 = as fast as the graph takes it"),
+            "max_in_flight": c.declare(
+                self, "max_in_flight", 20, "instants ahead of the acknowledged one (rate 0)"
+            ),
+            "wait_for": c.declare(self, "wait_for", [""], "node names that must be up before the start"),
+            "settle_s": c.declare(self, "settle_s", 1.0, "extra wait after the graph is up, s (wall)"),
+            "start_timeout_s": c.declare(self, "start_timeout_s", 60.0, "give up waiting for wait_for, s"),
+            "drain_timeout_s": c.declare(
+                self, "drain_timeout_s", 30.0, "wait for the last acknowledgement, s"
+            ),
+        }
+        self.params = p
+        self.stream = load_stream(
+            p["source"], p["dataset"], p["scenario"], p["onset_fraction"], p["hours"], p["seed"]
+        )
+        if len(self.stream) == 0:
+            from sagtwin_ros.errors import SagtwinError
+
+            raise SagtwinError("the measurement stream is empty")
+        self.get_logger().info(
+            f"{len(self.stream):,} samples ({self.stream.description}), period {self.stream.period_s:g} s"
+            + ("" if math.isnan(self.stream.onset_s) else f", onset at {self.stream.onset_s:.0f} s epoch")
+        )
+        self.pub = self.create_publisher(ProcessSample, c.SAMPLE, c.QOS_STREAM)
+        self.pub_lim = self.create_publisher(Limits, c.LIMITS, c.QOS_LATCHED)
+        self.pub_clock = self.create_publisher(Clock, c.CLOCK, c.QOS_CLOCK)
+        self.create_subscription(PredictionError, c.PREDICTION_ERROR, self._on_ack, c.QOS_STREAM)
+        self.diag = c.Diagnostics(self)
+        self.i = 0
+        self.acked_t = -math.inf
+        self.finished = False
+        self._started_wall: float | None = None
+        self._created = time.monotonic()
+        self._graph_ok_at: float | None = None
+        self._done_at: float | None = None
+        self._last_lim: np.ndarray | None = None
+        self.ready = c.GraphReady(self, p["wait_for"], p["start_timeout_s"])
+        self.create_timer(0.002, self._tick)
+        self.create_timer(1.0, self._diag_tick)
+
+    # ---- acknowledgements (flow control at rate 0) ------------------------------------------
+    def _on_ack(self, msg: PredictionError) -> None:
+        self.acked_t = max(self.acked_t, stamp_s(msg))
+
+    # ---- start condition ---------------------------------------------------------------------
+    def _graph_up(self) -> bool:
+        return self.ready.ready()
+
+    # ---- publishing ----------------------------------------------------------------------------
+    def _publish(self, i: int) -> None:
+        s = self.stream
+        t = float(s.t_s[i])
+        v = s.values[i]
+        lim = v[8:10]
+        if np.isfinite(lim).all() and (self._last_lim is None or not np.array_equal(lim, self._last_lim)):
+            self.pub_lim.publish(limits_msg(lim, t))
+            self._last_lim = lim.copy()
+        self.pub.publish(sample_msg(t, v, bool(s.expert_online[i]), bool(s.mill_running[i])))
+        clk = Clock()
+        c.ns_to_stamp(c.seconds_to_ns(t), clk.clock)
+        self.pub_clock.publish(clk)
+
+    def _tick(self) -> None:
+        if self.finished:
+            return
+        now = time.monotonic()
+        if self._started_wall is None:
+            if not self._graph_up():
+                return
+            if self._graph_ok_at is None:
+                self._graph_ok_at = now
+            if now - self._graph_ok_at < self.params["settle_s"]:
+                return
+            self._started_wall = now
+            self.get_logger().info("graph is up: publishing")
+        s = self.stream
+        n = len(s)
+        if self.i >= n:
+            last_t = math.floor(float(s.t_s[-1]) / 30.0) * 30.0
+            if self._done_at is None:
+                self._done_at = now
+            if self.acked_t >= last_t - 1e-6 or now - self._done_at > self.params["drain_timeout_s"]:
+                self.get_logger().info(f"all {n:,} samples published; done")
+                self.finished = True
+            return
+        rate = float(self.params["rate"])
+        budget = 200
+        while self.i < n and budget > 0:
+            t = float(s.t_s[self.i])
+            if rate > 0:
+                due = self._started_wall + (t - float(s.t_s[0])) / rate
+                if now < due:
+                    break
+            else:
+                ahead = self.params["max_in_flight"] * 30.0
+                if math.isfinite(self.acked_t):
+                    if t > self.acked_t + ahead:
+                        break
+                elif t > float(s.t_s[0]) + ahead:
+                    break
+            self._publish(self.i)
+            self.i += 1
+            budget -= 1
+
+    def _diag_tick(self) -> None:
+        n = len(self.stream)
+        self.diag.set(
+            "stream",
+            c.OK,
+            "finished"
+            if self.finished
+            else ("publishing" if self._started_wall else "waiting for the graph"),
+            {"published": self.i, "samples": n, "source": self.stream.description},
+        )
+        self.diag.publish()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console entry point ``process``."""
+    return c.spin_node(ProcessNode, args, finished=lambda n: bool(getattr(n, "finished", False)))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,133 @@
+"""``regulatory`` node: the state-space model of the MV loops (setpoints -> MVs, Eqs. 2, 4, 6).
+
+Simulation mode (:class:`~sagtwin_ros.closed_loop.RegulatoryHop`): subscribes ``setpoints`` and
+publishes the MVs of the same instant on ``mv``; state and bias from Eq. 6 at the start instant.
+
+Tracking mode: at every measured instant (``process/sample``) it re-estimates the state and the
+bias over the last N_E instants (Eq. 6) and publishes the MVs it predicts for the instant from the
+measured setpoints on ``mv``; the error against the measured MVs is on ``/diagnostics``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from rclpy.node import Node
+
+from sagtwin_msgs.msg import ManipulatedVariables, ProcessSample, Setpoints
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.nodes import common as c
+from sagtwin_ros.nodes.messages import mv_msg, sample_values, sp_array, stamp_s
+from sagtwin_ros.tracking import InstantBuilder
+
+
+class RegulatoryNode(Node):
+    """The regulatory model node (see the module docstring)."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("regulatory", **kwargs)
+        self.mode = c.declare(self, "mode", "tracking", "tracking or simulation", read_only=True)
+        model_dir = c.declare(self, "model_dir", "runs/default/model", "model directory", read_only=True)
+        self.diag = c.Diagnostics(self)
+        self.finished = False
+        self.pub = self.create_publisher(ManipulatedVariables, c.MV, c.QOS_STREAM)
+        if self.mode == "simulation":
+            from sagtwin_ros.closed_loop import RegulatoryHop
+            from sagtwin_ros.nodes.narx_plant import sim_setup
+
+            _, twin, self.start, self.n_steps = sim_setup(self, model_dir)
+            self.hop = RegulatoryHop(twin, self.start.start)
+            self.i = 0
+            self.create_subscription(Setpoints, c.SETPOINTS, self._on_setpoints, c.QOS_STREAM)
+        elif self.mode == "tracking":
+            from sagtwin_ros.twin.model_dir import load_model
+
+            period = c.declare(self, "sample_period_s", 0.0, "sample period of the source, s (0 = learn)")
+            tm = load_model(model_dir)
+            self.model = tm.regulatory
+            self.n_e = int(tm.metadata["twin"]["n_e"])
+            self.builder = InstantBuilder(30.0, period)
+            self.SP = np.full((self.n_e + 1, 3), np.nan)
+            self.U = np.full((self.n_e + 1, 3), np.nan)
+            self.last_t: float | None = None
+            self.err: list[np.ndarray] = []
+            self.create_subscription(ProcessSample, c.SAMPLE, self._on_sample, c.QOS_STREAM)
+        else:
+            raise SagtwinError(f"mode must be tracking or simulation, got {self.mode!r}")
+        self.create_timer(1.0, self._diag_tick)
+
+    # ---- simulation ------------------------------------------------------------------------------
+    def _on_setpoints(self, msg: Setpoints) -> None:
+        if self.finished:
+            return
+        t = self.start.t0_s + self.i * self.start.dt_s
+        ts = stamp_s(msg)
+        if abs(ts - t) > 1e-3:
+            self.diag.report(
+                "input", c.WARN, f"setpoints stamped {ts:.1f} s while expecting {t:.1f} s: dropped"
+            )
+            return
+        sp = sp_array(msg)
+        if not np.isfinite(sp).all():
+            self.diag.report("input", c.ERROR, f"non-finite setpoints at {ts:.1f} s: simulation holds")
+            return
+        u = self.hop.step(sp)
+        self.i += 1
+        self.pub.publish(mv_msg(u, t))
+        if self.i >= self.n_steps:
+            self.finished = True
+
+    # ---- tracking --------------------------------------------------------------------------------
+    def _on_sample(self, msg: ProcessSample) -> None:
+        v = self.builder.push(stamp_s(msg), sample_values(msg), msg.expert_online, msg.mill_running)
+        if v.rejected:
+            self.diag.report("input", c.WARN, v.rejected)
+        for inst in v.instants:
+            self._instant(inst)
+
+    def _instant(self, inst: Any) -> None:
+        if self.last_t is not None and abs(inst.t_s - self.last_t - 30.0) > 1e-3:
+            self.SP[:] = np.nan
+            self.U[:] = np.nan
+        self.last_t = inst.t_s
+        self.SP = np.roll(self.SP, -1, axis=0)
+        self.U = np.roll(self.U, -1, axis=0)
+        self.SP[-1] = inst.sp
+        self.U[-1] = inst.u if inst.qualifies else np.nan
+        past_sp, past_u = self.SP[:-1], self.U[:-1]
+        if not (np.isfinite(past_sp).all() and np.isfinite(past_u).all() and np.isfinite(inst.sp).all()):
+            return
+        st = self.model.estimate(past_sp, past_u)
+        _, u = self.model.step(
+            np.asarray(st.x, dtype=float)[None, :], np.asarray(st.e, dtype=float)[None, :], inst.sp[None, :]
+        )
+        u = np.asarray(u)[0]
+        if np.isfinite(inst.u).all():
+            self.err.append(100.0 * (u - inst.u) / inst.u)
+        self.pub.publish(mv_msg(u, inst.t_s))
+
+    def _diag_tick(self) -> None:
+        if self.mode == "tracking":
+            e = np.array(self.err[-2880:]) if self.err else np.full((1, 3), np.nan)
+            self.diag.set(
+                "regulatory_model",
+                c.OK,
+                "predicting MVs",
+                {
+                    "instants": len(self.err),
+                    "rmse_pct[feed,solids,speed]": np.round(np.sqrt((e**2).mean(axis=0)), 4),
+                },
+            )
+        else:
+            self.diag.set("simulation", c.OK, "done" if self.finished else "running", {"steps": self.i})
+        self.diag.publish()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Console entry point ``regulatory``."""
+    return c.spin_node(RegulatoryNode, args, finished=lambda n: bool(getattr(n, "finished", False)))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

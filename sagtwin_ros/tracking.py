@@ -1,0 +1,604 @@
+"""Online tracking: the twin beside a measured process, one 30-s instant at a time (ROS-free).
+
+This is the core of the ROS graph's tracking mode; the nodes are shells over these classes and
+:func:`run_tracking` wires the same classes in one process (the reference the graph must
+reproduce). Data flow of one measured instant ``k``::
+
+    samples --InstantBuilder--> instant k --PlantTracker--> error of k (horizon 1, error_mode)
+                                                        \\--> N-step forecast of k+1 .. k+N
+    error of k --DetectorBank--> M, p-values --(M > M_D)--> RetrainRequest(k)
+    RetrainRequest(k) --PlantTracker.schedule--> job: train on instants <= k, outcome applies at
+                                                 k + 1 + swap_delay (the model swap instant)
+
+Determinism: every decision is tied to instants, never to wall time. A retrain requested by the
+error of instant ``k`` trains on the ``N_E`` instants up to ``k`` and its outcome (swap or keep)
+applies from instant ``k + 1 + swap_delay``: forecasting goes on with the live model for
+``swap_delay`` instants while the job trains (in the graph, in a background thread), and a graph
+run at any speed gives the numbers of :func:`run_tracking`. With ``swap_delay = 0`` the sequence
+is that of :func:`sagtwin_ros.scenarios.track` (a test checks it).
+
+Units: times in s since 1970 UTC, CVs kPa / kW, MVs t/h / % / rpm, errors percent.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sagtwin_ros.detector import DetectorStatus, DisturbanceDetector, TrainingReference
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.twin.dataset import Segment
+from sagtwin_ros.twin.forecast import DigitalTwin, ForecastRefused, TwinForecast
+
+CV_NAMES = ("bearing_pressure_kpa", "motor_power_kw")
+#: physical ranges of a plausible measurement (outside: the field is treated as bad, NaN)
+RANGES: dict[str, tuple[float, float]] = {
+    "bearing_pressure_kpa": (0.0, 50_000.0),
+    "motor_power_kw": (0.0, 100_000.0),
+    "feed_tph": (0.0, 20_000.0),
+    "solids_pct": (0.0, 100.0),
+    "speed_rpm": (0.0, 30.0),
+    "feed_sp_tph": (0.0, 20_000.0),
+    "solids_sp_pct": (0.0, 100.0),
+    "speed_sp_rpm": (0.0, 30.0),
+    "bp_limit_kpa": (0.0, 50_000.0),
+    "power_limit_kw": (0.0, 100_000.0),
+}
+#: order of the 10 values of a sample / an instant
+FIELDS = tuple(RANGES)
+
+
+# ---------------------------------------------------------------------------------- samples -> instants
+@dataclass
+class Instant:
+    """One 30-s instant: ``t_s`` (its start, epoch s) and the window medians.
+
+    ``values`` (10,) in the order of :data:`FIELDS` (NaN where no valid sample);
+    ``qualifies``: the mill ran under the expert for the whole window and the CVs/MVs are finite.
+    """
+
+    t_s: float
+    values: np.ndarray
+    n_samples: int
+    qualifies: bool
+    note: str = ""
+
+    @property
+    def y(self) -> np.ndarray:
+        return self.values[0:2]
+
+    @property
+    def u(self) -> np.ndarray:
+        return self.values[2:5]
+
+    @property
+    def sp(self) -> np.ndarray:
+        return self.values[5:8]
+
+    @property
+    def lim(self) -> np.ndarray:
+        return self.values[8:10]
+
+
+@dataclass
+class SampleVerdict:
+    """What :meth:`InstantBuilder.push` made of a sample: closed instants and any problem found."""
+
+    instants: list[Instant] = field(default_factory=list)
+    rejected: str = ""
+    bad_fields: tuple[str, ...] = ()
+
+
+class InstantBuilder:
+    """Groups measured samples (any period up to ``instant_s``) into epoch-aligned 30-s instants.
+
+    A window ``[j * instant_s, (j+1) * instant_s)`` closes when a sample of a later window arrives
+    or when the sample just added is the last one the period allows (``t + period >= end``), so a
+    source that already publishes 30-s instants gets each one at once. The instant's values are
+    the NaN-ignoring medians of the window's samples, as ``sagtwin prepare`` computes them.
+
+    Out-of-order and duplicated stamps are rejected (``SampleVerdict.rejected``); NaN, Inf and
+    values outside :data:`RANGES` make that field NaN (``SampleVerdict.bad_fields``).
+
+    Args:
+        instant_s: instant period, s.
+        sample_period_s: the source's sample period, s (0: learned from consecutive stamps).
+        min_fraction: fraction of the expected samples of a window that must be valid.
+    """
+
+    def __init__(
+        self, instant_s: float = 30.0, sample_period_s: float = 0.0, min_fraction: float = 0.5
+    ) -> None:
+        if not instant_s > 0 or sample_period_s < 0 or sample_period_s > instant_s:
+            raise SagtwinError(
+                f"instant builder: need 0 <= sample_period_s <= instant_s > 0, got "
+                f"{sample_period_s}, {instant_s}"
+            )
+        if not 0.0 < min_fraction <= 1.0:
+            raise SagtwinError(f"instant builder: min_fraction must be in (0, 1], got {min_fraction}")
+        self.instant_s = float(instant_s)
+        self.period_s = float(sample_period_s)
+        self._learn = sample_period_s == 0
+        self.min_fraction = float(min_fraction)
+        self._lo = np.array([RANGES[f][0] for f in FIELDS])
+        self._hi = np.array([RANGES[f][1] for f in FIELDS])
+        self._window: int | None = None
+        self._rows: list[np.ndarray] = []
+        self._flags_ok = True
+        self._last_t: float | None = None
+
+    def _close(self) -> Instant:
+        assert self._window is not None
+        m = np.vstack(self._rows)
+        with np.errstate(all="ignore"):
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                med = np.nanmedian(m, axis=0)
+        expected = max(1, int(round(self.instant_s / self.period_s))) if self.period_s > 0 else 1
+        need = max(1, math.ceil(self.min_fraction * expected))
+        counts = np.isfinite(m).sum(axis=0)
+        med = np.where(counts >= min(need, len(self._rows)), med, np.nan)
+        note = ""
+        ok = self._flags_ok and bool(np.isfinite(med[:5]).all())
+        if not self._flags_ok:
+            note = "mill stopped or expert offline in the window"
+        elif not ok:
+            note = "no valid CV/MV sample in the window"
+        inst = Instant(self._window * self.instant_s, med, len(self._rows), ok, note)
+        self._window = None
+        self._rows = []
+        self._flags_ok = True
+        return inst
+
+    def push(self, t_s: float, values: np.ndarray, expert_online: bool, mill_running: bool) -> SampleVerdict:
+        """Add one sample (``values`` (10,) in :data:`FIELDS` order, ``t_s`` epoch s)."""
+        v = SampleVerdict()
+        if not math.isfinite(t_s):
+            v.rejected = "sample stamp is not finite"
+            return v
+        if self._last_t is not None and t_s <= self._last_t:
+            v.rejected = (
+                f"sample stamp {t_s:.3f} s {'duplicates' if t_s == self._last_t else 'is older than'} the"
+                f" last one ({self._last_t:.3f} s): dropped"
+            )
+            return v
+        if self._learn and self._last_t is not None:
+            self.period_s = min(self.instant_s, t_s - self._last_t)
+        self._last_t = t_s
+        x = np.array(values, dtype=float)
+        bad = ~(np.isfinite(x) & (x >= self._lo) & (x <= self._hi))
+        if bad.any():
+            v.bad_fields = tuple(f for f, b in zip(FIELDS, bad, strict=True) if b)
+            x[bad] = np.nan
+        j = int(math.floor(t_s / self.instant_s))
+        if self._window is not None and j != self._window:
+            v.instants.append(self._close())
+        if self._window is None:
+            self._window = j
+        self._rows.append(x)
+        self._flags_ok = self._flags_ok and bool(expert_online) and bool(mill_running)
+        end = (j + 1) * self.instant_s
+        if self.period_s > 0 and t_s + self.period_s >= end - 1e-6:
+            v.instants.append(self._close())
+        return v
+
+    def flush(self) -> list[Instant]:
+        """Close the open window (end of the data)."""
+        return [self._close()] if self._window is not None else []
+
+
+# ---------------------------------------------------------------------------------- the tracker
+@dataclass
+class RetrainJob:
+    """A scheduled retrain: trains on instants ``<= k_end`` (absolute index), applies at ``k_apply``."""
+
+    job_id: int
+    cv: str
+    reason: str
+    k_end: int
+    k_apply: int
+    n_e: int
+    t_end_s: float
+    window: Segment | None = None  # copy of the training window, taken when scheduled
+    result: Any = None  # scenarios.RetrainResult once trained
+    applied: bool = False
+
+
+@dataclass
+class TrackStep:
+    """Outputs of one instant ``k`` (absolute index): the error of ``k`` and the forecast after it.
+
+    ``error_pct`` (2,) is NaN with ``note`` when there is no prediction for ``k``; ``forecast``
+    is None with ``forecast_note`` when the twin refused (never a NaN forecast).
+    """
+
+    k: int
+    t_s: float
+    instant: Instant
+    error_pct: np.ndarray
+    note: str
+    forecast: TwinForecast | None
+    forecast_note: str
+    model_version: int
+    swapped: RetrainJob | None = None
+
+
+class PlantTracker:
+    """The twin tracking the measured instants: errors, forecasts, scheduled model swaps.
+
+    Args:
+        tm: the loaded model directory (expert, regulatory, NARX).
+        steps: forecast horizon N, instants.
+        error_mode: ``"plant_only"`` or ``"closed_loop"`` (config/detector.yaml ``error_mode``).
+        swap_delay: instants between the detection and the model swap (see the module docstring).
+        max_gap: missing instants filled with NaN rows; a longer gap restarts the history.
+        keep: instants of history kept (at least the twin's warm-up and the longest N_E).
+    """
+
+    def __init__(
+        self,
+        tm: Any,
+        steps: int = 5,
+        error_mode: str = "plant_only",
+        swap_delay: int = 4,
+        max_gap: int = 40,
+        keep: int = 4000,
+        instant_s: float = 30.0,
+    ) -> None:
+        if error_mode not in ("plant_only", "closed_loop"):
+            raise SagtwinError(f"error_mode must be plant_only or closed_loop, got {error_mode!r}")
+        if swap_delay < 0 or max_gap < 0 or steps < 1:
+            raise SagtwinError("tracker: swap_delay and max_gap must be >= 0, steps >= 1")
+        self.tm = tm
+        self.steps = int(steps)
+        self.error_mode = error_mode
+        self.swap_delay = int(swap_delay)
+        self.max_gap = int(max_gap)
+        self.instant_s = float(instant_s)
+        self.narx = tm.narx
+        self.version = 1
+        self._n_e = int(tm.metadata["twin"]["n_e"])
+        self.twin = DigitalTwin(tm.expert, tm.regulatory, self.narx, n_e=self._n_e, steps=self.steps)
+        self.keep = max(int(keep), 2 * self.twin.warmup + 10)
+        cap = 2 * self.keep
+        self._t = np.full(cap, np.nan)
+        self._v = np.full((cap, 10), np.nan)
+        self._n = 0  # rows in the buffers
+        self.base = 0  # absolute index of row 0
+        self.jobs: list[RetrainJob] = []
+        self._next_job = 1
+        self.restarts = 0
+
+    # ---- history -------------------------------------------------------------------------------
+    @property
+    def next_k(self) -> int:
+        """Absolute index the next instant will get."""
+        return self.base + self._n
+
+    def _append(self, t_s: float, values: np.ndarray) -> None:
+        if self._n == len(self._t):
+            drop = self._n - self.keep
+            self._t[: self.keep] = self._t[drop : self._n]
+            self._v[: self.keep] = self._v[drop : self._n]
+            self._t[self.keep :] = np.nan
+            self._v[self.keep :] = np.nan
+            self._n = self.keep
+            self.base += drop
+        self._t[self._n] = t_s
+        self._v[self._n] = values
+        self._n += 1
+
+    def segment(self, stop: int | None = None) -> Segment:
+        """The kept history as a :class:`Segment` (rows up to absolute index ``stop`` excluded)."""
+        n = self._n if stop is None else stop - self.base
+        v = self._v[:n]
+        return Segment(self._t[:n], v[:, 0:2], v[:, 2:5], v[:, 5:8], v[:, 8:10], "tracking", "")
+
+    # ---- retraining ------------------------------------------------------------------------------
+    def index_of(self, t_s: float) -> int | None:
+        """Absolute index of the kept instant at time ``t_s`` (epoch s), or None."""
+        hit = np.flatnonzero(np.abs(self._t[: self._n] - t_s) < 1e-3)
+        return int(self.base + hit[-1]) if hit.size else None
+
+    def pending_job(self) -> RetrainJob | None:
+        """The scheduled job whose outcome is not yet applied, if any."""
+        for j in self.jobs:
+            if not j.applied:
+                return j
+        return None
+
+    def schedule(self, cv: str, reason: str, k: int, n_e: int) -> tuple[RetrainJob | None, str]:
+        """Schedule a retrain for a detection at instant ``k`` (absolute). Returns (job, message).
+
+        The training window (the ``n_e`` instants up to ``k``) is copied now, so the job can train
+        in another thread while instants keep arriving.
+        """
+        if self.pending_job() is not None:
+            return None, "a retrain job is already scheduled; its outcome is not applied yet"
+        if k >= self.next_k or k < self.base:
+            return None, f"instant {k} is not in the kept history ({self.base}..{self.next_k - 1})"
+        seg = self.segment(k + 1)
+        a = max(0, len(seg) - int(n_e))
+        window = Segment(
+            seg.epoch_s[a:].copy(),
+            seg.y[a:].copy(),
+            seg.u[a:].copy(),
+            seg.usp[a:].copy(),
+            seg.lim[a:].copy(),
+            "tracking",
+            "",
+        )
+        job = RetrainJob(
+            self._next_job,
+            cv,
+            reason,
+            k,
+            max(k + 1 + self.swap_delay, self.next_k),
+            int(n_e),
+            float(self._t[k - self.base]),
+            window,
+        )
+        self._next_job += 1
+        self.jobs.append(job)
+        return job, f"job {job.job_id} queued: trains on {len(window)} instants up to instant {k}"
+
+    def train(self, job: RetrainJob) -> Any:
+        """Run the job's training (Eq. 5 on its window, gated on held-out data). Safe to call from
+        a worker thread while :meth:`push` runs: it reads only the job's own window copy and the
+        live model, which is replaced (not modified) by a swap."""
+        from sagtwin_ros.scenarios import retrain_narx
+
+        assert job.window is not None
+        job.result = retrain_narx(self.narx, job.window, len(job.window), job.n_e)
+        return job.result
+
+    def _k_after_gap(self, t_s: float) -> int:
+        if self._n == 0:
+            return self.next_k
+        missing = int(round((t_s - float(self._t[self._n - 1])) / self.instant_s)) - 1
+        return self.next_k + (missing if 0 < missing <= self.max_gap else 0)
+
+    def due(self, t_s: float) -> RetrainJob | None:
+        """The job whose outcome applies at the next instant (time ``t_s``), trained or not: the
+        caller must wait until ``job.result`` is set before calling :meth:`push`."""
+        k = self._k_after_gap(t_s)
+        for j in self.jobs:
+            if not j.applied and j.k_apply <= k:
+                return j
+        return None
+
+    def _apply(self, job: RetrainJob) -> None:
+        res = job.result
+        if res is None:
+            raise SagtwinError(f"retrain job {job.job_id} applied before it was trained")
+        job.applied = True
+        job.window = None
+        if res.accepted:
+            self.narx = res.model
+            self.version += 1
+            self.twin = DigitalTwin(
+                self.tm.expert, self.tm.regulatory, self.narx, n_e=self._n_e, steps=self.steps
+            )
+
+    # ---- one instant -----------------------------------------------------------------------------
+    def _gap(self, t_s: float) -> None:
+        if self._n == 0:
+            return
+        last = float(self._t[self._n - 1])
+        missing = int(round((t_s - last) / self.instant_s)) - 1
+        if missing <= 0:
+            return
+        if missing > self.max_gap:
+            # too long a gap: the history before it says nothing about now; start again
+            self.base += self._n
+            self._n = 0
+            self.restarts += 1
+            return
+        for i in range(missing):
+            self._append(last + (i + 1) * self.instant_s, np.full(10, np.nan))
+
+    def push(self, inst: Instant) -> TrackStep:
+        """Process one measured instant (in time order). Apply a due job first (it must be trained:
+        the caller waits for it, see :meth:`due`)."""
+        swapped = self.due(inst.t_s)
+        self._gap(inst.t_s)
+        if swapped is not None:
+            self._apply(swapped)
+        values = inst.values.copy()
+        if not inst.qualifies:
+            values[:5] = np.nan  # a non-qualifying instant is not used as history nor as a target
+        self._append(inst.t_s, values)
+        k_loc = self._n - 1
+        k = self.base + k_loc
+        seg = self.segment()
+        err = np.full(2, np.nan)
+        note = ""
+        y_k = seg.y[k_loc]
+        if not np.isfinite(y_k).all():
+            note = inst.note or "no valid measured CV at this instant"
+        else:
+            try:
+                st = self.twin.start(seg.y, seg.u, seg.usp, k_loc, mode=self.error_mode)
+                lim = seg.lim[k_loc : k_loc + 1][None]
+                if self.error_mode == "closed_loop":
+                    out = self.twin.rollout(st, lim, 1)
+                else:
+                    out = self.twin.rollout(st, lim, 1, measured_u=seg.u[k_loc : k_loc + 1][None])
+                err = 100.0 * (out.y[0, 0] - y_k) / y_k
+            except ForecastRefused as exc:
+                note = str(exc)
+        fc: TwinForecast | None = None
+        fc_note = ""
+        try:
+            fc = self.twin.forecast(seg.y, seg.u, seg.usp, seg.lim, k_loc + 1, self.steps)
+            if not np.isfinite(fc.y).all():
+                fc, fc_note = None, "the model produced a non-finite forecast"
+        except ForecastRefused as exc:
+            fc_note = str(exc)
+        return TrackStep(k, inst.t_s, inst, err, note, fc, fc_note, self.version, swapped)
+
+
+# ---------------------------------------------------------------------------------- detectors
+@dataclass
+class RetrainRequest:
+    """A detector's retrain request for the error of instant ``k`` (absolute)."""
+
+    cv: str
+    k: int
+    reason: str
+    n_e: int
+    status: DetectorStatus
+
+
+class DetectorBank:
+    """One :class:`~sagtwin_ros.detector.DisturbanceDetector` per CV and the retrain hand-shake.
+
+    ``update`` feeds the errors of one instant to both detectors (NaN = skipped). The first CV
+    whose counter exceeds M_D asks for a retrain. ``refused_now`` / ``outcome`` reset the
+    detectors as :func:`sagtwin_ros.scenarios.track` does.
+    """
+
+    def __init__(
+        self,
+        refs: dict[str, TrainingReference],
+        det_cfg: Any,
+        m_d: dict[str, int],
+        n_e: dict[str, int],
+    ) -> None:
+        self.cfg = det_cfg
+        self.m_d = dict(m_d)
+        self.n_e = dict(n_e)
+        self.names = list(det_cfg.explanatory)
+        self.detectors = {
+            cv: DisturbanceDetector.from_config(refs[cv], det_cfg, cv=cv, m_d=m_d[cv]) for cv in CV_NAMES
+        }
+
+    def explanatory(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """(2, J) explanatory variables of an instant (``cv`` = the CV's own value)."""
+        cols = {"feed_tph": u[0], "solids_pct": u[1], "speed_rpm": u[2]}
+        return np.array([[y[j] if n == "cv" else cols[n] for n in self.names] for j in range(2)], dtype=float)
+
+    def update(
+        self, k: int, err: np.ndarray, y: np.ndarray, u: np.ndarray
+    ) -> tuple[list[DetectorStatus], RetrainRequest | None]:
+        """Both detectors' status for instant ``k`` and the retrain request it raises, if any."""
+        expl = self.explanatory(y, u)
+        out: list[DetectorStatus] = []
+        req: RetrainRequest | None = None
+        for j, cv in enumerate(CV_NAMES):
+            e = float(err[j])
+            x = expl[j] if np.isfinite(expl[j]).all() else np.full(len(self.names), np.nan)
+            st = self.detectors[cv].update(e, x)
+            out.append(st)
+            if st.retrain and req is None:
+                reason = f"M {st.m} > M_D {st.m_d}: {', '.join(st.rejected) or 'tests'} rejected"
+                req = RetrainRequest(cv, k, reason, self.n_e[cv], st)
+        return out, req
+
+    def refused_now(self, cv: str) -> None:
+        """The request of ``cv`` was refused at once (e.g. a job already scheduled): M = 0."""
+        self.detectors[cv].reset()
+
+    def outcome(self, accepted: bool) -> None:
+        """A job's outcome applies: reset pending detectors (all of them, window cleared, if the
+        model was swapped)."""
+        for d in self.detectors.values():
+            if d.retrain_pending or accepted:
+                d.reset(clear_window=bool(accepted))
+
+
+# ---------------------------------------------------------------------------------- reference run
+@dataclass
+class TrackingResult:
+    """Per-instant outputs of :func:`run_tracking` (K instants processed)."""
+
+    k: np.ndarray
+    t_s: np.ndarray
+    err: np.ndarray  # (K, 2) percent
+    m: np.ndarray  # (K, 2)
+    forecast: np.ndarray  # (K, N, 2), NaN where refused
+    version: np.ndarray  # (K,)
+    events: list[dict[str, Any]]
+
+
+def event_dict(job: RetrainJob, version: int) -> dict[str, Any]:
+    """A retrain job's outcome as a JSON-able dict (the RetrainEvent message's fields)."""
+    res = job.result
+    return {
+        "job_id": job.job_id,
+        "cv": job.cv,
+        "reason": job.reason,
+        "k_end": job.k_end,
+        "k_apply": job.k_apply,
+        "t_end_s": job.t_end_s,
+        "accepted": bool(res.accepted),
+        "message": res.reason,
+        "live_rmse_pct": list(res.live_rmse_pct),
+        "candidate_rmse_pct": list(res.candidate_rmse_pct),
+        "model_version": version,
+    }
+
+
+def run_tracking(
+    tracker: PlantTracker,
+    bank: DetectorBank | None,
+    instants: list[Instant],
+    progress: Callable[[int], None] | None = None,
+) -> TrackingResult:
+    """Feed ``instants`` through tracker and detectors in one process (the graph's reference)."""
+    ks, ts, errs, ms, fcs, vers = [], [], [], [], [], []
+    events: list[dict[str, Any]] = []
+    n = tracker.steps
+    for i, inst in enumerate(instants):
+        due = tracker.due(inst.t_s)
+        if due is not None and due.result is None:
+            tracker.train(due)
+        step = tracker.push(inst)
+        if step.swapped is not None:
+            events.append(event_dict(step.swapped, tracker.version))
+            if bank is not None:
+                bank.outcome(bool(step.swapped.result.accepted))
+        m = np.zeros(2, dtype=np.int64)
+        if bank is not None:
+            statuses, req = bank.update(step.k, step.error_pct, step.instant.y, step.instant.u)
+            m = np.array([s.m for s in statuses])
+            if req is not None:
+                job, _ = tracker.schedule(req.cv, req.reason, req.k, req.n_e)
+                if job is None:
+                    bank.refused_now(req.cv)
+                elif tracker.swap_delay == 0:
+                    tracker.train(job)
+        ks.append(step.k)
+        ts.append(step.t_s)
+        errs.append(step.error_pct)
+        ms.append(m)
+        fcs.append(step.forecast.y if step.forecast is not None else np.full((n, 2), np.nan))
+        vers.append(step.model_version)
+        if progress is not None:
+            progress(i)
+    return TrackingResult(
+        np.array(ks, dtype=np.int64),
+        np.array(ts),
+        np.array(errs).reshape(-1, 2),
+        np.array(ms).reshape(-1, 2),
+        np.array(fcs).reshape(-1, n, 2),
+        np.array(vers),
+        events,
+    )
+
+
+def instants_from_segment(seg: Segment) -> list[Instant]:
+    """The rows of a prepared segment as qualifying instants (what the process node publishes)."""
+    v = np.column_stack(
+        [seg.y, seg.u, seg.usp if seg.usp is not None else np.full((len(seg), 3), np.nan), seg.lim]
+    )
+    return [
+        Instant(float(t), v[i].copy(), 1, bool(np.isfinite(v[i, :5]).all()))
+        for i, t in enumerate(seg.epoch_s)
+    ]
