@@ -1,0 +1,464 @@
+"""Recorder node: writes every (selected) topic of the ROS graph into one rosbag2-compatible MCAP.
+
+The node discovers topics periodically (``get_topic_names_and_types``), subscribes to each
+selected topic *raw* (the callback receives the serialized CDR bytes and appends them to the
+:class:`~sagtwin_ros.bag.writer.BagWriter`: no deserialisation, so it keeps up at full rate), with
+a QoS compatible with all publishers at subscription time:
+
+- reliable if every publisher is reliable, else best effort (``/clock`` is usually best effort);
+- transient local if every publisher offers it (latched setpoints, limits, model info), else
+  volatile;
+- keep last ``queue_depth`` (1000).
+
+Each channel stores the publishers' offered QoS profiles and the RIHS01 type hash. A message's
+log time is its receive time (the middleware's reception timestamp, system clock, ns since the
+epoch) and its publish time the publisher's source timestamp when the middleware gives one.
+
+The bag is ``<output_dir>/<bag_name>`` (default ``sagtwin_<UTC start>_<mode>.mcap``), written as
+``<bag>.active`` until the node stops (see :mod:`sagtwin_ros.bag.writer`); after a crash,
+``sagtwin bag recover <bag>.active`` restores every complete chunk.
+
+Diagnostics: ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics`` every 1 s, status
+``recorder: bag`` with values ``file``, ``active_file``, ``messages``, ``messages_in_file`` (already
+in the file, i.e. safe from a crash), ``topics``, then one value per recorded topic (key: the
+topic name, value: its message count).
+
+Run: ``python -m sagtwin_ros.nodes.recorder --ros-args -p output_dir:=bags -p mode:=run``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import re
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import InvalidHandle
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from rclpy.subscription import Subscription
+
+from sagtwin_ros.bag.schema import type_hash as installed_type_hash
+from sagtwin_ros.bag.writer import DEFAULT_CHUNK_INTERVAL_S, BagWriter, default_bag_name, utc_now
+from sagtwin_ros.errors import SagtwinError
+
+DEFAULT_EXCLUDE = r"^/(rosout|parameter_events)$"
+DIAGNOSTICS_PERIOD_S = 1.0
+SHUTDOWN_DRAIN_S = 0.2
+"""Time (s) spent taking already delivered messages after SIGINT/SIGTERM, before the bag is closed."""
+DRAIN_MAX = 1000
+"""Most messages a callback takes from its queue beyond the one it was called with."""
+STATUS_NAME = "recorder: bag"
+
+
+def qos_to_dict(qos: QoSProfile) -> dict[str, Any]:
+    """An rclpy QoS profile as the dict :class:`BagWriter` stores (Jazzy strings, durations in ns)."""
+    return {
+        "history": qos.history.name.lower(),
+        "depth": int(qos.depth),
+        "reliability": qos.reliability.name.lower(),
+        "durability": qos.durability.name.lower(),
+        "deadline": int(qos.deadline.nanoseconds),
+        "lifespan": int(qos.lifespan.nanoseconds),
+        "liveliness": qos.liveliness.name.lower(),
+        "liveliness_lease_duration": int(qos.liveliness_lease_duration.nanoseconds),
+        "avoid_ros_namespace_conventions": bool(qos.avoid_ros_namespace_conventions),
+    }
+
+
+def subscription_qos(offered: list[QoSProfile], depth: int) -> QoSProfile:
+    """A subscription QoS that matches every offered profile (see the module docstring)."""
+    reliable = bool(offered) and all(q.reliability == ReliabilityPolicy.RELIABLE for q in offered)
+    latched = bool(offered) and all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offered)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
+
+
+def _message_class(type_name: str) -> Any:
+    """``pkg/msg/Type`` -> the generated Python class (SagtwinError if it is not importable)."""
+    parts = type_name.split("/")
+    if len(parts) != 3:
+        raise SagtwinError(f"unexpected type name {type_name!r}")
+    pkg, ns, name = parts
+    try:
+        return getattr(importlib.import_module(f"{pkg}.{ns}"), name)
+    except (ImportError, AttributeError):
+        raise SagtwinError(f"the Python module of {type_name} is not installed") from None
+
+
+class RecorderNode(Node):
+    """Records the selected topics into one MCAP bag (see the module docstring).
+
+    Keyword arguments are passed to :class:`rclpy.node.Node` (e.g. ``context=``,
+    ``cli_args=[...]``, ``parameter_overrides=``). Call :meth:`close` (or ``destroy_node``) to
+    finish the bag.
+
+    Raises
+    ------
+    SagtwinError
+        A bad parameter value, or the bag file cannot be created.
+    """
+
+    def __init__(self, **kwargs: Any) -> None:
+        self._closed = True  # until the bag is open (destroy_node before that is harmless)
+        self._error: str | None = None
+        self._subs: dict[str, Subscription] = {}
+        super().__init__("recorder", **kwargs)
+        p = self._declare_parameters()
+        try:
+            self._include = re.compile(p["include_regex"]) if p["include_regex"] else None
+            self._exclude = re.compile(p["exclude_regex"]) if p["exclude_regex"] else None
+        except re.error as exc:
+            raise SagtwinError(f"bad include_regex/exclude_regex: {exc}") from None
+        self._depth = p["queue_depth"]
+        name = p["bag_name"] or default_bag_name(p["mode"], utc_now())
+        if not name.endswith(".mcap"):
+            name += ".mcap"
+        self._lock = threading.Lock()
+        self._writer = BagWriter(
+            Path(p["output_dir"]) / name,
+            chunk_size=p["chunk_size_kib"] * 1024,
+            chunk_interval_s=p["chunk_interval_s"],
+            custom_data={
+                "recorder": "sagtwin_ros",
+                "mode": p["mode"],
+                "node": self.get_fully_qualified_name(),
+            },
+        )
+        self._closed = False
+        self._sub_qos: dict[str, QoSProfile] = {}
+        self._publisher_count: dict[str, int] = {}
+        self._ignored: set[str] = set()
+        self._warned: set[str] = set()
+        self.get_logger().info(
+            f"recording to {self._writer.path} "
+            f"(written as {self._writer.active_path.name} until the recorder stops)"
+        )
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._discovery_timer = self.create_timer(p["discovery_period_s"], self._discover, clock=steady)
+        self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._on_diag_timer, clock=steady)
+        self._discover()
+
+    def _declare_parameters(self) -> dict[str, Any]:
+        """Declare the (read-only) parameters and return their checked values.
+
+        Numbers are declared with dynamic typing so that ``-p chunk_interval_s:=30`` (an integer
+        on the command line) is accepted for a float; the values are checked here.
+        """
+        specs: list[tuple[str, Any, str]] = [
+            ("output_dir", "bags", "directory of the bag file (created if missing)"),
+            ("bag_name", "", "bag file name; empty: sagtwin_<YYYYmmddTHHMMSSZ>_<mode>.mcap (UTC start)"),
+            ("mode", "run", "word used in the default bag name, e.g. run, replay, test"),
+            ("include_regex", "", "record topics matching this Python regex (re.search); empty: all"),
+            ("exclude_regex", DEFAULT_EXCLUDE, "do not record topics matching this Python regex (re.search)"),
+            ("discovery_period_s", 0.2, "period of the topic discovery, s (> 0)"),
+            ("queue_depth", 1000, "subscription queue depth (keep last), messages (>= 1)"),
+            (
+                "chunk_size_kib",
+                256,
+                "uncompressed MCAP chunk size, KiB (>= 1; a crash loses at most one chunk)",
+            ),
+            (
+                "chunk_interval_s",
+                DEFAULT_CHUNK_INTERVAL_S,
+                "a chunk is written at the latest after this, s (> 0)",
+            ),
+        ]
+        out: dict[str, Any] = {}
+        for name, default, description in specs:
+            numeric = isinstance(default, int | float)
+            desc = ParameterDescriptor(description=description, read_only=True, dynamic_typing=numeric)
+            value = self.declare_parameter(name, default, desc).value
+            if isinstance(default, str):
+                if not isinstance(value, str):
+                    raise SagtwinError(f"parameter {name} must be a string, got {value!r}")
+            elif isinstance(default, float):
+                if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+                    raise SagtwinError(f"parameter {name} must be a number > 0, got {value!r}")
+                value = float(value)
+            elif isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise SagtwinError(f"parameter {name} must be an integer >= 1, got {value!r}")
+            out[name] = value
+        return out
+
+    # -- public API --------------------------------------------------------------------------
+
+    @property
+    def bag_path(self) -> Path:
+        """The final bag file (``*.mcap``); data go to ``<bag_path>.active`` until :meth:`close`."""
+        return self._writer.path
+
+    def recorded_counts(self) -> dict[str, int]:
+        """Messages recorded per subscribed topic."""
+        with self._lock:
+            return self._writer.counts()
+
+    def close(self) -> Path | None:
+        """Stop recording and finish the bag (idempotent); returns the bag path, or None on failure."""
+        if self._closed:
+            writer = getattr(self, "_writer", None)
+            return None if self._error or writer is None else writer.path
+        for sub in list(self._subs.values()):
+            try:
+                self.destroy_subscription(sub)
+            except Exception:  # the context may already be shut down; the handle goes with it
+                pass
+        self._subs.clear()
+        with self._lock:
+            self._closed = True
+            if self._error:
+                self._writer.abort()
+                self._log_error(f"bag not finished ({self._error}); recover {self._writer.active_path}")
+                return None
+            try:
+                path = self._writer.close()
+            except (OSError, SagtwinError) as exc:
+                self._error = str(exc)
+                self._log_error(f"cannot finish the bag: {exc}; recover {self._writer.active_path}")
+                return None
+        counts = self._writer.counts()
+        self._log_info(f"bag finished: {path} ({sum(counts.values())} messages on {len(counts)} topics)")
+        return path
+
+    def destroy_node(self) -> None:
+        """Finish the bag, then destroy the node."""
+        self.close()
+        super().destroy_node()
+
+    # -- discovery ---------------------------------------------------------------------------
+
+    def _selected(self, topic: str) -> bool:
+        if self._include is not None and not self._include.search(topic):
+            return False
+        return not (self._exclude is not None and self._exclude.search(topic))
+
+    def _warn_once(self, key: str, text: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            self.get_logger().warning(text)
+
+    def _discover(self) -> None:
+        if self._closed:
+            return
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self._ignored:
+                continue
+            if topic in self._subs:
+                self._check_new_publishers(topic)
+                continue
+            if not self._selected(topic):
+                self._ignored.add(topic)
+                continue
+            if len(types) != 1:
+                self._warn_once(
+                    f"types:{topic}", f"topic {topic} has several types {types}: recording {types[0]}"
+                )
+            self._subscribe(topic, types[0])
+
+    def _subscribe(self, topic: str, type_name: str) -> None:
+        infos = [i for i in self.get_publishers_info_by_topic(topic) if i.topic_type == type_name]
+        if not infos:
+            return  # no publisher yet: its QoS is unknown; try again on the next discovery
+        try:
+            msg_class = _message_class(type_name)
+            hash_text = str(infos[0].topic_type_hash)
+            if not hash_text.startswith("RIHS"):
+                try:
+                    hash_text = installed_type_hash(type_name)
+                except SagtwinError:
+                    hash_text = ""
+            offered = [i.qos_profile for i in infos]
+            with self._lock:
+                channel_id = self._writer.add_topic(
+                    topic, type_name, [qos_to_dict(q) for q in offered], hash_text
+                )
+        except SagtwinError as exc:
+            self._ignored.add(topic)
+            self.get_logger().warning(f"not recording {topic} ({type_name}): {exc}")
+            return
+        qos = subscription_qos(offered, self._depth)
+        self._sub_qos[topic] = qos
+        self._publisher_count[topic] = len(infos)
+        self._subs[topic] = self.create_subscription(
+            msg_class, topic, self._make_callback(channel_id, topic), qos, raw=True
+        )
+        self.get_logger().info(
+            f"recording {topic} [{type_name}] ({qos.reliability.name.lower()}, "
+            f"{qos.durability.name.lower()}, {len(infos)} publisher(s))"
+        )
+
+    def _check_new_publishers(self, topic: str) -> None:
+        """Warn once if a publisher that appeared later cannot match the subscription's QoS."""
+        count = self.count_publishers(topic)
+        if count == self._publisher_count.get(topic):
+            return
+        self._publisher_count[topic] = count
+        qos = self._sub_qos[topic]
+        for info in self.get_publishers_info_by_topic(topic):
+            q = info.qos_profile
+            if (
+                qos.reliability == ReliabilityPolicy.RELIABLE and q.reliability != ReliabilityPolicy.RELIABLE
+            ) or (
+                qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                and q.durability != DurabilityPolicy.TRANSIENT_LOCAL
+            ):
+                self._warn_once(
+                    f"qos:{topic}:{info.node_namespace}/{info.node_name}",
+                    f"publisher {info.node_namespace.rstrip('/')}/{info.node_name} of {topic} offers "
+                    f"{q.reliability.name.lower()}/{q.durability.name.lower()}, incompatible with the "
+                    f"recording subscription ({qos.reliability.name.lower()}/{qos.durability.name.lower()}): "
+                    "its messages are not recorded",
+                )
+
+    # -- data path ---------------------------------------------------------------------------
+
+    def _make_callback(self, channel_id: int, topic: str) -> Callable[[bytes, dict], None]:
+        """The raw callback of one topic: append the bytes to the bag, then drain the queue.
+
+        The executor hands over one message per wait; taking the messages already queued
+        (up to ``DRAIN_MAX``) in the same callback saves a wait-set round trip per message, so a
+        burst of thousands of messages does not overflow the subscription queue.
+        """
+        write = self._writer.write_channel
+        lock = self._lock
+        now_ns = time.time_ns
+
+        def record(data: bytes, info: dict) -> bool:
+            received = info.get("received_timestamp") or now_ns()
+            published = info.get("source_timestamp") or received
+            with lock:
+                if self._closed or self._error:
+                    return False
+                try:
+                    write(channel_id, received, data, published)
+                except (OSError, SagtwinError) as exc:
+                    self._error = str(exc)
+                    self._log_error(
+                        f"recording stopped: {exc}; recover the data with 'sagtwin bag recover "
+                        f"{self._writer.active_path}'"
+                    )
+                    return False
+            return True
+
+        def on_message(data: bytes, info: dict) -> None:
+            if not record(data, info):
+                return
+            sub = self._subs.get(topic)
+            if sub is None:
+                return
+            try:
+                with sub.handle:
+                    for _ in range(DRAIN_MAX):
+                        taken = sub.handle.take_message(sub.msg_type, True)
+                        if taken is None or not record(taken[0], taken[1]):
+                            break
+            except InvalidHandle:  # destroyed meanwhile
+                pass
+
+        return on_message
+
+    def _on_diag_timer(self) -> None:
+        with self._lock:
+            if not self._closed and not self._error:
+                try:
+                    self._writer.flush_if_due()
+                except (OSError, SagtwinError) as exc:
+                    self._error = str(exc)
+                    self._log_error(f"recording stopped: {exc}")
+            w = self._writer
+            values = {
+                "file": str(w.path),
+                "active_file": "" if w.closed else str(w.active_path),
+                "messages": str(w.message_count),
+                "messages_in_file": str(w.messages_in_file),
+                "topics": str(len(self._subs)),
+            }
+            values.update((topic, str(n)) for topic, n in w.counts().items())
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.ERROR if self._error else DiagnosticStatus.OK,
+            name=STATUS_NAME,
+            message=self._error or "recording",
+            hardware_id=self.get_fully_qualified_name(),
+            values=[KeyValue(key=k, value=v) for k, v in values.items()],
+        )
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(msg)
+
+    # -- logging that also works after the context is shut down -----------------------------
+
+    def _log_info(self, text: str) -> None:
+        try:
+            self.get_logger().info(text)
+        except Exception:  # rclpy logging already finalised
+            print(f"[recorder] {text}", file=sys.stderr)
+
+    def _log_error(self, text: str) -> None:
+        try:
+            self.get_logger().error(text)
+        except Exception:
+            print(f"[recorder] error: {text}", file=sys.stderr)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the recorder until SIGINT/SIGTERM, then finish the bag; returns the exit status.
+
+    ``args`` are the command-line arguments for rclpy (``--ros-args ...``); default
+    ``sys.argv``. Exit status 0 on a clean stop, 1 if the bag could not be finished, 2 on a bad
+    parameter.
+    """
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    # Our own handlers: a signal only sets a flag (no KeyboardInterrupt in the middle of a write);
+    # the spin loop below wakes at least every 0.1 s and then finishes the bag.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    node: RecorderNode | None = None
+    status = 0
+    try:
+        node = RecorderNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+        # take what the middleware has already delivered before finishing the bag
+        deadline = time.monotonic() + SHUTDOWN_DRAIN_S
+        while rclpy.ok() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.02)
+    except SagtwinError as exc:
+        print(f"recorder: error: {exc}", file=sys.stderr)
+        status = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            if node.close() is None:
+                status = status or 1
+            node.destroy_node()
+        rclpy.try_shutdown()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
