@@ -1,0 +1,26 @@
+# Parameters of the dcs_bridge node (sagtwin_ros/nodes/dcs_bridge.py), e.g. against the simulator:
+#
+#   sagtwin dcs-sim --port 4840 --state-dir .sagtwin/dcs-sim          # password -> .sagtwin/dcs-sim/password
+#   dcs_bridge --ros-args -r __ns:=/sag --params-file config/dcs_bridge.yaml
+#
+# Secure by default: Basic256Sha256 / SignAndEncrypt, user name + password, no insecure endpoint,
+# no writes to the DCS. Relative paths are relative to the working directory.
+/**:
+  ros__parameters:
+    endpoint: "opc.tcp://127.0.0.1:4840"
+    tag_map: ""                               # "" = config/dcs_tags.yaml
+    security_policy: "Basic256Sha256"         # Basic256Sha256 | None (None needs allow_insecure)
+    security_mode: "SignAndEncrypt"           # SignAndEncrypt | Sign | None
+    certificate: ""                           # client certificate; "" = generated into pki_dir
+    private_key: ""
+    pki_dir: ".sagtwin/dcs-bridge/pki"
+    server_certificate: ".sagtwin/dcs-sim/pki/server_cert.der"   # pinned; "" = trust the endpoint's
+    username: "operator"
+    password_file: ".sagtwin/dcs-sim/password"                   # never put the password itself here
+    allow_insecure: false
+    write_enabled: false                      # write forecast / advisory limits to the DCS
+    max_age_s: 30.0                           # older source timestamps -> QUALITY_STALE
+    timeout_s: 4.0
+    reconnect_initial_s: 0.5                  # backoff 0.5, 1, 2, ... s
+    reconnect_max_s: 30.0
+    assembly_timeout_s: 2.0
