@@ -119,6 +119,45 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_soak(args: argparse.Namespace) -> int:
+    from sagtwin_ros.soak import run_soak
+
+    summary = run_soak(
+        model=args.model,
+        days=args.days,
+        seed=args.seed,
+        dataset=args.dataset,
+        json_out=args.json_out,
+        config=args.config,
+        progress=not args.quiet,
+    )
+    _print_summary(summary, args.json)
+    return 0
+
+
+def _cmd_bag_info(args: argparse.Namespace) -> int:
+    from sagtwin_ros.bag.info import bag_info, info_text
+
+    info = bag_info(args.bag, scan_messages=not args.no_scan)
+    print(json.dumps(info, indent=2, sort_keys=True, default=str) if args.json else info_text(info))
+    return 0
+
+
+def _cmd_bag_recover(args: argparse.Namespace) -> int:
+    from sagtwin_ros.bag.recover import recover
+
+    _print_summary(recover(args.bag, args.out), args.json)
+    return 0
+
+
+def _cmd_dcs_sim(args: argparse.Namespace) -> int:
+    from sagtwin_ros.opcua import server as dcs_server
+
+    return dcs_server.run_dcs_sim(
+        args.port, args.rate, args.days, args.seed, args.state_dir, args.user, args.password_file, args.clock
+    )
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from sagtwin_ros.pipeline import run_main_job
 
@@ -240,6 +279,65 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="detector YAML (default config/detector.yaml)")
     p.add_argument("--print-json", dest="json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=_cmd_scenario)
+
+    p = sub.add_parser(
+        "soak",
+        parents=[quiet],
+        help="days of simulated nominal operation through the detectors: no false retrain in N instants",
+        description="Simulate DAYS days of the default plant (its events on), prepare them with the "
+        "default prepare config, and track every prepared segment with the twin, the calibrated "
+        "detectors and retraining. Reports instants tracked, retrain requests, accepted and refused.",
+    )
+    p.add_argument("--model", required=True, help="model directory (calibrated)")
+    p.add_argument("--days", type=_positive_float, default=30.0, help="simulated days (default 30)")
+    p.add_argument("--seed", type=int, default=2, help="random seed (default 2; the default data use 1)")
+    p.add_argument(
+        "--dataset", default=None, help="the model's training data set (default: the one in its metadata)"
+    )
+    p.add_argument("--json", dest="json_out", default=None, metavar="FILE", help="write the report JSON here")
+    p.add_argument("--config", default=None, help="detector YAML (default config/detector.yaml)")
+    p.add_argument("--print-json", dest="json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=_cmd_soak)
+
+    p = sub.add_parser(
+        "bag",
+        help="inspect MCAP/rosbag2 bags and recover unfinished recordings",
+        description="Bags of the recorder node: 'info' summarises a bag, 'recover' turns an unfinished "
+        "recording (x.mcap.active, recorder killed) into a finished x.mcap.",
+    )
+    bag_sub = p.add_subparsers(dest="bag_command", metavar="ACTION", parser_class=_Parser, required=True)
+    q = bag_sub.add_parser(
+        "info",
+        help="topics, types, message counts, offered QoS and time span of a bag",
+        description="Summarise a .mcap file, a .db3 file or a rosbag2 directory (read with rosbags).",
+    )
+    q.add_argument("bag", help="a .mcap or .db3 file, or a rosbag2 directory")
+    q.add_argument("--no-scan", action="store_true", help="skip the per-topic first/last times (faster)")
+    q.add_argument("--json", action="store_true", help="print the summary as JSON")
+    q.set_defaults(func=_cmd_bag_info)
+    q = bag_sub.add_parser(
+        "recover",
+        help="rebuild a finished bag from an unfinished or truncated MCAP (every complete chunk)",
+        description="Read every complete chunk of an unfinished MCAP (writer killed, power lost) and "
+        "write a finished rosbag2-compatible MCAP. The input is kept.",
+    )
+    q.add_argument("bag", help="the unfinished recording, e.g. bags/sagtwin_..._run.mcap.active")
+    q.add_argument(
+        "--out", default=None, help="bag to write (default: x.mcap for x.mcap.active, else x.recovered.mcap)"
+    )
+    q.add_argument("--json", action="store_true", help="print the summary as JSON")
+    q.set_defaults(func=_cmd_bag_recover)
+
+    p = sub.add_parser(
+        "dcs-sim",
+        help="serve the simulated mill over OPC UA on 127.0.0.1 (Basic256Sha256, user/password)",
+        description="A DCS simulator: an OPC UA server on 127.0.0.1 exposing the simulated mill's tags "
+        "(config/dcs_tags.yaml) with security on, for the dcs_bridge node. Runs until Ctrl-C.",
+    )
+    from sagtwin_ros.opcua.server import add_arguments as _dcs_arguments
+
+    _dcs_arguments(p)
+    p.set_defaults(func=_cmd_dcs_sim)
 
     p = sub.add_parser(
         "run",
