@@ -1,18 +1,11 @@
-# ROS parameters of the graph's nodes (sagtwin launch / ros2 launch pass this file to every node;
-# launch arguments such as mode, model_dir and hours override the values here).
+# ROS parameters of the graph's nodes (sagtwin launch / ros2 launch pass this file to every node).
+# Keys that the launch file sets from its arguments (mode, model_dir, dataset, hours, rate, scenario,
+# source, onset_fraction, output_dir) are NOT repeated in the node sections below: rclpy lets a
+# node-specific section of a params file win over a `-p name:=value` given for all nodes, so a
+# value here would silently beat the launch argument.
 # Units: s for times, instants are 30-s steps, limits in [kPa, kW].
-/**:
-  ros__parameters:
-    model_dir: runs/default/model
-    dataset: runs/default/dataset
-
 /**/process:
   ros__parameters:
-    source: dataset          # dataset (prepared test set + scenario) or simulation (raw 5-s samples)
-    scenario: nominal
-    onset_fraction: 0.25     # scenario onset, fraction of the published span
-    hours: 24.0              # plant time published, h (0 = the whole test set)
-    rate: 0.0                # x real time; 0 = as fast as the graph takes it (flow controlled)
     max_in_flight: 20        # instants published ahead of the last prediction error (rate 0)
     settle_s: 1.0
     drain_timeout_s: 30.0
@@ -35,4 +28,4 @@
 
 /**/recorder:
   ros__parameters:
-    output_dir: bags
+    chunk_interval_s: 5.0    # a chunk is written at least this often, s (what a crash can lose)

@@ -158,6 +158,38 @@ def _cmd_dcs_sim(args: argparse.Namespace) -> int:
     )
 
 
+def _cmd_launch(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from sagtwin_ros.launcher import run_launch
+    from sagtwin_ros.launcher.launch_file import parse_launch_arguments
+
+    # Only the options given become launch arguments (the defaults live in the launch file); paths
+    # are made absolute because every node resolves them from its own working directory.
+    launch_args: dict[str, str] = {}
+    for key, value in (
+        ("params_file", args.config),
+        ("model_dir", args.model),
+        ("dataset", args.dataset),
+        ("bag_dir", args.bag_dir),
+    ):
+        if value is not None:
+            launch_args[key] = str(Path(value).expanduser().resolve())
+    for key in ("mode", "scenario", "source"):
+        if getattr(args, key) is not None:
+            launch_args[key] = getattr(args, key)
+    if args.hours is not None:
+        launch_args["hours"] = repr(float(args.hours))  # "2.0": a double parameter, never an int
+    if args.onset is not None:
+        launch_args["onset_fraction"] = repr(float(args.onset))
+    if args.max:
+        launch_args["rate"] = "0.0"
+    elif args.rate is not None:
+        launch_args["rate"] = repr(float(args.rate))
+    launch_args.update(parse_launch_arguments(args.launch_args))  # explicit NAME:=VALUE win
+    return run_launch(args.launch_file, launch_args, composed=args.composed, log_dir=args.log_dir)
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from sagtwin_ros.pipeline import run_main_job
 
@@ -338,6 +370,43 @@ def build_parser() -> argparse.ArgumentParser:
 
     _dcs_arguments(p)
     p.set_defaults(func=_cmd_dcs_sim)
+
+    p = sub.add_parser(
+        "launch",
+        help="start the twin's node graph (tracking or simulation), recorded to MCAP",
+        description="Start the nodes of launch/sagtwin.launch.xml (or --launch-file) as ros2 launch "
+        "would: each node its own process with its parameters (config/nodes.yaml), output prefixed "
+        "[name], crashed nodes reported (and respawned where the file says so), Ctrl-C stops all "
+        "(SIGINT, then SIGTERM, then SIGKILL). The same file runs with 'ros2 launch sagtwin_ros "
+        "sagtwin.launch.xml' on a full ROS 2 install. Extra NAME:=VALUE items set launch arguments.",
+    )
+    from sagtwin_ros.scenarios import SCENARIOS as _SCENARIOS
+
+    p.add_argument(
+        "--config", default=None, help="ROS parameters YAML of the nodes (default config/nodes.yaml)"
+    )
+    p.add_argument("--mode", choices=("simulation", "tracking"), default=None, help="default tracking")
+    p.add_argument(
+        "--scenario", choices=_SCENARIOS, default=None, help="tracking: scenario (default nominal)"
+    )
+    p.add_argument(
+        "--source", choices=("dataset", "simulation"), default=None, help="tracking: the process's data"
+    )
+    p.add_argument(
+        "--onset", type=float, default=None, help="scenario onset, fraction of the run (default 0.25)"
+    )
+    p.add_argument("--hours", type=_positive_float, default=None, help="plant hours to run (default 24)")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--rate", type=_positive_float, default=None, help="x real time")
+    pace.add_argument("--max", action="store_true", help="as fast as the graph takes it (the default)")
+    p.add_argument("--model", default=None, help="model directory (default runs/default/model)")
+    p.add_argument("--dataset", default=None, help="data set directory (default runs/default/dataset)")
+    p.add_argument("--bag-dir", default=None, help="where the MCAP is written (default bags/)")
+    p.add_argument("--composed", action="store_true", help="all nodes in this one process, one executor")
+    p.add_argument("--launch-file", default=None, help="launch file (default launch/sagtwin.launch.xml)")
+    p.add_argument("--log-dir", default=None, help="also write each node's output to DIR/<name>.log")
+    p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments")
+    p.set_defaults(func=_cmd_launch)
 
     p = sub.add_parser(
         "run",

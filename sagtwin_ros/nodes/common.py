@@ -203,6 +203,16 @@ class Diagnostics:
         self._pub.publish(msg)
 
 
+# ---------------------------------------------------------------------------------- timers
+def wall_timer(node: Node, period_s: float, callback: Callable[[], None]) -> Any:
+    """A timer on the steady (wall) clock. Nodes with ``use_sim_time`` would otherwise have timers
+    that only run while ``/clock`` advances, and the graph could not start (the process waits
+    for the other nodes' diagnostics before it publishes the first ``/clock``)."""
+    from rclpy.clock import Clock, ClockType
+
+    return node.create_timer(period_s, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+
 # ---------------------------------------------------------------------------------- main()
 def spin_node(
     factory: Callable[..., Node],

@@ -75,8 +75,8 @@ class DetectorNode(Node):
         self.jobs: dict[int, float] = {}  # job id -> swap instant (s) of accepted requests
         self.events: dict[int, RetrainEvent] = {}
         self.counts = {"instants": 0, "skipped": 0, "requests": 0, "refused": 0, "out_of_order": 0}
-        self.create_timer(0.01, self._drain)
-        self.create_timer(1.0, self._diag_tick)
+        c.wall_timer(self, 0.01, self._drain)
+        c.wall_timer(self, 1.0, self._diag_tick)
 
     def _on_error(self, msg: PredictionError) -> None:
         t = stamp_s(msg)

@@ -45,7 +45,7 @@ class ExpertNode(Node):
             self._init_tracking(model_dir)
         else:
             raise SagtwinError(f"mode must be tracking or simulation, got {self.mode!r}")
-        self.create_timer(1.0, self._diag_tick)
+        c.wall_timer(self, 1.0, self._diag_tick)
 
     # ---- y^LIM -----------------------------------------------------------------------------------
     def _check_limits(self, lim: np.ndarray) -> str:
@@ -100,7 +100,7 @@ class ExpertNode(Node):
         self.create_subscription(ControlledVariables, c.CV, self._on_cv, c.QOS_STREAM)
         self.create_subscription(ManipulatedVariables, c.MV, self._on_mv, c.QOS_STREAM)
         self.ready = c.GraphReady(self, self.wait_for)
-        self._start_timer = self.create_timer(0.05, self._try_start)
+        self._start_timer = c.wall_timer(self, 0.05, self._try_start)
 
     def _t(self, i: int) -> float:
         return self.start.t0_s + i * self.start.dt_s

@@ -120,7 +120,7 @@ class NarxPlantNode(Node):
         else:
             raise SagtwinError(f"mode must be tracking or simulation, got {self.mode!r}")
         self._publish_info("loaded")
-        self.create_timer(1.0, self._diag_tick)
+        c.wall_timer(self, 1.0, self._diag_tick)
 
     # ================================================================== simulation
     def _init_simulation(self, steps: int) -> None:
@@ -212,7 +212,7 @@ class NarxPlantNode(Node):
         self.create_subscription(ProcessSample, c.SAMPLE, self._on_sample, c.QOS_STREAM)
         self.create_subscription(DetectorStatus, c.DETECTOR_STATUS, self._on_status, c.QOS_STREAM)
         self.create_service(Retrain, c.RETRAIN_SERVICE, self._on_retrain)
-        self.create_timer(0.005, self._drain)
+        c.wall_timer(self, 0.005, self._drain)
 
     @property
     def version(self) -> int:

@@ -85,8 +85,8 @@ class ProcessNode(Node):
         self._done_at: float | None = None
         self._last_lim: np.ndarray | None = None
         self.ready = c.GraphReady(self, p["wait_for"], p["start_timeout_s"])
-        self.create_timer(0.002, self._tick)
-        self.create_timer(1.0, self._diag_tick)
+        c.wall_timer(self, 0.002, self._tick)
+        c.wall_timer(self, 1.0, self._diag_tick)
 
     # ---- acknowledgements (flow control at rate 0) ------------------------------------------
     def _on_ack(self, msg: PredictionError) -> None:

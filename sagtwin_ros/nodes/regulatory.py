@@ -55,7 +55,7 @@ class RegulatoryNode(Node):
             self.create_subscription(ProcessSample, c.SAMPLE, self._on_sample, c.QOS_STREAM)
         else:
             raise SagtwinError(f"mode must be tracking or simulation, got {self.mode!r}")
-        self.create_timer(1.0, self._diag_tick)
+        c.wall_timer(self, 1.0, self._diag_tick)
 
     # ---- simulation ------------------------------------------------------------------------------
     def _on_setpoints(self, msg: Setpoints) -> None:

@@ -1,0 +1,98 @@
+<?xml version="1.0"?>
+<!--
+  The sagtwin_ros graph. Works with `ros2 launch sagtwin_ros sagtwin.launch.xml mode:=simulation`
+  on a full ROS 2 install and with the project's own launcher (`sagtwin launch`), which reads
+  the same file.
+
+  tracking   : process (the simulated mill, or replace it by a DCS bridge / a bag replay) ->
+               expert, regulatory, narx_plant (forecast + prediction errors) -> detector ->
+               retrain service of narx_plant. Ends when the process has published its span.
+  simulation : expert -> regulatory -> narx_plant -> expert, on their own topics, from instant
+               start_index of the test set, for `hours` of plant time. Ends with narx_plant.
+  Every run is recorded by the recorder to bag_dir/sagtwin_<start UTC>_<mode>.mcap.
+-->
+<launch>
+  <arg name="mode" default="tracking" description="tracking or simulation">
+    <choice value="tracking"/>
+    <choice value="simulation"/>
+  </arg>
+  <arg name="namespace" default="sag" description="namespace of every topic and node"/>
+  <arg name="model_dir" default="runs/default/model" description="model directory (sagtwin identify)"/>
+  <arg name="dataset" default="runs/default/dataset" description="data set (sagtwin prepare)"/>
+  <arg name="scenario" default="nominal" description="tracking: scenario applied by the process"/>
+  <arg name="source" default="dataset" description="tracking: dataset or simulation (raw 5-s samples)"/>
+  <arg name="hours" default="24.0" description="plant hours to run"/>
+  <arg name="rate" default="0.0" description="x real time (0 = as fast as the graph takes it)"/>
+  <arg name="onset_fraction" default="0.25" description="scenario onset, fraction of the run"/>
+  <arg name="bag_dir" default="bags" description="where the recorder writes its MCAP"/>
+  <arg name="respawn" default="false" description="respawn a crashed twin node"/>
+  <arg name="params_file" default="$(find-pkg-share sagtwin_ros)/config/nodes.yaml"
+       description="ROS parameters of the nodes"/>
+
+  <group>
+    <push-ros-namespace namespace="$(var namespace)"/>
+
+    <node pkg="sagtwin_ros" exec="recorder" name="recorder" output="screen">
+      <param from="$(var params_file)"/>
+      <param name="output_dir" value="$(var bag_dir)"/>
+      <param name="mode" value="$(var mode)"/>
+    </node>
+
+    <node pkg="sagtwin_ros" exec="expert" name="expert" output="screen" respawn="$(var respawn)">
+      <param from="$(var params_file)"/>
+      <param name="mode" value="$(var mode)"/>
+      <param name="model_dir" value="$(var model_dir)"/>
+      <param name="dataset" value="$(var dataset)"/>
+      <param name="hours" value="$(var hours)"/>
+      <param name="wait_for" value="[regulatory, narx_plant, recorder]"/>
+      <param name="use_sim_time" value="true"/>
+    </node>
+
+    <node pkg="sagtwin_ros" exec="regulatory" name="regulatory" output="screen" respawn="$(var respawn)">
+      <param from="$(var params_file)"/>
+      <param name="mode" value="$(var mode)"/>
+      <param name="model_dir" value="$(var model_dir)"/>
+      <param name="dataset" value="$(var dataset)"/>
+      <param name="hours" value="$(var hours)"/>
+      <param name="use_sim_time" value="true"/>
+    </node>
+
+    <node pkg="sagtwin_ros" exec="narx_plant" name="narx_plant" output="screen"
+          respawn="$(var respawn)" if="$(equals $(var mode) tracking)">
+      <param from="$(var params_file)"/>
+      <param name="mode" value="tracking"/>
+      <param name="model_dir" value="$(var model_dir)"/>
+      <param name="use_sim_time" value="true"/>
+    </node>
+
+    <node pkg="sagtwin_ros" exec="narx_plant" name="narx_plant" output="screen" on_exit="shutdown"
+          if="$(equals $(var mode) simulation)">
+      <param from="$(var params_file)"/>
+      <param name="mode" value="simulation"/>
+      <param name="model_dir" value="$(var model_dir)"/>
+      <param name="dataset" value="$(var dataset)"/>
+      <param name="hours" value="$(var hours)"/>
+      <param name="rate" value="$(var rate)"/>
+    </node>
+
+    <node pkg="sagtwin_ros" exec="detector" name="detector" output="screen" respawn="$(var respawn)"
+          if="$(equals $(var mode) tracking)">
+      <param from="$(var params_file)"/>
+      <param name="model_dir" value="$(var model_dir)"/>
+      <param name="dataset" value="$(var dataset)"/>
+      <param name="use_sim_time" value="true"/>
+    </node>
+
+    <node pkg="sagtwin_ros" exec="process" name="process" output="screen" on_exit="shutdown"
+          if="$(equals $(var mode) tracking)">
+      <param from="$(var params_file)"/>
+      <param name="source" value="$(var source)"/>
+      <param name="dataset" value="$(var dataset)"/>
+      <param name="scenario" value="$(var scenario)"/>
+      <param name="hours" value="$(var hours)"/>
+      <param name="rate" value="$(var rate)"/>
+      <param name="onset_fraction" value="$(var onset_fraction)"/>
+      <param name="wait_for" value="[narx_plant, detector, expert, regulatory, recorder]"/>
+    </node>
+  </group>
+</launch>

@@ -1,0 +1,250 @@
+"""Run all nodes of a launch in ONE process, on one executor (``sagtwin launch --composed``).
+
+Each node class is looked up in the node registry (``exec -> "module:Class"``, i.e.
+:data:`sagtwin_ros.nodes.NODES` plus any extra entries) and created as
+``Class(context=ctx, cli_args=spec.ros_args(), use_global_arguments=False)``, so every node gets
+its own name, namespace, parameters and remappings exactly as it would as a separate process,
+and the process's own command line reaches none of them.
+
+Executor: a :class:`rclpy.executors.MultiThreadedExecutor` with one thread per node (at least 2).
+Every node keeps its default mutually exclusive callback group, so a node's callbacks run one at
+a time, exactly as in its own single-threaded process, while a long callback of one node (a
+forecast, a retraining step) does not stall the others' timers and subscriptions as it would on a
+single-threaded executor. Numerical code (numpy, torch) releases the GIL, so the threads do
+overlap on a multi-core machine.
+
+Ending: SIGINT/SIGTERM (or :meth:`ComposedLaunch.shutdown`) stops the launch cleanly: the
+executor is shut down, every node closed (its ``close()`` method, if it has one, as its own
+``main()`` calls it) and destroyed, and the context shut down. A node that sets
+``finished = True`` leaves the executor (like a process that exits 0; it is destroyed at teardown,
+when none of its callbacks can still be running); if it is a ``shutdown_on_exit`` node the whole
+launch ends. The launch also ends when no node is left. An exception raised by a
+callback ends the launch with status 1. ``respawn`` does not apply (there is one process).
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import signal
+import sys
+import threading
+import traceback
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, TextIO
+
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.launcher.launch_file import NodeSpec
+from sagtwin_ros.launcher.supervisor import SupervisorEvent, registry_entry, unique_labels
+
+
+def load_node_class(spec: NodeSpec, registry: Mapping[str, str] | None = None) -> type:
+    """Import the node class registered for ``spec.executable`` (one-line error if impossible)."""
+    where = f"{spec.source}: " if spec.source else ""
+    entry = registry_entry(spec.executable, registry)
+    if entry is None:
+        raise SagtwinError(
+            f"{where}exec '{spec.executable}' has no node class in the registry; cannot compose it"
+        )
+    module_name, _, class_name = entry.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise SagtwinError(
+            f"{where}cannot import {module_name} for exec '{spec.executable}': {exc}"
+        ) from None
+    cls = getattr(module, class_name, None)
+    if not isinstance(cls, type):
+        raise SagtwinError(f"{where}{module_name} has no class {class_name!r} (exec '{spec.executable}')")
+    return cls
+
+
+class ComposedLaunch:
+    """All :class:`NodeSpec` nodes in this process, on one multi-threaded executor.
+
+    Parameters
+    ----------
+    specs:
+        The nodes to compose.
+    registry:
+        Extra ``exec -> "module:Class"`` entries (over :data:`sagtwin_ros.nodes.NODES`).
+    poll_s:
+        How often (seconds) ``finished`` flags and stop requests are checked.
+    on_event:
+        Called with every :class:`~sagtwin_ros.launcher.supervisor.SupervisorEvent` (``started``,
+        ``exited`` with code 0 for a finished or destroyed node, ``shutdown``); also kept in
+        :attr:`events`. ``pid`` is this process's PID.
+    out:
+        Where ``[launch]`` lines go (default ``sys.stdout``).
+    """
+
+    def __init__(
+        self,
+        specs: Sequence[NodeSpec],
+        *,
+        registry: Mapping[str, str] | None = None,
+        poll_s: float = 0.1,
+        on_event: Callable[[SupervisorEvent], None] | None = None,
+        out: TextIO | None = None,
+    ) -> None:
+        self.specs = list(specs)
+        self.poll_s = poll_s
+        self.on_event = on_event
+        self.out = out
+        self.events: list[SupervisorEvent] = []
+        self._classes = [load_node_class(spec, registry) for spec in self.specs]
+        self._labels = unique_labels(self.specs)
+        self._stop_reason = ""
+        self._stop = threading.Event()
+        self._signalled = False
+        self._retired: set[int] = set()
+
+    def shutdown(self, reason: str = "shutdown requested") -> None:
+        """Ask :meth:`run` to stop (thread-safe)."""
+        if not self._stop_reason:
+            self._stop_reason = reason
+        self._stop.set()
+
+    def _say(self, text: str) -> None:
+        stream = self.out if self.out is not None else sys.stdout
+        stream.write(f"[launch] {text}\n")
+        stream.flush()
+
+    def _emit(self, event: SupervisorEvent) -> None:
+        self.events.append(event)
+        if self.on_event is not None:
+            self.on_event(event)
+
+    def _on_signal(self, signum: int, frame: object) -> None:
+        # Only flags: no locks here (an Event.set() could deadlock against the main thread).
+        if not self._stop_reason:
+            self._stop_reason = f"{signal.Signals(signum).name} received"
+        self._signalled = True
+
+    def run(self, *, install_signal_handlers: bool = True) -> int:
+        """Create the nodes, spin until the launch ends, tear everything down; return 0 or 1."""
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+
+        self._signalled = False
+        self._retired = set()
+        handlers: dict[int, Any] = {}
+        pid = os.getpid()
+        ctx = Context()
+        rclpy.init(args=["sagtwin-launch"], context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+        nodes: dict[int, Any] = {}  # index -> node
+        executor: MultiThreadedExecutor | None = None
+        status = 0
+        try:
+            if install_signal_handlers and threading.current_thread() is threading.main_thread():
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    handlers[sig] = signal.signal(sig, self._on_signal)
+            if any(spec.respawn for spec in self.specs):
+                self._say("composed: respawn is ignored (all nodes share one process)")
+            for i, (spec, cls) in enumerate(zip(self.specs, self._classes)):
+                try:
+                    nodes[i] = cls(context=ctx, cli_args=spec.ros_args(), use_global_arguments=False)
+                except SagtwinError as exc:
+                    raise SagtwinError(f"node {self._labels[i]}: {exc}") from None
+                except Exception as exc:  # noqa: BLE001 - report which node failed, on one line
+                    first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+                    raise SagtwinError(
+                        f"{spec.source or self._labels[i]}: creating node {self._labels[i]} failed: "
+                        f"{type(exc).__name__}: {first}"
+                    ) from None
+                self._say(f"started {self._labels[i]} (exec {spec.executable}, composed in pid {pid})")
+                self._emit(SupervisorEvent("started", self._labels[i], pid=pid))
+            executor = MultiThreadedExecutor(num_threads=max(2, len(nodes)), context=ctx)
+            for node in nodes.values():
+                executor.add_node(node)
+            status = self._spin(executor, nodes, pid)
+        finally:
+            reason = self._stop_reason or "stopping"
+            self._emit(SupervisorEvent("shutdown", "launch", pid=pid, detail=reason))
+            if len(nodes) > len(self._retired):
+                self._say(f"{reason}: stopping {len(nodes) - len(self._retired)} composed node(s)")
+            if executor is not None:
+                # Spinning has stopped; let the callbacks in flight finish before the executor and
+                # the nodes are torn down under them.
+                if not _drain(executor, timeout_s=10.0):
+                    self._say("composed: a callback was still running 10 s after the stop")
+                executor.shutdown(timeout_sec=0.0)
+            for i, node in list(nodes.items()):
+                try:
+                    close = getattr(node, "close", None)
+                    if callable(close):
+                        close()  # as the node's own main() does before destroy_node()
+                    node.destroy_node()
+                except Exception as exc:  # noqa: BLE001 - keep tearing down the others
+                    self._say(f"{self._labels[i]}: close/destroy failed: {type(exc).__name__}: {exc}")
+                    status = 1
+                if i not in self._retired:
+                    self._emit(SupervisorEvent("exited", self._labels[i], pid=pid, code=0))
+            ctx.try_shutdown()
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
+        self._say(f"launch ended ({self._stop_reason or 'stopped'}); exit status {status}")
+        return status
+
+    def _spin(self, executor: Any, nodes: dict[int, Any], pid: int) -> int:
+        while not (self._stop.is_set() or self._signalled):
+            try:
+                executor.spin_once(timeout_sec=self.poll_s)
+            except Exception as exc:  # noqa: BLE001 - a node's callback raised
+                traceback.print_exc(file=sys.stderr)
+                self._say(
+                    f"a composed node's callback raised {type(exc).__name__}: {exc}; stopping the launch"
+                )
+                self.shutdown("callback exception")
+                return 1
+            for i, node in list(nodes.items()):
+                if i in self._retired or not getattr(node, "finished", False):
+                    continue
+                spec, label = self.specs[i], self._labels[i]
+                # Out of the executor now; destroyed at teardown, once no callback can be in flight.
+                executor.remove_node(node)
+                self._retired.add(i)
+                self._emit(SupervisorEvent("exited", label, pid=pid, code=0))
+                if spec.shutdown_on_exit:
+                    self._say(f"{label} finished; on_exit=shutdown: stopping the launch")
+                    self.shutdown(f"{label} finished")
+                    return 0
+                self._say(f"{label} finished")
+            if len(self._retired) == len(nodes):
+                self.shutdown("all nodes have finished")
+        return 0
+
+
+def _drain(executor: Any, timeout_s: float) -> bool:
+    """Wait (bounded) until no callback of a MultiThreadedExecutor is queued or running.
+
+    rclpy Jazzy's ``MultiThreadedExecutor.shutdown`` returns without waiting for the callbacks
+    already handed to its thread pool (including the wake-up task of its own guard condition,
+    which it destroys); destroying entities under them makes those callbacks fail with "cannot
+    use Destroyable because destruction was requested". So its pool (the ``_executor``
+    attribute, a :class:`concurrent.futures.ThreadPoolExecutor`) is shut down first, while
+    the nodes still exist: callbacks already queued run to completion (cancelling them would leave
+    never-awaited coroutines), and no new ones are accepted.
+    """
+    pool = getattr(executor, "_executor", None)
+    if pool is None or not hasattr(pool, "shutdown"):
+        return True
+    waiter = threading.Thread(target=lambda: pool.shutdown(wait=True), daemon=True)
+    waiter.start()
+    waiter.join(timeout_s)
+    return not waiter.is_alive()
+
+
+def run_composed(
+    specs: Sequence[NodeSpec],
+    *,
+    registry: Mapping[str, str] | None = None,
+    install_signal_handlers: bool = True,
+    **kwargs: Any,
+) -> int:
+    """Run ``specs`` composed in this process (see :class:`ComposedLaunch`); return 0 or 1."""
+    return ComposedLaunch(specs, registry=registry, **kwargs).run(
+        install_signal_handlers=install_signal_handlers
+    )

@@ -1,0 +1,88 @@
+"""A small real rclpy node for the launcher tests (not a test module itself).
+
+It publishes a JSON counter on ``counter`` (a relative topic, so namespaces and remaps apply) every
+``period_s`` seconds: ``{"node": fqn, "pid": ..., "count": n, "label": ..., "gain": ...,
+"ints": [...]}``, so a test can see which process sent it and which parameter values reached it.
+
+Parameters: ``period_s`` (float), ``label`` (string), ``gain`` (float), ``ints`` (integer array),
+``crash_after_s`` (float, 0 = never: a callback then raises, so the process exits 1 with a
+traceback), ``finish_after_s`` (float, 0 = never: sets ``finished = True`` and, run as a process,
+exits 0).
+
+Follows the node contract of the project: the class forwards ``**kwargs`` to
+:class:`rclpy.node.Node` (so the launcher can compose it) and ``main(args=None) -> int``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from std_msgs.msg import String
+
+
+class FixtureNode(Node):
+    """Counter publisher with optional planned crash or finish."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("launch_fixture", **kwargs)
+        self.period_s = float(self.declare_parameter("period_s", 0.1).value)
+        self.label = str(self.declare_parameter("label", "").value)
+        self.gain = float(self.declare_parameter("gain", 1.0).value)
+        self.ints = list(self.declare_parameter("ints", [0]).value)
+        self.crash_after_s = float(self.declare_parameter("crash_after_s", 0.0).value)
+        self.finish_after_s = float(self.declare_parameter("finish_after_s", 0.0).value)
+        self.finished = False
+        self.count = 0
+        self.t0 = time.monotonic()
+        self.pub = self.create_publisher(String, "counter", 10)
+        self.timer = self.create_timer(self.period_s, self._tick)
+
+    def _tick(self) -> None:
+        if self.finished:
+            return
+        elapsed = time.monotonic() - self.t0
+        if self.crash_after_s > 0 and elapsed >= self.crash_after_s:
+            print(f"fixture {self.get_name()}: about to crash", file=sys.stderr, flush=True)
+            raise RuntimeError("fixture crash on purpose")
+        if self.finish_after_s > 0 and elapsed >= self.finish_after_s:
+            self.get_logger().info("finished")
+            self.finished = True
+            return
+        payload = {
+            "node": self.get_fully_qualified_name(),
+            "pid": os.getpid(),
+            "count": self.count,
+            "label": self.label,
+            "gain": self.gain,
+            "ints": self.ints,
+        }
+        self.pub.publish(String(data=json.dumps(payload)))
+        self.count += 1
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run one FixtureNode until it finishes or the process gets SIGINT/SIGTERM."""
+    rclpy.init(args=args)
+    node = FixtureNode()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        while rclpy.ok() and not node.finished:
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,658 @@
+"""The launcher: launch-file parsing, process supervision and composed mode (real processes, DDS).
+
+The supervision tests start the small real node in ``tests/launch_fixture_node.py`` (registered
+through the ``registry`` argument, found by the children through ``PYTHONPATH``) and watch its
+counter topic from a listener node in this process.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.launcher import parse_launch_arguments, parse_launch_file, render_param_value, run_launch
+from sagtwin_ros.launcher.launch_file import find_package_share, list_launch_arguments, safe_eval
+from sagtwin_ros.launcher.supervisor import Supervisor
+
+TESTS_DIR = Path(__file__).resolve().parent
+REPO_ROOT = TESTS_DIR.parent
+REGISTRY = {"launch_fixture_node": "launch_fixture_node:FixtureNode"}
+CLEAN_CODES = {0, -signal.SIGINT, -signal.SIGTERM}
+
+
+def write(tmp_path: Path, name: str, text: str) -> Path:
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text).lstrip(), encoding="utf-8")
+    return path
+
+
+def child_env() -> dict[str, str]:
+    """This process's environment (ROS_DOMAIN_ID of the module included) + the fixture on the path."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(TESTS_DIR), env.get("PYTHONPATH", "")) if p)
+    return env
+
+
+class Lines:
+    """A text stream that keeps what the launcher writes (its ``out=``)."""
+
+    def __init__(self) -> None:
+        self.parts: list[str] = []
+
+    def write(self, text: str) -> None:
+        self.parts.append(text)
+
+    def flush(self) -> None:
+        pass
+
+    @property
+    def text(self) -> str:
+        return "".join(self.parts)
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+# ---------------------------------------------------------------------------------------------
+# Parsing (no ROS)
+
+PARAMS_YAML = """
+/**:
+  ros__parameters:
+    label: from-file
+    ints: [4, 5, 6]
+"""
+
+FULL_LAUNCH = """
+<launch>
+  <arg name="mode" default="simulation" description="simulation or tracking">
+    <choice value="simulation"/>
+    <choice value="tracking"/>
+  </arg>
+  <arg name="hours" default="2.0"/>
+  <arg name="params" default="$(dirname)/p.yaml"/>
+  <let name="topic" value="ticks_$(var mode)"/>
+  <group>
+    <push-ros-namespace namespace="mill1"/>
+    <node pkg="sagtwin_ros" exec="process" name="process" output="screen" on_exit="shutdown">
+      <param from="$(var params)"/>
+      <param name="hours" value="$(var hours)"/>
+      <param name="count" value="3"/>
+      <param name="flag" value="true"/>
+      <param name="text" value="'1'"/>
+      <param name="word" value="it's"/>
+      <param name="floats" value="[1.0, 2.5]"/>
+      <param name="names" value="a;b" value-sep=";"/>
+      <param name="mode" value="$(var mode)"/>
+      <param name="group">
+        <param name="inner" value="7"/>
+      </param>
+      <remap from="counter" to="$(var topic)"/>
+    </node>
+    <node pkg="sagtwin_ros" exec="narx_plant" name="twin" namespace="twin"
+          if="$(eval &quot;'$(var mode)' == 'tracking'&quot;)"/>
+    <node pkg="sagtwin_ros" exec="expert" name="sim_expert" namespace="/abs"
+          unless="$(eval '\\'$(var mode)\\' == \\'tracking\\'')" respawn="true" respawn_delay="1.5"/>
+  </group>
+  <node pkg="sagtwin_ros" exec="detector" if="$(equals $(var mode) tracking)"/>
+</launch>
+"""
+
+
+@pytest.fixture
+def full_launch(tmp_path: Path) -> Path:
+    write(tmp_path, "p.yaml", PARAMS_YAML)
+    return write(tmp_path, "full.launch.xml", FULL_LAUNCH)
+
+
+def test_parse_defaults_namespaces_params_and_ros_args(full_launch: Path) -> None:
+    specs = parse_launch_file(full_launch)
+    assert [(s.executable, s.name, s.namespace) for s in specs] == [
+        ("process", "process", "/mill1"),
+        ("expert", "sim_expert", "/abs"),
+    ]
+    proc, expert = specs
+    params_file = str(full_launch.parent / "p.yaml")
+    assert proc.params_files == [params_file]
+    assert proc.params == {
+        "hours": 2.0,
+        "count": 3,
+        "flag": True,
+        "text": "1",
+        "word": "it's",
+        "floats": [1.0, 2.5],
+        "names": ["a", "b"],
+        "mode": "simulation",
+        "group.inner": 7,
+    }
+    assert proc.remaps == [("counter", "ticks_simulation")]
+    assert proc.shutdown_on_exit and not proc.respawn and proc.output == "screen"
+    assert expert.respawn and expert.respawn_delay_s == 1.5 and not expert.shutdown_on_exit
+    expert_line = 1 + full_launch.read_text().splitlines().index(
+        '    <node pkg="sagtwin_ros" exec="expert" name="sim_expert" namespace="/abs"'
+    )
+    assert expert.output == "log" and expert.source == f"{full_launch}:{expert_line}"
+    assert proc.ros_args() == [
+        "--ros-args",
+        "-r", "__node:=process",
+        "-r", "__ns:=/mill1",
+        "--params-file", params_file,
+        "-p", "hours:=2.0",
+        "-p", "count:=3",
+        "-p", "flag:=true",
+        "-p", "text:='1'",
+        "-p", "word:='it''s'",
+        "-p", "floats:=[1.0, 2.5]",
+        "-p", "names:=['a', 'b']",
+        "-p", "mode:='simulation'",
+        "-p", "group.inner:=7",
+        "-r", "counter:=ticks_simulation",
+    ]  # fmt: skip
+
+
+def test_parse_overrides_select_other_branch(full_launch: Path) -> None:
+    specs = parse_launch_file(full_launch, {"mode": "tracking", "hours": "5"})
+    assert [(s.executable, s.name, s.namespace) for s in specs] == [
+        ("process", "process", "/mill1"),
+        ("narx_plant", "twin", "/mill1/twin"),
+        ("detector", None, "/"),
+    ]
+    assert specs[0].params["hours"] == 5 and specs[0].params["mode"] == "tracking"
+    assert specs[0].remaps == [("counter", "ticks_tracking")]
+    assert specs[2].ros_args() == ["--ros-args"] and specs[2].label == "detector"
+
+
+def test_env_find_pkg_share_and_argument_listing(tmp_path: Path) -> None:
+    path = write(
+        tmp_path,
+        "env.launch.xml",
+        """
+        <launch>
+          <arg name="who" description="a name"/>
+          <node pkg="sagtwin_ros" exec="recorder" name="$(var who)">
+            <param name="home" value="$(env SAGTWIN_LAUNCH_TEST_HOME /nowhere)"/>
+            <param name="set" value="$(env SAGTWIN_LAUNCH_TEST_SET)"/>
+            <param name="opt" value="x$(optenv SAGTWIN_LAUNCH_TEST_UNSET)y"/>
+            <param name="share" value="$(find-pkg-share sagtwin_ros)"/>
+            <param name="here" value="$(dirname)"/>
+          </node>
+        </launch>
+        """,
+    )
+    env = {"SAGTWIN_LAUNCH_TEST_SET": "42"}
+    (spec,) = parse_launch_file(path, {"who": "rec"}, env=env)
+    assert spec.name == "rec"
+    assert spec.params == {
+        "home": "/nowhere",
+        "set": 42,
+        "opt": "xy",
+        "share": str(REPO_ROOT),
+        "here": str(tmp_path),
+    }
+    assert find_package_share("sagtwin_ros") == REPO_ROOT  # the checkout, so config/ edits are used
+    (arg,) = list_launch_arguments(path)
+    assert (arg.name, arg.default, arg.description) == ("who", None, "a name")
+    assert parse_launch_arguments(["a:=1", "b:=x:=y", "c:="]) == {"a": "1", "b": "x:=y", "c": ""}
+
+
+def test_safe_eval() -> None:
+    assert safe_eval("'tracking' == 'tracking'") == "True"
+    assert safe_eval("'a' != 'a' or 2 >= 3") == "False"
+    assert safe_eval("3600 * 2.5") == "9000.0"
+    assert safe_eval("'x' in ('x', 'y') and not False") == "True"
+    assert safe_eval("'on' if 1 < 2 else 'off'") == "on"
+    assert safe_eval("float('2')") == "2.0" and safe_eval("max(3, int('4'))") == "4"
+    bad_ones = ("__import__('os').system('true')", "open('/etc/passwd')", "'a' * 10**9", "x", "(1).real")
+    for bad in (*bad_ones, "float(x=1)", "print('x')", "float('nope')"):
+        with pytest.raises(SagtwinError):
+            safe_eval(bad)
+
+
+BAD_LAUNCH_FILES = {
+    "unknown element": ('<launch><include file="x.xml"/></launch>', "<include> is an unsupported element"),
+    "unknown attribute": (
+        '<launch><node pkg="p" exec="e" machine="m"/></launch>',
+        "unsupported attribute 'machine'",
+    ),
+    "group ns is ROS 1": ('<launch><group ns="a"/></launch>', "unsupported attribute 'ns'"),
+    "missing required arg": (
+        '<launch>\n<arg name="need"/>\n</launch>',
+        "missing required launch argument 'need'",
+    ),
+    "unknown var": ('<launch><node pkg="p" exec="e" name="$(var nope)"/></launch>', "no launch argument"),
+    "unclosed substitution": ('<launch><node pkg="p" exec="$(var x"/></launch>', "unclosed"),
+    "unsupported substitution": ('<launch><node pkg="p" exec="$(command ls)"/></launch>', "$(command)"),
+    "unsafe eval": (
+        '<launch><node pkg="p" exec="e" if="$(eval \'__import__(&quot;os&quot;)\')"/></launch>',
+        "$(eval) only supports",
+    ),
+    "bad condition": ('<launch><node pkg="p" exec="e" if="maybe"/></launch>', "expected true/false"),
+    "bad choice": (
+        '<launch><arg name="m" default="x"><choice value="a"/></arg></launch>',
+        "is not one of a",
+    ),
+    "missing params file": (
+        '<launch><node pkg="p" exec="e"><param from="/no/such/file.yaml"/></node></launch>',
+        "parameters file not found",
+    ),
+    "bad on_exit": ('<launch><node pkg="p" exec="e" on_exit="restart"/></launch>', "only 'shutdown'"),
+    "bad node name": ('<launch><node pkg="p" exec="e" name="a-b"/></launch>', "invalid ROS node name"),
+    "mixed list": (
+        '<launch><node pkg="p" exec="e"><param name="x" value="[1, true]"/></node></launch>',
+        "mixes types",
+    ),
+    "invalid xml": ("<launch><node></launch>", "invalid XML"),
+    "wrong root": ("<robot/>", "root element must be <launch>"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_LAUNCH_FILES))
+def test_bad_launch_files_give_one_line_errors(tmp_path: Path, case: str) -> None:
+    text, expected = BAD_LAUNCH_FILES[case]
+    path = write(tmp_path, "bad.launch.xml", text)
+    with pytest.raises(SagtwinError) as info:
+        parse_launch_file(path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert expected in message
+    assert f"{path}:" in message
+
+
+def test_unknown_launch_argument_is_rejected(full_launch: Path) -> None:
+    with pytest.raises(
+        SagtwinError, match=r"unknown launch argument\(s\) hourz .*declared: hours, mode, params"
+    ):
+        parse_launch_file(full_launch, {"hourz": "3"})
+
+
+def test_rendered_params_reach_rcl_with_their_types(tmp_path: Path) -> None:
+    """Every rendered value is parsed back by rcl with the intended type."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    values = {
+        "i": 3,
+        "f": 2.0,
+        "big": 1e20,
+        "b": False,
+        "s_num": "1",
+        "s_bool": "true",
+        "s_quote": "it's a 'test' # not a comment",
+        "s_empty": "",
+        "li": [1, -2],
+        "lf": [0.5, 1.0],
+        "lb": [True, False],
+        "ls": ["x", "2"],
+    }
+    expected_types = {
+        "i": Parameter.Type.INTEGER,
+        "f": Parameter.Type.DOUBLE,
+        "big": Parameter.Type.DOUBLE,
+        "b": Parameter.Type.BOOL,
+        "li": Parameter.Type.INTEGER_ARRAY,
+        "lf": Parameter.Type.DOUBLE_ARRAY,
+        "lb": Parameter.Type.BOOL_ARRAY,
+        "ls": Parameter.Type.STRING_ARRAY,
+    }
+    args = ["--ros-args"]
+    for key, value in values.items():
+        args += ["-p", f"{key}:={render_param_value(value)}"]
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        node = Node(
+            "render_check",
+            context=ctx,
+            cli_args=args,
+            use_global_arguments=False,
+            automatically_declare_parameters_from_overrides=True,
+        )
+        for key, value in values.items():
+            param = node.get_parameter(key)
+            assert param.type_ == expected_types.get(key, Parameter.Type.STRING), key
+            assert list(param.value) == value if isinstance(value, list) else param.value == value, key
+        node.destroy_node()
+    finally:
+        ctx.try_shutdown()
+
+
+# ---------------------------------------------------------------------------------------------
+# Real processes and DDS
+
+
+class Listener:
+    """A node in this process that collects the fixture's JSON counter messages by topic."""
+
+    def __init__(self, topics: list[str]) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+        from std_msgs.msg import String
+
+        self.ctx = Context()
+        rclpy.init(context=self.ctx)
+        self.node = Node("launcher_test_listener", context=self.ctx)
+        self.messages: list[tuple[str, dict]] = []
+        self._lock = threading.Lock()
+        for topic in topics:
+            self.node.create_subscription(String, topic, lambda m, t=topic: self._on(t, m.data), 10)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _on(self, topic: str, data: str) -> None:
+        with self._lock:
+            self.messages.append((topic, json.loads(data)))
+
+    def _spin(self) -> None:
+        while not self._stop.is_set() and self.ctx.ok():
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def on(self, topic: str) -> list[dict]:
+        with self._lock:
+            return [m for t, m in self.messages if t == topic]
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate():
+                return True
+            time.sleep(0.05)
+        return predicate()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.ctx.try_shutdown()
+
+
+@pytest.fixture
+def listener_factory():
+    made: list[Listener] = []
+
+    def make(topics: list[str]) -> Listener:
+        made.append(Listener(topics))
+        return made[-1]
+
+    yield make
+    for listener in made:
+        listener.close()
+
+
+TWO_TICKERS = """
+<launch>
+  <arg name="gain" default="1.5"/>
+  <group>
+    <push-ros-namespace namespace="plant"/>
+    <node pkg="sagtwin_ros" exec="launch_fixture_node" name="ticker" output="screen">
+      <param from="$(dirname)/p.yaml"/>
+      <param name="gain" value="$(var gain)"/>
+    </node>
+  </group>
+  <node pkg="sagtwin_ros" exec="launch_fixture_node" name="other">
+    <remap from="counter" to="other_counter"/>
+  </node>
+</launch>
+"""
+
+
+def test_supervisor_runs_processes_params_reach_and_shutdown_is_clean(tmp_path, listener_factory) -> None:
+    write(tmp_path, "p.yaml", PARAMS_YAML)
+    specs = parse_launch_file(write(tmp_path, "two.launch.xml", TWO_TICKERS), {"gain": "0.25"})
+    listener = listener_factory(["/plant/counter", "/other_counter"])
+    log_dir = tmp_path / "logs"
+    sup = Supervisor(specs, env=child_env(), registry=REGISTRY, log_dir=log_dir, sigint_timeout_s=8.0)
+    result: list[int] = []
+    thread = threading.Thread(target=lambda: result.append(sup.run()), daemon=True)
+    thread.start()
+    try:
+        assert listener.wait_for(lambda: listener.on("/plant/counter") and listener.on("/other_counter"), 30)
+        pids = sup.pids()
+        assert set(pids) == {"plant/ticker", "other"}
+    finally:
+        sup.shutdown()
+        thread.join(timeout=30)
+    assert result == [0]
+    ticker = listener.on("/plant/counter")[-1]
+    assert ticker["node"] == "/plant/ticker" and ticker["pid"] == pids["plant/ticker"]
+    assert ticker["label"] == "from-file" and ticker["ints"] == [4, 5, 6] and ticker["gain"] == 0.25
+    assert listener.on("/other_counter")[-1]["node"] == "/other"
+    kinds = [(e.kind, e.name) for e in sup.events]
+    assert kinds[:2] == [("started", "plant/ticker"), ("started", "other")]
+    exits = {e.name: e.code for e in sup.events if e.kind == "exited"}
+    assert set(exits) == {"plant/ticker", "other"} and set(exits.values()) <= CLEAN_CODES
+    assert not any(pid_alive(pid) for pid in pids.values())
+    assert "=== " in (log_dir / "plant.ticker.log").read_text()
+
+
+def test_shutdown_on_exit_node_finishing_ends_the_launch(tmp_path) -> None:
+    path = write(
+        tmp_path,
+        "finish.launch.xml",
+        """
+        <launch>
+          <node pkg="sagtwin_ros" exec="launch_fixture_node" name="runner"/>
+          <node pkg="sagtwin_ros" exec="launch_fixture_node" name="finisher" on_exit="shutdown">
+            <param name="finish_after_s" value="1.0"/>
+          </node>
+        </launch>
+        """,
+    )
+    sup = Supervisor(parse_launch_file(path), env=child_env(), registry=REGISTRY)
+    t0 = time.monotonic()
+    assert sup.run() == 0
+    assert time.monotonic() - t0 < 30
+    exits = [(e.name, e.code) for e in sup.events if e.kind == "exited"]
+    assert exits[0] == ("finisher", 0)
+    assert exits[1][0] == "runner" and exits[1][1] in CLEAN_CODES
+    order = [(e.kind, e.name) for e in sup.events if e.kind in ("exited", "shutdown")]
+    assert order == [("exited", "finisher"), ("shutdown", "launch"), ("exited", "runner")]
+    assert next(e for e in sup.events if e.kind == "shutdown").detail == "finisher exited"
+
+
+def test_respawn_cap_gives_up_and_fails(tmp_path) -> None:
+    path = write(
+        tmp_path,
+        "cap.launch.xml",
+        '<launch><node pkg="sagtwin_ros" exec="quick_crash" respawn="true" respawn_delay="0.0"/></launch>',
+    )
+    crash = [sys.executable, "-c", "import sys; print('boom', file=sys.stderr); sys.exit(3)"]
+    out = Lines()
+    sup = Supervisor(
+        parse_launch_file(path), commands={"quick_crash": crash}, max_respawns_per_minute=2, out=out
+    )
+    assert sup.run() == 1
+    kinds = [e.kind for e in sup.events]
+    assert kinds.count("respawned") == 2 and kinds[-2:] == ["gave_up", "shutdown"]
+    assert all(e.code == 3 for e in sup.events if e.kind == "exited")
+    text = out.text
+    assert "quick_crash (pid " in text and "crashed: exit code 3; last stderr: boom" in text
+    assert "giving up" in text
+
+
+def test_shutdown_escalates_to_sigterm_then_sigkill(tmp_path) -> None:
+    path = write(
+        tmp_path,
+        "stubborn.launch.xml",
+        """
+        <launch>
+          <node pkg="sagtwin_ros" exec="stubborn" output="screen"/>
+          <node pkg="sagtwin_ros" exec="deaf" output="screen"/>
+        </launch>
+        """,
+    )
+    ignore = (
+        "import signal, time; [signal.signal(s, signal.SIG_IGN) for s in ({})]; "
+        "print('ready'); time.sleep(60)"
+    )
+    commands = {
+        "stubborn": [sys.executable, "-c", ignore.format("signal.SIGINT,")],
+        "deaf": [sys.executable, "-c", ignore.format("signal.SIGINT, signal.SIGTERM")],
+    }
+    out = Lines()
+    sup = Supervisor(
+        parse_launch_file(path), commands=commands, sigint_timeout_s=0.5, sigterm_timeout_s=0.5, out=out
+    )
+    result: list[int] = []
+    thread = threading.Thread(target=lambda: result.append(sup.run()), daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 20
+        while out.text.count("] ready") < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        pids = sup.pids()
+    finally:
+        sup.shutdown()
+        thread.join(timeout=20)
+    assert result == [0], out.text  # escalation is reported, not a crash
+    exits = {e.name: e.code for e in sup.events if e.kind == "exited"}
+    assert exits == {"stubborn": -signal.SIGTERM, "deaf": -signal.SIGKILL}
+    assert "stubborn still running; sending SIGTERM" in out.text
+    assert "deaf still running; sending SIGKILL" in out.text
+    assert not any(pid_alive(pid) for pid in pids.values())
+
+
+RESPAWN_LAUNCH = """
+<launch>
+  <node pkg="sagtwin_ros" exec="launch_fixture_node" name="steady" output="screen"/>
+  <node pkg="sagtwin_ros" exec="launch_fixture_node" name="crasher" respawn="true" respawn_delay="0.3">
+    <param name="crash_after_s" value="1.5"/>
+    <remap from="counter" to="crasher_counter"/>
+  </node>
+</launch>
+"""
+
+
+def test_crashed_node_respawns_and_sigint_to_launcher_group_stops_all(tmp_path, listener_factory) -> None:
+    """``sagtwin launch`` as its own process group, as a terminal runs it; Ctrl-C = SIGINT to the group."""
+    path = write(tmp_path, "respawn.launch.xml", RESPAWN_LAUNCH)
+    listener = listener_factory(["/counter", "/crasher_counter"])
+    code = (
+        "import sys; from sagtwin_ros.launcher import run_launch; "
+        f"sys.exit(run_launch({str(path)!r}, {{}}, registry={REGISTRY!r}))"
+    )
+    launcher = subprocess.Popen(
+        [sys.executable, "-c", code],
+        env=child_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    try:
+
+        def crasher_pids() -> set[int]:
+            return {m["pid"] for m in listener.on("/crasher_counter")}
+
+        assert listener.wait_for(lambda: len(crasher_pids()) >= 2, 40), "the crashed node did not come back"
+        assert listener.on("/counter"), "the steady node never published"
+        heard_from = crasher_pids()
+    finally:
+        # Ctrl-C, as a terminal sends it to the foreground group: also the clean-up on a failure,
+        # so that the launcher stops its children instead of leaving them behind
+        os.killpg(launcher.pid, signal.SIGINT)
+        try:
+            out, _ = launcher.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            launcher.kill()
+            out, _ = launcher.communicate()
+    text = out.decode()
+    assert launcher.returncode == 0, text
+    assert "[launch] started steady (exec launch_fixture_node, pid " in text
+    assert "crasher (pid " in text and "crashed: exit code 1; last stderr:" in text
+    assert "RuntimeError: fixture crash on purpose" in text
+    assert "SIGINT received: stopping" in text and "exit status 0" in text
+    started = {int(p) for p in re.findall(r"\[launch\] started crasher \(exec \w+, pid (\d+)\)", text)}
+    respawned = {int(p) for p in re.findall(r"\[launch\] respawned crasher \(exec \w+, pid (\d+)\)", text)}
+    assert len(started) == 1 and respawned
+    # the topic resumed: messages came from a process the launcher respawned
+    assert heard_from & respawned, (heard_from, started, respawned)
+    children = {int(p) for p in re.findall(r"\(exec \w+, pid (\d+)\)", text)}
+    assert not any(pid_alive(pid) for pid in children)
+
+
+# ---------------------------------------------------------------------------------------------
+# Composed
+
+
+COMPOSED_LAUNCH = """
+<launch>
+  <arg name="finish" default="5.0"/>
+  <node pkg="sagtwin_ros" exec="launch_fixture_node" name="alpha" namespace="mill">
+    <param from="$(dirname)/p.yaml"/>
+  </node>
+  <node pkg="sagtwin_ros" exec="launch_fixture_node" name="omega" on_exit="shutdown">
+    <param name="finish_after_s" value="$(var finish)"/>
+    <param name="label" value="inline"/>
+    <remap from="counter" to="omega_counter"/>
+  </node>
+</launch>
+"""
+
+
+def test_composed_one_process_until_shutdown_node_finishes(tmp_path, listener_factory) -> None:
+    write(tmp_path, "p.yaml", PARAMS_YAML)
+    path = write(tmp_path, "composed.launch.xml", COMPOSED_LAUNCH)
+    listener = listener_factory(["/mill/counter", "/omega_counter"])
+    out = Lines()
+    t0 = time.monotonic()
+    status = run_launch(path, {}, composed=True, registry=REGISTRY, out=out, install_signal_handlers=False)
+    assert status == 0
+    assert 4.0 < time.monotonic() - t0 < 30
+    listener.wait_for(lambda: listener.on("/mill/counter") and listener.on("/omega_counter"), 2)
+    alpha, omega = listener.on("/mill/counter"), listener.on("/omega_counter")
+    assert alpha and omega, "composed nodes did not publish"
+    assert alpha[-1]["node"] == "/mill/alpha" and omega[-1]["node"] == "/omega"
+    assert alpha[-1]["pid"] == omega[-1]["pid"] == os.getpid()
+    assert alpha[-1]["label"] == "from-file" and alpha[-1]["ints"] == [4, 5, 6]
+    assert omega[-1]["label"] == "inline"
+    assert "omega finished; on_exit=shutdown" in out.text
+
+
+def test_composed_sigint_shuts_down_cleanly(tmp_path, listener_factory) -> None:
+    write(tmp_path, "p.yaml", PARAMS_YAML)
+    path = write(tmp_path, "composed.launch.xml", COMPOSED_LAUNCH)
+    specs = parse_launch_file(path, {"finish": "0.0"})  # omega never finishes: only SIGINT ends it
+    listener = listener_factory(["/omega_counter"])
+
+    from sagtwin_ros.launcher.composed import ComposedLaunch
+
+    launch = ComposedLaunch(specs, registry=REGISTRY)
+
+    def interrupt() -> None:
+        if listener.wait_for(lambda: listener.on("/omega_counter"), 20):
+            os.kill(os.getpid(), signal.SIGINT)
+        else:
+            launch.shutdown("test timeout")
+
+    killer = threading.Thread(target=interrupt, daemon=True)
+    killer.start()
+    previous = signal.getsignal(signal.SIGINT)
+    assert launch.run() == 0
+    killer.join(timeout=5)
+    assert signal.getsignal(signal.SIGINT) is previous
+    shutdown = [e for e in launch.events if e.kind == "shutdown"]
+    assert shutdown and shutdown[0].detail == "SIGINT received"
+    assert sorted(e.name for e in launch.events if e.kind == "exited") == ["mill/alpha", "omega"]
