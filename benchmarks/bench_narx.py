@@ -132,6 +132,43 @@ def free_run_rmse(predict: Callable[[np.ndarray, int], np.ndarray], y: np.ndarra
     return np.sqrt((e[ok] ** 2).mean(axis=0)), int(ok.sum())  # (steps, 2)
 
 
+def sensor_noise_floor(cv_means: np.ndarray, n: int = 200_000, seed: int = 0) -> np.ndarray:
+    """The one-step RMSE floor (% of ``cv_means``) that the simulated sensors put under any forecast.
+
+    Monte Carlo of ``config/plant.yaml: sensors`` for the CVs (white noise and, on the power, the
+    AR(1) fluctuation of the charge) at the historian's 5 s, through the 30-s median of
+    ``sagtwin prepare`` (6 samples): the part of the noise at instant k that no linear predictor on
+    the 16 previous instants of the noise itself can foresee. Any model of the measured CV keeps
+    at least this error (the noise is independent of the process). Spikes and dropouts are left
+    out (the median and the Hampel filter remove most of them), so it is a lower bound.
+    """
+    from scipy.signal import lfilter
+
+    from sagtwin_ros.config import load_config
+
+    cfg = load_config("plant.yaml")["sensors"]
+    rng = np.random.default_rng(seed)
+    dt_s, per = 5.0, 6
+    m = n * per
+    white = [float(cfg["noise_std"][c]) for c in ("bearing_pressure_kpa", "motor_power_kw")]
+    a = math.exp(-dt_s / float(cfg["power_fluctuation_tau_s"]))
+    fl = lfilter(
+        [1.0],
+        [1.0, -a],
+        rng.standard_normal(m) * float(cfg["power_fluctuation_std_kw"]) * math.sqrt(1 - a * a),
+    )
+    out = []
+    for j, std in enumerate(white):
+        v = rng.standard_normal(m) * std + (fl if j == 1 else 0.0)
+        med = np.median(v.reshape(n, per), axis=1)
+        p = 16
+        x = np.column_stack([med[p - i - 1 : n - i - 1] for i in range(p)])
+        t = med[p:]
+        res = t - x @ np.linalg.lstsq(x, t, rcond=None)[0]
+        out.append(100.0 * float(res.std()) / float(cv_means[j]))
+    return np.array(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="grid processes")
@@ -244,6 +281,15 @@ def main() -> None:
             f"| {name} | {bm:+.4f} | {bs:.4f} | {bl:+.4f} | {bh:+.4f} | "
             f"{pm:+.4f} | {ps:.4f} | {pl:+.4f} | {ph:+.4f} |"
         )
+    floor = sensor_noise_floor(np.nanmean(yt, axis=0))
+    rms = {name: np.sqrt(np.nanmean((100.0 * (pred - yt) / yt)[first:] ** 2, axis=0)) for name, pred in rows}
+    arx_rms = rms[f"ARX ({model.lags} lags)"]
+    print(
+        "\nsensor-noise floor of the one-step RMSE (simulated sensors, 30-s medians; lower bound): "
+        f"bp {floor[0]:.4f} %, power {floor[1]:.4f} %; the ARX is at bp {arx_rms[0]:.4f} %, power "
+        f"{arx_rms[1]:.4f} %: the noise is {100 * (floor[0] / arx_rms[0]) ** 2:.0f} % and "
+        f"{100 * (floor[1] / arx_rms[1]) ** 2:.0f} % of its mean squared error"
+    )
     # free-run errors by horizon on the test set (measured MVs: the twin's plant-only mode)
     first = max(model.lags, paper.lags)
     runs = [

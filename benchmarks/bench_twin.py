@@ -4,8 +4,9 @@ Figures, each with a ratio against a naive baseline measured in the same process
 
 - one 5-step closed-loop forecast (Eq. 1): median and p99 latency, target <= 0.5 ms; the naive
   baseline runs the same chain through the high-level, unbatched APIs per step (the expert's
-  ``step``, python-control's ``forced_response`` for the regulatory model, the NARX forward in
-  torch);
+  ``step``, python-control's ``forced_response`` for the regulatory model in its normalised
+  coordinates, the NARX forward with its linear bypass in torch); it must give the same forecast,
+  and the table prints the largest difference;
 - a batch of 1,024 y^LIM scenarios x 5 steps in one vectorised call, target <= 10 ms; the naive
   baseline is a Python loop over the scenarios through the single-forecast path;
 - identification with order selection and the chosen NARX order's training are timed by
@@ -48,6 +49,7 @@ def naive_forecast(tm, test, k: int, steps: int) -> np.ndarray:  # noqa: ANN001
     sp = test.usp[k - 1].copy()
     lim = test.lim[k - 1]
     sys = reg.ss
+    L = [torch.as_tensor(w) for w in nx.L]
     W1 = [torch.as_tensor(w) for w in nx.W1]
     b1 = [torch.as_tensor(b) for b in nx.b1]
     W2 = [torch.as_tensor(w) for w in nx.W2]
@@ -57,16 +59,19 @@ def naive_forecast(tm, test, k: int, steps: int) -> np.ndarray:  # noqa: ANN001
             y[-1], expert.slopes(np.array(y[-s - 1 :])), u[-1], expert.slopes(np.array(u[-s - 1 :])), sp, lim
         )
         sp = dec.setpoints
-        resp = control.forced_response(sys, T=[0.0, sys.dt], U=np.array([sp, sp]).T, X0=x)
-        u_i = resp.outputs[:, 0] + e
-        x = resp.states[:, 1] + (reg.K @ e if getattr(reg, "K", None) is not None else 0.0)
+        # python-control's model is in normalised coordinates (see RegulatoryModel.ss)
+        sp_n = (sp - reg.usp_center) / reg.scale
+        resp = control.forced_response(sys, T=[0.0, sys.dt], U=np.array([sp_n, sp_n]).T, X0=x)
+        u_i = reg.scale * resp.outputs[:, 0] + reg.u_center + e
+        x = resp.states[:, 1] + reg.K @ (e / reg.scale)
         u.append(u_i)
         yh = np.array(y[-nx.lags :][::-1])
         uh = np.array(u[-nx.lags :][::-1])
         xin = np.concatenate([((yh - nx.y_mean) / nx.y_std).ravel(), ((uh - nx.u_mean) / nx.u_std).ravel()])
         yj = []
         for j in range(2):
-            h = torch.tanh(torch.as_tensor(xin) @ W1[j] + b1[j]) @ W2[j] + float(nx.b2[j])
+            xt = torch.as_tensor(xin)
+            h = xt @ L[j] + torch.tanh(xt @ W1[j] + b1[j]) @ W2[j] + float(nx.b2[j])
             yj.append(float(h) * nx.y_std[j] + nx.y_mean[j])
         y.append(np.array(yj))
         out.append(yj)
@@ -112,15 +117,23 @@ def main() -> None:
         twin.forecast(test.y, test.u, test.usp, test.lim, k0, limits=lim)
     loop_1024 = time.perf_counter() - t
 
+    # the naive chain must compute the same forecast (a check that the baseline is the same work)
+    k_chk = int(picks[0])
+    ref = twin.forecast(test.y, test.u, test.usp, test.lim, k_chk).y
+    naive_err = float(np.abs(naive_forecast(tm, test, k_chk, steps) - ref).max())
     s_med, s_p99 = _percentiles(single)
-    n_med, _ = _percentiles(naive)
+    n_med, n_p99 = _percentiles(naive)
     b_med, b_p99 = _percentiles(batch)
     timing = tm.metadata.get("timing_s", {})
     print("## twin benchmark\n")
     print("| figure | value | target | ratio to the naive baseline |")
     print("|---|---:|---:|---:|")
     print(f"| one {steps}-step forecast, median | {s_med:.3f} ms | <= 0.5 ms | {n_med / s_med:.0f}x faster |")
-    print(f"| one {steps}-step forecast, p99 | {s_p99:.3f} ms | | |")
+    print(f"| one {steps}-step forecast, p99 | {s_p99:.3f} ms | <= 0.5 ms | {n_p99 / s_p99:.0f}x faster |")
+    print(
+        f"| naive per-step loop, median / p99 | {n_med:.3f} / {n_p99:.3f} ms | | "
+        f"(same forecast: max difference {naive_err:.1e}) |"
+    )
     print(
         f"| 1,024 scenarios x {steps} steps, median | {b_med:.2f} ms | <= 10 ms | "
         f"{loop_1024 * 1e3 / b_med:.0f}x faster than a loop of single forecasts ({loop_1024 * 1e3:.0f} ms) |"

@@ -131,6 +131,7 @@ class ExpertSystem:
         self.slope_weights = tc / float(tc @ tc)
         if np.any(self.sp_min >= self.sp_max) or np.any(self.max_step <= 0):
             raise self._err("setpoint_limits need min < max and max_step > 0")
+        self._neg_max_step = -self.max_step
         if not isinstance(inputs_spec, Mapping) or not inputs_spec:
             raise self._err("'inputs' must be a non-empty mapping of input -> labels")
 
@@ -231,6 +232,8 @@ class ExpertSystem:
         self._and_idx = np.full((len(state_terms) + len(rule_terms), width), one_term, dtype=np.intp)
         self._and_idx[: len(state_terms), : self._state_term_idx.shape[1]] = self._state_term_idx
         self._and_idx[len(state_terms) :, : self._rule_term_idx.shape[1]] = self._rule_term_idx
+        # (or_width, and_width, n_states + n_rules): term label indices of every state/rule term
+        self._or_and_idx = np.ascontiguousarray(self._term_idx[self._and_idx].transpose(2, 1, 0))
         self._n_states = len(state_terms)
         self._rule_state = np.array(rule_state)
         self._c0 = np.array(c0_rows)  # (n_rules, n_mv)
@@ -359,9 +362,11 @@ class ExpertSystem:
         """
         parts = [np.asarray(a, dtype=float) for a in (cv, cv_slope, mv, mv_slope, sp, limits)]
         lead = parts[0].shape[:-1]
-        if any(p.shape[:-1] != lead for p in parts):
-            lead = np.broadcast_shapes(*(p.shape[:-1] for p in parts))
-            parts = [np.broadcast_to(p, lead + p.shape[-1:]) for p in parts]
+        for p in parts:
+            if p.shape[:-1] != lead:  # the rare case: broadcast every part to the common batch
+                lead = np.broadcast_shapes(*(p.shape[:-1] for p in parts))
+                parts = [np.broadcast_to(p, lead + p.shape[-1:]) for p in parts]
+                break
         return np.concatenate(parts, axis=-1)
 
     def features(
@@ -391,7 +396,7 @@ class ExpertSystem:
     def decide_raw(self, z: np.ndarray) -> ExpertDecision:
         """One cycle from the raw vector ``z`` ``(..., 15)`` (see :attr:`RAW_LAYOUT`)."""
         z = np.asarray(z, dtype=float)
-        finite = np.isfinite(z.sum(axis=-1))  # a sum is finite iff every term is (or it overflows)
+        finite = np.isfinite(np.add.reduce(z, axis=-1))  # finite iff every term is (or it overflows)
         return self._infer(z @ self._feat.T, z[..., 10:13], self._mu(z @ self._feat_sets.T), finite)
 
     def decide(self, x: np.ndarray, sp: np.ndarray) -> ExpertDecision:
@@ -402,26 +407,45 @@ class ExpertSystem:
         return self._infer(x, sp, self.memberships(x), finite)
 
     def _infer(self, x: np.ndarray, sp: np.ndarray, mu: np.ndarray, finite: np.ndarray) -> ExpertDecision:
+        # The arithmetic (and its order) is fixed: only the bookkeeping is kept cheap here, as this
+        # runs once per forecast step (the B = 1 path of the twin is latency-bound).
         lead = mu.shape[:-1]
-        const = self._const if not lead else np.broadcast_to(self._const, lead + (2,))
-        ext = np.concatenate((mu, 1.0 - mu, const), axis=-1)  # [mu, 1 - mu, 0, 1]
-        terms = ext[..., self._term_idx].max(axis=-1)  # the last term is the constant 1
-        strengths = terms[..., self._and_idx].min(axis=-1)  # states then rules
+        n_sets = mu.shape[-1]
+        ext = np.empty(lead + (2 * n_sets + 2,))  # [mu, 1 - mu, 0, 1]
+        ext[..., :n_sets] = mu
+        np.subtract(1.0, mu, out=ext[..., n_sets : 2 * n_sets])
+        ext[..., 2 * n_sets :] = self._const
+        # OR over each term's labels, then AND over each state's/rule's terms, from one gather
+        # (..., or_width, and_width, n_states + n_rules); the max/min over those few slices are
+        # elementwise (exact), much cheaper than a reduction over a short axis.
+        g = ext[..., self._or_and_idx]
+        o = g[..., 0, :, :]
+        for i in range(1, g.shape[-3]):
+            o = np.maximum(o, g[..., i, :, :])
+        strengths = o[..., 0, :]  # states then rules
+        for i in range(1, o.shape[-2]):
+            strengths = np.minimum(strengths, o[..., i, :])
         s_str = strengths[..., : self._n_states]  # (..., n_states)
         r_str = strengths[..., self._n_states :]  # (..., n_rules)
-        state = np.argmax(s_str + self._tie, axis=-1)
-        active = (s_str.max(axis=-1) >= self.min_activation) & finite
+        state = (s_str + self._tie).argmax(axis=-1)
+        all_finite = bool(finite.all())
+        active = s_str.max(axis=-1) >= self.min_activation
+        if not all_finite:
+            active &= finite
         w = r_str * self._rule_onehot[state]  # (..., n_rules): only the selected state's rules
         num = w @ self._c0
         if self._has_c1:
-            xf = x if finite.all() else np.where(np.isfinite(x), x, 0.0)
+            xf = x if all_finite else np.where(np.isfinite(x), x, 0.0)
             num += (w[..., :, None] * xf[..., None, :]).reshape(lead + (-1,)) @ self._c1_2d
         # w = 0 everywhere gives num = 0 and so delta = 0
-        delta = num / np.maximum(w.sum(axis=-1), 1e-300)[..., None]
-        np.minimum(np.maximum(delta, -self.max_step, out=delta), self.max_step, out=delta)
+        delta = num / np.maximum(np.add.reduce(w, axis=-1), 1e-300)[..., None]
+        np.maximum(delta, self._neg_max_step, out=delta)
+        np.minimum(delta, self.max_step, out=delta)
         delta *= active[..., None]
-        new_sp = np.minimum(np.maximum(sp + delta, self.sp_min), self.sp_max)
-        if not finite.all():
+        new_sp = sp + delta
+        np.maximum(new_sp, self.sp_min, out=new_sp)
+        np.minimum(new_sp, self.sp_max, out=new_sp)
+        if not all_finite:
             new_sp = np.where(active[..., None], new_sp, sp)
         return ExpertDecision(
             setpoints=new_sp,

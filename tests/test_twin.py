@@ -72,6 +72,55 @@ def test_batched_scenarios_equal_single_runs(models, expert):
     assert batch.sp[-1, -1, 0] >= batch.sp[0, -1, 0]
 
 
+@pytest.mark.parametrize("plant", ["narx", "arx"])
+def test_batched_instants_equal_single_path(models, expert, plant):
+    """Many instants stacked in one rollout (as evaluate runs them) give the B = 1 numbers."""
+    from sagtwin_ros.twin.evaluate import _stack
+
+    _, test, reg, nx, arx = models
+    twin = DigitalTwin(expert, reg, nx if plant == "narx" else arx, n_e=60, steps=5)
+    ks = np.arange(twin.warmup, len(test) - 8, 37)[:12]
+    for mode in ("closed_loop", "plant_only"):
+        starts = [twin.start(test.y, test.u, test.usp, int(k), mode=mode) for k in ks]
+        idx = ks[:, None] + np.arange(5)[None, :]
+        mu = test.u[idx] if mode == "plant_only" else None
+        batch = twin.rollout(_stack(starts), test.lim[idx], 5, measured_u=mu)
+        for i, st in enumerate(starts):
+            one = twin.rollout(
+                st, test.lim[idx[i : i + 1]], 5, measured_u=None if mu is None else mu[i : i + 1]
+            )
+            for name in ("y", "u", "sp"):
+                np.testing.assert_allclose(getattr(batch, name)[i], getattr(one, name)[0], rtol=1e-12, atol=0)
+            np.testing.assert_array_equal(batch.state[i], one.state[0])
+
+
+def test_plant_without_regressor_kernel_gives_the_same_forecast(models, expert):
+    """A plant with predict_next only (a wrapper, or a subclass overriding it) takes the generic path."""
+    _, test, reg, nx, _ = models
+
+    class Wrapped:
+        lags = nx.lags
+
+        def predict_next(self, y_hist, u_hist):
+            return nx.predict_next(y_hist, u_hist)
+
+    class Sub(type(nx)):
+        def predict_next(self, y_hist, u_hist):
+            return super().predict_next(y_hist, u_hist) + 1.0
+
+    sub = Sub(
+        **{f: getattr(nx, f) for f in ("lags", "neurons", "L", "W1", "b1", "W2", "b2")},
+        **{f: getattr(nx, f) for f in ("y_mean", "y_std", "u_mean", "u_std")},
+    )
+    k = 400
+    native = DigitalTwin(expert, reg, nx, n_e=60).forecast(test.y, test.u, test.usp, test.lim, k)
+    wrapped = DigitalTwin(expert, reg, Wrapped(), n_e=60).forecast(test.y, test.u, test.usp, test.lim, k)
+    np.testing.assert_array_equal(wrapped.y, native.y)
+    np.testing.assert_array_equal(wrapped.sp, native.sp)
+    shifted = DigitalTwin(expert, reg, sub, n_e=60).forecast(test.y, test.u, test.usp, test.lim, k)
+    assert abs(shifted.y[0] - native.y[0] - 1.0).max() < 1e-6  # the override is honoured
+
+
 def test_free_run_with_a_limit_trajectory(models, expert):
     _, test, reg, nx, _ = models
     twin = DigitalTwin(expert, reg, nx, n_e=60, steps=5)

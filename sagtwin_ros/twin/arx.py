@@ -124,6 +124,10 @@ class ArxModel:
             )
         return self._predict_x(x)
 
+    def predict_regressor(self, x: np.ndarray) -> np.ndarray:
+        """CVs ``(..., 2)`` from regressors ``x (..., 5 * lags)`` of :func:`lags.regressor` (unchecked)."""
+        return self._predict_x(x)
+
     def simulate_one_step(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Series-parallel one-step-ahead predictions ``(T, 2)`` (NaN where undefined)."""
         return lagmod.one_step(self.predict_next, y, u, self.lags)

@@ -56,6 +56,19 @@ class RegulatoryLike(Protocol):
         ...
 
 
+def _regressor_kernel(plant: object):  # noqa: ANN202 - a bound method or None
+    """``plant.predict_regressor`` when it is the kernel of the plant's ``predict_next``, else None.
+
+    That is, when the most derived class defining ``predict_next`` also defines
+    ``predict_regressor`` (NarxModel, ArxModel): a subclass or wrapper that overrides
+    ``predict_next`` alone keeps its override.
+    """
+    for cls in type(plant).__mro__:
+        if "predict_next" in cls.__dict__:
+            return plant.predict_regressor if "predict_regressor" in cls.__dict__ else None  # type: ignore[attr-defined]
+    return None
+
+
 @dataclass
 class TwinStart:
     """Initial conditions of a batch of forecasts (all arrays with leading dim B).
@@ -191,31 +204,48 @@ class DigitalTwin:
         U[:, :h] = start.u_hist
         SP = np.empty((b, n_steps, 3))
         ST = np.full((b, n_steps), -1, dtype=np.int64)
-        sp = start.sp_prev
-        x = start.x
-        e = start.e
+        sp = np.asarray(start.sp_prev, dtype=float)
+        x = np.asarray(start.x, dtype=float)
+        e = np.asarray(start.e, dtype=float)
+        # At B = 1 the bookkeeping costs more than the maths: the methods are looked up once, and
+        # the mill model gets its regressor kept rolling (predict_regressor: the arithmetic of
+        # predict_next without rebuilding the reversed windows every step).
+        predict_x = _regressor_kernel(self.plant)
+        if predict_x is not None:
+            # The regressor of lags.regressor kept rolling, newest first: the CV part
+            # y[k-1] .. y[k-m] and the MV part without its newest row, u[k-1] .. u[k-m+1].
+            y_reg = Y[:, h - m : h][:, ::-1].reshape(b, -1)
+            u_tail = U[:, h - m + 1 : h][:, ::-1].reshape(b, -1)
+        expert = self.expert
+        slopes, raw_vector, decide_raw = expert.slopes, expert.raw_vector, expert.decide_raw
+        reg_step = self.regulatory.step
         for i in range(n_steps):
             j = h + i
             if measured_u is None:
-                z = self.expert.raw_vector(
+                z = raw_vector(
                     Y[:, j - 1],
-                    self.expert.slopes(Y[:, j - 1 - s : j]),
+                    slopes(Y[:, j - 1 - s : j]),
                     U[:, j - 1],
-                    self.expert.slopes(U[:, j - 1 - s : j]),
+                    slopes(U[:, j - 1 - s : j]),
                     sp,
                     lim[:, i],
                 )
-                dec = self.expert.decide_raw(z)
+                dec = decide_raw(z)
                 sp = dec.setpoints
                 ST[:, i] = dec.state
-                x, u_i = self.regulatory.step(x, e, sp)
-                U[:, j] = u_i
+                x, U[:, j] = reg_step(x, e, sp)
             else:
                 U[:, j] = measured_u[:, i]
                 if measured_sp is not None:
                     sp = measured_sp[:, i]
             SP[:, i] = sp
-            Y[:, j] = self.plant.predict_next(Y[:, j - m : j][:, ::-1], U[:, j - m + 1 : j + 1][:, ::-1])
+            if predict_x is None:
+                Y[:, j] = self.plant.predict_next(Y[:, j - m : j][:, ::-1], U[:, j - m + 1 : j + 1][:, ::-1])
+            else:
+                xr = np.concatenate((y_reg, U[:, j], u_tail), axis=1)
+                Y[:, j] = y_new = predict_x(xr)
+                y_reg = np.concatenate((y_new, y_reg[:, : 2 * m - 2]), axis=1)
+                u_tail = xr[:, 2 * m : 5 * m - 3]
         return TwinForecast(y=Y[:, h:], u=U[:, h:], sp=SP, state=ST)
 
     # ------------------------------------------------------------------ conveniences

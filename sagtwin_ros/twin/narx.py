@@ -63,6 +63,33 @@ and, kept, make the 30-150 s test forecasts worse (the test segment sits at anot
 point, where tanh units fitted to the training range extrapolate badly): pruned, the NARX is the
 ARX there.
 
+Why the NARX is the ARX on the default data (measured, ``runs/default``, 16 lags; closed-loop
+test RMSE relative to the ARX at 30 .. 150 s). The issue's target "better than the ARX at every
+horizon step" was attempted and is not reachable there by a real modelling gain:
+
+* units kept (``prune=False``, weight decay 1e-5): 1 unit bp +0.5 .. +2.1 %, power +4 .. +10 %;
+  2 units bp +3 .. +14 %, power +23 .. +45 % (the one-step validation gain is < 1 %);
+* stronger weight decay on the units (1e-3 .. 1e-1, 1 .. 4 units): at best bp -0.3 .. -1.2 %
+  (1 unit, 1e-3) with power unchanged (-0.08 .. +0.11 %), never better for both CVs at every step;
+* multi-step training (the parallel-mode refinement below, 5 steps, measured MVs): it never lowers
+  the validation free-run error; run without early stopping on the training windows it lowers
+  the training loss and raises the validation and test errors at every step (bp +7 .. +33 %,
+  power +2.5 .. +13 %): the segments are not stationary (hardness, rock fraction and liner wear
+  are unmeasured), and the one-step least squares is the more robust estimate;
+* the noise floor: the simulated sensors (``config/plant.yaml: sensors``) through the 30-s medians
+  leave an unforeseeable one-step error of bp 0.0455 %, power 0.219 % (Monte Carlo,
+  ``benchmarks/bench_narx.py`` prints it); the ARX's 30-s RMSE is bp 0.0539 %, power 0.265 %, so
+  sensor noise alone is 71 % and 69 % of its mean squared error; the rest is mostly the noise of
+  the lagged CVs and MVs in the regressor (see the noise-free copy), and the best linear one-step
+  predictor on those regressors is the least-squares ARX itself;
+* a noise-free copy (same seed, sensor noise off, prepared without the stuck-sensor check): the
+  ARX's 30-s error drops to bp 0.0007 %, power 0.052 % (plant only), and there 2 units, kept,
+  beat it at every step (plant only bp -1.5 .. -5.8 %, power -0.35 .. -2.6 %): the mill's
+  nonlinearity is real but worth <= 0.0005 (bp) and <= 0.0033 (power) percentage points of RMSE
+  at 150 s, two orders of magnitude below the sensor-noise floor of the measured data.
+
+So pruning keeps the ARX (the honest parsimony verdict) and the evaluation reports NARX = ARX.
+
 Refit (``refit``; default on in :func:`select_order`, off in :func:`train_narx`): after the
 validated fit, ``L`` and ``b2`` are re-solved by least squares on *all* rows (training and
 validation) with the tanh units fixed (the exact minimiser of Eq. 5 in the bypass). The ARX peer
@@ -335,6 +362,10 @@ class NarxModel:
                 f"NARX with lags={self.lags} needs y_hist (..., {self.lags}, 2) and u_hist "
                 f"(..., {self.lags}, 3), got {np.shape(y_hist)} and {np.shape(u_hist)}"
             )
+        return self.predict_regressor(x)
+
+    def predict_regressor(self, x: np.ndarray) -> np.ndarray:
+        """CVs ``(..., 2)`` from regressors ``x (..., 5 * lags)`` of :func:`lags.regressor` (unchecked)."""
         xs = x[..., None, :]
         return forward(xs, self._li, self._wi, self._bi, self._wo, self._bo, np.tanh)[..., 0, :]
 

@@ -406,6 +406,10 @@ class RegulatoryModel:
         if x.ndim == 1 and e.ndim == 1 and usp.ndim == 1:  # one scenario: the same kernel on (1, .)
             w = self._kernel(np.concatenate((x, usp, e))[None, :])[0]
             return w[:n], w[n:]
+        if x.ndim == e.ndim == usp.ndim == 2 and x.shape[0] == e.shape[0] == usp.shape[0]:
+            # (B, .) rows, as the twin's loop passes them: no broadcasting needed (same kernel)
+            w = self._kernel(np.concatenate((x, usp, e), axis=1))
+            return w[:, :n], w[:, n:]
         batch = np.broadcast_shapes(x.shape[:-1], e.shape[:-1], usp.shape[:-1])
         z = np.concatenate([np.broadcast_to(a, (*batch, a.shape[-1])) for a in (x, usp, e)], axis=-1).reshape(
             -1, n + 2 * N_MV
