@@ -146,6 +146,17 @@ bench: venv interfaces
 	done; \
 	[ $$n -gt 0 ] || echo "make: no benchmarks/bench_*.py scripts"
 
+# The soak test of the detectors (issue 4): SOAK_DAYS simulated days of nominal operation (seed
+# SOAK_SEED, not the seed 1 of the default data) through the tracking loop of the calibrated model of
+# 'make run' (runs/default/model); report in runs/soak/soak.json.
+SOAK_DAYS ?= 30
+SOAK_SEED ?= 2
+.PHONY: soak
+soak: venv
+	@[ -f runs/default/model/metadata.json ] || { echo "make: no runs/default/model; run 'make run' first" >&2; exit 1; }
+	@mkdir -p runs/soak
+	$(VENV)/bin/sagtwin soak --model runs/default/model --days $(SOAK_DAYS) --seed $(SOAK_SEED) --json runs/soak/soak.json
+
 lint: venv
 	$(RUFF) check .
 	$(RUFF) format --check .

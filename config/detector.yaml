@@ -47,3 +47,30 @@ m_d:                    # instants, retrain threshold M_D per CV; null = calibra
                         # Algorithm 1 on the nominal test errors (the paper found 103 and 181)
   bearing_pressure_kpa: null
   motor_power_kw: null
+
+# Calibration beyond the finite nominal set (sagtwin calibrate). Algorithm 1 puts M_D one above the
+# longest run of rejections of the nominal test set; a deployment many times longer sees longer runs
+# (M_D 40 / 170 from 16,853 test instants was exceeded 5 / 3 times in 30 simulated days). The upper
+# tail of the nominal run lengths is fitted as geometric (a long run continues one more instant with
+# a constant probability q: peaks over threshold with shape 0) and M_D = max(Algorithm 1's M_D, the
+# smallest M_D whose expected false requests per false_alarm_horizon instants are <= the target).
+# The training errors are not used as extra nominal data: they are the reference T itself, so the
+# detector rejects far less on them (3.5 % / 6.8 % of instants vs 11.4 % / 17.3 % on the test set).
+false_alarm_target: 0.1 # expected false retrain requests per horizon (0.1: one in ~300 days); null =
+                        # Algorithm 1 alone
+false_alarm_horizon: 86400  # instants, the horizon of that target (86,400 = 30 days of 30-s instants)
+tail_fraction: 0.1      # fraction, upper part of the nominal runs the tail is fitted on (the upper
+                        # 10 % of the sample: DuMouchel's 1983 rule; at least 10 runs)
+
+# Retrain gate (sagtwin_ros/scenarios.py retrain_narx): the candidate is fitted on the window minus
+# its held-out tail, and replaces the live model only if a one-sided Diebold-Mariano test (Newey-West
+# HAC variance, Harvey-Leybourne-Newbold correction, Student t) finds its per-instant loss (squared
+# percent errors, each CV weighted by 1 / the live model's MSE on the fitting part) significantly
+# lower on the tail. A raw "lower sum of RMSEs" accepted a candidate that had only learnt a nominal
+# window's local bias (72 of 78 nominal requests in a 30-day soak), which made the later errors worse.
+# The ROS tracking node calls retrain_narx with its defaults: keep these values equal to them
+# (RETRAIN_ALPHA, RETRAIN_HOLDOUT, RETRAIN_MIN_HOLDOUT) or pass them there too.
+retrain_alpha: 0.05     # probability, significance of the gate's one-sided test
+retrain_holdout: 0.25   # fraction of the retraining window N_E held out for the gate
+retrain_min_holdout: 30 # instants, at least this many held out (one detector window N_D: 25
+                        # instants, 25 % of N_E = 100, cannot tell a persistent change from a drift)

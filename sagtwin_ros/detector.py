@@ -108,6 +108,20 @@ in ``tests/test_detector.py`` check them, for ``correlation_reference="global"``
 with ``scipy.stats`` distributions and ``pearsonr``, and the default variants against the same
 formulas with the training windows' ``pearsonr``, ``median_abs_deviation`` and ``n_eff``.
 
+Calibration of ``M_D`` (Algorithm 1 and its extrapolation)
+---------------------------------------------------------
+:func:`calibrate` runs Algorithm 1 literally or in one pass (``M_D`` from ``N_D + 1`` up until the
+nominal run no longer reaches it). That value is one above the longest run of rejections of one
+finite nominal set, so a longer deployment exceeds it (M_D 40 / 170 from 16,853 test instants was
+exceeded 5 / 3 times in 78,110 instants of 30 simulated days). With ``false_alarm_target``
+(``config/detector.yaml``), the upper tail of the same run's run lengths is fitted as geometric
+(:func:`run_length_tail`: peaks over the threshold of the upper 10 % of the runs, continuation
+probability by maximum likelihood), and ``M_D`` is raised to the smallest value whose expected
+false requests per ``false_alarm_horizon`` instants are at most the target. The trace shows
+Algorithm 1's loop, the tail fit and the expected false requests at both thresholds. Caveat: the
+geometric tail has shape 0; a heavier tail (generalised Pareto shape > 0) makes the extrapolation
+optimistic, which the target's margin (0.1 per 30 days, not 1) absorbs.
+
 Significance
 ------------
 ``alpha`` is per test (default 0.01, the paper does not give it; 0.05 is the other common choice).
@@ -165,7 +179,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from typing import Any
 
@@ -1263,6 +1277,11 @@ class CalibrationResult:
         Human-readable summary of the iterations (a few lines).
     method : str
         ``"efficient"`` (one run) or ``"literal"`` (one run per threshold).
+    m_d_algorithm1 : int
+        Algorithm 1's threshold alone (``max(N_D + 1, max M + 1)``); ``m_d`` is larger only when the
+        run-length tail (``false_alarm_target``) asks for more.
+    tail : RunLengthTail or None
+        The fitted run-length tail (None: no ``false_alarm_target``, or too few runs).
     """
 
     m_d: int
@@ -1278,6 +1297,114 @@ class CalibrationResult:
     rejection_rates: dict[str, float] = field(default_factory=dict)
     trace: str = ""
     method: str = "efficient"
+    m_d_algorithm1: int = 0
+    tail: RunLengthTail | None = None
+
+
+@dataclass(frozen=True)
+class RunLengthTail:
+    """Geometric tail of the nominal run lengths of rejections (:func:`run_length_tail`).
+
+    Attributes
+    ----------
+    n_runs : int
+        Runs of consecutive rejecting instants (``M`` from 1 up to its value before the next
+        ``M = 0``) in the nominal stream.
+    n_instants : int
+        Instants of the nominal stream (the exposure of the rate).
+    threshold : int
+        ``u``: the fitted tail is that of the runs longer than ``u`` (``L > u``).
+    n_exceed : int
+        Runs longer than ``u``.
+    q : float
+        Continuation probability of the geometric tail, ``P(L >= m + 1 | L >= m)`` for ``m > u``
+        (maximum likelihood: ``mean excess / (1 + mean excess)``, excess ``L - u - 1``).
+    target : float
+        Expected false retrain requests allowed per ``horizon`` instants.
+    horizon : int
+        Deployment horizon, instants (86,400 = 30 days of 30-s instants).
+    m_d : int
+        Smallest ``M_D >= u`` whose expected requests over ``horizon`` are ``<= target``.
+    expected : float
+        Expected requests over ``horizon`` at the final (calibrated) ``M_D``.
+    expected_algorithm1 : float
+        The same at Algorithm 1's ``M_D``.
+    """
+
+    n_runs: int
+    n_instants: int
+    threshold: int
+    n_exceed: int
+    q: float
+    target: float
+    horizon: int
+    m_d: int
+    expected: float = math.nan
+    expected_algorithm1: float = math.nan
+
+    def expected_requests(self, m_d: int) -> float:
+        """Expected requests (runs with ``L >= m_d + 1``) over ``horizon`` instants at ``m_d``."""
+        rate = self.n_exceed / max(self.n_instants, 1) * self.horizon
+        if m_d < self.threshold:
+            return math.nan  # below the fitted tail
+        return float(rate * self.q ** (m_d - self.threshold))
+
+
+def run_lengths(m: Any) -> np.ndarray:
+    """Lengths of the runs of rejections of a counter trajectory ``m`` (no retrain): the value of
+    ``M`` just before each return to 0, and the last value if the stream ends inside a run."""
+    m = np.asarray(m, dtype=np.int64)
+    if len(m) == 0:
+        return np.empty(0, dtype=np.int64)
+    ends = np.flatnonzero((m[:-1] > 0) & (m[1:] == 0))
+    out = m[ends]
+    return np.append(out, m[-1]) if m[-1] > 0 else out
+
+
+def run_length_tail(
+    lengths: Any,
+    n_instants: int,
+    *,
+    target: float,
+    horizon: int,
+    fraction: float = 0.1,
+    min_exceed: int = 10,
+) -> RunLengthTail | None:
+    """Extrapolate the nominal run-length maximum to a deployment horizon (peaks over threshold).
+
+    A request is raised when a run of rejections reaches ``M_D + 1``. Over the finite nominal set
+    Algorithm 1 sets ``M_D`` just above the longest run, so a longer stream (the maximum of more
+    runs) exceeds it. Here the upper tail of the run lengths ``L`` is modelled as **geometric**
+    beyond a threshold ``u``: ``P(L >= u + 1 + j) = P(L > u) q^j``, i.e. a run that is already
+    long continues one more instant with a constant probability ``q`` (the discrete exponential,
+    the generalised Pareto law with shape 0, the usual tail of run lengths of a stationary,
+    mixing indicator). ``u`` is the value below the longest ``max(min_exceed, ceil(fraction n))``
+    runs (the upper 10 % of the sample by default, DuMouchel's 1983 rule for tail estimation);
+    ``q`` is the maximum-likelihood estimate on their excesses. The expected number of requests in
+    ``horizon`` instants at threshold ``M_D`` is then ``horizon (n_exceed / n_instants)
+    q^(M_D - u)``, and the returned ``m_d`` is the smallest ``M_D >= u`` for which it is at most
+    ``target``. None if fewer than ``min_exceed`` runs are available (nothing to extrapolate).
+    """
+    L = np.sort(np.asarray(lengths, dtype=np.int64))[::-1]
+    if len(L) < min_exceed + 1 or not (target > 0 and horizon > 0 and 0 < fraction <= 1):
+        return None
+    k = min(len(L) - 1, max(int(min_exceed), int(math.ceil(fraction * len(L)))))
+    u = int(L[k])
+    exceed = L[L > u]
+    if len(exceed) < min_exceed:  # ties at u: lower u until enough runs exceed it
+        below = L[L <= u]
+        u = int(below[min(len(below) - 1, min_exceed - len(exceed))]) if len(below) else 0
+        exceed = L[L > u]
+    excess = float((exceed - u - 1).mean())
+    q = excess / (1.0 + excess)
+    rate = len(exceed) / max(int(n_instants), 1) * horizon
+    if rate <= target:
+        m_d = u
+    elif q <= 0.0:
+        m_d = u + 1  # no run exceeded u + 1: the fitted tail ends there
+    else:
+        m_d = u + max(0, int(math.ceil(math.log(target / rate) / math.log(q) - 1e-9)))
+    return RunLengthTail(len(L), int(n_instants), u, len(exceed), q, float(target), int(horizon), m_d)
 
 
 def _trace_text(
@@ -1309,11 +1436,22 @@ def calibrate(
     correlation_reference: str = "windows",
     serial_correction: bool = True,
     method: str = "efficient",
+    false_alarm_target: float | None = None,
+    false_alarm_horizon: int = 86_400,
+    tail_fraction: float = 0.1,
 ) -> CalibrationResult:
     """Find the retrain threshold ``M_D`` on nominal (disturbance-free) test errors: Algorithm 1.
 
     Starting at ``M_D = N_D + 1``, the detector (without retraining) is run over the nominal
     errors; while the counter reaches ``M >= M_D`` somewhere, ``M_D`` is increased by one.
+
+    With ``false_alarm_target`` (expected false requests per ``false_alarm_horizon`` instants),
+    Algorithm 1's threshold is then extrapolated to the deployment horizon: ``M_D = max(M_D of
+    Algorithm 1, M_D of the geometric run-length tail)`` (:func:`run_length_tail`, fitted on the
+    same nominal run, upper ``tail_fraction`` of its runs). Algorithm 1's value is the longest run
+    of one finite nominal set plus one; a deployment many times longer sees longer runs (measured:
+    M_D 40 / 170 from 16,853 nominal test instants was exceeded 5 / 3 times in 78,110 instants of
+    30 simulated days). The trace shows both steps.
 
     Parameters
     ----------
@@ -1376,6 +1514,37 @@ def calibrate(
         m_d = max(m_d, top + 1)
     max_m = int(run.m.max()) if len(run.m) else 0
     max_at = int(np.argmax(run.m)) if max_m > 0 else -1
+    trace = _trace_text(n_d, steps, m_d, max_m, max_at, n_e_plus)
+    m_d_alg1 = m_d
+    tail: RunLengthTail | None = None
+    if false_alarm_target is not None:
+        if not (isinstance(false_alarm_target, (int, float)) and false_alarm_target > 0):
+            raise SagtwinError(f"calibrate: false_alarm_target must be > 0, got {false_alarm_target!r}")
+        horizon = _check_int(false_alarm_horizon, "false_alarm_horizon", 1)
+        if not 0.0 < tail_fraction <= 1.0:
+            raise SagtwinError(f"calibrate: tail_fraction must be in (0, 1], got {tail_fraction!r}")
+        lengths = run_lengths(run.m)
+        tail = run_length_tail(
+            lengths, len(run.m), target=float(false_alarm_target), horizon=horizon, fraction=tail_fraction
+        )
+        if tail is None:
+            trace = trace.rsplit("\n", 1)[0] + (
+                f"\ntail: {len(lengths)} runs of rejections, too few to fit a tail: M_D stays {m_d}"
+                f"\n=> M_D={m_d}; N_E = M_D + N_E^+ = {m_d} + {n_e_plus} = {m_d + n_e_plus}"
+            )
+        else:
+            m_d = max(m_d_alg1, tail.m_d)
+            expected_alg1 = tail.expected_requests(m_d_alg1)
+            tail = replace(tail, expected=tail.expected_requests(m_d), expected_algorithm1=expected_alg1)
+            trace = trace.rsplit("\n", 1)[0] + (
+                f"\ntail: {tail.n_runs} runs of rejections in {tail.n_instants:,} instants; the "
+                f"{tail.n_exceed} longer than u={tail.threshold} (upper {tail_fraction:.0%}) fit a geometric "
+                f"tail, continuation q={tail.q:.4f}"
+                f"\n  expected requests per {horizon:,} instants: {tail.expected_algorithm1:.3g} at "
+                f"M_D={m_d_alg1} (Algorithm 1); <= {tail.target:g} from M_D={tail.m_d}"
+                f"\n=> M_D = max({m_d_alg1}, {tail.m_d}) = {m_d} ({tail.expected:.3g} expected per "
+                f"{horizon:,} instants); N_E = M_D + N_E^+ = {m_d} + {n_e_plus} = {m_d + n_e_plus}"
+            )
     return CalibrationResult(
         m_d=m_d,
         n_d=n_d,
@@ -1388,8 +1557,10 @@ def calibrate(
         n_evaluated=int(run.evaluated.sum()),
         n_skipped=int(run.skipped.sum()),
         rejection_rates=run.rejection_rates(),
-        trace=_trace_text(n_d, steps, m_d, max_m, max_at, n_e_plus),
+        trace=trace,
         method=method,
+        m_d_algorithm1=m_d_alg1,
+        tail=tail,
     )
 
 
@@ -1412,7 +1583,22 @@ _CONFIG_KEYS = (
     "serial_correction",
     "explanatory",
     "m_d",
+    "false_alarm_target",
+    "false_alarm_horizon",
+    "tail_fraction",
+    "retrain_alpha",
+    "retrain_holdout",
+    "retrain_min_holdout",
 )
+#: Keys that may be left out of a configuration file (added after the first release): their defaults.
+_OPTIONAL_KEYS: dict[str, Any] = {
+    "false_alarm_target": 0.1,
+    "false_alarm_horizon": 86_400,
+    "tail_fraction": 0.1,
+    "retrain_alpha": 0.05,
+    "retrain_holdout": 0.25,
+    "retrain_min_holdout": 30,
+}
 
 
 @dataclass(frozen=True)
@@ -1444,6 +1630,19 @@ class DetectorConfig:
         Explanatory variables, historian column names; ``"cv"`` is the detector's own CV.
     m_d : dict of str to int or None
         Fixed ``M_D`` per CV column; None: calibrate with Algorithm 1 on the nominal test errors.
+    false_alarm_target : float or None
+        Expected false retrain requests per ``false_alarm_horizon`` instants that calibration aims
+        at by extrapolating the nominal run lengths (:func:`run_length_tail`); None: Algorithm 1 alone.
+    false_alarm_horizon : int
+        Deployment horizon of that target, instants (86,400 = 30 days).
+    tail_fraction : float
+        Upper fraction of the nominal runs that the geometric tail is fitted on.
+    retrain_alpha : float
+        Significance of the retrain gate's one-sided Diebold-Mariano test.
+    retrain_holdout : float
+        Held-out fraction of the retraining window.
+    retrain_min_holdout : int
+        Minimum held-out instants.
     """
 
     n_d: int = 30
@@ -1457,6 +1656,12 @@ class DetectorConfig:
     serial_correction: bool = True
     explanatory: tuple[str, ...] = (CV_PLACEHOLDER, *MV_COLUMNS)
     m_d: dict[str, int | None] = field(default_factory=lambda: dict.fromkeys(CV_COLUMNS))
+    false_alarm_target: float | None = 0.1
+    false_alarm_horizon: int = 86_400
+    tail_fraction: float = 0.1
+    retrain_alpha: float = 0.05
+    retrain_holdout: float = 0.25
+    retrain_min_holdout: int = 30
 
     def explanatory_columns(self, cv: str) -> list[str]:
         """Historian columns of the explanatory variables for the detector of CV column ``cv``."""
@@ -1523,7 +1728,26 @@ def load_detector_config(path: str | os.PathLike[str] | None = None) -> Detector
     extra = sorted(set(m_d_raw) - set(CV_COLUMNS))
     if extra:
         raise SagtwinError(f"{where}.m_d: unknown CV(s) {', '.join(map(str, extra))}")
+    raw = {**_OPTIONAL_KEYS, **raw}
+
+    def fraction(key: str, closed: bool) -> float:
+        value = require(raw, key, float, where)
+        if not (0.0 < value < 1.0 or (closed and value == 1.0)):
+            raise SagtwinError(f"{where}.{key}: must be in (0, {'1]' if closed else '1)'}, got {value}")
+        return float(value)
+
+    target = raw["false_alarm_target"]
+    if target is not None:
+        target = require(raw, "false_alarm_target", float, where)
+        if not target > 0.0:
+            raise SagtwinError(f"{where}.false_alarm_target: must be > 0 (or null), got {target}")
     return DetectorConfig(
+        false_alarm_target=None if target is None else float(target),
+        false_alarm_horizon=integer("false_alarm_horizon", 1),
+        tail_fraction=fraction("tail_fraction", True),
+        retrain_alpha=fraction("retrain_alpha", False),
+        retrain_holdout=fraction("retrain_holdout", False),
+        retrain_min_holdout=integer("retrain_min_holdout", 1),
         n_d=n_d,
         alpha=float(alpha),
         min_valid=min_valid,

@@ -5,8 +5,15 @@ measured history (closed loop: expert -> regulatory -> NARX), the error of the c
 step ``h`` feeds one :class:`~sagtwin_ros.detector.DisturbanceDetector` per CV, and when ``M``
 exceeds ``M_D`` the NARX is retrained (Eq. 5) on the most recent ``N_E = M_D + N_E^+`` instants.
 A candidate replaces the live model only if it is finite and predicts a held-out recent tail
-better; otherwise the refusal is logged with numbers. The detectors keep the original training
-errors T as their reference. Forecasting never stops: in this offline runner the forecasts after a
+(at least ``retrain_min_holdout`` = 30 instants) *significantly* better: a one-sided
+Diebold-Mariano test with HAC variance at ``retrain_alpha`` (:func:`retrain_narx`,
+:func:`dm_test`); otherwise the refusal is logged with numbers. A refused request is not a
+retrain. The detectors keep the original training errors T as their reference, as in the paper:
+with ``M_D`` extrapolated to the deployment horizon (:func:`run_calibrate`, ``false_alarm_target``)
+and the significance gate, no nominal request was raised in the test set or in 30 simulated days,
+so refreshing T after a retrain was not needed (requests after an accepted retrain in the
+disturbance scenarios are themselves accepted at the gate's significance, i.e. real residual
+mismatch, not drift of the reference). Forecasting never stops: in this offline runner the forecasts after a
 swap are simply recomputed with the new model.
 
 Scenarios (onset at ``onset_fraction`` of the test segment, 0.25 by default):
@@ -36,7 +43,7 @@ import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -160,6 +167,13 @@ def physics_segment(
 
 
 # ---------------------------------------------------------------------------------- retraining
+#: Defaults of the retrain gate (``config/detector.yaml``: ``retrain_*``); the ROS tracking node calls
+#: :func:`retrain_narx` without them, so they must equal the shipped configuration's values.
+RETRAIN_HOLDOUT = 0.25
+RETRAIN_MIN_HOLDOUT = 30
+RETRAIN_ALPHA = 0.05
+
+
 @dataclass
 class RetrainResult:
     """Outcome of one retrain: ``accepted`` with the held-out RMSE (%) of live and candidate."""
@@ -170,52 +184,156 @@ class RetrainResult:
     candidate_rmse_pct: list[float]
     model: Any = None
     train_s: float = 0.0
+    p_value: float = math.nan  # one-sided p-value of the gate's paired test (NaN: not reached)
 
 
-def retrain_narx(live: Any, seg: Segment, end: int, n_e: int, holdout: float = 0.25) -> RetrainResult:
+@dataclass(frozen=True)
+class PairedLossTest:
+    """One-sided Diebold-Mariano test of ``E[d] > 0`` for a loss differential ``d`` (:func:`dm_test`)."""
+
+    n: int
+    mean: float
+    hac_var: float
+    lags: int
+    statistic: float
+    p_value: float
+
+
+def dm_test(d: np.ndarray) -> PairedLossTest:
+    """One-sided Diebold-Mariano test (Diebold & Mariano 1995) that the loss differential
+    ``d_t = loss_live_t - loss_candidate_t`` has a positive mean (the candidate is better).
+
+    The variance of the mean is the Newey-West (Bartlett-kernel) HAC long-run variance with the
+    automatic bandwidth ``floor(4 (n / 100)^(2/9))`` (Newey & West 1994): the per-instant losses of
+    a model are serially correlated (a local bias persists over many instants), and the iid
+    variance would overstate the evidence. The statistic gets the small-sample correction of
+    Harvey, Leybourne & Newbold (1997) for one-step forecasts, ``sqrt((n - 1) / n)``, and is
+    referred to Student's t with ``n - 1`` degrees of freedom. NaN/Inf values of ``d`` are dropped.
+    """
+    from scipy import stats
+
+    d = np.asarray(d, dtype=float)
+    d = d[np.isfinite(d)]
+    n = len(d)
+    if n < 3:
+        return PairedLossTest(n, math.nan, math.nan, 0, math.nan, math.nan)
+    lags = min(n - 1, int(math.floor(4.0 * (n / 100.0) ** (2.0 / 9.0))))
+    mean = float(d.mean())
+    c = d - mean
+    var = float(c @ c) / n
+    for k in range(1, lags + 1):
+        var += 2.0 * (1.0 - k / (lags + 1.0)) * float(c[k:] @ c[:-k]) / n
+    if not var > 0.0:
+        stat = math.inf if mean > 0 else (-math.inf if mean < 0 else 0.0)
+    else:
+        stat = mean / math.sqrt(var / n) * math.sqrt((n - 1.0) / n)
+    return PairedLossTest(n, mean, var, lags, stat, float(stats.t.sf(stat, n - 1)))
+
+
+def retrain_narx(
+    live: Any,
+    seg: Segment,
+    end: int,
+    n_e: int,
+    holdout: float = RETRAIN_HOLDOUT,
+    *,
+    alpha: float = RETRAIN_ALPHA,
+    min_holdout: int = RETRAIN_MIN_HOLDOUT,
+) -> RetrainResult:
     """Retrain the NARX on the ``n_e`` instants before ``end`` (Eq. 5 with a prior at the live
     model, :meth:`~sagtwin_ros.twin.narx.NarxModel.adapted`) and gate it on a held-out tail.
 
-    The candidate is fitted on the first ``1 - holdout`` of the window and must predict the
-    remaining tail better (sum of the one-step RMSE of both CVs, %) than the live model; the
-    accepted model is then refitted on the whole window.
+    The gate (issue 4: a candidate replaces the live model only if it is finite and does better on
+    held-out recent data) is a **significance test**, not a comparison of two sample RMSEs:
+
+    * the candidate is fitted on the first part of the window and both models predict one step
+      ahead over the held-out tail, the last ``max(min_holdout, holdout * n)`` instants of the
+      ``n`` in the window (``min_holdout`` = 30 by default = one detector window N_D: a tail of
+      25 instants, as with ``N_E = 100`` and 25 %, cannot tell a persistent change from the
+      slow nominal drifts the errors carry);
+    * the per-instant loss is the sum over both CVs of the squared percent error divided by the
+      live model's mean squared error of that CV on the fitting part (weights known before the
+      tail is seen, common to both models, so each CV counts equally whatever its error level);
+    * the candidate is accepted only if the one-sided Diebold-Mariano test (:func:`dm_test`, HAC
+      variance) finds the mean loss differential live - candidate positive at significance
+      ``alpha`` (default 0.05). Why: on nominal data the detector still fires now and then (the
+      calibrated false-alarm rate is not zero), and a candidate adapted to a window always fits
+      that window's local bias and "wins" the raw comparison about half the time or more; the
+      raw gate accepted 72 of 78 such nominal requests over a 30-day soak, each one making the
+      nominal errors worse. A real disturbance (a level change that persists) gives a large,
+      consistent improvement, which the test accepts.
+
+    The accepted model is then refitted on the whole window. ``live_rmse_pct`` /
+    ``candidate_rmse_pct`` are the held-out one-step RMSE (%) per CV; ``p_value`` the test's.
     """
     t0 = time.perf_counter()
     a = max(0, end - n_e)
     y, u = seg.y[a:end], seg.u[a:end]
     lags = live.lags
-    n_hold = max(10, int(round(holdout * len(y))))
+    n_hold = max(int(min_holdout), int(round(holdout * len(y))))
     if len(y) - n_hold < lags + 10:
-        return RetrainResult(False, f"too little qualifying data: {len(y)} instants for {lags} lags", [], [])
+        return RetrainResult(
+            False,
+            f"too little qualifying data: {len(y)} instants for {lags} lags and a held-out tail of {n_hold}",
+            [],
+            [],
+        )
     prior = float(len(y))  # the live model weighs as much as the recent window
     try:
         cand = live.adapted(y[:-n_hold], u[:-n_hold], prior)
     except SagtwinError as exc:
         return RetrainResult(False, f"training failed: {exc}", [], [])
 
-    def rmse(model: Any) -> list[float]:
-        pred = model.simulate_one_step(y, u)[-n_hold:]
-        err = 100.0 * (pred - y[-n_hold:]) / y[-n_hold:]
-        return [float(np.sqrt(np.nanmean(err[:, j] ** 2))) for j in range(2)]
+    def errors(model: Any) -> np.ndarray:
+        pred = model.simulate_one_step(y, u)
+        return 100.0 * (pred - y) / y
 
-    r_live, r_cand = rmse(live), rmse(cand)
+    e_live, e_cand = errors(live), errors(cand)
+    tail_live, tail_cand = e_live[-n_hold:], e_cand[-n_hold:]
+    r_live = [float(np.sqrt(np.nanmean(tail_live[:, j] ** 2))) for j in range(2)]
+    r_cand = [float(np.sqrt(np.nanmean(tail_cand[:, j] ** 2))) for j in range(2)]
     dt = time.perf_counter() - t0
-    if not all(math.isfinite(v) for v in r_cand):
+    if not (all(math.isfinite(v) for v in r_cand) and np.isfinite(tail_cand).all()):
         return RetrainResult(False, "candidate predictions are not finite", r_live, r_cand, None, dt)
-    if sum(r_cand) >= sum(r_live):
+    scale = np.nanmean(e_live[:-n_hold] ** 2, axis=0)
+    if not (np.isfinite(scale).all() and (scale > 0).all()):
+        scale = np.nanmean(tail_live**2, axis=0)
+    scale = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0)
+    test = dm_test(((tail_live**2 - tail_cand**2) / scale).sum(axis=1))
+    numbers = (
+        f"RMSE {r_cand[0]:.3f}/{r_cand[1]:.3f} % vs live {r_live[0]:.3f}/{r_live[1]:.3f} %, "
+        f"Diebold-Mariano t={test.statistic:.2f}, p={test.p_value:.3g}"
+    )
+    if not test.p_value < alpha:
         return RetrainResult(
             False,
-            f"candidate not better on the held-out {n_hold} instants "
-            f"(RMSE {r_cand[0]:.3f}/{r_cand[1]:.3f} % vs live {r_live[0]:.3f}/{r_live[1]:.3f} %)",
+            f"candidate not better on the held-out {n_hold} instants at alpha={alpha:g} ({numbers})",
             r_live,
             r_cand,
             None,
             dt,
+            test.p_value,
         )
     final = live.adapted(y, u, prior)
     return RetrainResult(
-        True, "candidate better on the held-out tail", r_live, r_cand, final, time.perf_counter() - t0
+        True,
+        f"candidate significantly better on the held-out {n_hold} instants ({numbers})",
+        r_live,
+        r_cand,
+        final,
+        time.perf_counter() - t0,
+        test.p_value,
     )
+
+
+def retrain_kwargs(det_cfg: Any) -> dict[str, Any]:
+    """The retrain gate's keyword arguments of :func:`retrain_narx` from a detector config
+    (``retrain_holdout``, ``retrain_min_holdout``, ``retrain_alpha``; the defaults if absent)."""
+    return {
+        "holdout": float(getattr(det_cfg, "retrain_holdout", RETRAIN_HOLDOUT)),
+        "min_holdout": int(getattr(det_cfg, "retrain_min_holdout", RETRAIN_MIN_HOLDOUT)),
+        "alpha": float(getattr(det_cfg, "retrain_alpha", RETRAIN_ALPHA)),
+    }
 
 
 # ---------------------------------------------------------------------------------- the runner
@@ -229,6 +347,7 @@ class TrackingRun:
     m_d: np.ndarray
     events: list[dict[str, Any]] = field(default_factory=list)
     model_versions: int = 1
+    narx: Any = None  # the live NARX at the end of the run (the last accepted retrain's)
 
 
 def references(
@@ -293,13 +412,14 @@ def track(
             "p_values": {key: float(v) for key, v in st.p_values.items()},
         }
         if retrain:
-            res = retrain_narx(narx, seg, k + 1, n_e[cv])
+            res = retrain_narx(narx, seg, k + 1, n_e[cv], **retrain_kwargs(det_cfg))
             ev.update(
                 {
                     "accepted": res.accepted,
                     "reason": res.reason,
                     "live_rmse_pct": res.live_rmse_pct,
                     "candidate_rmse_pct": res.candidate_rmse_pct,
+                    "gate_p_value": res.p_value if math.isfinite(res.p_value) else None,
                     "train_s": round(res.train_s, 2),
                 }
             )
@@ -331,6 +451,7 @@ def track(
         m_d=np.array([m_d[cv] for cv in CV_NAMES]),
         events=events,
         model_versions=versions,
+        narx=narx,
     )
 
 
@@ -354,7 +475,16 @@ def run_calibrate(
     config: str | os.PathLike[str] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """``sagtwin calibrate``: Algorithm 1 on the nominal test errors; M_D stored in the model."""
+    """``sagtwin calibrate``: Algorithm 1 on the nominal test errors; M_D stored in the model.
+
+    With ``false_alarm_target`` in the detector config (default 0.1 expected false requests per
+    86,400 instants = 30 days), ``M_D = max(Algorithm 1's M_D, the geometric run-length tail's)``
+    (:func:`~sagtwin_ros.detector.calibrate`); both are printed and stored (``m_d_algorithm1``).
+    The nominal data are the test errors only: the training errors are the reference T itself, and
+    the detector rejects far less on them (measured on the default data: 3.5 % / 6.8 % of the
+    instants for pressure / power, against 11.4 % / 17.3 % on the test set), so adding them would
+    bias the run lengths low.
+    """
     from sagtwin_ros.twin.model_dir import load_model
 
     tm = load_model(model)
@@ -373,6 +503,10 @@ def run_calibrate(
         "n_e": {},
         "trace": {},
         "max_m": {},
+        "m_d_algorithm1": {},
+        "tail": {},
+        "false_alarm_target": det_cfg.false_alarm_target,
+        "false_alarm_horizon": det_cfg.false_alarm_horizon,
         "paper_m_d": {"bearing_pressure_kpa": 103, "motor_power_kw": 181},
     }
     for j, cv in enumerate(CV_NAMES):
@@ -387,14 +521,20 @@ def run_calibrate(
             variance_test=det_cfg.variance_test,
             correlation_reference=det_cfg.correlation_reference,
             serial_correction=det_cfg.serial_correction,
+            false_alarm_target=det_cfg.false_alarm_target,
+            false_alarm_horizon=det_cfg.false_alarm_horizon,
+            tail_fraction=det_cfg.tail_fraction,
         )
         out["m_d"][cv] = int(res.m_d)
+        out["m_d_algorithm1"][cv] = int(res.m_d_algorithm1)
+        out["tail"][cv] = None if res.tail is None else asdict(res.tail)
         out["n_e"][cv] = int(res.n_e)
         out["max_m"][cv] = int(res.max_m)
         out["trace"][cv] = res.trace
     meta_p = Path(tm.path) / "metadata.json"
     meta = json.loads(meta_p.read_text())
-    meta["detector"] = {k: out[k] for k in ("n_d", "alpha", "horizon_step", "m_d", "n_e")} | {
+    keys = ("n_d", "alpha", "horizon_step", "m_d", "n_e", "m_d_algorithm1", "false_alarm_target")
+    meta["detector"] = {k: out[k] for k in keys} | {
         "calibrated_on": test.source,
         "test_instants": len(test),
     }
@@ -407,7 +547,8 @@ def run_calibrate(
     ]
     for cv in CV_NAMES:
         lines.append(
-            f"  {cv}: M_D = {out['m_d'][cv]} (paper: {out['paper_m_d'][cv]}), N_E = {out['n_e'][cv]}"
+            f"  {cv}: M_D = {out['m_d'][cv]} (Algorithm 1 alone: {out['m_d_algorithm1'][cv]}; paper: "
+            f"{out['paper_m_d'][cv]}), N_E = {out['n_e'][cv]}"
         )
         lines.extend("    " + line for line in str(out["trace"][cv]).splitlines())
     lines.append(f"  stored in {meta_p}")

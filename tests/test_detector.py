@@ -22,6 +22,8 @@ from sagtwin_ros.detector import (
     ks_effective_n,
     ks_pvalue,
     load_detector_config,
+    run_length_tail,
+    run_lengths,
 )
 from sagtwin_ros.errors import SagtwinError
 
@@ -571,6 +573,53 @@ def one_line(exc: pytest.ExceptionInfo) -> str:
     return text
 
 
+def test_run_lengths_of_a_counter():
+    np.testing.assert_array_equal(run_lengths([0, 1, 2, 0, 0, 1, 0, 1, 2, 3]), [2, 1, 3])
+    np.testing.assert_array_equal(run_lengths([3, 4, 0]), [4])  # a run already going at the start
+    assert run_lengths([]).size == 0 and run_lengths([0, 0]).size == 0
+
+
+def test_geometric_tail_recovers_a_known_law():
+    # run lengths 1 + Geometric: P(L >= m + 1 | L >= m) = q exactly
+    q, n_runs, n_inst = 0.9, 4000, 100_000
+    lengths = np.random.default_rng(61).geometric(1.0 - q, n_runs)
+    tail = run_length_tail(lengths, n_inst, target=0.1, horizon=86_400)
+    assert tail is not None and 0.05 * n_runs <= tail.n_exceed <= 0.1 * n_runs + 1  # ties at u
+    assert tail.q == pytest.approx(q, abs=0.01)
+    # the smallest M_D with <= 0.1 expected requests, by the law: rate * P(L >= M_D + 1)
+    want = math.ceil(math.log(0.1 / (n_runs / n_inst * 86_400)) / math.log(q))
+    assert abs(tail.m_d - want) <= 0.06 * want  # the sampling error of q (+-0.005) moves it by ~4
+    assert tail.expected_requests(tail.m_d) <= 0.1 < tail.expected_requests(tail.m_d - 1)
+    assert run_length_tail(lengths[:5], n_inst, target=0.1, horizon=86_400) is None  # too few runs
+    # a rate already below the target at u: M_D = u
+    low = run_length_tail(lengths, 10**9, target=0.1, horizon=86_400)
+    assert low is not None and low.m_d == low.threshold
+
+
+def test_calibration_extrapolates_to_the_horizon(reference):
+    errors, explanatory = make_data(np.random.default_rng(54), 6000, ar=0.8)
+    kw = dict(reference=reference, n_e_plus=60)
+    plain = calibrate(errors, explanatory, **kw)
+    assert plain.tail is None and plain.m_d == plain.m_d_algorithm1
+    ext = calibrate(errors, explanatory, false_alarm_target=0.1, false_alarm_horizon=86_400, **kw)
+    assert ext.m_d_algorithm1 == plain.m_d and ext.max_m == plain.max_m  # Algorithm 1 is unchanged
+    assert ext.tail is not None and ext.m_d == max(plain.m_d, ext.tail.m_d) > plain.m_d
+    assert ext.n_e == ext.m_d + 60
+    assert ext.tail.expected <= 0.1 < ext.tail.expected_algorithm1
+    lines = ext.trace.splitlines()
+    assert lines[0].startswith("M_D=31: reached")  # Algorithm 1's loop still shows
+    assert f"M_D={plain.m_d}: not reached" in ext.trace and "geometric tail" in ext.trace
+    assert lines[-1].startswith(f"=> M_D = max({plain.m_d}, {ext.tail.m_d}) = {ext.m_d}")
+    # a longer horizon or a smaller target asks for a larger threshold
+    longer = calibrate(errors, explanatory, false_alarm_target=0.1, false_alarm_horizon=864_000, **kw)
+    assert longer.m_d > ext.m_d
+    # nothing to extrapolate: Algorithm 1 alone, said in the trace
+    quiet = calibrate(errors[:200], explanatory[:200], false_alarm_target=0.1, **kw)
+    assert quiet.tail is None and quiet.m_d == quiet.m_d_algorithm1 and "too few" in quiet.trace
+    with pytest.raises(SagtwinError, match="false_alarm_target"):
+        calibrate(errors, explanatory, false_alarm_target=0.0, **kw)
+
+
 def test_bad_training_data():
     rng = np.random.default_rng(61)
     errors, explanatory = make_data(rng, 500)
@@ -651,6 +700,10 @@ def test_bad_detector_arguments_and_updates(reference):
         (("correlation_reference: windows", "correlation_reference: no"), "correlation_reference: expected"),
         (("serial_correction: true", "serial_correction: 1"), "serial_correction: expected bool"),
         (("  motor_power_kw: null", "  motor_power_kw: -3"), "m_d.motor_power_kw"),
+        (("false_alarm_target: 0.1", "false_alarm_target: -1"), "false_alarm_target: must be > 0"),
+        (("tail_fraction: 0.1", "tail_fraction: 1.5"), "tail_fraction: must be in (0, 1]"),
+        (("retrain_alpha: 0.05", "retrain_alpha: 1"), "retrain_alpha: must be in (0, 1)"),
+        (("retrain_min_holdout: 30", "retrain_min_holdout: 0"), "retrain_min_holdout: must be an integer"),
     ],
 )
 def test_bad_config(tmp_path: Path, edit, message):

@@ -112,6 +112,59 @@ def test_retrain_adapts_to_a_level_shift_and_the_gate_refuses_a_useless_candidat
     assert not tiny.accepted and "too little qualifying data" in tiny.reason
 
 
+def test_dm_test_is_one_sided_and_accounts_for_serial_correlation():
+    from scipy import stats
+    from scipy.signal import lfilter
+
+    from sagtwin_ros.scenarios import dm_test
+
+    rng = np.random.default_rng(11)
+    d = rng.standard_normal(60) + 0.8
+    t = dm_test(d)
+    assert t.n == 60 and t.lags == 3 and t.p_value < 1e-6
+    assert dm_test(-d).p_value == pytest.approx(1.0 - t.p_value)  # one-sided: the sign matters
+    # the statistic by hand: Bartlett-weighted autocovariances, HLN factor, Student t(n - 1)
+    c = d - d.mean()
+    var = c @ c / 60 + 2 * sum((1 - k / 4) * (c[k:] @ c[:-k]) / 60 for k in (1, 2, 3))
+    stat = d.mean() / np.sqrt(var / 60) * np.sqrt(59 / 60)
+    assert t.statistic == pytest.approx(stat) and t.p_value == pytest.approx(stats.t.sf(stat, 59))
+    assert dm_test(np.append(d, [np.nan, np.inf])).n == 60  # non-finite values dropped
+    assert np.isnan(dm_test(np.ones(2)).p_value)
+    # a zero-mean but serially correlated differential (a persistent local bias): the HAC variance
+    # keeps false acceptances near alpha where the iid t-test rejects far more often
+    hac = iid = 0
+    for _ in range(400):
+        x = lfilter([1.0], [1.0, -0.7], rng.standard_normal(60))
+        hac += dm_test(x).p_value < 0.05
+        iid += stats.ttest_1samp(x, 0.0, alternative="greater").pvalue < 0.05
+    assert hac < 0.75 * iid and hac / 400 < 0.15
+
+
+def test_retrain_gate_needs_significance(small_model, small_dataset):
+    from sagtwin_ros.scenarios import RETRAIN_MIN_HOLDOUT, retrain_narx
+
+    tm = load_model(small_model)
+    _, test = load_dataset(small_dataset, tm.expert.default_limits)
+    shifted = disturb("ore_hardness_10", test, 0)
+    end = len(test) - 1
+    res = retrain_narx(tm.narx, shifted, end, 200)
+    assert res.accepted and res.p_value < 0.05 and "significantly better" in res.reason
+    assert "Diebold-Mariano" in res.reason
+    # the same candidate at a significance it cannot reach: refused, with the numbers
+    strict = retrain_narx(tm.narx, shifted, end, 200, alpha=1e-300)
+    assert not strict.accepted and strict.model is None and "not better" in strict.reason
+    assert strict.p_value == res.p_value and strict.live_rmse_pct == res.live_rmse_pct
+    # nominal windows: every acceptance is a significant one, and most windows are refused
+    ends = np.linspace(400, len(test) - 1, 12).astype(int)
+    results = [retrain_narx(tm.narx, test, int(e), 100) for e in ends]
+    assert all(r.p_value < 0.05 for r in results if r.accepted)
+    assert sum(r.accepted for r in results) <= len(results) // 2
+    # the held-out tail is never shorter than min_holdout (25 % of 100 would be 25)
+    assert f"held-out {RETRAIN_MIN_HOLDOUT} instants" in results[0].reason
+    few = retrain_narx(tm.narx, test, end, RETRAIN_MIN_HOLDOUT + tm.narx.lags + 5)
+    assert not few.accepted and "too little qualifying data" in few.reason
+
+
 def test_physics_scenario_changes_the_mill_itself(calibrated, small_dataset):
     model, _ = calibrated
     rep = run_scenario("physics_ore_hardness", model, small_dataset, progress=False)
