@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import signal
 import sys
+import time
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
@@ -218,6 +219,7 @@ def spin_node(
     factory: Callable[..., Node],
     args: Sequence[str] | None = None,
     finished: Callable[[Node], bool] | None = None,
+    linger_s: float = 1.0,
 ) -> int:
     """Run one node in its own process until Ctrl-C/SIGTERM or until ``finished(node)``.
 
@@ -237,6 +239,10 @@ def spin_node(
         while rclpy.ok():
             ex.spin_once(timeout_sec=0.1)
             if finished is not None and finished(node):
+                # linger so that reliable subscribers (the recorder) get the last messages
+                end = time.monotonic() + linger_s
+                while rclpy.ok() and time.monotonic() < end:
+                    ex.spin_once(timeout_sec=0.05)
                 break
     except SagtwinError as exc:
         print(f"{getattr(node, 'get_name', lambda: 'node')()}: error: {exc}", file=sys.stderr)
@@ -276,6 +282,12 @@ class GraphReady:
     def _on_diag(self, msg: DiagnosticArray) -> None:
         for st in msg.status:
             self.seen.add(st.name.split(":", 1)[0].strip())
+
+    def subscribed(self, publisher: Any, names: Iterable[str]) -> bool:
+        """The nodes ``names`` (of those awaited) subscribe to ``publisher``'s topic."""
+        want = {n for n in names if n} & self.want
+        have = {i.node_name for i in self._node.get_subscriptions_info_by_topic(publisher.topic_name)}
+        return want <= have
 
     def missing(self) -> list[str]:
         """Nodes not yet ready."""

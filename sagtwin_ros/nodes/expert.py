@@ -110,7 +110,7 @@ class ExpertNode(Node):
             return
         if not self.ready.ready():
             return
-        if self.pub.get_subscription_count() < 1:
+        if not self.ready.subscribed(self.pub, ("regulatory", "recorder")):
             return
         now = time.monotonic()
         if self._up_at is None:

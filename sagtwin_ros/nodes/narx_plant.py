@@ -129,7 +129,6 @@ class NarxPlantNode(Node):
         self.rate = c.declare(self, "rate", 0.0, "x real time; 0 = as fast as possible")
         self.tm, self.twin, self.start, self.n_steps = sim_setup(self, self.model_dir, steps)
         self.hop = PlantHop(self.twin, self.start.start, self.n_steps)
-        self.version = 1
         self.i = 0
         self._t0_wall: float | None = None
         self.pub_cv = self.create_publisher(ControlledVariables, c.CV, c.QOS_STREAM)

@@ -1,0 +1,184 @@
+"""The node graph end to end, headless: real processes, real DDS, the real launcher and recorder.
+
+Every run is launched with ``sagtwin launch`` (the project's launcher reading
+launch/sagtwin.launch.xml) in this module's ROS domain, recorded to MCAP, and read back with
+rosbags. The graph must reproduce the in-process core (tracking: :func:`run_tracking`;
+simulation: :func:`free_run`) to 1e-9 and lose no message.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sagtwin_ros import scenarios as sc
+from sagtwin_ros.closed_loop import free_run, sim_start
+from sagtwin_ros.graph_report import read_bag
+from sagtwin_ros.measurements import dataset_stream
+from sagtwin_ros.tracking import DetectorBank, InstantBuilder, PlantTracker, run_tracking
+from sagtwin_ros.twin.dataset import load_dataset
+from sagtwin_ros.twin.forecast import DigitalTwin
+from sagtwin_ros.twin.model_dir import load_model
+
+TRACK_HOURS = 6.0  # 720 instants, >= 500 with a forecast after the 120-instant warm-up
+SIM_HOURS = 5.0  # 600 closed-loop steps
+
+
+@pytest.fixture(scope="module")
+def model(small_model, small_dataset):
+    sc.run_calibrate(small_model, small_dataset, progress=False)
+    return small_model, small_dataset
+
+
+def _launch(tmp: Path, model, *args: str, timeout: float = 240.0) -> tuple[Path, str]:
+    model_dir, dataset = model
+    bag_dir = tmp / "bags"
+    cmd = [
+        sys.executable, "-m", "sagtwin_ros", "launch", "--model", str(model_dir), "--dataset", str(dataset),
+        "--bag-dir", str(bag_dir), *args,
+    ]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=os.environ.copy())
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    bags = sorted(bag_dir.glob("*.mcap"))
+    assert len(bags) == 1, (list(bag_dir.iterdir()), out.stdout[-2000:])
+    return bags[0], out.stdout + out.stderr
+
+
+def _reference(model, hours: float, scenario: str):
+    """The in-process run of the same stream, with the nodes' settings (swap delay 4)."""
+    model_dir, dataset = model
+    tm = load_model(model_dir)
+    det_cfg, m_d, n_e = sc._detector_setup(tm, None)
+    train, _ = load_dataset(dataset, tm.expert.default_limits)
+    refs = sc.references(tm, train, 1, list(det_cfg.explanatory), det_cfg.error_mode)
+    stream = dataset_stream(dataset, scenario, 0.25, hours)
+    builder = InstantBuilder(30.0, 0.0)
+    insts = []
+    for i in range(len(stream)):
+        insts += builder.push(float(stream.t_s[i]), stream.values[i], True, True).instants
+    tracker = PlantTracker(tm, int(tm.metadata["twin"]["steps"]), det_cfg.error_mode, swap_delay=4)
+    return stream, run_tracking(tracker, DetectorBank(refs, det_cfg, m_d, n_e), insts)
+
+
+def test_tracking_graph_reproduces_the_in_process_twin_and_records_everything(model, tmp_path):
+    bag, log = _launch(
+        tmp_path, model, "--mode", "tracking", "--scenario", "ore_hardness_10", "--hours", str(TRACK_HOURS)
+    )
+    stream, ref = _reference(model, TRACK_HOURS, "ore_hardness_10")
+    d = read_bag(bag)
+    n = len(stream)
+    counts = d["counts"]
+    # nothing lost: one sample, one error, two detector statuses per instant; every forecast
+    assert counts["/sag/process/sample"] == n == len(ref.k)
+    assert counts["/sag/prediction_error"] == n
+    assert counts["/sag/detector/status"] == 2 * n
+    n_fc = int(np.isfinite(ref.forecast[:, 0, 0]).sum())
+    assert n_fc >= 500
+    assert counts["/sag/forecast"] == n_fc
+    assert counts["/clock"] == n and counts["/sag/limits"] >= 1 and counts["/sag/model_info"] >= 1
+    # the same numbers as in one process (forecasts, errors, counters, retrain events)
+    e = d["errors"]
+    np.testing.assert_array_equal(e[:, 0], np.round(ref.t_s * 1e6) / 1e6)
+    np.testing.assert_allclose(e[:, 1:3], ref.err, rtol=0, atol=1e-9, equal_nan=True)
+    fc_t = np.array([t for t, _ in d["forecasts"]])
+    fc_y = np.array([y for _, y in d["forecasts"]])
+    ok = np.isfinite(ref.forecast[:, 0, 0])
+    np.testing.assert_allclose(fc_t, ref.t_s[ok], atol=1e-6)
+    assert np.abs(fc_y - ref.forecast[ok]).max() <= 1e-9
+    for j, cv in enumerate(("bearing_pressure_kpa", "motor_power_kw")):
+        m = np.array([s[1] for s in d["status"][cv]])
+        np.testing.assert_array_equal(m, ref.m[:, j])
+    # the detector asked, the service retrained, the model was swapped at the swap instant
+    assert ref.events, "the hardness step must trigger a retrain on the small data too"
+    assert [(ev["job_id"], ev["accepted"]) for ev in d["events"]] == [
+        (ev["job_id"], ev["accepted"]) for ev in ref.events
+    ]
+    versions = e[:, 3]
+    np.testing.assert_array_equal(versions, ref.version)
+    assert "retrain job 1" in log
+    # the measurements recorded are the published stream itself
+    first = d["measured"][round(float(stream.t_s[0]), 3)]
+    np.testing.assert_array_equal(first, stream.values[0, :2])
+
+
+def test_simulation_graph_reproduces_the_free_run(model, tmp_path):
+    bag, _ = _launch(tmp_path, model, "--mode", "simulation", "--hours", str(SIM_HOURS))
+    model_dir, dataset = model
+    tm = load_model(model_dir)
+    twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=int(tm.metadata["twin"]["n_e"]), steps=5)
+    _, test = load_dataset(dataset, tm.expert.default_limits)
+    st = sim_start(twin, test)
+    n = int(SIM_HOURS * 120)
+    ref = free_run(twin, st, n)
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    got: dict[str, list] = {"/sag/cv": [], "/sag/mv": [], "/sag/setpoints": []}
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as r:
+        for conn, _, raw in r.messages():
+            if conn.topic in got:
+                m = r.deserialize(raw, conn.msgtype)
+                vals = [getattr(m, f) for f in m.__dataclass_fields__ if isinstance(getattr(m, f), float)]
+                got[conn.topic].append((m.header.stamp.sec + m.header.stamp.nanosec * 1e-9, vals))
+    for topic, arr in (("/sag/cv", ref.y), ("/sag/mv", ref.u), ("/sag/setpoints", ref.sp)):
+        assert len(got[topic]) == n, topic
+        v = np.array([x for _, x in got[topic]])
+        assert np.abs(v - arr).max() <= 1e-9, topic
+        t = np.array([s for s, _ in got[topic]])
+        np.testing.assert_allclose(t - st.t0_s, np.arange(n) * 30.0, atol=1e-5)
+
+
+def test_a_crashed_node_is_reported_and_respawned(model, tmp_path):
+    model_dir, dataset = model
+    cmd = [
+        sys.executable, "-m", "sagtwin_ros", "launch", "--model", str(model_dir), "--dataset", str(dataset),
+        "--bag-dir", str(tmp_path / "bags"), "--hours", "4", "--rate", "400", "respawn:=true",
+    ]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ.copy()
+    )
+    lines: list[str] = []
+    pid = None
+    killed_at = None
+    try:
+        assert proc.stdout is not None
+        t0 = time.monotonic()
+        for line in proc.stdout:
+            lines.append(line)
+            m = re.search(r"started sag/expert \(exec expert, pid (\d+)\)", line)
+            if m and pid is None:
+                pid = int(m.group(1))
+            if pid and killed_at is None and "graph is up: publishing" in line:
+                time.sleep(1.0)
+                os.kill(pid, signal.SIGKILL)  # a process this test's launcher started
+                killed_at = time.monotonic()
+            if time.monotonic() - t0 > 200:
+                break
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=30)
+    text = "".join(lines)
+    assert killed_at is not None, text[-2000:]
+    assert re.search(r"sag/expert .*(signal|SIGKILL|-9)", text), text[-3000:]
+    assert "respawn" in text.lower()
+    assert re.search(r"respawned sag/expert \(exec expert, pid (\d+)\)", text), text[-3000:]
+    d = read_bag(next((tmp_path / "bags").glob("*.mcap")))
+    assert d["counts"]["/sag/setpoints"] > 0
+    assert d["counts"]["/sag/prediction_error"] == d["counts"]["/sag/process/sample"]  # tracking went on
+
+
+def test_composed_graph_runs_in_one_process(model, tmp_path):
+    bag, log = _launch(tmp_path, model, "--composed", "--hours", "2")
+    d = read_bag(bag)
+    assert d["counts"]["/sag/prediction_error"] == d["counts"]["/sag/process/sample"] == 240
+    assert "composed in one process" in log
