@@ -239,6 +239,7 @@ def retrain_narx(
     *,
     alpha: float = RETRAIN_ALPHA,
     min_holdout: int = RETRAIN_MIN_HOLDOUT,
+    cv: str | None = None,
 ) -> RetrainResult:
     """Retrain the NARX on the ``n_e`` instants before ``end`` (Eq. 5 with a prior at the live
     model, :meth:`~sagtwin_ros.twin.narx.NarxModel.adapted`) and gate it on a held-out tail.
@@ -263,6 +264,11 @@ def retrain_narx(
       nominal errors worse. A real disturbance (a level change that persists) gives a large,
       consistent improvement, which the test accepts.
 
+    ``cv`` (a CV column name): the retrain asked for by that CV's detector re-estimates only that
+    CV's model (the NARX has separate weights per CV) and the gate judges only that CV's loss: a
+    change detected on the pressure model does not put the power model, which passed its own
+    tests, at stake. ``None``: both CVs (a manual request).
+
     The accepted model is then refitted on the whole window. ``live_rmse_pct`` /
     ``candidate_rmse_pct`` are the held-out one-step RMSE (%) per CV; ``p_value`` the test's.
     """
@@ -279,8 +285,11 @@ def retrain_narx(
             [],
         )
     prior = float(len(y))  # the live model weighs as much as the recent window
+    if cv is not None and cv not in CV_NAMES:
+        raise SagtwinError(f"retrain: unknown CV {cv!r}; expected one of {', '.join(CV_NAMES)}")
+    outputs = None if cv is None else (CV_NAMES.index(cv),)
     try:
-        cand = live.adapted(y[:-n_hold], u[:-n_hold], prior)
+        cand = live.adapted(y[:-n_hold], u[:-n_hold], prior, outputs)
     except SagtwinError as exc:
         return RetrainResult(False, f"training failed: {exc}", [], [])
 
@@ -299,7 +308,8 @@ def retrain_narx(
     if not (np.isfinite(scale).all() and (scale > 0).all()):
         scale = np.nanmean(tail_live**2, axis=0)
     scale = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0)
-    test = dm_test(((tail_live**2 - tail_cand**2) / scale).sum(axis=1))
+    judged = list(range(2)) if outputs is None else list(outputs)
+    test = dm_test(((tail_live**2 - tail_cand**2) / scale)[:, judged].sum(axis=1))
     numbers = (
         f"RMSE {r_cand[0]:.3f}/{r_cand[1]:.3f} % vs live {r_live[0]:.3f}/{r_live[1]:.3f} %, "
         f"Diebold-Mariano t={test.statistic:.2f}, p={test.p_value:.3g}"
@@ -314,7 +324,7 @@ def retrain_narx(
             dt,
             test.p_value,
         )
-    final = live.adapted(y, u, prior)
+    final = live.adapted(y, u, prior, outputs)
     return RetrainResult(
         True,
         f"candidate significantly better on the held-out {n_hold} instants ({numbers})",
@@ -412,7 +422,7 @@ def track(
             "p_values": {key: float(v) for key, v in st.p_values.items()},
         }
         if retrain:
-            res = retrain_narx(narx, seg, k + 1, n_e[cv], **retrain_kwargs(det_cfg))
+            res = retrain_narx(narx, seg, k + 1, n_e[cv], **retrain_kwargs(det_cfg), cv=cv)
             ev.update(
                 {
                     "accepted": res.accepted,

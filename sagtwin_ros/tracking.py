@@ -355,7 +355,9 @@ class PlantTracker:
         from sagtwin_ros.scenarios import retrain_narx
 
         assert job.window is not None
-        job.result = retrain_narx(self.narx, job.window, len(job.window), job.n_e)
+        job.result = retrain_narx(
+            self.narx, job.window, len(job.window), job.n_e, cv=job.cv if job.cv in CV_NAMES else None
+        )
         return job.result
 
     def _k_after_gap(self, t_s: float) -> int:

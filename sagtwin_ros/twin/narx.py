@@ -374,7 +374,9 @@ class NarxModel:
         x = lagmod.regressor(y_hist, u_hist)[..., None, :]
         return (np.tanh(x @ self._wi + self._bi) @ self._wo)[..., 0, :]
 
-    def adapted(self, y: np.ndarray, u: np.ndarray, prior_rows: float) -> NarxModel:
+    def adapted(
+        self, y: np.ndarray, u: np.ndarray, prior_rows: float, outputs: tuple[int, ...] | None = None
+    ) -> NarxModel:
         """A copy retrained on a short recent segment: Eq. 5 with a Gaussian prior at this model.
 
         For each CV the linear bypass ``L`` and the bias ``b2`` are re-estimated by least squares on
@@ -383,6 +385,8 @@ class NarxModel:
         toward the live ones (the bias is not penalised, so a level shift is learnt in full).
         ``prior_rows`` says how many instants of evidence the live model counts for: the update is
         well posed with fewer recent instants than weights, as after a detection (N_E = M_D + N_E^+).
+        ``outputs``: the CVs (0 pressure, 1 power) to re-estimate; the others keep the live weights
+        (default: both). Each CV has its own weights, so this is exact, not an approximation.
         """
         reg = lagmod.regression_matrix(y, u, self.lags)
         rows = reg.valid
@@ -393,7 +397,7 @@ class NarxModel:
         L = self.L.copy()
         b2 = self.b2.copy()
         lam = float(prior_rows)
-        for j in range(lagmod.N_CV):
+        for j in range(lagmod.N_CV) if outputs is None else outputs:
             hidden = np.tanh(xn @ self.W1[j] + self.b1[j]) @ self.W2[j] if self.neurons else 0.0
             r = (reg.y[rows, j] - self.y_mean[j]) / self.y_std[j] - hidden
             a = np.column_stack([xn, np.ones(len(xn))])
