@@ -4,7 +4,8 @@
   on a full ROS 2 install and with the project's own launcher (`sagtwin launch`), which reads
   the same file.
 
-  tracking   : process (the simulated mill, or replace it by a DCS bridge / a bag replay) ->
+  tracking   : process (the simulated mill, a bag replay with source:=bag bag:=FILE, or replace it
+               by a DCS bridge) ->
                expert, regulatory, narx_plant (forecast + prediction errors) -> detector ->
                retrain service of narx_plant. Ends when the process has published its span.
   simulation : expert -> regulatory -> narx_plant -> expert, on their own topics, from instant
@@ -20,7 +21,15 @@
   <arg name="model_dir" default="runs/default/model" description="model directory (sagtwin identify)"/>
   <arg name="dataset" default="runs/default/dataset" description="data set (sagtwin prepare)"/>
   <arg name="scenario" default="nominal" description="tracking: scenario applied by the process"/>
-  <arg name="source" default="dataset" description="tracking: dataset or simulation (raw 5-s samples)"/>
+  <arg name="source" default="dataset"
+       description="tracking: dataset, simulation (raw 5-s samples) or bag (a replay of 'bag')"/>
+  <arg name="bag" default="" description="source bag: the MCAP / rosbag2 bag to replay"/>
+  <arg name="bag_topic" default="process/sample"
+       description="source bag: measurement topic(s) to read (suffix under any namespace, or /exact)"/>
+  <arg name="start_s" default="0.0" description="source bag: replay from this many s after the bag start"/>
+  <arg name="end_s" default="0.0" description="source bag: replay until this many s after it (0 = to the end)"/>
+  <arg name="loop" default="false" description="source bag: replay again and again (times shifted)"/>
+  <arg name="salvage" default="false" description="source bag: read what can be read of a damaged MCAP"/>
   <arg name="hours" default="24.0" description="plant hours to run"/>
   <arg name="rate" default="0.0" description="x real time (0 = as fast as the graph takes it)"/>
   <arg name="onset_fraction" default="0.25" description="scenario onset, fraction of the run"/>
@@ -92,6 +101,12 @@
       <param name="hours" value="$(var hours)"/>
       <param name="rate" value="$(var rate)"/>
       <param name="onset_fraction" value="$(var onset_fraction)"/>
+      <param name="bag" value="$(var bag)"/>
+      <param name="bag_topic" value="$(var bag_topic)"/>
+      <param name="start_s" value="$(var start_s)"/>
+      <param name="end_s" value="$(var end_s)"/>
+      <param name="loop" value="$(var loop)"/>
+      <param name="salvage" value="$(var salvage)"/>
       <param name="wait_for" value="[narx_plant, detector, expert, regulatory, recorder]"/>
     </node>
   </group>

@@ -2,8 +2,12 @@
 
 Publishes ``process/sample`` (ProcessSample, stamped with the sample time), ``limits`` (latched,
 whenever y^LIM changes) and ``/clock`` (the sample time, like ``ros2 bag play --clock``). The
-stream comes from :mod:`sagtwin_ros.measurements` (a prepared test set with a scenario, or a fresh
-plant simulation). Pacing: ``rate`` x real time, or 0 for as fast as the graph takes it: then at
+stream comes from :mod:`sagtwin_ros.measurements` (a prepared test set with a scenario, a fresh
+plant simulation, or -- source ``bag`` -- the ProcessSample messages of a recorded bag: a replay,
+optionally of a time window ``start_s`` .. ``end_s`` and in a ``loop`` whose every pass is
+shifted by the bag's span so that stamps keep increasing).
+
+Pacing: ``rate`` x real time, or 0 for as fast as the graph takes it: then at
 most ``max_in_flight`` instants are published ahead of the last prediction error seen on
 ``prediction_error`` (flow control, so no queue overflows and nothing is lost).
 
@@ -35,7 +39,39 @@ class ProcessNode(Node):
         super().__init__("process", **kwargs)
         p = {
             "source": c.declare(
-                self, "source", "dataset", "dataset (prepared test set) or simulation", read_only=True
+                self,
+                "source",
+                "dataset",
+                "dataset (prepared test set), simulation or bag (replay of 'bag')",
+                read_only=True,
+            ),
+            "bag": c.declare(self, "bag", "", "source bag: the MCAP / rosbag2 bag to replay", read_only=True),
+            "bag_topic": c.declare(
+                self,
+                "bag_topic",
+                "process/sample",
+                "source bag: topic(s) to read, comma separated (suffix under any namespace, or /exact)",
+                read_only=True,
+            ),
+            "start_s": c.declare(
+                self,
+                "start_s",
+                0.0,
+                "source bag: from this many s after the bag's first sample",
+                read_only=True,
+                dynamic_typing=True,
+            ),
+            "end_s": c.declare(
+                self,
+                "end_s",
+                0.0,
+                "source bag: until this many s after it (0 = to the end)",
+                read_only=True,
+                dynamic_typing=True,
+            ),
+            "loop": c.declare(self, "loop", False, "source bag: replay again (times shifted by the span)"),
+            "salvage": c.declare(
+                self, "salvage", False, "source bag: read what is readable of a bad MCAP", read_only=True
             ),
             "dataset": c.declare(
                 self, "dataset", "runs/default/dataset", "sagtwin prepare directory", read_only=True
@@ -60,9 +96,20 @@ class ProcessNode(Node):
             ),
         }
         self.params = p
-        self.stream = load_stream(
-            p["source"], p["dataset"], p["scenario"], p["onset_fraction"], p["hours"], p["seed"]
-        )
+        if p["source"] == "bag":
+            start, end = float(p["start_s"]), float(p["end_s"])
+            self.stream = load_stream(
+                "bag",
+                bag=p["bag"],
+                bag_topic=p["bag_topic"],
+                start_s=start if start > 0 else None,
+                end_s=end if end > 0 else None,
+                salvage=bool(p["salvage"]),
+            )
+        else:
+            self.stream = load_stream(
+                p["source"], p["dataset"], p["scenario"], p["onset_fraction"], p["hours"], p["seed"]
+            )
         if len(self.stream) == 0:
             from sagtwin_ros.errors import SagtwinError
 
@@ -71,6 +118,12 @@ class ProcessNode(Node):
             f"{len(self.stream):,} samples ({self.stream.description}), period {self.stream.period_s:g} s"
             + ("" if math.isnan(self.stream.onset_s) else f", onset at {self.stream.onset_s:.0f} s epoch")
         )
+        for note in self.stream.notes:
+            self.get_logger().warning(note)
+        # loop (bag source): pass number and the time shift of one pass (span + one period)
+        self._pass = 0
+        st = self.stream
+        self._shift_s = float(st.t_s[-1] - st.t_s[0]) + st.period_s if len(st) else 0.0
         self.pub = self.create_publisher(ProcessSample, c.SAMPLE, c.QOS_STREAM)
         self.pub_lim = self.create_publisher(Limits, c.LIMITS, c.QOS_LATCHED)
         self.pub_clock = self.create_publisher(Clock, c.CLOCK, c.QOS_CLOCK)
@@ -94,18 +147,19 @@ class ProcessNode(Node):
 
     # ---- start condition ---------------------------------------------------------------------
     def _graph_up(self) -> bool:
-        return self.ready.ready()
+        return self.ready.ready() and self.ready.subscribed(self.pub, ("narx_plant", "recorder", "expert"))
 
     # ---- publishing ----------------------------------------------------------------------------
     def _publish(self, i: int) -> None:
         s = self.stream
-        t = float(s.t_s[i])
+        t = float(s.t_s[i]) + self._pass * self._shift_s
         v = s.values[i]
         lim = v[8:10]
         if np.isfinite(lim).all() and (self._last_lim is None or not np.array_equal(lim, self._last_lim)):
             self.pub_lim.publish(limits_msg(lim, t))
             self._last_lim = lim.copy()
-        self.pub.publish(sample_msg(t, v, bool(s.expert_online[i]), bool(s.mill_running[i])))
+        quality = 0 if s.quality is None else int(s.quality[i])
+        self.pub.publish(sample_msg(t, v, bool(s.expert_online[i]), bool(s.mill_running[i]), quality))
         clk = Clock()
         c.ns_to_stamp(c.seconds_to_ns(t), clk.clock)
         self.pub_clock.publish(clk)
@@ -125,8 +179,12 @@ class ProcessNode(Node):
             self.get_logger().info("graph is up: publishing")
         s = self.stream
         n = len(s)
+        if self.i >= n and self.params["source"] == "bag" and self.get_parameter("loop").value:
+            self._pass += 1
+            self.i = 0
+            self.get_logger().info(f"loop: pass {self._pass + 1} (times shifted by {self._shift_s:.0f} s)")
         if self.i >= n:
-            last_t = math.floor(float(s.t_s[-1]) / 30.0) * 30.0
+            last_t = math.floor((float(s.t_s[-1]) + self._pass * self._shift_s) / 30.0) * 30.0
             if self._done_at is None:
                 self._done_at = now
             if self.acked_t >= last_t - 1e-6 or now - self._done_at > self.params["drain_timeout_s"]:
@@ -136,7 +194,7 @@ class ProcessNode(Node):
         rate = float(self.params["rate"])
         budget = 200
         while self.i < n and budget > 0:
-            t = float(s.t_s[self.i])
+            t = float(s.t_s[self.i]) + self._pass * self._shift_s
             if rate > 0:
                 due = self._started_wall + (t - float(s.t_s[0])) / rate
                 if now < due:

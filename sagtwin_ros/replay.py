@@ -1,0 +1,207 @@
+"""``sagtwin replay``: run the twin's graph (tracking mode) against the measurements of a bag.
+
+ROS-free orchestration (the nodes run in their own processes, started by
+:func:`sagtwin_ros.launcher.run_launch`):
+
+1. the bag is read once here (:func:`sagtwin_ros.measurements.bag_stream`), so that a bad bag
+   (missing, truncated without ``--salvage``, no measurement topic, wrong message type, empty
+   selection) is a one-line error before any node starts, and its diagnostics (time going
+   backwards, what a salvage dropped) are printed;
+2. ``launch/sagtwin.launch.xml`` runs in tracking mode with ``source:=bag``: the ``process`` node
+   publishes the bag's samples with ``/clock`` (``rate`` x real time, or flow-controlled as fast
+   as the graph takes them), the twin tracks them, and the recorder writes a new MCAP into
+   ``bag_dir``;
+3. the run's report is read back from that MCAP (:func:`sagtwin_ros.graph_report.graph_report`):
+   JSON, plots and the printed text, in ``report``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from sagtwin_ros.errors import SagtwinError
+
+
+def _abs(path: str | os.PathLike[str]) -> str:
+    return str(Path(path).expanduser().resolve())
+
+
+def _bags(directory: Path) -> set[Path]:
+    if not directory.is_dir():
+        return set()
+    return {p for p in directory.iterdir() if p.name.endswith((".mcap", ".mcap.active"))}
+
+
+def replay_launch_args(
+    bag: str | os.PathLike[str],
+    *,
+    rate: float | None = None,
+    loop: bool = False,
+    start_s: float | None = None,
+    end_s: float | None = None,
+    topics: Sequence[str] | None = None,
+    salvage: bool = False,
+    model: str | os.PathLike[str] | None = None,
+    dataset: str | os.PathLike[str] | None = None,
+    bag_dir: str | os.PathLike[str] = "bags",
+) -> dict[str, str]:
+    """The launch arguments of a replay (``rate`` None or 0 = as fast as the graph takes it)."""
+    args = {
+        "mode": "tracking",
+        "source": "bag",
+        "bag": _abs(bag),
+        "bag_topic": ",".join(topics) if topics else "process/sample",
+        "start_s": repr(float(start_s or 0.0)),
+        "end_s": repr(float(end_s or 0.0)),
+        "loop": "true" if loop else "false",
+        "salvage": "true" if salvage else "false",
+        "rate": repr(float(rate or 0.0)),
+        "bag_dir": _abs(bag_dir),
+    }
+    if model is not None:
+        args["model_dir"] = _abs(model)
+    if dataset is not None:
+        args["dataset"] = _abs(dataset)
+    return args
+
+
+def run_replay(
+    bag: str | os.PathLike[str],
+    *,
+    rate: float | None = None,
+    loop: bool = False,
+    start_s: float | None = None,
+    end_s: float | None = None,
+    topics: Sequence[str] | None = None,
+    salvage: bool = False,
+    model: str | os.PathLike[str] | None = None,
+    dataset: str | os.PathLike[str] | None = None,
+    bag_dir: str | os.PathLike[str] = "bags",
+    report: str | os.PathLike[str] | None = "runs/replay",
+    plots: bool = True,
+    launch_file: str | os.PathLike[str] | None = None,
+    extra_args: Mapping[str, str] | None = None,
+    log_dir: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Replay ``bag`` through the twin's graph; returns the summary (``text`` for the console).
+
+    Parameters
+    ----------
+    bag
+        ``.mcap`` (ours, ``ros2 bag record``'s, ``sagtwin bag from-csv``'s), ``.db3`` or rosbag2
+        directory holding ``sagtwin_msgs/msg/ProcessSample`` messages.
+    rate
+        x real time; None or 0 = as fast as the graph takes it (``--max``).
+    loop
+        Replay again and again, times shifted by the span (until Ctrl-C; the report covers what
+        ran).
+    start_s, end_s
+        Window, s after the bag's first sample (None = no bound).
+    topics
+        Measurement topic(s) (default ``process/sample`` under any namespace).
+    salvage
+        Replay the complete chunks of a truncated/corrupt MCAP instead of refusing it.
+    model, dataset
+        Model directory (calibrated) and its data set (defaults of the launch file:
+        runs/default/model and runs/default/dataset).
+    bag_dir
+        Where the recorder writes the new MCAP.
+    report
+        Directory of the report (``replay.json`` and the plots); None = no files, text only.
+    extra_args
+        More launch arguments (``NAME -> VALUE``), e.g. ``{"namespace": "mill1"}``.
+
+    Raises
+    ------
+    SagtwinError
+        A bad bag or selection, or a graph run that recorded nothing.
+    """
+    from sagtwin_ros.graph_report import graph_report
+    from sagtwin_ros.launcher import run_launch
+    from sagtwin_ros.measurements import SAMPLE_TOPIC_SUFFIX, bag_stream
+
+    if rate is not None and not (rate >= 0 and math.isfinite(rate)):
+        raise SagtwinError(f"rate must be >= 0 and finite, got {rate}")
+    if model is not None and not (Path(model) / "metadata.json").is_file():
+        raise SagtwinError(f"no model in {model} (no metadata.json; see 'sagtwin identify')")
+    stream = bag_stream(bag, list(topics) if topics else SAMPLE_TOPIC_SUFFIX, start_s, end_s, salvage)
+    notes = list(stream.notes)
+    if progress:
+        print(
+            f"replay: {len(stream):,} samples, {(stream.t_s[-1] - stream.t_s[0]) / 3600.0:.2f} h of plant "
+            f"time ({stream.description})" + (", in a loop (Ctrl-C ends it)" if loop else ""),
+            flush=True,
+        )
+        for note in notes:
+            print(f"replay: warning: {note}", flush=True)
+    args = replay_launch_args(
+        bag,
+        rate=rate,
+        loop=loop,
+        start_s=start_s,
+        end_s=end_s,
+        topics=topics,
+        salvage=salvage,
+        model=model,
+        dataset=dataset,
+        bag_dir=bag_dir,
+    )
+    args.update(extra_args or {})
+    out_dir = Path(args["bag_dir"])
+    before = _bags(out_dir)
+    t0 = time.monotonic()
+    status = run_launch(launch_file, args, log_dir=log_dir)
+    wall = time.monotonic() - t0
+    new = sorted(_bags(out_dir) - before)
+    finished = [p for p in new if p.suffix == ".mcap"]
+    if not finished:
+        active = [p for p in new if p.name.endswith(".active")]
+        if active:
+            from sagtwin_ros.bag.recover import recover
+
+            rec = recover(active[-1])
+            notes.append(f"the recorder did not finish its bag: {rec['text']}")
+            finished = [Path(rec["output"])]
+        else:
+            raise SagtwinError(f"the replay (launch exit status {status}) recorded no bag in {out_dir}")
+    recorded = finished[-1]
+    report_dir = Path(report) if report is not None else None
+    if report_dir is not None:
+        report_dir.mkdir(parents=True, exist_ok=True)
+    onset = stream.onset_s if math.isfinite(stream.onset_s) else None
+    rep = graph_report(
+        recorded,
+        onset_s=onset,
+        json_out=None if report_dir is None else report_dir / "replay.json",
+        plots=report_dir if (report_dir is not None and plots) else None,
+    )
+    span_s = float(stream.t_s[-1] - stream.t_s[0]) + stream.period_s
+    if loop:  # several passes: the plant time is what was tracked
+        span_s = max(span_s, 30.0 * float(rep["instants"]))
+    lines = [
+        f"replayed {bag} -> {recorded} (launch exit status {status}, {wall:.1f} s wall, "
+        f"{span_s / 3600.0:.2f} h of plant time: {span_s / max(wall, 1e-9):,.0f}x real time "
+        "including the graph's start-up)",
+        *(f"  warning: {n}" for n in notes),
+        rep["text"],
+    ]
+    if report_dir is not None:
+        where = f"  report: {report_dir / 'replay.json'}"
+        lines.append(where + (f", plots in {report_dir}" if plots else ""))
+    return {
+        "bag": str(bag),
+        "recorded_bag": str(recorded),
+        "status": int(status),
+        "samples": len(stream),
+        "plant_s": span_s,
+        "wall_s": wall,
+        "notes": notes,
+        "report": {k: v for k, v in rep.items() if k != "text"},
+        "text": "\n".join(lines),
+    }

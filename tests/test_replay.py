@@ -1,0 +1,287 @@
+"""Bag replay and bag conversion (issue 6, items 1, 2, 3, 7): real bags, real DDS, real launcher.
+
+The graph runs are ``sagtwin replay`` in a subprocess (the real launcher, one process per node) on
+short bags (2 h of 30-s instants at --max), in this module's own ROS_DOMAIN_ID (conftest.py).
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.opcode import Opcode
+
+from sagtwin_ros.bag.from_csv import write_stream_bag
+from sagtwin_ros.bag.info import bag_info
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.measurements import SampleStream, bag_stream, dataset_stream
+
+HOURS = 2.0
+
+
+def _sagtwin(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "sagtwin_ros", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=dict(os.environ),
+        check=False,
+    )
+
+
+def _one_line_error(res: subprocess.CompletedProcess[str]) -> str:
+    assert res.returncode == 2, res.stdout[-2000:] + res.stderr[-2000:]
+    assert "Traceback" not in res.stderr + res.stdout
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("sagtwin: error: "), res.stderr
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def model(small_model, small_dataset):
+    from sagtwin_ros.scenarios import run_calibrate
+
+    run_calibrate(small_model, small_dataset, progress=False)
+    return small_model
+
+
+@pytest.fixture(scope="module")
+def stream(small_dataset) -> SampleStream:
+    return dataset_stream(small_dataset, "nominal", hours=HOURS)
+
+
+@pytest.fixture(scope="module")
+def bag(stream, tmp_path_factory) -> Path:
+    """2 h of the small test set as a measurement bag in small chunks (so truncation keeps some)."""
+    out = tmp_path_factory.mktemp("replay_bag") / "m.mcap"
+    write_stream_bag(stream, out, chunk_size=16 * 1024)
+    return out
+
+
+def _replay(
+    bag: Path, model: Path, dataset: Path, tmp: Path, *extra: str
+) -> subprocess.CompletedProcess[str]:
+    return _sagtwin(
+        "replay",
+        str(bag),
+        "--max",
+        "--model",
+        str(model),
+        "--dataset",
+        str(dataset),
+        "--bag-dir",
+        str(tmp / "bags"),
+        "--report",
+        str(tmp / "report"),
+        *extra,
+    )
+
+
+def _topic_raw(path: Path, suffix: str) -> list[tuple[int, bytes]]:
+    from rosbags.highlevel import AnyReader
+
+    out = []
+    with AnyReader([path]) as reader:
+        conns = [c for c in reader.connections if c.topic.endswith(suffix)]
+        for conn, _, raw in reader.messages(connections=conns):
+            m = reader.deserialize(raw, conn.msgtype)
+            out.append((int(m.header.stamp.sec) * 10**9 + int(m.header.stamp.nanosec), bytes(raw)))
+    return sorted(out)
+
+
+def _recorded(tmp: Path) -> Path:
+    bags = sorted((tmp / "bags").glob("*.mcap"))
+    assert len(bags) == 1, bags
+    return bags[0]
+
+
+# ------------------------------------------------------------------------------------- from-csv
+def test_from_csv_counts(small_dataset, tmp_path):
+    history = small_dataset.parent / "h.csv"
+    lines = history.read_text().splitlines()[: 1 + 720]  # 1 h of 5-s rows
+    csv = tmp_path / "h1.csv"
+    csv.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "h1.mcap"
+    res = _sagtwin("bag", "from-csv", str(csv), "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    assert "720 samples" in res.stdout
+    info = bag_info(out)
+    counts = {t["name"]: t["message_count"] for t in info["topics"]}
+    assert counts["/sag/process/sample"] == 720
+    assert counts["/clock"] == 720
+    assert counts["/sag/limits"] >= 1
+    types = {t["name"]: t["type"] for t in info["topics"]}
+    assert types["/sag/process/sample"] == "sagtwin_msgs/msg/ProcessSample"
+    qos = {t["name"]: t["qos"][0] for t in info["topics"]}
+    assert qos["/sag/limits"]["durability"] == "transient_local"
+    assert qos["/clock"]["reliability"] == "best_effort"
+    assert not list(tmp_path.glob("*.active"))
+    s = bag_stream(out)
+    assert len(s) == 720 and s.period_s == 5.0
+    # an existing output is not replaced, and a bad CSV leaves no file behind
+    again = _sagtwin("bag", "from-csv", str(csv), "--out", str(out))
+    assert "exists already" in _one_line_error(again)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time,foo\n2026-01-01T00:00:00Z,1\n")
+    res = _sagtwin("bag", "from-csv", str(bad), "--out", str(tmp_path / "bad.mcap"))
+    _one_line_error(res)
+    assert not list(tmp_path.glob("bad.mcap*"))
+
+
+# ------------------------------------------------------------------------------------- replay
+def test_replay_twice_identical_forecasts(bag, model, small_dataset, tmp_path):
+    recorded = []
+    for run in ("a", "b"):
+        res = _replay(bag, model, small_dataset, tmp_path / run)
+        assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+        assert "graph run: 240 instants tracked" in res.stdout, res.stdout[-3000:]
+        assert (tmp_path / run / "report" / "replay.json").is_file()
+        assert (tmp_path / run / "report" / "graph_tracking.png").is_file()
+        recorded.append(_recorded(tmp_path / run))
+    fa, fb = (_topic_raw(p, "/forecast") for p in recorded)
+    assert len(fa) > 100
+    assert fa == fb  # same stamps, byte-identical forecasts
+    ea, eb = (_topic_raw(p, "/prediction_error") for p in recorded)
+    assert len(ea) == 240 and ea == eb
+    # the replayed samples are the bag's samples
+    ra = bag_stream(recorded[0])
+    src = bag_stream(bag)
+    assert np.array_equal(ra.t_s, src.t_s)
+    assert np.array_equal(ra.values, src.values, equal_nan=True)
+
+
+def test_truncated_mcap_error_and_salvage(bag, model, small_dataset, tmp_path):
+    data = bag.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    line = _one_line_error(_replay(cut, model, small_dataset, tmp_path))
+    assert "truncated" in line and "--salvage" in line
+    with pytest.raises(SagtwinError, match="--salvage"):
+        bag_stream(cut)
+    s = bag_stream(cut, salvage=True)
+    assert 0 < len(s) < 240
+    assert any("dropped" in n for n in s.notes)
+    res = _replay(cut, model, small_dataset, tmp_path, "--salvage")
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "salvaged" in res.stdout and "dropped" in res.stdout
+    assert f"graph run: {len(s)} instants tracked" in res.stdout
+    # a damaged chunk inside a finished file: a clear error, and the good prefix with --salvage
+    chunks, pos = [], 8
+    while pos + 9 <= len(data):
+        op, length = struct.unpack("<BQ", data[pos : pos + 9])
+        if op == Opcode.CHUNK:
+            chunks.append(pos)
+        if op == Opcode.DATA_END:
+            break
+        pos += 9 + length
+    assert len(chunks) >= 3
+    bad = bytearray(data)
+    bad[chunks[1] + 500 : chunks[1] + 564] = b"\x00" * 64
+    corrupt = tmp_path / "corrupt.mcap"
+    corrupt.write_bytes(bytes(bad))
+    with pytest.raises(SagtwinError, match="salvage"):
+        bag_stream(corrupt)
+    assert 0 < len(bag_stream(corrupt, salvage=True)) < 240
+
+
+def test_bag_without_the_topic(stream, tmp_path):
+    from sagtwin_ros.bag.writer import BagWriter
+
+    out = tmp_path / "clock_only.mcap"
+    with BagWriter(out) as w:
+        w.add_topic("/clock", "rosgraph_msgs/msg/Clock", [{"reliability": 2, "durability": 2}], "")
+        w.write("/clock", 1_000_000_000, b"\x00\x01\x00\x00" + b"\x00" * 8)
+    res = _sagtwin("replay", str(out), "--bag-dir", str(tmp_path / "b"), "--report", str(tmp_path / "r"))
+    line = _one_line_error(res)
+    assert "has no topic 'process/sample'" in line and "/clock [rosgraph_msgs/msg/Clock]" in line
+    assert not (tmp_path / "b").exists()  # refused before any node started
+    # a topic named explicitly that is not there
+    with pytest.raises(SagtwinError, match="no topic '/mill1/process/sample'"):
+        bag_stream(out, "/mill1/process/sample")
+
+
+def test_wrong_type_on_the_topic(tmp_path):
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    from sagtwin_ros.bag.writer import BagWriter
+
+    out = tmp_path / "wrong.mcap"
+    with BagWriter(out) as w:
+        w.add_topic("/sag/process/sample", "std_msgs/msg/String", [{"reliability": 1, "durability": 2}], "")
+        w.write("/sag/process/sample", 1_000_000_000, serialize_message(String(data="6200 kPa")))
+    res = _sagtwin("replay", str(out), "--bag-dir", str(tmp_path / "b"))
+    line = _one_line_error(res)
+    assert "carries std_msgs/msg/String, not sagtwin_msgs/msg/ProcessSample" in line
+    # the process node refuses it the same way when launched directly (exit 2, one line, no crash)
+    res = _sagtwin("launch", "--bag-dir", str(tmp_path / "b2"), "source:=bag", f"bag:={out}", timeout=120)
+    assert res.returncode != 0
+    mine = [ln for ln in res.stdout.splitlines() if ln.startswith("[sag/process]")]
+    assert any("error:" in ln and "carries std_msgs/msg/String" in ln for ln in mine), res.stdout[-3000:]
+    assert not any("Traceback" in ln for ln in mine)
+    assert "sag/process exited (exit code 2)" in res.stdout
+
+
+def test_time_going_backwards(stream, tmp_path):
+    """Header stamps going backwards while the bag's receive (log) times increase, as a recorder
+    behind a bridge with a bad clock would write them."""
+    from rclpy.serialization import serialize_message
+
+    from sagtwin_ros.bag.writer import BagWriter
+    from sagtwin_ros.nodes.messages import sample_msg
+
+    t = stream.t_s.copy()
+    t[50] = t[10]  # back in time
+    t[51] = t[51] - 3600.0  # far back
+    t[100] = t[99]  # a repeat
+    out = tmp_path / "back.mcap"
+    with BagWriter(out) as w:
+        w.add_topic(
+            "/sag/process/sample", "sagtwin_msgs/msg/ProcessSample", [{"reliability": 1, "durability": 2}], ""
+        )
+        for i in range(len(t)):
+            log_ns = int(stream.t_s[i] * 1e9) + 250_000_000
+            w.write(
+                "/sag/process/sample", log_ns, serialize_message(sample_msg(float(t[i]), stream.values[i]))
+            )
+    r = bag_stream(out)
+    assert len(r) == len(t) - 3
+    assert np.all(np.diff(r.t_s) > 0)
+    assert len(r.notes) == 1 and "dropped 3 of 240 samples" in r.notes[0]
+    assert np.array_equal(r.values, np.delete(stream.values, [50, 51, 100], axis=0), equal_nan=True)
+
+
+def test_window_and_rosbag2_sqlite3(stream, tmp_path):
+    """start/end select relative to the bag start; a rosbag2 sqlite3 bag (rosbags writer) reads alike."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from sagtwin_ros.measurements import SAMPLE_TYPE, _typestore
+    from sagtwin_ros.nodes.messages import sample_msg
+
+    mc = tmp_path / "m.mcap"
+    write_stream_bag(stream, mc)
+    w = bag_stream(mc, start_s=600.0, end_s=1800.0)
+    assert len(w) == 40 and w.t_s[0] == stream.t_s[0] + 600.0
+    with pytest.raises(SagtwinError, match="holds no sample"):
+        bag_stream(mc, start_s=1e7)
+
+    from rclpy.serialization import serialize_message
+
+    db = tmp_path / "sq"
+    store = _typestore()
+    with Writer(db, version=9, storage_plugin=StoragePlugin.SQLITE3) as wr:
+        conn = wr.add_connection("/dcs/mill1/process/sample", SAMPLE_TYPE, typestore=store)
+        for i in range(60):
+            t = float(stream.t_s[i])
+            msg = sample_msg(t, stream.values[i])
+            wr.write(conn, int(round(t * 1e9)), serialize_message(msg))
+    r = bag_stream(db)
+    assert len(r) == 60
+    assert np.array_equal(r.values, stream.values[:60], equal_nan=True)
+    assert np.allclose(r.t_s, stream.t_s[:60], atol=1e-6, rtol=0)
