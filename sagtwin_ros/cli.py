@@ -150,6 +150,40 @@ def _cmd_bag_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bag_from_csv(args: argparse.Namespace) -> int:
+    from sagtwin_ros.bag.from_csv import csv_to_bag
+
+    _print_summary(
+        csv_to_bag(args.history, args.out, tags=args.tags, namespace=args.namespace, overwrite=args.force),
+        args.json,
+    )
+    return 0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from sagtwin_ros.launcher.launch_file import parse_launch_arguments
+    from sagtwin_ros.replay import run_replay
+
+    summary = run_replay(
+        args.bag,
+        rate=None if args.max else args.rate,
+        loop=args.loop,
+        start_s=args.start,
+        end_s=args.end,
+        topics=args.topics,
+        salvage=args.salvage,
+        model=args.model,
+        dataset=args.dataset,
+        bag_dir=args.bag_dir,
+        report=args.report,
+        launch_file=args.launch_file,
+        extra_args=parse_launch_arguments(args.launch_args),
+        log_dir=args.log_dir,
+    )
+    _print_summary(summary, args.json)
+    return 0 if summary["status"] == 0 else 1
+
+
 def _cmd_dcs_sim(args: argparse.Namespace) -> int:
     from sagtwin_ros.opcua import server as dcs_server
 
@@ -193,7 +227,14 @@ def _cmd_launch(args: argparse.Namespace) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     from sagtwin_ros.pipeline import run_main_job
 
-    summary = run_main_job(out_dir=args.out_dir, days=args.days, seed=args.seed, progress=not args.quiet)
+    summary = run_main_job(
+        out_dir=args.out_dir,
+        days=args.days,
+        seed=args.seed,
+        progress=not args.quiet,
+        graph_hours=args.graph_hours,
+        bag_dir=args.bag_dir,
+    )
     _print_summary(summary, args.json)
     return 0
 
@@ -333,7 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "bag",
-        help="inspect MCAP/rosbag2 bags and recover unfinished recordings",
+        help="inspect MCAP/rosbag2 bags, recover unfinished recordings, convert historian CSVs",
         description="Bags of the recorder node: 'info' summarises a bag, 'recover' turns an unfinished "
         "recording (x.mcap.active, recorder killed) into a finished x.mcap.",
     )
@@ -359,6 +400,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     q.add_argument("--json", action="store_true", help="print the summary as JSON")
     q.set_defaults(func=_cmd_bag_recover)
+    q = bag_sub.add_parser(
+        "from-csv",
+        help="turn a historian CSV export into a measurement bag (ProcessSample, /clock, limits)",
+        description="Read a historian CSV (schema names, or the plant's names with --tags as for "
+        "'sagtwin prepare') and write every row as a ProcessSample on /<ns>/process/sample, with "
+        "/clock and the latched /<ns>/limits, into a finished MCAP (written atomically), ready "
+        "for 'sagtwin replay'.",
+    )
+    q.add_argument("history", metavar="HISTORY.csv", help="historian CSV (schema in the README)")
+    q.add_argument("--tags", default=None, help="YAML tag map from plant column names and units")
+    q.add_argument("--out", required=True, metavar="BAG.mcap", help="bag to write (.mcap)")
+    q.add_argument("--namespace", default="sag", help="namespace of the topics (default sag)")
+    q.add_argument("--force", action="store_true", help="replace an existing --out")
+    q.add_argument("--json", action="store_true", help="print the summary as JSON")
+    q.set_defaults(func=_cmd_bag_from_csv)
 
     p = sub.add_parser(
         "dcs-sim",
@@ -409,14 +465,61 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_launch)
 
     p = sub.add_parser(
+        "replay",
+        help="run the twin's graph (tracking) against the measurements of a bag; record and report",
+        description="Publish the ProcessSample messages of BAG (an MCAP of the recorder, of 'ros2 bag "
+        "record' or of 'sagtwin bag from-csv', or a rosbag2 sqlite3 bag) with /clock, as the process "
+        "node of 'sagtwin launch' (source:=bag), while the twin tracks them; the run is recorded "
+        "to a new MCAP in --bag-dir and its report (JSON, plots, text) written into --report. "
+        "Extra NAME:=VALUE items set launch arguments.",
+    )
+    p.add_argument("bag", metavar="BAG", help="a .mcap or .db3 file, or a rosbag2 directory")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--rate", type=_positive_float, default=None, help="x real time")
+    pace.add_argument("--max", action="store_true", help="as fast as the graph takes it (the default)")
+    p.add_argument("--loop", action="store_true", help="replay again and again, times shifted (Ctrl-C ends)")
+    p.add_argument(
+        "--start", type=float, default=None, metavar="T", help="from T s after the bag's first sample"
+    )
+    p.add_argument(
+        "--end", type=float, default=None, metavar="T", help="until T s after the bag's first sample"
+    )
+    p.add_argument(
+        "--topics",
+        nargs="+",
+        default=None,
+        metavar="TOPIC",
+        help="measurement topic(s): /exact or a suffix under any namespace (default process/sample)",
+    )
+    p.add_argument("--salvage", action="store_true", help="replay the complete chunks of a damaged MCAP")
+    p.add_argument("--model", default=None, help="model directory (default runs/default/model)")
+    p.add_argument("--dataset", default=None, help="its data set directory (default runs/default/dataset)")
+    p.add_argument("--bag-dir", default="bags", help="where the new MCAP is recorded (default bags/)")
+    p.add_argument("--report", default="runs/replay", help="report directory (default runs/replay)")
+    p.add_argument("--launch-file", default=None, help="launch file (default launch/sagtwin.launch.xml)")
+    p.add_argument("--log-dir", default=None, help="also write each node's output to DIR/<name>.log")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments")
+    p.set_defaults(func=_cmd_replay)
+
+    p = sub.add_parser(
         "run",
         parents=[common],
         help="the main job on embedded defaults (what 'make run' does)",
-        description="Simulate (or reuse the cached history), prepare, and print a summary.",
+        description="Simulate (or reuse the cached history), prepare, identify (or reuse the cached models), "
+        "evaluate, calibrate, run the ore-hardness scenario, then launch the ROS graph in tracking mode over "
+        "it (recorded to MCAP) and print the report.",
     )
     p.add_argument("--out-dir", default="runs/default", help="work directory (default runs/default)")
     p.add_argument("--days", type=_positive_float, default=180.0, help="simulated days (default 180)")
     p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    p.add_argument(
+        "--graph-hours",
+        type=_positive_float,
+        default=30.0,
+        help="plant hours the ROS graph tracks (default 30)",
+    )
+    p.add_argument("--bag-dir", default="bags", help="where the graph run's MCAP goes (default bags/)")
     p.set_defaults(func=_cmd_run)
     return parser
 

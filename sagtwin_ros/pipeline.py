@@ -21,6 +21,7 @@ from typing import Any
 
 from sagtwin_ros import __version__
 from sagtwin_ros.config import default_config_path
+from sagtwin_ros.errors import SagtwinError
 
 _PKG = Path(__file__).resolve().parent
 
@@ -57,10 +58,60 @@ def _cached(
     return summary, False
 
 
-def run_main_job(
-    out_dir: str | os.PathLike[str], days: float, seed: int, progress: bool = True
+def run_graph_tracking(
+    model: Path,
+    dataset: Path,
+    bag_dir: Path,
+    scenario: str,
+    hours: float,
+    report_dir: Path,
+    progress: bool = True,
 ) -> dict[str, Any]:
-    """Simulate (or reuse) the historian, prepare, identify (or reuse) the twin and evaluate it."""
+    """Launch the node graph in tracking mode over ``scenario`` (as fast as it goes), then write
+    the report of the bag it recorded (:mod:`sagtwin_ros.graph_report`) into ``report_dir``."""
+    import io
+
+    from sagtwin_ros.graph_report import graph_report
+    from sagtwin_ros.launcher import run_launch
+    from sagtwin_ros.measurements import dataset_stream
+
+    onset = dataset_stream(dataset, scenario, 0.25, hours).onset_s
+    bag_dir.mkdir(parents=True, exist_ok=True)
+    report_dir.mkdir(parents=True, exist_ok=True)
+    before = set(bag_dir.glob("*_tracking.mcap"))
+    args = {
+        "mode": "tracking",
+        "scenario": scenario,
+        "hours": repr(float(hours)),
+        "rate": "0.0",
+        "model_dir": str(model.resolve()),
+        "dataset": str(dataset.resolve()),
+        "bag_dir": str(bag_dir.resolve()),
+    }
+    t0 = time.perf_counter()
+    sink = None if progress else io.StringIO()
+    code = run_launch(None, args, log_dir=report_dir / "logs", out=sink)
+    wall = time.perf_counter() - t0
+    new = sorted(set(bag_dir.glob("*_tracking.mcap")) - before)
+    if code != 0 or not new:
+        raise SagtwinError(f"the graph run failed (exit status {code}); node logs in {report_dir / 'logs'}")
+    rep = graph_report(new[-1], onset, report_dir / "graph_report.json", report_dir)
+    rep["wall_s"] = round(wall, 1)
+    rep["instants_per_s"] = round(rep["instants"] / wall, 1) if wall > 0 else None
+    rep["text"] = rep["text"] + f"\n  bag {new[-1]}; {wall:.1f} s wall incl. start-up, plots in {report_dir}/"
+    return rep
+
+
+def run_main_job(
+    out_dir: str | os.PathLike[str],
+    days: float,
+    seed: int,
+    progress: bool = True,
+    graph_hours: float = 30.0,
+    bag_dir: str | os.PathLike[str] = "bags",
+) -> dict[str, Any]:
+    """Simulate (or reuse) the historian, prepare, identify (or reuse) the twin, evaluate it,
+    calibrate the detectors, run the hardness scenario, then the ROS graph in tracking mode."""
     from sagtwin_ros.plant.simulate import run_simulate
     from sagtwin_ros.prepare import run_prepare
     from sagtwin_ros.scenarios import run_calibrate, run_scenario
@@ -69,6 +120,7 @@ def run_main_job(
 
     work = Path(out_dir)
     work.mkdir(parents=True, exist_ok=True)
+    bag_dir = Path(bag_dir)
     t0 = time.perf_counter()
     history = work / "history.csv"
     dataset = work / "dataset"
@@ -87,7 +139,7 @@ def run_main_job(
             *_sources("plant", "expert.py", "historian.py"),
         ]
     )
-    say(f"[1/6] simulate {days:g} days (seed {seed}) -> {history}")
+    say(f"[1/7] simulate {days:g} days (seed {seed}) -> {history}")
     sim, sim_cached = _cached(
         "simulate",
         sim_key,
@@ -103,7 +155,7 @@ def run_main_job(
 
     prep_cfg = default_config_path("prepare.yaml").read_bytes()
     prep_key = _digest([sim_key.encode(), prep_cfg, *_sources("prepare.py", "historian.py")])
-    say(f"[2/6] prepare -> {dataset}")
+    say(f"[2/7] prepare -> {dataset}")
     prep, prep_cached = _cached(
         "prepare",
         prep_key,
@@ -116,7 +168,7 @@ def run_main_job(
     model = work / "model"
     twin_cfg = default_config_path("twin.yaml").read_bytes()
     id_key = _digest([prep_key.encode(), twin_cfg, expert_cfg, *_sources("twin", "expert.py")])
-    say(f"[3/6] identify the twin -> {model}")
+    say(f"[3/7] identify the twin -> {model}")
     ident, id_cached = _cached(
         "identify",
         id_key,
@@ -127,12 +179,12 @@ def run_main_job(
     say("      reused the cached models" if id_cached else "      done")
     report_json = work / "evaluation.json"
     plots = work / "plots"
-    say(f"[4/6] evaluate on the test set -> {report_json}, {plots}/")
+    say(f"[4/7] evaluate on the test set -> {report_json}, {plots}/")
     ev = run_evaluate(model=model, dataset=dataset, json_out=report_json, plots=plots, progress=progress)
 
     det_cfg = default_config_path("detector.yaml").read_bytes()
     cal_key = _digest([id_key.encode(), det_cfg, *_sources("detector.py", "scenarios.py")])
-    say("[5/6] calibrate the detectors (Algorithm 1)")
+    say("[5/7] calibrate the detectors (Algorithm 1)")
     cal, cal_cached = _cached(
         "calibrate",
         cal_key,
@@ -141,7 +193,7 @@ def run_main_job(
         lambda: run_calibrate(model=model, dataset=dataset, progress=progress),
     )
     say("      reused the cached calibration" if cal_cached else "      done")
-    say("[6/6] scenario ore_hardness_10: detection and retraining")
+    say("[6/7] scenario ore_hardness_10: detection and retraining")
     scen = run_scenario(
         "ore_hardness_10",
         model=model,
@@ -149,6 +201,11 @@ def run_main_job(
         json_out=work / "scenario_ore_hardness_10.json",
         plots=plots,
         progress=progress,
+    )
+
+    say(f"[7/7] the ROS 2 graph tracking the ore_hardness_10 scenario ({graph_hours:g} h) -> {bag_dir}/")
+    graph = run_graph_tracking(
+        model, dataset, bag_dir, "ore_hardness_10", graph_hours, work / "graph", progress=progress
     )
 
     elapsed = time.perf_counter() - t0
@@ -168,6 +225,8 @@ def run_main_job(
         "",
         scen.get("text", ""),
         "",
+        graph.get("text", ""),
+        "",
         f"work directory: {work}  ({elapsed:.1f} s{reused})",
     ]
     return {
@@ -178,6 +237,7 @@ def run_main_job(
         "evaluation": {k: v for k, v in ev.items() if k != "text"},
         "calibration": {k: v for k, v in cal.items() if k != "text"},
         "scenario_ore_hardness_10": {k: v for k, v in scen.items() if k != "text"},
+        "graph": {k: v for k, v in graph.items() if k != "text"},
         "cached": {"simulate": sim_cached, "prepare": prep_cached, "identify": id_cached},
         "elapsed_s": round(elapsed, 2),
         "text": "\n".join(lines),
