@@ -23,6 +23,15 @@
   <arg name="scenario" default="nominal" description="tracking: scenario applied by the process"/>
   <arg name="source" default="dataset"
        description="tracking: dataset, simulation (raw 5-s samples) or bag (a replay of 'bag')"/>
+  <arg name="measurements" default="process"
+       description="tracking: who publishes process/sample: process (simulated mill, bag replay),
+                    dcs_bridge (OPC UA client of a DCS) or none (a bridge of your own)">
+    <choice value="process"/>
+    <choice value="dcs_bridge"/>
+    <choice value="none"/>
+  </arg>
+  <arg name="dcs_params" default="$(find-pkg-share sagtwin_ros)/config/dcs_bridge.yaml"
+       description="measurements dcs_bridge: ROS parameters of the bridge (endpoint, tags, security)"/>
   <arg name="bag" default="" description="source bag: the MCAP / rosbag2 bag to replay"/>
   <arg name="bag_topic" default="process/sample"
        description="source bag: measurement topic(s) to read (suffix under any namespace, or /exact)"/>
@@ -92,8 +101,14 @@
       <param name="use_sim_time" value="true"/>
     </node>
 
+    <node pkg="sagtwin_ros" exec="dcs_bridge" name="dcs_bridge" output="screen" respawn="true"
+          respawn_delay="2.0"
+          if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var measurements)' == 'dcs_bridge'&quot;)">
+      <param from="$(var dcs_params)"/>
+    </node>
+
     <node pkg="sagtwin_ros" exec="process" name="process" output="screen" on_exit="shutdown"
-          if="$(equals $(var mode) tracking)">
+          if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var measurements)' == 'process'&quot;)">
       <param from="$(var params_file)"/>
       <param name="source" value="$(var source)"/>
       <param name="dataset" value="$(var dataset)"/>

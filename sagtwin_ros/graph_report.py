@@ -44,6 +44,7 @@ def read_bag(path: str | os.PathLike[str]) -> dict[str, Any]:
     events: list[dict[str, Any]] = []
     forecasts: list[tuple[float, np.ndarray]] = []
     counts: dict[str, int] = {}
+    samples: list[float] = []
     try:
         with _reader(p) as reader:
             for conn in reader.connections:
@@ -75,6 +76,8 @@ def read_bag(path: str | os.PathLike[str]) -> dict[str, Any]:
                             "model_version": int(m.model_version),
                         }
                     )
+                elif topic.endswith("/process/sample"):
+                    samples.append(_t(reader.deserialize(raw, conn.msgtype)))
                 elif topic.endswith("/forecast"):
                     m = reader.deserialize(raw, conn.msgtype)
                     y = np.array([[c.bearing_pressure_kpa, c.motor_power_kw] for c in m.cv[1:]], dtype=float)
@@ -91,6 +94,7 @@ def read_bag(path: str | os.PathLike[str]) -> dict[str, Any]:
         "events": events,
         "forecasts": forecasts,
         "counts": counts,
+        "sample_t": np.array(samples),
     }
 
 

@@ -130,6 +130,7 @@ class InstantBuilder:
         self._rows: list[np.ndarray] = []
         self._flags_ok = True
         self._last_t: float | None = None
+        self._closed: int | None = None  # the last window closed
 
     def _close(self) -> Instant:
         assert self._window is not None
@@ -151,6 +152,7 @@ class InstantBuilder:
         elif not ok:
             note = "no valid CV/MV sample in the window"
         inst = Instant(self._window * self.instant_s, med, len(self._rows), ok, note)
+        self._closed = self._window
         self._window = None
         self._rows = []
         self._flags_ok = True
@@ -177,6 +179,11 @@ class InstantBuilder:
             v.bad_fields = tuple(f for f, b in zip(FIELDS, bad, strict=True) if b)
             x[bad] = np.nan
         j = int(math.floor(t_s / self.instant_s))
+        if self._closed is not None and j <= self._closed:
+            # a jittered stamp just before the window end, after the window was closed by the
+            # period rule: its instant is already out; never emit an instant twice
+            v.rejected = f"sample at {t_s:.3f} s belongs to the instant already closed: dropped"
+            return v
         if self._window is not None and j != self._window:
             v.instants.append(self._close())
         if self._window is None:

@@ -68,6 +68,14 @@ def test_builder_rejects_out_of_order_duplicates_and_bad_values():
     assert not inst.qualifies and "stopped" in inst.note
 
 
+def test_builder_never_emits_an_instant_twice():
+    b = InstantBuilder(30.0, 5.01)  # a slightly long period closes the window at 24.99 s
+    out = b.push(T0 + 24.99, _values(0), True, True).instants
+    assert [o.t_s for o in out] == [T0]
+    v = b.push(T0 + 29.98, _values(0), True, True)  # jittered stamp of the same window
+    assert v.instants == [] and "already closed" in v.rejected
+
+
 def test_builder_bad_arguments():
     with pytest.raises(SagtwinError):
         InstantBuilder(30.0, 40.0)

@@ -211,6 +211,8 @@ class NarxPlantNode(Node):
         self.create_subscription(ProcessSample, c.SAMPLE, self._on_sample, c.QOS_STREAM)
         self.create_subscription(DetectorStatus, c.DETECTOR_STATUS, self._on_status, c.QOS_STREAM)
         self.create_service(Retrain, c.RETRAIN_SERVICE, self._on_retrain)
+        # with detector_sync, instants wait (queued, up to 60 s) until the detector is configured
+        self.det_ready = c.GraphReady(self, ["detector"] if self.detector_sync else [], 60.0)
         c.wall_timer(self, 0.005, self._drain)
 
     @property
@@ -281,6 +283,10 @@ class NarxPlantNode(Node):
         """May ``inst`` be processed now (see detector_sync and the swap rule)?"""
         due = self.tracker.due(inst.t_s)
         if due is not None and due.result is None:
+            return False
+        if self.detector_sync and not (
+            self.det_ready.ready() and self.det_ready.subscribed(self.pub_err, ["detector"])
+        ):
             return False
         if not self.detector_sync or self.last_t is None:
             return True
