@@ -63,6 +63,7 @@ def main() -> int:
     env = os.environ.copy()
     env.setdefault("ROS_DOMAIN_ID", "91")
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
     common = ["--model", str(Path(a.model).resolve()), "--dataset", str(Path(a.dataset).resolve())]
 
     from sagtwin_ros import scenarios as sc

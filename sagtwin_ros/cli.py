@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -526,6 +527,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``sagtwin`` console script; returns the exit status."""
+    # The ROS wheels set neither: interface lookup (the recorder's schemas) needs the prefix, and
+    # discovery stays on this host unless the user chose otherwise. Children inherit both.
+    os.environ.setdefault("AMENT_PREFIX_PATH", sys.prefix)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):

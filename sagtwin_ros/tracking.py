@@ -171,7 +171,9 @@ class InstantBuilder:
             )
             return v
         if self._learn and self._last_t is not None:
-            self.period_s = min(self.instant_s, t_s - self._last_t)
+            # the smallest spacing seen: a missed sample must not make the period look longer
+            d = min(self.instant_s, t_s - self._last_t)
+            self.period_s = d if self.period_s <= 0 else min(self.period_s, d)
         self._last_t = t_s
         x = np.array(values, dtype=float)
         bad = ~(np.isfinite(x) & (x >= self._lo) & (x <= self._hi))
@@ -420,6 +422,9 @@ class PlantTracker:
         if swapped is not None:
             self._apply(swapped)
         values = inst.values.copy()
+        if not np.isfinite(values[8:10]).all() and self._n > 0:
+            # y^LIM are operator settings: a missing reading keeps the limits in force
+            values[8:10] = np.where(np.isfinite(values[8:10]), values[8:10], self._v[self._n - 1, 8:10])
         if not inst.qualifies:
             values[:5] = np.nan  # a non-qualifying instant is not used as history nor as a target
         self._append(inst.t_s, values)

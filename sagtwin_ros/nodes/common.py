@@ -275,7 +275,7 @@ class GraphReady:
         self.want = {n for n in names if n}
         self.seen: set[str] = set()
         self.timeout_s = float(timeout_s)
-        self._t0: float | None = None
+        self._t0 = time.monotonic()
         self._node = node
         self._sub = node.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diag, QOS_DIAGNOSTICS)
 
@@ -287,7 +287,15 @@ class GraphReady:
         """The nodes ``names`` (of those awaited) subscribe to ``publisher``'s topic."""
         want = {n for n in names if n} & self.want
         have = {i.node_name for i in self._node.get_subscriptions_info_by_topic(publisher.topic_name)}
-        return want <= have
+        if want <= have:
+            return True
+        if time.monotonic() - self._t0 > self.timeout_s:
+            self._node.get_logger().error(
+                f"nodes {sorted(want - have)} never subscribed to {publisher.topic_name}; starting anyway"
+            )
+            self.want -= want - have
+            return True
+        return False
 
     def missing(self) -> list[str]:
         """Nodes not yet ready."""
@@ -295,13 +303,9 @@ class GraphReady:
 
     def ready(self) -> bool:
         """All nodes ready, or the timeout passed (logged as an error)."""
-        import time
-
         if not self.missing():
             return True
         now = time.monotonic()
-        if self._t0 is None:
-            self._t0 = now
         if now - self._t0 > self.timeout_s:
             self._node.get_logger().error(f"nodes {self.missing()} never became ready; starting without them")
             self.want = set()
