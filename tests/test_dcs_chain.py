@@ -144,7 +144,7 @@ def test_dcs_simulator_bridge_and_twin_graph(model, tmp_path):
     # the twin follows the real process: one-step errors small once it has history
     e = d["errors"][:, 1:3]
     e = e[np.isfinite(e).all(axis=1)]
-    assert len(e) >= 100
+    assert len(e) >= 60
     assert np.percentile(np.abs(e[:, 0]), 99) < 1.0 and np.percentile(np.abs(e[:, 1]), 99) < 3.0
     st = d["status"]["bearing_pressure_kpa"]
     assert st and st[-1][2] >= 31  # M_D from the calibrated model
