@@ -27,13 +27,13 @@ setup(
         "console_scripts": [
             "sagtwin = sagtwin_ros.cli:main",
             # the nodes of the graph (ros2 run sagtwin_ros <name>)
-            "expert = sagtwin_ros.nodes.expert:main",
-            "regulatory = sagtwin_ros.nodes.regulatory:main",
-            "narx_plant = sagtwin_ros.nodes.narx_plant:main",
-            "detector = sagtwin_ros.nodes.detector:main",
-            "process = sagtwin_ros.nodes.process:main",
-            "recorder = sagtwin_ros.nodes.recorder:main",
-            "dcs_bridge = sagtwin_ros.nodes.dcs_bridge:main",
+            "expert = sagtwin_ros.nodes.entry:expert",
+            "regulatory = sagtwin_ros.nodes.entry:regulatory",
+            "narx_plant = sagtwin_ros.nodes.entry:narx_plant",
+            "detector = sagtwin_ros.nodes.entry:detector",
+            "process = sagtwin_ros.nodes.entry:process",
+            "recorder = sagtwin_ros.nodes.entry:recorder",
+            "dcs_bridge = sagtwin_ros.nodes.entry:dcs_bridge",
         ],
     },
 )

@@ -249,6 +249,10 @@ def spin_node(
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # stopped (SIGINT/SIGTERM shut the context down) while the node was still being built
     finally:
         if node is not None:
             close = getattr(node, "close", None)

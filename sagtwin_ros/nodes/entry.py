@@ -1,0 +1,51 @@
+"""Console entry points of the nodes, light enough to install the signal handlers first.
+
+A node's module imports numpy, scipy, torch and rclpy, which takes seconds; a launcher that stops
+the graph meanwhile (SIGINT / SIGTERM) must not make a half-started node print a traceback. These
+functions set quiet handlers, then import the node module and run its ``main``; from
+``rclpy.init`` on, the node's own handling (``common.spin_node``) takes over.
+"""
+
+from __future__ import annotations
+
+import importlib
+import signal
+from typing import Any
+
+
+def _leave(*_: Any) -> None:
+    raise SystemExit(0)
+
+
+def _run(module: str) -> int:
+    signal.signal(signal.SIGINT, _leave)
+    signal.signal(signal.SIGTERM, _leave)
+    return int(importlib.import_module(f"sagtwin_ros.nodes.{module}").main())
+
+
+def expert() -> int:
+    return _run("expert")
+
+
+def regulatory() -> int:
+    return _run("regulatory")
+
+
+def narx_plant() -> int:
+    return _run("narx_plant")
+
+
+def detector() -> int:
+    return _run("detector")
+
+
+def process() -> int:
+    return _run("process")
+
+
+def recorder() -> int:
+    return _run("recorder")
+
+
+def dcs_bridge() -> int:
+    return _run("dcs_bridge")
