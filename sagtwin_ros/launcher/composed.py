@@ -29,6 +29,7 @@ import os
 import signal
 import sys
 import threading
+import time
 import traceback
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TextIO
@@ -86,9 +87,11 @@ class ComposedLaunch:
         poll_s: float = 0.1,
         on_event: Callable[[SupervisorEvent], None] | None = None,
         out: TextIO | None = None,
+        linger_s: float = 1.0,
     ) -> None:
         self.specs = list(specs)
         self.poll_s = poll_s
+        self.linger_s = float(linger_s)
         self.on_event = on_event
         self.out = out
         self.events: list[SupervisorEvent] = []
@@ -209,6 +212,11 @@ class ComposedLaunch:
                 self._emit(SupervisorEvent("exited", label, pid=pid, code=0))
                 if spec.shutdown_on_exit:
                     self._say(f"{label} finished; on_exit=shutdown: stopping the launch")
+                    # linger as a separate process does (common.spin_node): the other nodes handle
+                    # and the recorder gets the last messages before the teardown
+                    end = time.monotonic() + self.linger_s
+                    while time.monotonic() < end and not self._signalled:
+                        executor.spin_once(timeout_sec=0.05)
                     self.shutdown(f"{label} finished")
                     return 0
                 self._say(f"{label} finished")
