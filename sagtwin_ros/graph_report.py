@@ -9,7 +9,6 @@ intervals per horizon step. Units: errors in percent of the measured value, time
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -17,7 +16,9 @@ from typing import Any
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.files import write_json_atomic
 from sagtwin_ros.tracking import CV_NAMES
+from sagtwin_ros.twin.evaluate import error_stats
 
 _CV_FIELDS = ("bearing_pressure_kpa", "motor_power_kw")
 
@@ -114,12 +115,6 @@ def forecast_errors(
     return out
 
 
-def _stats(v: np.ndarray) -> dict[str, float | int | None]:
-    from sagtwin_ros.twin.evaluate import error_stats
-
-    return error_stats(v)
-
-
 def graph_report(
     bag: str | os.PathLike[str],
     onset_s: float | None = None,
@@ -139,9 +134,10 @@ def graph_report(
         "start_s": t0,
         "onset_s": None if onset_s is None else float(onset_s) - t0,
         "forecast_errors": {
-            cv: {str(h + 1): _stats(fe[:, h, j]) for h in range(fe.shape[1])} for j, cv in enumerate(CV_NAMES)
+            cv: {str(h + 1): error_stats(fe[:, h, j]) for h in range(fe.shape[1])}
+            for j, cv in enumerate(CV_NAMES)
         },
-        "one_step_errors": {cv: _stats(e[:, 1 + j]) for j, cv in enumerate(CV_NAMES)},
+        "one_step_errors": {cv: error_stats(e[:, 1 + j]) for j, cv in enumerate(CV_NAMES)},
         "retrain_events": [{**ev, "t_s": ev["t_s"] - t0} for ev in d["events"]],
         "max_m": {cv: max((s[1] for s in d["status"][cv]), default=0) for cv in CV_NAMES},
         "m_d": {cv: (d["status"][cv][-1][2] if d["status"][cv] else None) for cv in CV_NAMES},
@@ -152,14 +148,11 @@ def graph_report(
         before = e[(e[:, 0] < ta) & ((onset_s is None) | (e[:, 0] >= (onset_s or 0)))]
         after = e[e[:, 0] >= ta]
         rep["errors_before_after_first_retrain"] = {
-            cv: {"before": _stats(before[:, 1 + j]), "after": _stats(after[:, 1 + j])}
+            cv: {"before": error_stats(before[:, 1 + j]), "after": error_stats(after[:, 1 + j])}
             for j, cv in enumerate(CV_NAMES)
         }
     if json_out is not None:
-        p = Path(json_out)
-        part = p.with_name(p.name + ".part")
-        part.write_text(json.dumps(rep, indent=2, default=float))
-        os.replace(part, p)
+        write_json_atomic(json_out, rep)
     if plots is not None:
         rep["plots"] = _plots(d, fe, rep, Path(plots))
     rep["text"] = report_text(rep)
@@ -201,10 +194,9 @@ def report_text(rep: dict[str, Any]) -> str:
 
 
 def _plots(d: dict[str, Any], fe: np.ndarray, rep: dict[str, Any], out: Path) -> list[str]:
-    import matplotlib
+    from sagtwin_ros.twin.plots import pyplot, save_png
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     out.mkdir(parents=True, exist_ok=True)
     e = d["errors"]
@@ -229,7 +221,7 @@ def _plots(d: dict[str, Any], fe: np.ndarray, rep: dict[str, Any], out: Path) ->
     fig.suptitle("Graph run (tracking): errors and detector indicator")
     fig.tight_layout()
     p1 = out / "graph_tracking.png"
-    fig.savefig(p1, dpi=110)
+    save_png(fig, p1)
     plt.close(fig)
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for j, cv in enumerate(CV_NAMES):
@@ -252,6 +244,6 @@ def _plots(d: dict[str, Any], fe: np.ndarray, rep: dict[str, Any], out: Path) ->
         ax.legend(fontsize=8)
     fig.tight_layout()
     p2 = out / "graph_forecast_errors.png"
-    fig.savefig(p2, dpi=110)
+    save_png(fig, p2)
     plt.close(fig)
     return [str(p1), str(p2)]

@@ -53,6 +53,7 @@ from sagtwin_ros.config import load_config
 from sagtwin_ros.detector import DisturbanceDetector, TrainingReference, calibrate, load_detector_config
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import CV_NAMES
+from sagtwin_ros.files import write_json_atomic
 from sagtwin_ros.twin.dataset import Segment, load_dataset, segment_from_historian
 from sagtwin_ros.twin.evaluate import Forecasts, run_forecasts
 from sagtwin_ros.twin.forecast import DigitalTwin
@@ -548,9 +549,7 @@ def run_calibrate(
         "calibrated_on": test.source,
         "test_instants": len(test),
     }
-    part = meta_p.with_name(meta_p.name + ".part")
-    part.write_text(json.dumps(meta, indent=2, sort_keys=True, default=float))
-    os.replace(part, meta_p)
+    write_json_atomic(meta_p, meta, sort_keys=True)
     lines = [
         f"calibrated M_D on {test.source} ({len(es.ks):,} nominal instants, "
         f"N_D={det_cfg.n_d}, alpha={det_cfg.alpha})"
@@ -653,10 +652,7 @@ def run_scenario(
         "elapsed_s": round(time.perf_counter() - t0, 1),
     }
     if json_out is not None:
-        p = Path(json_out)
-        part = p.with_name(p.name + ".part")
-        part.write_text(json.dumps(report, indent=2, default=float))
-        os.replace(part, p)
+        write_json_atomic(json_out, report)
     if plots is not None:
         from sagtwin_ros.twin.plots import figure3
 

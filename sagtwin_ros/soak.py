@@ -29,7 +29,6 @@ Semantics:
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -41,6 +40,7 @@ import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import CV_NAMES
+from sagtwin_ros.files import write_json_atomic
 
 if TYPE_CHECKING:
     from sagtwin_ros.historian import HistorianData
@@ -347,12 +347,7 @@ def run_soak(
         "elapsed_s": round(time.perf_counter() - t0, 1),
     }
     if json_out is not None:
-        p = Path(json_out)
-        if p.parent and not p.parent.exists():
-            p.parent.mkdir(parents=True, exist_ok=True)
-        part = p.with_name(p.name + ".part")
-        part.write_text(json.dumps(report, indent=2, default=float))
-        os.replace(part, p)
+        write_json_atomic(json_out, report)
     lines = [
         f"soak: {days:g} simulated days (seed {seed}) of nominal operation, model {tm.path}",
         "  plant events: " + (", ".join(f"{k} {v}" for k, v in sorted(events.items())) or "none"),

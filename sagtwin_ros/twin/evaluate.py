@@ -14,19 +14,18 @@ All forecasts of a mode run as one batched call of :meth:`DigitalTwin.rollout` (
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import CV_NAMES, MV_NAMES
+from sagtwin_ros.files import write_json_atomic
 from sagtwin_ros.twin.dataset import Segment
 from sagtwin_ros.twin.forecast import DigitalTwin, ForecastRefused, TwinStart
 
@@ -282,10 +281,7 @@ def run_evaluate(
     report["step_s"] = test.dt_s
     report["evaluate_s"] = round(time.perf_counter() - t0, 2)
     if json_out is not None:
-        p = Path(json_out)
-        part = p.with_name(p.name + ".part")
-        part.write_text(json.dumps(report, indent=2, sort_keys=True))
-        os.replace(part, p)
+        write_json_atomic(json_out, report, sort_keys=True)
     plot_paths: list[str] = []
     if plots is not None:
         from sagtwin_ros.twin.plots import write_plots

@@ -18,7 +18,7 @@ _TITLE = {"bearing_pressure_kpa": "bearing pressure", "motor_power_kw": "motor p
 _TARGET = {"bearing_pressure_kpa": 1.0, "motor_power_kw": 5.0}
 
 
-def _plt():  # noqa: ANN202 - the pyplot module
+def pyplot():  # noqa: ANN202 - the pyplot module
     import matplotlib
 
     matplotlib.use("Agg")
@@ -27,7 +27,8 @@ def _plt():  # noqa: ANN202 - the pyplot module
     return plt
 
 
-def _save(fig: Any, path: Path) -> None:
+def save_png(fig: Any, path: Path) -> None:
+    """Save a figure as PNG atomically (written beside the target, then renamed)."""
     part = path.with_name(path.name + ".part.png")
     fig.savefig(part, dpi=110)
     os.replace(part, path)
@@ -37,7 +38,7 @@ def figure2(
     forecasts: Any, epoch_s: np.ndarray, report: dict[str, Any], out_dir: Path, mode: str = "closed_loop"
 ) -> Path:
     """Fig. 2 A-H for one mode: data vs predictions, errors, histograms, error intervals."""
-    plt = _plt()
+    plt = pyplot()
     fc = forecasts[mode]
     err = fc.errors_pct()
     steps = err.shape[1]
@@ -93,14 +94,14 @@ def figure2(
     fig.suptitle(f"Digital twin on the test set ({mode.replace('_', ' ')})")
     fig.tight_layout()
     path = out_dir / f"fig2_{mode}.png"
-    _save(fig, path)
+    save_png(fig, path)
     plt.close(fig)
     return path
 
 
 def baselines_chart(report: dict[str, Any], out_dir: Path, steps: int) -> Path:
     """RMSE per horizon of the twin and its peers, per CV."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     series = {"twin (closed loop)": report["closed_loop"], "NARX plant only": report["plant_only"]}
     for name, table in report.get("baselines", {}).items():
@@ -116,7 +117,7 @@ def baselines_chart(report: dict[str, Any], out_dir: Path, steps: int) -> Path:
         ax.legend(fontsize=8)
     fig.tight_layout()
     path = out_dir / "baselines.png"
-    _save(fig, path)
+    save_png(fig, path)
     plt.close(fig)
     return path
 
@@ -137,7 +138,7 @@ def write_plots(
 
 def figure3(run: Any, onset_s: float, scenario: str, out_dir: Path) -> Path:
     """Like the paper's Fig. 3: proportional errors and the detection indicator over time."""
-    plt = _plt()
+    plt = pyplot()
     out_dir.mkdir(parents=True, exist_ok=True)
     t_h = run.t_s / 3600.0
     fig, axes = plt.subplots(3, 1, figsize=(12, 9), sharex=True)
@@ -164,6 +165,6 @@ def figure3(run: Any, onset_s: float, scenario: str, out_dir: Path) -> Path:
     fig.suptitle(f"Scenario {scenario}: proportional prediction errors and automatic detection")
     fig.tight_layout()
     path = out_dir / f"fig3_{scenario}.png"
-    _save(fig, path)
+    save_png(fig, path)
     plt.close(fig)
     return path
