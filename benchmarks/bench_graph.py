@@ -66,10 +66,9 @@ def main() -> int:
     env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
     common = ["--model", str(Path(a.model).resolve()), "--dataset", str(Path(a.dataset).resolve())]
 
-    from sagtwin_ros import scenarios as sc
     from sagtwin_ros.closed_loop import run_hops, sim_start
     from sagtwin_ros.measurements import dataset_stream
-    from sagtwin_ros.tracking import DetectorBank, InstantBuilder, PlantTracker, run_tracking
+    from sagtwin_ros.tracking import PlantTracker, detector_bank, instants_from_stream, run_tracking
     from sagtwin_ros.twin.dataset import load_dataset
     from sagtwin_ros.twin.forecast import DigitalTwin
     from sagtwin_ros.twin.model_dir import load_model
@@ -96,16 +95,10 @@ def main() -> int:
     ]
 
     # ---- tracking mode
-    det_cfg, m_d, n_e = sc._detector_setup(tm, None)
-    train, _ = load_dataset(a.dataset, tm.expert.default_limits)
-    refs = sc.references(tm, train, 1, list(det_cfg.explanatory), det_cfg.error_mode)
-    stream = dataset_stream(a.dataset, "nominal", 0.25, a.track_hours)
-    b = InstantBuilder(30.0, 0.0)
-    insts = []
-    for i in range(len(stream)):
-        insts += b.push(float(stream.t_s[i]), stream.values[i], True, True).instants
+    bank = detector_bank(tm, a.dataset)
+    insts = instants_from_stream(dataset_stream(a.dataset, "nominal", 0.25, a.track_hours))
     t0 = time.perf_counter()
-    run_tracking(PlantTracker(tm, 5, det_cfg.error_mode, 4), DetectorBank(refs, det_cfg, m_d, n_e), insts)
+    run_tracking(PlantTracker(tm, 5, bank.cfg.error_mode, 4), bank, insts)
     base_track = len(insts) / (time.perf_counter() - t0)
     bag = _launch(["--mode", "tracking", "--hours", str(a.track_hours), *common], env)
     lt = _log_times(bag, ("/sag/process/sample", "/sag/prediction_error"))

@@ -86,12 +86,14 @@ class ErrorStream:
     t_s: np.ndarray
 
 
-def _explanatory(seg: Segment, idx: np.ndarray, names: list[str]) -> np.ndarray:
-    cols = {"feed_tph": seg.u[:, 0], "solids_pct": seg.u[:, 1], "speed_rpm": seg.u[:, 2]}
-    out = np.empty((len(idx), 2, len(names)))
+def explanatory_values(y: np.ndarray, u: np.ndarray, names: list[str]) -> np.ndarray:
+    """The detectors' explanatory variables ``(K, 2, J)`` of instants with CVs ``y (K, 2)`` and MVs
+    ``u (K, 3)``: for CV j, ``"cv"`` is the CV itself, the others are MV columns."""
+    cols = {"feed_tph": u[:, 0], "solids_pct": u[:, 1], "speed_rpm": u[:, 2]}
+    out = np.empty((len(y), 2, len(names)))
     for j in range(len(CV_NAMES)):
         for i, name in enumerate(names):
-            out[:, j, i] = seg.y[idx, j] if name == "cv" else cols[name][idx]
+            out[:, j, i] = y[:, j] if name == "cv" else cols[name]
     return out
 
 
@@ -106,7 +108,10 @@ def error_stream(
     target = fc.ks + horizon - 1
     err = fc.errors_pct()[:, horizon - 1, :]
     return ErrorStream(
-        ks=target, err=err, expl=_explanatory(seg, target, names), t_s=seg.epoch_s[target] - seg.epoch_s[0]
+        ks=target,
+        err=err,
+        expl=explanatory_values(seg.y[target], seg.u[target], names),
+        t_s=seg.epoch_s[target] - seg.epoch_s[0],
     )
 
 

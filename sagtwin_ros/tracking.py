@@ -23,6 +23,7 @@ Units: times in s since 1970 UTC, CVs kPa / kW, MVs t/h / % / rpm, errors percen
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -31,6 +32,7 @@ import numpy as np
 
 from sagtwin_ros.detector import DetectorStatus, DisturbanceDetector, TrainingReference
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.scenarios import _detector_setup, explanatory_values, references, retrain_narx
 from sagtwin_ros.twin.dataset import Segment
 from sagtwin_ros.twin.forecast import DigitalTwin, ForecastRefused, TwinForecast
 
@@ -361,8 +363,6 @@ class PlantTracker:
         """Run the job's training (Eq. 5 on its window, gated on held-out data). Safe to call from
         a worker thread while :meth:`push` runs: it reads only the job's own window copy and the
         live model, which is replaced (not modified) by a swap."""
-        from sagtwin_ros.scenarios import retrain_narx
-
         assert job.window is not None
         job.result = retrain_narx(
             self.narx, job.window, len(job.window), job.n_e, cv=job.cv if job.cv in CV_NAMES else None
@@ -495,8 +495,9 @@ class DetectorBank:
 
     def explanatory(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
         """(2, J) explanatory variables of an instant (``cv`` = the CV's own value)."""
-        cols = {"feed_tph": u[0], "solids_pct": u[1], "speed_rpm": u[2]}
-        return np.array([[y[j] if n == "cv" else cols[n] for n in self.names] for j in range(2)], dtype=float)
+        return explanatory_values(
+            np.asarray(y, dtype=float)[None], np.asarray(u, dtype=float)[None], self.names
+        )[0]
 
     def update(
         self, k: int, err: np.ndarray, y: np.ndarray, u: np.ndarray
@@ -605,6 +606,34 @@ def run_tracking(
         np.array(vers),
         events,
     )
+
+
+def detector_bank(
+    tm: Any, dataset: str | os.PathLike[str], detector_config: str | None = None
+) -> DetectorBank:
+    """The detectors of a calibrated model: the references from its training data set, M_D and
+    N_E from its metadata (``sagtwin calibrate``), the settings of ``config/detector.yaml``."""
+    from sagtwin_ros.twin.dataset import load_dataset
+
+    det_cfg, m_d, n_e = _detector_setup(tm, detector_config or None)
+    train, _ = load_dataset(dataset, tm.expert.default_limits)
+    refs = references(tm, train, int(det_cfg.horizon_step), list(det_cfg.explanatory), det_cfg.error_mode)
+    return DetectorBank(refs, det_cfg, m_d, n_e)
+
+
+def instants_from_stream(stream: Any, sample_period_s: float = 0.0) -> list[Instant]:
+    """The instants ``narx_plant`` builds from a :class:`~sagtwin_ros.measurements.SampleStream`."""
+    builder = InstantBuilder(30.0, sample_period_s)
+    out: list[Instant] = []
+    for i in range(len(stream)):
+        v = builder.push(
+            float(stream.t_s[i]),
+            stream.values[i],
+            bool(stream.expert_online[i]),
+            bool(stream.mill_running[i]),
+        )
+        out += v.instants
+    return out
 
 
 def instants_from_segment(seg: Segment) -> list[Instant]:

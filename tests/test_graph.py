@@ -23,7 +23,7 @@ from sagtwin_ros import scenarios as sc
 from sagtwin_ros.closed_loop import free_run, sim_start
 from sagtwin_ros.graph_report import read_bag
 from sagtwin_ros.measurements import dataset_stream
-from sagtwin_ros.tracking import DetectorBank, InstantBuilder, PlantTracker, run_tracking
+from sagtwin_ros.tracking import PlantTracker, detector_bank, instants_from_stream, run_tracking
 from sagtwin_ros.twin.dataset import load_dataset
 from sagtwin_ros.twin.forecast import DigitalTwin
 from sagtwin_ros.twin.model_dir import load_model
@@ -56,16 +56,10 @@ def _reference(model, hours: float, scenario: str):
     """The in-process run of the same stream, with the nodes' settings (swap delay 4)."""
     model_dir, dataset = model
     tm = load_model(model_dir)
-    det_cfg, m_d, n_e = sc._detector_setup(tm, None)
-    train, _ = load_dataset(dataset, tm.expert.default_limits)
-    refs = sc.references(tm, train, 1, list(det_cfg.explanatory), det_cfg.error_mode)
+    bank = detector_bank(tm, dataset)
     stream = dataset_stream(dataset, scenario, 0.25, hours)
-    builder = InstantBuilder(30.0, 0.0)
-    insts = []
-    for i in range(len(stream)):
-        insts += builder.push(float(stream.t_s[i]), stream.values[i], True, True).instants
-    tracker = PlantTracker(tm, int(tm.metadata["twin"]["steps"]), det_cfg.error_mode, swap_delay=4)
-    return stream, run_tracking(tracker, DetectorBank(refs, det_cfg, m_d, n_e), insts)
+    tracker = PlantTracker(tm, int(tm.metadata["twin"]["steps"]), bank.cfg.error_mode, swap_delay=4)
+    return stream, run_tracking(tracker, bank, instants_from_stream(stream))
 
 
 def test_tracking_graph_reproduces_the_in_process_twin_and_records_everything(model, tmp_path):

@@ -27,21 +27,7 @@ from sagtwin_msgs.srv import Retrain
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import cv_array, mv_array, set_stamp, stamp_s
-from sagtwin_ros.tracking import CV_NAMES, DetectorBank
-
-
-def detector_bank(model_dir: str, dataset: str, detector_config: str = "") -> DetectorBank:
-    """The detectors of a calibrated model: references from its training data, M_D and N_E from
-    its metadata (``sagtwin calibrate``)."""
-    from sagtwin_ros.scenarios import _detector_setup, references
-    from sagtwin_ros.twin.dataset import load_dataset
-    from sagtwin_ros.twin.model_dir import load_model
-
-    tm = load_model(model_dir)
-    det_cfg, m_d, n_e = _detector_setup(tm, detector_config or None)
-    train, _ = load_dataset(dataset, tm.expert.default_limits)
-    refs = references(tm, train, int(det_cfg.horizon_step), list(det_cfg.explanatory), det_cfg.error_mode)
-    return DetectorBank(refs, det_cfg, m_d, n_e)
+from sagtwin_ros.tracking import CV_NAMES, detector_bank
 
 
 class DetectorNode(Node):
@@ -61,7 +47,9 @@ class DetectorNode(Node):
         self.request_timeout_s = c.declare(
             self, "request_timeout_s", 10.0, "retrain service answer timeout, s"
         )
-        self.bank = detector_bank(model_dir, dataset, cfg)
+        from sagtwin_ros.twin.model_dir import load_model
+
+        self.bank = detector_bank(load_model(model_dir), dataset, cfg)
         if int(self.bank.cfg.horizon_step) != 1:
             raise SagtwinError("the detector node takes the one-step errors (config horizon_step must be 1)")
         self.pub = self.create_publisher(DetectorStatus, c.DETECTOR_STATUS, c.QOS_STREAM)
