@@ -204,6 +204,27 @@ class InstantBuilder:
         return [self._close()] if self._window is not None else []
 
 
+class RecentInstants:
+    """The last ``n`` contiguous instants, oldest first (``values`` (n, 10), NaN until filled); a
+    gap in time clears them. CVs and MVs of a non-qualifying instant are NaN, as in the tracker."""
+
+    def __init__(self, n: int, instant_s: float = 30.0) -> None:
+        self.values = np.full((int(n), 10), np.nan)
+        self.instant_s = float(instant_s)
+        self.last_t: float | None = None
+
+    def push(self, inst: Instant) -> np.ndarray:
+        """Add ``inst``; returns :attr:`values`."""
+        if self.last_t is not None and abs(inst.t_s - self.last_t - self.instant_s) > 1e-3:
+            self.values[:] = np.nan  # a gap: the window must hold contiguous instants
+        self.last_t = inst.t_s
+        self.values[:-1] = self.values[1:]
+        self.values[-1] = inst.values
+        if not inst.qualifies:
+            self.values[-1, :5] = np.nan
+        return self.values
+
+
 # ---------------------------------------------------------------------------------- the tracker
 @dataclass
 class RetrainJob:

@@ -221,7 +221,8 @@ def spin_node(
     finished: Callable[[Node], bool] | None = None,
     linger_s: float = 1.0,
 ) -> int:
-    """Run one node in its own process until Ctrl-C/SIGTERM or until ``finished(node)``.
+    """Run one node in its own process until Ctrl-C/SIGTERM or until ``finished(node)`` (default:
+    the node's ``finished`` attribute, for nodes that end their job).
 
     User mistakes raised while building the node (:class:`~sagtwin_ros.errors.SagtwinError`) are
     printed as one line and give exit status 2. SIGTERM is handled like SIGINT (clean shutdown).
@@ -238,7 +239,7 @@ def spin_node(
         ex.add_node(node)
         while rclpy.ok():
             ex.spin_once(timeout_sec=0.1)
-            if finished is not None and finished(node):
+            if finished(node) if finished is not None else getattr(node, "finished", False):
                 # linger so that reliable subscribers (the recorder) get the last messages
                 end = time.monotonic() + linger_s
                 while rclpy.ok() and time.monotonic() < end:

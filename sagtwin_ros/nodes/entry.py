@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import signal
+from functools import partial
 from typing import Any
 
 
@@ -23,29 +24,10 @@ def _run(module: str) -> int:
     return int(importlib.import_module(f"sagtwin_ros.nodes.{module}").main())
 
 
-def expert() -> int:
-    return _run("expert")
-
-
-def regulatory() -> int:
-    return _run("regulatory")
-
-
-def narx_plant() -> int:
-    return _run("narx_plant")
-
-
-def detector() -> int:
-    return _run("detector")
-
-
-def process() -> int:
-    return _run("process")
-
-
-def recorder() -> int:
-    return _run("recorder")
-
-
-def dcs_bridge() -> int:
-    return _run("dcs_bridge")
+expert = partial(_run, "expert")
+regulatory = partial(_run, "regulatory")
+narx_plant = partial(_run, "narx_plant")
+detector = partial(_run, "detector")
+process = partial(_run, "process")
+recorder = partial(_run, "recorder")
+dcs_bridge = partial(_run, "dcs_bridge")

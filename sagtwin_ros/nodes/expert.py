@@ -20,11 +20,12 @@ import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 
-from sagtwin_msgs.msg import ControlledVariables, Limits, ManipulatedVariables, ProcessSample, Setpoints
+from sagtwin_msgs.msg import ControlledVariables, Limits, ManipulatedVariables, Setpoints
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
-from sagtwin_ros.nodes.messages import cv_array, limits_array, mv_array, sample_values, sp_msg, stamp_s
-from sagtwin_ros.tracking import InstantBuilder
+from sagtwin_ros.nodes.inputs import SampleInput
+from sagtwin_ros.nodes.messages import cv_array, limits_array, mv_array, sp_msg, stamp_s
+from sagtwin_ros.tracking import RecentInstants
 
 
 class ExpertNode(Node):
@@ -155,45 +156,23 @@ class ExpertNode(Node):
     def _init_tracking(self, model_dir: str) -> None:
         from sagtwin_ros.twin.model_dir import load_model
 
-        period = c.declare(
-            self, "sample_period_s", 0.0, "sample period of the source, s (0 = learn)", read_only=True
-        )
         self.expert = load_model(model_dir).expert
-        self.builder = InstantBuilder(30.0, period)
-        s = self.expert.slope_instants + 1
-        self.Y = np.full((1, s, 2), np.nan)
-        self.U = np.full((1, s, 3), np.nan)
-        self.last_t: float | None = None
+        self.recent = RecentInstants(self.expert.slope_instants + 1)  # the slopes' window
         self.proposed: dict[float, np.ndarray] = {}
         self.agree: list[np.ndarray] = []
-        self.create_subscription(ProcessSample, c.SAMPLE, self._on_sample, c.QOS_STREAM)
-
-    def _on_sample(self, msg: ProcessSample) -> None:
-        v = self.builder.push(stamp_s(msg), sample_values(msg), msg.expert_online, msg.mill_running)
-        if v.rejected:
-            self.diag.report("input", c.WARN, v.rejected)
-        for inst in v.instants:
-            self._instant(inst)
+        self.input = SampleInput(self, self.diag, lambda insts: [self._instant(i) for i in insts])
 
     def _instant(self, inst: Any) -> None:
-        if self.last_t is not None and abs(inst.t_s - self.last_t - 30.0) > 1e-3:
-            self.Y[:] = np.nan  # a gap: the slopes need contiguous instants
-            self.U[:] = np.nan
-        self.last_t = inst.t_s
-        self.Y = np.roll(self.Y, -1, axis=1)
-        self.U = np.roll(self.U, -1, axis=1)
-        self.Y[0, -1] = inst.y if inst.qualifies else np.nan
-        self.U[0, -1] = inst.u if inst.qualifies else np.nan
+        w = self.recent.push(inst)
+        Y, U = w[None, :, 0:2], w[None, :, 2:5]
         prev = self.proposed.pop(round(inst.t_s, 3), None)
         if prev is not None and np.isfinite(inst.sp).all():
             self.agree.append(np.abs(prev - inst.sp) / np.abs(inst.sp) * 100.0)
         lim = inst.lim if self.lim is None else self.lim
-        if not (np.isfinite(self.Y).all() and np.isfinite(self.U).all() and np.isfinite(inst.sp).all()):
+        if not (np.isfinite(w[:, 0:5]).all() and np.isfinite(inst.sp).all()):
             return
         ex = self.expert
-        z = ex.raw_vector(
-            self.Y[:, -1], ex.slopes(self.Y), self.U[:, -1], ex.slopes(self.U), inst.sp[None], lim[None]
-        )
+        z = ex.raw_vector(Y[:, -1], ex.slopes(Y), U[:, -1], ex.slopes(U), inst.sp[None], lim[None])
         sp = ex.decide_raw(z).setpoints[0]
         t_next = inst.t_s + 30.0
         self.proposed[round(t_next, 3)] = sp
@@ -218,7 +197,7 @@ class ExpertNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Console entry point ``expert``."""
-    return c.spin_node(ExpertNode, args, finished=lambda n: bool(getattr(n, "finished", False)))
+    return c.spin_node(ExpertNode, args)
 
 
 if __name__ == "__main__":

@@ -42,22 +42,21 @@ from sagtwin_msgs.msg import (
     ManipulatedVariables,
     ModelInfo,
     PredictionError,
-    ProcessSample,
     RetrainEvent,
 )
 from sagtwin_msgs.srv import Retrain
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
+from sagtwin_ros.nodes.inputs import SampleInput
 from sagtwin_ros.nodes.messages import (
     cv_msg,
     forecast_msg,
     mv_array,
     mv_msg,
-    sample_values,
     set_stamp,
     stamp_s,
 )
-from sagtwin_ros.tracking import CV_NAMES, Instant, InstantBuilder, PlantTracker
+from sagtwin_ros.tracking import CV_NAMES, Instant, PlantTracker
 
 
 def load_twin(model_dir: str, steps: int = 0) -> tuple[Any, Any]:
@@ -174,9 +173,6 @@ class NarxPlantNode(Node):
         self.swap_delay = c.declare(
             self, "swap_delay", 4, "instants from detection to model swap", read_only=True
         )
-        period = c.declare(
-            self, "sample_period_s", 0.0, "sample period of the source, s (0 = learn)", read_only=True
-        )
         self.detector_sync = c.declare(
             self, "detector_sync", True, "wait for the detector before each instant"
         )
@@ -194,21 +190,19 @@ class NarxPlantNode(Node):
         }
         self.error_mode = det_cfg.error_mode
         self.tracker = PlantTracker(self.tm, twin.steps, det_cfg.error_mode, self.swap_delay)
-        self.builder = InstantBuilder(30.0, period)
         self.queue: deque[Instant] = deque()
         self.status_seen: dict[str, float] = {cv: -math.inf for cv in CV_NAMES}
         self.requests_expected: set[float] = set()
         self.requests_seen: set[float] = set()
         self.last_t: float | None = None
         self._wait_since: float | None = None
-        self._last_sample_wall = time.monotonic()
         self._lock = threading.Lock()
         self._workers: list[threading.Thread] = []
         self.counts = {"instants": 0, "forecasts": 0, "refused": 0, "samples": 0, "rejected": 0, "held": 0}
         self.pub_err = self.create_publisher(PredictionError, c.PREDICTION_ERROR, c.QOS_STREAM)
         self.pub_fc = self.create_publisher(Forecast, c.FORECAST, c.QOS_STREAM)
         self.pub_ev = self.create_publisher(RetrainEvent, c.RETRAIN_EVENTS, c.QOS_STREAM)
-        self.create_subscription(ProcessSample, c.SAMPLE, self._on_sample, c.QOS_STREAM)
+        self.input = SampleInput(self, self.diag, self._on_instants, counts=self.counts, report_bad=True)
         self.create_subscription(DetectorStatus, c.DETECTOR_STATUS, self._on_status, c.QOS_STREAM)
         self.create_service(Retrain, c.RETRAIN_SERVICE, self._on_retrain)
         # with detector_sync, instants wait (queued, up to 60 s) until the detector is configured
@@ -219,19 +213,8 @@ class NarxPlantNode(Node):
     def version(self) -> int:
         return self.tracker.version if self.mode == "tracking" else 1
 
-    def _on_sample(self, msg: ProcessSample) -> None:
-        self.counts["samples"] += 1
-        self._last_sample_wall = time.monotonic()
-        t = stamp_s(msg)
-        v = self.builder.push(t, sample_values(msg), msg.expert_online, msg.mill_running)
-        if v.rejected:
-            self.counts["rejected"] += 1
-            self.diag.report("input", c.WARN, v.rejected, {"stamp_s": f"{t:.3f}"})
-        if v.bad_fields:
-            self.diag.report(
-                "input", c.WARN, f"bad value(s) in {', '.join(v.bad_fields)} at {t:.1f} s: treated as missing"
-            )
-        self.queue.extend(v.instants)
+    def _on_instants(self, instants: list[Instant]) -> None:
+        self.queue.extend(instants)
         self._drain()
 
     def _on_status(self, msg: DetectorStatus) -> None:
@@ -408,7 +391,7 @@ class NarxPlantNode(Node):
 
     def _diag_tick(self) -> None:
         if self.mode == "tracking":
-            stale = time.monotonic() - self._last_sample_wall > self.stale_s
+            stale = time.monotonic() - self.input.last_wall > self.stale_s
             self.diag.set(
                 "tracking",
                 c.STALE if stale else c.OK,
@@ -427,7 +410,7 @@ class NarxPlantNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Console entry point ``narx_plant``."""
-    return c.spin_node(NarxPlantNode, args, finished=lambda n: bool(getattr(n, "finished", False)))
+    return c.spin_node(NarxPlantNode, args)
 
 
 if __name__ == "__main__":

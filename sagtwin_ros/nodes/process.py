@@ -225,7 +225,7 @@ class ProcessNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Console entry point ``process``."""
-    return c.spin_node(ProcessNode, args, finished=lambda n: bool(getattr(n, "finished", False)))
+    return c.spin_node(ProcessNode, args)
 
 
 if __name__ == "__main__":

@@ -15,11 +15,12 @@ from typing import Any
 import numpy as np
 from rclpy.node import Node
 
-from sagtwin_msgs.msg import ManipulatedVariables, ProcessSample, Setpoints
+from sagtwin_msgs.msg import ManipulatedVariables, Setpoints
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
-from sagtwin_ros.nodes.messages import mv_msg, sample_values, sp_array, stamp_s
-from sagtwin_ros.tracking import InstantBuilder
+from sagtwin_ros.nodes.inputs import SampleInput
+from sagtwin_ros.nodes.messages import mv_msg, sp_array, stamp_s
+from sagtwin_ros.tracking import RecentInstants
 
 
 class RegulatoryNode(Node):
@@ -43,16 +44,12 @@ class RegulatoryNode(Node):
         elif self.mode == "tracking":
             from sagtwin_ros.twin.model_dir import load_model
 
-            period = c.declare(self, "sample_period_s", 0.0, "sample period of the source, s (0 = learn)")
             tm = load_model(model_dir)
             self.model = tm.regulatory
-            self.n_e = int(tm.metadata["twin"]["n_e"])
-            self.builder = InstantBuilder(30.0, period)
-            self.SP = np.full((self.n_e + 1, 3), np.nan)
-            self.U = np.full((self.n_e + 1, 3), np.nan)
-            self.last_t: float | None = None
+            # Eq. 6 window: the N_E instants before the current one, plus the current one
+            self.recent = RecentInstants(int(tm.metadata["twin"]["n_e"]) + 1)
             self.err: list[np.ndarray] = []
-            self.create_subscription(ProcessSample, c.SAMPLE, self._on_sample, c.QOS_STREAM)
+            self.input = SampleInput(self, self.diag, lambda insts: [self._instant(i) for i in insts])
         else:
             raise SagtwinError(f"mode must be tracking or simulation, got {self.mode!r}")
         c.wall_timer(self, 1.0, self._diag_tick)
@@ -79,23 +76,9 @@ class RegulatoryNode(Node):
             self.finished = True
 
     # ---- tracking --------------------------------------------------------------------------------
-    def _on_sample(self, msg: ProcessSample) -> None:
-        v = self.builder.push(stamp_s(msg), sample_values(msg), msg.expert_online, msg.mill_running)
-        if v.rejected:
-            self.diag.report("input", c.WARN, v.rejected)
-        for inst in v.instants:
-            self._instant(inst)
-
     def _instant(self, inst: Any) -> None:
-        if self.last_t is not None and abs(inst.t_s - self.last_t - 30.0) > 1e-3:
-            self.SP[:] = np.nan
-            self.U[:] = np.nan
-        self.last_t = inst.t_s
-        self.SP = np.roll(self.SP, -1, axis=0)
-        self.U = np.roll(self.U, -1, axis=0)
-        self.SP[-1] = inst.sp
-        self.U[-1] = inst.u if inst.qualifies else np.nan
-        past_sp, past_u = self.SP[:-1], self.U[:-1]
+        w = self.recent.push(inst)
+        past_sp, past_u = w[:-1, 5:8], w[:-1, 2:5]
         if not (np.isfinite(past_sp).all() and np.isfinite(past_u).all() and np.isfinite(inst.sp).all()):
             return
         st = self.model.estimate(past_sp, past_u)
@@ -126,7 +109,7 @@ class RegulatoryNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Console entry point ``regulatory``."""
-    return c.spin_node(RegulatoryNode, args, finished=lambda n: bool(getattr(n, "finished", False)))
+    return c.spin_node(RegulatoryNode, args)
 
 
 if __name__ == "__main__":
