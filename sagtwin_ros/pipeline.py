@@ -72,13 +72,12 @@ def run_graph_tracking(
     import io
 
     from sagtwin_ros.graph_report import graph_report
-    from sagtwin_ros.launcher import run_launch
     from sagtwin_ros.measurements import dataset_stream
+    from sagtwin_ros.replay import launch_recorded
 
     onset = dataset_stream(dataset, scenario, 0.25, hours).onset_s
     bag_dir.mkdir(parents=True, exist_ok=True)
     report_dir.mkdir(parents=True, exist_ok=True)
-    before = set(bag_dir.glob("*_tracking.mcap"))
     args = {
         "mode": "tracking",
         "scenario": scenario,
@@ -88,17 +87,15 @@ def run_graph_tracking(
         "dataset": str(dataset.resolve()),
         "bag_dir": str(bag_dir.resolve()),
     }
-    t0 = time.perf_counter()
     sink = None if progress else io.StringIO()
-    code = run_launch(None, args, log_dir=report_dir / "logs", out=sink)
-    wall = time.perf_counter() - t0
-    new = sorted(set(bag_dir.glob("*_tracking.mcap")) - before)
-    if code != 0 or not new:
+    code, wall, bag, notes = launch_recorded(args, log_dir=report_dir / "logs", out=sink)
+    if code != 0:
         raise SagtwinError(f"the graph run failed (exit status {code}); node logs in {report_dir / 'logs'}")
-    rep = graph_report(new[-1], onset, report_dir / "graph_report.json", report_dir)
+    rep = graph_report(bag, onset, report_dir / "graph_report.json", report_dir)
     rep["wall_s"] = round(wall, 1)
     rep["instants_per_s"] = round(rep["instants"] / wall, 1) if wall > 0 else None
-    rep["text"] = rep["text"] + f"\n  bag {new[-1]}; {wall:.1f} s wall incl. start-up, plots in {report_dir}/"
+    warnings = "".join(f"\n  warning: {n}" for n in notes)
+    rep["text"] += f"{warnings}\n  bag {bag}; {wall:.1f} s wall incl. start-up, plots in {report_dir}/"
     return rep
 
 

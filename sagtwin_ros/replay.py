@@ -70,6 +70,38 @@ def replay_launch_args(
     return args
 
 
+def launch_recorded(
+    args: Mapping[str, str],
+    *,
+    launch_file: str | os.PathLike[str] | None = None,
+    log_dir: str | os.PathLike[str] | None = None,
+    out: Any = None,
+) -> tuple[int, float, Path, list[str]]:
+    """Run the graph with the launch arguments ``args`` (``bag_dir`` among them) and return its exit
+    status, the wall time (s), the bag its recorder wrote and notes. An unfinished recording (the
+    recorder did not get to close it) is recovered; no recording at all is an error."""
+    from sagtwin_ros.launcher import run_launch
+
+    out_dir = Path(args["bag_dir"])
+    before = _bags(out_dir)
+    t0 = time.monotonic()
+    status = run_launch(launch_file, args, log_dir=log_dir, out=out)
+    wall = time.monotonic() - t0
+    new = sorted(_bags(out_dir) - before)
+    finished = [p for p in new if p.suffix == ".mcap"]
+    notes: list[str] = []
+    if not finished:
+        active = [p for p in new if p.name.endswith(".active")]
+        if not active:
+            raise SagtwinError(f"the graph run (launch exit status {status}) recorded no bag in {out_dir}")
+        from sagtwin_ros.bag.recover import recover
+
+        rec = recover(active[-1])
+        notes.append(f"the recorder did not finish its bag: {rec['text']}")
+        finished = [Path(rec["output"])]
+    return status, wall, finished[-1], notes
+
+
 def run_replay(
     bag: str | os.PathLike[str],
     *,
@@ -123,7 +155,6 @@ def run_replay(
         A bad bag or selection, or a graph run that recorded nothing.
     """
     from sagtwin_ros.graph_report import graph_report
-    from sagtwin_ros.launcher import run_launch
     from sagtwin_ros.measurements import SAMPLE_TOPIC_SUFFIX, bag_stream
 
     if rate is not None and not (rate >= 0 and math.isfinite(rate)):
@@ -153,24 +184,8 @@ def run_replay(
         bag_dir=bag_dir,
     )
     args.update(extra_args or {})
-    out_dir = Path(args["bag_dir"])
-    before = _bags(out_dir)
-    t0 = time.monotonic()
-    status = run_launch(launch_file, args, log_dir=log_dir)
-    wall = time.monotonic() - t0
-    new = sorted(_bags(out_dir) - before)
-    finished = [p for p in new if p.suffix == ".mcap"]
-    if not finished:
-        active = [p for p in new if p.name.endswith(".active")]
-        if active:
-            from sagtwin_ros.bag.recover import recover
-
-            rec = recover(active[-1])
-            notes.append(f"the recorder did not finish its bag: {rec['text']}")
-            finished = [Path(rec["output"])]
-        else:
-            raise SagtwinError(f"the replay (launch exit status {status}) recorded no bag in {out_dir}")
-    recorded = finished[-1]
+    status, wall, recorded, launch_notes = launch_recorded(args, launch_file=launch_file, log_dir=log_dir)
+    notes += launch_notes
     report_dir = Path(report) if report is not None else None
     if report_dir is not None:
         report_dir.mkdir(parents=True, exist_ok=True)
