@@ -242,7 +242,7 @@ class NarxPlantNode(Node):
             self.get_logger().info(f"retrain request refused: {message}")
             return resp
         resp.accepted, resp.job_id = True, job.job_id
-        t_apply = self.tracker._t[k - self.tracker.base] + (job.k_apply - k) * 30.0
+        t_apply = job.t_end_s + (job.k_apply - job.k_end) * self.tracker.instant_s
         c.ns_to_stamp(c.seconds_to_ns(float(t_apply)), resp.effective)
         self.get_logger().info(
             f"retrain job {job.job_id} ({req.cv}: {req.reason}) applies at {t_apply:.0f} s"
