@@ -12,8 +12,9 @@ before any test imports rclpy:
 ROS domain per test module
 --------------------------
 Each test module runs in its own ``ROS_DOMAIN_ID``, derived deterministically from the module
-name: ``100 + crc32(module_name) % 101``, i.e. a value in 100..200 that is the same on every run and
-every machine (``hash()`` is salted per process, CRC-32 is not). The autouse, module-scoped
+name: ``100 + crc32(module_name) % 101``, i.e. a value in 100..200 (or in the range given by
+``SAGTWIN_TEST_DOMAINS=LO-HI``) that is the same on every run and every machine (``hash()`` is
+salted per process, CRC-32 is not). The autouse, module-scoped
 fixture :func:`ros_domain_id` writes it to ``os.environ`` before the module's first test runs;
 rclpy reads ``ROS_DOMAIN_ID`` when a :class:`rclpy.context.Context` is initialised, so contexts
 created in the module's tests or in module/function-scoped fixtures land in that domain. (A
@@ -35,6 +36,16 @@ os.environ.setdefault("AMENT_PREFIX_PATH", sys.prefix)
 
 DOMAIN_ID_MIN = 100
 DOMAIN_ID_MAX = 200
+# SAGTWIN_TEST_DOMAINS=LO-HI moves the range (e.g. 1-40), so that two test runs on one machine (a
+# developer's and CI's, or parallel worktrees) never share a DDS domain.
+if os.environ.get("SAGTWIN_TEST_DOMAINS"):
+    try:
+        DOMAIN_ID_MIN, DOMAIN_ID_MAX = (int(v) for v in os.environ["SAGTWIN_TEST_DOMAINS"].split("-"))
+    except ValueError:
+        value = os.environ["SAGTWIN_TEST_DOMAINS"]
+        raise SystemExit(f"SAGTWIN_TEST_DOMAINS={value!r}: expected LO-HI") from None
+    if not 0 <= DOMAIN_ID_MIN <= DOMAIN_ID_MAX <= 232:
+        raise SystemExit("SAGTWIN_TEST_DOMAINS: need 0 <= LO <= HI <= 232 (Fast DDS port range)")
 
 
 def domain_id_for(module_name: str) -> int:
