@@ -240,6 +240,97 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_mill(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--mill",
+        default=None,
+        metavar="DIR",
+        help="a mill directory from 'sagtwin onboard': its configs, tag map and work products are "
+        "the defaults of the other options (which still win when given)",
+    )
+
+
+#: Per command: option attribute -> (kind, role) taken from the mill directory when not given.
+#: kind "config": DIR/<role>.yaml if it exists; "product": DIR/<product>; "history": the export.
+_MILL_DEFAULTS: dict[str, dict[str, tuple[str, str]]] = {
+    "prepare": {
+        "history": ("history", ""),
+        "tags": ("config", "tags"),
+        "config": ("config", "prepare"),
+        "out": ("product", "dataset"),
+    },
+    "identify": {
+        "dataset": ("product", "dataset"),
+        "out": ("product", "model"),
+        "config": ("config", "twin"),
+        "expert_config": ("config", "expert"),
+    },
+    "evaluate": {
+        "model": ("product", "model"),
+        "dataset": ("product", "dataset"),
+        "json_out": ("product", "evaluation"),
+        "plots": ("product", "plots"),
+    },
+    "calibrate": {
+        "model": ("product", "model"),
+        "dataset": ("product", "dataset"),
+        "config": ("config", "detector"),
+    },
+    "scenario": {
+        "model": ("product", "model"),
+        "dataset": ("product", "dataset"),
+        "config": ("config", "detector"),
+    },
+    "soak": {"model": ("product", "model"), "config": ("config", "detector")},
+    "from-csv": {"history": ("history", ""), "tags": ("config", "tags")},
+    "replay": {"model": ("product", "model"), "dataset": ("product", "dataset")},
+    "launch": {"model": ("product", "model"), "dataset": ("product", "dataset")},
+}
+#: Options a command cannot run without (given, or from --mill).
+_REQUIRED: dict[str, tuple[str, ...]] = {
+    "prepare": ("history", "out"),
+    "identify": ("dataset", "out"),
+    "evaluate": ("model", "dataset"),
+    "calibrate": ("model", "dataset"),
+    "scenario": ("model", "dataset"),
+    "soak": ("model",),
+    "from-csv": ("history",),
+}
+
+
+def _apply_mill(args: argparse.Namespace) -> None:
+    """Fill the options of ``args`` that were not given from ``args.mill`` (see _MILL_DEFAULTS),
+    then check the required ones; raises SagtwinError naming the missing option."""
+    command = getattr(args, "bag_command", None) if args.command == "bag" else args.command
+    table = _MILL_DEFAULTS.get(command or "", {})
+    mill_path = getattr(args, "mill", None)
+    if mill_path is not None:
+        from sagtwin_ros.mill_dir import load_mill
+
+        mill = load_mill(mill_path)
+        args.mill_dir = mill
+        for attr, (kind, role) in table.items():
+            if getattr(args, attr, None) is not None:
+                continue
+            if kind == "history":
+                value = mill.history
+            elif kind == "config":
+                value = mill.config(role)
+            else:
+                value = mill.product(role)
+            if value is not None:
+                setattr(args, attr, str(value))
+    for attr in _REQUIRED.get(command or "", ()):
+        if getattr(args, attr, None) is None:
+            opt = (
+                "HISTORY.csv"
+                if (attr == "history" and command == "from-csv")
+                else "--" + attr.replace("_", "-")
+            )
+            opt = "--json" if attr == "json_out" else opt
+            raise SagtwinError(f"{command}: {opt} is required (or give --mill DIR from 'sagtwin onboard')")
+
+
 def _print_summary(summary: dict, as_json: bool) -> None:
     if as_json:
         print(json.dumps(summary, indent=2, sort_keys=True))
@@ -290,10 +381,11 @@ def build_parser() -> argparse.ArgumentParser:
         "minimum and the expert is online; take a 30-s median; split into contiguous segments; "
         "write the largest as train.csv, the next as test.csv, and summary.json.",
     )
-    p.add_argument("--history", required=True, help="historian CSV (schema in the README)")
-    p.add_argument("--out", required=True, help="output directory (replaced atomically)")
+    p.add_argument("--history", default=None, help="historian CSV (schema in the README)")
+    p.add_argument("--out", default=None, help="output directory (replaced atomically)")
     p.add_argument("--tags", default=None, help="YAML tag map from plant column names and units")
     p.add_argument("--config", default=None, help="prepare YAML (default config/prepare.yaml)")
+    _add_mill(p)
     p.set_defaults(func=_cmd_prepare)
 
     p = sub.add_parser(
@@ -303,10 +395,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Identify the twin's models on DATASET/train.csv and write MODELDIR (weights, "
         "metadata, the expert rule base, and the tables of orders tried).",
     )
-    p.add_argument("--dataset", required=True, help="output directory of 'sagtwin prepare'")
-    p.add_argument("--out", required=True, help="model directory to write (replaced atomically)")
+    p.add_argument("--dataset", default=None, help="output directory of 'sagtwin prepare'")
+    p.add_argument("--out", default=None, help="model directory to write (replaced atomically)")
     p.add_argument("--expert-config", default=None, help="expert rule base (default config/expert.yaml)")
     p.add_argument("--config", default=None, help="twin YAML (default config/twin.yaml)")
+    _add_mill(p)
     p.set_defaults(func=_cmd_identify)
 
     p = sub.add_parser(
@@ -316,11 +409,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Closed-loop (expert + regulatory + NARX) and plant-only forecasts from every "
         "instant of DATASET/test.csv, with persistence and ARX peers; error 100 (yhat - y) / y in %.",
     )
-    p.add_argument("--model", required=True, help="model directory from 'sagtwin identify'")
-    p.add_argument("--dataset", required=True, help="output directory of 'sagtwin prepare'")
+    p.add_argument("--model", default=None, help="model directory from 'sagtwin identify'")
+    p.add_argument("--dataset", default=None, help="output directory of 'sagtwin prepare'")
     p.add_argument("--json", dest="json_out", default=None, metavar="FILE", help="write the report JSON here")
     p.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots into this directory")
     p.add_argument("--print-json", dest="json", action="store_true", help="print the report as JSON")
+    _add_mill(p)
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser(
@@ -330,9 +424,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run the twin and the detectors over the nominal test errors; M_D starts at "
         "N_D + 1 and grows until the run no longer reaches it. Stores M_D in MODELDIR/metadata.json.",
     )
-    p.add_argument("--model", required=True, help="model directory from 'sagtwin identify'")
-    p.add_argument("--dataset", required=True, help="output directory of 'sagtwin prepare'")
+    p.add_argument("--model", default=None, help="model directory from 'sagtwin identify'")
+    p.add_argument("--dataset", default=None, help="output directory of 'sagtwin prepare'")
     p.add_argument("--config", default=None, help="detector YAML (default config/detector.yaml)")
+    _add_mill(p)
     p.set_defaults(func=_cmd_calibrate)
 
     from sagtwin_ros.scenarios import SCENARIOS
@@ -345,13 +440,14 @@ def build_parser() -> argparse.ArgumentParser:
         "detection-triggered retraining. Scenarios: " + ", ".join(SCENARIOS) + ".",
     )
     p.add_argument("name", choices=SCENARIOS, metavar="NAME", help="one of: " + ", ".join(SCENARIOS))
-    p.add_argument("--model", required=True, help="model directory (calibrated)")
-    p.add_argument("--dataset", required=True, help="output directory of 'sagtwin prepare'")
+    p.add_argument("--model", default=None, help="model directory (calibrated)")
+    p.add_argument("--dataset", default=None, help="output directory of 'sagtwin prepare'")
     p.add_argument("--json", dest="json_out", default=None, metavar="FILE", help="write the report JSON here")
     p.add_argument("--plots", default=None, metavar="DIR", help="write the Fig. 3 PNG into this directory")
     p.add_argument("--onset", type=float, default=0.25, help="onset as a fraction of the test set (0.25)")
     p.add_argument("--config", default=None, help="detector YAML (default config/detector.yaml)")
     p.add_argument("--print-json", dest="json", action="store_true", help="print the report as JSON")
+    _add_mill(p)
     p.set_defaults(func=_cmd_scenario)
 
     p = sub.add_parser(
@@ -362,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
         "default prepare config, and track every prepared segment with the twin, the calibrated "
         "detectors and retraining. Reports instants tracked, retrain requests, accepted and refused.",
     )
-    p.add_argument("--model", required=True, help="model directory (calibrated)")
+    p.add_argument("--model", default=None, help="model directory (calibrated)")
     p.add_argument("--days", type=_positive_float, default=30.0, help="simulated days (default 30)")
     p.add_argument("--seed", type=int, default=2, help="random seed (default 2; the default data use 1)")
     p.add_argument(
@@ -371,6 +467,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", dest="json_out", default=None, metavar="FILE", help="write the report JSON here")
     p.add_argument("--config", default=None, help="detector YAML (default config/detector.yaml)")
     p.add_argument("--print-json", dest="json", action="store_true", help="print the report as JSON")
+    _add_mill(p)
     p.set_defaults(func=_cmd_soak)
 
     p = sub.add_parser(
@@ -409,12 +506,19 @@ def build_parser() -> argparse.ArgumentParser:
         "/clock and the latched /<ns>/limits, into a finished MCAP (written atomically), ready "
         "for 'sagtwin replay'.",
     )
-    q.add_argument("history", metavar="HISTORY.csv", help="historian CSV (schema in the README)")
+    q.add_argument(
+        "history",
+        metavar="HISTORY.csv",
+        nargs="?",
+        default=None,
+        help="historian CSV (default: the mill's export)",
+    )
     q.add_argument("--tags", default=None, help="YAML tag map from plant column names and units")
     q.add_argument("--out", required=True, metavar="BAG.mcap", help="bag to write (.mcap)")
     q.add_argument("--namespace", default="sag", help="namespace of the topics (default sag)")
     q.add_argument("--force", action="store_true", help="replace an existing --out")
     q.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _add_mill(q)
     q.set_defaults(func=_cmd_bag_from_csv)
 
     p = sub.add_parser(
@@ -463,6 +567,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--launch-file", default=None, help="launch file (default launch/sagtwin.launch.xml)")
     p.add_argument("--log-dir", default=None, help="also write each node's output to DIR/<name>.log")
     p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments")
+    _add_mill(p)
     p.set_defaults(func=_cmd_launch)
 
     p = sub.add_parser(
@@ -501,6 +606,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-dir", default=None, help="also write each node's output to DIR/<name>.log")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments")
+    _add_mill(p)
     p.set_defaults(func=_cmd_replay)
 
     p = sub.add_parser(
@@ -537,6 +643,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        _apply_mill(args)
         return int(args.func(args))
     except SagtwinError as exc:
         print(f"sagtwin: error: {exc}", file=sys.stderr)
