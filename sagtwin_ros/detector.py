@@ -217,6 +217,25 @@ _FLAT = 1e-12
 _CHUNK = 4096  # windows per vectorised batch in run()
 
 
+def constant_columns(x: Any) -> np.ndarray:
+    """Boolean mask ``(J,)`` of the columns of ``x`` ``(n, J)`` that are constant over their finite
+    values (e.g. the speed of a fixed-speed mill): their correlation with an error is undefined, so
+    they cannot be explanatory variables. A column is constant when its centred sum of squares is
+    ``<= n (1e-12 mean)^2`` (roundoff of a mean of equal values) or it has fewer than 2 finite values."""
+    a = np.asarray(x, dtype=float)
+    if a.ndim != 2:
+        raise SagtwinError(f"constant_columns: expected a 2-D array, got shape {a.shape}")
+    out = np.zeros(a.shape[1], dtype=bool)
+    for j in range(a.shape[1]):
+        v = a[np.isfinite(a[:, j]), j]
+        if v.size < 2:
+            out[j] = True
+            continue
+        c = v - v.mean()
+        out[j] = not float(c @ c) > v.size * (_FLAT * v.mean()) ** 2
+    return out
+
+
 # --------------------------------------------------------------------------------------------------
 # input checks
 # --------------------------------------------------------------------------------------------------
@@ -394,8 +413,7 @@ class TrainingReference:
             raise SagtwinError("training errors: constant over the finite rows; their variance must be > 0")
         xc = xv - xv.mean(axis=0)
         sxx = np.einsum("ij,ij->j", xc, xc)
-        flat_tol = n * (_FLAT * xv.mean(axis=0)) ** 2
-        flat = [names[j] for j in range(n_vars) if not sxx[j] > flat_tol[j]]
+        flat = [names[j] for j in np.flatnonzero(constant_columns(xv))]
         if flat:
             raise SagtwinError(
                 f"training explanatory variables: {', '.join(flat)} constant over the finite rows;"
@@ -1589,9 +1607,11 @@ _CONFIG_KEYS = (
     "retrain_alpha",
     "retrain_holdout",
     "retrain_min_holdout",
+    "max_m_d_windows",
 )
 #: Keys that may be left out of a configuration file (added after the first release): their defaults.
 _OPTIONAL_KEYS: dict[str, Any] = {
+    "max_m_d_windows": 20,
     "false_alarm_target": 0.1,
     "false_alarm_horizon": 86_400,
     "tail_fraction": 0.1,
@@ -1643,6 +1663,10 @@ class DetectorConfig:
         Held-out fraction of the retraining window.
     retrain_min_holdout : int
         Minimum held-out instants.
+    max_m_d_windows : int
+        Calibration refuses an M_D above ``max_m_d_windows * n_d`` instants (a retrain that could
+        only come after hours of consecutive rejections): the nominal test data were not nominal
+        (a stop transient, a disturbance) or the model does not fit them.
     """
 
     n_d: int = 30
@@ -1662,6 +1686,7 @@ class DetectorConfig:
     retrain_alpha: float = 0.05
     retrain_holdout: float = 0.25
     retrain_min_holdout: int = 30
+    max_m_d_windows: int = 20
 
     def explanatory_columns(self, cv: str) -> list[str]:
         """Historian columns of the explanatory variables for the detector of CV column ``cv``."""
@@ -1748,6 +1773,7 @@ def load_detector_config(path: str | os.PathLike[str] | None = None) -> Detector
         retrain_alpha=fraction("retrain_alpha", False),
         retrain_holdout=fraction("retrain_holdout", False),
         retrain_min_holdout=integer("retrain_min_holdout", 1),
+        max_m_d_windows=integer("max_m_d_windows", 2),
         n_d=n_d,
         alpha=float(alpha),
         min_valid=min_valid,

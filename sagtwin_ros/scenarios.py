@@ -49,11 +49,17 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sagtwin_ros.config import load_config
-from sagtwin_ros.detector import DisturbanceDetector, TrainingReference, calibrate, load_detector_config
+from sagtwin_ros.config import default_config_path, load_config
+from sagtwin_ros.detector import (
+    DisturbanceDetector,
+    TrainingReference,
+    calibrate,
+    constant_columns,
+    load_detector_config,
+)
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import CV_NAMES
-from sagtwin_ros.files import write_json_atomic
+from sagtwin_ros.files import write_json_atomic, write_text_atomic
 from sagtwin_ros.twin.dataset import Segment, load_dataset, segment_from_historian
 from sagtwin_ros.twin.evaluate import Forecasts, run_forecasts
 from sagtwin_ros.twin.forecast import DigitalTwin
@@ -372,7 +378,37 @@ def references(
     """The training errors T of the twin at ``horizon`` and their explanatory variables, per CV."""
     twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=tm.metadata["twin"]["n_e"], steps=horizon)
     es = error_stream(twin, train, horizon, names, mode=mode)
-    return {cv: TrainingReference(es.err[:, j], es.expl[:, j, :], names) for j, cv in enumerate(CV_NAMES)}
+    # An explanatory variable constant over the training errors (the speed of a fixed-speed mill)
+    # has no correlation with them: it is dropped for both CVs (see explanatory_names).
+    flat = np.zeros(len(names), dtype=bool)
+    for j in range(len(CV_NAMES)):
+        ok = np.isfinite(es.err[:, j]) & np.isfinite(es.expl[:, j, :]).all(axis=1)
+        flat |= constant_columns(es.expl[ok, j, :])
+    keep = np.flatnonzero(~flat)
+    if keep.size == 0:
+        raise SagtwinError(
+            f"{train.source}: every explanatory variable of the detector ({', '.join(names)}) is constant "
+            "over the training data; set 'explanatory' in detector.yaml"
+        )
+    kept = [names[i] for i in keep]
+    return {cv: TrainingReference(es.err[:, j], es.expl[:, j, keep], kept) for j, cv in enumerate(CV_NAMES)}
+
+
+def explanatory_names(refs: dict[str, TrainingReference]) -> list[str]:
+    """The explanatory variables the detectors of ``refs`` use (those of the config that are not
+    constant over the training data; :func:`references` drops the constant ones)."""
+    return list(refs[CV_NAMES[0]].names)
+
+
+def dropped_explanatory(refs: dict[str, TrainingReference], configured: list[str]) -> list[str]:
+    """One-line notes for the configured explanatory variables that :func:`references` dropped."""
+    used = set(explanatory_names(refs))
+    return [
+        f"explanatory variable {n} is constant over the training data (e.g. a fixed-speed mill): "
+        "dropped from the detectors' correlation test"
+        for n in configured
+        if n not in used
+    ]
 
 
 def track(
@@ -387,7 +423,7 @@ def track(
 ) -> TrackingRun:
     """Tracking mode over ``seg``: forecast, detect, retrain on demand, continue."""
     horizon = int(det_cfg.horizon_step)
-    names = list(det_cfg.explanatory)
+    names = explanatory_names(refs)
     n_tw = int(tm.metadata["twin"]["n_e"])
     detectors = {
         cv: DisturbanceDetector.from_config(refs[cv], det_cfg, cv=cv, m_d=m_d[cv]) for cv in CV_NAMES
@@ -471,12 +507,36 @@ def track(
     )
 
 
+#: The detector settings a model was calibrated with, copied into its directory by calibrate.
+DETECTOR_FILE = "detector.yaml"
+
+
+def model_detector_config(tm: TwinModel, config: str | os.PathLike[str] | None = None) -> Any:
+    """The detector settings of a model: ``config`` if given, else the file calibrate stored in the
+    model directory, else the shipped default."""
+    if config is None and (Path(tm.path) / DETECTOR_FILE).is_file():
+        config = Path(tm.path) / DETECTOR_FILE
+    return load_detector_config(config)
+
+
 def _detector_setup(
     tm: TwinModel, config: str | os.PathLike[str] | None
 ) -> tuple[Any, dict[str, int], dict[str, int]]:
-    det_cfg = load_detector_config(config)
+    det_cfg = model_detector_config(tm, config)
     stored = tm.metadata.get("detector", {}).get("m_d", {})
-    m_d = {cv: int(stored.get(cv) or det_cfg.m_d.get(cv) or 0) for cv in CV_NAMES}
+    if not isinstance(stored, dict):
+        raise SagtwinError(f"{tm.path}/metadata.json: detector.m_d must be a mapping CV -> instants")
+    m_d: dict[str, int] = {}
+    for cv in CV_NAMES:
+        value = stored.get(cv)
+        if value is None:
+            value = det_cfg.m_d.get(cv) or 0
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise SagtwinError(
+                f"{tm.path}/metadata.json: detector.m_d.{cv} must be a non-negative integer, got {value!r}"
+                " (re-run 'sagtwin calibrate')"
+            )
+        m_d[cv] = int(value)
     if not all(m_d.values()):
         raise SagtwinError(
             f"{tm.path}: no M_D stored; run 'sagtwin calibrate --model {tm.path} --dataset DIR' first"
@@ -507,8 +567,9 @@ def run_calibrate(
     det_cfg = load_detector_config(config)
     train, test = load_dataset(dataset, tm.expert.default_limits)
     horizon = int(det_cfg.horizon_step)
-    names = list(det_cfg.explanatory)
-    refs = references(tm, train, horizon, names, det_cfg.error_mode)
+    refs = references(tm, train, horizon, list(det_cfg.explanatory), det_cfg.error_mode)
+    names = explanatory_names(refs)
+    notes = dropped_explanatory(refs, list(det_cfg.explanatory))
     twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=tm.metadata["twin"]["n_e"], steps=horizon)
     es = error_stream(twin, test, horizon, names, mode=det_cfg.error_mode)
     out: dict[str, Any] = {
@@ -519,6 +580,7 @@ def run_calibrate(
         "n_e": {},
         "trace": {},
         "max_m": {},
+        "rejection_rate": {},
         "m_d_algorithm1": {},
         "tail": {},
         "false_alarm_target": det_cfg.false_alarm_target,
@@ -546,7 +608,23 @@ def run_calibrate(
         out["tail"][cv] = None if res.tail is None else asdict(res.tail)
         out["n_e"][cv] = int(res.n_e)
         out["max_m"][cv] = int(res.max_m)
+        out["rejection_rate"][cv] = float(res.rejection_rates.get("any", float("nan")))
         out["trace"][cv] = res.trace
+    out["notes"] = notes
+    limit = int(det_cfg.max_m_d_windows) * int(det_cfg.n_d)
+    over = {cv: out["m_d"][cv] for cv in CV_NAMES if out["m_d"][cv] > limit}
+    if over:
+        rates = "; ".join(
+            f"{cv} M_D {m} (longest run of rejections {out['max_m'][cv]} instants, "
+            f"{100 * out['rejection_rate'][cv]:.0f} % of the instants rejected)"
+            for cv, m in over.items()
+        )
+        raise SagtwinError(
+            f"calibrate: {rates} exceeds max_m_d_windows x n_d = {limit} instants: the test set "
+            f"{test.source} is not nominal for this model (a stop transient, a disturbance, or a poor "
+            "fit: see 'sagtwin evaluate'); nothing stored. Prepare with stop margins, or set m_d in "
+            "detector.yaml"
+        )
     meta_p = Path(tm.path) / "metadata.json"
     meta = json.loads(meta_p.read_text())
     keys = ("n_d", "alpha", "horizon_step", "m_d", "n_e", "m_d_algorithm1", "false_alarm_target")
@@ -554,6 +632,9 @@ def run_calibrate(
         "calibrated_on": test.source,
         "test_instants": len(test),
     }
+    # the settings the thresholds were calibrated with travel with the model (nodes, replay, soak)
+    cfg_src = Path(config) if config is not None else default_config_path("detector.yaml")
+    write_text_atomic(Path(tm.path) / DETECTOR_FILE, cfg_src.read_text(encoding="utf-8"))
     write_json_atomic(meta_p, meta, sort_keys=True)
     lines = [
         f"calibrated M_D on {test.source} ({len(es.ks):,} nominal instants, "
@@ -565,7 +646,8 @@ def run_calibrate(
             f"{out['paper_m_d'][cv]}), N_E = {out['n_e'][cv]}"
         )
         lines.extend("    " + line for line in str(out["trace"][cv]).splitlines())
-    lines.append(f"  stored in {meta_p}")
+    lines.extend(f"  note: {n}" for n in notes)
+    lines.append(f"  stored in {meta_p} (the detector settings used: {Path(tm.path) / DETECTOR_FILE})")
     out["text"] = "\n".join(lines)
     return out
 
@@ -605,8 +687,7 @@ def run_scenario(
     tm = load_model(model)
     det_cfg, m_d, n_e = _detector_setup(tm, config)
     train, test = load_dataset(dataset, tm.expert.default_limits)
-    names = list(det_cfg.explanatory)
-    refs = references(tm, train, int(det_cfg.horizon_step), names, det_cfg.error_mode)
+    refs = references(tm, train, int(det_cfg.horizon_step), list(det_cfg.explanatory), det_cfg.error_mode)
     if name.startswith("physics_"):
         seg, onset_epoch = physics_segment(
             name, days=3.0, onset_day=1.5, seed=7, default_limits=tm.expert.default_limits

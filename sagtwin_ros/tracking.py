@@ -32,7 +32,13 @@ import numpy as np
 
 from sagtwin_ros.detector import DetectorStatus, DisturbanceDetector, TrainingReference
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.scenarios import _detector_setup, explanatory_values, references, retrain_narx
+from sagtwin_ros.scenarios import (
+    _detector_setup,
+    explanatory_names,
+    explanatory_values,
+    references,
+    retrain_narx,
+)
 from sagtwin_ros.twin.dataset import Segment
 from sagtwin_ros.twin.forecast import DigitalTwin, ForecastRefused, TwinForecast
 
@@ -509,7 +515,7 @@ class DetectorBank:
         self.cfg = det_cfg
         self.m_d = dict(m_d)
         self.n_e = dict(n_e)
-        self.names = list(det_cfg.explanatory)
+        self.names = explanatory_names(refs)
         self.detectors = {
             cv: DisturbanceDetector.from_config(refs[cv], det_cfg, cv=cv, m_d=m_d[cv]) for cv in CV_NAMES
         }

@@ -171,3 +171,74 @@ def test_physics_scenario_changes_the_mill_itself(calibrated, small_dataset):
     assert rep["onset_s"] == pytest.approx(1.5 * 86400.0, abs=30.0)
     assert rep["instants"] > 8000  # three simulated days after the twin's warm-up
     assert set(rep["first_detection_delay_s"]) == {"bearing_pressure_kpa", "motor_power_kw"}
+
+
+def test_calibration_refuses_an_m_d_that_would_never_retrain(small_model, small_dataset, tmp_path):
+    """Issue 11: calibrate on a test set that is not nominal stored M_D = 5,127 without a word."""
+    import shutil
+
+    from sagtwin_ros.config import default_config_path
+
+    model = tmp_path / "model"
+    shutil.copytree(small_model, model)
+    before = (model / "metadata.json").read_text()
+    cfg = tmp_path / "detector.yaml"
+    cfg.write_text(default_config_path("detector.yaml").read_text() + "\nmax_m_d_windows: 2\n")
+    with pytest.raises(SagtwinError, match=r"exceeds max_m_d_windows x n_d = 60 instants.*nothing stored"):
+        run_calibrate(model, small_dataset, config=cfg, progress=False)
+    assert (model / "metadata.json").read_text() == before  # nothing stored
+
+
+def test_calibration_copies_its_settings_and_names_constant_explanatory_variables(
+    small_dataset, small_twin_config, tmp_path
+):
+    """A fixed-speed mill: the speed is constant over the training data; the detectors drop it
+    from the correlation test with a note instead of failing (issue 10)."""
+    import shutil
+
+    from sagtwin_ros.config import default_config_path
+    from sagtwin_ros.detector import load_detector_config
+    from sagtwin_ros.historian import read_csv, write_csv
+    from sagtwin_ros.scenarios import explanatory_names, references
+
+    ds = tmp_path / "ds"
+    shutil.copytree(small_dataset, ds)
+    for name in ("train.csv", "test.csv"):
+        d = read_csv(ds / name, check_units=False)
+        d.columns["speed_rpm"] = np.full(d.n_rows, 9.3)
+        write_csv(ds / name, d.epoch_s, d.columns)
+    from sagtwin_ros.twin.identify import run_identify
+
+    model = tmp_path / "model"
+    run_identify(dataset=ds, out=model, config_path=small_twin_config, progress=False)
+    out = run_calibrate(model, ds, progress=False)
+    assert any("speed_rpm is constant over the training data" in n for n in out["notes"])
+    assert "note: explanatory variable speed_rpm is constant" in out["text"]
+    assert (model / "detector.yaml").read_text() == default_config_path("detector.yaml").read_text()
+    tm = load_model(model)
+    train, _ = load_dataset(ds, tm.expert.default_limits)
+    refs = references(tm, train, 1, list(load_detector_config().explanatory), "plant_only")
+    assert explanatory_names(refs) == ["cv", "feed_tph", "solids_pct"]
+    assert refs["motor_power_kw"].names == ("cv", "feed_tph", "solids_pct")
+
+
+def test_corrupt_m_d_in_metadata_is_a_one_line_error(small_model, small_dataset, tmp_path):
+    """Issue 11: a non-numeric m_d in metadata.json gave a traceback."""
+    import shutil
+
+    model = tmp_path / "model"
+    shutil.copytree(small_model, model)
+    run_calibrate(model, small_dataset, progress=False)
+    meta = json.loads((model / "metadata.json").read_text())
+    meta["detector"]["m_d"]["motor_power_kw"] = "lots"
+    (model / "metadata.json").write_text(json.dumps(meta))
+    out = subprocess.run(
+        [sys.executable, "-m", "sagtwin_ros", "scenario", "nominal", "--model", str(model), "--dataset",
+         str(small_dataset)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 2
+    assert out.stderr.strip().splitlines() == [
+        f"sagtwin: error: {model}/metadata.json: detector.m_d.motor_power_kw must be a non-negative integer,"
+        " got 'lots' (re-run 'sagtwin calibrate')"
+    ]

@@ -42,7 +42,11 @@ class DetectorNode(Node):
             self, "dataset", "runs/default/dataset", "the model's training data set", read_only=True
         )
         cfg = c.declare(
-            self, "detector_config", "", "detector YAML ('' = config/detector.yaml)", read_only=True
+            self,
+            "detector_config",
+            "",
+            "detector YAML ('' = the one calibrate stored in the model, else config/detector.yaml)",
+            read_only=True,
         )
         self.request_timeout_s = c.declare(
             self, "request_timeout_s", 10.0, "retrain service answer timeout, s"

@@ -165,10 +165,14 @@ class NarxPlantNode(Node):
 
     # ================================================================== tracking
     def _init_tracking(self, steps: int) -> None:
-        from sagtwin_ros.detector import load_detector_config
+        from sagtwin_ros.scenarios import model_detector_config
 
         det_path = c.declare(
-            self, "detector_config", "", "detector YAML ('' = config/detector.yaml)", read_only=True
+            self,
+            "detector_config",
+            "",
+            "detector YAML ('' = the one calibrate stored in the model, else config/detector.yaml)",
+            read_only=True,
         )
         self.swap_delay = c.declare(
             self, "swap_delay", 4, "instants from detection to model swap", read_only=True
@@ -183,8 +187,8 @@ class NarxPlantNode(Node):
         self.versions_dir = c.declare(
             self, "versions_dir", "", "directory to keep retrained models ('' = none)"
         )
-        det_cfg = load_detector_config(det_path or None)
         self.tm, twin = load_twin(self.model_dir, steps)
+        det_cfg = model_detector_config(self.tm, det_path or None)
         self.n_e = {
             cv: int(self.tm.metadata.get("detector", {}).get("n_e", {}).get(cv, 0) or 0) for cv in CV_NAMES
         }
