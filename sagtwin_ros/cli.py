@@ -298,6 +298,17 @@ _REQUIRED: dict[str, tuple[str, ...]] = {
 }
 
 
+#: File outputs checked before a command starts (a directory given as a file fails at once, not
+#: after an hour of work).
+_FILE_OUTPUTS: dict[str, tuple[str, ...]] = {
+    "simulate": ("out", "truth"),
+    "evaluate": ("json_out",),
+    "scenario": ("json_out",),
+    "soak": ("json_out",),
+    "from-csv": ("out",),
+}
+
+
 def _apply_mill(args: argparse.Namespace) -> None:
     """Fill the options of ``args`` that were not given from ``args.mill`` (see _MILL_DEFAULTS),
     then check the required ones; raises SagtwinError naming the missing option."""
@@ -329,6 +340,11 @@ def _apply_mill(args: argparse.Namespace) -> None:
             )
             opt = "--json" if attr == "json_out" else opt
             raise SagtwinError(f"{command}: {opt} is required (or give --mill DIR from 'sagtwin onboard')")
+    from sagtwin_ros.files import check_file_target
+
+    for attr in _FILE_OUTPUTS.get(command or "", ()):
+        if getattr(args, attr, None) is not None:
+            check_file_target(getattr(args, attr))
 
 
 def _print_summary(summary: dict, as_json: bool) -> None:
