@@ -5,6 +5,7 @@ from glob import glob
 from setuptools import find_packages, setup
 
 package_name = "sagtwin_ros"
+PLANT_DIRS = sorted(glob("config/plants/*"))
 
 setup(
     name=package_name,
@@ -14,6 +15,8 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", sorted(glob("config/*.yaml"))),
+        # the simulated plants: config/plants/<name>/{plant,export,expert}.yaml
+        *[("share/" + package_name + "/" + d, sorted(glob(d + "/*.yaml"))) for d in PLANT_DIRS],
         ("share/" + package_name + "/launch", sorted(glob("launch/*"))),
     ],
     install_requires=["setuptools"],

@@ -55,14 +55,12 @@ def load_dataset(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def simulated(days: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    from sagtwin_ros.config import load_config
-    from sagtwin_ros.expert import ExpertSystem
-    from sagtwin_ros.plant.simulate import simulate
+    from sagtwin_ros.plant import load_plant
 
-    cfg = load_config("plant.yaml")
+    plant = load_plant()
     for ev in ("trip", "manual", "valve_fault", "comm_outage", "stuck_sensor"):
-        cfg["events"][ev]["per_day"] = 0.0
-    res = simulate(cfg, ExpertSystem.from_yaml(), days=days, seed=seed)
+        plant.cfg["events"][ev]["per_day"] = 0.0
+    res = plant.simulate(days=days, seed=seed)
     c = res.columns
     n = len(c["bearing_pressure_kpa"]) // 6 * 6
     y = np.column_stack([c["bearing_pressure_kpa"], c["motor_power_kw"]])[:n]
@@ -144,9 +142,9 @@ def sensor_noise_floor(cv_means: np.ndarray, n: int = 200_000, seed: int = 0) ->
     """
     from scipy.signal import lfilter
 
-    from sagtwin_ros.config import load_config
+    from sagtwin_ros.plant import load_plant
 
-    cfg = load_config("plant.yaml")["sensors"]
+    cfg = load_plant().cfg["sensors"]
     rng = np.random.default_rng(seed)
     dt_s, per = 5.0, 6
     m = n * per

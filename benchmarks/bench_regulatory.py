@@ -47,11 +47,9 @@ def load(path: Path, days: float) -> tuple[np.ndarray, np.ndarray, str]:
 
         c = read_csv(path).columns
         return np.column_stack([c[k] for k in SP]), np.column_stack([c[k] for k in MV]), str(path)
-    from sagtwin_ros.config import load_config
-    from sagtwin_ros.expert import ExpertSystem
-    from sagtwin_ros.plant.simulate import simulate
+    from sagtwin_ros.plant import load_plant
 
-    res = simulate(load_config("plant.yaml"), ExpertSystem.from_yaml(), days=days, seed=1)
+    res = load_plant().simulate(days=days, seed=1)
     c = res.columns
     ok = (c["mill_running"] == 1) & (c["expert_online"] == 1)
     with warnings.catch_warnings():

@@ -15,9 +15,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from sagtwin_ros.config import load_config
-from sagtwin_ros.expert import ExpertSystem
 from sagtwin_ros.historian import write_csv
+from sagtwin_ros.plant import load_plant
 from sagtwin_ros.plant.mill import MillModel, nominal_state, params_from_config, water_for_solids
 from sagtwin_ros.plant.simulate import simulate
 
@@ -26,7 +25,7 @@ ROWS_180_DAYS = 180 * 17280
 
 def physics_baseline(n: int) -> float:
     """Seconds for ``n`` open-loop Euler steps of the mill at the nominal point."""
-    cfg = load_config("plant.yaml")
+    cfg = load_plant().cfg
     p, nom = params_from_config(cfg["mill"], cfg["nominal"])
     m = MillModel(p)
     x = nominal_state(p, nom)
@@ -47,8 +46,8 @@ def main() -> None:
     ap.add_argument("--days", type=float, default=30.0, help="simulated days (default 30)")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
-    cfg = load_config("plant.yaml")
-    expert = ExpertSystem.from_yaml()
+    plant = load_plant()
+    cfg, expert = plant.cfg, plant.controller
 
     t = time.perf_counter()
     res = simulate(cfg, expert, args.days, args.seed)

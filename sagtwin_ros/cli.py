@@ -46,6 +46,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         expert_config=args.expert_config,
         truth=args.truth,
         progress=not args.quiet,
+        plant=args.plant,
+        export=args.export,
     )
     _print_summary(summary, args.json)
     return 0
@@ -267,16 +269,37 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "simulate",
         parents=[common],
-        help="simulate the expert-controlled industrial SAG mill and write its historian CSV",
-        description="Simulate the 'real process': a mechanistic industrial SAG mill (le Roux et "
-        "al. 2013, scaled), its DCS PI loops, the real fuzzy expert system, sensors, "
-        "disturbances and events; write a 5-s historian CSV.",
+        help="simulate a SAG mill (reference, pilot, large or a plant directory) and write its historian",
+        description="Simulate the 'real process': a mechanistic SAG mill (le Roux et al. 2013, "
+        "scaled to the plant), its DCS PI loops, its supervisory control (the plant's fuzzy "
+        "expert system or a PI load loop), sensors, disturbances and events; write a 5-s "
+        "historian CSV in the schema's names and units, or with --export as the plant's own "
+        "historian exports it (its column names and units, only the columns it logs).",
     )
     p.add_argument("--days", type=_positive_float, default=180.0, help="simulated days (default 180)")
     p.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     p.add_argument("--out", required=True, help="historian CSV to write (written atomically)")
-    p.add_argument("--plant-config", default=None, help="plant YAML (default config/plant.yaml)")
-    p.add_argument("--expert-config", default=None, help="expert rule base (default config/expert.yaml)")
+    p.add_argument(
+        "--plant",
+        default=None,
+        metavar="NAME|DIR",
+        help="a shipped plant (reference, pilot, large: config/plants/NAME) or a plant directory "
+        "with plant.yaml and export.yaml (default reference)",
+    )
+    p.add_argument(
+        "--export",
+        action="store_true",
+        help="write the CSV through the plant's export.yaml: its column names and units, only the "
+        "columns its historian logs (read it back with --tags PLANT_DIR/export.yaml)",
+    )
+    p.add_argument(
+        "--plant-config", default=None, help="override the plant's plant.yaml (default PLANT_DIR/plant.yaml)"
+    )
+    p.add_argument(
+        "--expert-config",
+        default=None,
+        help="override the rule base of an expert-controlled plant (the reference's is config/expert.yaml)",
+    )
     p.add_argument(
         "--truth", default=None, help="also write hidden states (hardness, liner wear, load) to this .npz"
     )

@@ -14,6 +14,7 @@ missing, unreadable or malformed file.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -94,3 +95,32 @@ def require(mapping: Mapping[str, Any], key: str, kind: type | tuple[type, ...],
         want = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
         raise SagtwinError(f"{where}.{key}: expected {want}, got {value!r}")
     return value
+
+
+def number(
+    mapping: Any, key: str, where: str, default: float | None = None, *, minimum: float | None = None
+) -> float:
+    """Return ``mapping[key]`` as a finite float, or ``default`` when the key is absent.
+
+    ``mapping`` may be ``None`` (an absent section: every key takes its default). Without a default
+    a missing key is a one-line error naming ``where.key``; so is a non-number, a non-finite value
+    or (with ``minimum``) a value below ``minimum``.
+    """
+    if mapping is not None and not isinstance(mapping, Mapping):
+        raise SagtwinError(f"{where}: expected a mapping, got {mapping!r}")
+    if mapping is None or key not in mapping or mapping[key] is None:
+        if default is None:
+            raise SagtwinError(f"{where}: missing key '{key}'")
+        return float(default)
+    value = mapping[key]
+    try:
+        if isinstance(value, bool):
+            raise TypeError
+        num = float(value)
+    except (TypeError, ValueError):
+        raise SagtwinError(f"{where}.{key}: not a number: {value!r}") from None
+    if not math.isfinite(num):
+        raise SagtwinError(f"{where}.{key}: must be finite, got {value!r}")
+    if minimum is not None and num < minimum:
+        raise SagtwinError(f"{where}.{key}: must be >= {minimum:g}, got {num:g}")
+    return num

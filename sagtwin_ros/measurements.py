@@ -112,14 +112,12 @@ def dataset_stream(
 def simulation_stream(hours: float, seed: int = 11) -> SampleStream:
     """A fresh simulated plant run of ``hours`` with its raw 5-s samples (rows the historian
     logged; the communication outages are gaps)."""
-    from sagtwin_ros.config import load_config
-    from sagtwin_ros.expert import ExpertSystem
-    from sagtwin_ros.plant.simulate import simulate
+    from sagtwin_ros.plant import load_plant
 
     if not hours > 0:
         raise SagtwinError(f"hours must be > 0 for the simulation source, got {hours}")
-    cfg = load_config("plant.yaml")
-    res = simulate(cfg, ExpertSystem.from_yaml(), days=hours / 24.0, seed=seed)
+    plant = load_plant()
+    res = plant.simulate(days=hours / 24.0, seed=seed)
     keep = res.logged
     cols = res.columns
     names = (*CV_COLUMNS, *MV_COLUMNS, *SP_COLUMNS, *LIMIT_COLUMNS)
@@ -131,7 +129,7 @@ def simulation_stream(hours: float, seed: int = 11) -> SampleStream:
         flags[0],
         flags[1],
         float("nan"),
-        float(cfg.get("sample_s", 5.0)),
+        float(plant.cfg.get("sample_s", 5.0)),
         f"simulated plant, {hours:g} h, seed {seed}",
     )
 

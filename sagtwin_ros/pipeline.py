@@ -109,6 +109,7 @@ def run_main_job(
 ) -> dict[str, Any]:
     """Simulate (or reuse) the historian, prepare, identify (or reuse) the twin, evaluate it,
     calibrate the detectors, run the hardness scenario, then the ROS graph in tracking mode."""
+    from sagtwin_ros.plant import load_plant
     from sagtwin_ros.plant.simulate import run_simulate
     from sagtwin_ros.prepare import run_prepare
     from sagtwin_ros.scenarios import run_calibrate, run_scenario
@@ -126,7 +127,7 @@ def run_main_job(
         if progress:
             print(msg, flush=True)
 
-    plant_cfg = default_config_path("plant.yaml").read_bytes()
+    plant_cfg = load_plant().config_path.read_bytes()  # the reference plant (its rules: expert.yaml)
     expert_cfg = default_config_path("expert.yaml").read_bytes()
     sim_key = _digest(
         [

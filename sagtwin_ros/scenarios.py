@@ -49,7 +49,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sagtwin_ros.config import load_config
 from sagtwin_ros.detector import DisturbanceDetector, TrainingReference, calibrate, load_detector_config
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import CV_NAMES
@@ -141,12 +140,12 @@ def physics_segment(
 ) -> tuple[Segment, float]:
     """A fresh simulation (events off) where the mill itself changes ``onset_day`` days after its
     first recorded sample; returns the longest prepared segment and the onset time (epoch s)."""
-    from sagtwin_ros.expert import ExpertSystem
     from sagtwin_ros.historian import HistorianData
-    from sagtwin_ros.plant.simulate import simulate
+    from sagtwin_ros.plant import load_plant
     from sagtwin_ros.prepare import load_prepare_config, prepare_data
 
-    cfg = load_config("plant.yaml")
+    plant = load_plant()
+    cfg = plant.cfg
     for ev in ("trip", "manual", "starvation", "valve_fault", "comm_outage", "stuck_sensor"):
         cfg["events"][ev]["per_day"] = 0.0
     cfg["limits"]["change_per_day"] = 0.0
@@ -163,7 +162,7 @@ def physics_segment(
         else:
             raise SagtwinError(f"unknown physics scenario '{name}'")
 
-    res = simulate(cfg, ExpertSystem.from_yaml(), days=days + 1.0, seed=seed, modify=modify)
+    res = plant.simulate(days=days + 1.0, seed=seed, modify=modify)
     # events are off, so the whole run is one segment; prepare it as the plant data are prepared
     data = HistorianData(epoch_s=res.epoch_s, columns=res.columns, source=f"simulated [{name}]")
     segs = prepare_data(data, load_prepare_config(), keep_segments=1).segments

@@ -1,7 +1,7 @@
 """Soak test of the disturbance detectors: days of nominal operation, no false retrain (issue 4, item 6).
 
 ``sagtwin soak --days D --seed S --model MODELDIR`` simulates ``D`` days of the plant with the
-default plant configuration (``config/plant.yaml``; its events stay on: trips, manual operation,
+default plant (``config/plants/reference/plant.yaml``; its events stay on: trips, manual operation,
 feed starvation, valve faults, historian outages, stuck sensors and limit changes are nominal
 operation), prepares the historian with the default prepare configuration (``config/prepare.yaml``;
 it cuts the events out and splits the rest into contiguous segments of qualifying 30-s instants),
@@ -58,19 +58,17 @@ def simulate_nominal(
     seed: int,
     plant_config: str | os.PathLike[str] | None = None,
     progress: bool = False,
+    plant: str | os.PathLike[str] | None = None,
 ) -> tuple[HistorianData, dict[str, int]]:
-    """``days`` days of the default plant (events on) as the historian would log them.
+    """``days`` days of a plant (default the reference; events on) as the historian would log them.
 
     Returns the logged rows (historian outages lose rows, as ``sagtwin simulate`` writes them) and
     the event counts.
     """
-    from sagtwin_ros.config import load_config
-    from sagtwin_ros.expert import ExpertSystem
     from sagtwin_ros.historian import HistorianData
-    from sagtwin_ros.plant.simulate import simulate
+    from sagtwin_ros.plant import load_plant
 
-    cfg = load_config("plant.yaml", plant_config)
-    res = simulate(cfg, ExpertSystem.from_yaml(), days=days, seed=seed, progress=progress)
+    res = load_plant(plant, plant_config=plant_config).simulate(days=days, seed=seed, progress=progress)
     keep = res.logged
     data = HistorianData(
         epoch_s=res.epoch_s[keep],
@@ -306,7 +304,9 @@ def run_soak(
         "seed": int(seed),
         "model": str(tm.path),
         "training_dataset": str(Path(train.source).parent),
-        "plant_config": str(plant_config) if plant_config is not None else "config/plant.yaml (default)",
+        "plant_config": str(plant_config)
+        if plant_config is not None
+        else "config/plants/reference/plant.yaml (default)",
         "simulated_rows": int(data.n_rows),
         "plant_events": events,
         "m_d": m_d,

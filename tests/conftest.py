@@ -76,18 +76,17 @@ def ros_domain_id(request: pytest.FixtureRequest):
 @pytest.fixture(scope="session")
 def small_dataset(tmp_path_factory: pytest.TempPathFactory):
     """2.5 quiet simulated days prepared into train/test sets (a few trips split them)."""
-    from sagtwin_ros.config import load_config
-    from sagtwin_ros.expert import ExpertSystem
     from sagtwin_ros.historian import write_csv
-    from sagtwin_ros.plant.simulate import simulate
+    from sagtwin_ros.plant import load_plant
     from sagtwin_ros.prepare import run_prepare
 
     d = tmp_path_factory.mktemp("small")
-    cfg = load_config("plant.yaml")
+    plant = load_plant()
+    cfg = plant.cfg
     for ev in ("manual", "starvation", "valve_fault", "comm_outage", "stuck_sensor"):
         cfg["events"][ev]["per_day"] = 0.0
     cfg["events"]["trip"] = {"per_day": 0.6, "median_min": 30, "p90_min": 40}
-    res = simulate(cfg, ExpertSystem.from_yaml(), days=2.5, seed=4)
+    res = plant.simulate(days=2.5, seed=4)
     write_csv(d / "h.csv", res.epoch_s, res.columns)
     run_prepare(history=d / "h.csv", out=d / "ds", progress=False)
     return d / "ds"

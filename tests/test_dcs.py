@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from sagtwin_ros.config import load_config
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.plant import load_plant
 from sagtwin_ros.plant.dcs import FirstOrderLag, LoopConfig, PIController, RampLimiter, TransportDelay
 
 DT = 5.0
@@ -15,7 +15,7 @@ DT = 5.0
 
 @pytest.fixture(scope="module")
 def dcs():
-    return load_config("plant.yaml")["dcs"]
+    return load_plant().cfg["dcs"]
 
 
 def _feed_loop(dcs, sp: float, available: float, steps: int) -> list[float]:

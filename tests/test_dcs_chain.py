@@ -16,11 +16,9 @@ import pytest
 import yaml
 
 from sagtwin_ros import scenarios as sc
-from sagtwin_ros.config import load_config
-from sagtwin_ros.expert import ExpertSystem
 from sagtwin_ros.graph_report import read_bag
 from sagtwin_ros.opcua.server import DcsSimulator
-from sagtwin_ros.plant.simulate import simulate
+from sagtwin_ros.plant import load_plant
 
 USER = "operator"
 PASSWORD = "chain-test-password"
@@ -42,7 +40,7 @@ def model(small_model, small_dataset):
 
 def test_dcs_simulator_bridge_and_twin_graph(model, tmp_path):
     model_dir, dataset = model
-    rows = simulate(load_config("plant.yaml"), ExpertSystem.from_yaml(), days=DAYS, seed=5)
+    rows = load_plant().simulate(days=DAYS, seed=5)
     state = tmp_path / "state"
     (tmp_path / "password").write_text(PASSWORD + "\n")
     port = _free_port()

@@ -10,6 +10,7 @@ import pytest
 from sagtwin_ros.config import load_config
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import ExpertSystem
+from sagtwin_ros.plant import load_plant
 from sagtwin_ros.plant.simulate import simulate
 
 LIM = np.array([6300.0, 20000.0])
@@ -129,7 +130,7 @@ def test_bad_rule_base_is_a_one_line_error(tmp_path):
 
 
 def _closed_loop_with_limit(expert, bp_limit: float) -> dict[str, float]:
-    cfg = load_config("plant.yaml")
+    cfg = load_plant().cfg
     cfg["limits"] = {"change_per_day": 0.0, "bearing_pressure_kpa": [bp_limit], "motor_power_kw": [20500.0]}
     for ev in ("trip", "manual", "starvation", "valve_fault", "comm_outage", "stuck_sensor"):
         cfg["events"][ev]["per_day"] = 0.0

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sagtwin_ros.config import load_config
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.plant import load_plant
 from sagtwin_ros.plant.mill import MillModel, nominal_state, params_from_config, water_for_solids
 
 
 @pytest.fixture(scope="module")
 def mill():
-    cfg = load_config("plant.yaml")
+    cfg = load_plant().cfg
     p, n = params_from_config(cfg["mill"], cfg["nominal"])
     return MillModel(p), n
 

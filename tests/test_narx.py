@@ -11,10 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from sagtwin_ros.config import load_config
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.expert import ExpertSystem
-from sagtwin_ros.plant.simulate import simulate
+from sagtwin_ros.plant import load_plant
 from sagtwin_ros.twin import lags as lagmod
 from sagtwin_ros.twin import narx as narx_mod
 from sagtwin_ros.twin.arx import ArxModel, persistence
@@ -56,7 +54,7 @@ def known_narx(t: int, seed: int, noise: float) -> tuple[np.ndarray, np.ndarray,
 @pytest.fixture(scope="module")
 def plant30():
     """Two simulated days (default plant, seed 1) as 30-s medians: y (5760, 2), u (5760, 3)."""
-    res = simulate(load_config("plant.yaml"), ExpertSystem.from_yaml(), days=2.0, seed=1)
+    res = load_plant().simulate(days=2.0, seed=1)
     c = res.columns
     y = np.column_stack([c["bearing_pressure_kpa"], c["motor_power_kw"]])
     u = np.column_stack([c[name] for name in ("feed_tph", "solids_pct", "speed_rpm")])

@@ -23,16 +23,15 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
 from sagtwin_msgs.msg import ControlledVariables, Forecast, Limits, ProcessSample
-from sagtwin_ros.config import default_config_path, load_config
+from sagtwin_ros.config import default_config_path
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.expert import ExpertSystem
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.dcs_bridge import DcsBridgeNode
 from sagtwin_ros.opcua.certs import ensure_client_certificate, ensure_server_certificate
 from sagtwin_ros.opcua.client import QUALITY_GOOD, ClientConfig, DcsClient
 from sagtwin_ros.opcua.server import DcsSimulator
 from sagtwin_ros.opcua.tag_map import load_tag_map, parse_tag_map
-from sagtwin_ros.plant.simulate import simulate
+from sagtwin_ros.plant import load_plant
 
 RATE = 10.0
 USER, PASSWORD = "operator", "correct-horse-battery"
@@ -56,7 +55,7 @@ def _wait(cond, timeout: float, step: float = 0.05) -> bool:
 
 @pytest.fixture(scope="module")
 def rows():
-    return simulate(load_config("plant.yaml"), ExpertSystem.from_yaml(), days=0.1, seed=3)
+    return load_plant().simulate(days=0.1, seed=3)
 
 
 @pytest.fixture(scope="module")

@@ -10,10 +10,8 @@ import numpy as np
 import pytest
 from scipy import optimize
 
-from sagtwin_ros.config import load_config
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.expert import ExpertSystem
-from sagtwin_ros.plant.simulate import simulate
+from sagtwin_ros.plant import load_plant
 from sagtwin_ros.twin import regulatory as reg
 from sagtwin_ros.twin.regulatory import RegulatoryModel, RegulatoryState, nrmse, select_order
 
@@ -72,7 +70,7 @@ def make_synthetic(T: int, seed: int, noise: float = 0.01, starve: slice | None 
 
 def plant_instants(days: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """30-s medians of the simulated plant's 5-s rows where the mill runs with the expert online."""
-    res = simulate(load_config("plant.yaml"), ExpertSystem.from_yaml(), days=days, seed=seed)
+    res = load_plant().simulate(days=days, seed=seed)
     c = res.columns
     ok = (c["mill_running"] == 1) & (c["expert_online"] == 1)
 

@@ -8,21 +8,21 @@ import sys
 import numpy as np
 import pytest
 
-from sagtwin_ros.config import load_config
 from sagtwin_ros.expert import ExpertSystem
 from sagtwin_ros.historian import ALL_COLUMNS
+from sagtwin_ros.plant import load_plant
 from sagtwin_ros.plant.simulate import simulate
 
 
 @pytest.fixture(scope="module")
 def expert() -> ExpertSystem:
-    return ExpertSystem.from_yaml()
+    return load_plant().expert
 
 
 @pytest.fixture(scope="module")
 def eventful(expert):
     """Two days with every kind of event made frequent."""
-    cfg = load_config("plant.yaml")
+    cfg = load_plant().cfg
     for ev, rate in (
         ("trip", 2),
         ("manual", 2),
@@ -37,14 +37,14 @@ def eventful(expert):
 
 @pytest.fixture(scope="module")
 def nominal(expert):
-    cfg = load_config("plant.yaml")
+    cfg = load_plant().cfg
     for ev in ("trip", "manual", "starvation", "valve_fault", "comm_outage", "stuck_sensor"):
         cfg["events"][ev]["per_day"] = 0.0
     return simulate(cfg, expert, days=3.0, seed=2)
 
 
 def test_deterministic_for_a_seed(expert):
-    cfg = load_config("plant.yaml")
+    cfg = load_plant().cfg
     a = simulate(cfg, expert, days=0.5, seed=7)
     b = simulate(cfg, expert, days=0.5, seed=7)
     c = simulate(cfg, expert, days=0.5, seed=8)

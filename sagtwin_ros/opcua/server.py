@@ -468,14 +468,12 @@ def _advisory_initial(t: ServerTag, first: Mapping[str | None, float | None]) ->
 
 
 def simulator_from_simulation(days: float, seed: int, **kwargs: Any) -> DcsSimulator:
-    """Simulate ``days`` of the default plant (config/plant.yaml) and wrap it in a simulator."""
-    from sagtwin_ros.config import load_config
-    from sagtwin_ros.expert import ExpertSystem
-    from sagtwin_ros.plant.simulate import simulate
+    """Simulate ``days`` of the default plant (config/plants/reference) and wrap it in a simulator."""
+    from sagtwin_ros.plant import load_plant
 
     if not (days > 0):
         raise SagtwinError(f"dcs-sim: --days must be > 0, got {days}")
-    res = simulate(load_config("plant.yaml"), ExpertSystem.from_yaml(), days=days, seed=seed, progress=False)
+    res = load_plant().simulate(days=days, seed=seed, progress=False)
     return DcsSimulator(res.epoch_s, res.columns, res.logged, **kwargs)
 
 

@@ -161,3 +161,97 @@ class LoopConfig:
     def controller(self, dt_s: float, out0: float) -> PIController:
         """A PI controller with these parameters."""
         return PIController(self.kc, self.ti_s, dt_s, self.out_min, self.out_max, self.rate_max, out0)
+
+
+@dataclass(frozen=True)
+class LoadController:
+    """A PI load loop, the supervisory control of a mill without an expert system.
+
+    The PV is the measured bearing pressure (kPa) through a first-order filter of ``pv_filter_s``
+    (the DCS's PV filter: the loop must not chase sensor noise and spikes; a missing reading holds
+    the filter); the output is the feed setpoint (t/h) of the DCS feed loop, reverse acting (with
+    the error ``setpoint - PV`` of :class:`PIController` that is ``kc > 0``: a pressure above its
+    setpoint cuts the feed), limited to ``[out_min, out_max]`` and to
+    ``rate_max`` (t/h)/s. It runs at every DCS sample while the loop is in auto (the plant's
+    ``expert_online`` flag is "load loop in auto" for such a plant). ``cycle_s`` is the period of
+    the operators' instants (30-s medians of the samples) used while the loop is in manual.
+
+    Config section ``controller`` of ``plant.yaml`` (``kind: pi_load``)::
+
+        setpoint_kpa        bearing-pressure setpoint, kPa (default: the nominal pressure)
+        kc                  (t/h) / kPa, > 0
+        ti_s                integral time, s
+        pv_filter_s         PV filter time constant, s (default 30)
+        out_min, out_max    feed setpoint range, t/h (default: operator.feed_sp_range_tph)
+        rate_max            (t/h)/s (default: the range over 10 min)
+        cycle_s             s (default 30)
+    """
+
+    setpoint_kpa: float
+    kc: float
+    ti_s: float
+    pv_filter_s: float
+    out_min: float
+    out_max: float
+    rate_max: float
+    cycle_s: float = 30.0
+    source: str = "plant.controller"
+
+    #: One state name, as the expert's ``state_names`` (the truth file records the state per cycle).
+    state_names: tuple[str, ...] = ("load_control",)
+
+    @classmethod
+    def from_mapping(
+        cls,
+        data: Mapping[str, Any],
+        where: str,
+        setpoint_default: float,
+        range_default: tuple[float, float],
+    ) -> LoadController:
+        """Validate the ``controller`` section (``kind: pi_load``); defaults as in the class doc."""
+        from sagtwin_ros.config import number
+
+        known = {
+            "kind",
+            "setpoint_kpa",
+            "kc",
+            "ti_s",
+            "pv_filter_s",
+            "out_min",
+            "out_max",
+            "rate_max",
+            "cycle_s",
+        }
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise SagtwinError(
+                f"{where}: unknown key(s) {', '.join(unknown)}; expected {', '.join(sorted(known))}"
+            )
+        lo = number(data, "out_min", where, range_default[0], minimum=0.0)
+        hi = number(data, "out_max", where, range_default[1])
+        ctl = cls(
+            setpoint_kpa=number(data, "setpoint_kpa", where, setpoint_default),
+            kc=number(data, "kc", where),
+            ti_s=number(data, "ti_s", where),
+            pv_filter_s=number(data, "pv_filter_s", where, 30.0, minimum=0.0),
+            out_min=lo,
+            out_max=hi,
+            rate_max=number(data, "rate_max", where, (hi - lo) / 600.0),
+            cycle_s=number(data, "cycle_s", where, 30.0),
+            source=where,
+        )
+        if ctl.kc <= 0:
+            raise SagtwinError(
+                f"{where}.kc: must be > 0 (a pressure above the setpoint cuts the feed), got {ctl.kc:g}"
+            )
+        if ctl.ti_s <= 0 or ctl.rate_max <= 0 or ctl.cycle_s <= 0 or not lo < hi:
+            raise SagtwinError(f"{where}: need ti_s > 0, rate_max > 0, cycle_s > 0 and out_min < out_max")
+        return ctl
+
+    def controller(self, dt_s: float, out0: float) -> PIController:
+        """The PI (velocity form) with these parameters, output ``out0`` t/h."""
+        return PIController(self.kc, self.ti_s, dt_s, self.out_min, self.out_max, self.rate_max, out0)
+
+    def pv_filter(self, dt_s: float, y0: float) -> FirstOrderLag:
+        """The PV filter, started at ``y0`` kPa."""
+        return FirstOrderLag(self.pv_filter_s, dt_s, y0)

@@ -7,7 +7,11 @@
   planned liner-change stop.
 - Events (Poisson arrivals, lognormal durations): mill trips, expert offline (operator in
   manual), ore starvation (feeder cannot deliver), water valve failing open, historian
-  communication outages (rows missing) and stuck sensors.
+  communication outages (rows missing) and stuck sensors (of ``stuck_sensor.sensors``, default
+  every sensor).
+- Optional: planned stops (``events.planned_stop``, e.g. maintenance) and, before every planned
+  stop (liner changes included), a feed ramp down by the operator over ``events.ramp_down_min``
+  minutes (the supervisory control is offline meanwhile; :attr:`Disturbances.stop_in_s`).
 - The operators move the limits y^LIM from time to time.
 
 Everything is seeded by one ``numpy.random.Generator`` and deterministic.
@@ -44,6 +48,7 @@ class Disturbances:
         logged: the historian receives this row (False during a communication outage).
         stuck: ``(n, 5)`` sensor frozen, in :data:`STUCK_SENSORS` order.
         bp_limit_kpa, power_limit_kw: y^LIM set by the operators.
+        stop_in_s: seconds until a planned stop during its feed ramp down, NaN elsewhere.
         events: list of ``(kind, start_s, end_s)`` relative to the first sample.
     """
 
@@ -58,6 +63,7 @@ class Disturbances:
     stuck: np.ndarray
     bp_limit_kpa: np.ndarray
     power_limit_kw: np.ndarray
+    stop_in_s: np.ndarray
     events: list[tuple[str, float, float]]
 
 
@@ -210,16 +216,41 @@ def generate(cfg: Mapping[str, Any], n: int, dt_s: float, rng: np.random.Generat
     lo_hi = _levels(ev, "starvation_tph", "plant.events")
     if lo_hi.size != 2 or lo_hi[0] > lo_hi[1]:
         raise SagtwinError("plant.events.starvation_tph: expected [low, high] in t/h")
+    # optional kinds draw from the generator only when configured (older configs stay identical)
+    planned = (
+        _intervals(rng, total_s, ev["planned_stop"], "plant.events.planned_stop")
+        if "planned_stop" in ev
+        else []
+    )
+    stops = sorted(stops + planned)
     all_stops = sorted(stops + trips)
     running = ~_mask(n, dt_s, all_stops)
     restarts = [(b, b + restart_s) for _, b in all_stops]
+    ramp_s = _num(ev, "ramp_down_min", "plant.events") * 60.0 if "ramp_down_min" in ev else 0.0
+    if ramp_s < 0:
+        raise SagtwinError("plant.events.ramp_down_min: must be >= 0")
+    stop_in = np.full(n, np.nan)
+    ramps: list[tuple[float, float]] = []
+    for a, _ in stops if ramp_s > 0 else []:
+        i0, i1 = max(0, int((a - ramp_s) // dt_s)), min(n, int(a // dt_s))
+        stop_in[i0:i1] = a - np.arange(i0, i1) * dt_s
+        ramps.append((a - ramp_s, a))
     expert_online = ~(_mask(n, dt_s, manual) | _mask(n, dt_s, restarts)) & running
+    if ramps:
+        expert_online &= ~_mask(n, dt_s, ramps)
+        stop_in[~running] = np.nan
     available = np.full(n, np.inf)
     for a, b in starv:
         available[max(0, int(a // dt_s)) : min(n, int(math.ceil(b / dt_s)))] = rng.uniform(lo_hi[0], lo_hi[1])
     stuck = np.zeros((n, len(STUCK_SENSORS)), dtype=bool)
+    which = ev.get("stuck_sensor", {}).get("sensors", STUCK_SENSORS)
+    if not isinstance(which, (list, tuple)) or not which or not set(which) <= set(STUCK_SENSORS):
+        raise SagtwinError(
+            f"plant.events.stuck_sensor.sensors: expected a list of {', '.join(STUCK_SENSORS)}"
+        )
+    allowed = [STUCK_SENSORS.index(w) for w in which]
     for a, b in stuck_iv:
-        j = int(rng.integers(len(STUCK_SENSORS)))
+        j = allowed[int(rng.integers(len(allowed)))]
         stuck[max(0, int(a // dt_s)) : min(n, int(math.ceil(b / dt_s))), j] = True
         events.append((f"stuck_{STUCK_SENSORS[j]}", a, b))
     for name, ivs in (
@@ -228,6 +259,8 @@ def generate(cfg: Mapping[str, Any], n: int, dt_s: float, rng: np.random.Generat
         ("starvation", starv),
         ("valve_fault", valve),
         ("comm_outage", comm),
+        ("planned_stop", planned),
+        ("ramp_down", ramps),
     ):
         events.extend((name, a, b) for a, b in ivs)
     events.sort(key=lambda e: e[1])
@@ -259,5 +292,6 @@ def generate(cfg: Mapping[str, Any], n: int, dt_s: float, rng: np.random.Generat
         stuck=stuck,
         bp_limit_kpa=bp_lim,
         power_limit_kw=pw_lim,
+        stop_in_s=stop_in,
         events=events,
     )

@@ -18,9 +18,13 @@ with ``a`` the fraction of critical speed, ``h`` the ore-hardness multiplier and
 break rock less efficiently). The circuit is open (an SAG mill of an SABC circuit discharges
 through its grate to a screen; no cyclone underflow returns to it).
 
-Industrial scaling: the volume, P_max, the nominal feed and the breakage constants
-(``phi_r``, ``phi_f``, ``phi_b``) and ``V_V`` are calibrated by :func:`calibrate` so that the
-nominal operating point of ``config/plant.yaml`` is an exact steady state.
+Scaling to a mill: the size (``diameter_m``, ``v_mill``) and the nominal operating point (feed,
+solids, speed, power, bearing pressure) are the plant's own and have no default (a missing key is
+an error naming it); ``P_max``, the breakage constants (``phi_r``, ``phi_f``, ``phi_b``), ``V_V``
+and the bearing-pressure gain are calibrated by :func:`calibrate` so that the nominal point of
+the plant's ``plant.yaml`` (``config/plants/<name>/``) is an exact steady state. Absent holdups,
+shell and liner masses and ball feed follow the mill volume and the feed (see the field
+comments); the dimensionless shape parameters default to the reference mill's values.
 
 Bearing pressure (kPa) measures the weight on the trunnion bearings::
 
@@ -39,13 +43,28 @@ from typing import Any
 
 from sagtwin_ros.errors import SagtwinError
 
+_NAN = float("nan")
+
+#: Defaults that follow the mill volume ``v_mill`` (per m3 of mill volume) when a key is absent.
+PER_MILL_VOLUME: dict[str, float] = {
+    "m_shell_t": 750.0 / 700.0,  # t of shell per m3
+    "m_liner_new_t": 480.0 / 700.0,  # t of new liners per m3
+    "x_mw": 30.0 / 700.0,  # m3 of water held up per m3
+    "x_mr": 75.0 / 700.0,  # m3 of rocks per m3
+    "x_mb": 84.0 / 700.0,  # m3 of balls per m3
+}
+#: ``min_rotating_rpm`` when absent, as a fraction of the nominal speed (rpm/rpm).
+MIN_ROTATING_FRACTION = 0.5 / 9.3
+#: Grinding balls fed per tonne of ore when ``nominal.ball_feed_tph`` is absent, t/t (1 kg/t).
+BALLS_PER_TONNE = 0.001
+
 
 @dataclass(frozen=True)
 class MillParams:
-    """Parameters of the industrial mill (units in the comments)."""
+    """Parameters of the mill (units in the comments). NaN: the plant's own, no default."""
 
-    diameter_m: float = 11.6  # inside liners, m; critical speed 42.3/sqrt(D) rpm
-    v_mill: float = 700.0  # m3, mill volume with new liners
+    diameter_m: float = _NAN  # inside liners, m; critical speed 42.3/sqrt(D) rpm (required)
+    v_mill: float = _NAN  # m3, mill volume with new liners (required)
     liner_volume_gain: float = 0.03  # fractional volume gained at full liner wear
     alpha_f: float = 0.055  # fines fraction of the feed ore
     alpha_r: float = 0.465  # rock fraction of the feed ore (nominal; disturbed)
@@ -61,6 +80,9 @@ class MillParams:
     d_s: float = 3.2  # ore density, t/m3
     d_b: float = 7.85  # ball density, t/m3
     liner_breakage_loss: float = 0.2  # fractional rise of phi_r at full liner wear
+    min_rotating_rpm: float = (
+        _NAN  # below it the charge does not tumble (default MIN_ROTATING_FRACTION x speed)
+    )
     # calibrated by calibrate():
     p_max: float = 0.0  # kW per unit fraction of critical speed
     v_v: float = 0.0  # 1/h, discharge constant
@@ -69,8 +91,8 @@ class MillParams:
     phi_b: float = 0.0  # steel abrasion factor, kWh/t
     a_nominal: float = 0.0  # fraction of critical speed at the nominal point
     # bearing pressure
-    m_shell_t: float = 750.0  # t
-    m_liner_new_t: float = 480.0  # t, new liners
+    m_shell_t: float = _NAN  # t (default: PER_MILL_VOLUME x v_mill)
+    m_liner_new_t: float = _NAN  # t, new liners (default: PER_MILL_VOLUME x v_mill)
     liner_mass_loss: float = 0.35  # fraction of liner mass lost at full wear
     brg_offset_kpa: float = 0.0  # kPa
     brg_gain_kpa_per_t: float = 0.0  # kPa/t (calibrated)
@@ -83,17 +105,20 @@ class MillParams:
 
 @dataclass(frozen=True)
 class NominalPoint:
-    """The nominal operating point the mill is calibrated to (an exact steady state)."""
+    """The nominal operating point the mill is calibrated to (an exact steady state).
 
-    feed_tph: float = 2700.0  # t/h
-    solids_pct: float = 75.0  # % solids by mass in the mill feed
-    speed_rpm: float = 9.3  # rpm
-    power_kw: float = 18500.0  # kW
-    bearing_pressure_kpa: float = 6000.0  # kPa, at half liner wear
-    ball_feed_tph: float = 2.7  # t/h of grinding balls
-    x_mw: float = 30.0  # m3 of water held up
-    x_mr: float = 75.0  # m3 of rocks
-    x_mb: float = 84.0  # m3 of balls
+    NaN: no default; the first five are required, the others follow the mill and the feed.
+    """
+
+    feed_tph: float = _NAN  # t/h (required)
+    solids_pct: float = _NAN  # % solids by mass in the mill feed (required)
+    speed_rpm: float = _NAN  # rpm (required)
+    power_kw: float = _NAN  # kW (required)
+    bearing_pressure_kpa: float = _NAN  # kPa, at liner_wear (required)
+    ball_feed_tph: float = _NAN  # t/h of grinding balls (default BALLS_PER_TONNE x feed_tph)
+    x_mw: float = _NAN  # m3 of water held up (default PER_MILL_VOLUME x v_mill)
+    x_mr: float = _NAN  # m3 of rocks (default PER_MILL_VOLUME x v_mill)
+    x_mb: float = _NAN  # m3 of balls (default PER_MILL_VOLUME x v_mill)
     fines_fraction: float = 0.30  # fines fraction of the discharged solids
     liner_wear: float = 0.5  # liner wear at which the pressure is calibrated
 
@@ -122,10 +147,37 @@ def _from_mapping(cls: type, data: Mapping[str, Any] | None, where: str) -> Any:
 def params_from_config(
     mill: Mapping[str, Any] | None, nominal: Mapping[str, Any] | None
 ) -> tuple[MillParams, NominalPoint]:
-    """Build and calibrate the parameters from the ``mill`` and ``nominal`` config sections."""
+    """Build and calibrate the parameters from the ``mill`` and ``nominal`` config sections.
+
+    The mill's size and its nominal point are required (a one-line error names the missing key);
+    absent masses, holdups and ball feed follow the volume and the feed (:data:`PER_MILL_VOLUME`,
+    :data:`BALLS_PER_TONNE`).
+    """
     p = _from_mapping(MillParams, mill, "plant.mill")
     n = _from_mapping(NominalPoint, nominal, "plant.nominal")
+    for where, obj, keys in (
+        ("plant.mill", p, ("diameter_m", "v_mill")),
+        ("plant.nominal", n, ("feed_tph", "solids_pct", "speed_rpm", "power_kw", "bearing_pressure_kpa")),
+    ):
+        for key in keys:
+            if math.isnan(getattr(obj, key)):
+                raise SagtwinError(f"{where}: missing '{key}' (the mill's own; no default)")
+    if p.diameter_m <= 0 or p.v_mill <= 0:
+        raise SagtwinError("plant.mill: diameter_m and v_mill must be > 0")
+    p = replace(
+        p, **{k: PER_MILL_VOLUME[k] * p.v_mill for k in ("m_shell_t", "m_liner_new_t") if _absent(p, k)}
+    )
+    if _absent(p, "min_rotating_rpm"):
+        p = replace(p, min_rotating_rpm=MIN_ROTATING_FRACTION * n.speed_rpm)
+    fill = {k: PER_MILL_VOLUME[k] * p.v_mill for k in ("x_mw", "x_mr", "x_mb") if _absent(n, k)}
+    if _absent(n, "ball_feed_tph"):
+        fill["ball_feed_tph"] = BALLS_PER_TONNE * n.feed_tph
+    n = replace(n, **fill)
     return calibrate(p, n), n
+
+
+def _absent(obj: Any, key: str) -> bool:
+    return math.isnan(getattr(obj, key))
 
 
 def water_for_solids(feed_tph: float, solids_pct: float) -> float:
@@ -138,6 +190,10 @@ def calibrate(p: MillParams, n: NominalPoint) -> MillParams:
     the nominal point is a steady state of :func:`derivatives`."""
     if not 0 < n.solids_pct < 100 or n.feed_tph <= 0 or n.x_mw <= 0:
         raise SagtwinError("plant.nominal: need 0 < solids_pct < 100, feed_tph > 0, x_mw > 0")
+    if n.speed_rpm <= 0 or n.power_kw <= 0 or n.bearing_pressure_kpa <= p.brg_offset_kpa:
+        raise SagtwinError(
+            "plant.nominal: need speed_rpm > 0, power_kw > 0, bearing_pressure_kpa > brg_offset_kpa"
+        )
     water = water_for_solids(n.feed_tph, n.solids_pct)
     ore_v = n.feed_tph / p.d_s  # m3/h of ore, all of it leaves as solids at steady state
     x_ms = ore_v / water * n.x_mw  # discharge composition = mill slurry composition
@@ -153,6 +209,11 @@ def calibrate(p: MillParams, n: NominalPoint) -> MillParams:
     zx = jt / v_pmax - 1.0
     zr = phi / p.phi_pmax - 1.0
     shape = 1.0 - p.d_pv * zx * zx - 2.0 * p.chi_p * p.d_pv * p.d_ps * zx * zr - p.d_ps * zr * zr
+    if shape <= 0:
+        raise SagtwinError(
+            f"plant.nominal: the filling J_T = {jt:.3f} is too far from mill.v_pmax_nominal = {v_pmax:g} "
+            "for the power curve (d_pv, d_ps); check the holdups x_mw, x_mr, x_mb against v_mill"
+        )
     p_max = n.power_kw / (shape * a**p.alpha_p)
     v_fr = ore_v * p.alpha_r
     rock_frac = n.x_mr / (n.x_mr + x_ms)

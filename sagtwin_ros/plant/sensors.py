@@ -3,6 +3,10 @@
 A measured sample is ``true * gain[k] + noise[k]`` where ``gain`` is 1, ``1 +- s`` on a spike
 (``s`` uniform in ``spike_size``) or NaN on a dropout. Stuck sensors are applied by the simulator
 (they repeat the last reading). Arrays are generated up front, seeded and deterministic.
+
+``spike_prob`` and ``dropout_prob`` are one probability per sample for every sensor, or a mapping
+with one per sensor (every name of :data:`SENSORS`; e.g. 0 for the speed of a fixed-speed mill,
+whose reading is the drive's constant speed).
 """
 
 from __future__ import annotations
@@ -37,25 +41,32 @@ def generate(cfg: Mapping[str, Any], n: int, dt_s: float, rng: np.random.Generat
         std = {k: float(cfg["noise_std"][k]) for k in SENSORS}
         fl_std = float(cfg["power_fluctuation_std_kw"])
         fl_tau = float(cfg["power_fluctuation_tau_s"])
-        p_spike = float(cfg["spike_prob"])
+        p_spike = _per_sensor(cfg["spike_prob"])
         s_lo, s_hi = (float(v) for v in cfg["spike_size"])
-        p_drop = float(cfg["dropout_prob"])
+        p_drop = _per_sensor(cfg["dropout_prob"])
     except (KeyError, TypeError, ValueError) as exc:
         raise SagtwinError(f"plant.sensors: missing or invalid entry ({exc})") from None
-    vals = [*std.values(), fl_std, fl_tau, p_spike, s_lo, s_hi, p_drop]
+    vals = [*std.values(), fl_std, fl_tau, *p_spike.values(), s_lo, s_hi, *p_drop.values()]
     if not all(math.isfinite(v) and v >= 0 for v in vals) or not (
-        p_spike <= 1 and p_drop <= 1 and fl_tau > 0
+        max(p_spike.values()) <= 1 and max(p_drop.values()) <= 1 and fl_tau > 0
     ):
         raise SagtwinError("plant.sensors: values must be finite, >= 0, probabilities <= 1, tau > 0")
     noise = np.empty((len(SENSORS), n))
     gain = np.ones((len(SENSORS), n))
     for i, name in enumerate(SENSORS):
         noise[i] = rng.standard_normal(n) * std[name]
-        spikes = rng.random(n) < p_spike
+        spikes = rng.random(n) < p_spike[name]
         k = int(spikes.sum())
         gain[i, spikes] = 1.0 + rng.choice([-1.0, 1.0], size=k) * rng.uniform(s_lo, s_hi, size=k)
-        gain[i, rng.random(n) < p_drop] = np.nan
+        gain[i, rng.random(n) < p_drop[name]] = np.nan
     a = math.exp(-dt_s / fl_tau)
     e = rng.standard_normal(n) * fl_std * math.sqrt(1.0 - a * a)
     noise[1] += lfilter([1.0], [1.0, -a], e)
     return SensorNoise(gain=gain, noise=noise)
+
+
+def _per_sensor(value: Any) -> dict[str, float]:
+    """One probability for every sensor, or a mapping with one per sensor of :data:`SENSORS`."""
+    if isinstance(value, Mapping):
+        return {k: float(value[k]) for k in SENSORS}
+    return dict.fromkeys(SENSORS, float(value))

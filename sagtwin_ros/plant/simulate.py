@@ -1,4 +1,4 @@
-"""The simulated real process: the expert-controlled industrial SAG mill and its 5-s historian.
+"""The simulated real process: a controlled SAG mill and its 5-s historian.
 
 Data flow of one 5-s sample ``k`` (all in :func:`simulate`)::
 
@@ -6,11 +6,19 @@ Data flow of one 5-s sample ``k`` (all in :func:`simulate`)::
          ^                                                                             |
          |            every 30 s: 30-s median of the last 6 measured samples           v
     DCS PI loops (dcs) <-- setpoints <-- expert system (expert.ExpertSystem) <---- instants
-                                     <-- operator (manual, restarts)
+                                     <-- or a PI load loop (dcs.LoadController) <-- samples
+                                     <-- operator (manual, restarts, ramps into planned stops)
 
-The expert runs at instants aligned to multiples of ``cycle_s`` on the epoch, on the median of
-the samples of the window that just ended, exactly as ``sagtwin prepare`` filters the
-historian; a setpoint it writes holds from the next window on.
+The supervisory control is the plant's (``controller`` of its ``plant.yaml``, loaded by
+:func:`sagtwin_ros.plant.load_plant`): an expert system runs at instants aligned to multiples of
+``cycle_s`` on the epoch, on the median of the samples of the window that just ended, exactly as
+``sagtwin prepare`` filters the historian, and a setpoint it writes holds from the next window on;
+a PI load loop runs at every sample on the filtered bearing pressure and writes the feed setpoint
+(the solids and speed setpoints stay at their nominal values). A fixed-speed drive
+(``dcs.speed.fixed: true``) runs at the nominal speed whenever the mill runs.
+
+Every absolute number of the operator, the restarts, the events and the sensors is a key of the
+plant's ``plant.yaml``; absent keys follow the nominal point (:mod:`sagtwin_ros.plant.defaults`).
 """
 
 from __future__ import annotations
@@ -27,14 +35,18 @@ from typing import Any
 import numpy as np
 
 from sagtwin_ros import __version__
-from sagtwin_ros.config import load_config
+from sagtwin_ros.config import number
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import ExpertSystem
 from sagtwin_ros.historian import write_csv
 from sagtwin_ros.plant import disturbances as dist_mod
 from sagtwin_ros.plant import sensors as sensor_mod
-from sagtwin_ros.plant.dcs import FirstOrderLag, LoopConfig, RampLimiter, TransportDelay
+from sagtwin_ros.plant.dcs import FirstOrderLag, LoadController, LoopConfig, RampLimiter, TransportDelay
+from sagtwin_ros.plant.defaults import complete_config
 from sagtwin_ros.plant.mill import MillModel, nominal_state, params_from_config, water_for_solids
+
+#: The supervisory control of a simulated plant: its expert system or a PI load loop.
+Supervisor = ExpertSystem | LoadController
 
 _NAN = float("nan")
 
@@ -81,7 +93,7 @@ def _parse_start(text: Any) -> float:
 
 def simulate(
     cfg: Mapping[str, Any],
-    expert: ExpertSystem,
+    controller: Supervisor,
     days: float,
     seed: int,
     progress: bool = False,
@@ -89,15 +101,24 @@ def simulate(
 ) -> SimulationResult:
     """Run the closed loop for ``days`` days (after a discarded warm-up) and return the historian.
 
-    ``modify(disturbances, dt_s, n_warmup)``, if given, edits the generated disturbance arrays in
-    place before the run (the physics scenarios change the mill itself this way: harder ore or
-    faster liner wear from an onset; sample ``n_warmup`` is the first recorded one).
+    ``cfg`` is the plant's simulation config (``plant.yaml``) and ``controller`` its supervisory
+    control (:attr:`sagtwin_ros.plant.PlantSpec.controller`): an :class:`ExpertSystem` or a
+    :class:`LoadController`. ``modify(disturbances, dt_s, n_warmup)``, if given, edits the
+    generated disturbance arrays in place before the run (the physics scenarios change the mill
+    itself this way: harder ore or faster liner wear from an onset; sample ``n_warmup`` is the
+    first recorded one).
     """
+    expert = controller if isinstance(controller, ExpertSystem) else None
+    load = controller if isinstance(controller, LoadController) else None
+    if expert is None and load is None:
+        raise TypeError(
+            f"controller must be an ExpertSystem or a LoadController, got {type(controller).__name__}"
+        )
     dt = float(cfg.get("sample_s", 5.0))
-    cycle = expert.cycle_s
+    cycle = controller.cycle_s
     per_cycle = int(round(cycle / dt))
     if dt <= 0 or abs(per_cycle * dt - cycle) > 1e-9:
-        raise SagtwinError(f"plant.sample_s={dt} must divide the expert cycle ({cycle} s)")
+        raise SagtwinError(f"plant.sample_s={dt} must divide the controller cycle ({cycle} s)")
     start = _parse_start(cfg.get("start_time", "2026-01-01T00:00:00Z"))
     if start % cycle:
         raise SagtwinError(f"plant.start_time must be aligned to {cycle:g} s")
@@ -110,6 +131,7 @@ def simulate(
 
     rng = np.random.default_rng(seed)
     p, nom = params_from_config(cfg.get("mill"), cfg.get("nominal"))
+    cfg = complete_config(cfg, nom)
     mill = MillModel(p)
     d = dist_mod.generate(cfg, n, dt, rng)
     sn = sensor_mod.generate(cfg.get("sensors", {}), n, dt, rng)
@@ -121,26 +143,41 @@ def simulate(
     d.stuck[:n_warm] = False
     d.hardness[:n_warm] = d.hardness[n_warm]
     d.rock_fraction[:n_warm] = d.rock_fraction[n_warm]
+    d.stop_in_s[:n_warm] = np.nan
     if modify is not None:
         modify(d, dt, n_warm)
 
     dcs = cfg.get("dcs", {})
     lf = LoopConfig.from_mapping(dcs.get("feed", {}), "plant.dcs.feed", ("feeder_lag_s", "transport_delay_s"))
     lw = LoopConfig.from_mapping(dcs.get("water", {}), "plant.dcs.water", ("valve_lag_s",))
-    ls = LoopConfig.from_mapping(
-        dcs.get("speed", {}), "plant.dcs.speed", ("ramp_rpm_per_min", "motor_lag_s", "coast_s")
-    )
-    ev = cfg.get("events", {})
-    restart_feed = float(ev.get("operator_feed_sp_tph", 2400.0))
-    op = cfg.get("operator", {})
+    speed_cfg = dcs.get("speed", {})
+    fixed_speed = isinstance(speed_cfg, Mapping) and speed_cfg.get("fixed") is True
+    if fixed_speed:  # a fixed-speed drive: nominal speed while running, coasting when stopped
+        coast_s = number(speed_cfg, "coast_s", "plant.dcs.speed", minimum=1e-9)
+    else:
+        ls = LoopConfig.from_mapping(
+            speed_cfg, "plant.dcs.speed", ("ramp_rpm_per_min", "motor_lag_s", "coast_s")
+        )
+        coast_s = ls.extra["coast_s"]
+    ev = cfg["events"]
+    restart_feed = number(ev, "operator_feed_sp_tph", "plant.events")
+    op = cfg["operator"]
     try:
-        op_every = max(1, int(round(float(op.get("period_min", 5.0)) * 60.0 / dt)))
-        op_cut = float(op.get("cut_tph", 150.0))
-        op_raise = float(op.get("raise_tph", 100.0))
-        op_margin = float(op.get("raise_below_kpa", 400.0))
-        op_min, op_max = (float(v) for v in op.get("feed_sp_range_tph", [1500.0, 3400.0]))
+        op_every = max(1, int(round(number(op, "period_min", "plant.operator", 5.0) * 60.0 / dt)))
+        op_min, op_max = (float(v) for v in op["feed_sp_range_tph"])
     except (TypeError, ValueError):
-        raise SagtwinError("plant.operator: expected numbers (see config/plant.yaml)") from None
+        raise SagtwinError("plant.operator.feed_sp_range_tph: expected [low, high] in t/h") from None
+    op_cut = number(op, "cut_tph", "plant.operator")
+    op_raise = number(op, "raise_tph", "plant.operator")
+    op_margin = number(op, "raise_below_kpa", "plant.operator")
+    op_follow = number(op, "follow_tph", "plant.operator")
+    rs_feed = number(op, "restart_feed_tph", "plant.operator")
+    rs_ramp = number(op, "restart_ramp_tph_per_min", "plant.operator")
+    rs_solids = number(op, "restart_solids_pct", "plant.operator")
+    rs_speed = nom.speed_rpm if fixed_speed else number(op, "restart_speed_rpm", "plant.operator")
+    rd_feed = number(op, "ramp_down_to_tph", "plant.operator")
+    min_flow = number(cfg["sensors"], "solids_min_flow_tph", "plant.sensors")
+    min_rot = p.min_rotating_rpm
     op_every = int(math.ceil(op_every / per_cycle)) * per_cycle  # on expert-cycle boundaries
 
     feed_sp, solids_sp, speed_sp = nom.feed_tph, nom.solids_pct, nom.speed_rpm
@@ -150,10 +187,16 @@ def simulate(
     belt = TransportDelay(lf.extra["transport_delay_s"], dt, nom.feed_tph)
     pi_water = lw.controller(dt, water0)
     valve = FirstOrderLag(lw.extra["valve_lag_s"], dt, water0)
-    ramp = RampLimiter(ls.extra["ramp_rpm_per_min"] / 60.0, dt, nom.speed_rpm)
-    pi_speed = ls.controller(dt, nom.speed_rpm)
-    motor = FirstOrderLag(ls.extra["motor_lag_s"], dt, nom.speed_rpm)
-    coast = math.exp(-dt / ls.extra["coast_s"])
+    if not fixed_speed:
+        ramp = RampLimiter(ls.extra["ramp_rpm_per_min"] / 60.0, dt, nom.speed_rpm)
+        pi_speed = ls.controller(dt, nom.speed_rpm)
+        motor = FirstOrderLag(ls.extra["motor_lag_s"], dt, nom.speed_rpm)
+    coast = math.exp(-dt / coast_s)
+    if load is not None:
+        pi_load = load.controller(dt, nom.feed_tph)
+        pv_filter = load.pv_filter(dt, nom.bearing_pressure_kpa)
+        load_sp = load.setpoint_kpa
+        load_auto = True
     x = nominal_state(p, nom)
     feed_mill, water, speed = nom.feed_tph, water0, nom.speed_rpm
     ball_feed = nom.ball_feed_tph
@@ -172,6 +215,7 @@ def simulate(
     noise = [sn.noise[j].tolist() for j in range(5)]
     bp_lim = d.bp_limit_kpa.tolist()
     pw_lim = d.power_limit_kw.tolist()
+    stop_in = d.stop_in_s.tolist()
 
     out_bp = [0.0] * n
     out_pw = [0.0] * n
@@ -191,7 +235,7 @@ def simulate(
 
     last = [0.0, 0.0, nom.feed_tph, water0, nom.speed_rpm]  # last readings (for stuck sensors)
     win = [[_NAN] * per_cycle for _ in range(5)]  # bp, pw, feed, solids, speed (measured)
-    hist: deque[list[float]] = deque(maxlen=expert.slope_instants + 1)
+    hist: deque[list[float]] = deque(maxlen=(expert.slope_instants if expert is not None else 0) + 1)
     min_count = (per_cycle + 1) // 2
     was_running = True
     restart_t = -1.0
@@ -215,14 +259,16 @@ def simulate(
                 last[j] = mv[j]
         m_bp, m_pw, m_feed, m_water, m_speed = mv
         tot = m_feed + m_water
-        m_solids = 100.0 * m_feed / tot if tot > 1.0 else (0.0 if tot == tot else _NAN)
+        m_solids = 100.0 * m_feed / tot if tot > min_flow else (0.0 if tot == tot else _NAN)
 
         # --- expert / operator, every cycle ------------------------------------------------
         slot = k % per_cycle
         if slot == 0:
             inst = [_median(win[j], min_count) for j in range(5)]
             hist.append(inst)
-            if run and online[k]:
+            if run and online[k] and expert is None:
+                states.append(0)  # the load loop in auto (it runs at every sample, below)
+            elif run and online[k]:
                 if len(hist) > expert.slope_instants:
                     sl = expert.slopes(np.array(hist)).tolist()
                 else:
@@ -239,22 +285,38 @@ def simulate(
                 states.append(int(dec.state))
             else:
                 states.append(-2)
-                if run and restart_t >= 0.0:  # operator ramps the feed up after a restart
+                left = stop_in[k]
+                if run and left == left:  # operator ramps the feed down into a planned stop
+                    if feed_sp > rd_feed:
+                        feed_sp -= (feed_sp - rd_feed) / max(1.0, left / cycle)
+                elif run and restart_t >= 0.0:  # operator ramps the feed up after a restart
                     minutes = (k * dt - restart_t) / 60.0
-                    feed_sp = min(restart_feed, 1000.0 + 50.0 * minutes)
+                    feed_sp = min(restart_feed, rs_feed + rs_ramp * minutes)
                 elif run and k % op_every == 0 and inst[0] == inst[0]:
                     # operator in manual: coarse feed moves on the pressure, every few minutes
                     if inst[0] > bp_lim[k]:
                         feed_sp = max(op_min, feed_sp - op_cut)
-                    elif inst[0] < bp_lim[k] - op_margin and inst[2] > feed_sp - 100.0:
+                    elif inst[0] < bp_lim[k] - op_margin and inst[2] > feed_sp - op_follow:
                         feed_sp = min(op_max, feed_sp + op_raise)
         for j, val in enumerate((m_bp, m_pw, m_feed, m_solids, m_speed)):
             win[j][slot] = val
 
+        # --- PI load loop (a plant without an expert), every sample ----------------------------
+        if load is not None:
+            bp_f = pv_filter.update(m_bp) if m_bp == m_bp else pv_filter.y
+            if run and online[k]:
+                if not load_auto:  # bumpless transfer from manual; solids and speed back to nominal
+                    pi_load.reset(feed_sp)
+                    load_auto = True
+                    solids_sp, speed_sp = nom.solids_pct, nom.speed_rpm
+                feed_sp = pi_load.update(load_sp, bp_f)
+            else:
+                load_auto = False
+
         # --- mill stop / restart -------------------------------------------------------------
         if run and not was_running:
             restart_t = k * dt
-            feed_sp, solids_sp, speed_sp = 1000.0, 74.0, 9.0
+            feed_sp, solids_sp, speed_sp = rs_feed, rs_solids, rs_speed
         elif run and restart_t >= 0.0 and online[k]:
             restart_t = -1.0
         was_running = run
@@ -271,8 +333,11 @@ def simulate(
             else:
                 wcmd = pi_water.update(solids_sp, m_solids)
             water = valve.update(wcmd)
-            ref = ramp.update(speed_sp)
-            speed = motor.update(pi_speed.update(ref, m_speed))
+            if fixed_speed:
+                speed = speed_sp
+            else:
+                ref = ramp.update(speed_sp)
+                speed = motor.update(pi_speed.update(ref, m_speed))
         else:
             feed_sp = 0.0
             pi_feed.reset(0.0)
@@ -282,9 +347,10 @@ def simulate(
             valve.y = 0.0
             water = 0.0
             speed *= coast
-            ramp.y = speed
-            pi_speed.reset(speed)
-            motor.y = speed
+            if not fixed_speed:
+                ramp.y = speed
+                pi_speed.reset(speed)
+                motor.y = speed
             speed_sp = 0.0
 
         # --- record ------------------------------------------------------------------------
@@ -304,7 +370,7 @@ def simulate(
         tr_speed[k] = speed
 
         # --- mill physics (explicit Euler over one sample) ---------------------------------
-        if speed > 0.5:
+        if speed > min_rot:
             dx = mill.derivatives(
                 x, feed_mill, water, ball_feed if run else 0.0, rock[k], power, phi, jt, hk, wk, True
             )
@@ -334,7 +400,7 @@ def simulate(
     tw = f(tr_water)
     tf = f(tr_feed)
     with np.errstate(invalid="ignore", divide="ignore"):
-        solids_true = np.where(tf + tw > 1.0, 100.0 * tf / (tf + tw), 0.0)
+        solids_true = np.where(tf + tw > min_flow, 100.0 * tf / (tf + tw), 0.0)
     truth = {
         "hardness": d.hardness[sl].copy(),
         "rock_fraction": d.rock_fraction[sl].copy(),
@@ -369,7 +435,8 @@ def _progress(total: int, enabled: bool) -> Any:
 
 
 def operating_ranges(result: SimulationResult) -> dict[str, dict[str, float]]:
-    """Median and 1-99 % of each measured variable while the mill runs under the expert."""
+    """Median and 1-99 % of each measured variable while the mill runs under its supervisory
+    control (the expert or the load loop online)."""
     c = result.columns
     sel = (c["mill_running"] > 0.5) & (c["expert_online"] > 0.5) & result.logged
     out: dict[str, dict[str, float]] = {}
@@ -391,21 +458,32 @@ def run_simulate(
     expert_config: str | os.PathLike[str] | None = None,
     truth: str | os.PathLike[str] | None = None,
     progress: bool = True,
+    plant: str | os.PathLike[str] | None = None,
+    export: bool = False,
 ) -> dict[str, Any]:
-    """``sagtwin simulate``: simulate and write the historian CSV (and optionally the truth)."""
+    """``sagtwin simulate``: simulate a plant and write its historian CSV (and optionally the truth).
+
+    ``plant`` is a shipped plant's name (default ``reference``) or a plant directory
+    (:func:`sagtwin_ros.plant.load_plant`); ``plant_config`` / ``expert_config`` override its
+    ``plant.yaml`` / rule base. Without ``export`` the CSV has the schema's names and units (every
+    column); with it, the plant historian's own (its ``export.yaml``: its column names and units,
+    only the columns it logs).
+    """
+    from sagtwin_ros.plant.spec import load_plant
+
     if not math.isfinite(days) or days <= 0:
         raise SagtwinError(f"--days must be a positive number, got {days}")
     out_p = Path(out)
     if out_p.parent and not out_p.parent.exists():
         raise SagtwinError(f"{out_p.parent}: output directory does not exist")
-    cfg = load_config("plant.yaml", plant_config)
-    expert = ExpertSystem.from_yaml(expert_config)
+    spec = load_plant(plant, plant_config=plant_config, expert_config=expert_config)
+    tags = spec.export_tag_map() if export else None
     t_start = time.perf_counter()
-    res = simulate(cfg, expert, days, seed, progress=progress)
+    res = spec.simulate(days, seed, progress=progress)
     t_sim = time.perf_counter() - t_start
     keep = res.logged
     cols = {k: v[keep] for k, v in res.columns.items()}
-    write_csv(out_p, res.epoch_s[keep], cols)
+    write_csv(out_p, res.epoch_s[keep], cols, tags=tags)
     t_total = time.perf_counter() - t_start
     if truth is not None:
         tp = Path(truth)
@@ -415,7 +493,7 @@ def run_simulate(
             epoch_s=res.epoch_s,
             logged=res.logged,
             expert_states=res.expert_states,
-            expert_state_names=np.array(expert.state_names),
+            expert_state_names=np.array(spec.controller.state_names),
             **{f"truth_{k}": v.astype(np.float32) for k, v in res.truth.items()},
         )
         os.replace(part, tp)
@@ -427,6 +505,11 @@ def run_simulate(
     rows = int(keep.sum())
     summary: dict[str, Any] = {
         "out": str(out_p),
+        "plant": spec.name,
+        "plant_dir": str(spec.directory),
+        "plant_config": str(spec.config_path),
+        "controller": spec.controller_source,
+        "export": str(spec.export_tags) if export else None,
         "days": days,
         "seed": seed,
         "rows": rows,
@@ -438,11 +521,20 @@ def run_simulate(
         "operating_ranges": ranges,
         "version": __version__,
     }
+    if tags is not None:
+        summary["export_columns"] = [tags.time_column, *(m.column for m in tags.columns.values())]
     lines = [
-        f"simulated {days:g} days (seed {seed}): {rows:,} rows -> {out_p}  "
+        f"simulated {days:g} days of plant '{spec.name}' (seed {seed}): {rows:,} rows -> {out_p}  "
         f"[{t_total:.1f} s, {summary['rows_per_s']:,.0f} rows/s]",
+        f"controller: {spec.controller_source}",
+    ]
+    if tags is not None:
+        lines.append(
+            f"export: the plant historian's {len(tags.columns)} columns and units ({spec.export_tags})"
+        )
+    lines += [
         "events: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())),
-        "operating ranges (mill running, expert online):  p01 / median / p99",
+        "operating ranges (mill running, supervisory control online; schema units):  p01 / median / p99",
     ]
     for name, r in ranges.items():
         lines.append(f"  {name:22s} {r['p01']:10.1f} {r['median']:10.1f} {r['p99']:10.1f}")
