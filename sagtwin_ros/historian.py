@@ -34,7 +34,9 @@ is an error.
 
 A *tag map* (:func:`load_tag_map`, ``--tags FILE``) maps a plant's own column names and units onto
 the schema: ``value = raw * scale + offset`` (see ``config/tags_example.yaml``). Unmapped schema
-columns are looked up under their own names.
+columns are looked up under their own names. :func:`write_csv` with ``tags=`` writes the inverse
+(``raw = (value - offset) / scale``, the plant's names, only the mapped columns): a simulated
+plant's export as its historian would write it (``sagtwin simulate --export``).
 
 Bad input raises :class:`~sagtwin_ros.errors.SagtwinError` with a one-line message: wrong field
 count or non-numeric text (line and column), missing required columns (named), an empty file,

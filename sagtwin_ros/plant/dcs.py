@@ -167,9 +167,10 @@ class LoopConfig:
 class LoadController:
     """A PI load loop, the supervisory control of a mill without an expert system.
 
-    The PV is the measured bearing pressure (kPa) through a first-order filter of ``pv_filter_s``
-    (the DCS's PV filter: the loop must not chase sensor noise and spikes; a missing reading holds
-    the filter); the output is the feed setpoint (t/h) of the DCS feed loop, reverse acting (with
+    The PV is the measured bearing pressure (kPa), through the DCS's PV conditioning: the median of
+    the last ``pv_median_samples`` readings (spike rejection: an isolated outlier never reaches the
+    loop; a missing reading is skipped) and a first-order filter of ``pv_filter_s`` (the loop must
+    not chase sensor noise); the output is the feed setpoint (t/h) of the DCS feed loop, reverse acting (with
     the error ``setpoint - PV`` of :class:`PIController` that is ``kc > 0``: a pressure above its
     setpoint cuts the feed), limited to ``[out_min, out_max]`` and to
     ``rate_max`` (t/h)/s. It runs at every DCS sample while the loop is in auto (the plant's
@@ -182,6 +183,7 @@ class LoadController:
         kc                  (t/h) / kPa, > 0
         ti_s                integral time, s
         pv_filter_s         PV filter time constant, s (default 30)
+        pv_median_samples   spike rejection: median of this many readings (default 3; 1 = off)
         out_min, out_max    feed setpoint range, t/h (default: operator.feed_sp_range_tph)
         rate_max            (t/h)/s (default: the range over 10 min)
         cycle_s             s (default 30)
@@ -191,6 +193,7 @@ class LoadController:
     kc: float
     ti_s: float
     pv_filter_s: float
+    pv_median_samples: int
     out_min: float
     out_max: float
     rate_max: float
@@ -217,6 +220,7 @@ class LoadController:
             "kc",
             "ti_s",
             "pv_filter_s",
+            "pv_median_samples",
             "out_min",
             "out_max",
             "rate_max",
@@ -234,6 +238,7 @@ class LoadController:
             kc=number(data, "kc", where),
             ti_s=number(data, "ti_s", where),
             pv_filter_s=number(data, "pv_filter_s", where, 30.0, minimum=0.0),
+            pv_median_samples=int(number(data, "pv_median_samples", where, 3.0, minimum=1.0)),
             out_min=lo,
             out_max=hi,
             rate_max=number(data, "rate_max", where, (hi - lo) / 600.0),

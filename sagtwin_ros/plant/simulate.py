@@ -62,7 +62,8 @@ class SimulationResult:
         truth: hidden states per row: ``hardness``, ``rock_fraction``, ``liner_wear``,
             ``filling`` (J_T), ``bearing_pressure_kpa``, ``motor_power_kw``, ``feed_tph``,
             ``water_m3h``, ``speed_rpm``, ``solids_pct`` (true values).
-        expert_states: state index chosen at every expert cycle (-1 hold, -2 offline).
+        expert_states: state index chosen at every controller cycle (-1 hold, -2 offline; a load
+            loop: 0 in auto), names in the controller's ``state_names``.
         events: ``(kind, start_epoch_s, end_epoch_s)``.
     """
 
@@ -195,6 +196,8 @@ def simulate(
     if load is not None:
         pi_load = load.controller(dt, nom.feed_tph)
         pv_filter = load.pv_filter(dt, nom.bearing_pressure_kpa)
+        n_med = load.pv_median_samples
+        pv_last: deque[float] = deque([nom.bearing_pressure_kpa] * n_med, maxlen=n_med)
         load_sp = load.setpoint_kpa
         load_auto = True
     x = nominal_state(p, nom)
@@ -245,6 +248,8 @@ def simulate(
         run = running[k]
         hk = hard[k]
         wk = wear[k]
+        if fixed_speed and run:  # a direct-on-line start reaches full speed within one sample
+            speed = rs_speed
         power, brg, jt, phi = mill.evaluate(x, speed, hk, wk)
 
         # --- sensors ---------------------------------------------------------------------
@@ -303,7 +308,11 @@ def simulate(
 
         # --- PI load loop (a plant without an expert), every sample ----------------------------
         if load is not None:
-            bp_f = pv_filter.update(m_bp) if m_bp == m_bp else pv_filter.y
+            if m_bp == m_bp:  # spike rejection (median of the last readings), then the PV filter
+                pv_last.append(m_bp)
+                bp_f = pv_filter.update(sorted(pv_last)[n_med // 2])
+            else:
+                bp_f = pv_filter.y
             if run and online[k]:
                 if not load_auto:  # bumpless transfer from manual; solids and speed back to nominal
                     pi_load.reset(feed_sp)
