@@ -133,8 +133,9 @@ def free_run_rmse(predict: Callable[[np.ndarray, int], np.ndarray], y: np.ndarra
 def sensor_noise_floor(cv_means: np.ndarray, n: int = 200_000, seed: int = 0) -> np.ndarray:
     """The one-step RMSE floor (% of ``cv_means``) that the simulated sensors put under any forecast.
 
-    Monte Carlo of ``config/plant.yaml: sensors`` for the CVs (white noise and, on the power, the
-    AR(1) fluctuation of the charge) at the historian's 5 s, through the 30-s median of
+    Monte Carlo of the reference plant's ``sensors`` (``config/plants/reference/plant.yaml``) for the
+    CVs (white noise and, on the power, the AR(1) fluctuation of the charge) at the historian's 5 s,
+    through the 30-s median of
     ``sagtwin prepare`` (6 samples): the part of the noise at instant k that no linear predictor on
     the 16 previous instants of the noise itself can foresee. Any model of the measured CV keeps
     at least this error (the noise is independent of the process). Spikes and dropouts are left

@@ -69,14 +69,18 @@ def main() -> None:
             write_csv(Path(d) / "e.csv", res.epoch_s, res.columns, tags=plant.export_tag_map())
             t_exp = time.perf_counter() - t
         t_base = physics_baseline(plant, rows)
-        sim_rate = rows / t_sim
-        print(f"| {name} | {control} | bare open-loop physics (baseline) | {rows / t_base:,.0f} | 1.00 |")
-        print(f"| {name} | {control} | closed-loop simulation | {sim_rate:,.0f} | {t_sim / t_base:.2f}x the time |")
-        print(f"| {name} | {control} | historian CSV writer | {rows / t_csv:,.0f} | {t_csv / t_base:.2f}x the time |")
-        print(f"| {name} | {control} | export CSV writer | {rows / t_exp:,.0f} | {t_exp / t_base:.2f}x the time |")
+        for stage, secs in (
+            ("bare open-loop physics (baseline)", t_base),
+            ("closed-loop simulation", t_sim),
+            ("historian CSV writer", t_csv),
+            ("export CSV writer (--export)", t_exp),
+        ):
+            ratio = "1.00" if secs is t_base else f"{secs / t_base:.2f}x the time"
+            print(f"| {name} | {control} | {stage} | {rows / secs:,.0f} | {ratio} |")
         if name == "reference":
-            total_180 = ROWS_180_DAYS / sim_rate + ROWS_180_DAYS * t_csv / rows
-            print(f"|  |  | projected 180 days (3.1 M rows), simulate + CSV: {total_180:.0f} s (target <= 120 s) | | |")
+            total_180 = ROWS_180_DAYS * (t_sim + t_csv) / rows
+            stage = "180 days (3.1 M rows), simulate + CSV, projected"
+            print(f"| | | {stage} | {total_180:.0f} s | target <= 120 s |")
 
 
 if __name__ == "__main__":

@@ -52,7 +52,7 @@ def config_dir() -> Path:
 
 
 def default_config_path(name: str) -> Path:
-    """Return the path of a default config file, e.g. ``default_config_path("plant.yaml")``."""
+    """Return the path of a default config file, e.g. ``default_config_path("prepare.yaml")``."""
     return config_dir() / name
 
 

@@ -127,7 +127,7 @@ class RampLimiter:
 
 @dataclass(frozen=True)
 class LoopConfig:
-    """Parameters of one PI loop (see ``config/plant.yaml``, section ``dcs``)."""
+    """Parameters of one PI loop (see a plant's ``plant.yaml``, section ``dcs``)."""
 
     kc: float
     ti_s: float
