@@ -468,3 +468,20 @@ def test_cli_simulates_and_exports_a_plant(tmp_path) -> None:
         assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr
         assert len(r.stderr.strip().splitlines()) == 1
         assert not (tmp_path / "x.csv").exists()
+
+
+def test_plant_config_and_expert_config_override(tmp_path) -> None:
+    """--plant-config replaces a plant's plant.yaml (relative rule paths still start from the plant
+    directory, so a copy of the file keeps its rule base); --expert-config replaces its rules."""
+    cfg = load_plant("reference").cfg
+    _quiet(cfg)
+    copy_path = tmp_path / "quiet.yaml"
+    copy_path.write_text(yaml.safe_dump(cfg))
+    plant = load_plant("reference", plant_config=copy_path)
+    assert plant.config_path == copy_path and plant.name == "reference"
+    assert plant.expert is not None and np.array_equal(plant.expert.default_limits, [6300.0, 20000.0])
+    assert plant.simulate(0.05, seed=1).events == []
+    large_rules = config_dir() / "plants" / "large" / "expert.yaml"
+    other = load_plant("reference", expert_config=large_rules)
+    assert other.expert is not None and np.array_equal(other.expert.default_limits, [5650.0, 26500.0])
+    assert str(large_rules) in other.controller_source

@@ -13,8 +13,9 @@ A plant directory (``config/plants/<name>/`` for the shipped ones, or any direct
     controller: {kind: expert, rules: ../../expert.yaml}   # a fuzzy expert system (expert.py)
     controller: {kind: pi_load, kc: ..., ti_s: ...}        # a PI load loop (dcs.LoadController)
 
-``rules`` is relative to the directory of the ``plant.yaml`` that names it. A ``plant.yaml``
-without ``controller`` (a copy of an older default config) runs the default rule base
+``rules`` is relative to the plant directory (also when ``--plant-config`` replaces its
+``plant.yaml`` with a file elsewhere, so that a copy of a plant's file keeps its rule base). A
+``plant.yaml`` without ``controller`` (a copy of an older default config) runs the default rule base
 ``config/expert.yaml``; the summary of ``sagtwin simulate`` names the controller it ran.
 
 Every caller that simulates a plant (``sagtwin simulate``, ``soak``, the physics scenarios,
@@ -141,7 +142,7 @@ def load_plant(
         name_or_dir: a shipped plant's name (``reference`` by default, ``pilot``, ``large``) or
             the path of a plant directory.
         plant_config: a ``plant.yaml`` to use instead of the directory's (the directory still
-            gives the name and ``export.yaml``); relative paths in it resolve from its own folder.
+            gives the name, ``export.yaml`` and the folder that relative rule paths start from).
         expert_config: an expert rule base to run instead of the one the plant names (only for
             an expert-controlled plant).
 
@@ -171,7 +172,7 @@ def load_plant(
         if expert_config is not None:
             rules = Path(expert_config)
         elif ctl.get("rules") is not None:
-            rules = config_path.parent / str(ctl["rules"])
+            rules = directory / str(ctl["rules"])
         else:
             rules = default_config_path("expert.yaml")
         controller = ExpertSystem.from_yaml(rules)
