@@ -55,14 +55,12 @@ def load_dataset(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def simulated(days: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    from sagtwin_ros.config import load_config
-    from sagtwin_ros.expert import ExpertSystem
-    from sagtwin_ros.plant.simulate import simulate
+    from sagtwin_ros.plant import load_plant
 
-    cfg = load_config("plant.yaml")
+    plant = load_plant()
     for ev in ("trip", "manual", "valve_fault", "comm_outage", "stuck_sensor"):
-        cfg["events"][ev]["per_day"] = 0.0
-    res = simulate(cfg, ExpertSystem.from_yaml(), days=days, seed=seed)
+        plant.cfg["events"][ev]["per_day"] = 0.0
+    res = plant.simulate(days=days, seed=seed)
     c = res.columns
     n = len(c["bearing_pressure_kpa"]) // 6 * 6
     y = np.column_stack([c["bearing_pressure_kpa"], c["motor_power_kw"]])[:n]
@@ -135,8 +133,9 @@ def free_run_rmse(predict: Callable[[np.ndarray, int], np.ndarray], y: np.ndarra
 def sensor_noise_floor(cv_means: np.ndarray, n: int = 200_000, seed: int = 0) -> np.ndarray:
     """The one-step RMSE floor (% of ``cv_means``) that the simulated sensors put under any forecast.
 
-    Monte Carlo of ``config/plant.yaml: sensors`` for the CVs (white noise and, on the power, the
-    AR(1) fluctuation of the charge) at the historian's 5 s, through the 30-s median of
+    Monte Carlo of the reference plant's ``sensors`` (``config/plants/reference/plant.yaml``) for the
+    CVs (white noise and, on the power, the AR(1) fluctuation of the charge) at the historian's 5 s,
+    through the 30-s median of
     ``sagtwin prepare`` (6 samples): the part of the noise at instant k that no linear predictor on
     the 16 previous instants of the noise itself can foresee. Any model of the measured CV keeps
     at least this error (the noise is independent of the process). Spikes and dropouts are left
@@ -144,9 +143,9 @@ def sensor_noise_floor(cv_means: np.ndarray, n: int = 200_000, seed: int = 0) ->
     """
     from scipy.signal import lfilter
 
-    from sagtwin_ros.config import load_config
+    from sagtwin_ros.plant import load_plant
 
-    cfg = load_config("plant.yaml")["sensors"]
+    cfg = load_plant().cfg["sensors"]
     rng = np.random.default_rng(seed)
     dt_s, per = 5.0, 6
     m = n * per
