@@ -174,7 +174,9 @@ def _forecast(n_points: int = 6) -> Forecast:
 
 
 def test_context_uses_the_module_domain(graph: Graph, ros_domain_id: int):
-    assert 100 <= ros_domain_id <= 200
+    from conftest import DOMAIN_ID_MAX, DOMAIN_ID_MIN
+
+    assert DOMAIN_ID_MIN <= ros_domain_id <= DOMAIN_ID_MAX
     assert graph.context.get_domain_id() == ros_domain_id
 
 
