@@ -189,10 +189,13 @@ def main() -> int:
         pw = d / "password"
         pw.write_text(PASSWORD + "\n")
         port = _free_port()
+        from sagtwin_ros.opcua.certs import ensure_client_certificate
+
+        client_cert = ensure_client_certificate(d / "pki").cert  # trusted by the simulator
         cmd = [
             sys.executable, "-m", "sagtwin_ros.opcua.server", "--port", str(port), "--rate", str(a.rate),
             "--days", "0.2", "--state-dir", str(d / "sim"), "--user", USER, "--password-file", str(pw),
-            "--clock", "update",
+            "--clock", "update", "--trust", str(client_cert),
         ]  # fmt: skip
         proc = subprocess.Popen(cmd)
         try:

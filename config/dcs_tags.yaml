@@ -8,6 +8,8 @@
 # and offset. Read fields are the ProcessSample paths; write fields are the twin's advisory outputs
 # forecast.cv[i].<cv> (i = -1: end of the horizon) and advisory_limits.<limit>. Write bounds
 # (min/max) are in the message's units; a value outside them is rejected and written nowhere.
+# Writes are rate-limited per tag: at most one per period_s (wall clock, > 0); of the values that
+# come within a period the newest is written when it ends, the others are dropped and counted.
 
 sample_period_s: 5.0              # one sample per 5-s source-timestamp period (the DCS scan)
 
@@ -71,7 +73,7 @@ tags:
     direction: write
     min: 0.0                                # kPa
     max: 10000.0
-    period_s: 0.0                           # no write rate limit
+    period_s: 5.0                           # at most one write per 5 s (the newest value wins)
   power_forecast_end:
     node_id: "ns=2;s=SAG.Advisory.MotorPowerForecast"
     field: forecast.cv[-1].motor_power_kw
@@ -79,14 +81,14 @@ tags:
     scale: 1000.0                           # MW on the DCS, kW in the message
     min: 0.0                                # kW
     max: 30000.0
-    period_s: 0.0
+    period_s: 5.0
   bp_limit_advice:
     node_id: "ns=2;s=SAG.Advisory.BearingPressureLimit"
     field: advisory_limits.bearing_pressure_limit_kpa
     direction: write
     min: 5000.0                             # kPa
     max: 7500.0
-    period_s: 0.0
+    period_s: 5.0
   power_limit_advice:
     node_id: "ns=2;s=SAG.Advisory.MotorPowerLimit"
     field: advisory_limits.motor_power_limit_kw
@@ -94,4 +96,4 @@ tags:
     scale: 1000.0
     min: 15000.0                            # kW
     max: 22000.0
-    period_s: 0.0
+    period_s: 5.0

@@ -188,9 +188,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 def _cmd_dcs_sim(args: argparse.Namespace) -> int:
     from sagtwin_ros.opcua import server as dcs_server
 
-    return dcs_server.run_dcs_sim(
-        args.port, args.rate, args.days, args.seed, args.state_dir, args.user, args.password_file, args.clock
-    )
+    return dcs_server.run_from_args(args)
 
 
 def _cmd_launch(args: argparse.Namespace) -> int:

@@ -46,6 +46,11 @@ def test_dcs_simulator_bridge_and_twin_graph(model, tmp_path):
     state = tmp_path / "state"
     (tmp_path / "password").write_text(PASSWORD + "\n")
     port = _free_port()
+    # the simulator trusts the bridge's client certificate (generated here first, as
+    # `sagtwin dcs-sim --trust .sagtwin/dcs-bridge/pki/client_cert.der` would in a real set-up)
+    from sagtwin_ros.opcua.certs import ensure_client_certificate
+
+    bridge_cert = ensure_client_certificate(tmp_path / "client_pki").cert
     sim = DcsSimulator(
         rows.epoch_s,
         rows.columns,
@@ -55,6 +60,7 @@ def test_dcs_simulator_bridge_and_twin_graph(model, tmp_path):
         state_dir=state,
         username=USER,
         password=PASSWORD,
+        trust=[bridge_cert],
     )
     params = tmp_path / "bridge.yaml"
     proc = None
@@ -148,3 +154,6 @@ def test_dcs_simulator_bridge_and_twin_graph(model, tmp_path):
     assert np.percentile(np.abs(e[:, 0]), 99) < 1.0 and np.percentile(np.abs(e[:, 1]), 99) < 3.0
     st = d["status"]["bearing_pressure_kpa"]
     assert st and st[-1][2] >= 31  # M_D from the calibrated model
+    # the OPC UA password is in no log line of the launch and nowhere in the recorded bag
+    assert PASSWORD not in out
+    assert PASSWORD.encode() not in bags[0].read_bytes()

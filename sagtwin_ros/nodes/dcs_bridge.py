@@ -41,6 +41,7 @@ from sagtwin_ros.opcua.server import read_password_file
 from sagtwin_ros.opcua.tag_map import load_tag_map, parse_write_field
 
 _LATENCY_WINDOW = 2000
+_WARN_HOLD_S = 10.0  # a drop counter that grew keeps its status WARN this long, s
 
 
 class DcsBridgeNode(Node):
@@ -59,10 +60,17 @@ class DcsBridgeNode(Node):
         cert = p("certificate", "", "client certificate, DER or PEM ('' = generated into pki_dir)")
         key = p("private_key", "", "private key of the client certificate (PEM)")
         pki_dir = p("pki_dir", "", "directory for a generated client certificate ('' = ~/.sagtwin/pki)")
-        server_cert = p("server_certificate", "", "pinned server certificate ('' = trust the endpoint's)")
+        server_cert = p(
+            "server_certificate", "", "pinned server certificate ('' = the first connection's, then only it)"
+        )
         username = p("username", "", "OPC UA user name (required; no anonymous login)")
-        password = p("password", "", "OPC UA password (prefer password_file: parameters are readable)")
-        password_file = p("password_file", "", "file whose first line is the OPC UA password")
+        if "password" in getattr(self, "_parameter_overrides", {}):
+            # not declared, so never published on /parameter_events nor readable by `ros2 param`
+            raise SagtwinError(
+                "password: not a parameter (a ROS parameter is readable by anyone on the DDS domain); "
+                "put the password in a file readable by this user only and set password_file"
+            )
+        password_file = p("password_file", "", "file whose first line is the OPC UA password (required)")
         allow_insecure = p("allow_insecure", False, "accept an endpoint without security (default false)")
         self.write_enabled = bool(
             p("write_enabled", False, "write advisory outputs to the DCS (default false)")
@@ -72,13 +80,15 @@ class DcsBridgeNode(Node):
         backoff0 = p("reconnect_initial_s", 0.5, "first reconnect delay, s (doubles up to reconnect_max_s)")
         backoff1 = p("reconnect_max_s", 30.0, "longest reconnect delay, s")
         assembly = p("assembly_timeout_s", 2.0, "publish an incomplete sample after this long, s (wall)")
+        silence = p(
+            "silence_timeout_s",
+            0.0,
+            "connected without a value change this long (wall s) -> STALE; 0 = 6 sample periods",
+        )
 
-        if password_file:
-            if password:
-                raise SagtwinError("give password or password_file, not both")
-            password = read_password_file(password_file)
-        if not password:
-            raise SagtwinError("password or password_file is required")
+        if not password_file:
+            raise SagtwinError("password_file: required (a file whose first line is the OPC UA password)")
+        password = read_password_file(password_file)
         self.tag_map = load_tag_map(tag_map or default_config_path("dcs_tags.yaml"))
         cfg = ClientConfig(
             endpoint=endpoint,
@@ -96,6 +106,7 @@ class DcsBridgeNode(Node):
             backoff_initial_s=float(backoff0),
             backoff_max_s=float(backoff1),
             assembly_timeout_s=float(assembly),
+            silence_timeout_s=float(silence),
         )
         self.pub = self.create_publisher(ProcessSample, c.SAMPLE, c.QOS_STREAM)
         self.diag = c.Diagnostics(self)
@@ -107,6 +118,9 @@ class DcsBridgeNode(Node):
         self.published = 0
         self.writes_skipped_disabled = 0
         self._closed = False
+        self._events_reported = 0
+        # counters whose growth makes a status WARN for _WARN_HOLD_S: name -> (last value, when it grew)
+        self._grew: dict[str, tuple[int, float]] = {}
         self.client = DcsClient(cfg, self.tag_map, self._on_sample, log=self._log)
         self.create_timer(1.0, self._diag_tick)
         self.client.start()
@@ -161,11 +175,8 @@ class DcsBridgeNode(Node):
         if tag is None:
             return
         res = self.client.write(tag.name, value)
-        if not res.accepted:
-            if "written less than" not in res.reason:
-                self.diag.report(
-                    "writes", c.WARN, f"rejected: {res.reason}", {"tag": tag.name, "value": value}
-                )
+        if not res.accepted and not res.throttled:  # throttled writes are counted, not reported one by one
+            self.diag.report("writes", c.WARN, f"rejected: {res.reason}", {"tag": tag.name, "value": value})
 
     def _disabled(self) -> bool:
         if self.write_enabled:
@@ -213,20 +224,48 @@ class DcsBridgeNode(Node):
             return math.nan, math.nan
         return float(np.percentile(lat, 50)), float(np.percentile(lat, 99))
 
+    def _grown(self, name: str, value: int) -> bool:
+        """True while counter ``name`` grew in the last :data:`_WARN_HOLD_S` seconds."""
+        now = time.monotonic()
+        last, when = self._grew.get(name, (0, -math.inf))
+        if value > last:
+            when = now
+        self._grew[name] = (value, when)
+        return now - when < _WARN_HOLD_S
+
     def _diag_tick(self) -> None:
         cl = self.client
         st = cl.stats
-        level = {"connected": c.OK, "refused": c.ERROR}.get(cl.state, c.WARN)
+        asm = cl.assembler
+        # timeline resets (a restarted server, a clock set back): one event status each
+        total = asm.timeline_resets
+        new = min(total - self._events_reported, len(cl.events))
+        for reason in cl.events[len(cl.events) - new :] if new > 0 else []:
+            self.diag.report("timeline", c.WARN, reason, {"timeline_resets": total})
+        self._events_reported = total
+        silent = cl.silent_for()
+        limit = cl.silence_limit_s
+        if cl.state == "connected" and silent is not None and silent > limit:
+            level = c.STALE
+            message = f"connected, but no value change for {silent:.0f} s (silence_timeout_s {limit:g} s)"
+        else:
+            level = {"connected": c.OK, "refused": c.ERROR}.get(cl.state, c.WARN)
+            message = f"{cl.state}" + (
+                f": {st.last_error}" if cl.state != "connected" and st.last_error else ""
+            )
         self.diag.set(
             "connection",
             level,
-            f"{cl.state}" + (f": {st.last_error}" if cl.state != "connected" and st.last_error else ""),
+            message,
             {
                 "endpoint": cl.config.endpoint,
                 "state": cl.state,
                 "security": f"{cl.config.security_policy}/{cl.config.security_mode}",
                 "connects": st.connects,
                 "reconnects": st.reconnects,
+                "server_restarts": st.server_restarts,
+                "seconds_since_value": "" if silent is None else f"{silent:.1f}",
+                "silence_timeout_s": f"{limit:g}",
                 "last_error": st.last_error,
                 "warnings": "; ".join(cl.warnings),
             },
@@ -236,15 +275,29 @@ class DcsBridgeNode(Node):
             qc = dict(self.quality_counts)
             published = self.published
         bad = qc["bad"] + qc["stale"]
+        late = self._grown("late_values", asm.late_values)
+        resets = self._grown("timeline_resets", asm.timeline_resets)
+        if level == c.STALE:
+            s_level = c.STALE
+        else:
+            s_level = c.OK if published and bad == 0 and not late and not resets else c.WARN
+        message = f"{published} samples published, {qc['bad']} bad, {qc['stale']} stale"
+        if asm.late_values:
+            message += f", {asm.late_values} late values dropped"
+        if asm.timeline_resets:
+            message += f", {asm.timeline_resets} timeline reset(s)"
         self.diag.set(
             "samples",
-            c.OK if published and bad == 0 else c.WARN,
-            f"{published} samples published, {qc['bad']} bad, {qc['stale']} stale",
+            s_level,
+            message,
             {
                 "published": published,
                 **{f"quality_{k}": v for k, v in qc.items()},
                 "bad_values": st.bad_values,
                 "stale_values": st.stale_values,
+                "late_values_dropped": asm.late_values,
+                "timeline_resets": asm.timeline_resets,
+                "last_timeline_reset": st.last_timeline_reset,
                 "latency_p50_ms": f"{p50:.1f}",
                 "latency_p99_ms": f"{p99:.1f}",
             },
@@ -253,13 +306,16 @@ class DcsBridgeNode(Node):
             "writes",
             c.WARN if st.rejected_writes or st.failed_writes else c.OK,
             f"writes {'enabled' if self.write_enabled else 'disabled'}: {st.writes} written, "
-            f"{st.rejected_writes} rejected, {st.failed_writes} failed",
+            f"{st.rejected_writes} rejected, {st.failed_writes} failed, {st.dropped_writes} dropped by the "
+            "rate limit",
             {
                 "write_enabled": self.write_enabled,
                 "written": st.writes,
                 "rejected": st.rejected_writes,
                 "failed": st.failed_writes,
                 "throttled": st.throttled_writes,
+                "dropped_rate_limit": st.dropped_writes,
+                "deferred_written": st.deferred_writes,
                 "skipped_disabled": self.writes_skipped_disabled,
                 "last_rejection": st.last_rejection,
             },

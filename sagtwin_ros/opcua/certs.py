@@ -36,6 +36,28 @@ class CertPair:
     key: Path
 
 
+def write_bytes_atomic(path: str | os.PathLike[str], data: bytes, mode: int = 0o644) -> Path:
+    """Write ``data`` to ``path.part`` (file mode ``mode``), fsync it and rename it into place.
+
+    (sagtwin_ros/files.py has the text writers; this is their bytes twin for key and certificate
+    files, which must never be seen half-written.)
+    """
+    p = Path(path)
+    part = p.with_name(p.name + ".part")
+    fd = os.open(part, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(part, mode)
+        os.replace(part, p)
+    except BaseException:
+        part.unlink(missing_ok=True)
+        raise
+    return p
+
+
 def _hostnames() -> list[str]:
     names = ["localhost"]
     host = socket.gethostname()
@@ -126,12 +148,9 @@ def ensure_certificate(
     key_pem = key.private_bytes(
         serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
     )
-    # Write the key first, readable by the owner only, then the certificate.
-    fd = os.open(pair.key, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(key_pem)
-    os.chmod(pair.key, 0o600)
-    pair.cert.write_bytes(cert.public_bytes(serialization.Encoding.DER))
+    # Write the key first, readable by the owner only, then the certificate (each atomically).
+    write_bytes_atomic(pair.key, key_pem, 0o600)
+    write_bytes_atomic(pair.cert, cert.public_bytes(serialization.Encoding.DER))
     return pair
 
 

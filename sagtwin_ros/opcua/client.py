@@ -56,6 +56,7 @@ from typing import Any
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.opcua.certs import CLIENT_URI, ensure_client_certificate
+from sagtwin_ros.opcua.security import describe_certificate, load_certificate_der, strip_chain
 from sagtwin_ros.opcua.tag_map import BOOL_FIELDS, READ_FIELDS, Tag, TagMap
 
 # ProcessSample.QUALITY_* (kept here so that this module needs no ROS)
@@ -70,6 +71,7 @@ QUALITY_NAMES = {
     QUALITY_STALE: "stale",
 }
 
+_BAD_WAITING_FOR_INITIAL_DATA = 0x80320000  # StatusCodes.BadWaitingForInitialData
 _POLICIES = ("Basic256Sha256", "None")
 _MODES = ("SignAndEncrypt", "Sign", "None")
 _log = logging.getLogger("sagtwin.dcs_bridge")
@@ -100,6 +102,7 @@ class ClientConfig:
     backoff_initial_s: float = 0.5
     backoff_max_s: float = 30.0
     assembly_timeout_s: float = 2.0
+    silence_timeout_s: float = 0.0  #: no value change this long while connected: silent, s (0: 6 periods)
 
     def validate(self) -> None:
         """One-line :class:`SagtwinError` for every bad setting."""
@@ -136,6 +139,9 @@ class ClientConfig:
             raise SagtwinError("backoff_max_s: must be >= backoff_initial_s")
         if not (self.assembly_timeout_s > 0):
             raise SagtwinError("assembly_timeout_s: must be > 0")
+        v = self.silence_timeout_s
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise SagtwinError(f"silence_timeout_s: must be a number >= 0 (0: 6 sample periods), got {v!r}")
 
     @property
     def secure(self) -> bool:
@@ -175,13 +181,29 @@ class SampleAssembler:
 
     Feed it with :meth:`add` (one value), :meth:`check` (after a poll) and :meth:`flush_due`
     (periodically); each returns the samples completed by the call.
+
+    A value older than the tag's previous one is a late value: dropped and counted in
+    :attr:`late_values`. A step back of more than ``step_back_s`` (default ``max_age_s``) is no
+    late value but a new timeline (a restarted server, a DCS clock set back): the assembler
+    :meth:`reset` s, counts it in :attr:`timeline_resets` and calls ``on_reset(reason)``, and the
+    value starts the new timeline.
     """
 
-    def __init__(self, tag_map: TagMap, max_age_s: float, assembly_timeout_s: float = 2.0) -> None:
+    def __init__(
+        self,
+        tag_map: TagMap,
+        max_age_s: float,
+        assembly_timeout_s: float = 2.0,
+        *,
+        step_back_s: float | None = None,
+        on_reset: Callable[[str], None] | None = None,
+    ) -> None:
         self.tag_map = tag_map
         self.period = tag_map.sample_period_s
         self.max_age_s = float(max_age_s)
         self.assembly_timeout_s = float(assembly_timeout_s)
+        self.step_back_s = float(max_age_s if step_back_s is None else step_back_s)
+        self.on_reset = on_reset
         self._reads = {t.name: t for t in tag_map.reads}
         self._subscribed = [t.name for t in tag_map.reads if t.mode == "subscription"]
         self.latest: dict[str, _Reading] = {}
@@ -190,8 +212,20 @@ class SampleAssembler:
         self._received: set[str] = set()
         self._emitted = False
         self._opened_mono = 0.0
-        self.late_values = 0
+        self.late_values = 0  #: values older than their tag's previous one (dropped)
+        self.timeline_resets = 0  #: new timelines started (see the class doc)
         self.excluded: set[str] = set()  #: tags whose subscription failed (not waited for)
+
+    def reset(self, reason: str = "") -> None:
+        """Forget the timeline (latest values, newest source time, the open period). With a
+        ``reason``, count it and call ``on_reset(reason)``."""
+        self.latest.clear()
+        self.newest_ts = -math.inf
+        self._open, self._received, self._emitted = None, set(), False
+        if reason:
+            self.timeline_resets += 1
+            if self.on_reset is not None:
+                self.on_reset(reason)
 
     def _age_ref(self, now_s: float | None) -> float:
         return max(time.time() if now_s is None else now_s, self.newest_ts)
@@ -243,6 +277,17 @@ class SampleAssembler:
     ) -> list[Sample]:
         """One value of a read tag: ``value`` in message units, ``status`` QUALITY_GOOD/UNCERTAIN/BAD."""
         out: list[Sample] = []
+        prev = self.latest.get(tag)
+        if prev is not None and source_ts < prev.source_ts:
+            step = prev.source_ts - source_ts
+            if step <= self.step_back_s:
+                self.late_values += 1  # out of order: keep the newer value
+                return out
+            out += self._emit(now_s)  # the old timeline's open period, as complete as it gets
+            self.reset(
+                f"the source time of tag {tag} stepped back {step:.1f} s (more than {self.step_back_s:g} s): "
+                f"a new timeline from {_iso(source_ts)}"
+            )
         p = math.floor(source_ts / self.period + 1e-9)
         if self._open is not None and p > self._open:
             out += self._emit(now_s)  # a later period started: the open one is as complete as it gets
@@ -251,10 +296,6 @@ class SampleAssembler:
         elif self._open is None:
             self._open, self._received, self._emitted = p, set(), False
             self._opened_mono = time.monotonic()
-        prev = self.latest.get(tag)
-        if prev is not None and source_ts < prev.source_ts:
-            self.late_values += 1  # out of order: keep the newer value
-            return out
         self.latest[tag] = _Reading(float(value), int(status), float(source_ts))
         self.newest_ts = max(self.newest_ts, float(source_ts))
         if p == self._open:
@@ -282,6 +323,15 @@ class SampleAssembler:
         if time.monotonic() - self._opened_mono >= self.assembly_timeout_s:
             return self._emit(now_s)
         return []
+
+
+def _iso(t_s: float) -> str:
+    from datetime import UTC, datetime
+
+    try:
+        return datetime.fromtimestamp(t_s, tz=UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
+    except (OverflowError, OSError, ValueError):
+        return f"{t_s:.0f} s"
 
 
 def status_quality(status: Any) -> int:
@@ -317,7 +367,11 @@ class ClientStats:
     rejected_writes: int = 0
     failed_writes: int = 0
     writes: int = 0
-    throttled_writes: int = 0
+    throttled_writes: int = 0  #: write requests within their tag's minimum period (not sent at once)
+    dropped_writes: int = 0  #: ... of which superseded by a newer value before the period ended
+    deferred_writes: int = 0  #: ... of which sent at the end of the period (the newest value)
+    server_restarts: int = 0  #: reconnects to a server with another start time
+    last_timeline_reset: str = ""
     last_error: str = ""
     last_rejection: str = ""
 
@@ -330,6 +384,7 @@ class WriteResult:
     accepted: bool
     reason: str = ""
     future: concurrent.futures.Future | None = None
+    throttled: bool = False  #: within the tag's minimum period: sent at its end unless superseded
 
 
 class _Handler:
@@ -367,7 +422,11 @@ class DcsClient:
         self.stats = ClientStats()
         self.state = "stopped"  #: stopped | connecting | connected | backoff | refused
         self.warnings: list[str] = []
-        self.assembler = SampleAssembler(tag_map, config.max_age_s, config.assembly_timeout_s)
+        self.assembler = SampleAssembler(
+            tag_map, config.max_age_s, config.assembly_timeout_s, on_reset=self._timeline_reset
+        )
+        self.events: list[str] = []  #: timeline resets and server restarts, oldest first (last 100)
+        self.last_value_mono: float | None = None  #: monotonic time of the last value change received
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._stop_evt: asyncio.Event | None = None
@@ -376,9 +435,13 @@ class DcsClient:
         self._nodeids: dict[str, Any] = {}  # tag name -> resolved ua.NodeId
         self._tag_by_nodeid: dict[Any, Tag] = {}
         self._last_write: dict[str, float] = {}
+        self._pending: dict[str, float] = {}  # tag -> newest throttled value (message units)
         self._lock = threading.Lock()
         self._ever_connected = False
         self._session = False
+        self._connected_mono = 0.0
+        self._pinned: bytes | None = None  # the first connection's server certificate (no pin set)
+        self._server_start: Any = None  # ServerStatus.StartTime of the last session
 
     # ---------------------------------------------------------------- logging
     def _log(self, level: str, msg: str) -> None:
@@ -387,9 +450,32 @@ class DcsClient:
         else:
             getattr(_log, level if level != "warn" else "warning")(msg)
 
+    # ---------------------------------------------------------------- silence
+    @property
+    def silence_limit_s(self) -> float:
+        """Wall seconds without a value change after which a connected client is silent:
+        ``silence_timeout_s``, or 6 sample periods of the tag map when that is 0."""
+        return self.config.silence_timeout_s or 6.0 * self.tag_map.sample_period_s
+
+    def silent_for(self) -> float | None:
+        """Wall seconds since the last value change (or since the connection, if none came since),
+        while connected; None when not connected."""
+        if self.state != "connected":
+            return None
+        last = max(self.last_value_mono or -math.inf, self._connected_mono)
+        return max(0.0, time.monotonic() - last)
+
     # ---------------------------------------------------------------- thread API
     def start(self) -> None:
-        """Start the client thread (connects in the background)."""
+        """Start the client thread (connects in the background).
+
+        asyncua's client dumps every request at DEBUG level, the ActivateSession user token
+        included (in clear when the server asks for no token encryption): that logger is held at
+        INFO or above so that no log configuration can put the password in a log."""
+        for name in ("asyncua.client.ua_client", "asyncua.client.ua_client.UASocketProtocol"):
+            lg = logging.getLogger(name)
+            if lg.level < logging.INFO:
+                lg.setLevel(logging.INFO)
         if self._thread is not None:
             return
         started = threading.Event()
@@ -404,6 +490,11 @@ class DcsClient:
                 loop.run_until_complete(self._run())
             finally:
                 try:
+                    pending = [t for t in asyncio.all_tasks(loop) if not t.done()]  # deferred writes
+                    for t in pending:
+                        t.cancel()
+                    if pending:
+                        loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
                     loop.run_until_complete(loop.shutdown_asyncgens())
                 finally:
                     loop.close()
@@ -494,6 +585,7 @@ class DcsClient:
         )
         use_secure = cfg.secure
         ep = None
+        cert_path = ""
         if use_secure:
             policy = security_policies.SecurityPolicyBasic256Sha256
             mode = getattr(ua.MessageSecurityMode, cfg.security_mode)
@@ -514,17 +606,29 @@ class DcsClient:
                 raise ConnectionRefused(f"the server offers no unsecured endpoint (offers: {offered})")
         else:
             cert, key = self._client_cert()
-            server_der = _strip_chain(ep.ServerCertificate)
+            cert_path = cert
+            server_der = strip_chain(ep.ServerCertificate or b"")
+            # the pin is checked on every (re)connect: a server with another certificate on the same
+            # address is refused, whether the pin is configured or learnt on the first connection
             if cfg.server_certificate:
-                pinned = _cert_der(cfg.server_certificate)
-                if pinned != server_der:
-                    raise ConnectionRefused(
-                        "the server certificate does not match the pinned server_certificate "
-                        f"{cfg.server_certificate}"
-                    )
+                pinned = load_certificate_der(cfg.server_certificate)  # re-read: a renewed pin applies
+                what = f"the pinned server_certificate {cfg.server_certificate}"
             else:
-                self._warn_once(
-                    "no server_certificate pinned: trusting the certificate the endpoint advertises"
+                if self._pinned is None:
+                    self._pinned = server_der
+                    self._warn_once(
+                        "no server_certificate pinned: trusting the certificate the server advertises on the "
+                        f"first connection ({describe_certificate(server_der)}) and only it from now on"
+                    )
+                pinned = self._pinned
+                what = (
+                    "the certificate of the first connection (trust on first use; set server_certificate "
+                    "or restart the bridge to accept another)"
+                )
+            if pinned != server_der:
+                raise ConnectionRefused(
+                    f"the server certificate {describe_certificate(server_der)} is not {what}: refusing a "
+                    "server that may not be the DCS"
                 )
             client.application_uri = _cert_uri(cert) or CLIENT_URI
             await client.set_security(policy, cert, key, server_certificate=server_der, mode=mode)
@@ -537,24 +641,59 @@ class DcsClient:
             if name in ("BadUserAccessDenied", "BadIdentityTokenInvalid", "BadIdentityTokenRejected"):
                 raise ConnectionRefused(
                     f"the server refused the login of user {cfg.username!r} ({name}): "
-                    "check username and password"
+                    "check username and password (a server may also lock a client out after failed logins)"
+                ) from None
+            if name == "BadCertificateUntrusted":
+                mine = cert_path or "(the bridge's client certificate)"
+                raise ConnectionRefused(
+                    f"the server does not trust this client's certificate {mine} ({name}): add it to the "
+                    f"server's trust list (sagtwin dcs-sim: --trust {mine}, or copy it into the simulator's "
+                    "STATE_DIR/pki/trusted/); retrying"
                 ) from None
             if name.startswith("BadCertificate") or name in (
                 "BadSecurityChecksFailed",
                 "BadSecurityPolicyRejected",
+                "BadSecurityModeRejected",
             ):
                 raise ConnectionRefused(
                     f"the server rejected the secure channel ({name}): check certificates"
                 ) from None
             raise
         self._session = True
+        self._connected_mono = time.monotonic()
         self.state = "connected"
         self.stats.connects += 1
         if self._ever_connected:
             self.stats.reconnects += 1
         self._ever_connected = True
         self._log("info", f"connected to {cfg.endpoint} ({'secure' if use_secure else 'INSECURE'})")
+        await self._check_server_start(client)
         await self._resolve_nodes(client)
+
+    async def _check_server_start(self, client: Any) -> None:
+        """A server with another ``ServerStatus.StartTime`` than the last session's restarted: its
+        source timestamps may start a new timeline (a simulator, a DCS clock), so start afresh."""
+        from asyncua import ua
+
+        try:
+            start = await client.get_node(ua.NodeId(ua.ObjectIds.Server_ServerStatus_StartTime)).read_value()
+        except Exception:  # noqa: BLE001 - a server without it: the step-back rule still applies
+            start = None
+        if start is None:
+            return
+        previous, self._server_start = self._server_start, start
+        if previous is not None and start != previous:
+            self.stats.server_restarts += 1
+            self.assembler.reset(
+                f"the DCS server restarted (start time {_iso(previous.timestamp())} -> "
+                f"{_iso(start.timestamp())}): samples resume on its timeline"
+            )
+
+    def _timeline_reset(self, reason: str) -> None:
+        self.stats.last_timeline_reset = reason
+        self.events.append(reason)
+        del self.events[:-100]
+        self._log("warning", f"timeline reset: {reason}")
 
     def _warn_once(self, msg: str) -> None:
         if msg not in self.warnings:
@@ -688,6 +827,8 @@ class DcsClient:
         self._ingest(tag, dv)
 
     def _ingest(self, tag: Tag, dv: Any) -> None:
+        if dv.StatusCode is not None and dv.StatusCode.value == _BAD_WAITING_FOR_INITIAL_DATA:
+            return  # the server has no value yet: no measurement, no sample
         q = status_quality(dv.StatusCode)
         raw = dv.Value.Value if dv.Value is not None else None
         value = _raw_float(raw)
@@ -699,6 +840,9 @@ class DcsClient:
             value = (1.0 if value != 0 else 0.0) if tag.field in BOOL_FIELDS else tag.to_field(value)
         ts = dv.SourceTimestamp or dv.ServerTimestamp
         source_ts = ts.timestamp() if ts is not None else time.time()
+        prev = self.assembler.latest.get(tag.name)
+        if prev is None or source_ts != prev.source_ts:
+            self.last_value_mono = time.monotonic()
         for s in self.assembler.add(tag.name, value, q, source_ts):
             self._deliver(s)
 
@@ -739,18 +883,50 @@ class DcsClient:
         reason = tag.check_bounds(v)
         if reason is not None:
             return self._reject(reason)
-        now = time.monotonic()
-        with self._lock:
-            last = self._last_write.get(tag.name)
-            if tag.period_s > 0 and last is not None and now - last < tag.period_s:
-                self.stats.throttled_writes += 1
-                return WriteResult(False, f"tag {tag.name!r} was written less than {tag.period_s:g} s ago")
-            self._last_write[tag.name] = now
         loop = self._loop
         if loop is None or self._ua is None or self.state != "connected":
             return self._reject(f"not connected to the DCS: write of {tag.name!r} dropped")
-        fut = asyncio.run_coroutine_threadsafe(self._write(tag, tag.to_raw(v)), loop)
-        return WriteResult(True, "", fut)
+        now = time.monotonic()
+        with self._lock:
+            last = self._last_write.get(tag.name)
+            throttled = tag.period_s > 0 and last is not None and now - last < tag.period_s
+            if throttled:
+                assert last is not None
+                self.stats.throttled_writes += 1
+                schedule = tag.name not in self._pending
+                if not schedule:
+                    self.stats.dropped_writes += 1  # the value waiting for the period's end is superseded
+                self._pending[tag.name] = v
+                due = last + tag.period_s
+            else:
+                self._last_write[tag.name] = now
+                if self._pending.pop(tag.name, None) is not None:
+                    self.stats.dropped_writes += 1
+        if not throttled:
+            fut = asyncio.run_coroutine_threadsafe(self._write(tag, tag.to_raw(v)), loop)
+            return WriteResult(True, "", fut)
+        if schedule:
+            asyncio.run_coroutine_threadsafe(self._write_when_due(tag, due), loop)
+        return WriteResult(
+            False,
+            f"tag {tag.name!r} was written less than {tag.period_s:g} s ago: its newest value is written "
+            "when the period ends",
+            throttled=True,
+        )
+
+    async def _write_when_due(self, tag: Tag, due_mono: float) -> None:
+        """Write the newest throttled value of ``tag`` at the end of its minimum period."""
+        await asyncio.sleep(max(0.0, due_mono - time.monotonic()))
+        with self._lock:
+            v = self._pending.pop(tag.name, None)
+            if v is None:
+                return
+            self._last_write[tag.name] = time.monotonic()
+        if self._ua is None or self.state != "connected":
+            self._reject(f"not connected to the DCS: deferred write of {tag.name!r} dropped")
+            return
+        self.stats.deferred_writes += 1
+        await self._write(tag, tag.to_raw(v))
 
     def _reject(self, reason: str) -> WriteResult:
         self.stats.rejected_writes += 1
@@ -794,24 +970,6 @@ def _describe(exc: BaseException) -> str:
     if isinstance(exc, ConnectionRefusedError) or "Connect call failed" in text:
         return "server not reachable (connection refused)"
     return f"{name}: {text}" if text and text != name else name
-
-
-def _strip_chain(der: bytes) -> bytes:
-    """The first certificate of a DER chain (asyncua does the same)."""
-    if len(der) < 4:
-        return der
-    n = int.from_bytes(der[2:4], "big") + 4
-    return der[:n]
-
-
-def _cert_der(path: str) -> bytes:
-    from cryptography import x509
-    from cryptography.hazmat.primitives.serialization import Encoding
-
-    data = Path(path).read_bytes()
-    if data.lstrip().startswith(b"-----BEGIN"):
-        return x509.load_pem_x509_certificate(data).public_bytes(Encoding.DER)
-    return data
 
 
 def _cert_uri(path: str) -> str | None:

@@ -15,11 +15,26 @@ times real time, the way a DCS's OPC UA server exposes its tags:
 - the advisory tags (``SAG.Advisory.*``) are the only writable ones; the server rejects writes
   outside their bounds with ``BadOutOfRange`` and every other write with ``BadUserAccessDenied``.
 
-Security: the only endpoint is Basic256Sha256 / SignAndEncrypt (``insecure=True``, for tests of the
-bridge's refusal, offers only an unsecured endpoint instead). The server certificate is generated
-into ``state_dir`` on the first start. Sessions need a user name and password; anonymous login is
-refused. Without a password file, a random password is generated into ``state_dir/password``
-(mode 0600) and only its path is printed.
+Security (:mod:`sagtwin_ros.opcua.security`), as a real DCS's OPC UA server should have it:
+
+- the only endpoint is Basic256Sha256 / SignAndEncrypt, and whatever endpoints are advertised, a
+  session is only ever created on a Basic256Sha256 / SignAndEncrypt secure channel: any other
+  channel may only ask for the endpoints (discovery);
+- the client certificate of that channel must be in the trust list ``state_dir/pki/trusted/``
+  (re-read at every connection; ``--trust FILE`` copies a certificate there); a refused one is
+  saved to ``state_dir/pki/rejected/`` and the log says how to trust it;
+- sessions need the user name and password; anonymous login is refused. Without a password file,
+  a random password is generated into ``state_dir/password`` (mode 0600) and only its path is
+  printed. Failed logins are delayed (``login_delay_s``, doubling per failure) and a client (peer
+  host + user name) is locked out for ``lockout_s`` after ``max_login_failures`` failures;
+- the server certificate is generated into ``state_dir/pki/`` on the first start.
+
+``insecure=True`` (tests of the bridge's refusal only; no CLI option) offers only an unsecured
+endpoint and switches the gate off; ``advertise_insecure=True`` (tests of the gate) also
+advertises None and Basic256Sha256/Sign endpoints while the gate stays on.
+
+State directory layout: ``password``, ``pki/server_cert.der``, ``pki/server_key.pem``,
+``pki/trusted/``, ``pki/rejected/``.
 
 Fault injection for tests: :meth:`DcsSimulator.set_fault` (``"bad"`` status, ``"freeze"``).
 """
@@ -45,11 +60,23 @@ import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.opcua.certs import SERVER_URI, ensure_server_certificate
+from sagtwin_ros.opcua.security import (
+    GatePolicy,
+    LoginThrottle,
+    PasswordUserManager,
+    TrustList,
+    describe_certificate,
+    guarded_server_class,
+    load_certificate_der,
+)
 
 HOST = "127.0.0.1"
 NAMESPACE_URI = "urn:sagtwin:dcs-sim:mill"  #: namespace of the mill tags (index 2)
 DEFAULT_PORT = 4840
 DEFAULT_USER = "operator"
+DEFAULT_LOGIN_FAILURES = 5  #: failed logins in a row that lock a client out
+DEFAULT_LOCKOUT_S = 300.0  #: lockout, s
+DEFAULT_LOGIN_DELAY_S = 0.5  #: delay of the first failed login, s (doubles per failure, max 3 s)
 _log = logging.getLogger("sagtwin.dcs_sim")
 
 
@@ -109,28 +136,6 @@ def read_password_file(path: str | os.PathLike[str]) -> str:
     return pw
 
 
-class _PasswordUserManager:
-    """One user name and password; everything else (anonymous, other users) is refused."""
-
-    def __init__(self, username: str, password: str) -> None:
-        self._username = username
-        self._password = password
-
-    def get_user(
-        self, iserver: Any, username: str | None = None, password: str | None = None, certificate=None
-    ):
-        from asyncua.crypto.permission_rules import User, UserRole
-
-        if username is None or password is None:
-            return None
-        ok_user = secrets.compare_digest(str(username).encode(), self._username.encode())
-        ok_pw = secrets.compare_digest(str(password).encode(), self._password.encode())
-        if ok_user and ok_pw:
-            return User(role=UserRole.User, name=username)
-        _log.warning("dcs-sim: refused a session for user %r (wrong user name or password)", username)
-        return None
-
-
 class DcsSimulator:
     """The DCS simulator. Use :meth:`start`/:meth:`stop` (own thread) or ``await serve(stop)``.
 
@@ -141,7 +146,10 @@ class DcsSimulator:
         state_dir: where the server certificate (and a generated password) live.
         username, password: the one account; ``password=None`` generates one into ``state_dir``.
         clock: source-timestamp clock, ``"plant"`` | ``"sim"`` | ``"update"`` (see the module doc).
-        insecure: offer only an unsecured endpoint (tests of the bridge's refusal); never the default.
+        trust: client certificate files to add to the trust list ``state_dir/pki/trusted/``.
+        max_login_failures, lockout_s, login_delay_s: password-guessing throttle (module doc).
+        insecure: offer only an unsecured endpoint, gate off (tests of the bridge's refusal only).
+        advertise_insecure: advertise None and Sign endpoints too, gate on (tests of the gate only).
     """
 
     def __init__(
@@ -156,7 +164,12 @@ class DcsSimulator:
         username: str = DEFAULT_USER,
         password: str | None = None,
         clock: str = "plant",
+        trust: Sequence[str | os.PathLike[str]] = (),
+        max_login_failures: int = DEFAULT_LOGIN_FAILURES,
+        lockout_s: float = DEFAULT_LOCKOUT_S,
+        login_delay_s: float = DEFAULT_LOGIN_DELAY_S,
         insecure: bool = False,
+        advertise_insecure: bool = False,
     ) -> None:
         if not (rate > 0 and math.isfinite(rate)):
             raise SagtwinError(f"dcs-sim: --rate must be > 0, got {rate}")
@@ -178,6 +191,11 @@ class DcsSimulator:
         self.password = password if password is not None else self._generated_password()
         self.clock = clock
         self.insecure = bool(insecure)
+        self.advertise_insecure = bool(advertise_insecure)
+        self.throttle = LoginThrottle(max_login_failures, lockout_s, login_delay_s)
+        self.trust_list = TrustList(self.state_dir / "pki" / "trusted", self.state_dir / "pki" / "rejected")
+        self.trusted_added = [self.trust_list.add(f) for f in trust]
+        self.user_manager = PasswordUserManager(self.username, self.password, self.throttle)
         self.faults: dict[str, str] = {}
         self.row = 0  #: index of the next row to write
         self.rows_written = 0
@@ -220,15 +238,33 @@ class DcsSimulator:
         from asyncua.common.callback import CallbackType
 
         pki = ensure_server_certificate(self.state_dir / "pki")
-        server = Server(user_manager=_PasswordUserManager(self.username, self.password))
+        if self.insecure:
+            server = Server(user_manager=self.user_manager)
+        else:
+            server = guarded_server_class()(user_manager=self.user_manager)
+            server.gate = GatePolicy(trust=self.trust_list, throttle=self.throttle)
         await server.init()
         server.set_endpoint(f"opc.tcp://{HOST}:{self.port}/")
         server.set_server_name("sagtwin DCS simulator")
         await server.set_application_uri(SERVER_URI)
         if self.insecure:
             server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
+        elif self.advertise_insecure:
+            server.set_security_policy(
+                [
+                    ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt,
+                    ua.SecurityPolicyType.Basic256Sha256_Sign,
+                    ua.SecurityPolicyType.NoSecurity,
+                ]
+            )
         else:
             server.set_security_policy([ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt])
+        if not self.insecure:
+            # time range, application URI, key usage and client role of the CreateSession certificate
+            from asyncua.crypto.validator import CertificateValidator, CertificateValidatorOptions
+
+            opts = CertificateValidatorOptions
+            server.set_certificate_validator(CertificateValidator(opts.EXT_VALIDATION | opts.PEER_CLIENT))
         server.set_identity_tokens([ua.UserNameIdentityToken])
         await server.load_certificate(str(pki.cert))
         await server.load_private_key(str(pki.key))
@@ -255,6 +291,17 @@ class DcsSimulator:
                 )
             await var.set_writable(t.bounds is not None)
             self._nodes[t.name] = var
+            if t.column is not None:
+                # no measurement until the replay writes its first row (the initial value only fixes
+                # the data type): a client must not take it for a sample of the current time
+                await server.write_attribute_value(
+                    var.nodeid,
+                    ua.DataValue(
+                        ua.Variant(None, ua.VariantType.Null),
+                        StatusCode_=ua.StatusCode(ua.StatusCodes.BadWaitingForInitialData),
+                        ServerTimestamp=datetime.now(UTC),
+                    ),
+                )
         server.subscribe_server_callback(CallbackType.PreWrite, self._pre_write)
         server.subscribe_server_callback(CallbackType.PostWrite, self._post_write)
         self._by_nodeid = {var.nodeid: TAGS_BY_NAME[name] for name, var in self._nodes.items()}
@@ -491,7 +538,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--state-dir",
         default=".sagtwin/dcs-sim",
-        help="server certificate and generated password (default .sagtwin/dcs-sim)",
+        help="password, server certificate and client trust list (pki/trusted/, pki/rejected/) "
+        "(default .sagtwin/dcs-sim)",
     )
     p.add_argument(
         "--user", default=DEFAULT_USER, help=f"the user name clients log in with (default {DEFAULT_USER})"
@@ -500,6 +548,38 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--password-file",
         default=None,
         help="file whose first line is the password (default: generated into STATE_DIR/password)",
+    )
+    p.add_argument(
+        "--trust",
+        action="append",
+        default=[],
+        metavar="CERT",
+        help="trust this client certificate (DER or PEM): copied into STATE_DIR/pki/trusted/, so once is "
+        "enough; repeatable. E.g. the bridge's: --trust .sagtwin/dcs-bridge/pki/client_cert.der",
+    )
+    p.add_argument(
+        "--login-failures",
+        type=int,
+        default=DEFAULT_LOGIN_FAILURES,
+        metavar="N",
+        help=f"failed logins in a row that lock a client (host + user) out "
+        f"(default {DEFAULT_LOGIN_FAILURES})",
+    )
+    p.add_argument(
+        "--lockout",
+        type=float,
+        default=DEFAULT_LOCKOUT_S,
+        metavar="S",
+        help=f"how long a locked-out client is refused, even with the right password, s "
+        f"(default {DEFAULT_LOCKOUT_S:g})",
+    )
+    p.add_argument(
+        "--login-delay",
+        type=float,
+        default=DEFAULT_LOGIN_DELAY_S,
+        metavar="S",
+        help=f"answer delay of a failed login, s; doubles with every further failure, at most 3 s "
+        f"(default {DEFAULT_LOGIN_DELAY_S:g})",
     )
     p.add_argument(
         "--clock",
@@ -519,13 +599,32 @@ def run_dcs_sim(
     user: str = DEFAULT_USER,
     password_file: str | os.PathLike[str] | None = None,
     clock: str = "plant",
+    *,
+    trust: Sequence[str | os.PathLike[str]] = (),
+    login_failures: int = DEFAULT_LOGIN_FAILURES,
+    lockout: float = DEFAULT_LOCKOUT_S,
+    login_delay: float = DEFAULT_LOGIN_DELAY_S,
 ) -> int:
     """``sagtwin dcs-sim``: serve the simulated mill until Ctrl-C/SIGTERM. Returns the exit status."""
     import signal
 
     password = read_password_file(password_file) if password_file else None
+    for f in trust:  # a bad --trust file fails before the simulation runs
+        load_certificate_der(f)
+    LoginThrottle(login_failures, lockout, login_delay)  # likewise the throttle settings
     sim = simulator_from_simulation(
-        days, seed, port=port, rate=rate, state_dir=state_dir, username=user, password=password, clock=clock
+        days,
+        seed,
+        port=port,
+        rate=rate,
+        state_dir=state_dir,
+        username=user,
+        password=password,
+        clock=clock,
+        trust=trust,
+        max_login_failures=login_failures,
+        lockout_s=lockout,
+        login_delay_s=login_delay,
     )
 
     async def main() -> None:
@@ -542,13 +641,40 @@ def run_dcs_sim(
                 f"(Basic256Sha256/SignAndEncrypt, user {user!r}, server certificate {sim.server_cert})",
                 file=sys.stderr,
             )
+            for f in sim.trusted_added:
+                print(f"dcs-sim: trusted {describe_certificate(f.read_bytes())} ({f})", file=sys.stderr)
+            n = len(sim.trust_list.thumbprints())
+            print(
+                f"dcs-sim: {n} trusted client certificate(s) in {sim.trust_list.directory}"
+                + ("" if n else ": every client is refused until its certificate is trusted (--trust CERT)"),
+                file=sys.stderr,
+            )
         await task
 
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
-    for noisy in ("asyncua",):
-        logging.getLogger(noisy).setLevel(logging.ERROR)
+    logging.getLogger("asyncua").setLevel(logging.ERROR)
+    # its ServiceFault lines repeat the gate's own refusal lines
+    logging.getLogger("asyncua.server.uaprocessor").setLevel(logging.CRITICAL)
     asyncio.run(main())
     return 0
+
+
+def run_from_args(a: argparse.Namespace) -> int:
+    """Run ``sagtwin dcs-sim`` with the options of :func:`add_arguments`."""
+    return run_dcs_sim(
+        a.port,
+        a.rate,
+        a.days,
+        a.seed,
+        a.state_dir,
+        a.user,
+        a.password_file,
+        a.clock,
+        trust=a.trust,
+        login_failures=a.login_failures,
+        lockout=a.lockout,
+        login_delay=a.login_delay,
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -559,7 +685,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_arguments(p)
     a = p.parse_args(argv)
     try:
-        return run_dcs_sim(a.port, a.rate, a.days, a.seed, a.state_dir, a.user, a.password_file, a.clock)
+        return run_from_args(a)
     except SagtwinError as exc:
         print(f"sagtwin dcs-sim: error: {exc}", file=sys.stderr)
         return 2

@@ -19,12 +19,16 @@ A YAML file (``config/dcs_tags.yaml`` matches the DCS simulator)::
         direction: write
         min: 5000.0               # write bounds, in the field's units (kPa): others are rejected
         max: 7500.0
-        period_s: 0.0             # write tags: minimum time between two writes (0: no limit)
+        period_s: 5.0             # write tags: minimum time between two writes, s (> 0)
 
 Read fields are the ``ProcessSample`` paths (:data:`READ_FIELDS`). Write fields are the advisory
 outputs of the twin: ``forecast.cv[i].<cv>`` (step ``i`` of the forecast trajectory, ``-1`` the
 end of the horizon) and ``advisory_limits.<limit>`` (:func:`parse_write_field`). Only tags with
-``direction: write`` can ever be written (the whitelist), and only within ``[min, max]``.
+``direction: write`` can ever be written (the whitelist), only within ``[min, max]`` and at most
+once per ``period_s`` (> 0; default ``sample_period_s``, the DCS scan): of the values that come
+within a period, the newest is written when it ends and the others are dropped (counted). The
+``defaults``' ``mode`` and ``period_s`` apply to the read tags only (there ``period_s`` is a publishing
+interval).
 
 Every mistake raises :class:`~sagtwin_ros.errors.SagtwinError` with a one-line message that
 names the file and the key (``dcs_tags.yaml: tags.motor_power.scale: expected a number``).
@@ -203,7 +207,11 @@ def parse_tag_map(data: Any, source: str = "<tag map>") -> TagMap:
         unknown = set(spec) - _TAG_KEYS
         if unknown:
             raise SagtwinError(f"{key}.{sorted(unknown)[0]}: unknown key (expected {sorted(_TAG_KEYS)})")
-        merged = {**defaults, **spec}
+        merged = {**defaults, **spec} if spec.get("direction", "read") == "read" else dict(spec)
+        if "scale" in defaults and "scale" not in merged:
+            merged["scale"] = defaults["scale"]
+        if "offset" in defaults and "offset" not in merged:
+            merged["offset"] = defaults["offset"]
         for req in ("node_id", "field"):
             if req not in merged:
                 raise SagtwinError(f"{key}.{req}: missing")
@@ -221,9 +229,14 @@ def parse_tag_map(data: Any, source: str = "<tag map>") -> TagMap:
         if scale == 0.0:
             raise SagtwinError(f"{key}.scale: must not be 0")
         offset = _number(merged.get("offset", 0.0), f"{key}.offset")
-        period_s = _number(merged.get("period_s", 1.0 if direction == "read" else 0.0), f"{key}.period_s")
-        if period_s < 0 or (direction == "read" and period_s == 0):
-            raise SagtwinError(f"{key}.period_s: must be > 0 for a read tag and >= 0 for a write tag")
+        period_s = _number(merged.get("period_s", 1.0 if direction == "read" else period), f"{key}.period_s")
+        if period_s <= 0:
+            what = (
+                "the subscription publishing interval / poll period"
+                if direction == "read"
+                else "the minimum time between two writes (advisory writes are rate-limited)"
+            )
+            raise SagtwinError(f"{key}.period_s: must be > 0 ({what}), got {period_s:g}")
         lo = hi = None
         if direction == "read":
             if field not in READ_FIELDS:
