@@ -218,10 +218,46 @@ def test_tag_map_config_matches_the_simulator_and_errors_name_the_key():
             },
         },
         "tags.a.colour: unknown key": {"a": base | {"colour": 1}},
+        "tags.w.period_s: must be > 0 (the minimum time between two writes": {
+            "a": base,
+            "w": {
+                "node_id": "ns=2;s=W",
+                "field": "advisory_limits.motor_power_limit_kw",
+                "direction": "write",
+                "min": 1.0,
+                "max": 2.0,
+                "period_s": 0.0,
+            },
+        },
     }
     for expected, tags in cases.items():
-        with pytest.raises(SagtwinError, match=expected.replace(".", r"\.")):
+        with pytest.raises(SagtwinError, match=expected.replace(".", r"\.").replace("(", r"\(")):
             parse_tag_map({"tags": tags}, "m.yaml")
+    # a write tag's minimum period defaults to the sample period; the defaults' period is for reads
+    w = {"node_id": "ns=2;s=W", "field": "advisory_limits.motor_power_limit_kw", "direction": "write"}
+    tm = parse_tag_map(
+        {
+            "sample_period_s": 5.0,
+            "defaults": {"period_s": 0.1},
+            "tags": {"a": base, "w": w | {"min": 1, "max": 2}},
+        }
+    )
+    assert tm.tags["w"].period_s == 5.0 and tm.tags["a"].period_s == 0.1
+    assert load_tag_map(TAGS).tags["bp_limit_advice"].period_s > 0
+
+
+def test_dcs_sim_cli_errors_are_one_line(tmp_path, capsys):
+    from sagtwin_ros.opcua.server import main
+
+    (tmp_path / "bad.der").write_bytes(b"junk")
+    base = ["--state-dir", str(tmp_path / "s"), "--days", "0.01"]
+    assert main([*base, "--trust", str(tmp_path / "bad.der")]) == 2
+    assert main([*base, "--trust", str(tmp_path / "missing.der")]) == 2
+    assert main([*base, "--login-failures", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(ln.startswith("sagtwin dcs-sim: error: ") for ln in err), err
+    assert "not an X.509 certificate" in err[0] and "cannot read the certificate" in err[1]
+    assert "--login-failures" in err[2]
 
 
 def test_certificates_are_generated_once(tmp_path):

@@ -10,15 +10,19 @@ own asyncio thread (never in the rclpy executor) and hands over assembled sample
   ``write_enabled`` is true (default false), writes the mapped advisory tags of the tag map. Writes
   go to whitelisted tags within their bounds only; a rejected write is logged with the reason,
   reported on ``/diagnostics`` and written nowhere;
-- ``/diagnostics`` (1 s): ``dcs_bridge: connection`` (state, reconnects, last error),
-  ``dcs_bridge: samples`` (counts, bad/stale values, latency p50/p99 from the OPC UA source
-  timestamp to the publish, ms) and ``dcs_bridge: writes``.
+- ``/diagnostics`` (1 s): ``dcs_bridge: connection`` (OK connected, STALE connected but without a
+  value change for ``silence_timeout_s``, WARN reconnecting, ERROR refused; reconnects, server
+  restarts, last error), ``dcs_bridge: samples`` (counts, bad/stale values, late values dropped and
+  timeline resets (WARN for 10 s after either grows), latency p50/p99 from the OPC UA source
+  timestamp to the publish, ms), ``dcs_bridge: writes`` (written, rejected, failed, dropped by the
+  rate limit) and one ``dcs_bridge: timeline`` status per timeline reset (a restarted server).
 
 Parameters (all read-only, see ``config/dcs_bridge.yaml``): ``endpoint``, ``tag_map``,
 ``security_policy``, ``security_mode``, ``certificate``, ``private_key``, ``pki_dir``,
-``server_certificate``, ``username``, ``password`` / ``password_file``, ``allow_insecure``,
-``write_enabled``, ``max_age_s``, ``timeout_s``, ``reconnect_initial_s``, ``reconnect_max_s``,
-``assembly_timeout_s``. The password is never logged nor published.
+``server_certificate``, ``username``, ``password_file``, ``allow_insecure``, ``write_enabled``,
+``max_age_s``, ``timeout_s``, ``reconnect_initial_s``, ``reconnect_max_s``,
+``assembly_timeout_s``, ``silence_timeout_s``. The password comes from a file only (a ``password``
+parameter is refused: parameters are readable on the DDS domain); it is never logged nor published.
 """
 
 from __future__ import annotations

@@ -8,11 +8,14 @@ Security (:class:`ClientConfig`):
 
 - the default is Basic256Sha256 / SignAndEncrypt with an application certificate (generated into
   ``pki_dir`` when no certificate is given) and a user name + password;
-- the server certificate is pinned with ``server_certificate``; without it the certificate the
-  endpoint advertises is taken (trust on first use, reported in :attr:`DcsClient.warnings`);
+- the server certificate is pinned with ``server_certificate`` (re-read and checked on every
+  (re)connect); without it the certificate of the first connection is pinned for the life of the
+  client (trust on first use, reported in :attr:`DcsClient.warnings`); a server with another
+  certificate is refused (state ``"refused"``);
 - a server that offers no matching secure endpoint, or a configured ``security_policy: None``, is
   refused unless ``allow_insecure`` is true; anonymous login is never attempted;
-- the password is never logged or shown in ``repr``.
+- the password is never logged or shown in ``repr``; asyncua's client request dumps (DEBUG, which
+  would hold the user token) are held off (:meth:`DcsClient.start`).
 
 Connection: on any failure (server down, network, session lost, detected by asyncua's 1-s
 watchdog) the client reconnects with exponential backoff ``backoff_initial_s * 2**n`` capped at
@@ -31,13 +34,23 @@ after its first value. Per field:
   against ``max(wall clock, newest source timestamp seen)``, so a frozen tag goes stale both at
   real time and when a simulator replays faster than real time;
 - a mapped tag that never delivered a value -> NaN and ``QUALITY_BAD``; unmapped fields are NaN
-  and do not affect the quality.
+  and do not affect the quality; a ``BadWaitingForInitialData`` value (the server has none yet)
+  is no measurement and is skipped.
+
+Timelines: a value older than its tag's previous one is late (dropped, counted in
+``SampleAssembler.late_values``). A restarted server (another ``ServerStatus.StartTime`` on
+reconnect) or a step back of a source time by more than ``max_age_s`` starts a new timeline: the
+assembler resets, :attr:`ClientStats.last_timeline_reset` and :attr:`DcsClient.events` say why,
+and samples resume at once on the new timeline. :meth:`DcsClient.silent_for` is the time since the
+last value change while connected (the node reports STALE past ``silence_timeout_s``).
 
 The sample's quality is the worst field quality (numerically highest ``QUALITY_*``).
 
 Writes (:meth:`DcsClient.write`): only tags with ``direction: write`` (the whitelist), only finite
-values within the tag's ``[min, max]``, at most one per ``period_s``; anything else is rejected with
-a logged reason and nothing is sent.
+values within the tag's ``[min, max]``; anything else is rejected with a logged reason and nothing
+is sent. At most one write per tag and ``period_s``: a value within the period is not sent at once
+(``throttled_writes``); the newest of them is written when the period ends (``deferred_writes``),
+the others are dropped (``dropped_writes``).
 """
 
 from __future__ import annotations
@@ -471,11 +484,17 @@ class DcsClient:
 
         asyncua's client dumps every request at DEBUG level, the ActivateSession user token
         included (in clear when the server asks for no token encryption): that logger is held at
-        INFO or above so that no log configuration can put the password in a log."""
+        INFO or above (its socket protocol at ERROR) so that no log configuration can put the
+        password in a log."""
         for name in ("asyncua.client.ua_client", "asyncua.client.ua_client.UASocketProtocol"):
             lg = logging.getLogger(name)
             if lg.level < logging.INFO:
                 lg.setLevel(logging.INFO)
+        # its per-request ServiceFault warnings repeat what this client reports itself (once, with
+        # the reason and what to do)
+        sock = logging.getLogger("asyncua.client.ua_client.UASocketProtocol")
+        if sock.level < logging.ERROR:
+            sock.setLevel(logging.ERROR)
         if self._thread is not None:
             return
         started = threading.Event()

@@ -263,6 +263,20 @@ class GatePolicy:
 
 
 _PROCESSOR: contextvars.ContextVar[Any] = contextvars.ContextVar("sagtwin_opcua_processor", default=None)
+_REPEAT_S = 60.0  # the same refusal (peer, reason) is logged at most once per this period, s
+_last_logged: dict[tuple[str, ...], float] = {}
+
+
+def _first_in_a_while(*key: str) -> bool:
+    """True when this refusal was not logged in the last :data:`_REPEAT_S` (a retrying client
+    must not flood the log); the refusal itself happens every time."""
+    now = time.monotonic()
+    if now - _last_logged.get(key, -math.inf) < _REPEAT_S:
+        return False
+    if len(_last_logged) > 4096:
+        _last_logged.clear()
+    _last_logged[key] = now
+    return True
 
 
 class PasswordUserManager:
@@ -398,6 +412,8 @@ def _guarded_processor_class() -> type:
             trust = self.gate.trust
             if trust is not None and not trust.is_trusted(der):
                 saved = trust.reject(der)
+                if not _first_in_a_while("untrusted", self.peer_host, thumbprint(der)):
+                    return ua.StatusCodes.BadCertificateUntrusted, "an untrusted client certificate"
                 _log.warning(
                     "dcs-sim: refused the untrusted client certificate %s from %s; saved to %s: trust it "
                     "with `sagtwin dcs-sim --trust %s` (or copy it into %s)",
@@ -422,12 +438,13 @@ def _guarded_processor_class() -> type:
             except Exception as exc:  # noqa: BLE001 - a channel we cannot open: refuse it cleanly
                 if header.MessageType != ua.MessageType.SecureOpen:
                     raise
-                _log.warning(
-                    "dcs-sim: refused a secure channel from %s (%s): this server opens Basic256Sha256/"
-                    "SignAndEncrypt channels only",
-                    self.peer_host,
-                    type(exc).__name__,
-                )
+                if _first_in_a_while("open", self.peer_host, type(exc).__name__):
+                    _log.warning(
+                        "dcs-sim: refused a secure channel from %s (%s): this server opens Basic256Sha256/"
+                        "SignAndEncrypt channels only",
+                        self.peer_host,
+                        type(exc).__name__,
+                    )
                 err = ua.ErrorMessage(
                     ua.StatusCode(ua.StatusCodes.BadSecurityPolicyRejected),
                     "only Basic256Sha256/SignAndEncrypt secure channels are accepted",
@@ -445,6 +462,10 @@ def _guarded_processor_class() -> type:
         async def _process_message(self, typeid: Any, requesthdr: Any, seqhdr: Any, body: Any) -> bool:
             if self._refusal is not None and self.gate.enforce and typeid not in discovery:
                 code, what = self._refusal
+                if code == ua.StatusCodes.BadCertificateUntrusted or not _first_in_a_while(
+                    "channel", self.peer_host, what
+                ):
+                    return self._fault(requesthdr, seqhdr, code)  # logged when the channel opened
                 _log.warning(
                     "dcs-sim: refused a %s request from %s on %s (%s): sessions need a trusted client "
                     "certificate on a Basic256Sha256/SignAndEncrypt channel",
