@@ -50,9 +50,11 @@ def check_file_target(path: str | os.PathLike[str], what: str = "output") -> Pat
     return p
 
 
-def write_bytes_atomic(path: str | os.PathLike[str], data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically and durably (see the module docstring)."""
-    return write_with(path, lambda fh: fh.write(data))
+def write_bytes_atomic(path: str | os.PathLike[str], data: bytes, mode: int | None = None) -> Path:
+    """Write ``data`` to ``path`` atomically and durably (see the module docstring). ``mode``
+    (e.g. ``0o600`` for a private key) is the file's permission bits from its creation on, so a
+    secret is never readable by others, not even while it is written."""
+    return write_with(path, lambda fh: fh.write(data), perm=mode)
 
 
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
@@ -65,11 +67,14 @@ def write_json_atomic(path: str | os.PathLike[str], obj: Any, *, sort_keys: bool
     return write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=sort_keys, default=float))
 
 
-def write_with(path: str | os.PathLike[str], fill: Callable[[Any], Any], *, mode: str = "wb") -> Path:
+def write_with(
+    path: str | os.PathLike[str], fill: Callable[[Any], Any], *, mode: str = "wb", perm: int | None = None
+) -> Path:
     """Open ``path.part``, let ``fill(fh)`` write it, then fsync and rename it into place.
 
-    On any exception (including KeyboardInterrupt) the ``.part`` file is removed and the exception
-    propagates; an existing ``path`` is left as it was.
+    ``perm``: permission bits of the new file (default: 0o666 minus the umask). On any exception
+    (including KeyboardInterrupt) the ``.part`` file is removed and the exception propagates; an
+    existing ``path`` is left as it was.
     """
     p = check_file_target(path)
     try:
@@ -78,7 +83,11 @@ def write_with(path: str | os.PathLike[str], fill: Callable[[Any], Any], *, mode
         raise SagtwinError(f"{p.parent}: cannot create the directory: {exc.strerror or exc}") from None
     part = p.with_name(p.name + ".part")
     try:
-        with open(part, mode) as fh:
+        part.unlink(missing_ok=True)  # a stale part of a killed writer: never reuse its permissions
+        fd = os.open(part, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666 if perm is None else perm)
+        if perm is not None:
+            os.fchmod(fd, perm)  # exact bits, whatever the umask
+        with os.fdopen(fd, mode) as fh:
             fill(fh)
             fh.flush()
             os.fsync(fh.fileno())

@@ -21,6 +21,7 @@ from cryptography.hazmat.primitives.asymmetric import rsa
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.files import write_bytes_atomic
 
 SERVER_URI = "urn:sagtwin:dcs-sim"  #: application URI of the DCS simulator
 CLIENT_URI = "urn:sagtwin:dcs-bridge"  #: application URI of the bridge client
@@ -34,28 +35,6 @@ class CertPair:
 
     cert: Path
     key: Path
-
-
-def write_bytes_atomic(path: str | os.PathLike[str], data: bytes, mode: int = 0o644) -> Path:
-    """Write ``data`` to ``path.part`` (file mode ``mode``), fsync it and rename it into place.
-
-    (sagtwin_ros/files.py has the text writers; this is their bytes twin for key and certificate
-    files, which must never be seen half-written.)
-    """
-    p = Path(path)
-    part = p.with_name(p.name + ".part")
-    fd = os.open(part, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(part, mode)
-        os.replace(part, p)
-    except BaseException:
-        part.unlink(missing_ok=True)
-        raise
-    return p
 
 
 def _hostnames() -> list[str]:

@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.opcua.certs import write_bytes_atomic
+from sagtwin_ros.files import write_bytes_atomic
 
 _log = logging.getLogger("sagtwin.dcs_sim")
 MAX_LOGIN_DELAY_S = 3.0  #: cap of the delay of one failed login (below common client request timeouts)
