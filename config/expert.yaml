@@ -1,16 +1,21 @@
-# Rule base of the SAG mill's fuzzy expert control system (paper section 2.1.1).
+# Rule base of the SAG mill's fuzzy expert control system (paper section 2.1.1): the reference
+# mill's. One engine (sagtwin_ros/expert.py) runs this file for the simulated real expert and for
+# the digital twin's expert model. Units: kPa, kW, t/h, %, rpm; slopes per minute; setpoint changes
+# per expert cycle. For another mill: write your plant's own rule base in this format, or scale and
+# fit this one to your data (python -m sagtwin_ros.expert_fit fit; README: the expert model).
 #
-# One engine (sagtwin_ros/expert.py) runs this file for the simulated real expert and for the
-# digital twin's expert model. Units: kPa, kW, t/h, %, rpm; slopes per minute; setpoint changes
-# per expert cycle.
+# Every cycle: inputs (margins to y^LIM, slopes, MVs) -> memberships -> the operating state ->
+# its rules -> setpoint changes -> step limit -> setpoint bounds.
 #
-# Membership functions are triangles [a, b, c] (mu = 1 at b); -.inf / .inf make a shoulder.
-# A state's `when` is an AND (min) of terms; a list of labels is an OR (max); "not X" is 1 - mu.
-# The state with the maximum membership is the operating state; ties go to the lower rank
-# (more critical). Inside the state, the rules encode the hierarchy of actions: each rule's
-# `if` says which MVs earlier in the hierarchy have no room left. Consequents are first-order
-# Sugeno: {const: c0, <input>: c1, ...} -> delta = c0 + c1 * input; the output is the
-# weighted average of the state's rules, by firing strength.
+# Membership functions are triangles [a, b, c] (mu = 1 at b); -.inf / .inf make a shoulder, a = b
+# (or b = c) a vertical edge. A state's `when` is an AND (min) of terms; a list of labels is an OR
+# (max); "not X" is 1 - mu. The state with the maximum membership is the operating state; ties go
+# to the lower rank (more critical). Inside the state, the rules encode the hierarchy of actions:
+# each rule's `if` says which MVs earlier in the hierarchy have no room left. Consequents are
+# first-order Sugeno: a number is a constant change, {const: c0, <input>: c1, ...} is
+# c0 + c1 * input; a setpoint a rule does not name is not changed by it, `then: {}` holds. The
+# output is the average of the selected state's rules weighted by their firing strength (a rule
+# firing without an action on a setpoint dilutes the others' change of it).
 
 cycle_s: 30            # s between expert cycles (the 30-s instants of the twin)
 slope_instants: 8      # least-squares slopes over the last 9 instants (4 min)
@@ -21,9 +26,21 @@ default_limits:        # y^LIM, the adjustable upper limits (the supervisory deg
   motor_power_kw: 20000.0
 
 setpoint_limits:       # bounds of the setpoints the expert may write, and the largest step per cycle
+                       # (min = max pins a setpoint, e.g. the speed of a fixed-speed mill)
   feed_sp_tph:   {min: 1800.0, max: 3400.0, max_step: 80.0}
   solids_sp_pct: {min: 71.0,   max: 78.0,   max_step: 0.5}
   speed_sp_rpm:  {min: 8.9,    max: 9.95,   max_step: 0.1}
+
+reference_scales:      # the operating point this rule base was written for (not used by the engine):
+                       # level = median, spread = IQR / 1.349, of the 30-s instants with the mill running
+                       # under the expert (the reference mill: 180 simulated days, 485,274 prepared
+                       # instants). sagtwin_ros.expert_fit scales the rule base from these to another
+                       # mill's measured scales (README: the expert model).
+  bearing_pressure_kpa: {level: 6138.0,  spread: 113.5}
+  motor_power_kw:       {level: 19243.0, spread: 633.3}
+  feed_tph:             {level: 2956.0,  spread: 340.7}
+  solids_pct:           {level: 74.15,   spread: 0.849}
+  speed_rpm:            {level: 9.278,   spread: 0.1842}
 
 inputs:
   bp_margin:           # y^LIM_1 - bearing pressure, kPa (negative: above the limit)

@@ -21,7 +21,13 @@ One expert cycle (every ``cycle_s`` seconds, 30 s by default):
    left (e.g. speed up first; solids down once speed is at its maximum; tonnage last). Each rule
    has a first-order Sugeno consequent ``delta_mv = c0 + sum_j c_j * input_j`` (units of the MV
    per cycle). The output is the firing-strength-weighted average over the selected state's rules.
-5. **Setpoints.** ``sp_new = clip(sp + clip(delta, -max_step, max_step), sp_min, sp_max)``.
+5. **Setpoints.** ``sp_new = clip(sp + clip(delta, -max_step, max_step), sp_min, sp_max)``
+   (``sp_min = sp_max`` pins a setpoint: a fixed-speed mill).
+
+:meth:`ExpertSystem.firing` stops after step 4's firing strengths (the Sugeno output is linear in
+the consequents from there: :mod:`sagtwin_ros.expert_fit` fits them). The optional
+``reference_scales`` block records the operating point the rule base was written for; the engine
+only validates it (``expert_fit`` scales rule bases with it).
 
 Because the membership functions of the CVs are defined on the margins to y^LIM, moving a limit
 up makes the expert more aggressive (it pushes tonnage longer) and moving it down more
@@ -68,6 +74,27 @@ FEATURES: dict[str, str] = {
     "solids_sp": "solids setpoint, %",
     "speed_sp": "speed setpoint, rpm",
 }
+
+
+#: Variables whose operating scales a rule base may record (``reference_scales``): CVs then MVs.
+SCALE_NAMES: tuple[str, ...] = (*CV_NAMES, *MV_NAMES)
+
+
+@dataclass(frozen=True)
+class RuleFiring:
+    """Where one cycle stands before the consequents (leading dims ``...``), see :meth:`ExpertSystem.firing`.
+
+    Attributes:
+        x: rule-base inputs ``(..., n_inputs)`` (units of :data:`FEATURES`).
+        state: selected state ``(...)``, ``-1`` when none is active or an input was not finite.
+        weights: firing strength of every rule ``(..., n_rules)``; zero outside the selected state and
+            when no state is active. The setpoint change before the step limit is
+            ``sum_r weights_r (c0_r + c1_r . x) / sum_r weights_r`` (zero when the sum is zero).
+    """
+
+    x: np.ndarray
+    state: np.ndarray
+    weights: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -123,14 +150,18 @@ class ExpertSystem:
             states_spec = spec["states"]
         except (KeyError, TypeError, ValueError) as exc:
             raise self._err(f"missing or invalid entry: {exc}") from None
-        if self.cycle_s <= 0 or self.slope_instants < 1:
+        if not (math.isfinite(self.cycle_s) and self.cycle_s > 0) or self.slope_instants < 1:
             raise self._err("cycle_s must be > 0 and slope_instants >= 1")
+        self.reference_scales = self._compile_scales(spec.get("reference_scales"))
         # Least-squares slope over the last slope_instants + 1 instants (oldest first), per minute.
         t_min = np.arange(self.slope_instants + 1) * self.cycle_s / 60.0
         tc = t_min - t_min.mean()
         self.slope_weights = tc / float(tc @ tc)
-        if np.any(self.sp_min >= self.sp_max) or np.any(self.max_step <= 0):
-            raise self._err("setpoint_limits need min < max and max_step > 0")
+        bounds = np.concatenate([self.sp_min, self.sp_max, self.max_step])
+        if not np.isfinite(bounds).all() or np.any(self.sp_min > self.sp_max) or np.any(self.max_step <= 0):
+            raise self._err(
+                "setpoint_limits need finite min <= max (min = max pins a setpoint) and max_step > 0"
+            )
         self._neg_max_step = -self.max_step
         if not isinstance(inputs_spec, Mapping) or not inputs_spec:
             raise self._err("'inputs' must be a non-empty mapping of input -> labels")
@@ -252,6 +283,34 @@ class ExpertSystem:
         self._rule_onehot = (np.arange(n_states)[:, None] == self._rule_state[None, :]).astype(float)
         # c1 as (n_rules * n_inputs, n_mv) so that (w x)-outer @ c1_2d sums over rules and inputs
         self._c1_2d = self._c1.transpose(0, 2, 1).reshape(-1, len(MV_NAMES))
+
+    def _compile_scales(self, block: Any) -> dict[str, tuple[float, float]] | None:
+        """Validate the optional ``reference_scales`` block: ``{variable: {level, spread}}``.
+
+        The operating point the rule base was written for, in the variables' units (spread 0: an MV
+        that does not move). The engine does not use it; :mod:`sagtwin_ros.expert_fit` scales the
+        rule base with it.
+        """
+        if block is None:
+            return None
+        if not isinstance(block, Mapping):
+            raise self._err("reference_scales: expected a mapping variable -> {level, spread}")
+        out: dict[str, tuple[float, float]] = {}
+        for name, entry in block.items():
+            if name not in SCALE_NAMES:
+                raise self._err(
+                    f"reference_scales: unknown variable '{name}' (known: {', '.join(SCALE_NAMES)})"
+                )
+            try:
+                level, spread = float(entry["level"]), float(entry["spread"])
+            except (KeyError, TypeError, ValueError):
+                raise self._err(
+                    f"reference_scales.{name}: expected {{level: <number>, spread: <number>}}"
+                ) from None
+            if not (math.isfinite(level) and math.isfinite(spread) and spread >= 0):
+                raise self._err(f"reference_scales.{name}: need a finite level and a finite spread >= 0")
+            out[str(name)] = (level, spread)
+        return out
 
     def _compile_condition(self, cond: Any, where: str) -> list[int]:
         if cond in (None, {}):
@@ -406,9 +465,34 @@ class ExpertSystem:
         finite = np.isfinite(x).all(axis=-1) & np.isfinite(sp).all(axis=-1)
         return self._infer(x, sp, self.memberships(x), finite)
 
-    def _infer(self, x: np.ndarray, sp: np.ndarray, mu: np.ndarray, finite: np.ndarray) -> ExpertDecision:
-        # The arithmetic (and its order) is fixed: only the bookkeeping is kept cheap here, as this
-        # runs once per forecast step (the B = 1 path of the twin is latency-bound).
+    def firing(self, z: np.ndarray) -> RuleFiring:
+        """The inputs, selected state and rule firing strengths of one cycle from ``z`` ``(..., 15)``.
+
+        The same inference as :meth:`decide_raw` (the two share every step), stopped before the
+        consequents: with these fixed, the Sugeno output is linear in the consequents, which is what
+        :func:`sagtwin_ros.expert_fit.fit_consequents` fits.
+        """
+        z = np.asarray(z, dtype=float)
+        finite = np.isfinite(np.add.reduce(z, axis=-1))
+        strengths = self._strengths(self._mu(z @ self._feat_sets.T))
+        _, state, active, w, _ = self._select(strengths, finite)
+        return RuleFiring(
+            x=z @ self._feat.T, state=np.where(active, state, -1), weights=w * active[..., None]
+        )
+
+    @property
+    def rule_states(self) -> np.ndarray:
+        """State index of every rule ``(n_rules,)`` (rules in :attr:`rule_names` order)."""
+        return self._rule_state.copy()
+
+    @property
+    def consequents(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the Sugeno consequents: ``c0`` ``(n_rules, 3)`` and ``c1`` ``(n_rules, 3, n_inputs)``
+        (MV units per cycle, and per unit of each input)."""
+        return self._c0.copy(), self._c1.copy()
+
+    def _strengths(self, mu: np.ndarray) -> np.ndarray:
+        """Firing strengths ``(..., n_states + n_rules)`` (states, then rules) from memberships."""
         lead = mu.shape[:-1]
         n_sets = mu.shape[-1]
         ext = np.empty(lead + (2 * n_sets + 2,))  # [mu, 1 - mu, 0, 1]
@@ -425,6 +509,12 @@ class ExpertSystem:
         strengths = o[..., 0, :]  # states then rules
         for i in range(1, o.shape[-2]):
             strengths = np.minimum(strengths, o[..., i, :])
+        return strengths
+
+    def _select(
+        self, strengths: np.ndarray, finite: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+        """``(state strengths, selected state, active, rule weights, all finite)`` from strengths."""
         s_str = strengths[..., : self._n_states]  # (..., n_states)
         r_str = strengths[..., self._n_states :]  # (..., n_rules)
         state = (s_str + self._tie).argmax(axis=-1)
@@ -433,6 +523,13 @@ class ExpertSystem:
         if not all_finite:
             active &= finite
         w = r_str * self._rule_onehot[state]  # (..., n_rules): only the selected state's rules
+        return s_str, state, active, w, all_finite
+
+    def _infer(self, x: np.ndarray, sp: np.ndarray, mu: np.ndarray, finite: np.ndarray) -> ExpertDecision:
+        # The arithmetic (and its order) is fixed: only the bookkeeping is kept cheap here, as this
+        # runs once per forecast step (the B = 1 path of the twin is latency-bound).
+        lead = mu.shape[:-1]
+        s_str, state, active, w, all_finite = self._select(self._strengths(mu), finite)
         num = w @ self._c0
         if self._has_c1:
             xf = x if all_finite else np.where(np.isfinite(x), x, 0.0)
