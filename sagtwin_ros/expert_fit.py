@@ -1552,9 +1552,9 @@ def rule_base_yaml(spec: Mapping[str, Any], header: Sequence[str] = ()) -> str:
         for rule in st.get("rules", []):
             first = True
             for key in ("name", "if", "then"):
-                if key not in rule or (key == "if" and not rule[key]):
+                if key != "then" and not rule.get(key):
                     continue
-                val = rule[key] if key != "then" else (rule[key] or {})
+                val = rule.get(key) or {}
                 lines.append(f"      {'- ' if first else '  '}{key}: {_flow(val)}")
                 first = False
         lines.append("")
@@ -1571,14 +1571,28 @@ def write_rule_base(
     text = rule_base_yaml(spec, header)
     back = yaml.safe_load(text)
     ExpertSystem(back, source=str(path))
-    if _normal(back) != _normal(spec):
+    if _normal(back) != _normal(_canonical(spec)):
         raise SagtwinError(f"{path}: the rule base does not survive the YAML round trip (report this)")
     return write_text_atomic(path, text)
 
 
+def _canonical(spec: Mapping[str, Any]) -> dict[str, Any]:
+    """``spec`` as :func:`rule_base_yaml` writes it: no empty ``when`` / ``if``, every ``then``."""
+    out = copy.deepcopy(dict(spec))
+    for st in out.get("states", []):
+        if not st.get("when"):
+            st.pop("when", None)
+        for rule in st.get("rules", []):
+            if not rule.get("if"):
+                rule.pop("if", None)
+            rule["then"] = rule.get("then") or {}
+    return out
+
+
 def _normal(obj: Any) -> Any:
+    """``obj`` with every number a float (YAML writes ints and floats alike)."""
     if isinstance(obj, Mapping):
-        return {str(k): _normal(v) for k, v in obj.items() if not (k == "if" and not v)}
+        return {str(k): _normal(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [_normal(v) for v in obj]
     if isinstance(obj, bool) or obj is None or isinstance(obj, str):
