@@ -399,6 +399,17 @@ def test_rule_base_yaml_round_trip(tmp_path, template, perturbed):
     np.testing.assert_array_equal(
         again.decide_raw(rep.z).setpoints, ExpertSystem(template).decide_raw(rep.z).setpoints
     )
+    # optional parts a user may leave out: a rule without a name or a then, a state without a when
+    odd = copy.deepcopy(template)
+    odd["states"][5]["rules"][0] = {}
+    odd["states"][0]["rules"][0].pop("name")
+    odd["states"][7]["when"] = {}
+    odd["site"] = {"mill": "SAG 2"}  # a key the engine does not know is kept
+    back = ExpertSystem.from_yaml(write_rule_base(tmp_path / "odd.yaml", odd))
+    np.testing.assert_array_equal(
+        back.decide_raw(rep.z).setpoints, ExpertSystem(odd).decide_raw(rep.z).setpoints
+    )
+    assert yaml.safe_load((tmp_path / "odd.yaml").read_text())["site"] == {"mill": "SAG 2"}
     assert not list(tmp_path.rglob("*.part"))
 
 
