@@ -1690,6 +1690,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SagtwinError as exc:
         print(f"sagtwin: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the output piped into a reader that stopped (e.g. head)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     return 0
 
 
