@@ -36,6 +36,7 @@ had flushed to disk survives, unless ``fsync_chunks=True``.)
 
 from __future__ import annotations
 
+import fcntl
 import os
 import re
 import time
@@ -126,6 +127,27 @@ def active_path(path: str | Path) -> Path:
 
 # ---------------------------------------------------------------------------------------------
 # QoS profiles
+
+
+def active_in_use(path: str | Path) -> bool:
+    """True if a live :class:`BagWriter` (in any process) is writing the file ``path`` now.
+
+    A recording in progress holds its ``.active`` file under an exclusive ``flock``; an abandoned
+    one (its recorder was killed) is unlocked. A missing file is not in use.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)  # also drops the shared lock just taken
+    return False
 
 
 def _duration(value: Any, key: str) -> dict[str, int]:
@@ -224,10 +246,18 @@ class _DirectFile:
 
     The mcap Writer calls ``write`` once per whole record group (a chunk, its message indexes, a
     metadata record), so what a SIGKILL can cut short is at most the record being written.
+
+    The file is held under an exclusive ``flock`` while it is open: the kernel releases it when
+    the writer closes it or its process dies (even by SIGKILL), so :func:`active_in_use` tells a
+    recording in progress from an abandoned one.
     """
 
     def __init__(self, path: Path, on_write: Any, fsync_writes: bool) -> None:
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # a file system without flock: the file is still written, only unlocked
+            pass
         self._pos = 0
         self._on_write = on_write
         self._fsync = fsync_writes
