@@ -215,6 +215,75 @@ def wall_timer(node: Node, period_s: float, callback: Callable[[], None]) -> Any
 
 
 # ---------------------------------------------------------------------------------- main()
+def _node_name(factory: Callable[..., Node], args: Sequence[str] | None) -> str:
+    """The name a node will have (``-r __node:=NAME`` or its module's name), for early errors."""
+    for arg in list(args) if args is not None else sys.argv:
+        if arg.startswith("__node:="):  # -r / --remap __node:=NAME
+            return arg.split(":=", 1)[1]
+    return getattr(factory, "__module__", "node").rsplit(".", 1)[-1]
+
+
+def announce_start(node: Node) -> dict[str, Any]:
+    """Put the node's start in its periodic diagnostics: status ``"<node>: process"``.
+
+    Level OK and message ``started`` for the first process of the node in its launch; WARN and
+    ``respawned by the launcher ...`` for a respawned one, with the values ``pid``, ``start``
+    (1 = first), ``respawns`` and ``last_exit`` (how the previous process ended), so that a bag
+    of the run says which node was respawned when (:func:`sagtwin_ros.graph_report.read_bag`).
+    Needs the node's :class:`Diagnostics` as ``node.diag`` (every node of the graph has one);
+    returns the values (:func:`sagtwin_ros.launcher.lifeline.start_info` plus the PID).
+    """
+    import os
+
+    from sagtwin_ros.launcher import lifeline
+
+    info = {"pid": os.getpid(), **lifeline.start_info()}
+    diag = getattr(node, "diag", None)
+    if isinstance(diag, Diagnostics):
+        if info["respawns"]:
+            text = f"respawned by the launcher: start {info['start']}"
+            if info["last_exit"]:
+                text += f" (the previous process ended with {info['last_exit']})"
+            diag.set("process", WARN, text, info)
+            node.get_logger().warning(text)
+        else:
+            diag.set("process", OK, "started", info)
+    return info
+
+
+def report_progress(
+    node: Node,
+    done: int,
+    total: int | None,
+    started: bool,
+    period_s: float = 0.0,
+    rate: float = 0.0,
+    unit: str = "samples published",
+) -> bool:
+    """Tell the launcher how far the node's job is, for its stall watchdog (call it every second).
+
+    ``done`` counts the work done (samples published), ``total`` is the whole job (``None`` if
+    open-ended), ``started`` is True once the work began. The job is *running* (``done`` should
+    grow) while started and ``done < total``; the watchdog does not judge the wait for the graph
+    before the start nor the drain after the last sample. At ``rate`` x real time with a sample
+    period ``period_s`` (s) one step takes ``period_s / rate`` s of wall time: the launcher then
+    allows at least 4 steps without progress. ``unit`` names what ``done`` counts, in the
+    launcher's messages. Returns False when no launcher listens
+    (``ros2 launch``, a node run by hand).
+    """
+    from sagtwin_ros.launcher import lifeline
+
+    interval = float(period_s) / float(rate) if rate and rate > 0 and period_s > 0 else 0.0
+    return lifeline.notify(
+        node=node.get_name(),
+        progress=int(done),
+        total=None if total is None else int(total),
+        running=bool(started) and (total is None or done < total),
+        unit=unit,
+        interval_s=interval,
+    )
+
+
 def spin_node(
     factory: Callable[..., Node],
     args: Sequence[str] | None = None,
@@ -224,17 +293,31 @@ def spin_node(
     """Run one node in its own process until Ctrl-C/SIGTERM or until ``finished(node)`` (default:
     the node's ``finished`` attribute, for nodes that end their job).
 
-    User mistakes raised while building the node (:class:`~sagtwin_ros.errors.SagtwinError`) are
-    printed as one line and give exit status 2. SIGTERM is handled like SIGINT (clean shutdown).
+    Exit status: 0 for a clean end (finished, SIGINT, SIGTERM, or the launcher gone); 2 for a
+    :class:`~sagtwin_ros.errors.SagtwinError` raised while the node is built (a configuration
+    error: a user mistake that would happen again, so ``sagtwin launch`` does not respawn it and
+    ends the launch with status 2); 1 for one raised later, while the node runs (a run-time
+    failure on data: the launcher may respawn the node). Both are printed as one line
+    ``<node>: error: ...``. SIGTERM is handled like SIGINT.
+
+    Under ``sagtwin launch`` the process also stops when the launcher dies
+    (:func:`sagtwin_ros.launcher.lifeline.watch_launcher`), tells the launcher once it is built,
+    and records its start (:func:`announce_start`).
     """
     from sagtwin_ros.errors import SagtwinError
+    from sagtwin_ros.launcher import lifeline
 
+    lifeline.watch_launcher()
     rclpy.init(args=list(args) if args is not None else None)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     node: Node | None = None
+    built = False
     code = 0
     try:
         node = factory()
+        built = True
+        announce_start(node)
+        lifeline.notify(ready=True, node=node.get_name())
         ex = SingleThreadedExecutor()
         ex.add_node(node)
         while rclpy.ok():
@@ -246,8 +329,9 @@ def spin_node(
                     ex.spin_once(timeout_sec=0.05)
                 break
     except SagtwinError as exc:
-        print(f"{getattr(node, 'get_name', lambda: 'node')()}: error: {exc}", file=sys.stderr)
-        code = 2
+        name = node.get_name() if node is not None else _node_name(factory, args)
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        code = 1 if built else 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
@@ -316,3 +400,117 @@ class GraphReady:
             self.want = set()
             return True
         return False
+
+
+class PeerWatchdog:
+    """Tells when a peer of a node falls silent: "peer X silent for T s", on ``/diagnostics``.
+
+    A peer is another node of the graph. It is *heard* whenever it publishes a status on
+    ``/diagnostics`` (every node of the graph does, at 1 Hz, from a wall timer; so a peer that
+    died, hangs in a callback or lost its DDS link falls silent), and whenever the owner calls
+    :meth:`heard` (e.g. from the callback of a topic the peer publishes, to watch the data flow
+    itself). A peer not heard for ``timeout_s`` (wall time; counted from the watchdog's creation
+    for a peer never heard) is *silent*. Name a peer as its status names start: the node name
+    without namespace (as :class:`GraphReady`).
+
+    Every ``period_s`` the watchdog updates the periodic status ``"<node>: <task>"`` of ``diag``
+    (WARN ``"narx_plant silent for 12 s"`` while a peer is silent, OK ``"all 3 peers heard"``
+    otherwise; values: seconds since each peer was heard), reports each change at once
+    (:meth:`Diagnostics.report`, which also logs it) and calls ``on_change(peer, silent,
+    silent_s)``, where the node decides what to do (stop waiting for the peer, degrade, end its
+    job with a clear status). Usage in a node::
+
+        self.peers = c.PeerWatchdog(self, ["narx_plant"], 10.0, diag=self.diag, on_change=self._peer)
+
+        def _peer(self, peer: str, silent: bool, silent_s: float) -> None:
+            ...  # e.g. flow control: stop waiting for narx_plant's acknowledgements
+
+        self.peers.alive("narx_plant")  # anywhere: bool
+
+    The timeout should span several heartbeats (default 10 s = 10 diagnostics periods), longer if
+    the peer has callbacks that legitimately block its executor for longer.
+    """
+
+    def __init__(
+        self,
+        node: Node,
+        peers: Iterable[str],
+        timeout_s: float = 10.0,
+        *,
+        diag: Diagnostics | None = None,
+        on_change: Callable[[str, bool, float], None] | None = None,
+        period_s: float = 1.0,
+        task: str = "peers",
+    ) -> None:
+        if not (timeout_s > 0 and math.isfinite(timeout_s)):
+            raise ValueError(f"timeout_s must be a positive number of seconds, got {timeout_s}")
+        self.timeout_s = float(timeout_s)
+        self.task = task
+        self._node = node
+        self._diag = diag
+        self._on_change = on_change
+        self._t0 = time.monotonic()
+        self._last: dict[str, float | None] = {p: None for p in peers if p and p != node.get_name()}
+        self._silent: set[str] = set()
+        self.transitions: list[tuple[str, bool, float]] = []
+        """Every change seen: ``(peer, silent, seconds silent)``."""
+        self._sub = node.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diag, QOS_DIAGNOSTICS)
+        self._timer = wall_timer(node, period_s, self.check)
+
+    @property
+    def peers(self) -> list[str]:
+        """The watched peers."""
+        return sorted(self._last)
+
+    def _on_diag(self, msg: DiagnosticArray) -> None:
+        for st in msg.status:
+            name = st.name.split(":", 1)[0].strip()
+            if name in self._last:
+                self._last[name] = time.monotonic()
+
+    def heard(self, peer: str) -> None:
+        """Note that ``peer`` was heard now (a watched peer; others are ignored)."""
+        if peer in self._last:
+            self._last[peer] = time.monotonic()
+
+    def silent_for(self, peer: str) -> float:
+        """Seconds since ``peer`` was last heard (since the watchdog started, if never)."""
+        last = self._last.get(peer)
+        return time.monotonic() - (self._t0 if last is None else last)
+
+    def alive(self, peer: str) -> bool:
+        """``peer`` was heard within the timeout."""
+        return self.silent_for(peer) <= self.timeout_s
+
+    def silent(self) -> dict[str, float]:
+        """The peers silent now, with the seconds since each was heard."""
+        return {p: s for p in self._last if (s := self.silent_for(p)) > self.timeout_s}
+
+    def check(self) -> None:
+        """Find the peers that fell silent or came back; update and report the status."""
+        silent = self.silent()
+        changes = [(p, True) for p in silent if p not in self._silent]
+        changes += [(p, False) for p in self._silent if p not in silent]
+        for peer, is_silent in changes:
+            seconds = self.silent_for(peer)
+            self.transitions.append((peer, is_silent, seconds))
+            if self._diag is not None:
+                if is_silent:
+                    self._diag.report(self.task, WARN, self._silent_text(peer, seconds), {"peer": peer})
+                else:
+                    self._diag.report(self.task, OK, f"{peer} heard again", {"peer": peer})
+            if self._on_change is not None:
+                self._on_change(peer, is_silent, seconds)
+        self._silent = set(silent)
+        if self._diag is not None:
+            values = {p: f"{self.silent_for(p):.1f}" for p in self.peers}
+            if silent:
+                text = "; ".join(self._silent_text(p, s) for p, s in sorted(silent.items()))
+                self._diag.set(self.task, WARN, text, values)
+            else:
+                self._diag.set(self.task, OK, f"all {len(self._last)} peers heard", values)
+
+    def _silent_text(self, peer: str, seconds: float) -> str:
+        if self._last.get(peer) is None:
+            return f"{peer} never heard in {seconds:.0f} s"
+        return f"{peer} silent for {seconds:.0f} s"

@@ -2,8 +2,10 @@
 
 A node's module imports numpy, scipy, torch and rclpy, which takes seconds; a launcher that stops
 the graph meanwhile (SIGINT / SIGTERM) must not make a half-started node print a traceback. These
-functions set quiet handlers, then import the node module and run its ``main``; from
-``rclpy.init`` on, the node's own handling (``common.spin_node``) takes over.
+functions set quiet handlers and, under ``sagtwin launch``, start the watch that stops the process
+if the launcher dies (:func:`sagtwin_ros.launcher.lifeline.watch_launcher`: the launcher may die
+during these seconds too), then import the node module and run its ``main``; from ``rclpy.init``
+on, the node's own handling (``common.spin_node``) takes over.
 """
 
 from __future__ import annotations
@@ -21,6 +23,9 @@ def _leave(*_: Any) -> None:
 def _run(module: str) -> int:
     signal.signal(signal.SIGINT, _leave)
     signal.signal(signal.SIGTERM, _leave)
+    from sagtwin_ros.launcher.lifeline import watch_launcher
+
+    watch_launcher()
     return int(importlib.import_module(f"sagtwin_ros.nodes.{module}").main())
 
 

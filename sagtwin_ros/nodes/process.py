@@ -221,6 +221,9 @@ class ProcessNode(Node):
             {"published": self.i, "samples": n, "source": self.stream.description},
         )
         self.diag.publish()
+        c.report_progress(
+            self, self.i, n, bool(self._started_wall), self.stream.period_s, self.params["rate"]
+        )
 
 
 def main(args: list[str] | None = None) -> int:

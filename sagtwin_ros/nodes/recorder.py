@@ -52,6 +52,7 @@ from rclpy.subscription import Subscription
 from sagtwin_ros.bag.schema import type_hash as installed_type_hash
 from sagtwin_ros.bag.writer import DEFAULT_CHUNK_INTERVAL_S, BagWriter, default_bag_name, utc_now
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.launcher import lifeline
 
 DEFAULT_EXCLUDE = r"^/(rosout|parameter_events)$"
 DIAGNOSTICS_PERIOD_S = 1.0
@@ -432,10 +433,12 @@ def main(args: list[str] | None = None) -> int:
     # the spin loop below wakes at least every 0.1 s and then finishes the bag.
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    lifeline.watch_launcher()  # a launcher that dies sends us SIGTERM: the bag is finished
     node: RecorderNode | None = None
     status = 0
     try:
         node = RecorderNode()
+        lifeline.notify(ready=True, node=node.get_name())
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
