@@ -11,6 +11,9 @@
   simulation : expert -> regulatory -> narx_plant -> expert, on their own topics, from instant
                start_index of the test set, for `hours` of plant time. Ends with narx_plant.
   Every run is recorded by the recorder to bag_dir/sagtwin_<start UTC>_<mode>.mcap.
+
+  The arguments marked "sagtwin launch" are read by the project's launcher only (ros2 launch
+  respawns with the fixed respawn_delay and has no stall watchdog); see the README.
 -->
 <launch>
   <arg name="mode" default="tracking" description="tracking or simulation">
@@ -43,7 +46,23 @@
   <arg name="rate" default="0.0" description="x real time (0 = as fast as the graph takes it)"/>
   <arg name="onset_fraction" default="0.25" description="scenario onset, fraction of the run"/>
   <arg name="bag_dir" default="bags" description="where the recorder writes its MCAP"/>
-  <arg name="respawn" default="false" description="respawn a crashed twin node"/>
+  <arg name="respawn" default="true"
+       description="respawn a crashed twin node (expert, regulatory, narx_plant, detector); never one
+                    that exited with a configuration error (exit code 2)"/>
+  <arg name="respawn_delay" default="0.5"
+       description="s before the first respawn of a node; doubled for every consecutive crash"/>
+  <arg name="respawn_max_delay" default="30.0"
+       description="sagtwin launch: s, cap of the doubled respawn delay"/>
+  <arg name="respawn_reset_after" default="60.0"
+       description="sagtwin launch: s, a node that ran this long before it crashed starts again
+                    at respawn_delay"/>
+  <arg name="respawn_max_tries" default="10"
+       description="sagtwin launch: consecutive respawns of a node before the launch gives up
+                    (exit 1; 0 = never)"/>
+  <arg name="stall_timeout" default="120.0"
+       description="sagtwin launch: s (wall) without progress of the process node (samples
+                    published) before the launch ends with exit 3; 0 = off. At least 4 sample
+                    periods / rate are always allowed"/>
   <arg name="params_file" default="$(find-pkg-share sagtwin_ros)/config/nodes.yaml"
        description="ROS parameters of the nodes"/>
 
@@ -56,7 +75,8 @@
       <param name="mode" value="$(var mode)"/>
     </node>
 
-    <node pkg="sagtwin_ros" exec="expert" name="expert" output="screen" respawn="$(var respawn)">
+    <node pkg="sagtwin_ros" exec="expert" name="expert" output="screen"
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)">
       <param from="$(var params_file)"/>
       <param name="mode" value="$(var mode)"/>
       <param name="model_dir" value="$(var model_dir)"/>
@@ -66,7 +86,8 @@
       <param name="use_sim_time" value="true"/>
     </node>
 
-    <node pkg="sagtwin_ros" exec="regulatory" name="regulatory" output="screen" respawn="$(var respawn)">
+    <node pkg="sagtwin_ros" exec="regulatory" name="regulatory" output="screen"
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)">
       <param from="$(var params_file)"/>
       <param name="mode" value="$(var mode)"/>
       <param name="model_dir" value="$(var model_dir)"/>
@@ -76,7 +97,7 @@
     </node>
 
     <node pkg="sagtwin_ros" exec="narx_plant" name="narx_plant" output="screen"
-          respawn="$(var respawn)" if="$(equals $(var mode) tracking)">
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(equals $(var mode) tracking)">
       <param from="$(var params_file)"/>
       <param name="mode" value="tracking"/>
       <param name="model_dir" value="$(var model_dir)"/>
@@ -93,7 +114,8 @@
       <param name="rate" value="$(var rate)"/>
     </node>
 
-    <node pkg="sagtwin_ros" exec="detector" name="detector" output="screen" respawn="$(var respawn)"
+    <node pkg="sagtwin_ros" exec="detector" name="detector" output="screen"
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)"
           if="$(equals $(var mode) tracking)">
       <param from="$(var params_file)"/>
       <param name="model_dir" value="$(var model_dir)"/>

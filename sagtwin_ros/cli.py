@@ -182,7 +182,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         log_dir=args.log_dir,
     )
     _print_summary(summary, args.json)
-    return 0 if summary["status"] == 0 else 1
+    return int(summary["status"])  # the launch's: 0, 1, 2 (configuration), 3 (no progress), 130
 
 
 def _cmd_dcs_sim(args: argparse.Namespace) -> int:
@@ -433,9 +433,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="start the twin's node graph (tracking or simulation), recorded to MCAP",
         description="Start the nodes of launch/sagtwin.launch.xml (or --launch-file) as ros2 launch "
         "would: each node its own process with its parameters (config/nodes.yaml), output prefixed "
-        "[name], crashed nodes reported (and respawned where the file says so), Ctrl-C stops all "
-        "(SIGINT, then SIGTERM, then SIGKILL). The same file runs with 'ros2 launch sagtwin_ros "
-        "sagtwin.launch.xml' on a full ROS 2 install. Extra NAME:=VALUE items set launch arguments.",
+        "[name], crashed nodes reported and the twin nodes respawned with a backoff (respawn:=false "
+        "turns it off), Ctrl-C stops all (SIGINT, then SIGTERM, then SIGKILL). The nodes stop by "
+        "themselves if the launcher dies, even by SIGKILL, and the next launch in the same bag dir "
+        "stops what a killed launch left and recovers its unfinished bag. The same file runs with "
+        "'ros2 launch sagtwin_ros sagtwin.launch.xml' on a full ROS 2 install. Extra NAME:=VALUE "
+        "items set launch arguments (respawn_delay, respawn_max_delay, respawn_reset_after, "
+        "respawn_max_tries, stall_timeout, ...: see launch/sagtwin.launch.xml).",
+        epilog="Exit status: 0 the run completed (or was stopped by SIGTERM); 1 a node failed (a "
+        "crash without respawn, respawns given up); 2 a configuration error (of the command or of a "
+        "node: no respawn); 3 no progress for stall_timeout s (a dead or silent node); 130 Ctrl-C.",
     )
     from sagtwin_ros.scenarios import SCENARIOS as _SCENARIOS
 

@@ -79,7 +79,8 @@ def launch_recorded(
 ) -> tuple[int, float, Path, list[str]]:
     """Run the graph with the launch arguments ``args`` (``bag_dir`` among them) and return its exit
     status, the wall time (s), the bag its recorder wrote and notes. An unfinished recording (the
-    recorder did not get to close it) is recovered; no recording at all is an error."""
+    recorder did not get to close it) is recovered; no recording at all is an error. (The bags of
+    earlier runs that the launch recovers before it starts are not this run's.)"""
     from sagtwin_ros.launcher import run_launch
 
     out_dir = Path(args["bag_dir"])
@@ -88,7 +89,8 @@ def launch_recorded(
     status = run_launch(launch_file, args, log_dir=log_dir, out=out)
     wall = time.monotonic() - t0
     new = sorted(_bags(out_dir) - before)
-    finished = [p for p in new if p.suffix == ".mcap"]
+    earlier = {p.name for p in before if p.name.endswith(".active")}
+    finished = [p for p in new if p.suffix == ".mcap" and p.name + ".active" not in earlier]
     notes: list[str] = []
     if not finished:
         active = [p for p in new if p.name.endswith(".active")]

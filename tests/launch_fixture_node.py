@@ -7,7 +7,9 @@ It publishes a JSON counter on ``counter`` (a relative topic, so namespaces and 
 Parameters: ``period_s`` (float), ``label`` (string), ``gain`` (float), ``ints`` (integer array),
 ``crash_after_s`` (float, 0 = never: a callback then raises, so the process exits 1 with a
 traceback), ``finish_after_s`` (float, 0 = never: sets ``finished = True`` and, run as a process,
-exits 0).
+exits 0), ``progress_for_s`` (float, 0 = no progress reports: reports a progress count to the
+launcher with :func:`sagtwin_ros.nodes.common.report_progress` that grows for that long, then
+stays the same while the node says it is still running, as a graph waiting for a dead peer).
 
 Follows the node contract of the project: the class forwards ``**kwargs`` to
 :class:`rclpy.node.Node` (so the launcher can compose it) and ``main(args=None) -> int``.
@@ -37,8 +39,10 @@ class FixtureNode(Node):
         self.ints = list(self.declare_parameter("ints", [0]).value)
         self.crash_after_s = float(self.declare_parameter("crash_after_s", 0.0).value)
         self.finish_after_s = float(self.declare_parameter("finish_after_s", 0.0).value)
+        self.progress_for_s = float(self.declare_parameter("progress_for_s", 0.0).value)
         self.finished = False
         self.count = 0
+        self.progressed = 0
         self.t0 = time.monotonic()
         self.pub = self.create_publisher(String, "counter", 10)
         self.timer = self.create_timer(self.period_s, self._tick)
@@ -64,6 +68,12 @@ class FixtureNode(Node):
         }
         self.pub.publish(String(data=json.dumps(payload)))
         self.count += 1
+        if self.progress_for_s > 0:
+            from sagtwin_ros.nodes.common import report_progress
+
+            if elapsed < self.progress_for_s:
+                self.progressed = self.count
+            report_progress(self, self.progressed, None, True, unit="ticks")
 
 
 def main(args: list[str] | None = None) -> int:

@@ -23,7 +23,7 @@ import pytest
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.launcher import parse_launch_arguments, parse_launch_file, render_param_value, run_launch
 from sagtwin_ros.launcher.launch_file import find_package_share, list_launch_arguments, safe_eval
-from sagtwin_ros.launcher.supervisor import Supervisor
+from sagtwin_ros.launcher.supervisor import RespawnPolicy, Supervisor
 
 TESTS_DIR = Path(__file__).resolve().parent
 REPO_ROOT = TESTS_DIR.parent
@@ -473,24 +473,159 @@ def test_shutdown_on_exit_node_finishing_ends_the_launch(tmp_path) -> None:
     assert next(e for e in sup.events if e.kind == "shutdown").detail == "finisher exited"
 
 
-def test_respawn_cap_gives_up_and_fails(tmp_path) -> None:
+def test_respawn_backoff_doubles_then_gives_up_and_ends_the_launch(tmp_path) -> None:
     path = write(
         tmp_path,
         "cap.launch.xml",
-        '<launch><node pkg="sagtwin_ros" exec="quick_crash" respawn="true" respawn_delay="0.0"/></launch>',
+        """
+        <launch>
+          <node pkg="sagtwin_ros" exec="quick_crash" respawn="true" respawn_delay="0.2"/>
+          <node pkg="sagtwin_ros" exec="steady" output="screen"/>
+        </launch>
+        """,
     )
     crash = [sys.executable, "-c", "import sys; print('boom', file=sys.stderr); sys.exit(3)"]
+    steady = [sys.executable, "-c", "import time; time.sleep(120)"]
     out = Lines()
+    policy = RespawnPolicy(max_delay_s=0.5, reset_after_s=30.0, max_tries=3)
     sup = Supervisor(
-        parse_launch_file(path), commands={"quick_crash": crash}, max_respawns_per_minute=2, out=out
+        parse_launch_file(path), commands={"quick_crash": crash, "steady": steady}, respawn=policy, out=out
     )
-    assert sup.run() == 1
-    kinds = [e.kind for e in sup.events]
-    assert kinds.count("respawned") == 2 and kinds[-2:] == ["gave_up", "shutdown"]
-    assert all(e.code == 3 for e in sup.events if e.kind == "exited")
+    t0 = time.monotonic()
+    assert sup.run() == 1  # the steady node does not keep a launch alive whose respawns were given up
+    assert time.monotonic() - t0 < 60
+    events = [e for e in sup.events if e.name == "quick_crash"]
+    kinds = [e.kind for e in events]
+    assert kinds.count("respawned") == 3 and kinds[-1] == "gave_up"
+    (shutdown,) = [e for e in sup.events if e.kind == "shutdown"]
+    assert shutdown.detail == "respawn of quick_crash given up"
+    assert all(e.code == 3 for e in events if e.kind == "exited")
+    # backoff: 0.2, 0.4, then the cap 0.5 s between an exit and the respawn
+    exits = [e.time for e in events if e.kind == "exited"]
+    respawns = [e.time for e in events if e.kind == "respawned"]
+    waits = [r - x for x, r in zip(exits, respawns)]
+    for wait, delay in zip(waits, (0.2, 0.4, 0.5)):
+        assert wait >= delay - 0.01, waits
     text = out.text
     assert "quick_crash (pid " in text and "crashed: exit code 3; last stderr: boom" in text
-    assert "giving up" in text
+    assert "will respawn in 0.2 s (respawn 1 of at most 3 in a row)" in text
+    assert "will respawn in 0.4 s" in text and "will respawn in 0.5 s" in text
+    assert "giving up after 3 respawns: stopping the launch" in text
+    assert "summary: 3 respawn(s); quick_crash given up (exit code 3) (3 respawns); steady stopped" in text
+    assert sup.respawn_counts() == {"quick_crash": 3, "steady": 0}
+    assert text.rstrip().endswith("exit status 1")
+
+
+def test_respawn_policy_delays_and_checks() -> None:
+    policy = RespawnPolicy(max_delay_s=30.0)
+    assert [policy.delay(0.5, k) for k in range(1, 9)] == [0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 30.0, 30.0]
+    assert policy.delay(0.0, 5) == 0.0 and policy.delay(0.5, 10_000) == 30.0
+    for bad in ({"max_delay_s": -1.0}, {"reset_after_s": float("nan")}, {"max_tries": -1}):
+        with pytest.raises(SagtwinError):
+            RespawnPolicy(**bad)
+
+
+def test_a_stable_run_resets_the_backoff(tmp_path) -> None:
+    """A node that ran longer than reset_after_s before it crashed starts its count again."""
+    path = write(
+        tmp_path,
+        "stable.launch.xml",
+        """
+        <launch>
+          <node pkg="sagtwin_ros" exec="launch_fixture_node" name="crasher" respawn="true"
+                respawn_delay="0.1">
+            <param name="crash_after_s" value="1.0"/>
+          </node>
+        </launch>
+        """,
+    )
+    out = Lines()
+    policy = RespawnPolicy(max_delay_s=5.0, reset_after_s=0.5, max_tries=1)
+    sup = Supervisor(parse_launch_file(path), env=child_env(), registry=REGISTRY, respawn=policy, out=out)
+    result: list[int] = []
+    thread = threading.Thread(target=lambda: result.append(sup.run()), daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 90
+        while sum(e.kind == "respawned" for e in sup.events) < 3 and time.monotonic() < deadline:
+            time.sleep(0.1)
+    finally:
+        sup.shutdown()
+        thread.join(timeout=30)
+    kinds = [e.kind for e in sup.events]
+    assert kinds.count("respawned") >= 3 and "gave_up" not in kinds, out.text
+    assert out.text.count("will respawn in 0.1 s (respawn 1 of at most 1 in a row)") >= 3
+    assert result == [0]  # crashes of a respawned node, then a requested stop
+
+
+def test_configuration_errors_end_the_launch_with_status_2_and_no_respawn(tmp_path) -> None:
+    """Issue 11: `sagtwin launch --model /nonexistent` hung; a node's exit code 2 now ends the launch."""
+    path = write(
+        tmp_path,
+        "config.launch.xml",
+        """
+        <launch>
+          <node pkg="sagtwin_ros" exec="launch_fixture_node" name="runner"/>
+          <node pkg="sagtwin_ros" exec="no_model" name="expert" respawn="true" respawn_delay="0.0"/>
+          <node pkg="sagtwin_ros" exec="slow_no_model" name="detector" respawn="true"/>
+          <node pkg="sagtwin_ros" exec="launch_fixture_node" name="process" on_exit="shutdown"/>
+        </launch>
+        """,
+    )
+    error = (
+        "import sys, time; time.sleep({}); "
+        "print('{}: error: /nope: no such model directory', file=sys.stderr); sys.exit(2)"
+    )
+    commands = {
+        "no_model": [sys.executable, "-c", error.format(0.0, "expert")],
+        "slow_no_model": [sys.executable, "-c", error.format(2.0, "detector")],
+    }
+    out = Lines()
+    sup = Supervisor(parse_launch_file(path), env=child_env(), registry=REGISTRY, commands=commands, out=out)
+    t0 = time.monotonic()
+    assert sup.run() == 2, out.text
+    assert time.monotonic() - t0 < 40
+    kinds = [(e.kind, e.name) for e in sup.events]
+    assert ("respawned", "expert") not in kinds and ("respawned", "detector") not in kinds
+    assert ("config_error", "expert") in kinds and ("config_error", "detector") in kinds  # both waited for
+    text = out.text
+    assert (
+        "expert (pid " in text and "exited with a configuration error (exit code 2): /nope: no such" in text
+    )
+    summary = [line for line in text.splitlines() if "configuration error in" in line]
+    assert summary == [
+        "[launch] configuration error in 2 node(s): expert, detector: /nope: no such model directory"
+    ]
+    assert text.rstrip().endswith("launch ended (configuration error); exit status 2")
+
+
+def test_stall_watchdog_ends_a_run_that_makes_no_progress(tmp_path) -> None:
+    """A node whose reported progress stops (a graph waiting for a dead peer) ends the launch: 3."""
+    path = write(
+        tmp_path,
+        "stall.launch.xml",
+        """
+        <launch>
+          <node pkg="sagtwin_ros" exec="launch_fixture_node" name="process" on_exit="shutdown">
+            <param name="progress_for_s" value="2.0"/>
+          </node>
+          <node pkg="sagtwin_ros" exec="launch_fixture_node" name="narx_plant"/>
+        </launch>
+        """,
+    )
+    out = Lines()
+    sup = Supervisor(
+        parse_launch_file(path), env=child_env(), registry=REGISTRY, stall_timeout_s=2.0, out=out
+    )
+    t0 = time.monotonic()
+    assert sup.run() == 3, out.text
+    elapsed = time.monotonic() - t0
+    assert 4.0 <= elapsed < 60, elapsed  # 2 s of progress, then 2 s without
+    stalled = [e for e in sup.events if e.kind == "stalled"]
+    assert [e.name for e in stalled] == ["process"]
+    text = out.text
+    assert re.search(r"no progress: process made no progress for \d+ s \(\d+ ticks\)", text), text
+    assert "stall_timeout:=SECONDS" in text and text.rstrip().endswith("exit status 3")
 
 
 def test_shutdown_escalates_to_sigterm_then_sigkill(tmp_path) -> None:
@@ -579,11 +714,14 @@ def test_crashed_node_respawns_and_sigint_to_launcher_group_stops_all(tmp_path, 
             launcher.kill()
             out, _ = launcher.communicate()
     text = out.decode()
-    assert launcher.returncode == 0, text
+    assert launcher.returncode == 130, text  # Ctrl-C: interrupted, every node stopped cleanly
     assert "[launch] started steady (exec launch_fixture_node, pid " in text
     assert "crasher (pid " in text and "crashed: exit code 1; last stderr:" in text
     assert "RuntimeError: fixture crash on purpose" in text
-    assert "SIGINT received: stopping" in text and "exit status 0" in text
+    assert "SIGINT received: stopping" in text and "exit status 130" in text
+    assert re.search(
+        r"summary: [1-9]\d* respawn\(s\); steady stopped; crasher stopped \([1-9]\d* respawns?\)", text
+    )
     started = {int(p) for p in re.findall(r"\[launch\] started crasher \(exec \w+, pid (\d+)\)", text)}
     respawned = {int(p) for p in re.findall(r"\[launch\] respawned crasher \(exec \w+, pid (\d+)\)", text)}
     assert len(started) == 1 and respawned
@@ -656,3 +794,241 @@ def test_composed_sigint_shuts_down_cleanly(tmp_path, listener_factory) -> None:
     shutdown = [e for e in launch.events if e.kind == "shutdown"]
     assert shutdown and shutdown[0].detail == "SIGINT received"
     assert sorted(e.name for e in launch.events if e.kind == "exited") == ["mill/alpha", "omega"]
+
+
+# ---------------------------------------------------------------------------------------------
+# No orphans: the lifeline, and the clean-up after a killed launch (issue 11)
+
+INTERMEDIATE = """
+import os, subprocess, sys, time
+from sagtwin_ros.launcher import lifeline
+mode, code = sys.argv[1], sys.argv[2]
+r, w = os.pipe()
+env = dict(os.environ)
+if mode == "pipe":
+    env = lifeline.child_env(env, w, 1, "")
+    env.pop(lifeline.ENV_PID)  # the pipe alone
+elif mode == "ppid":
+    env[lifeline.ENV_PID] = str(os.getpid())  # the parent-PID watch alone
+preexec = lifeline.parent_death_preexec(os.getpid()) if mode == "pdeathsig" else None
+proc = subprocess.Popen(
+    [sys.executable, "-c", code], env=env, pass_fds=(w,), preexec_fn=preexec, start_new_session=True
+)
+os.close(w)
+print(proc.pid, flush=True)
+time.sleep(120)
+"""
+WATCHED_CHILD = (
+    "import time; from sagtwin_ros.launcher.lifeline import watch_launcher; "
+    "assert watch_launcher(); print('watching', flush=True); time.sleep(120)"
+)
+PLAIN_CHILD = "import time; time.sleep(120)"
+
+
+@pytest.mark.parametrize("mode", ["pdeathsig", "pipe", "ppid"])
+def test_each_lifeline_mechanism_alone_stops_the_child_of_a_killed_parent(mode: str) -> None:
+    from sagtwin_ros.launcher.lifeline import process_start_ticks, same_process
+
+    code = PLAIN_CHILD if mode == "pdeathsig" else WATCHED_CHILD
+    parent = subprocess.Popen(
+        [sys.executable, "-c", INTERMEDIATE, mode, code], stdout=subprocess.PIPE, text=True, env=child_env()
+    )
+    try:
+        assert parent.stdout is not None
+        child = int(parent.stdout.readline())
+        ticks = process_start_ticks(child)
+        assert ticks is not None and same_process(child, ticks)
+        time.sleep(1.5)  # the child's watch is set up (python start + import)
+        assert same_process(child, ticks)
+    finally:
+        parent.kill()  # SIGKILL: no clean-up of any kind in the parent
+        parent.wait(timeout=10)
+    deadline = time.monotonic() + 10
+    while same_process(child, ticks) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    alive = same_process(child, ticks)
+    if alive:
+        os.kill(child, signal.SIGKILL)
+    assert not alive, f"{mode}: the child of a SIGKILLed parent is still running"
+
+
+def test_lifeline_without_a_launcher_is_inert() -> None:
+    from sagtwin_ros.launcher import lifeline
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SAGTWIN_LAUNCH")}
+    code = (
+        "from sagtwin_ros.launcher import lifeline as l; "
+        "print(l.watch_launcher(), l.notify(ready=True), l.start_info()['start'])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert out.stdout.split() == ["False", "False", "1"], out.stderr
+    assert lifeline.parse_status_line(b'{"ready": true}\n') == {"ready": True}
+    assert lifeline.parse_status_line(b"garbage\n") is None and lifeline.parse_status_line(b"[1]") is None
+    assert lifeline.process_start_ticks(os.getpid()) == lifeline.process_start_ticks(os.getpid()) is not None
+    assert lifeline.process_start_ticks(2**22 + 12345) is None  # above the kernel's pid_max
+
+
+def _sleeper() -> tuple[subprocess.Popen, int]:
+    from sagtwin_ros.launcher.lifeline import process_start_ticks
+
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+    ticks = None
+    while ticks is None:
+        ticks = process_start_ticks(proc.pid)
+    return proc, ticks
+
+
+def test_next_launch_stops_leftover_nodes_and_recovers_an_abandoned_bag(tmp_path) -> None:
+    """What a killed launch left in its bag dir: a record of live nodes and an unfinished bag."""
+    from sagtwin_ros.bag.writer import BagWriter, active_in_use
+    from sagtwin_ros.launcher.cleanup import RECORD_DIR, clean_previous_launches
+    from sagtwin_ros.launcher.lifeline import process_start_ticks, same_process
+
+    bag_dir = tmp_path / "bags"
+    # a dead launcher (a process that has ended) and one of its nodes still running
+    launcher, launcher_ticks = _sleeper()
+    launcher.kill()
+    launcher.wait()
+    leftover, leftover_ticks = _sleeper()
+    # a live process whose PID the record names with another start time: a recycled PID
+    recycled = {"pid": os.getpid(), "start_ticks": (process_start_ticks(os.getpid()) or 0) + 1, "exec": "x"}
+    record = {
+        "launcher": {
+            "pid": launcher.pid,
+            "start_ticks": launcher_ticks,
+            "started_utc": "2026-01-01T00:00:00Z",
+        },
+        "ros_domain_id": "7",
+        "children": {
+            "sag/expert": {"pid": leftover.pid, "start_ticks": leftover_ticks, "exec": "expert"},
+            "sag/detector": recycled,
+        },
+    }
+    (bag_dir / RECORD_DIR).mkdir(parents=True)
+    (bag_dir / RECORD_DIR / f"launch_{launcher.pid}.json").write_text(json.dumps(record))
+    # an unfinished bag whose recorder died (unlocked), and one being written now (locked)
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import String
+
+    dead = BagWriter(bag_dir / "sagtwin_a_test.mcap", chunk_size=64)
+    dead.add_topic("/t", "std_msgs/msg/String", [], "")
+    for i in range(20):
+        dead.write("/t", 1_000_000_000 + i, serialize_message(String(data=str(i))))
+    in_file = dead.messages_in_file  # what a crash now keeps: the chunks written (not the open one)
+    assert in_file > 10
+    dead.abort()  # as a SIGKILL leaves it: the file closed, the lock gone, no footer
+    live = BagWriter(bag_dir / "sagtwin_b_test.mcap")
+    try:
+        assert active_in_use(live.active_path) and not active_in_use(dead.active_path)
+        lines: list[str] = []
+        result = clean_previous_launches(bag_dir, lines.append, stop_timeout_s=10.0)
+        assert leftover.wait(timeout=15) == -signal.SIGTERM  # stopped cleanly, by SIGTERM
+        assert not same_process(leftover.pid, leftover_ticks)
+        assert result["stopped"] == ["sag/expert"]  # never the recycled PID (this test process)
+        assert lines[0] == (
+            f"a previous launch (pid {launcher.pid}, started 2026-01-01T00:00:00Z) ended without "
+            f"stopping its nodes: stopping 1 leftover node process(es): sag/expert (pid {leftover.pid})"
+        )
+        assert not list((bag_dir / RECORD_DIR).glob("*.json"))
+        assert result["recovered"] == [str(bag_dir / "sagtwin_a_test.mcap")]
+        assert lines[1].startswith(
+            f"an earlier run left an unfinished bag: recovered {in_file} messages on 1 "
+        )
+        assert not (bag_dir / "sagtwin_b_test.mcap").exists()  # the live recording is left alone
+        assert len(lines) == 2
+        # done once: a second clean-up finds nothing more to do
+        again: list[str] = []
+        assert clean_previous_launches(bag_dir, again.append)["recovered"] == [] and again == []
+    finally:
+        live.close()
+        if leftover.poll() is None:
+            leftover.kill()
+
+
+KILLED_LAUNCH = """
+<launch>
+  <arg name="bag_dir" default="bags"/>
+  <arg name="topic" default="/ticks"/>
+  <node pkg="sagtwin_ros" exec="recorder" name="recorder" output="screen">
+    <param name="output_dir" value="$(var bag_dir)"/>
+    <param name="mode" value="test"/>
+    <param name="include_regex" value="^$(var topic)$"/>
+    <param name="chunk_interval_s" value="0.5"/>
+  </node>
+  <node pkg="sagtwin_ros" exec="launch_fixture_node" name="ticker">
+    <remap from="counter" to="$(var topic)"/>
+  </node>
+  <node pkg="sagtwin_ros" exec="launch_fixture_node" name="other"/>
+</launch>
+"""
+NEXT_LAUNCH = """
+<launch>
+  <arg name="bag_dir" default="bags"/>
+  <node pkg="sagtwin_ros" exec="launch_fixture_node" name="finisher" on_exit="shutdown">
+    <param name="finish_after_s" value="0.5"/>
+  </node>
+</launch>
+"""
+
+
+def test_sigkill_of_the_launcher_leaves_no_node_running_and_finishes_the_bag(tmp_path) -> None:
+    """Issue 11: a SIGKILLed launcher left its nodes running and the .active bag growing forever."""
+    from sagtwin_ros.launcher.lifeline import process_start_ticks, same_process
+
+    path = write(tmp_path, "killed.launch.xml", KILLED_LAUNCH)
+    bag_dir = tmp_path / "bags"
+    topic = f"/ticks_{os.getpid()}"
+    code = (
+        "import sys; from sagtwin_ros.launcher import run_launch; "
+        f"sys.exit(run_launch({str(path)!r}, {{'bag_dir': {str(bag_dir)!r}, 'topic': {topic!r}}}, "
+        f"registry={REGISTRY!r}))"
+    )
+    log = tmp_path / "launch.log"
+    with open(log, "wb") as sink:
+        launcher = subprocess.Popen(
+            [sys.executable, "-c", code], stdout=sink, stderr=subprocess.STDOUT, env=child_env()
+        )
+    try:
+        deadline = time.monotonic() + 60
+        while f"recording {topic} " not in log.read_text() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.5)  # a few chunks of ticks in the file
+        text = log.read_text()
+        pids = {int(p) for p in re.findall(r"\(exec \w+, pid (\d+)\)", text)}
+        assert len(pids) == 3 and f"recording {topic} " in text, text
+        ticks = {pid: process_start_ticks(pid) for pid in pids}
+        assert all(same_process(pid, t) for pid, t in ticks.items())
+        assert list(bag_dir.glob("*.mcap.active"))
+    finally:
+        launcher.kill()  # SIGKILL
+        launcher.wait(timeout=10)
+    deadline = time.monotonic() + 15
+    while any(same_process(p, t) for p, t in ticks.items()) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = [p for p, t in ticks.items() if same_process(p, t)]
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)
+    assert not left, "node processes outlived their SIGKILLed launcher"
+    # the recorder got SIGTERM from the lifeline and finished its bag
+    (bag,) = bag_dir.glob("*.mcap")
+    assert not list(bag_dir.glob("*.mcap.active"))
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts.get(topic, 0) > 5, counts
+    # the next launch in the same bag dir notices the killed one; nothing of it is left to stop
+    out = Lines()
+    status = run_launch(
+        write(tmp_path, "next.launch.xml", NEXT_LAUNCH),
+        {"bag_dir": str(bag_dir)},
+        registry=REGISTRY,
+        env=child_env(),
+        out=out,
+        install_signal_handlers=False,
+    )
+    assert status == 0, out.text
+    assert f"[launch] a previous launch (pid {launcher.pid}, started " in out.text
+    assert "did not end cleanly; no node of it is left" in out.text
+    assert "unfinished bag" not in out.text
+    assert not (bag_dir / ".sagtwin_launch").exists()  # both records gone

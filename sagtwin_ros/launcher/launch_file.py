@@ -869,6 +869,22 @@ def parse_launch_file(
 ) -> list[NodeSpec]:
     """Read a launch file and return its nodes, with all substitutions resolved.
 
+    Same as ``parse_launch(...)[0]``; see :func:`parse_launch` for the parameters.
+    """
+    return parse_launch(path, launch_args, env=env)[0]
+
+
+def parse_launch(
+    path: str | os.PathLike[str],
+    launch_args: Mapping[str, str] | None = None,
+    *,
+    env: Mapping[str, str] | None = None,
+) -> tuple[list[NodeSpec], dict[str, str]]:
+    """Read a launch file; return its nodes and the values of its top-level launch configurations.
+
+    The second item maps every ``<arg>`` and ``<let>`` of the file's top level (not those inside
+    a scoped group) to its final, substituted value: what the caller gave or the default.
+
     Parameters
     ----------
     path:
@@ -896,8 +912,9 @@ def parse_launch_file(
     if unknown:
         known = ", ".join(sorted(declared)) or "none"
         raise SagtwinError(f"{p}: unknown launch argument(s) {', '.join(unknown)} (declared: {known})")
-    walker.block(root, _Scope(given, None))
-    return walker.specs
+    scope = _Scope(given, None)
+    walker.block(root, scope)
+    return walker.specs, dict(scope.vars)
 
 
 def list_launch_arguments(path: str | os.PathLike[str]) -> list[LaunchArgument]:

@@ -21,23 +21,47 @@ Output
     they are written. Launcher messages are prefixed ``[launch]``.
 Exits
     A child that exits non-zero or by a signal is reported on one line with its exit code and its
-    last stderr lines. With ``respawn`` it is restarted after ``respawn_delay``, at most
-    ``max_respawns_per_minute`` times in any 60 s; past that the launcher gives up on it (counted
-    as a failure). A ``shutdown_on_exit`` node that exits ends the launch (it wins over
-    ``respawn``); the launch also ends when no child is left running or waiting to respawn.
+    last stderr lines. Exit code 2 is a *configuration error* (a user mistake: a missing model, a
+    bad parameter; :func:`sagtwin_ros.nodes.common.spin_node` gives it for an error raised while
+    the node is built): it is never respawned (it would fail again); the launch waits until every
+    other node is built or has failed too (at most ``config_grace_s``), then stops with status 2
+    and one line naming each failed node and its error. Any other exit of a ``respawn`` node
+    restarts it with a backoff (:class:`RespawnPolicy`: the node's ``respawn_delay``, doubled for
+    every consecutive failure up to ``max_delay_s``, reset once a process ran ``reset_after_s``);
+    after ``max_tries`` consecutive respawns the launcher gives up and stops the launch (status
+    1). A ``shutdown_on_exit`` node that exits ends the launch (it wins over ``respawn``); the
+    launch also ends when no child is left running or waiting to respawn.
+Lifeline
+    Every child is started with ``PR_SET_PDEATHSIG`` = SIGTERM and a lifeline pipe
+    (:mod:`sagtwin_ros.launcher.lifeline`): if the launcher dies, even by SIGKILL, every node
+    notices at once and stops cleanly (the recorder finishes its bag). Over the same pipe a node
+    says when it is built (``ready``) and may report its progress. With ``run_dir``, the launch
+    keeps a record of its node processes there (:mod:`sagtwin_ros.launcher.cleanup`), so that a
+    later launch can stop what a killed launcher left behind.
+Stall watchdog
+    A node that reports progress (``{"progress": n, "running": true}``, e.g. the ``process`` node:
+    samples published) and whose count does not change for ``stall_timeout_s`` (at least 4
+    reported intervals) while it is running ends the launch with status 3: a graph that waits for
+    a dead or silent peer never hangs the launch.
 Shutdown
     On SIGINT/SIGTERM to the launcher (or :meth:`Supervisor.shutdown`): SIGINT to every child,
     wait up to ``sigint_timeout_s``, then SIGTERM, wait ``sigterm_timeout_s``, then SIGKILL. A
     second Ctrl-C skips to the next step at once.
 Result
-    :meth:`Supervisor.run` returns 0 when every child ended cleanly (exit 0, or by the SIGINT or
-    SIGTERM the launcher sent), 1 when a non-respawning node crashed, a respawning one was given
-    up on, or a child exited with an error during shutdown.
+    :meth:`Supervisor.run` prints a summary line (per node: respawns and how it ended; the
+    progress reported) and returns the launch's exit status, the first that applies of:
+    2 (:data:`EXIT_CONFIG`) a node had a configuration error; 3 (:data:`EXIT_STALLED`) the stall
+    watchdog ended the launch; 1 (:data:`EXIT_FAILED`) a non-respawning node crashed, a respawn
+    loop was given up, a child could not start or exited with an error during shutdown; 130
+    (:data:`EXIT_INTERRUPTED`) stopped by SIGINT (Ctrl-C); 0 (:data:`EXIT_OK`) the run completed,
+    or was stopped by SIGTERM or :meth:`Supervisor.shutdown`, and every child ended cleanly.
 """
 
 from __future__ import annotations
 
+import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -51,6 +75,7 @@ from pathlib import Path
 from typing import IO, TextIO
 
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.launcher import lifeline
 from sagtwin_ros.launcher.launch_file import NodeSpec
 
 #: How many stderr lines of a crashed child are quoted in its crash report.
@@ -58,14 +83,51 @@ STDERR_TAIL_LINES = 3
 _POLL_S = 0.05
 _CLEAN_SHUTDOWN_CODES = {0, -signal.SIGINT, -signal.SIGTERM, 128 + signal.SIGINT, 128 + signal.SIGTERM}
 
+EXIT_OK = 0  #: the run completed (or was stopped by SIGTERM) and every node ended cleanly
+EXIT_FAILED = 1  #: a node crashed without respawn, a respawn loop was given up, a stop failed
+EXIT_CONFIG = 2  #: a node exited with a configuration error (exit code 2: a user mistake)
+EXIT_STALLED = 3  #: the stall watchdog ended a run that made no progress
+EXIT_INTERRUPTED = 130  #: stopped by SIGINT (Ctrl-C) before the run completed
+CONFIG_ERROR_CODE = 2  #: a node's exit code for a configuration error (as ``sagtwin``'s own)
+_ERROR_PREFIX = re.compile(r"^[\w./-]+: error: ")
+
+
+@dataclass(frozen=True)
+class RespawnPolicy:
+    """How a crashed ``respawn`` node is restarted (the node's ``respawn_delay`` is the base delay).
+
+    The k-th consecutive respawn waits ``min(max_delay_s, respawn_delay * 2**(k-1))`` s; a process
+    that ran at least ``reset_after_s`` before it exited starts the count again at 1. After
+    ``max_tries`` consecutive respawns (0 = never) the launcher gives up and ends the launch.
+    """
+
+    max_delay_s: float = 30.0
+    reset_after_s: float = 60.0
+    max_tries: int = 10
+
+    def __post_init__(self) -> None:
+        for name in ("max_delay_s", "reset_after_s"):
+            value = getattr(self, name)
+            if not (value >= 0 and math.isfinite(value)):
+                raise SagtwinError(f"respawn policy: {name} must be a finite number >= 0, got {value}")
+        if self.max_tries < 0:
+            raise SagtwinError(f"respawn policy: max_tries must be >= 0, got {self.max_tries}")
+
+    def delay(self, base_s: float, attempt: int) -> float:
+        """Seconds before consecutive respawn number ``attempt`` (1, 2, ...) of a node."""
+        if base_s <= 0:
+            return 0.0
+        return min(self.max_delay_s, base_s * 2.0 ** min(max(attempt - 1, 0), 60))
+
 
 @dataclass(frozen=True)
 class SupervisorEvent:
     """Something that happened to a child (or to the launch, with ``name="launch"``).
 
     ``kind`` is one of ``started``, ``exited`` (``code`` is the return code: negative for a
-    signal), ``respawned`` (new ``pid``), ``gave_up`` (respawn cap reached) and ``shutdown``
-    (``detail`` gives the reason). ``time`` is :func:`time.monotonic`.
+    signal), ``respawned`` (new ``pid``), ``config_error`` (``detail``: the node's error),
+    ``gave_up`` (respawn tries used up), ``stalled`` (``detail``: what did not progress) and
+    ``shutdown`` (``detail`` gives the reason). ``time`` is :func:`time.monotonic`.
     """
 
     kind: str
@@ -135,7 +197,10 @@ def resolve_command(
         entry = registry_entry(spec.executable, registry)
         if entry is not None:
             module = entry.partition(":")[0]
-            code = f"import sys; from {module} import main; sys.exit(main())"
+            code = (
+                "import sys; from sagtwin_ros.launcher.lifeline import watch_launcher; watch_launcher(); "
+                f"from {module} import main; sys.exit(main())"
+            )
             return [sys.executable, "-c", code, *spec.ros_args()]
         path = shutil.which(spec.executable, path=(env or os.environ).get("PATH"))
     if path is None:
@@ -159,7 +224,7 @@ def unique_labels(specs: Sequence[NodeSpec]) -> list[str]:
 
 
 class _Child:
-    """Book-keeping for one node: its process, output threads, stderr tail and respawns."""
+    """Book-keeping for one node: its process, output threads, stderr tail, status and respawns."""
 
     def __init__(self, spec: NodeSpec, label: str, cmd: list[str]) -> None:
         self.spec = spec
@@ -169,13 +234,26 @@ class _Child:
         self.threads: list[threading.Thread] = []
         self.tail: deque[str] = deque(maxlen=20)
         self.respawn_at: float | None = None
-        self.respawns: deque[float] = deque()
         self.log: TextIO | None = None
         self.sent: int | None = None  # last signal the launcher sent
+        self.starts = 0  # processes started for this node
+        self.attempt = 0  # consecutive respawns without a stable run
+        self.started_at = 0.0
+        self.last_exit = ""  # describe_exit() of the previous process
+        self.last_code: int | None = None
+        self.ready = False  # the node said it is built (lifeline "ready")
+        self.progress: dict | None = None  # last lifeline progress message
+        self.progress_at = 0.0  # monotonic time the progress count last changed
+        self.config_error: str | None = None
+        self.gave_up = False
 
     @property
     def running(self) -> bool:
         return self.proc is not None and self.proc.returncode is None
+
+    @property
+    def respawns(self) -> int:
+        return max(self.starts - 1, 0)
 
 
 class Supervisor:
@@ -187,7 +265,8 @@ class Supervisor:
         The nodes, e.g. from :func:`~sagtwin_ros.launcher.launch_file.parse_launch_file`.
     env:
         Environment of the children (default: ``os.environ`` when :meth:`run` starts). Pass the
-        ``ROS_DOMAIN_ID`` etc. here; ``PYTHONUNBUFFERED=1`` is added unless set.
+        ``ROS_DOMAIN_ID`` etc. here; ``PYTHONUNBUFFERED=1`` is added unless set, and the lifeline
+        variables (:mod:`~sagtwin_ros.launcher.lifeline`) always.
     log_dir:
         When given, each child's output is also appended to ``<log_dir>/<name>.log``.
     registry:
@@ -197,8 +276,19 @@ class Supervisor:
         Explicit ``exec -> argv prefix`` overrides (the node's ``--ros-args`` are appended).
     sigint_timeout_s, sigterm_timeout_s:
         Shutdown escalation delays.
-    max_respawns_per_minute:
-        Respawn cap per node over any 60-s window.
+    respawn:
+        Backoff and give-up policy of ``respawn`` nodes (default :class:`RespawnPolicy`).
+    stall_timeout_s:
+        End the launch (status 3) when a node reports progress that stops changing for this long
+        (s, wall; 0 = no stall watchdog).
+    config_grace_s:
+        After a first configuration error, how long (s) the nodes still being built get to finish
+        or fail, so that the summary names every misconfigured node.
+    run_dir:
+        Where the launch keeps the record of its node processes (the bag directory; ``None`` = no
+        record, see :mod:`~sagtwin_ros.launcher.cleanup`).
+    launch_file:
+        Stored in the record, for the messages of a later launch.
     on_event:
         Called (from the :meth:`run` thread) with every :class:`SupervisorEvent`; they are also
         appended to :attr:`events`.
@@ -216,23 +306,41 @@ class Supervisor:
         commands: Mapping[str, Sequence[str]] | None = None,
         sigint_timeout_s: float = 10.0,
         sigterm_timeout_s: float = 5.0,
-        max_respawns_per_minute: int = 5,
+        respawn: RespawnPolicy | None = None,
+        stall_timeout_s: float = 0.0,
+        config_grace_s: float = 10.0,
+        run_dir: str | os.PathLike[str] | None = None,
+        launch_file: str = "",
         on_event: Callable[[SupervisorEvent], None] | None = None,
         out: TextIO | None = None,
     ) -> None:
+        if not (stall_timeout_s >= 0 and math.isfinite(stall_timeout_s)):
+            raise SagtwinError(
+                f"stall timeout must be a finite number of seconds >= 0, got {stall_timeout_s}"
+            )
         self.specs = list(specs)
         self.env = dict(env) if env is not None else None
         self.log_dir = Path(log_dir) if log_dir is not None else None
         self.sigint_timeout_s = sigint_timeout_s
         self.sigterm_timeout_s = sigterm_timeout_s
-        self.max_respawns_per_minute = max_respawns_per_minute
+        self.policy = respawn if respawn is not None else RespawnPolicy()
+        self.stall_timeout_s = float(stall_timeout_s)
+        self.config_grace_s = float(config_grace_s)
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+        self.launch_file = launch_file
         self.on_event = on_event
         self.out = out
         self.events: list[SupervisorEvent] = []
+        self.status: int | None = None
+        """The exit status of the last :meth:`run`."""
         self._out_lock = threading.Lock()
         self._stop_requests = 0
         self._stop_reason = ""
         self._failed = False
+        self._interrupted = False
+        self._stalled = ""
+        self._config_deadline: float | None = None
+        self._record = None
         labels = unique_labels(self.specs)
         lookup_env = self.env if self.env is not None else os.environ
         self._children = [
@@ -252,8 +360,12 @@ class Supervisor:
         """PIDs of the children currently running, by name."""
         return {c.label: c.proc.pid for c in self._children if c.running and c.proc is not None}
 
+    def respawn_counts(self) -> dict[str, int]:
+        """How many times each node was respawned in the last :meth:`run`."""
+        return {c.label: c.respawns for c in self._children}
+
     def run(self, *, install_signal_handlers: bool = True) -> int:
-        """Start every child, supervise until the launch ends, stop the rest; return 0 or 1.
+        """Start every child, supervise until the launch ends, stop the rest; return the exit status.
 
         Signal handlers for SIGINT and SIGTERM are installed (and restored afterwards) only when
         called from the main thread and ``install_signal_handlers`` is true.
@@ -262,9 +374,14 @@ class Supervisor:
         if install_signal_handlers and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 handlers[sig] = signal.signal(sig, self._on_signal)
+        stopped = False
         try:
             if self.log_dir is not None:
                 self.log_dir.mkdir(parents=True, exist_ok=True)
+            if self.run_dir is not None:
+                from sagtwin_ros.launcher.cleanup import LaunchRecord
+
+                self._record = LaunchRecord(self.run_dir, self.launch_file, self.env)
             for child in self._children:
                 if self._stop_requests:
                     break
@@ -273,18 +390,36 @@ class Supervisor:
         finally:
             try:
                 self._stop_all()  # also on an unexpected error: never leave children behind
+                stopped = not any(c.running for c in self._children)
             finally:
                 for sig, handler in handlers.items():
                     signal.signal(sig, handler)
                 for child in self._children:
                     self._close_log(child)
-        status = 1 if self._failed else 0
+                if self._record is not None and stopped:
+                    self._record.remove()
+        status = self._status()
+        self.status = status
+        self._summary()
         self._say(f"launch ended ({self._stop_reason or 'stopped'}); exit status {status}")
         return status
 
     # ----------------------------------------------------------------- internals
 
+    def _status(self) -> int:
+        if any(c.config_error is not None for c in self._children):
+            return EXIT_CONFIG
+        if self._stalled:
+            return EXIT_STALLED
+        if self._failed:
+            return EXIT_FAILED
+        if self._interrupted:
+            return EXIT_INTERRUPTED
+        return EXIT_OK
+
     def _on_signal(self, signum: int, frame: object) -> None:
+        if signum == signal.SIGINT:
+            self._interrupted = True
         self.shutdown(f"{signal.Signals(signum).name} received")
 
     def _say(self, text: str) -> None:
@@ -313,24 +448,38 @@ class Supervisor:
         child.respawn_at = None
         child.sent = None
         child.tail.clear()
+        child.ready = False
+        child.progress = None
         if self.log_dir is not None and child.log is None:
             child.log = open(self.log_dir / f"{child.label.replace('/', '.')}.log", "a", encoding="utf-8")
+        read_fd, write_fd = os.pipe()  # the lifeline: the child gets the write end
+        env = lifeline.child_env(self._child_env(), write_fd, child.starts + 1, child.last_exit)
         try:
             proc = subprocess.Popen(
                 child.cmd,
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
-                env=self._child_env(),
+                env=env,
                 start_new_session=True,
+                pass_fds=(write_fd,),
+                preexec_fn=lifeline.parent_death_preexec(os.getpid()),
             )
         except OSError as exc:
+            os.close(read_fd)
             self._say(f"{child.label} could not start {child.cmd[0]}: {exc.strerror or exc}")
             self._failed = True
             child.proc = None
             self._emit(SupervisorEvent("exited", child.label, code=127, detail=str(exc)))
             return
+        finally:
+            os.close(write_fd)
         child.proc = proc
+        child.starts += 1
+        child.started_at = time.monotonic()
+        child.progress_at = child.started_at
+        if self._record is not None:
+            self._record.child_started(child.label, proc.pid, child.spec.executable)
         if child.log is not None:
             child.log.write(
                 f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} pid {proc.pid}: {' '.join(child.cmd)}\n"
@@ -344,6 +493,7 @@ class Supervisor:
         ]
         for t in child.threads:
             t.start()
+        threading.Thread(target=self._status_pump, args=(child, proc, read_fd), daemon=True).start()
         verb = "started" if kind == "started" else "respawned"
         self._say(f"{verb} {child.label} (exec {child.spec.executable}, pid {proc.pid})")
         self._emit(SupervisorEvent(kind, child.label, pid=proc.pid))
@@ -366,6 +516,31 @@ class Supervisor:
                         except (OSError, ValueError):
                             pass
 
+    def _status_pump(self, child: _Child, proc: subprocess.Popen[bytes], read_fd: int) -> None:
+        """Read the lifeline of one child process until it closes (the process has ended).
+
+        The read end stays open as long as the child lives: closing it would tell the child that
+        the launcher is gone.
+        """
+        with open(read_fd, "rb") as pipe:
+            for raw in pipe:
+                msg = lifeline.parse_status_line(raw)
+                if msg is None or child.proc is not proc:
+                    continue
+                if msg.get("ready"):
+                    child.ready = True
+                if "progress" in msg:
+                    old = child.progress
+                    changed = (
+                        old is None
+                        or old.get("progress") != msg.get("progress")
+                        or bool(old.get("running")) != bool(msg.get("running"))
+                        or not msg.get("running")
+                    )
+                    child.progress = msg
+                    if changed:
+                        child.progress_at = time.monotonic()
+
     def _close_log(self, child: _Child) -> None:
         if child.log is not None:
             with self._out_lock:
@@ -381,15 +556,26 @@ class Supervisor:
             return None
         for t in child.threads:
             t.join(timeout=2.0)
+        child.last_code = code
+        child.last_exit = describe_exit(code)
         self._emit(SupervisorEvent("exited", child.label, pid=child.proc.pid, code=code))
         return code
 
+    def _meaningful_tail(self, child: _Child) -> list[str]:
+        return [line.strip()[:200] for line in child.tail if line.strip(" \t^~")]
+
     def _crash_line(self, child: _Child, code: int) -> str:
-        meaningful = [line.strip()[:200] for line in child.tail if line.strip(" \t^~")]
-        tail = " | ".join(meaningful[-STDERR_TAIL_LINES:])
+        tail = " | ".join(self._meaningful_tail(child)[-STDERR_TAIL_LINES:])
         pid = child.proc.pid if child.proc is not None else "?"
         text = f"{child.label} (pid {pid}) crashed: {describe_exit(code)}"
         return text + (f"; last stderr: {tail}" if tail else "; no stderr output")
+
+    def _error_text(self, child: _Child) -> str:
+        """The one-line error of a node that exited with a configuration error."""
+        lines = self._meaningful_tail(child)
+        errors = [line for line in lines if _ERROR_PREFIX.match(line)]
+        text = (errors or lines or ["(no error message)"])[-1]
+        return _ERROR_PREFIX.sub("", text, count=1)
 
     def _supervise(self) -> None:
         """Watch the children until a stop is requested or nothing is left to run."""
@@ -402,15 +588,59 @@ class Supervisor:
                     if self._stop_requests:
                         return
                 if child.respawn_at is not None and now >= child.respawn_at and not self._stop_requests:
-                    child.respawns.append(now)
                     self._start(child, "respawned")
+            if self._config_deadline is not None:
+                building = [c for c in self._children if c.running and not c.ready]
+                if not building or now >= self._config_deadline:
+                    self.shutdown("configuration error")
+                    return
+            if self._check_stall(now):
+                return
             if not any(c.running or c.respawn_at is not None for c in self._children):
                 self.shutdown("all nodes have exited")
                 return
             time.sleep(_POLL_S)
 
+    def _check_stall(self, now: float) -> bool:
+        """End the launch if a running node's reported progress has not changed for too long."""
+        if self.stall_timeout_s <= 0:
+            return False
+        for child in self._children:
+            p = child.progress
+            if not child.running or p is None or not p.get("running"):
+                continue
+            try:
+                interval = max(float(p.get("interval_s") or 0.0), 0.0)
+            except (TypeError, ValueError):
+                interval = 0.0
+            limit = max(self.stall_timeout_s, 4.0 * interval)
+            idle = now - child.progress_at
+            if idle <= limit:
+                continue
+            self._stalled = f"{child.label} made no progress for {idle:.0f} s ({_progress_text(p)})"
+            self._say(
+                f"no progress: {self._stalled}; a node it waits for is dead or silent; stopping the "
+                f"launch (stall timeout {limit:g} s: launch argument stall_timeout:=SECONDS, 0 = off)"
+            )
+            self._emit(SupervisorEvent("stalled", child.label, detail=self._stalled))
+            self.shutdown("no progress")
+            return True
+        return False
+
     def _exited(self, child: _Child, code: int, now: float) -> None:
         spec = child.spec
+        uptime = now - child.started_at
+        pid = child.proc.pid if child.proc is not None else "?"
+        if code == CONFIG_ERROR_CODE:
+            child.config_error = self._error_text(child)
+            self._say(
+                f"{child.label} (pid {pid}) exited with a configuration error (exit code 2): "
+                f"{child.config_error}; not respawned (it would fail again)"
+            )
+            self._emit(SupervisorEvent("config_error", child.label, code=code, detail=child.config_error))
+            if self._config_deadline is None:
+                self._config_deadline = now + self.config_grace_s
+            return
         if code != 0:
             self._say(self._crash_line(child, code))
         if spec.shutdown_on_exit:
@@ -425,21 +655,25 @@ class Supervisor:
             else:
                 self._say(f"{child.label} finished (exit code 0)")
             return
-        while child.respawns and now - child.respawns[0] > 60.0:
-            child.respawns.popleft()
-        if len(child.respawns) >= self.max_respawns_per_minute:
+        if uptime >= self.policy.reset_after_s:
+            child.attempt = 0
+        child.attempt += 1
+        tries = self.policy.max_tries
+        if tries and child.attempt > tries:
             self._failed = True
+            child.gave_up = True
             self._say(
-                f"{child.label} exited {len(child.respawns) + 1} times within a minute "
-                f"(cap {self.max_respawns_per_minute} respawns/min); giving up on it"
+                f"{child.label} exited {child.attempt} times in a row, each within "
+                f"{self.policy.reset_after_s:g} s of its start (last: {describe_exit(code)}); "
+                f"giving up after {tries} respawns: stopping the launch"
             )
             self._emit(SupervisorEvent("gave_up", child.label, code=code))
+            self.shutdown(f"respawn of {child.label} given up")
             return
-        child.respawn_at = now + spec.respawn_delay_s
-        self._say(
-            f"{child.label} will respawn in {spec.respawn_delay_s:g} s "
-            f"(respawn {len(child.respawns) + 1} in the last minute)"
-        )
+        delay = self.policy.delay(spec.respawn_delay_s, child.attempt)
+        child.respawn_at = now + delay
+        limit = f" of at most {tries}" if tries else ""
+        self._say(f"{child.label} will respawn in {delay:g} s (respawn {child.attempt}{limit} in a row)")
 
     def _stop_all(self) -> None:
         """SIGINT, then SIGTERM, then SIGKILL to every child still running, by PID."""
@@ -492,5 +726,44 @@ class Supervisor:
             return
         if code == -signal.SIGKILL and child.sent == signal.SIGKILL:
             return  # already reported as an escalation
+        if code == CONFIG_ERROR_CODE:
+            child.config_error = self._error_text(child)
+            self._say(f"{child.label} exited with a configuration error (exit code 2): {child.config_error}")
+            return
         self._failed = True
         self._say(self._crash_line(child, code) + " (during shutdown)")
+
+    def _summary(self) -> None:
+        """The launch's summary lines: configuration errors, then one line over every node."""
+        failed = [c for c in self._children if c.config_error is not None]
+        if failed:
+            by_error: dict[str, list[str]] = {}
+            for c in failed:
+                by_error.setdefault(c.config_error or "", []).append(c.label)
+            parts = "; ".join(f"{', '.join(labels)}: {error}" for error, labels in by_error.items())
+            self._say(f"configuration error in {len(failed)} node(s): {parts}")
+        nodes = []
+        for c in self._children:
+            bits = []
+            if c.respawns:
+                bits.append(f"{c.respawns} respawn{'s' if c.respawns != 1 else ''}")
+            if c.progress is not None:
+                bits.append(_progress_text(c.progress))
+            if c.config_error is not None:
+                end = "configuration error"
+            elif c.gave_up:
+                end = f"given up ({c.last_exit})"
+            elif c.last_code is None:
+                end = "not started" if c.starts == 0 else "running"
+            elif c.sent is not None and (c.last_code in _CLEAN_SHUTDOWN_CODES or c.last_code == -c.sent):
+                end = "stopped"
+            else:
+                end = c.last_exit
+            nodes.append(f"{c.label} {end}" + (f" ({', '.join(bits)})" if bits else ""))
+        total = sum(c.respawns for c in self._children)
+        self._say(f"summary: {total} respawn(s); " + "; ".join(nodes))
+
+
+def _progress_text(p: Mapping[str, object]) -> str:
+    done, total, unit = p.get("progress"), p.get("total"), p.get("unit") or "done"
+    return f"{done} of {total} {unit}" if total is not None else f"{done} {unit}"
