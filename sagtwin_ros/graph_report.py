@@ -2,7 +2,8 @@
 
 From a tracking-mode bag: the closed-loop forecast errors per horizon step (forecast of instant
 ``k`` for ``k + i`` against the instant later measured), the one-step prediction errors, the
-detector's counters against M_D, the retrain events, and the message count of every topic. Plots:
+detector's counters against M_D, the retrain events, the nodes the launcher respawned (from their
+start status on ``/diagnostics``) and the message count of every topic. Plots:
 errors and detector indicator over time (like the paper's Fig. 3) and the forecast error
 intervals per horizon step. Units: errors in percent of the measured value, times in s.
 """
@@ -46,6 +47,7 @@ def read_bag(path: str | os.PathLike[str]) -> dict[str, Any]:
     forecasts: list[tuple[float, np.ndarray]] = []
     counts: dict[str, int] = {}
     samples: list[float] = []
+    starts: dict[str, int] = {}
     try:
         with _reader(p) as reader:
             for conn in reader.connections:
@@ -79,6 +81,16 @@ def read_bag(path: str | os.PathLike[str]) -> dict[str, Any]:
                     )
                 elif topic.endswith("/process/sample"):
                     samples.append(_t(reader.deserialize(raw, conn.msgtype)))
+                elif topic == "/diagnostics":
+                    # the start status of every node (nodes.common.announce_start): its respawns
+                    for st in reader.deserialize(raw, conn.msgtype).status:
+                        node, _, task = st.name.partition(": ")
+                        if task == "process":
+                            values = {kv.key: kv.value for kv in st.values}
+                            try:
+                                starts[node] = max(starts.get(node, 1), int(values.get("start", "1")))
+                            except ValueError:
+                                pass
                 elif topic.endswith("/forecast"):
                     m = reader.deserialize(raw, conn.msgtype)
                     y = np.array([[c.bearing_pressure_kpa, c.motor_power_kw] for c in m.cv[1:]], dtype=float)
@@ -96,6 +108,7 @@ def read_bag(path: str | os.PathLike[str]) -> dict[str, Any]:
         "forecasts": forecasts,
         "counts": counts,
         "sample_t": np.array(samples),
+        "node_starts": starts,
     }
 
 
@@ -141,6 +154,7 @@ def graph_report(
         "retrain_events": [{**ev, "t_s": ev["t_s"] - t0} for ev in d["events"]],
         "max_m": {cv: max((s[1] for s in d["status"][cv]), default=0) for cv in CV_NAMES},
         "m_d": {cv: (d["status"][cv][-1][2] if d["status"][cv] else None) for cv in CV_NAMES},
+        "respawns": {node: n - 1 for node, n in sorted(d["node_starts"].items()) if n > 1},
     }
     acc = [ev for ev in rep["retrain_events"] if ev["accepted"]]
     if acc and len(e):
@@ -189,6 +203,8 @@ def report_text(rep: dict[str, Any]) -> str:
                 f"  {cv} one-step error before -> after the first retrain: mean {b['mean']:+.3f} -> "
                 f"{a['mean']:+.3f} %, std {b['std']:.3f} -> {a['std']:.3f} %"
             )
+    if rep.get("respawns"):
+        lines.append("  respawned: " + ", ".join(f"{k} {v}x" for k, v in rep["respawns"].items()))
     lines.append("  topics: " + ", ".join(f"{k} {v}" for k, v in rep["topics"].items()))
     return "\n".join(lines)
 

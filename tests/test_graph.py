@@ -181,6 +181,9 @@ def test_a_crashed_node_is_reported_and_respawned(model, tmp_path):
     d = read_bag(next((tmp_path / "bags").glob("*.mcap")))
     assert d["counts"]["/sag/setpoints"] > 0
     assert d["counts"]["/sag/prediction_error"] == d["counts"]["/sag/process/sample"]  # tracking went on
+    # the respawn is counted: by the launcher's summary, and in the bag by the node's start status
+    assert re.search(r"summary: 1 respawn\(s\);.* sag/expert \S+ \(1 respawn\)", text), text[-3000:]
+    assert d["node_starts"]["expert"] == 2 and d["node_starts"]["narx_plant"] == 1
 
 
 def test_composed_graph_runs_in_one_process(model, tmp_path):
@@ -188,3 +191,122 @@ def test_composed_graph_runs_in_one_process(model, tmp_path):
     d = read_bag(bag)
     assert d["counts"]["/sag/prediction_error"] == d["counts"]["/sag/process/sample"] == 240
     assert "composed in one process" in log
+
+
+def _pids(text: str) -> set[int]:
+    return {int(p) for p in re.findall(r"\(exec \w+, pid (\d+)\)", text)}
+
+
+def _wait_for(log: Path, needle: str, timeout_s: float) -> str:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        text = log.read_text()
+        if needle in text:
+            return text
+        time.sleep(0.1)
+    raise AssertionError(
+        f"{needle!r} not in the launch output after {timeout_s} s:\n{log.read_text()[-3000:]}"
+    )
+
+
+def test_sigkill_of_the_launcher_stops_every_node_and_the_bag_is_finished(model, tmp_path):
+    """Issue 11: SIGKILL of `sagtwin launch` left 5 node processes running and the bag unfinished."""
+    from sagtwin_ros.launcher.cleanup import clean_previous_launches
+    from sagtwin_ros.launcher.lifeline import process_start_ticks, same_process
+
+    model_dir, dataset = model
+    bag_dir = tmp_path / "bags"
+    cmd = [
+        sys.executable, "-m", "sagtwin_ros", "launch", "--model", str(model_dir), "--dataset", str(dataset),
+        "--bag-dir", str(bag_dir), "--hours", "4", "--rate", "200",
+    ]  # fmt: skip
+    log = tmp_path / "launch.log"
+    with open(log, "wb") as sink:
+        launcher = subprocess.Popen(cmd, stdout=sink, stderr=subprocess.STDOUT, env=os.environ.copy())
+    try:
+        text = _wait_for(log, "graph is up: publishing", 180)
+        time.sleep(1.0)
+        pids = _pids(text)
+        assert len(pids) == 6, text[-3000:]
+        ticks = {pid: process_start_ticks(pid) for pid in pids}
+        assert all(same_process(p, t) for p, t in ticks.items()), "a node died before the kill"
+    finally:
+        launcher.kill()  # SIGKILL of the launcher
+        launcher.wait(timeout=10)
+    deadline = time.monotonic() + 15
+    while any(same_process(p, t) for p, t in ticks.items()) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = [p for p, t in ticks.items() if same_process(p, t)]
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)  # processes of this test's launch
+    assert not left, f"{len(left)} node process(es) outlived the launcher"
+    # the recorder finished its bag when the launcher died
+    assert not list(bag_dir.glob("*.mcap.active"))
+    (bag,) = bag_dir.glob("*.mcap")
+    d = read_bag(bag)
+    assert 0 < d["counts"]["/sag/process/sample"] < 480
+    assert d["counts"]["/sag/prediction_error"] > 0
+    # what the next launch in this bag dir does first: nothing of the killed launch is left
+    said: list[str] = []
+    result = clean_previous_launches(bag_dir, said.append)
+    assert result["stopped"] == [] and result["recovered"] == []
+    assert len(said) == 1 and f"a previous launch (pid {launcher.pid}" in said[0]
+    assert said[0].endswith("did not end cleanly; no node of it is left")
+
+
+def test_a_missing_model_ends_the_launch_with_status_2(model, tmp_path):
+    """Issue 11: `sagtwin launch --model /nonexistent`: four nodes failed and the launch hung."""
+    _, dataset = model
+    missing = tmp_path / "nonexistent"
+    cmd = [
+        sys.executable, "-m", "sagtwin_ros", "launch", "--model", str(missing), "--dataset", str(dataset),
+        "--bag-dir", str(tmp_path / "bags"), "--hours", "1",
+    ]  # fmt: skip
+    t0 = time.monotonic()
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=os.environ.copy())
+    assert out.returncode == 2, out.stdout[-3000:] + out.stderr[-3000:]
+    assert time.monotonic() - t0 < 90
+    text = out.stdout
+    assert "Traceback" not in text + out.stderr
+    assert "] respawned " not in text and "will respawn" not in text
+    summary = [line for line in text.splitlines() if line.startswith("[launch] configuration error in")]
+    assert summary == [
+        "[launch] configuration error in 4 node(s): sag/expert, sag/regulatory, sag/narx_plant, "
+        f"sag/detector: {missing}: no such model directory (run 'sagtwin identify' first)"
+    ], text[-3000:]
+    assert text.rstrip().endswith("exit status 2")
+    assert len(list((tmp_path / "bags").glob("*.mcap"))) == 1  # the recorder's bag is finished anyway
+
+
+def test_a_dead_peer_ends_the_run_with_status_3_instead_of_hanging(model, tmp_path):
+    """Issue 11: with narx_plant dead the process node waited for its prediction errors forever."""
+    model_dir, dataset = model
+    bag_dir = tmp_path / "bags"
+    cmd = [
+        sys.executable, "-m", "sagtwin_ros", "launch", "--model", str(model_dir), "--dataset", str(dataset),
+        "--bag-dir", str(bag_dir), "--hours", "6", "respawn:=false", "stall_timeout:=6.0",
+    ]  # fmt: skip
+    log = tmp_path / "launch.log"
+    with open(log, "wb") as sink:
+        launcher = subprocess.Popen(cmd, stdout=sink, stderr=subprocess.STDOUT, env=os.environ.copy())
+    try:
+        text = _wait_for(log, "] started sag/process (", 120)
+        (narx,) = re.findall(r"started sag/narx_plant \(exec narx_plant, pid (\d+)\)", text)
+        _wait_for(log, "graph is up: publishing", 120)
+        os.kill(int(narx), signal.SIGKILL)  # a node of this test's launch
+        t_kill = time.monotonic()
+        code = launcher.wait(timeout=120)
+    finally:
+        if launcher.poll() is None:
+            launcher.send_signal(signal.SIGINT)
+            launcher.wait(timeout=30)
+    text = log.read_text()
+    assert code == 3, text[-3000:]
+    assert time.monotonic() - t_kill < 90
+    assert re.search(r"sag/narx_plant \(pid \d+\) crashed: signal SIGKILL", text)
+    assert re.search(
+        r"no progress: sag/process made no progress for \d+ s \(\d+ of 720 samples published\)", text
+    )
+    assert text.rstrip().endswith("exit status 3")
+    (bag,) = bag_dir.glob("*.mcap")  # finished, with what ran
+    assert read_bag(bag)["counts"]["/sag/process/sample"] < 720

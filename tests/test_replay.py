@@ -156,6 +156,47 @@ def test_replay_twice_identical_forecasts(bag, model, small_dataset, tmp_path):
     assert np.array_equal(ra.values, src.values, equal_nan=True)
 
 
+def test_sigkill_of_replay_leaves_no_node_running_and_a_finished_bag(bag, model, small_dataset, tmp_path):
+    """Issue 11: a SIGKILLed `sagtwin replay` (the launcher runs in it) left its nodes running."""
+    import re
+    import signal
+    import time
+
+    from sagtwin_ros.launcher.lifeline import process_start_ticks, same_process
+
+    cmd = [
+        sys.executable, "-m", "sagtwin_ros", "replay", str(bag), "--rate", "100", "--model", str(model),
+        "--dataset", str(small_dataset), "--bag-dir", str(tmp_path / "bags"),
+        "--report", str(tmp_path / "rep"),
+    ]  # fmt: skip
+    log = tmp_path / "replay.log"
+    with open(log, "wb") as sink:
+        replay = subprocess.Popen(cmd, stdout=sink, stderr=subprocess.STDOUT, env=dict(os.environ))
+    try:
+        deadline = time.monotonic() + 180
+        while "graph is up: publishing" not in log.read_text() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.0)
+        pids = {int(p) for p in re.findall(r"\(exec \w+, pid (\d+)\)", log.read_text())}
+        assert len(pids) == 6, log.read_text()[-3000:]
+        ticks = {p: process_start_ticks(p) for p in pids}
+        assert all(same_process(p, t) for p, t in ticks.items())
+    finally:
+        replay.kill()
+        replay.wait(timeout=10)
+    deadline = time.monotonic() + 15
+    while any(same_process(p, t) for p, t in ticks.items()) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = [p for p, t in ticks.items() if same_process(p, t)]
+    for pid in left:
+        os.kill(pid, signal.SIGKILL)  # nodes of this test's replay
+    assert not left, f"{len(left)} node process(es) outlived the SIGKILLed replay"
+    recorded = _recorded(tmp_path)  # finished by the recorder on the launcher's death
+    assert not list((tmp_path / "bags").glob("*.active"))
+    assert 0 < len(_topic_raw(recorded, "/prediction_error")) < 240
+    assert not (tmp_path / "rep" / "replay.json").exists()  # no report that looks complete
+
+
 def test_truncated_mcap_error_and_salvage(bag, model, small_dataset, tmp_path):
     data = bag.read_bytes()
     cut = tmp_path / "cut.mcap"
