@@ -548,14 +548,14 @@ def test_a_stable_run_resets_the_backoff(tmp_path) -> None:
     try:
         deadline = time.monotonic() + 90
         while sum(e.kind == "respawned" for e in sup.events) < 3 and time.monotonic() < deadline:
-            time.sleep(0.1)
+            time.sleep(0.02)
     finally:
-        sup.shutdown()
+        sup.shutdown()  # just after a respawn: the new process is still starting, it stops cleanly
         thread.join(timeout=30)
     kinds = [e.kind for e in sup.events]
     assert kinds.count("respawned") >= 3 and "gave_up" not in kinds, out.text
     assert out.text.count("will respawn in 0.1 s (respawn 1 of at most 1 in a row)") >= 3
-    assert result == [0]  # crashes of a respawned node, then a requested stop
+    assert result == [0], out.text  # crashes of a respawned node, then a requested stop
 
 
 def test_configuration_errors_end_the_launch_with_status_2_and_no_respawn(tmp_path) -> None:
@@ -769,6 +769,27 @@ def test_composed_one_process_until_shutdown_node_finishes(tmp_path, listener_fa
     assert "omega finished; on_exit=shutdown" in out.text
 
 
+def test_composed_stall_watchdog(tmp_path) -> None:
+    path = write(
+        tmp_path,
+        "stall.launch.xml",
+        """
+        <launch>
+          <node pkg="sagtwin_ros" exec="launch_fixture_node" name="process" on_exit="shutdown">
+            <param name="progress_for_s" value="1.0"/>
+          </node>
+        </launch>
+        """,
+    )
+    from sagtwin_ros.launcher.composed import ComposedLaunch
+
+    out = Lines()
+    launch = ComposedLaunch(parse_launch_file(path), registry=REGISTRY, out=out, stall_timeout_s=1.5)
+    assert launch.run(install_signal_handlers=False) == 3, out.text
+    assert [e.name for e in launch.events if e.kind == "stalled"] == ["process"]
+    assert re.search(r"no progress: process made no progress for \d+ s \(\d+ ticks\)", out.text)
+
+
 def test_composed_sigint_shuts_down_cleanly(tmp_path, listener_factory) -> None:
     write(tmp_path, "p.yaml", PARAMS_YAML)
     path = write(tmp_path, "composed.launch.xml", COMPOSED_LAUNCH)
@@ -788,7 +809,7 @@ def test_composed_sigint_shuts_down_cleanly(tmp_path, listener_factory) -> None:
     killer = threading.Thread(target=interrupt, daemon=True)
     killer.start()
     previous = signal.getsignal(signal.SIGINT)
-    assert launch.run() == 0
+    assert launch.run() == 130  # interrupted by Ctrl-C, as with separate processes
     killer.join(timeout=5)
     assert signal.getsignal(signal.SIGINT) is previous
     shutdown = [e for e in launch.events if e.kind == "shutdown"]

@@ -168,9 +168,9 @@ def run_launch(
     if composed:
         from sagtwin_ros.launcher.composed import ComposedLaunch
 
-        return ComposedLaunch(specs, registry=registry, out=out).run(
-            install_signal_handlers=install_signal_handlers
-        )
+        return ComposedLaunch(
+            specs, registry=registry, out=out, stall_timeout_s=settings["stall_timeout_s"]
+        ).run(install_signal_handlers=install_signal_handlers)
     from sagtwin_ros.launcher.supervisor import Supervisor
 
     supervisor = Supervisor(

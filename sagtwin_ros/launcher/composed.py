@@ -20,6 +20,14 @@ executor is shut down, every node closed (its ``close()`` method, if it has one,
 when none of its callbacks can still be running); if it is a ``shutdown_on_exit`` node the whole
 launch ends. The launch also ends when no node is left. An exception raised by a
 callback ends the launch with status 1. ``respawn`` does not apply (there is one process).
+
+Stall watchdog: as with separate processes, a node that reports progress
+(:func:`sagtwin_ros.nodes.common.report_progress`, delivered in this process through
+:func:`sagtwin_ros.launcher.lifeline.set_local_sink`) and stops making any for
+``stall_timeout_s`` while running ends the launch with status 3. Stopped by SIGINT: status 130.
+A node that fails while it is built raises :class:`~sagtwin_ros.errors.SagtwinError` (one line,
+``sagtwin`` exits 2). A SIGKILL of the process kills every node with it; the recorder's unfinished
+bag is recovered by the next launch (:mod:`sagtwin_ros.launcher.cleanup`).
 """
 
 from __future__ import annotations
@@ -88,6 +96,7 @@ class ComposedLaunch:
         on_event: Callable[[SupervisorEvent], None] | None = None,
         out: TextIO | None = None,
         linger_s: float = 1.0,
+        stall_timeout_s: float = 0.0,
     ) -> None:
         self.specs = list(specs)
         self.poll_s = poll_s
@@ -100,7 +109,11 @@ class ComposedLaunch:
         self._stop_reason = ""
         self._stop = threading.Event()
         self._signalled = False
+        self._interrupted = False
         self._retired: set[int] = set()
+        self.stall_timeout_s = float(stall_timeout_s)
+        self._progress: dict[str, tuple[dict[str, Any], float]] = {}  # node name -> (message, changed at)
+        self._stalled = ""
 
     def shutdown(self, reason: str = "shutdown requested") -> None:
         """Ask :meth:`run` to stop (thread-safe)."""
@@ -122,17 +135,58 @@ class ComposedLaunch:
         # Only flags: no locks here (an Event.set() could deadlock against the main thread).
         if not self._stop_reason:
             self._stop_reason = f"{signal.Signals(signum).name} received"
+        if signum == signal.SIGINT:
+            self._interrupted = True
         self._signalled = True
 
+    def _on_status(self, msg: dict[str, Any]) -> None:
+        """A node's lifeline message (from its own callback, in this process)."""
+        name = str(msg.get("node", ""))
+        if "progress" not in msg or not name:
+            return
+        old = self._progress.get(name)
+        changed = old is None or old[0].get("progress") != msg.get("progress") or not msg.get("running")
+        self._progress[name] = (msg, time.monotonic() if changed or old is None else old[1])
+
+    def _check_stall(self) -> bool:
+        from sagtwin_ros.launcher.supervisor import _progress_text
+
+        if self.stall_timeout_s <= 0:
+            return False
+        now = time.monotonic()
+        for name, (msg, since) in list(self._progress.items()):
+            interval = float(msg.get("interval_s") or 0.0)
+            limit = max(self.stall_timeout_s, 4.0 * interval)
+            if msg.get("running") and now - since > limit:
+                self._stalled = f"{name} made no progress for {now - since:.0f} s ({_progress_text(msg)})"
+                self._say(
+                    f"no progress: {self._stalled}; stopping the launch (stall timeout {limit:g} s: "
+                    "launch argument stall_timeout:=SECONDS, 0 = off)"
+                )
+                self._emit(SupervisorEvent("stalled", name, pid=os.getpid(), detail=self._stalled))
+                self.shutdown("no progress")
+                return True
+        return False
+
     def run(self, *, install_signal_handlers: bool = True) -> int:
-        """Create the nodes, spin until the launch ends, tear everything down; return 0 or 1."""
+        """Create the nodes, spin until the launch ends, tear everything down; return the status.
+
+        0 (finished or stopped by SIGTERM), 1 (a callback raised, a teardown failed), 3 (no
+        progress), 130 (stopped by SIGINT).
+        """
         import rclpy
         from rclpy.context import Context
         from rclpy.executors import MultiThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
 
+        from sagtwin_ros.launcher import lifeline
+
         self._signalled = False
+        self._interrupted = False
+        self._stalled = ""
+        self._progress = {}
         self._retired = set()
+        lifeline.set_local_sink(self._on_status)
         handlers: dict[int, Any] = {}
         pid = os.getpid()
         ctx = Context()
@@ -186,8 +240,13 @@ class ComposedLaunch:
                 if i not in self._retired:
                     self._emit(SupervisorEvent("exited", self._labels[i], pid=pid, code=0))
             ctx.try_shutdown()
+            lifeline.set_local_sink(None)
             for sig, handler in handlers.items():
                 signal.signal(sig, handler)
+        if status == 0 and self._stalled:
+            status = 3
+        elif status == 0 and self._interrupted:
+            status = 130
         self._say(f"launch ended ({self._stop_reason or 'stopped'}); exit status {status}")
         return status
 
@@ -222,6 +281,8 @@ class ComposedLaunch:
                 self._say(f"{label} finished")
             if len(self._retired) == len(nodes):
                 self.shutdown("all nodes have finished")
+            if self._check_stall():
+                return 0
         return 0
 
 
@@ -252,7 +313,7 @@ def run_composed(
     install_signal_handlers: bool = True,
     **kwargs: Any,
 ) -> int:
-    """Run ``specs`` composed in this process (see :class:`ComposedLaunch`); return 0 or 1."""
+    """Run ``specs`` composed in this process (see :class:`ComposedLaunch`); return its status."""
     return ComposedLaunch(specs, registry=registry, **kwargs).run(
         install_signal_handlers=install_signal_handlers
     )

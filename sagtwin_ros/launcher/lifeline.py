@@ -12,7 +12,8 @@ running and the recorder's ``.active`` bag growing forever). Three mechanisms, e
    PID is involved, so nothing can be fooled by a recycled PID. :func:`watch_launcher` (called by
    every node entry point) watches it in a daemon thread.
 3. A parent-PID watch in the same thread, as a fallback: if the process's parent is no longer
-   ``$SAGTWIN_LAUNCHER_PID`` the launcher is gone.
+   ``$SAGTWIN_LAUNCHER_PID`` the launcher is gone. (The variables are removed from the node's
+   environment once read: processes the node starts are not nodes of the launch.)
 
 When the launcher is gone, the watch sends SIGTERM to its own process, which every node handles as
 a clean stop (the recorder finishes its bag), and if the process is still alive ``grace_s`` later
@@ -36,6 +37,7 @@ import json
 import os
 import select
 import signal
+import stat
 import sys
 import threading
 import time
@@ -138,20 +140,33 @@ _gone = threading.Event()
 _local_sink: Callable[[dict[str, Any]], None] | None = None
 
 
+_launcher_pid: int | None = None
+
+
 def _lifeline_fd() -> int | None:
-    """The lifeline write end given by the launcher (non-blocking), or ``None``."""
-    global _fd, _fd_checked
+    """The lifeline write end given by the launcher (non-blocking), or ``None``.
+
+    Read once; the variables are then removed from ``os.environ`` and the descriptor made
+    non-inheritable, so that a process the node starts in turn is not taken for a node of the
+    launch (it would otherwise write status lines into whatever file has that number).
+    """
+    global _fd, _fd_checked, _launcher_pid
     if _fd_checked:
         return _fd
     with _lock:
         if not _fd_checked:
             _fd_checked = True
-            text = os.environ.get(ENV_FD, "")
+            text = os.environ.pop(ENV_FD, "")
+            try:
+                _launcher_pid = int(os.environ.pop(ENV_PID, ""))
+            except ValueError:
+                _launcher_pid = None
             try:
                 fd = int(text)
-                os.fstat(fd)
+                if not stat.S_ISFIFO(os.fstat(fd).st_mode):
+                    raise ValueError(f"fd {fd} is not a pipe")
                 os.set_blocking(fd, False)
-                os.set_inheritable(fd, False)  # a grandchild must not keep the lifeline open
+                os.set_inheritable(fd, False)
             except (ValueError, OSError):
                 fd = None
             _fd = fd
@@ -182,12 +197,31 @@ def _stop_self(why: str, grace_s: float) -> None:
     os._exit(1)
 
 
-def _watch_loop(fd: int | None, launcher_pid: int | None, grace_s: float) -> None:
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # EPERM: it exists
+        return True
+    return True
+
+
+def _watch_loop(fd: int | None, launcher_pid: int | None, direct: bool, grace_s: float) -> None:
     poller = None
     if fd is not None:
         poller = select.poll()
         poller.register(fd, 0)  # POLLERR / POLLHUP / POLLNVAL are always reported
     while True:
+        if launcher_pid is not None:
+            if direct and os.getppid() != launcher_pid:
+                _stop_self(
+                    f"the launcher (pid {launcher_pid}) is gone (this process has a new parent)", grace_s
+                )
+                return
+            if not direct and not _pid_alive(launcher_pid):
+                _stop_self(f"the launcher (pid {launcher_pid}) is gone", grace_s)
+                return
         if poller is not None:
             try:
                 events = poller.poll(_WATCH_PERIOD_S * 1000)
@@ -198,9 +232,6 @@ def _watch_loop(fd: int | None, launcher_pid: int | None, grace_s: float) -> Non
                 return
         else:
             time.sleep(_WATCH_PERIOD_S)
-        if launcher_pid is not None and os.getppid() != launcher_pid:
-            _stop_self(f"the launcher (pid {launcher_pid}) is gone (parent changed)", grace_s)
-            return
 
 
 def watch_launcher(grace_s: float = DEFAULT_GRACE_S) -> bool:
@@ -208,25 +239,23 @@ def watch_launcher(grace_s: float = DEFAULT_GRACE_S) -> bool:
 
     Does nothing (returns False) when the process was not started by ``sagtwin launch`` (no
     ``$SAGTWIN_LAUNCH_FD`` / ``$SAGTWIN_LAUNCHER_PID``), e.g. under ``ros2 launch`` or by hand.
-    If the launcher is already gone when this is called, the stop starts at once.
+    The parent-PID check applies when the launcher is this process's parent; otherwise (a
+    wrapper in between) the launcher's PID is checked for life. If the launcher is already gone
+    when this is called, the stop starts at once.
     """
     global _watch
     fd = _lifeline_fd()
-    try:
-        launcher_pid: int | None = int(os.environ[ENV_PID])
-    except (KeyError, ValueError):
-        launcher_pid = None
+    launcher_pid = _launcher_pid
     if fd is None and launcher_pid is None:
         return False
-    if launcher_pid is not None and os.getppid() != launcher_pid:
-        # started through an intermediate process: the PID check cannot tell; the pipe can
-        launcher_pid = None
-        if fd is None:
-            return False
+    direct = launcher_pid is not None and os.getppid() == launcher_pid
     with _lock:
         if _watch is None:
             _watch = threading.Thread(
-                target=_watch_loop, args=(fd, launcher_pid, grace_s), name="launcher-watch", daemon=True
+                target=_watch_loop,
+                args=(fd, launcher_pid, direct, grace_s),
+                name="launcher-watch",
+                daemon=True,
             )
             _watch.start()
     return True

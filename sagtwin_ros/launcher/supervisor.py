@@ -718,11 +718,19 @@ class Supervisor:
         except ProcessLookupError:
             pass
 
+    def _stopped_cleanly(self, child: _Child, code: int) -> bool:
+        """The child ended as asked: by the signal the launcher sent, or by itself with exit 0."""
+        if code in _CLEAN_SHUTDOWN_CODES:
+            return True
+        tail = self._meaningful_tail(child)
+        # our SIGINT reached a Python process still starting, before it had its handlers
+        return code == 1 and child.sent == signal.SIGINT and bool(tail) and tail[-1] == "KeyboardInterrupt"
+
     def _reap_stopping(self, child: _Child) -> None:
         code = self._reap(child)
         if code is None:
             return
-        if code in _CLEAN_SHUTDOWN_CODES:
+        if self._stopped_cleanly(child, code):
             return
         if code == -signal.SIGKILL and child.sent == signal.SIGKILL:
             return  # already reported as an escalation
@@ -755,7 +763,7 @@ class Supervisor:
                 end = f"given up ({c.last_exit})"
             elif c.last_code is None:
                 end = "not started" if c.starts == 0 else "running"
-            elif c.sent is not None and (c.last_code in _CLEAN_SHUTDOWN_CODES or c.last_code == -c.sent):
+            elif c.sent is not None and (self._stopped_cleanly(c, c.last_code) or c.last_code == -c.sent):
                 end = "stopped"
             else:
                 end = c.last_exit
