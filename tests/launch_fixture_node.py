@@ -78,8 +78,11 @@ class FixtureNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run one FixtureNode until it finishes or the process gets SIGINT/SIGTERM."""
+    from sagtwin_ros.launcher.lifeline import notify
+
     rclpy.init(args=args)
     node = FixtureNode()
+    notify(ready=True)  # built: as spin_node tells the launcher
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:

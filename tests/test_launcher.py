@@ -581,10 +581,21 @@ def test_configuration_errors_end_the_launch_with_status_2_and_no_respawn(tmp_pa
         "slow_no_model": [sys.executable, "-c", error.format(2.0, "detector")],
     }
     out = Lines()
-    sup = Supervisor(parse_launch_file(path), env=child_env(), registry=REGISTRY, commands=commands, out=out)
+    sup = Supervisor(
+        parse_launch_file(path),
+        env=child_env(),
+        registry=REGISTRY,
+        commands=commands,
+        out=out,
+        config_grace_s=60,
+    )
     t0 = time.monotonic()
     assert sup.run() == 2, out.text
-    assert time.monotonic() - t0 < 40
+    assert time.monotonic() - t0 < 50
+    # the launch stopped once every other node was built or failed, not at the end of the grace
+    first = next(e.time for e in sup.events if e.kind == "config_error")
+    stop = next(e.time for e in sup.events if e.kind == "shutdown")
+    assert stop - first < 40
     kinds = [(e.kind, e.name) for e in sup.events]
     assert ("respawned", "expert") not in kinds and ("respawned", "detector") not in kinds
     assert ("config_error", "expert") in kinds and ("config_error", "detector") in kinds  # both waited for
