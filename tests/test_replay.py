@@ -262,11 +262,14 @@ def test_wrong_type_on_the_topic(tmp_path):
     assert "carries std_msgs/msg/String, not sagtwin_msgs/msg/ProcessSample" in line
     # the process node refuses it the same way when launched directly (exit 2, one line, no crash)
     res = _sagtwin("launch", "--bag-dir", str(tmp_path / "b2"), "source:=bag", f"bag:={out}", timeout=120)
-    assert res.returncode != 0
+    assert res.returncode == 2, res.stdout[-3000:]  # a configuration error ends the launch
     mine = [ln for ln in res.stdout.splitlines() if ln.startswith("[sag/process]")]
     assert any("error:" in ln and "carries std_msgs/msg/String" in ln for ln in mine), res.stdout[-3000:]
     assert not any("Traceback" in ln for ln in mine)
-    assert "sag/process exited (exit code 2)" in res.stdout
+    assert "sag/process (pid " in res.stdout
+    assert "exited with a configuration error (exit code 2): " in res.stdout
+    (summary,) = [ln for ln in res.stdout.splitlines() if ln.startswith("[launch] configuration error in")]
+    assert "sag/process: " in summary and "carries std_msgs/msg/String" in summary
 
 
 def test_time_going_backwards(stream, tmp_path):
