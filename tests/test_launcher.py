@@ -938,6 +938,7 @@ def test_next_launch_stops_leftover_nodes_and_recovers_an_abandoned_bag(tmp_path
     }
     (bag_dir / RECORD_DIR).mkdir(parents=True)
     (bag_dir / RECORD_DIR / f"launch_{launcher.pid}.json").write_text(json.dumps(record))
+    (bag_dir / RECORD_DIR / "launch_1.json").write_text('{"launcher": {"pid": "x"}}')  # damaged: left alone
     # an unfinished bag whose recorder died (unlocked), and one being written now (locked)
     from rclpy.serialization import serialize_message
     from std_msgs.msg import String
@@ -957,11 +958,15 @@ def test_next_launch_stops_leftover_nodes_and_recovers_an_abandoned_bag(tmp_path
         assert leftover.wait(timeout=15) == -signal.SIGTERM  # stopped cleanly, by SIGTERM
         assert not same_process(leftover.pid, leftover_ticks)
         assert result["stopped"] == ["sag/expert"]  # never the recycled PID (this test process)
+        assert (
+            lines.pop(0)
+            == f"warning: {bag_dir / RECORD_DIR / 'launch_1.json'} is not a launch record; left alone"
+        )
         assert lines[0] == (
             f"a previous launch (pid {launcher.pid}, started 2026-01-01T00:00:00Z) ended without "
             f"stopping its nodes: stopping 1 leftover node process(es): sag/expert (pid {leftover.pid})"
         )
-        assert not list((bag_dir / RECORD_DIR).glob("*.json"))
+        assert [p.name for p in (bag_dir / RECORD_DIR).glob("*.json")] == ["launch_1.json"]
         assert result["recovered"] == [str(bag_dir / "sagtwin_a_test.mcap")]
         assert lines[1].startswith(
             f"an earlier run left an unfinished bag: recovered {in_file} messages on 1 "
@@ -969,6 +974,7 @@ def test_next_launch_stops_leftover_nodes_and_recovers_an_abandoned_bag(tmp_path
         assert not (bag_dir / "sagtwin_b_test.mcap").exists()  # the live recording is left alone
         assert len(lines) == 2
         # done once: a second clean-up finds nothing more to do
+        (bag_dir / RECORD_DIR / "launch_1.json").unlink()
         again: list[str] = []
         assert clean_previous_launches(bag_dir, again.append)["recovered"] == [] and again == []
     finally:

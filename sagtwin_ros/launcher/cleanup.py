@@ -38,6 +38,8 @@ from sagtwin_ros.launcher.lifeline import process_start_ticks, same_process
 RECORD_DIR = ".sagtwin_launch"
 """Directory (inside the run directory) of the launch records."""
 
+_ANNOUNCE_BYTES = 16 * 2**20  # an unfinished bag larger than this is announced before its recovery
+
 
 class LaunchRecord:
     """The record of this launch's node processes (see the module docstring)."""
@@ -92,13 +94,25 @@ class LaunchRecord:
 
 
 def _read_record(path: Path) -> dict[str, Any] | None:
+    """A launch record, checked: ``pid``, ``start_ticks``, ``when``, ``domain``, ``children``
+    (``label -> (pid, start_ticks)``); ``None`` for a file that is not one (it is left alone)."""
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        launcher = data["launcher"]
+        children = {}
+        for label, c in dict(data.get("children", {})).items():
+            ticks = c.get("start_ticks")
+            children[str(label)] = (int(c["pid"]), None if ticks is None else int(ticks))
+        ticks = launcher.get("start_ticks")
+        return {
+            "pid": int(launcher["pid"]),
+            "start_ticks": None if ticks is None else int(ticks),
+            "when": str(launcher.get("started_utc", "?")),
+            "domain": str(data.get("ros_domain_id", "0")),
+            "children": children,
+        }
+    except (OSError, ValueError, TypeError, KeyError, AttributeError):
         return None
-    if not isinstance(data, dict) or not isinstance(data.get("launcher"), dict):
-        return None
-    return data
 
 
 def _stop(pids: dict[str, tuple[int, int]], timeout_s: float) -> list[str]:
@@ -143,14 +157,12 @@ def clean_previous_launches(
     for path in records:
         data = _read_record(path)
         if data is None:
+            say(f"warning: {path} is not a launch record; left alone")
             continue
-        launcher = data["launcher"]
-        pid = int(launcher.get("pid", 0))
+        pid, when, domain = data["pid"], data["when"], data["domain"]
         if pid == os.getpid():
             continue
-        domain = str(data.get("ros_domain_id", "0"))
-        when = launcher.get("started_utc", "?")
-        if same_process(pid, launcher.get("start_ticks")):
+        if same_process(pid, data["start_ticks"]):
             result["live_launches"].append(pid)
             mix = (
                 f"; it is in the same ROS domain {domain}: the two graphs will mix (use another "
@@ -160,11 +172,7 @@ def clean_previous_launches(
             )
             say(f"warning: another launch (pid {pid}, started {when}) uses {base}{mix}")
             continue
-        alive = {
-            label: (int(c["pid"]), c.get("start_ticks"))
-            for label, c in data.get("children", {}).items()
-            if isinstance(c, dict) and same_process(int(c.get("pid", 0)), c.get("start_ticks"))
-        }
+        alive = {label: (p, t) for label, (p, t) in data["children"].items() if same_process(p, t)}
         if alive:
             names = ", ".join(f"{label} (pid {p})" for label, (p, _) in alive.items())
             say(
@@ -203,10 +211,17 @@ def recover_abandoned_bags(
         if finished.exists() or active_in_use(active):
             continue
         try:
+            size = active.stat().st_size
+            if size > _ANNOUNCE_BYTES:  # progress on long work: a month of recording is large
+                say(f"recovering the unfinished bag {active} ({size / 2**20:,.0f} MiB) of an earlier run")
             rec = recover(active)
         except SagtwinError as exc:
             failed.append(str(active))
             say(f"warning: an unfinished bag of an earlier run cannot be recovered: {exc}")
+            continue
+        except Exception as exc:  # noqa: BLE001 - an old damaged file must never stop a new launch
+            failed.append(str(active))
+            say(f"warning: recovering {active} failed ({type(exc).__name__}: {exc}); see sagtwin bag recover")
             continue
         done.append(rec["output"])
         say(f"an earlier run left an unfinished bag: {rec['text']}")
