@@ -3,15 +3,55 @@
 # Follows section 2.2 of the paper: keep the rows where the SAG runs, the feed and the solids are
 # above their operational minimum and the expert system is online; take a moving median of 6
 # contiguous 5-s samples (one 30-s instant); split into contiguous segments; the largest segment is
-# the training set, the next largest the test set.
+# the training set, the next largest the test set. Beyond the paper, the transients into and out of
+# mill stops are dropped too, and constant columns (a fixed-speed mill) are recognised.
 #
-# Every key is required (copy this file and edit it for --config). Units are in the key names.
+# No value here assumes a mill's scale: the thresholds follow the data (fractions of the mill's
+# own operating point) unless an absolute override is set. A --config file may hold only the keys
+# it changes; the others take the values of this file (groups such as hampel key by key).
+# Units are in the key names (_s seconds, _tph t/h, _pct %, _kw kW; _fraction is a ratio).
 
-# ---- row criteria (a window with any failing row is not a valid instant) -------------------------
-feed_min_tph: 1500.0        # t/h, operational minimum of the fresh feed u1 (feed_tph >= this)
-solids_min_pct: 65.0        # %, operational minimum of the feed solids u2 (solids_pct >= this)
-# mill_running == 1 and expert_online == 1 are required too; a criterion whose column is absent is
-# skipped (listed under skipped_criteria in summary.json). A blank flag counts as 0 (not proven on).
+# ---- when the mill runs ---------------------------------------------------------------------------
+# With a mill_running column: running = (mill_running == 1). Without one, running is derived from
+# the motor power: running = motor_power_kw >= running_power_fraction x the mill's "on" power level,
+# the on level being the 90th percentile of the finite motor_power_kw samples (the power of a
+# running mill unless the mill is stopped 90 % of the time). A stopped motor draws ~0 kW; a mill
+# grinding ore draws far more than 30 % of its usual power, and the band in between (a mill being
+# emptied or turning idle) is below the feed minimum anyway. summary.json: running_rule.
+running_power_fraction: 0.3
+
+# ---- row criteria (a window with any failing row is not a valid instant) ------------------------
+# The operating point of the mill is the median of each CV/MV over the running rows (summary.json:
+# operating_point). The minimums are fractions of it, or absolute when the *_tph / *_pct key is set
+# (a number overrides the fraction; null = use the fraction). summary.json: thresholds.
+feed_min_fraction: 0.5      # feed_tph >= this x the running median feed (0.5 x 2,945 = 1,472 t/h
+                            # on the reference mill, whose operators' minimum is 1,500 t/h)
+feed_min_tph: null          # t/h, absolute feed minimum; overrides feed_min_fraction when set
+solids_min_fraction: 0.88   # solids_pct >= this x the running median solids (0.88 x 74.2 = 65.3 %)
+solids_min_pct: null        # %, absolute solids minimum; overrides solids_min_fraction when set
+# expert_online == 1 is required too. A criterion whose column is absent is skipped (listed under
+# skipped_criteria in summary.json). A blank flag counts as 0 (not proven on).
+
+# ---- stops and their transients ------------------------------------------------------------------
+# A stop is a run of rows that are not running or below the feed minimum (a trip, a planned
+# shutdown, a starved mill) lasting at least stop_min_s. The rows within the margins before the stop
+# begins (the feed ramp-down and grind-out into a shutdown; what led to a trip) and after it ends
+# (the restart: ramp-up and refilling to the operating load) are not nominal operation and are
+# dropped as stop_transient. A mill needs roughly an hour after a restart to refill and settle at its
+# operating load and bearing pressure, and planned shutdowns are prepared for by 20-30 min of
+# reduced feed; shorter interruptions are ordinary disturbances of nominal operation.
+stop_min_s: 600.0           # s, shorter runs of stopped / low-feed rows are not stops (0 = any run)
+stop_margin_before_s: 1800.0  # s, rows this long before a stop begins are dropped (0 = none)
+stop_margin_after_s: 3600.0   # s, rows this long after a stop ends are dropped (0 = none)
+
+# ---- constant columns ----------------------------------------------------------------------------
+# A CV/MV whose running values are almost always one value (the speed of a fixed-speed mill) is
+# "constant": listed under constant_columns in summary.json, never checked for stuck runs, written
+# unchanged (no Hampel filter). identify and the detector drop such columns from regressors and
+# tests. Constant = at least constant_min_fraction of its finite running samples lie within
+# constant_tolerance_fraction x |median| of the running median.
+constant_min_fraction: 0.95
+constant_tolerance_fraction: 0.001   # 0.1 % of the value (a 12 rpm reading within +-0.012 rpm)
 
 # ---- the median instants -------------------------------------------------------------------------
 instant_s: 30.0             # s, window of the median, aligned to the epoch (floor(t / 30 s));
@@ -38,23 +78,35 @@ stuck_columns:              # columns checked; stuck samples become NaN (counted
 # of a centred window by that median, inside the training and test segments. With a window of 7
 # the MAD is a rough scale estimate: on pure Gaussian noise about 1.4 % of instants get replaced
 # (by their local median, so harmlessly); a window of 11 gives about 0.5 %, 15 about 0.2 %.
+# train_raw.csv / test_raw.csv hold the instants before this filter.
 hampel:
   enabled: true
   window: 15                # instants, odd (7 on each side)
   n_sigmas: 6.0             # threshold in scaled MADs
 
-# ---- plausible ranges of each column's median (schema units) -------------------------------------
-# Used when reading: a median outside its range whose value x1000 or /1000 (x100 for a % given as
-# a fraction) falls inside means the column is in the wrong unit (MW for kW, MPa for kPa, ...);
-# that is an error suggesting a tag-map scale. Other out-of-range medians are warnings.
+# ---- units: plausible ranges of each column's median (schema units) ------------------------------
+# Checked when reading (also by `sagtwin bag from-csv`). The ranges hold for any SAG mill, from
+# pilot scale to 40-ft mills; they catch a unit mistake, not a bad value. A median outside its range
+# whose value in a likely wrong unit falls inside (MW, MPa, kt/h: x1000; bar, a fraction: x100;
+# W, Pa, kg/h: /1000; % of critical speed for rpm) is an error suggesting a tag-map scale, and so is
+# a specific energy (median power / median feed) 1000x outside its range, or a setpoint or limit
+# column 100x or 1000x off its measured column. Other out-of-range medians are warnings.
 plausible_ranges:           # [low, high]
-  bearing_pressure_kpa: [1000.0, 20000.0]   # kPa
-  motor_power_kw: [1000.0, 40000.0]         # kW
-  feed_tph: [100.0, 10000.0]                # t/h
+  bearing_pressure_kpa: [500.0, 25000.0]    # kPa
+  motor_power_kw: [10.0, 50000.0]           # kW
+  feed_tph: [0.5, 15000.0]                  # t/h
   solids_pct: [30.0, 95.0]                  # %
-  speed_rpm: [2.0, 20.0]                    # rpm
-  feed_sp_tph: [100.0, 10000.0]             # t/h
+  speed_rpm: [2.0, 45.0]                    # rpm (60-85 % of the critical 42.3/sqrt(D m) rpm)
+  feed_sp_tph: [0.5, 15000.0]               # t/h
   solids_sp_pct: [30.0, 95.0]               # %
-  speed_sp_rpm: [2.0, 20.0]                 # rpm
-  bp_limit_kpa: [1000.0, 20000.0]           # kPa
-  power_limit_kw: [1000.0, 40000.0]         # kW
+  speed_sp_rpm: [2.0, 45.0]                 # rpm
+  bp_limit_kpa: [500.0, 25000.0]            # kPa
+  power_limit_kw: [10.0, 50000.0]           # kW
+  specific_energy_kwh_t: [1.0, 100.0]       # kWh/t, median motor_power_kw / median feed_tph
+
+# ---- outliers: valid ranges of the values (schema units) -----------------------------------------
+# null = off. A mapping {column: [low, high]} (either bound may be null) makes every value of that
+# column outside [low, high] NaN before anything else (counted per column as out_of_range_values in
+# summary.json); `sagtwin onboard` fills it from robust percentiles of the mill's own data.
+# Example: valid_ranges: {bearing_pressure_kpa: [2000.0, 4500.0], feed_tph: [0.0, null]}
+valid_ranges: null

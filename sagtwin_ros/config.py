@@ -21,7 +21,7 @@ from typing import Any
 
 import yaml
 
-from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.errors import SagtwinError, printable
 
 PACKAGE = "sagtwin_ros"
 
@@ -69,8 +69,10 @@ def load_yaml(path: str | os.PathLike[str]) -> dict[str, Any]:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise SagtwinError(f"{p}: malformed YAML{where}: {problem}") from None
+        problem = getattr(exc, "problem", None) or (str(exc).splitlines() or ["unreadable"])[0]
+        raise SagtwinError(f"{p}: malformed YAML{where}: {printable(problem, 120)}") from None
+    except RecursionError:
+        raise SagtwinError(f"{p}: malformed YAML: nested too deeply") from None
     if data is None:
         return {}
     if not isinstance(data, Mapping):
@@ -89,8 +91,11 @@ def require(mapping: Mapping[str, Any], key: str, kind: type | tuple[type, ...],
         raise SagtwinError(f"{where}: missing key '{key}'")
     value = mapping[key]
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:
+            raise SagtwinError(f"{where}.{key}: number too large") from None
     if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
         want = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
-        raise SagtwinError(f"{where}.{key}: expected {want}, got {value!r}")
+        raise SagtwinError(f"{where}.{key}: expected {want}, got {printable(repr(value), 60)}")
     return value

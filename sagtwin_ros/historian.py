@@ -26,11 +26,13 @@ Reading (:func:`read_csv`)
 --------------------------
 A header row is required; row ``i`` (0-based) of the data is line ``i + 2`` of the file, and every
 error names the file and the line or the column. ``time`` may be ISO 8601 (``2026-01-01T00:00:05Z``,
-with or without fractional seconds, with ``Z``, a ``+HH:MM`` offset (converted to UTC) or no zone
-(taken as UTC), ``T`` or a space between date and time) or epoch seconds; the format is detected
-from the first row. Fields must not contain commas (double quotes are removed). CRLF line ends and
-a UTF-8 byte-order mark are accepted; trailing blank lines are ignored, a blank line inside the data
-is an error.
+``YYYY-MM-DD`` then optionally ``HH:MM``, ``:SS`` and up to 9 fraction digits, with ``Z``, a
+``+HH:MM`` / ``+HHMM`` offset (converted to UTC) or no zone (taken as UTC), ``T`` or a space
+between date and time; every date and time is validated, e.g. ``2026-02-30`` and ``24:00:00`` are
+errors) or epoch seconds; the format is detected from the first row. Fields must not contain
+commas (double quotes are removed). CRLF line ends and a UTF-8 byte-order mark are accepted;
+trailing blank lines are ignored, a blank line inside the data is an error. Text from the file
+shown in an error is escaped and shortened, so every message is one printable line.
 
 A *tag map* (:func:`load_tag_map`, ``--tags FILE``) maps a plant's own column names and units onto
 the schema: ``value = raw * scale + offset`` (see ``config/tags_example.yaml``). Unmapped schema
@@ -39,14 +41,15 @@ columns are looked up under their own names.
 Bad input raises :class:`~sagtwin_ros.errors.SagtwinError` with a one-line message: wrong field
 count or non-numeric text (line and column), missing required columns (named), an empty file,
 non-increasing or duplicate times (line and both times), an infinite value (line and column), a
-required column that is entirely missing, or a column whose median is off by a factor 1000 (or
-100 for a percentage given as a fraction) from its plausible range in ``config/prepare.yaml``.
+required column that is entirely missing, or a unit mistake (:func:`check_unit_scale`: a median off
+its plausible range in ``config/prepare.yaml`` by a factor 1000 or 100, a power / feed ratio 1000x
+off the specific energy of any SAG mill, a setpoint or limit 100x or 1000x off its measurement).
 Isolated NaN are normal sensor dropouts, not errors; :meth:`HistorianData.nan_counts` counts them.
 
 Missing optional columns are allowed:
 
-* no ``mill_running`` / ``expert_online``: ``sagtwin prepare`` skips that criterion and its
-  summary lists it under ``skipped_criteria``;
+* no ``mill_running``: ``sagtwin prepare`` derives the running state from the motor power; no
+  ``expert_online``: it skips that criterion and its summary lists it under ``skipped_criteria``;
 * no setpoints (``*_sp_*``): the prepared data sets have no setpoint columns; only the regulatory
   (state-space) model needs them;
 * no limits (``*_limit_*``): the prepared data sets have no limit columns.
@@ -68,7 +71,7 @@ from typing import Any
 
 import numpy as np
 
-from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.errors import SagtwinError, printable
 
 TIME = "time"
 CV_COLUMNS: tuple[str, ...] = ("bearing_pressure_kpa", "motor_power_kw")
@@ -172,12 +175,34 @@ def write_csv(
 # Reading
 # --------------------------------------------------------------------------------------------------
 
-#: The unit a column is probably in when its values are 1000x too small / 1000x too large.
-_UNIT_MISTAKES: dict[str, tuple[str, str]] = {
-    "kPa": ("MPa", "Pa"),
-    "kW": ("MW", "W"),
-    "t/h": ("kt/h", "kg/h"),
+#: Units a column may be in by mistake: ``(factor, unit)``, the median times ``factor`` being the
+#: value in the schema unit (a pressure in bar reads 100x too small in kPa).
+_UNIT_MISTAKES: dict[str, tuple[tuple[float, str], ...]] = {
+    "kPa": ((1000.0, "MPa"), (100.0, "bar"), (0.001, "Pa")),
+    "kW": ((1000.0, "MW"), (0.001, "W")),
+    "t/h": ((1000.0, "kt/h"), (0.001, "kg/h")),
+    "%": ((100.0, "a fraction"),),
 }
+
+#: Name of the derived quantity ``motor_power_kw / feed_tph`` (specific energy, kWh/t) in a
+#: ``plausible_ranges`` mapping: scale-free, so a power in MW or a feed in kg/h shows on any mill.
+SPECIFIC_ENERGY = "specific_energy_kwh_t"
+
+#: Setpoint and limit columns and the measured column each must share a unit with.
+PAIRED_COLUMNS: dict[str, str] = {
+    "feed_sp_tph": "feed_tph",
+    "solids_sp_pct": "solids_pct",
+    "speed_sp_rpm": "speed_rpm",
+    "bp_limit_kpa": "bearing_pressure_kpa",
+    "power_limit_kw": "motor_power_kw",
+}
+
+#: A setpoint or limit median within this factor of its measured column's median is in its unit.
+_PAIR_RATIO = (0.5, 2.0)
+
+#: Mill speed given as % of critical (instead of rpm) reads in this band; as a fraction, in the next.
+_PCT_CRITICAL = (50.0, 100.0)
+_FRACTION_CRITICAL = (0.5, 1.0)
 
 #: Longest time field accepted, characters.
 _MAX_TIME_CHARS = 64
@@ -259,10 +284,14 @@ class HistorianData:
 def _number(value: Any, where: str) -> float:
     """Return ``value`` as a finite float, or raise a one-line error naming ``where``."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise SagtwinError(f"{where}: expected a number, got {value!r}")
-    if not math.isfinite(value):
+        raise SagtwinError(f"{where}: expected a number, got {_shown(value)}")
+    try:
+        out = float(value)
+    except OverflowError:
+        raise SagtwinError(f"{where}: number too large") from None
+    if not math.isfinite(out):
         raise SagtwinError(f"{where}: expected a finite number, got {value!r}")
-    return float(value)
+    return out
 
 
 def tag_map_from_mapping(data: Mapping[str, Any], source: str = "<tag map>") -> TagMap:
@@ -275,21 +304,19 @@ def tag_map_from_mapping(data: Mapping[str, Any], source: str = "<tag map>") -> 
         raise SagtwinError(
             f"{source}: expected a mapping with 'time' and 'columns', got {type(data).__name__}"
         )
-    unknown = sorted(set(data) - {"time", "columns"})
+    unknown = set(data) - {"time", "columns"}
     if unknown:
-        raise SagtwinError(
-            f"{source}: unknown top-level key(s) {', '.join(map(str, unknown))}; expected time, columns"
-        )
+        raise SagtwinError(f"{source}: unknown top-level key(s) {_keys(unknown)}; expected time, columns")
     time_column = TIME
     if data.get("time") is not None:
         entry = data["time"]
         if not isinstance(entry, Mapping):
             raise SagtwinError(
-                f"{source}: time: expected a mapping like {{column: Timestamp}}, got {entry!r}"
+                f"{source}: time: expected a mapping like {{column: Timestamp}}, got {_shown(entry)}"
             )
-        extra = sorted(set(entry) - {"column"})
+        extra = set(entry) - {"column"}
         if extra:
-            raise SagtwinError(f"{source}: time: unknown key(s) {', '.join(map(str, extra))}; only 'column'")
+            raise SagtwinError(f"{source}: time: unknown key(s) {_keys(extra)}; only 'column'")
         time_column = _column_name(entry, f"{source}: time")
     columns: dict[str, ColumnMap] = {}
     raw_columns = data.get("columns")
@@ -299,20 +326,18 @@ def tag_map_from_mapping(data: Mapping[str, Any], source: str = "<tag map>") -> 
         raise SagtwinError(f"{source}: columns: expected a mapping of schema column -> {{column, scale}}")
     known = [c for c in ALL_COLUMNS if c != TIME]
     for name, entry in raw_columns.items():
-        where = f"{source}: columns.{name}"
+        where = f"{source}: columns.{printable(name, 40)}"
         if name not in known:
             if name == TIME:
                 raise SagtwinError(f"{where}: map the time column under the top-level 'time' key")
             raise SagtwinError(f"{where}: unknown schema column; known: {', '.join(known)}")
         if not isinstance(entry, Mapping):
             raise SagtwinError(
-                f"{where}: expected a mapping like {{column: NAME, scale: 1.0}}, got {entry!r}"
+                f"{where}: expected a mapping like {{column: NAME, scale: 1.0}}, got {_shown(entry)}"
             )
-        extra = sorted(set(entry) - {"column", "scale", "offset"})
+        extra = set(entry) - {"column", "scale", "offset"}
         if extra:
-            raise SagtwinError(
-                f"{where}: unknown key(s) {', '.join(map(str, extra))}; expected column, scale, offset"
-            )
+            raise SagtwinError(f"{where}: unknown key(s) {_keys(extra)}; expected column, scale, offset")
         scale = _number(entry.get("scale", 1.0), f"{where}.scale")
         if scale == 0.0:
             raise SagtwinError(f"{where}.scale: must not be zero")
@@ -326,7 +351,7 @@ def _column_name(entry: Mapping[str, Any], where: str) -> str:
         raise SagtwinError(f"{where}: missing key 'column' (the plant's column name)")
     name = entry["column"]
     if isinstance(name, bool) or not isinstance(name, (str, int)) or not str(name).strip():
-        raise SagtwinError(f"{where}.column: expected a column name, got {name!r}")
+        raise SagtwinError(f"{where}.column: expected a column name, got {_shown(name)}")
     return str(name).strip()
 
 
@@ -347,11 +372,11 @@ def load_tag_map(tags: str | os.PathLike[str] | Mapping[str, Any] | TagMap | Non
 
 
 def default_ranges() -> dict[str, tuple[float, float]]:
-    """Plausible ``(low, high)`` range of each column's median, from ``config/prepare.yaml``."""
-    from sagtwin_ros.config import load_config
+    """Plausible ``(low, high)`` range of each column's median (and of the specific energy,
+    :data:`SPECIFIC_ENERGY`), from ``plausible_ranges`` of the default ``config/prepare.yaml``."""
+    from sagtwin_ros.prepare import load_prepare_config
 
-    data = load_config("prepare.yaml").get("plausible_ranges") or {}
-    return {str(k): (float(v[0]), float(v[1])) for k, v in dict(data).items()}
+    return {k: (v[0], v[1]) for k, v in load_prepare_config()["plausible_ranges"].items()}
 
 
 def read_csv(
@@ -385,7 +410,7 @@ def read_csv(
     arr = np.frombuffer(raw, dtype=np.uint8, offset=hdr_end + 1)
     bounds = _FieldBounds(arr, len(names), src)
     n = bounds.n_rows
-    time_raw = tagmap.time_column
+    time_raw = printable(tagmap.time_column, 40)  # for messages
     tj = index[TIME]
 
     # ---- time: ISO 8601 or epoch seconds, detected from the first row
@@ -409,13 +434,15 @@ def read_csv(
         if bad.size:
             i = int(bad[0])
             raise SagtwinError(
-                f"{src}: line {i + 2}, column '{time_raw}': bad epoch time {_field_text(arr, ts, te, i)!r}"
+                f"{src}: line {i + 2}, column '{time_raw}': bad epoch time "
+                f"{_shown(_field_text(arr, ts, te, i))}"
             )
         bad = np.flatnonzero((epoch < 0) | (epoch > 1e10))
         if bad.size:  # after 2286: milliseconds or microseconds, not seconds
             i = int(bad[0])
             raise SagtwinError(
-                f"{src}: line {i + 2}, column '{time_raw}': epoch time {_field_text(arr, ts, te, i)} is not "
+                f"{src}: line {i + 2}, column '{time_raw}': epoch time "
+                f"{printable(_field_text(arr, ts, te, i), 40)} is not "
                 "in seconds since 1970 (milliseconds?); convert it to seconds or ISO 8601"
             )
     else:
@@ -450,7 +477,7 @@ def read_csv(
     bad = np.flatnonzero(~(steps > 0))
     if bad.size:
         i = int(bad[0]) + 1
-        now, before = _field_text(arr, ts, te, i), _field_text(arr, ts, te, i - 1)
+        now, before = (printable(_field_text(arr, ts, te, k), 40) for k in (i, i - 1))
         if steps[i - 1] == 0:
             raise SagtwinError(
                 f"{src}: line {i + 2}: duplicate timestamp {now} (same as line {i + 1}, {before})"
@@ -468,45 +495,109 @@ def read_csv(
 def check_unit_scale(data: HistorianData, ranges: Mapping[str, tuple[float, float]]) -> list[str]:
     """Raise :class:`SagtwinError` when a column looks like it is in the wrong unit.
 
-    For each column of ``ranges`` (schema name -> plausible ``(low, high)`` of the median, schema
-    units) the median of its finite non-zero values (zeros are a stopped mill) is compared with the
-    range; if it is outside but ``median * 1000`` or ``median / 1000`` (for ``%`` columns
-    ``median * 100``, a fraction) is inside, the unit is wrong. Other out-of-range medians are
-    returned as one-line warnings.
+    ``ranges`` maps columns (schema names) to the plausible ``(low, high)`` of their median in
+    schema units, and may hold :data:`SPECIFIC_ENERGY`, the plausible range of
+    ``median(motor_power_kw) / median(feed_tph)`` in kWh/t. The medians are over the finite
+    non-zero values (zeros are a stopped mill). Checks, in order:
+
+    * a column's median outside its range that its value in a likely wrong unit (x1000 MPa/MW/kt/h,
+      x100 bar or a fraction, /1000 Pa/W/kg/h; for speed, % or a fraction of critical speed) puts
+      inside: an error naming the column and the unit it looks like;
+    * the specific energy 1000x outside its range (a power in MW or W, a feed in kg/h or kt/h,
+      whatever the mill's size): an error;
+    * a setpoint or limit column (:data:`PAIRED_COLUMNS`) whose median is about 100 or 1000 times
+      its measured column's: an error.
+
+    Other out-of-range medians and ratios are returned as one-line warnings.
     """
     notes: list[str] = []
-    for name, (low, high) in ranges.items():
-        x = data.columns.get(name)
-        if x is None:
+    med: dict[str, float] = {}
+    for name, x in data.columns.items():
+        if name in FLAG_COLUMNS:
             continue
         if len(x) > 400_000:  # a systematic subsample is plenty for a unit check
             x = x[:: len(x) // 200_000]
         x = x[np.isfinite(x) & (x != 0)]
-        if x.size == 0:
+        if x.size:
+            med[name] = float(np.median(x))
+    src = data.source
+
+    def label(name: str) -> str:
+        return _label(name, data.raw_names)
+
+    for name, (low, high) in ranges.items():
+        if name == SPECIFIC_ENERGY or name not in med:
             continue
-        med = float(np.median(x))
-        if low <= med <= high:
+        m = med[name]
+        if low <= m <= high:
             continue
         unit = UNITS.get(name, "")
-        small, large = _UNIT_MISTAKES.get(unit, ("values 1000x too small", "values 1000x too large"))
-        if unit == "%":
-            guess = "a fraction" if low <= med * 100 <= high else None
-        elif low <= med * 1000 <= high:
-            guess = small
-        elif low <= med / 1000 <= high:
-            guess = large
-        else:
-            guess = None
-        if guess is not None:
+        guesses = [what for factor, what in _UNIT_MISTAKES.get(unit, ()) if low <= m * factor <= high]
+        remedy = "map it with a tag map scale"
+        if unit == "rpm":
+            if _PCT_CRITICAL[0] <= m <= _PCT_CRITICAL[1]:
+                guesses = ["% of critical speed"]
+            elif _FRACTION_CRITICAL[0] <= m <= _FRACTION_CRITICAL[1]:
+                guesses = ["a fraction of critical speed"]
+            remedy = (
+                "map it with a tag map scale N_c/100 for % (N_c for a fraction), "
+                "N_c = 42.3/sqrt(D) rpm, D the mill's inside diameter in m"
+            )
+        if guesses:
             raise SagtwinError(
-                f"{data.source}: column {_label(name, data.raw_names)} median {med:.4g} looks like {guess}, "
-                f"expected {unit} ({low:g}-{high:g}); map it with a tag map scale"
+                f"{src}: column {label(name)} median {_num(m)} looks like {' or '.join(guesses)}, "
+                f"expected {unit} ({low:g}-{high:g}); {remedy}"
             )
         notes.append(
-            f"column {_label(name, data.raw_names)} median {med:.4g} is outside its plausible range "
-            f"{low:g}-{high:g} {unit}"
+            f"column {label(name)} median {_num(m)} is outside its plausible range {low:g}-{high:g} {unit}"
         )
+
+    if SPECIFIC_ENERGY in ranges and "motor_power_kw" in med and "feed_tph" in med:
+        low, high = ranges[SPECIFIC_ENERGY]
+        p, f = med["motor_power_kw"], med["feed_tph"]
+        e = p / f
+        if not low <= e <= high:
+            what = (
+                f"{label('motor_power_kw')} / {label('feed_tph')} = {e:.3g} kWh/t "
+                f"(medians {_num(p)} kW, {_num(f)} t/h)"
+            )
+            if low <= e * 1000 <= high:
+                raise SagtwinError(
+                    f"{src}: {what} is 1000x below the {low:g}-{high:g} kWh/t of a SAG mill: motor_power_kw "
+                    "looks like MW (or feed_tph like kg/h); map it with a tag map scale"
+                )
+            if low <= e / 1000 <= high:
+                raise SagtwinError(
+                    f"{src}: {what} is 1000x above the {low:g}-{high:g} kWh/t of a SAG mill: motor_power_kw "
+                    "looks like W (or feed_tph like kt/h); map it with a tag map scale"
+                )
+            notes.append(f"{what} is outside the plausible {low:g}-{high:g} kWh/t")
+
+    lo, hi = _PAIR_RATIO
+    for name, pv in PAIRED_COLUMNS.items():
+        if name not in med or pv not in med or med[pv] <= 0 or med[name] <= 0:
+            continue
+        ratio = med[name] / med[pv]
+        if lo <= ratio <= hi:
+            continue
+        factor = next((k for k in (1000.0, 100.0, 0.01, 0.001) if lo <= ratio / k <= hi), None)
+        text = (
+            f"column {label(name)} median {_num(med[name])} is {ratio:.3g}x the median of {label(pv)} "
+            f"({_num(med[pv])} {UNITS[pv]})"
+        )
+        if factor is not None:
+            raise SagtwinError(
+                f"{src}: {text}: not in the same unit ({factor:g}x off); map it with a tag map scale"
+            )
+        notes.append(text)
     return notes
+
+
+def _num(value: float) -> str:
+    """A median for messages: 4 significant digits, whole numbers up to 10 million (40000, 0.72)."""
+    if 1e4 <= abs(value) < 1e7:
+        return f"{value:.0f}"
+    return f"{value:.4g}"
 
 
 # --------------------------------------------------------------------------------------------------
@@ -514,9 +605,19 @@ def check_unit_scale(data: HistorianData, ranges: Mapping[str, tuple[float, floa
 # --------------------------------------------------------------------------------------------------
 
 
+def _shown(value: object, limit: int = 60) -> str:
+    """``repr(value)`` for a one-line message, cut to ``limit`` characters."""
+    return printable(repr(value), limit)
+
+
+def _keys(keys: Any) -> str:
+    """Mapping keys of any type, sorted, for a one-line message."""
+    return ", ".join(printable(k, 40) for k in sorted(keys, key=str))
+
+
 def _label(name: str, raw_names: Mapping[str, str]) -> str:
     raw = raw_names.get(name, name)
-    return f"'{name}'" if raw == name else f"'{name}' (file column '{raw}')"
+    return f"'{name}'" if raw == name else f"'{name}' (file column '{printable(raw, 40)}')"
 
 
 def _read_bytes(path: Path) -> bytes:
@@ -569,7 +670,7 @@ def _header_index(names: list[str], tagmap: TagMap, src: str) -> dict[str, int]:
     """Return ``{schema name: field index}`` of the columns found in the header."""
     if names and (_is_number(names[0].encode()) or re.match(r"^\d{4}-\d{2}-\d{2}", names[0])):
         raise SagtwinError(
-            f"{src}: line 1 looks like data ({names[0]!r}); a header row with column names is required"
+            f"{src}: line 1 looks like data ({_shown(names[0])}); a header row with column names is required"
         )
     positions: dict[str, list[int]] = {}
     for i, name in enumerate(names):
@@ -584,15 +685,15 @@ def _header_index(names: list[str], tagmap: TagMap, src: str) -> dict[str, int]:
             required = schema in REQUIRED_COLUMNS or tagmap.is_explicit(schema)
             required = required or (schema == TIME and tagmap.time_column != TIME)
             if required:
-                missing.append(schema if rawname == schema else f"{schema} (as '{rawname}')")
+                missing.append(schema if rawname == schema else f"{schema} (as '{printable(rawname, 40)}')")
             continue
         if len(found) > 1:
-            raise SagtwinError(f"{src}: column '{rawname}' appears {len(found)} times in the header (line 1)")
+            raise SagtwinError(
+                f"{src}: column '{printable(rawname, 40)}' appears {len(found)} times in the header (line 1)"
+            )
         index[schema] = found[0]
     if missing:
-        have = ", ".join(n for n in names if n)
-        if len(have) > 160:
-            have = have[:157] + "..."
+        have = printable(", ".join(n for n in names if n), 160)
         what = "column" if len(missing) == 1 else "columns"
         hint = "" if tagmap.columns or tagmap.time_column != TIME else "; map plant names with --tags"
         raise SagtwinError(f"{src}: missing required {what} {', '.join(missing)} (header: {have}){hint}")
@@ -676,21 +777,29 @@ def _parse_numeric(
         except ValueError as exc:
             m = _LOADTXT_ERROR.search(str(exc))
             if m is None:
-                raise SagtwinError(f"{src}: malformed CSV: {str(exc).splitlines()[0]}") from None
+                first_line = (str(exc).splitlines() or [type(exc).__name__])[0]
+                raise SagtwinError(f"{src}: malformed CSV: {printable(first_line, 120)}") from None
             text, row, col = m.group(1).strip("'\""), int(m.group(2)), int(m.group(3))
             if attempt == 0 and not text.strip():
                 # whitespace-only fields are blanks too; slow path only when they occur
                 filled = re.sub(rb"(?<=[,\n])[ \t]+(?=[,\n])", b"nan", filled)
                 continue
             name = names[col - 1] if 0 < col <= len(names) else f"#{col}"
-            raise SagtwinError(f"{src}: line {row + 2}, column '{name}': not a number: {text!r}") from None
+            raise SagtwinError(
+                f"{src}: line {row + 2}, column '{printable(name, 40)}': not a number: {_shown(text)}"
+            ) from None
     if table.shape[0] != n:  # cannot happen after the field-count check; guard anyway
         raise SagtwinError(f"{src}: malformed CSV: parsed {table.shape[0]} rows, expected {n}")
     return table
 
 
 def _parse_iso(arr: np.ndarray, ts: np.ndarray, lens: np.ndarray, src: str, column: str) -> np.ndarray:
-    """Parse ISO 8601 time fields (vectorised with datetime64) into float64 epoch seconds UTC."""
+    """Parse ISO 8601 time fields into float64 epoch seconds UTC (vectorised, see :func:`iso_epoch_us`).
+
+    ``arr`` holds the data bytes, ``ts`` and ``lens`` the start and length of each row's time field.
+    Zones (``Z``, ``+HH:MM``, ``-HHMM``) and surrounding blanks are removed here; errors name the
+    first bad line and show the field as written.
+    """
     n = len(ts)
     width = int(lens.max())
     if width > _MAX_TIME_CHARS:
@@ -698,14 +807,27 @@ def _parse_iso(arr: np.ndarray, ts: np.ndarray, lens: np.ndarray, src: str, colu
         raise SagtwinError(
             f"{src}: line {i + 2}, column '{column}': time field too long ({int(lens[i])} chars)"
         )
+    te = ts + lens
+
+    def fail(i: int, problem: str | None = None) -> SagtwinError:
+        text = printable(_field_text(arr, ts, te, i), 40)
+        why = f": {problem}" if problem else ""
+        return SagtwinError(
+            f"{src}: line {i + 2}, column '{column}': cannot parse time '{text}'{why} "
+            "(expected ISO 8601 UTC like 2026-01-01T00:00:05Z, or epoch seconds as in the first row)"
+        )
+
+    lens = lens.astype(np.int64)
+    if (lens == width).all() and width in (19, 20) and (width == 19 or (arr[ts + 19] == ord("Z")).all()):
+        # fast path: every field is YYYY-MM-DDTHH:MM:SS[Z] (what write_csv writes), read in place
+        us, bad = iso_epoch_us(arr, ts, np.full(n, 19, dtype=np.int64))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise fail(i, _iso_problem(bytes(arr[ts[i] : ts[i] + 19])))
+        return us.astype(np.float64) / 1e6
     # gather each field into a fixed-width byte matrix (zero-copy windows, then one fancy index)
     padded = arr if int(ts.max()) + width <= len(arr) else np.concatenate([arr, np.zeros(width, np.uint8)])
     b = np.lib.stride_tricks.sliding_window_view(padded, width)[ts].copy()
-    lens = lens.astype(np.int64)
-    if (lens == width).all() and width in (19, 20) and (width == 19 or (b[:, 19] == ord("Z")).all()):
-        # fast path: every field is YYYY-MM-DDTHH:MM:SS[Z] (what write_csv writes)
-        core = np.ascontiguousarray(b[:, :19]).view("S19").ravel()
-        return _to_datetime(core, src, column).astype(np.int64).astype(np.float64) / 1e6
     rows = np.arange(n)
     if not (lens == width).all():
         b[np.arange(width)[None, :] >= lens[:, None]] = 0
@@ -738,44 +860,146 @@ def _parse_iso(arr: np.ndarray, ts: np.ndarray, lens: np.ndarray, src: str, colu
             for d in (1, 2, 4 if colon else 3, 5 if colon else 4)
         ]
         if any(((d < 0) | (d > 9)).any() for d in dig):
-            bad = r[np.flatnonzero(np.any([(d < 0) | (d > 9) for d in dig], axis=0))[0]]
-            raise SagtwinError(f"{src}: line {int(bad) + 2}, column '{column}': bad UTC offset in time")
+            bad_row = r[np.flatnonzero(np.any([(d < 0) | (d > 9) for d in dig], axis=0))[0]]
+            raise SagtwinError(f"{src}: line {int(bad_row) + 2}, column '{column}': bad UTC offset in time")
         minutes = (dig[0] * 10 + dig[1]) * 60 + dig[2] * 10 + dig[3]
         offset_min[r] = np.where(b[r, p] == ord("-"), -minutes, minutes)
         for d in range(size):
             b[r, np.minimum(p + d, width - 1)] = 0
         lens[cand] = p
-    strings = b.view(f"S{width}").ravel()
-    stamps = _to_datetime(strings, src, column)
-    epoch = stamps.astype(np.int64).astype(np.float64) / 1e6 - offset_min * 60.0
-    return epoch
+    us, bad = iso_epoch_us(b.ravel(), np.arange(n, dtype=np.int64) * width, lens)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise fail(i, _iso_problem(bytes(b[i, : lens[i]])))
+    return us.astype(np.float64) / 1e6 - offset_min * 60.0
 
 
-def _to_datetime(strings: np.ndarray, src: str, column: str) -> np.ndarray:
-    """``strings`` (bytes array) -> datetime64[us]; errors name the first bad line."""
+#: Days in each month of a common year.
+_MONTH_DAYS = np.array([31, 28, 31, 30, 31, 30, 31, 31, 30, 31, 30, 31], dtype=np.int64)
 
-    def bad(i: int) -> SagtwinError:
-        text = _decode(bytes(strings[i]))
-        return SagtwinError(
-            f"{src}: line {i + 2}, column '{column}': cannot parse time {text!r} "
-            "(expected ISO 8601 UTC like 2026-01-01T00:00:05Z, or epoch seconds as in the first row)"
-        )
+#: Lengths of the ISO 8601 forms accepted (without zone): date; date + HH:MM; + :SS; + .f (1-9 digits).
+_ISO_LENGTHS = (10, 16, 19, *range(21, 30))
 
-    try:
-        stamps = strings.astype("datetime64[us]")
-    except ValueError:
-        chunk = 65536
-        for start in range(0, len(strings), chunk):
-            try:
-                strings[start : start + chunk].astype("datetime64[us]")
-            except ValueError:
-                for i in range(start, min(start + chunk, len(strings))):
-                    try:
-                        strings[i : i + 1].astype("datetime64[us]")
-                    except ValueError:
-                        raise bad(i) from None
-        raise SagtwinError(f"{src}: column '{column}': cannot parse the times") from None
-    nat = np.flatnonzero(np.isnat(stamps))
-    if nat.size:
-        raise bad(int(nat[0]))
-    return stamps
+
+def iso_epoch_us(buf: np.ndarray, starts: np.ndarray, lens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Convert ISO 8601 UTC times without zone to integer microseconds since 1970-01-01.
+
+    Field ``i`` is ``buf[starts[i] : starts[i] + lens[i]]`` (``buf`` a flat uint8 array). Accepted
+    forms: ``YYYY-MM-DD``, then optionally ``T`` (or ``t`` or a space) and ``HH:MM``, ``:SS`` and
+    ``.f`` with 1 to 9 fraction digits (truncated to whole microseconds). Every field is validated:
+    digits and separators in place, month 01-12, a day that exists in that month (leap years), hour
+    00-23, minute and second 00-59.
+
+    Integer arithmetic on the digits, vectorised: chunks of rows, one contiguous byte vector per
+    character position, the calendar (days in the month, days since 1970 as in H. Hinnant's
+    ``days_from_civil``) once per run of rows on the same date. numpy's datetime string parser is
+    not used (the pinned numpy crashes in it on a large array holding one invalid date). Returns
+    ``(microseconds int64, bad bool)``; the microseconds of bad rows are 0.
+    """
+    n = len(starts)
+    us = np.zeros(n, dtype=np.int64)
+    bad = np.ones(n, dtype=bool)
+    starts = np.asarray(starts, dtype=np.int64)
+    lens = np.asarray(lens, dtype=np.int64)
+    for first in range(0, n, _ISO_CHUNK):  # chunks stay in the CPU cache
+        last = min(first + _ISO_CHUNK, n)
+        ts, ln = starts[first:last], lens[first:last]
+        ok_len = np.isin(ln, _ISO_LENGTHS)
+        for length in np.unique(ln[ok_len]).tolist():
+            if (ln == length).all():
+                us[first:last], bad[first:last] = _iso_layout(buf, ts, length)
+                break
+            idx = np.flatnonzero(ln == length)
+            us[first + idx], bad[first + idx] = _iso_layout(buf, ts[idx], length)
+    return us, bad
+
+
+#: Rows converted at a time by :func:`iso_epoch_us`.
+_ISO_CHUNK = 1 << 15
+
+
+def _iso_layout(buf: np.ndarray, ts: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fields of ``length`` characters starting at ``buf[ts]`` -> (microseconds, bad)."""
+    m = len(ts)
+    wrong = np.zeros(m, dtype=bool)
+
+    def digit(i: int, top: int = 9) -> np.ndarray:
+        d = buf[ts + i] - np.uint8(48)  # uint8 wraps below "0"
+        wrong.__ior__(d > top)
+        return d
+
+    def pair(i: int, top: int = 9) -> np.ndarray:
+        return digit(i, top).astype(np.int16) * 10 + digit(i + 1)
+
+    def sep(i: int, *chars: int) -> None:
+        c = buf[ts + i]
+        ok = c == chars[0]
+        for other in chars[1:]:
+            ok |= c == other
+        wrong.__ior__(~ok)
+
+    year = (pair(0).astype(np.int32) * 100 + pair(2)).astype(np.int64)
+    month = pair(5, top=1).astype(np.int64)
+    day = pair(8, top=3).astype(np.int64)
+    sep(4, 45)  # "-"
+    sep(7, 45)
+    second_of_day = np.zeros(m, dtype=np.int32)
+    micro = np.zeros(m, dtype=np.int32)
+    if length >= 16:
+        sep(10, 84, 116, 32)  # "T", "t" or " "
+        sep(13, 58)  # ":"
+        hour = pair(11, top=2)
+        wrong |= hour > 23
+        second_of_day = hour.astype(np.int32) * 3600 + pair(14, top=5) * 60
+    if length >= 19:
+        sep(16, 58)
+        second_of_day += pair(17, top=5)
+    if length >= 21:
+        sep(19, 46)  # "."
+        for i in range(20, 26):
+            micro *= 10
+            if i < length:
+                micro += digit(i)
+        for i in range(26, length):
+            digit(i)  # validated, truncated to microseconds
+    # the calendar once per run of equal dates (a time series changes date once a day)
+    key = (year * 16 + month) * 32 + day
+    start = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+    ys, ms, ds = year[start], month[start], day[start]
+    leap = (ys % 4 == 0) & ((ys % 100 != 0) | (ys % 400 == 0))
+    last_day = _MONTH_DAYS[np.clip(ms - 1, 0, 11)] + ((ms == 2) & leap)
+    bad_date = (ms < 1) | (ms > 12) | (ds < 1) | (ds > last_day)
+    # days from the civil date (proleptic Gregorian), valid for every year 0000-9999
+    y = ys - (ms <= 2)
+    era = y // 400
+    yoe = y - era * 400
+    doy = (153 * (ms + np.where(ms > 2, -3, 9)) + 2) // 5 + ds - 1
+    days = era * 146097 + yoe * 365 + yoe // 4 - yoe // 100 + doy - 719468
+    counts = np.diff(np.append(start, m))
+    wrong |= np.repeat(bad_date, counts)
+    value = (np.repeat(days, counts) * 86400 + second_of_day) * 1_000_000 + micro
+    value[wrong] = 0
+    return value, wrong
+
+
+def _iso_problem(field: bytes) -> str | None:
+    """What is wrong with one ISO time (without zone), for the error message; None if unclear."""
+    text = _decode(field.rstrip(b"\x00"))
+    m = re.fullmatch(r"(\d{4})-(\d{2})-(\d{2})(?:[Tt ](\d{2}):(\d{2})(?::(\d{2})(?:\.\d{1,9})?)?)?", text)
+    if m is None:
+        return None
+    year, month, day = int(m.group(1)), int(m.group(2)), int(m.group(3))
+    hour, minute, second = (int(g) if g else 0 for g in m.group(4, 5, 6))
+    if not 1 <= month <= 12:
+        return f"month {month:02d} does not exist"
+    leap = year % 4 == 0 and (year % 100 != 0 or year % 400 == 0)
+    last = int(_MONTH_DAYS[month - 1]) + (month == 2 and leap)
+    if not 1 <= day <= last:
+        return f"day {day:02d} does not exist in {year:04d}-{month:02d} ({last} days)"
+    if hour > 23:
+        return f"hour {hour:02d} is out of range 00-23"
+    if minute > 59:
+        return f"minute {minute:02d} is out of range 00-59"
+    if second > 59:
+        return f"second {second:02d} is out of range 00-59"
+    return None

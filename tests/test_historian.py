@@ -305,34 +305,126 @@ def test_bad_time_text(tmp_path: Path) -> None:
     iso = [f"2026-03-02T00:00:{s:02d}Z,6000,18000,2200,72,9.5" for s in (0, 5, 10)]
     iso[2] = iso[2].replace("00:00:10Z", "00:0O:10Z")
     message = _error(_write(tmp_path / "h.csv", [HEADER, *iso]))
-    assert "line 4, column 'time': cannot parse time '2026-03-02T00:0O:10'" in message
+    assert "line 4, column 'time': cannot parse time '2026-03-02T00:0O:10Z'" in message
     lines = [HEADER, *_rows(3)]
     lines[2] = "," + lines[2].split(",", 1)[1]
     assert "line 3, column 'time': blank time" in _error(_write(tmp_path / "b.csv", lines))
 
 
-def test_units_off_by_1000(tmp_path: Path) -> None:
-    n = 50
-    cols = _columns(n)
-    cols["motor_power_kw"] = cols["motor_power_kw"] / 1000.0  # MW in a kW column
-    write_csv(tmp_path / "mw.csv", T0 + 5.0 * np.arange(n), cols)
+#: Medians of three mills (schema units): pilot (le Roux's 1/15 power), reference, 40-ft class.
+MILLS = {
+    "pilot": {"bearing_pressure_kpa": 2400.0, "motor_power_kw": 1200.0, "feed_tph": 65.0, "speed_rpm": 14.5},
+    "reference": {
+        "bearing_pressure_kpa": 6100.0,
+        "motor_power_kw": 19200.0,
+        "feed_tph": 2900.0,
+        "speed_rpm": 9.3,
+    },
+    "large": {
+        "bearing_pressure_kpa": 9500.0,
+        "motor_power_kw": 26000.0,
+        "feed_tph": 4200.0,
+        "speed_rpm": 8.6,
+    },
+}
+
+
+def _mill_columns(mill: str, n: int = 60, seed: int = 3) -> dict[str, np.ndarray]:
+    """Every schema column of ``mill`` around its medians (setpoints and limits in the same units)."""
+    rng = np.random.default_rng(seed)
+    level = MILLS[mill]
+    cols = {c: v * (1 + 0.01 * rng.standard_normal(n)) for c, v in level.items()}
+    cols["solids_pct"] = 72 + 0.5 * rng.standard_normal(n)
+    cols["feed_sp_tph"] = np.full(n, level["feed_tph"])
+    cols["solids_sp_pct"] = np.full(n, 72.0)
+    cols["speed_sp_rpm"] = np.full(n, level["speed_rpm"])
+    cols["expert_online"] = np.ones(n)
+    cols["mill_running"] = np.ones(n)
+    cols["bp_limit_kpa"] = np.full(n, 1.05 * level["bearing_pressure_kpa"])
+    cols["power_limit_kw"] = np.full(n, 1.05 * level["motor_power_kw"])
+    return cols
+
+
+@pytest.mark.parametrize("mill", sorted(MILLS))
+def test_right_units_any_mill_scale(tmp_path: Path, mill: str) -> None:
+    write_csv(tmp_path / "h.csv", T0 + 5.0 * np.arange(60), _mill_columns(mill))
+    data = read_csv(tmp_path / "h.csv")
+    assert data.warnings == []
+    assert data.columns["motor_power_kw"][0] == pytest.approx(MILLS[mill]["motor_power_kw"], rel=0.05)
+
+
+@pytest.mark.parametrize("mill", sorted(MILLS))
+@pytest.mark.parametrize(
+    ("column", "factor", "needles"),
+    [
+        ("motor_power_kw", 1e-3, ["'motor_power_kw'", "looks like MW"]),
+        ("motor_power_kw", 1e3, ["'motor_power_kw'", "looks like W"]),
+        ("feed_tph", 1e3, ["kg/h"]),
+        ("feed_tph", 1e-3, ["kt/h"]),
+        ("bearing_pressure_kpa", 1e-3, ["'bearing_pressure_kpa' median", "looks like MPa"]),
+        ("bearing_pressure_kpa", 1e-2, ["'bearing_pressure_kpa' median", "bar, expected kPa"]),
+        ("solids_pct", 1e-2, ["'solids_pct' median 0.72", "looks like a fraction, expected % (30-95)"]),
+        (
+            "speed_rpm",
+            "pct",
+            ["'speed_rpm' median 75", "looks like % of critical speed, expected rpm (2-45)"],
+        ),
+        ("speed_rpm", "fraction", ["'speed_rpm' median 0.75", "looks like a fraction of critical speed"]),
+        ("feed_sp_tph", 1e-3, ["'feed_sp_tph' median"]),
+        ("bp_limit_kpa", 1e-3, ["'bp_limit_kpa' median"]),
+    ],
+)
+def test_unit_mistakes_any_mill_scale(
+    tmp_path: Path, mill: str, column: str, factor: float | str, needles: list[str]
+) -> None:
+    cols = _mill_columns(mill)
+    if factor in ("pct", "fraction"):  # of critical speed (N_c = 42.3 / sqrt(D)): 75 % whatever the size
+        cols[column] = np.full(60, 75.0 if factor == "pct" else 0.75)
+    else:
+        cols[column] = cols[column] * factor
+    write_csv(tmp_path / "h.csv", T0 + 5.0 * np.arange(60), cols)
+    message = _error(tmp_path / "h.csv")
+    for needle in needles:
+        assert needle in message
+    assert "tag map scale" in message
+    assert read_csv(tmp_path / "h.csv", check_units=False).n_rows == 60
+
+
+def test_scale_free_checks(tmp_path: Path) -> None:
+    """The specific energy and the setpoint / measurement ratio catch what no range can: a
+    reference mill's power in MW lies inside the generic kW range of a pilot mill."""
+    cols = _mill_columns("reference")
+    cols["motor_power_kw"] = cols["motor_power_kw"] / 1000.0  # 19.2 "kW": a plausible pilot power
+    cols["power_limit_kw"] = cols["power_limit_kw"] / 1000.0
+    write_csv(tmp_path / "mw.csv", T0 + 5.0 * np.arange(60), cols)
     message = _error(tmp_path / "mw.csv")
-    assert "column 'motor_power_kw' median 18" in message
-    assert "looks like MW, expected kW (1000-40000); map it with a tag map scale" in message
+    assert "'motor_power_kw' / 'feed_tph' = 0.00661 kWh/t (medians 19.2" in message
+    assert "1000x below the 1-100 kWh/t of a SAG mill: motor_power_kw looks like MW" in message
+    cols = _mill_columns("reference")
+    cols["feed_sp_tph"] = cols["feed_sp_tph"] / 1000.0  # kt/h: 2.9 t/h is a plausible pilot feed
+    write_csv(tmp_path / "kt.csv", T0 + 5.0 * np.arange(60), cols)
+    message = _error(tmp_path / "kt.csv")
+    assert "column 'feed_sp_tph' median 2.9 is 0.000999x the median of 'feed_tph' (2903 t/h)" in message
+    assert "not in the same unit (0.001x off)" in message
 
-    cols = _columns(n)
-    cols["solids_pct"] = cols["solids_pct"] / 100.0  # a fraction
-    write_csv(tmp_path / "frac.csv", T0 + 5.0 * np.arange(n), cols)
-    message = _error(tmp_path / "frac.csv")
-    assert "column 'solids_pct' median 0.72" in message
-    assert "looks like a fraction, expected % (30-95)" in message
 
-    cols = _columns(n)
-    cols["speed_rpm"] = cols["speed_rpm"] / 0.1242  # % of critical speed: implausible, not x1000
-    write_csv(tmp_path / "pct.csv", T0 + 5.0 * np.arange(n), cols)
-    data = read_csv(tmp_path / "pct.csv")
-    assert len(data.warnings) == 1 and "speed_rpm" in data.warnings[0]
-    assert read_csv(tmp_path / "mw.csv", check_units=False).columns["motor_power_kw"][0] < 100
+def test_out_of_range_is_a_warning(tmp_path: Path) -> None:
+    cols = _mill_columns("reference")
+    cols["bearing_pressure_kpa"] = cols["bearing_pressure_kpa"] / 6.894757  # psi: not a x1000 mistake
+    write_csv(tmp_path / "psi.csv", T0 + 5.0 * np.arange(60), cols)
+    data = read_csv(tmp_path / "psi.csv")
+    assert len(data.warnings) == 1, data.warnings  # 884 kPa is plausible; its limit is not 7x it
+    assert (
+        "column 'bp_limit_kpa' median 6405 is 7.25x the median of 'bearing_pressure_kpa'" in data.warnings[0]
+    )
+    cols["bearing_pressure_kpa"] = np.full(60, 40000.0)  # outside, and no likely unit mistake
+    cols["bp_limit_kpa"] = np.full(60, 42000.0)
+    write_csv(tmp_path / "low.csv", T0 + 5.0 * np.arange(60), cols)
+    data = read_csv(tmp_path / "low.csv")
+    assert data.warnings == [
+        "column 'bearing_pressure_kpa' median 40000 is outside its plausible range 500-25000 kPa",
+        "column 'bp_limit_kpa' median 42000 is outside its plausible range 500-25000 kPa",
+    ]
 
 
 def test_missing_file(tmp_path: Path) -> None:

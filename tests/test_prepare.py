@@ -13,11 +13,13 @@ from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS, read_csv, write_csv
 from sagtwin_ros.prepare import (
     DROP_REASONS,
+    dataset_status,
     detect_period,
     hampel,
     load_prepare_config,
     make_windows,
     nanmedian_rows,
+    require_dataset,
     run_prepare,
     stuck_mask,
 )
@@ -157,7 +159,7 @@ def test_segments_gaps_bridging_and_medians(tmp_path: Path) -> None:
     assert summary["segment_count"] == 3
     assert summary["segment_lengths"] == [170, 160, 120]
     assert summary["bridged_instants"] == 2
-    assert summary["dropped_rows"] == dict(zip(DROP_REASONS, [0, 0, 0, 60, 1, 0], strict=True))
+    assert summary["dropped_rows"] == dict(zip(DROP_REASONS, [0, 0, 0, 60, 0, 0, 1, 0], strict=True))
     assert summary["windows"] == {
         "spanned": 480,
         "valid": 448,
@@ -200,7 +202,9 @@ def test_gap_just_longer_than_bridge_splits(tmp_path: Path) -> None:
     config = _config(tmp_path, max_bridged_gap_s=90.0)
     with pytest.raises(SagtwinError, match=r"only one segment \(240 instants\) after filtering, need two"):
         run_prepare(tmp_path / "history.csv", tmp_path / "out2", config_path=config, progress=False)
-    assert not (tmp_path / "out2").exists()
+    assert sorted(p.name for p in (tmp_path / "out2").iterdir()) == ["summary.json"]
+    failed = json.loads((tmp_path / "out2" / "summary.json").read_text())
+    assert failed["status"] == "failed" and failed["segment_lengths"] == [240]
 
 
 def test_drop_counts_and_stuck(tmp_path: Path) -> None:
@@ -222,16 +226,27 @@ def test_drop_counts_and_stuck(tmp_path: Path) -> None:
     fields[lines[0].split(",").index("mill_running")] = ""
     lines[1001] = ",".join(fields)
     (tmp_path / "history.csv").write_text("\n".join(lines) + "\n")
-    config = _config(tmp_path)
+    # the absolute minimums of old configs, and no stop margins (their own test)
+    config = _config(
+        tmp_path, feed_min_tph=1500.0, solids_min_pct=65.0, stop_margin_before_s=0.0, stop_margin_after_s=0.0
+    )
     summary = run_prepare(tmp_path / "history.csv", tmp_path / "out", config_path=config, progress=False)
     assert summary["dropped_rows"] == {
         "mill_stopped": 121,
         "feed_below_min": 36,
         "solids_below_min": 7,
         "expert_offline": 11,
+        "stop_transient": 0,
+        "out_of_range": 0,
         "nan": 2,
         "stuck": 54,
     }
+    assert summary["thresholds"]["feed_min_tph"] == {
+        "value": 1500.0,
+        "source": "feed_min_tph",
+        "rule": "absolute feed_min_tph 1,500 t/h",
+    }
+    assert summary["stops"]["count"] == 1 and summary["stops"]["list"][0]["minutes"] == 10.0
     assert summary["stuck_values"] == {
         "bearing_pressure_kpa": 30,
         "motor_power_kw": 24,
@@ -292,8 +307,10 @@ def test_missing_optional_columns(tmp_path: Path) -> None:
     cols = {c: cols[c] for c in (*CV_COLUMNS, *MV_COLUMNS)}
     t, cols = _drop(t, cols, 600, 720)  # 10-min gap -> 2 segments
     summary = _run(tmp_path, t, cols)
-    assert summary["skipped_criteria"] == ["mill_running", "expert_online"]
-    assert "skipped criteria (column absent): mill_running, expert_online" in summary["text"]
+    assert summary["skipped_criteria"] == ["expert_online"]  # running follows the motor power
+    assert summary["running_rule"]["source"] == "motor_power_kw"
+    assert summary["running_rule"]["running_rows"] == 1320
+    assert "skipped criteria (column absent): expert_online" in summary["text"]
     assert summary["segment_lengths"] == [120, 100]
     header = (tmp_path / "out" / "train.csv").read_text().splitlines()[0]
     assert header == "time,bearing_pressure_kpa,motor_power_kw,feed_tph,solids_pct,speed_rpm"
@@ -310,7 +327,7 @@ def test_summary_json_and_outputs(tmp_path: Path) -> None:
     summary = _run(tmp_path, t, cols)
 
     files = sorted(p.name for p in (tmp_path / "out").iterdir())
-    assert files == ["summary.json", "test.csv", "train.csv"]
+    assert files == ["summary.json", "test.csv", "test_raw.csv", "train.csv", "train_raw.csv"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["history.csv", "out", "prepare_test.yaml"]
     saved = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert saved == json.loads(json.dumps(summary))
@@ -333,7 +350,8 @@ def test_summary_json_and_outputs(tmp_path: Path) -> None:
     assert saved["input_rows"] == 1440
     assert saved["segment_lengths"] == sorted(saved["segment_lengths"], reverse=True) == [120, 110]
     assert saved["config"] == load_prepare_config(tmp_path / "prepare_test.yaml")
-    assert saved["config"]["feed_min_tph"] == 1500.0 and saved["config"]["solids_min_pct"] == 65.0
+    assert saved["status"] == "ok"
+    assert saved["config"]["feed_min_tph"] is None and saved["config"]["feed_min_fraction"] == 0.5
     assert saved["train"]["start"] == "2026-03-02T00:00:00Z" and saved["train"]["file"] == "train.csv"
 
     for name, n in (("train", 120), ("test", 110)):
@@ -347,8 +365,30 @@ def test_summary_json_and_outputs(tmp_path: Path) -> None:
 def test_nothing_left(tmp_path: Path) -> None:
     t, cols = _history(1.0)
     cols["solids_pct"][:] = 60.0
+    write_csv(tmp_path / "history.csv", t, cols)
+    (tmp_path / "out").mkdir()  # a previous output: replaced by the failed summary
+    (tmp_path / "out" / "summary.json").write_text('{"status": "ok"}')
+    (tmp_path / "out" / "train.csv").write_text("old\n")
+    config = _config(tmp_path, solids_min_pct=65.0)
     with pytest.raises(SagtwinError) as info:
-        _run(tmp_path, t, cols)
+        run_prepare(tmp_path / "history.csv", tmp_path / "out", config_path=config, progress=False)
     message = str(info.value)
     assert "nothing left after filtering" in message and "solids_below_min 720" in message
-    assert not (tmp_path / "out").exists()
+    assert (
+        "solids_below_min dropped 100 % of rows (720 of 720): solids_min_pct 65 % vs the running solids_pct "
+        "60 %; lower solids_min_pct or use solids_min_fraction (solids_min_pct: null) in prepare.yaml"
+    ) in message
+    assert message.endswith(f"; see {tmp_path / 'out' / 'summary.json'}")
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["summary.json"]
+    failed = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert failed["status"] == "failed" and failed["reason"] in message
+    assert (
+        failed["dropped_rows"]["solids_below_min"] == 720 and failed["operating_point"]["solids_pct"] == 60.0
+    )
+    assert dataset_status(tmp_path / "out") == (
+        False,
+        f"{tmp_path / 'out'}: 'sagtwin prepare' failed: {failed['reason']} "
+        f"(see {tmp_path / 'out' / 'summary.json'})",
+    )
+    with pytest.raises(SagtwinError, match="'sagtwin prepare' failed: .*nothing left after filtering"):
+        require_dataset(tmp_path / "out")

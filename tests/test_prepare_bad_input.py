@@ -7,6 +7,7 @@ existing one untouched).
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -125,9 +126,15 @@ def _case_bad_time(lines: list[str]) -> list[str]:
         ),
         (_case_duplicate, ["line 21: duplicate timestamp 2026-03-02T00:01:30Z (same as line 20"]),
         (_case_inf, ["line 16, column 'motor_power_kw': infinite value"]),
-        (_case_mw, ["column 'motor_power_kw' median 18", "looks like MW, expected kW"]),
+        (_case_mw, ["'motor_power_kw' / 'feed_tph' = 0.00818 kWh/t", "motor_power_kw looks like MW"]),
         (_case_empty, ["empty file"]),
-        (_case_bad_time, ["line 6, column 'time': cannot parse time '2026-03-02T25:00:00'"]),
+        (
+            _case_bad_time,
+            [
+                "line 6, column 'time': cannot parse time '2026-03-02T25:00:00Z': "
+                "hour 25 is out of range 00-23"
+            ],
+        ),
     ],
     ids=lambda v: v.__name__.removeprefix("_case_") if callable(v) else None,
 )
@@ -161,11 +168,28 @@ def test_out_not_a_prepare_output(tmp_path: Path) -> None:
     assert (tmp_path / "out" / "notes.txt").read_text() == "mine\n"
 
 
+def _assert_failed_summary(out: Path, message: str) -> dict:
+    """``out`` holds only summary.json, with status failed and the error line's reason."""
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed"
+    assert message == f"sagtwin: error: {summary['reason']}; see {out / 'summary.json'}"
+    return summary
+
+
 def test_nothing_left_after_filtering(tmp_path: Path) -> None:
     lines = [line.replace(",1,1", ",0,1") for line in _good_lines(120)]  # expert always offline
     proc = _prepare(tmp_path, _write(tmp_path / "history.csv", lines))
-    _assert_one_line_error(proc, "nothing left after filtering", "expert_offline 120", "mill_stopped 0")
-    assert not (tmp_path / "out").exists()
+    message = _assert_one_line_error(
+        proc,
+        "nothing left after filtering",
+        "expert_offline dropped 100 % of rows (120 of 120): expert_online is not 1 there (0 or blank); "
+        "if the plant has no expert system, leave expert_online out of the tag map",
+        "expert_offline 120",
+        "mill_stopped 0",
+    )
+    summary = _assert_failed_summary(tmp_path / "out", message)
+    assert summary["dropped_rows"]["expert_offline"] == 120 and summary["windows"]["valid"] == 0
 
 
 def test_only_one_segment(tmp_path: Path) -> None:
@@ -180,8 +204,11 @@ def test_only_one_segment(tmp_path: Path) -> None:
     }
     write_csv(tmp_path / "history.csv", T0 + 5.0 * np.arange(n), cols)
     proc = _prepare(tmp_path, tmp_path / "history.csv")
-    _assert_one_line_error(proc, "only one segment (120 instants)", "need two (train and test)")
-    assert not (tmp_path / "out").exists()
+    message = _assert_one_line_error(
+        proc, "only one segment (120 instants)", "need two (train and test)", "a longer export"
+    )
+    summary = _assert_failed_summary(tmp_path / "out", message)
+    assert summary["segment_lengths"] == [120] and summary["running_rule"]["source"] == "motor_power_kw"
 
 
 @pytest.mark.parametrize(
@@ -218,7 +245,7 @@ def test_missing_history_and_bad_config(tmp_path: Path) -> None:
     history = _write(tmp_path / "history.csv", _good_lines())
     config = tmp_path / "prepare.yaml"
     config.write_text(
-        (ROOT / "config" / "prepare.yaml").read_text().replace("feed_min_tph: 1500.0", "feed_min: 1")
+        (ROOT / "config" / "prepare.yaml").read_text().replace("feed_min_tph: null", "feed_min: 1")
     )
     proc = _prepare(tmp_path, history, "--config", str(config))
     _assert_one_line_error(proc, "unknown key(s) feed_min")
