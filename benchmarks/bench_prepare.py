@@ -7,7 +7,11 @@ SAG operation (slow drifts, sensor noise and dropouts, mill stops, expert-offlin
 * ``read_csv`` alone;
 * ``run_prepare`` (read + filter + 30-s medians + segments + write);
 * a naive baseline in the same process: Python's ``csv`` module reading the first ``--naive-rows``
-  rows into floats plus a per-window Python median loop, scaled linearly to ``--rows``.
+  rows into floats plus a per-window Python median loop, scaled linearly to ``--rows``;
+* the ISO time conversion of ``read_csv`` (``historian.iso_epoch_us``: validated integer
+  arithmetic, in place in the file's bytes) against numpy's datetime string parser
+  (``astype("datetime64[us]")`` on the gathered strings, what the reader used before; it crashes
+  the pinned numpy on a large array with one invalid date), best of 5 each.
 
 Prints a markdown table (rows/s) and the speed-up. Usage::
 
@@ -32,7 +36,7 @@ from scipy.signal import lfilter
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from sagtwin_ros.historian import read_csv, write_csv  # noqa: E402
+from sagtwin_ros.historian import iso_epoch_us, iso_times, read_csv, write_csv  # noqa: E402
 from sagtwin_ros.prepare import run_prepare  # noqa: E402
 
 T0 = 1767225600.0  # 2026-01-01T00:00:00Z, s
@@ -113,6 +117,28 @@ def naive_baseline(path: Path, rows: int) -> float:
     return time.perf_counter() - start
 
 
+def time_parse(n: int, repeats: int = 5) -> tuple[float, float]:
+    """Best-of-``repeats`` seconds to convert ``n`` ISO stamps (in CSV lines) to epoch: the reader's
+    arithmetic conversion and numpy's datetime string parser (both to microseconds, same result)."""
+    stamps = iso_times(T0 + PERIOD_S * np.arange(n))
+    text = "\n".join(np.strings.add(stamps, ",6000.12,18000.1").tolist()) + "\n"
+    buf = np.frombuffer(text.encode(), np.uint8)
+    starts = np.concatenate([[0], np.flatnonzero(buf == 10)[:-1] + 1])
+    lens = np.full(n, 19)
+    ours, theirs = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        us, bad = iso_epoch_us(buf, starts, lens)
+        ours.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        window = np.lib.stride_tricks.sliding_window_view(buf, 19)[starts]
+        ref = np.ascontiguousarray(window).view("S19").ravel().astype("datetime64[us]").astype(np.int64)
+        theirs.append(time.perf_counter() - t0)
+        if bad.any() or not np.array_equal(us, ref):
+            raise AssertionError("iso_epoch_us disagrees with numpy's datetime parser")
+    return min(ours), min(theirs)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print a markdown table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -147,12 +173,15 @@ def main(argv: list[str] | None = None) -> int:
 
         naive_rows = min(args.naive_rows, args.rows)
         naive_s = naive_baseline(history, naive_rows) * args.rows / naive_rows
+        parse_s, numpy_parse_s = time_parse(args.rows)
 
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     table = [
         ("`read_csv`", read_s),
         ("`run_prepare` (read, filter, medians, write)", prep_s),
         (f"naive `csv` + Python median ({naive_rows:,} rows, scaled)", naive_s),
+        ("ISO times: `iso_epoch_us` (validated arithmetic)", parse_s),
+        ("ISO times: numpy `astype('datetime64[us]')` (gather + parse)", numpy_parse_s),
     ]
     print()
     print("| step | rows | time (s) | rows/s |")
@@ -163,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"run_prepare is {naive_s / prep_s:.1f}x faster than the naive baseline; peak RSS {peak_mb:,.0f} MB"
     )
+    print(f"ISO time conversion: {parse_s / numpy_parse_s:.2f}x the time of numpy's datetime parser")
     train, test = summary["train"], summary["test"]
     print(
         f"prepared: {summary['segment_count']:,} segments, train {train['instants']:,} instants "

@@ -286,14 +286,23 @@ def build_parser() -> argparse.ArgumentParser:
         "prepare",
         parents=[common],
         help="filter a historian CSV into 30-s training and test sets (paper section 2.2)",
-        description="Keep rows where the mill runs, feed and solids are above their operating "
-        "minimum and the expert is online; take a 30-s median; split into contiguous segments; "
-        "write the largest as train.csv, the next as test.csv, and summary.json.",
+        description="Keep rows where the mill runs (mill_running, else its motor power), feed and "
+        "solids are above their minimum (fractions of the mill's own operating point by default) "
+        "and the expert is online, away from the transients into and out of stops; take a 30-s "
+        "median; split into contiguous segments; write the largest as train.csv, the next as "
+        "test.csv (with train_raw.csv / test_raw.csv: the medians before the spike filter) and "
+        "summary.json (thresholds applied, stops, constant columns, what was dropped and why). "
+        "If nothing usable is left, the --out directory holds only summary.json with status failed "
+        "and the reason.",
     )
     p.add_argument("--history", required=True, help="historian CSV (schema in the README)")
     p.add_argument("--out", required=True, help="output directory (replaced atomically)")
     p.add_argument("--tags", default=None, help="YAML tag map from plant column names and units")
-    p.add_argument("--config", default=None, help="prepare YAML (default config/prepare.yaml)")
+    p.add_argument(
+        "--config",
+        default=None,
+        help="prepare YAML; keys it lacks take config/prepare.yaml's values (default: that file)",
+    )
     p.set_defaults(func=_cmd_prepare)
 
     p = sub.add_parser(

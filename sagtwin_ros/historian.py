@@ -915,7 +915,7 @@ def iso_epoch_us(buf: np.ndarray, starts: np.ndarray, lens: np.ndarray) -> tuple
 
 
 #: Rows converted at a time by :func:`iso_epoch_us`.
-_ISO_CHUNK = 1 << 15
+_ISO_CHUNK = 1 << 16
 
 
 def _iso_layout(buf: np.ndarray, ts: np.ndarray, length: int) -> tuple[np.ndarray, np.ndarray]:

@@ -506,7 +506,7 @@ class PrepareFailed(SagtwinError):
 def _median(x: np.ndarray) -> float | None:
     """Median of the finite values, or None when there are none."""
     x = x[np.isfinite(x)]
-    return float(np.median(x)) if x.size else None
+    return round(float(np.median(x)), 6) if x.size else None
 
 
 def _fmt(value: float | None, unit: str = "") -> str:
@@ -567,7 +567,7 @@ def running_state(
             f"= {_fmt(threshold, 'kW')} (no mill_running column)"
         ),
         "on_level_kw": round(on, 3),
-        "on_level_statistic": f"{ON_LEVEL_QUANTILE:.0%} quantile of the finite motor_power_kw samples",
+        "on_level_statistic": f"{ON_LEVEL_QUANTILE * 100:g}th percentile of the finite power samples",
         "threshold_kw": round(threshold, 3),
     }
     return running, stopped, rule
@@ -1077,7 +1077,10 @@ def summary_text(summary: Mapping[str, Any]) -> str:
         f"running: {summary['running_rule']['rule']}",
         "operating point (running median): "
         + ", ".join(f"{c} {_fmt(v)}" for c, v in summary["operating_point"].items()),
-        "thresholds: " + "; ".join(f"{k} {v['rule']}" for k, v in summary["thresholds"].items()),
+        "thresholds: "
+        + "; ".join(
+            f"{k} {v['rule']}" for k, v in summary["thresholds"].items() if k != "running_power_min_kw"
+        ),
         f"stops: {summary['stops']['count']:,} ({summary['stops']['hours']:,.1f} h), "
         f"rows within {summary['config']['stop_margin_before_s']:g} s before / "
         f"{summary['config']['stop_margin_after_s']:g} s after dropped as stop_transient",
