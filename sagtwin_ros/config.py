@@ -14,8 +14,9 @@ missing, unreadable or malformed file.
 
 from __future__ import annotations
 
+import math
 import os
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -99,3 +100,22 @@ def require(mapping: Mapping[str, Any], key: str, kind: type | tuple[type, ...],
         want = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
         raise SagtwinError(f"{where}.{key}: expected {want}, got {printable(repr(value), 60)}")
     return value
+
+
+def number(value: Any, where: str) -> float:
+    """``value`` (a parsed YAML scalar) as a finite float; a one-line error naming ``where`` for
+    another type (booleans too), an integer too large for a float, NaN or infinity."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SagtwinError(f"{where}: expected a number, got {printable(repr(value), 60)}")
+    try:
+        out = float(value)
+    except OverflowError:
+        raise SagtwinError(f"{where}: number too large") from None
+    if not math.isfinite(out):
+        raise SagtwinError(f"{where}: expected a finite number, got {value!r}")
+    return out
+
+
+def keys_text(keys: Iterable[Any]) -> str:
+    """Mapping keys of any type, sorted and comma-separated, for a one-line message."""
+    return ", ".join(printable(k, 40) for k in sorted(keys, key=str))

@@ -60,7 +60,6 @@ A tag map that names an optional column explicitly makes it mandatory (a typo is
 from __future__ import annotations
 
 import io
-import math
 import os
 import re
 import warnings
@@ -71,6 +70,7 @@ from typing import Any
 
 import numpy as np
 
+from sagtwin_ros.config import keys_text, number
 from sagtwin_ros.errors import SagtwinError, printable
 
 TIME = "time"
@@ -281,19 +281,6 @@ class HistorianData:
         return {c: int(np.count_nonzero(np.isnan(self.columns[c]))) for c in ALL_COLUMNS if c in self.columns}
 
 
-def _number(value: Any, where: str) -> float:
-    """Return ``value`` as a finite float, or raise a one-line error naming ``where``."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise SagtwinError(f"{where}: expected a number, got {_shown(value)}")
-    try:
-        out = float(value)
-    except OverflowError:
-        raise SagtwinError(f"{where}: number too large") from None
-    if not math.isfinite(out):
-        raise SagtwinError(f"{where}: expected a finite number, got {value!r}")
-    return out
-
-
 def tag_map_from_mapping(data: Mapping[str, Any], source: str = "<tag map>") -> TagMap:
     """Validate a tag-map mapping (the parsed YAML) and return a :class:`TagMap`.
 
@@ -306,7 +293,7 @@ def tag_map_from_mapping(data: Mapping[str, Any], source: str = "<tag map>") -> 
         )
     unknown = set(data) - {"time", "columns"}
     if unknown:
-        raise SagtwinError(f"{source}: unknown top-level key(s) {_keys(unknown)}; expected time, columns")
+        raise SagtwinError(f"{source}: unknown top-level key(s) {keys_text(unknown)}; expected time, columns")
     time_column = TIME
     if data.get("time") is not None:
         entry = data["time"]
@@ -316,7 +303,7 @@ def tag_map_from_mapping(data: Mapping[str, Any], source: str = "<tag map>") -> 
             )
         extra = set(entry) - {"column"}
         if extra:
-            raise SagtwinError(f"{source}: time: unknown key(s) {_keys(extra)}; only 'column'")
+            raise SagtwinError(f"{source}: time: unknown key(s) {keys_text(extra)}; only 'column'")
         time_column = _column_name(entry, f"{source}: time")
     columns: dict[str, ColumnMap] = {}
     raw_columns = data.get("columns")
@@ -337,11 +324,11 @@ def tag_map_from_mapping(data: Mapping[str, Any], source: str = "<tag map>") -> 
             )
         extra = set(entry) - {"column", "scale", "offset"}
         if extra:
-            raise SagtwinError(f"{where}: unknown key(s) {_keys(extra)}; expected column, scale, offset")
-        scale = _number(entry.get("scale", 1.0), f"{where}.scale")
+            raise SagtwinError(f"{where}: unknown key(s) {keys_text(extra)}; expected column, scale, offset")
+        scale = number(entry.get("scale", 1.0), f"{where}.scale")
         if scale == 0.0:
             raise SagtwinError(f"{where}.scale: must not be zero")
-        offset = _number(entry.get("offset", 0.0), f"{where}.offset")
+        offset = number(entry.get("offset", 0.0), f"{where}.offset")
         columns[name] = ColumnMap(_column_name(entry, where), scale, offset)
     return TagMap(time_column=time_column, columns=columns, source=source)
 
@@ -420,7 +407,7 @@ def read_csv(
     if blank.size:
         raise SagtwinError(f"{src}: line {int(blank[0]) + 2}, column '{time_raw}': blank time")
     first = bytes(arr[ts[0] : te[0]]).strip()
-    epoch_mode = _is_number(first)
+    epoch_mode = _isnumber(first)
 
     # ---- numeric columns with numpy's C parser (blank fields filled with nan first)
     value_names = [c for c in ALL_COLUMNS if c != TIME and c in index]
@@ -610,11 +597,6 @@ def _shown(value: object, limit: int = 60) -> str:
     return printable(repr(value), limit)
 
 
-def _keys(keys: Any) -> str:
-    """Mapping keys of any type, sorted, for a one-line message."""
-    return ", ".join(printable(k, 40) for k in sorted(keys, key=str))
-
-
 def _label(name: str, raw_names: Mapping[str, str]) -> str:
     raw = raw_names.get(name, name)
     return f"'{name}'" if raw == name else f"'{name}' (file column '{printable(raw, 40)}')"
@@ -658,7 +640,7 @@ def _decode(data: bytes) -> str:
         return data.decode("latin-1")
 
 
-def _is_number(text: bytes) -> bool:
+def _isnumber(text: bytes) -> bool:
     try:
         float(text)
     except ValueError:
@@ -668,7 +650,7 @@ def _is_number(text: bytes) -> bool:
 
 def _header_index(names: list[str], tagmap: TagMap, src: str) -> dict[str, int]:
     """Return ``{schema name: field index}`` of the columns found in the header."""
-    if names and (_is_number(names[0].encode()) or re.match(r"^\d{4}-\d{2}-\d{2}", names[0])):
+    if names and (_isnumber(names[0].encode()) or re.match(r"^\d{4}-\d{2}-\d{2}", names[0])):
         raise SagtwinError(
             f"{src}: line 1 looks like data ({_shown(names[0])}); a header row with column names is required"
         )

@@ -78,7 +78,7 @@ from typing import Any
 
 import numpy as np
 
-from sagtwin_ros.config import default_config_path, load_yaml
+from sagtwin_ros.config import default_config_path, keys_text, load_yaml, number
 from sagtwin_ros.errors import SagtwinError, printable
 from sagtwin_ros.historian import (
     ALL_COLUMNS,
@@ -157,23 +157,6 @@ _RANGE_COLUMNS = tuple(c for c in ALL_COLUMNS if c != TIME and c not in FLAG_COL
 # --------------------------------------------------------------------------------------------------
 
 
-def _keys_text(keys: Any) -> str:
-    return ", ".join(printable(k, 40) for k in sorted(keys, key=str))
-
-
-def _number(value: Any, where: str) -> float:
-    """A YAML number as a float; one-line errors for other types, huge integers and NaN/Inf."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise SagtwinError(f"{where}: expected a number, got {printable(repr(value), 60)}")
-    try:
-        out = float(value)
-    except OverflowError:
-        raise SagtwinError(f"{where}: number too large") from None
-    if not math.isfinite(out):
-        raise SagtwinError(f"{where}: expected a finite number, got {value!r}")
-    return out
-
-
 def load_prepare_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     """Load and validate the prepare config; one-line errors name the file and the key.
 
@@ -196,7 +179,7 @@ def load_prepare_config(path: str | os.PathLike[str] | None = None) -> dict[str,
         unknown = set(data) - set(_CONFIG_KEYS)
         if unknown:
             raise SagtwinError(
-                f"{source}: unknown key(s) {_keys_text(unknown)}; known: {', '.join(_CONFIG_KEYS)}"
+                f"{source}: unknown key(s) {keys_text(unknown)}; known: {', '.join(_CONFIG_KEYS)}"
             )
     raw: dict[str, Any] = dict(base)
     for key, value in user.items():
@@ -213,8 +196,8 @@ def load_prepare_config(path: str | os.PathLike[str] | None = None) -> dict[str,
             raise SagtwinError(f"{default}: missing key '{key}'")
         return raw[key]
 
-    def number(key: str, low: float, high: float = math.inf, low_open: bool = False) -> float:
-        value = _number(get(key), where(key))
+    def bounded(key: str, low: float, high: float = math.inf, low_open: bool = False) -> float:
+        value = number(get(key), where(key))
         if value < low or value > high or (low_open and value == low):
             lo = f"({low:g}" if low_open else f"[{low:g}"
             hi = "inf)" if high == math.inf else f"{high:g}]"
@@ -222,23 +205,23 @@ def load_prepare_config(path: str | os.PathLike[str] | None = None) -> dict[str,
         return value
 
     def optional(key: str, low: float, high: float = math.inf) -> float | None:
-        return None if get(key) is None else number(key, low, high)
+        return None if get(key) is None else bounded(key, low, high)
 
     cfg: dict[str, Any] = {}
-    cfg["running_power_fraction"] = number("running_power_fraction", 0.0, 1.0, low_open=True)
-    cfg["feed_min_fraction"] = number("feed_min_fraction", 0.0, 1.0)
+    cfg["running_power_fraction"] = bounded("running_power_fraction", 0.0, 1.0, low_open=True)
+    cfg["feed_min_fraction"] = bounded("feed_min_fraction", 0.0, 1.0)
     cfg["feed_min_tph"] = optional("feed_min_tph", 0.0)
-    cfg["solids_min_fraction"] = number("solids_min_fraction", 0.0, 1.0)
+    cfg["solids_min_fraction"] = bounded("solids_min_fraction", 0.0, 1.0)
     cfg["solids_min_pct"] = optional("solids_min_pct", 0.0, 100.0)
-    cfg["stop_min_s"] = number("stop_min_s", 0.0)
-    cfg["stop_margin_before_s"] = number("stop_margin_before_s", 0.0)
-    cfg["stop_margin_after_s"] = number("stop_margin_after_s", 0.0)
-    cfg["constant_min_fraction"] = number("constant_min_fraction", 0.0, 1.0, low_open=True)
-    cfg["constant_tolerance_fraction"] = number("constant_tolerance_fraction", 0.0, 0.999999)
-    cfg["instant_s"] = number("instant_s", 0.0, 86400.0, low_open=True)
-    cfg["min_samples_fraction"] = number("min_samples_fraction", 0.0, 1.0, low_open=True)
-    cfg["max_bridged_gap_s"] = number("max_bridged_gap_s", 0.0)
-    cfg["stuck_min_s"] = number("stuck_min_s", 0.0, low_open=True)
+    cfg["stop_min_s"] = bounded("stop_min_s", 0.0)
+    cfg["stop_margin_before_s"] = bounded("stop_margin_before_s", 0.0)
+    cfg["stop_margin_after_s"] = bounded("stop_margin_after_s", 0.0)
+    cfg["constant_min_fraction"] = bounded("constant_min_fraction", 0.0, 1.0, low_open=True)
+    cfg["constant_tolerance_fraction"] = bounded("constant_tolerance_fraction", 0.0, 0.999999)
+    cfg["instant_s"] = bounded("instant_s", 0.0, 86400.0, low_open=True)
+    cfg["min_samples_fraction"] = bounded("min_samples_fraction", 0.0, 1.0, low_open=True)
+    cfg["max_bridged_gap_s"] = bounded("max_bridged_gap_s", 0.0)
+    cfg["stuck_min_s"] = bounded("stuck_min_s", 0.0, low_open=True)
     samples = get("stuck_min_samples")
     if isinstance(samples, bool) or not isinstance(samples, int) or samples < 2:
         raise SagtwinError(
@@ -266,7 +249,7 @@ def load_prepare_config(path: str | os.PathLike[str] | None = None) -> dict[str,
         )
     extra = set(hampel_cfg) - {"enabled", "window", "n_sigmas"}
     if extra:
-        raise SagtwinError(f"{hw}: unknown key(s) {_keys_text(extra)}; known: enabled, window, n_sigmas")
+        raise SagtwinError(f"{hw}: unknown key(s) {keys_text(extra)}; known: enabled, window, n_sigmas")
     for key in ("enabled", "window", "n_sigmas"):
         if key not in hampel_cfg:
             raise SagtwinError(f"{hw}: missing key '{key}'")
@@ -283,7 +266,7 @@ def load_prepare_config(path: str | os.PathLike[str] | None = None) -> dict[str,
         raise SagtwinError(
             f"{hw}.window: must be an odd integer in [3, 100001], got {printable(repr(window), 40)}"
         )
-    n_sigmas = _number(hampel_cfg["n_sigmas"], f"{hw}.n_sigmas")
+    n_sigmas = number(hampel_cfg["n_sigmas"], f"{hw}.n_sigmas")
     if not n_sigmas > 0:
         raise SagtwinError(f"{hw}.n_sigmas: must be a positive number, got {n_sigmas:g}")
     cfg["hampel"] = {"enabled": enabled, "window": int(window), "n_sigmas": n_sigmas}
@@ -329,7 +312,7 @@ def _pair(pair: Any, where: str, allow_null: bool) -> tuple[Any, Any]:
     null = " (either may be null)" if allow_null else ""
     if not isinstance(pair, list) or len(pair) != 2:
         raise SagtwinError(f"{where}: expected [low, high]{null}, got {printable(repr(pair), 60)}")
-    values = [None if (v is None and allow_null) else _number(v, where) for v in pair]
+    values = [None if (v is None and allow_null) else number(v, where) for v in pair]
     lo, hi = values
     if lo is not None and hi is not None and not lo < hi:
         raise SagtwinError(f"{where}: expected [low, high] with low < high, got {printable(repr(pair), 60)}")
