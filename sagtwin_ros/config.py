@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.errors import SagtwinError, printable
 
 PACKAGE = "sagtwin_ros"
 
@@ -70,8 +70,10 @@ def load_yaml(path: str | os.PathLike[str]) -> dict[str, Any]:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise SagtwinError(f"{p}: malformed YAML{where}: {problem}") from None
+        problem = getattr(exc, "problem", None) or (str(exc).splitlines() or ["unreadable"])[0]
+        raise SagtwinError(f"{p}: malformed YAML{where}: {printable(problem, 120)}") from None
+    except RecursionError:
+        raise SagtwinError(f"{p}: malformed YAML: nested too deeply") from None
     if data is None:
         return {}
     if not isinstance(data, Mapping):
@@ -90,14 +92,36 @@ def require(mapping: Mapping[str, Any], key: str, kind: type | tuple[type, ...],
         raise SagtwinError(f"{where}: missing key '{key}'")
     value = mapping[key]
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:
+            raise SagtwinError(f"{where}.{key}: number too large") from None
     if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
         want = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
-        raise SagtwinError(f"{where}.{key}: expected {want}, got {value!r}")
+        raise SagtwinError(f"{where}.{key}: expected {want}, got {printable(repr(value), 60)}")
     return value
 
 
-def number(
+def number(value: Any, where: str) -> float:
+    """``value`` (a parsed YAML scalar) as a finite float; a one-line error naming ``where`` for
+    another type (booleans too), an integer too large for a float, NaN or infinity."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SagtwinError(f"{where}: expected a number, got {printable(repr(value), 60)}")
+    try:
+        out = float(value)
+    except OverflowError:
+        raise SagtwinError(f"{where}: number too large") from None
+    if not math.isfinite(out):
+        raise SagtwinError(f"{where}: expected a finite number, got {value!r}")
+    return out
+
+
+def keys_text(keys: Iterable[Any]) -> str:
+    """Mapping keys of any type, sorted and comma-separated, for a one-line message."""
+    return ", ".join(printable(k, 40) for k in sorted(keys, key=str))
+
+
+def number_key(
     mapping: Any, key: str, where: str, default: float | None = None, *, minimum: float | None = None
 ) -> float:
     """Return ``mapping[key]`` as a finite float, or ``default`` when the key is absent.
@@ -112,15 +136,7 @@ def number(
         if default is None:
             raise SagtwinError(f"{where}: missing key '{key}'")
         return float(default)
-    value = mapping[key]
-    try:
-        if isinstance(value, bool):
-            raise TypeError
-        num = float(value)
-    except (TypeError, ValueError):
-        raise SagtwinError(f"{where}.{key}: not a number: {value!r}") from None
-    if not math.isfinite(num):
-        raise SagtwinError(f"{where}.{key}: must be finite, got {value!r}")
+    num = number(mapping[key], f"{where}.{key}")
     if minimum is not None and num < minimum:
         raise SagtwinError(f"{where}.{key}: must be >= {minimum:g}, got {num:g}")
     return num

@@ -212,7 +212,7 @@ class LoadController:
         range_default: tuple[float, float],
     ) -> LoadController:
         """Validate the ``controller`` section (``kind: pi_load``); defaults as in the class doc."""
-        from sagtwin_ros.config import number
+        from sagtwin_ros.config import number_key
 
         known = {
             "kind",
@@ -231,18 +231,18 @@ class LoadController:
             raise SagtwinError(
                 f"{where}: unknown key(s) {', '.join(unknown)}; expected {', '.join(sorted(known))}"
             )
-        lo = number(data, "out_min", where, range_default[0], minimum=0.0)
-        hi = number(data, "out_max", where, range_default[1])
+        lo = number_key(data, "out_min", where, range_default[0], minimum=0.0)
+        hi = number_key(data, "out_max", where, range_default[1])
         ctl = cls(
-            setpoint_kpa=number(data, "setpoint_kpa", where, setpoint_default),
-            kc=number(data, "kc", where),
-            ti_s=number(data, "ti_s", where),
-            pv_filter_s=number(data, "pv_filter_s", where, 30.0, minimum=0.0),
-            pv_median_samples=int(number(data, "pv_median_samples", where, 3.0, minimum=1.0)),
+            setpoint_kpa=number_key(data, "setpoint_kpa", where, setpoint_default),
+            kc=number_key(data, "kc", where),
+            ti_s=number_key(data, "ti_s", where),
+            pv_filter_s=number_key(data, "pv_filter_s", where, 30.0, minimum=0.0),
+            pv_median_samples=int(number_key(data, "pv_median_samples", where, 3.0, minimum=1.0)),
             out_min=lo,
             out_max=hi,
-            rate_max=number(data, "rate_max", where, (hi - lo) / 600.0),
-            cycle_s=number(data, "cycle_s", where, 30.0),
+            rate_max=number_key(data, "rate_max", where, (hi - lo) / 600.0),
+            cycle_s=number_key(data, "cycle_s", where, 30.0),
             source=where,
         )
         if ctl.kc <= 0:

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from sagtwin_ros import __version__
-from sagtwin_ros.config import number
+from sagtwin_ros.config import number_key
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import ExpertSystem
 from sagtwin_ros.historian import write_csv
@@ -154,30 +154,30 @@ def simulate(
     speed_cfg = dcs.get("speed", {})
     fixed_speed = isinstance(speed_cfg, Mapping) and speed_cfg.get("fixed") is True
     if fixed_speed:  # a fixed-speed drive: nominal speed while running, coasting when stopped
-        coast_s = number(speed_cfg, "coast_s", "plant.dcs.speed", minimum=1e-9)
+        coast_s = number_key(speed_cfg, "coast_s", "plant.dcs.speed", minimum=1e-9)
     else:
         ls = LoopConfig.from_mapping(
             speed_cfg, "plant.dcs.speed", ("ramp_rpm_per_min", "motor_lag_s", "coast_s")
         )
         coast_s = ls.extra["coast_s"]
     ev = cfg["events"]
-    restart_feed = number(ev, "operator_feed_sp_tph", "plant.events")
+    restart_feed = number_key(ev, "operator_feed_sp_tph", "plant.events")
     op = cfg["operator"]
     try:
-        op_every = max(1, int(round(number(op, "period_min", "plant.operator", 5.0) * 60.0 / dt)))
+        op_every = max(1, int(round(number_key(op, "period_min", "plant.operator", 5.0) * 60.0 / dt)))
         op_min, op_max = (float(v) for v in op["feed_sp_range_tph"])
     except (TypeError, ValueError):
         raise SagtwinError("plant.operator.feed_sp_range_tph: expected [low, high] in t/h") from None
-    op_cut = number(op, "cut_tph", "plant.operator")
-    op_raise = number(op, "raise_tph", "plant.operator")
-    op_margin = number(op, "raise_below_kpa", "plant.operator")
-    op_follow = number(op, "follow_tph", "plant.operator")
-    rs_feed = number(op, "restart_feed_tph", "plant.operator")
-    rs_ramp = number(op, "restart_ramp_tph_per_min", "plant.operator")
-    rs_solids = number(op, "restart_solids_pct", "plant.operator")
-    rs_speed = nom.speed_rpm if fixed_speed else number(op, "restart_speed_rpm", "plant.operator")
-    rd_feed = number(op, "ramp_down_to_tph", "plant.operator")
-    min_flow = number(cfg["sensors"], "solids_min_flow_tph", "plant.sensors")
+    op_cut = number_key(op, "cut_tph", "plant.operator")
+    op_raise = number_key(op, "raise_tph", "plant.operator")
+    op_margin = number_key(op, "raise_below_kpa", "plant.operator")
+    op_follow = number_key(op, "follow_tph", "plant.operator")
+    rs_feed = number_key(op, "restart_feed_tph", "plant.operator")
+    rs_ramp = number_key(op, "restart_ramp_tph_per_min", "plant.operator")
+    rs_solids = number_key(op, "restart_solids_pct", "plant.operator")
+    rs_speed = nom.speed_rpm if fixed_speed else number_key(op, "restart_speed_rpm", "plant.operator")
+    rd_feed = number_key(op, "ramp_down_to_tph", "plant.operator")
+    min_flow = number_key(cfg["sensors"], "solids_min_flow_tph", "plant.sensors")
     min_rot = p.min_rotating_rpm
     op_every = int(math.ceil(op_every / per_cycle)) * per_cycle  # on expert-cycle boundaries
 
