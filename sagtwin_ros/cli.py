@@ -67,6 +67,23 @@ def _cmd_prepare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_onboard(args: argparse.Namespace) -> int:
+    from sagtwin_ros.onboard import run_onboard
+
+    summary = run_onboard(
+        history=args.history,
+        out=args.out,
+        tags=args.tags,
+        name=args.name,
+        expert_rules=args.expert_rules,
+        expert_template=args.expert_template,
+        force=args.force,
+        progress=not args.quiet,
+    )
+    _print_summary(summary, args.json)
+    return 0
+
+
 def _cmd_identify(args: argparse.Namespace) -> int:
     from sagtwin_ros.twin.identify import run_identify
 
@@ -433,6 +450,40 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_mill(p)
     p.set_defaults(func=_cmd_prepare)
+
+    p = sub.add_parser(
+        "onboard",
+        parents=[common],
+        help="derive a mill directory (configs, tag map, y^LIM, expert model) from a historian export",
+        description="Read a plant's historian export through its tag map and write a mill directory whose "
+        "settings follow that mill's data: prepare thresholds (fractions of its operating point, valid "
+        "ranges from robust percentiles, stop transients, constant columns), y^LIM (from its limit "
+        "columns or its CVs' high percentiles), the expert model (the plant's rule base, or the template "
+        "scaled to the mill and fitted to its logged setpoints; none without setpoints: the closed loop "
+        "is then refused), and the twin's and detector's durations in its own instants. Prints and saves "
+        "(onboard.json) what it derived and why, and what to confirm. Every later command takes "
+        "--mill DIR.",
+    )
+    p.add_argument("--history", required=True, help="the plant's historian export (CSV)")
+    p.add_argument(
+        "--tags", default=None, help="tag map from the export's column names and units to the schema"
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="mill directory to write (atomically)")
+    p.add_argument("--name", default=None, help="the mill's name (default: the directory name)")
+    p.add_argument(
+        "--expert-rules",
+        default=None,
+        metavar="YAML",
+        help="the plant's own expert rule base, if you have it",
+    )
+    p.add_argument(
+        "--expert-template",
+        default=None,
+        metavar="YAML",
+        help="rule base to scale and fit when the plant's is not available (default config/expert.yaml)",
+    )
+    p.add_argument("--force", action="store_true", help="replace an existing mill directory")
+    p.set_defaults(func=_cmd_onboard)
 
     p = sub.add_parser(
         "identify",
