@@ -61,6 +61,9 @@ false_alarm_target: 0.1 # expected false retrain requests per horizon (0.1: one 
 false_alarm_horizon: 86400  # instants, the horizon of that target (86,400 = 30 days of 30-s instants)
 tail_fraction: 0.1      # fraction, upper part of the nominal runs the tail is fitted on (the upper
                         # 10 % of the sample: DuMouchel's 1983 rule; at least 10 runs)
+reset_after_invalid: 20 # instants: online, after this many consecutive instants without a valid
+                        # error (a stop, an outage, a manual period: 10 min) the counters M and the
+                        # windows restart (the errors before and after are not one run); 0 = never
 max_m_d_windows: 20     # windows N_D: calibrate refuses (stores nothing) an M_D above 20 x n_d = 600
                         # instants (5 h of consecutive rejections before a retrain): such a "nominal"
                         # test set holds a transient or a disturbance, or the model does not fit it

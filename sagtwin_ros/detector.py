@@ -1608,10 +1608,12 @@ _CONFIG_KEYS = (
     "retrain_holdout",
     "retrain_min_holdout",
     "max_m_d_windows",
+    "reset_after_invalid",
 )
 #: Keys that may be left out of a configuration file (added after the first release): their defaults.
 _OPTIONAL_KEYS: dict[str, Any] = {
     "max_m_d_windows": 20,
+    "reset_after_invalid": 20,
     "false_alarm_target": 0.1,
     "false_alarm_horizon": 86_400,
     "tail_fraction": 0.1,
@@ -1663,6 +1665,9 @@ class DetectorConfig:
         Held-out fraction of the retraining window.
     retrain_min_holdout : int
         Minimum held-out instants.
+    reset_after_invalid : int
+        Online (tracking, the graph): after this many consecutive instants without a valid error
+        (a stop, an outage, a manual period) the counters M and the windows are reset; 0 = never.
     max_m_d_windows : int
         Calibration refuses an M_D above ``max_m_d_windows * n_d`` instants (a retrain that could
         only come after hours of consecutive rejections): the nominal test data were not nominal
@@ -1687,6 +1692,7 @@ class DetectorConfig:
     retrain_holdout: float = 0.25
     retrain_min_holdout: int = 30
     max_m_d_windows: int = 20
+    reset_after_invalid: int = 20
 
     def explanatory_columns(self, cv: str) -> list[str]:
         """Historian columns of the explanatory variables for the detector of CV column ``cv``."""
@@ -1774,6 +1780,7 @@ def load_detector_config(path: str | os.PathLike[str] | None = None) -> Detector
         retrain_holdout=fraction("retrain_holdout", False),
         retrain_min_holdout=integer("retrain_min_holdout", 1),
         max_m_d_windows=integer("max_m_d_windows", 2),
+        reset_after_invalid=integer("reset_after_invalid", 0),
         n_d=n_d,
         alpha=float(alpha),
         min_valid=min_valid,

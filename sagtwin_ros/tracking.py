@@ -74,6 +74,7 @@ class Instant:
     n_samples: int
     qualifies: bool
     note: str = ""
+    running: bool = True  # every sample of the window said mill_running
 
     @property
     def y(self) -> np.ndarray:
@@ -136,7 +137,7 @@ class InstantBuilder:
         self._hi = np.array([RANGES[f][1] for f in FIELDS])
         self._window: int | None = None
         self._rows: list[np.ndarray] = []
-        self._flags_ok = True
+        self._running_ok = self._online_ok = True
         self._last_t: float | None = None
         self._closed: int | None = None  # the last window closed
 
@@ -154,16 +155,18 @@ class InstantBuilder:
         counts = np.isfinite(m).sum(axis=0)
         med = np.where(counts >= min(need, len(self._rows)), med, np.nan)
         note = ""
-        ok = self._flags_ok and bool(np.isfinite(med[:5]).all())
-        if not self._flags_ok:
-            note = "mill stopped or expert offline in the window"
+        ok = self._running_ok and self._online_ok and bool(np.isfinite(med[:5]).all())
+        if not self._running_ok:
+            note = "mill stopped in the window"
+        elif not self._online_ok:
+            note = "expert offline in the window"
         elif not ok:
             note = "no valid CV/MV sample in the window"
-        inst = Instant(self._window * self.instant_s, med, len(self._rows), ok, note)
+        inst = Instant(self._window * self.instant_s, med, len(self._rows), ok, note, self._running_ok)
         self._closed = self._window
         self._window = None
         self._rows = []
-        self._flags_ok = True
+        self._running_ok = self._online_ok = True
         return inst
 
     def push(self, t_s: float, values: np.ndarray, expert_online: bool, mill_running: bool) -> SampleVerdict:
@@ -199,7 +202,8 @@ class InstantBuilder:
         if self._window is None:
             self._window = j
         self._rows.append(x)
-        self._flags_ok = self._flags_ok and bool(expert_online) and bool(mill_running)
+        self._running_ok = self._running_ok and bool(mill_running)
+        self._online_ok = self._online_ok and bool(expert_online)
         end = (j + 1) * self.instant_s
         if self.period_s > 0 and t_s + self.period_s >= end - 1e-6:
             v.instants.append(self._close())
@@ -229,6 +233,69 @@ class RecentInstants:
         if not inst.qualifies:
             self.values[-1, :5] = np.nan
         return self.values
+
+
+# ---------------------------------------------------------------------------------- qualification
+class Qualifier:
+    """Which measured instants are nominal operation, by the model's own data criteria.
+
+    ``sagtwin prepare`` kept, for training and testing, only the instants where the mill ran above
+    its feed and solids minimums, away from the transients of stops; ``identify`` stores those
+    thresholds in the model (``metadata["qualification"]``, absolute, in the mill's units). Online the
+    same rules apply to every instant (the flags of the samples come on top): an instant below a
+    minimum does not qualify, a run of such instants lasting ``stop_min_s`` is a stop, and the
+    ``stop_margin_after_s`` after it (the restart) do not qualify either. The margin before a stop
+    cannot be known online; the detectors reset after a stop instead (:class:`DetectorBank`).
+    A model without stored criteria (older models) qualifies on the flags alone.
+    """
+
+    def __init__(self, criteria: dict[str, Any] | None, instant_s: float = 30.0) -> None:
+        c = dict(criteria or {})
+        self.feed_min = _opt_float(c.get("feed_min_tph"))
+        self.solids_min = _opt_float(c.get("solids_min_pct"))
+        self.power_min = _opt_float(c.get("running_power_min_kw"))
+        self.stop_min = int(math.ceil(float(c.get("stop_min_s") or 0.0) / instant_s))
+        self.margin_after = int(math.ceil(float(c.get("stop_margin_after_s") or 0.0) / instant_s))
+        self._below = 0  # consecutive instants below a minimum (not running)
+        self._restart_left = 0  # instants of the restart margin still to come
+
+    @classmethod
+    def of_model(cls, tm: Any, instant_s: float = 30.0) -> Qualifier:
+        return cls(tm.metadata.get("qualification"), instant_s)
+
+    def check(self, inst: Instant) -> tuple[bool, str]:
+        """``(qualifies, note)`` of an instant, in time order (the restart margin is counted here)."""
+        v = inst.values
+        reason = ""
+        if self.power_min is not None and not (v[1] >= self.power_min):
+            reason = f"mill not running (motor power below {self.power_min:g} kW)"
+        elif self.feed_min is not None and not (v[2] >= self.feed_min):
+            reason = f"feed below the minimum {self.feed_min:g} t/h"
+        elif self.solids_min is not None and not (v[3] >= self.solids_min):
+            reason = f"solids below the minimum {self.solids_min:g} %"
+        if not reason and not inst.running:
+            reason = inst.note
+        if reason:
+            self._below += 1
+            if self.stop_min and self._below >= self.stop_min:
+                self._restart_left = self.margin_after
+            return False, reason
+        self._below = 0
+        if self._restart_left > 0:
+            self._restart_left -= 1
+            return False, (
+                f"restart transient after a stop ({self.margin_after - self._restart_left} of "
+                f"{self.margin_after} instants)"
+            )
+        return inst.qualifies, inst.note
+
+
+def _opt_float(x: Any) -> float | None:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
 
 
 # ---------------------------------------------------------------------------------- the tracker
@@ -312,6 +379,7 @@ class PlantTracker:
         self.jobs: list[RetrainJob] = []
         self._next_job = 1
         self.restarts = 0
+        self.qualifier = Qualifier.of_model(tm, self.instant_s)
 
     # ---- history -------------------------------------------------------------------------------
     @property
@@ -452,8 +520,10 @@ class PlantTracker:
         if not np.isfinite(values[8:10]).all() and self._n > 0:
             # y^LIM are operator settings: a missing reading keeps the limits in force
             values[8:10] = np.where(np.isfinite(values[8:10]), values[8:10], self._v[self._n - 1, 8:10])
-        if not inst.qualifies:
+        qualifies, why = self.qualifier.check(inst)
+        if not qualifies:
             values[:5] = np.nan  # a non-qualifying instant is not used as history nor as a target
+            inst = Instant(inst.t_s, inst.values, inst.n_samples, False, why)
         self._append(inst.t_s, values)
         k_loc = self._n - 1
         k = self.base + k_loc
@@ -519,6 +589,9 @@ class DetectorBank:
         self.detectors = {
             cv: DisturbanceDetector.from_config(refs[cv], det_cfg, cv=cv, m_d=m_d[cv]) for cv in CV_NAMES
         }
+        self.reset_after = int(getattr(det_cfg, "reset_after_invalid", 20))
+        self._invalid = 0
+        self.resets = 0
 
     def explanatory(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
         """(2, J) explanatory variables of an instant (``cv`` = the CV's own value)."""
@@ -531,6 +604,17 @@ class DetectorBank:
     ) -> tuple[list[DetectorStatus], RetrainRequest | None]:
         """Both detectors' status for instant ``k`` and the retrain request it raises, if any."""
         expl = self.explanatory(y, u)
+        if np.isfinite(np.asarray(err, dtype=float)).any():
+            if self.reset_after and self._invalid >= self.reset_after:
+                # a stop, an outage, a manual period: the errors before and after it are not one
+                # run, and the window must fill again with the mill's current behaviour
+                for d in self.detectors.values():
+                    if not d.retrain_pending:
+                        d.reset(clear_window=True)
+                self.resets += 1
+            self._invalid = 0
+        else:
+            self._invalid += 1
         out: list[DetectorStatus] = []
         req: RetrainRequest | None = None
         for j, cv in enumerate(CV_NAMES):
