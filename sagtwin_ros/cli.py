@@ -149,6 +149,8 @@ def _cmd_soak(args: argparse.Namespace) -> int:
         dataset=args.dataset,
         json_out=args.json_out,
         config=args.config,
+        prepare_config=args.prepare_config,
+        plant=args.plant,
         progress=not args.quiet,
     )
     _print_summary(summary, args.json)
@@ -298,7 +300,11 @@ _MILL_DEFAULTS: dict[str, dict[str, tuple[str, str]]] = {
         "dataset": ("product", "dataset"),
         "config": ("config", "detector"),
     },
-    "soak": {"model": ("product", "model"), "config": ("config", "detector")},
+    "soak": {
+        "model": ("product", "model"),
+        "config": ("config", "detector"),
+        "prepare_config": ("config", "prepare"),
+    },
     "from-csv": {"history": ("history", ""), "tags": ("config", "tags")},
     "replay": {"model": ("product", "model"), "dataset": ("product", "dataset")},
     "launch": {"model": ("product", "model"), "dataset": ("product", "dataset")},
@@ -551,13 +557,22 @@ def build_parser() -> argparse.ArgumentParser:
         "soak",
         parents=[quiet],
         help="days of simulated nominal operation through the detectors: no false retrain in N instants",
-        description="Simulate DAYS days of the default plant (its events on), prepare them with the "
-        "default prepare config, and track every prepared segment with the twin, the calibrated "
-        "detectors and retraining. Reports instants tracked, retrain requests, accepted and refused.",
+        description="Simulate DAYS days of a plant (--plant, default the reference mill; its events on), "
+        "prepare them (with the mill's prepare.yaml under --mill), and track every prepared segment with "
+        "the twin, the calibrated detectors and retraining. Reports instants tracked, retrain requests, "
+        "accepted and refused.",
     )
     p.add_argument("--model", default=None, help="model directory (calibrated)")
     p.add_argument("--days", type=_positive_float, default=30.0, help="simulated days (default 30)")
     p.add_argument("--seed", type=int, default=2, help="random seed (default 2; the default data use 1)")
+    p.add_argument(
+        "--plant", default=None, help="simulated plant: a name under config/plants or a directory (reference)"
+    )
+    p.add_argument(
+        "--prepare-config",
+        default=None,
+        help="prepare YAML (default: the mill's with --mill, else the shipped)",
+    )
     p.add_argument(
         "--dataset", default=None, help="the model's training data set (default: the one in its metadata)"
     )

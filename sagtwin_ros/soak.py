@@ -225,6 +225,7 @@ def run_soak(
     progress: bool = True,
     keep_runs: bool = False,
     without_retraining: bool = True,
+    plant: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
     """``sagtwin soak``: ``days`` simulated days of nominal operation through the tracking loop.
 
@@ -258,8 +259,8 @@ def run_soak(
     refs = references(tm, train, horizon, list(det_cfg.explanatory), det_cfg.error_mode)
     t_ref = time.perf_counter()
 
-    say(f"soak: simulating {days:g} days (seed {seed}, default plant events on)")
-    data, events = simulate_nominal(days, seed, plant_config, progress=progress)
+    say(f"soak: simulating {days:g} days of the {plant or 'reference'} plant (seed {seed}, its events on)")
+    data, events = simulate_nominal(days, seed, plant_config, progress=progress, plant=plant)
     t_sim = time.perf_counter()
     twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=int(tm.metadata["twin"]["n_e"]), steps=horizon)
     min_len = int(twin.history) + horizon
@@ -304,9 +305,9 @@ def run_soak(
         "seed": int(seed),
         "model": str(tm.path),
         "training_dataset": str(Path(train.source).parent),
-        "plant_config": str(plant_config)
-        if plant_config is not None
-        else "config/plants/reference/plant.yaml (default)",
+        "plant": str(plant or "reference"),
+        "plant_config": None if plant_config is None else str(plant_config),
+        "prepare_config": None if prepare_config is None else str(prepare_config),
         "simulated_rows": int(data.n_rows),
         "plant_events": events,
         "m_d": m_d,
