@@ -74,6 +74,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         expert_config=args.expert_config,
         config_path=args.config,
         progress=not args.quiet,
+        plant_only=args.plant_only,
     )
     _print_summary(summary, args.json)
     return 0
@@ -307,6 +308,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="model directory to write (replaced atomically)")
     p.add_argument("--expert-config", default=None, help="expert rule base (default config/expert.yaml)")
     p.add_argument("--config", default=None, help="twin YAML (default config/twin.yaml)")
+    p.add_argument(
+        "--plant-only",
+        action="store_true",
+        help="identify the mill model alone (no regulatory model, no closed loop); "
+        "automatic when the data have no setpoint columns",
+    )
     p.set_defaults(func=_cmd_identify)
 
     p = sub.add_parser(

@@ -127,3 +127,32 @@ def test_save_load_round_trip_and_corrupt_files(data, tmp_path):
         with pytest.raises(SagtwinError, match=pattern) as exc:
             ArxModel.load(d)
         assert "\n" not in str(exc.value), label
+
+
+def test_constant_input_has_zero_coefficients(data, tmp_path):
+    y, u, coef, intercept = data
+    u = u.copy()
+    u[:, 2] = 9.3
+    m = ArxModel.fit(y, u, LAGS, constant_inputs=(2,))
+    cols = lagmod.mv_columns(LAGS, (2,))
+    assert not m.coef[:, cols].any() and m.constant_inputs == (2,)
+    keep = np.setdiff1d(np.arange(coef.shape[1]), cols)
+    assert m.coef[:, keep].any()
+    y_hist, u_hist = lagmod.windows(y, u, LAGS)
+    other = u_hist.copy()
+    other[..., 2] = 12.0
+    np.testing.assert_array_equal(m.predict_next(y_hist, other), m.predict_next(y_hist, u_hist))
+    # without dropping it the constant column is collinear with the intercept, and a different
+    # constant value later would move the prediction by an arbitrary amount
+    m.save(tmp_path / "a.json")
+    assert json.loads((tmp_path / "a.json").read_text())["constant_inputs"] == ["speed_rpm"]
+    assert ArxModel.load(tmp_path / "a.json").constant_inputs == (2,)
+    meta = json.loads((tmp_path / "a.json").read_text())
+    meta["coef"][0][int(cols[0])] = 1.0
+    (tmp_path / "a.json").write_text(json.dumps(meta))
+    with pytest.raises(SagtwinError, match="speed_rpm are not zero"):
+        ArxModel.load(tmp_path / "a.json")
+    meta["constant_inputs"] = ["rotor"]
+    (tmp_path / "a.json").write_text(json.dumps(meta))
+    with pytest.raises(SagtwinError, match="'constant_inputs' must be a list"):
+        ArxModel.load(tmp_path / "a.json")

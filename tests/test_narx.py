@@ -526,3 +526,38 @@ def test_corrupt_model_dirs_raise_one_line_errors(small_model, tmp_path):
         with pytest.raises(SagtwinError, match=pattern) as exc:
             NarxModel.load(path)
         assert "\n" not in str(exc.value), label
+
+
+# ------------------------------------------------------------------------------ constant inputs
+def test_constant_input_is_dropped_with_exact_zero_weights(narx_data, tmp_path):
+    """A constant MV (a fixed-speed mill) gets weights exactly 0: another constant value, or
+    retraining on data at another value, never moves a prediction."""
+    y, u, _ = narx_data
+    u = u.copy()
+    u[:, 2] = 9.3
+    u[700, 2] = np.nan  # a missing reading of the dropped input does not void the row
+    m = train_narx(y[:1500], u[:1500], lags=2, neurons=2, restarts=1, seed=0, constant_inputs=(2,))
+    cols = lagmod.mv_columns(2, (2,))
+    assert list(cols) == [6, 9] and m.constant_inputs == (2,)  # u[k, 2], u[k-1, 2]
+    assert not m.L[:, cols].any() and not m.W1[:, cols, :].any()
+    assert m.u_mean[2] == 9.3 and m.u_std[2] == 1.0
+    assert m.metrics["n_train_rows"] == 1500 * 0.8 - 2  # no row lost to the NaN speed
+    y_hist, u_hist = lagmod.windows(y[:1500], np.nan_to_num(u[:1500], nan=9.3), 2)
+    other = u_hist.copy()
+    other[..., 2] = 10.5
+    np.testing.assert_array_equal(m.predict_next(y_hist, other), m.predict_next(y_hist, u_hist))
+    u_new = u[1500:].copy()
+    u_new[:, 2] = 10.5
+    retrained = m.adapted(y[1500:2000], u_new[:500], prior_rows=200.0)
+    assert not retrained.L[:, cols].any() and retrained.constant_inputs == (2,)
+    assert np.abs(retrained.L - m.L).max() > 0  # the other weights did move
+    m.save(tmp_path / "m")
+    assert json.loads((tmp_path / "m" / "narx.json").read_text())["constant_inputs"] == ["speed_rpm"]
+    loaded = NarxModel.load(tmp_path / "m")
+    assert loaded.constant_inputs == (2,)
+    np.testing.assert_array_equal(loaded.predict_next(y_hist, other), m.predict_next(y_hist, u_hist))
+    state = m.state_dict()
+    state["W1"][0, cols[0], 0] = 0.1  # a weight on the dropped input: corrupt
+    torch.save(state, tmp_path / "m" / "narx.pt")
+    with pytest.raises(SagtwinError, match="dropped constant input.*speed_rpm.*not zero"):
+        NarxModel.load(tmp_path / "m")

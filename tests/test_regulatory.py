@@ -434,3 +434,54 @@ def test_dict_round_trip_and_corrupt_dicts(selected):
         with pytest.raises(SagtwinError, match=msg) as exc:
             RegulatoryModel.from_dict(bad)
         assert "\n" not in str(exc.value)
+
+
+# ------------------------------------------------------------------ constant MVs, workers
+
+
+def test_constant_mv_is_dropped_and_predicted_from_its_bias(synthetic):
+    """A fixed-speed mill: speed and its setpoint constant; the model holds the speed, fits the rest."""
+    usp, u = (a.copy() for a in synthetic)
+    usp[:, 2] = 9.3
+    u[:, 2] = 9.3
+    u[50, 2] = np.nan  # a missing constant reading does not void the row
+    model = RegulatoryModel.identify(usp, u, 4, constant_mvs=(2,), dt_s=60.0)
+    assert model.dt_s == 60.0
+    assert not model.C[2].any() and not model.D[2].any()  # output row of the speed: none
+    assert not model.B[:, 2].any() and not model.D[:, 2].any()  # its setpoint drives nothing
+    assert model.u_center[2] == 9.3
+    assert model.info["valid_instants"] == len(u)
+    assert model.info["train_nrmse"]["feed_tph"] < 0.05 and model.info["train_nrmse"]["speed_rpm"] is None
+    assert any("speed_rpm" in n for n in model.info["notes"])
+    # at another constant speed the Eq. 6 bias carries the new value into the prediction
+    win_u = u[-125:-5].copy()
+    win_u[:, 2] = 10.0
+    st = model.estimate(usp[-125:-5], win_u)
+    pred = model.predict(st, usp[-5:])
+    np.testing.assert_allclose(pred[:, 2], 10.0, rtol=0, atol=1e-9)
+    # auto-detected too (direct API use without constant_mvs): the same structure
+    auto = RegulatoryModel.identify(usp, np.nan_to_num(u, nan=9.3), 4)
+    assert not auto.C[2].any() and not auto.D[:, 2].any()
+    # order selection: the speed is out of the comparison (no NaN in the totals)
+    model_s, table = select_order(usp, u, orders=[3, 5], constant_mvs=(2,))
+    assert model_s.order == 5
+    for r in table:
+        assert r["nrmse_speed_rpm"] is None and np.isfinite(r["nrmse_total"])
+        assert r["n_params"] == r["order"] * (2 + 2) + 2 * 2  # 2 active inputs, 2 active outputs
+    json.dumps(table, allow_nan=False)
+
+
+def test_order_selection_in_worker_processes_equals_serial(synthetic):
+    from sagtwin_ros.twin.jobs import job_pool
+
+    usp, u = (a[:1200] for a in synthetic)
+    notes_1: list = []
+    m1, t1 = select_order(usp, u, orders=[2, 5], notes=notes_1)
+    with job_pool(2) as pool:
+        notes_2: list = []
+        m2, t2 = select_order(usp, u, orders=[2, 5], executor=pool, notes=notes_2)
+    strip = lambda t: [{k: v for k, v in r.items() if k != "fit_s"} for r in t]
+    assert strip(t1) == strip(t2)
+    for name in ("A", "B", "C", "D", "x0", "u_center", "scale"):
+        np.testing.assert_array_equal(getattr(m1, name), getattr(m2, name))
+    assert notes_1 == notes_2 == []

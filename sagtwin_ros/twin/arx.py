@@ -3,8 +3,10 @@
 For each CV ``j``: ``y_j[k] = x_k @ coef[j] + intercept[j]`` with the regressor ``x_k`` of
 ``lags`` previous CVs and the MVs ``u[k] .. u[k-lags+1]`` (newest first). Fitted per CV by
 ``numpy.linalg.lstsq`` on the NaN-free rows, with the columns centred and scaled for conditioning
-(the solution is mapped back to physical units). ``predict_next`` has the NARX signature and is
-bit-identical batched or one at a time (rows are multiplied as a stack of ``(1, d)`` products).
+(the solution is mapped back to physical units). MVs constant over the training data
+(``constant_inputs``) are left out of the fit: their coefficients are exactly 0. ``predict_next``
+has the NARX signature and is bit-identical batched or one at a time (rows are multiplied as a
+stack of ``(1, d)`` products).
 Saved as one JSON file (``arx.json`` in a directory, or any ``*.json`` path; coefficients as exact
 float reprs).
 """
@@ -42,15 +44,18 @@ class ArxModel:
         coef: ``(2, 5 * lags)`` coefficients per CV on the physical regressor.
         intercept: ``(2,)`` (kPa, kW).
         metrics: fit summary (JSON-serialisable).
+        constant_inputs: MVs (0 feed, 1 solids, 2 speed) dropped from the regressors (coefficients 0).
     """
 
     lags: int
     coef: np.ndarray
     intercept: np.ndarray
     metrics: dict[str, Any] = field(default_factory=dict)
+    constant_inputs: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         self.lags = lagmod.check_lags(self.lags)
+        self.constant_inputs = lagmod.check_mvs(self.constant_inputs)
         d = lagmod.n_features(self.lags)
         for name, shape in (("coef", (lagmod.N_CV, d)), ("intercept", (lagmod.N_CV,))):
             arr = np.array(getattr(self, name), dtype=float)
@@ -59,19 +64,33 @@ class ArxModel:
             if not np.isfinite(arr).all():
                 raise SagtwinError(f"ARX {name} contains non-finite values")
             setattr(self, name, arr)
+        cols = lagmod.mv_columns(self.lags, self.constant_inputs)
+        if cols.size and np.any(self.coef[:, cols]):
+            names = ", ".join(MV_COLUMNS[j] for j in self.constant_inputs)
+            raise SagtwinError(f"ARX coefficients of the dropped constant input(s) {names} are not zero")
         self._coef_t = np.ascontiguousarray(self.coef.T)
 
     @classmethod
-    def fit(cls, y: np.ndarray, u: np.ndarray, lags: int, val_fraction: float = 0.0) -> ArxModel:
+    def fit(
+        cls,
+        y: np.ndarray,
+        u: np.ndarray,
+        lags: int,
+        val_fraction: float = 0.0,
+        constant_inputs: tuple[int, ...] = (),
+    ) -> ArxModel:
         """Least-squares fit on a segment ``y (T, 2)``, ``u (T, 3)``.
 
         ``val_fraction > 0`` fits on the first part only and reports the last part's MSE in
-        ``metrics``. SagtwinError when the segment has fewer NaN-free rows than coefficients + 1.
+        ``metrics``. ``constant_inputs``: MVs left out (held at their median for the row mask,
+        coefficients 0). SagtwinError when the segment has fewer NaN-free rows than coefficients + 1.
         """
         lags = lagmod.check_lags(lags)
+        constant_inputs = lagmod.check_mvs(constant_inputs)
         if not 0.0 <= float(val_fraction) < 1.0:
             raise SagtwinError(f"val_fraction must be in [0, 1), got {val_fraction}")
-        reg = lagmod.regression_matrix(y, u, lags)
+        y, u = lagmod.check_series(y, u)
+        reg = lagmod.regression_matrix(y, lagmod.hold_constant(u, constant_inputs), lags)
         t = len(reg.k) + lags
         k_split = int(round((1.0 - float(val_fraction)) * t))
         tr = reg.valid & (reg.k < k_split)
@@ -83,13 +102,22 @@ class ArxModel:
                 f"the segment has {t} instants ({int(tr.sum())} usable rows)"
             )
         x, target = reg.x[tr], reg.y[tr]
+        keep = np.ones(d, bool)
+        keep[lagmod.mv_columns(lags, constant_inputs)] = False
+        if constant_inputs:
+            x = x[:, keep]
         x_mean, y_mean = x.mean(axis=0), target.mean(axis=0)
         x_std = x.std(axis=0)
         x_std = np.where(x_std > 1e-12 * np.maximum(1.0, np.abs(x_mean)), x_std, 1.0)
         sol, _, rank, _ = np.linalg.lstsq((x - x_mean) / x_std, target - y_mean, rcond=None)
-        coef = (sol / x_std[:, None]).T  # (2, d)
-        intercept = y_mean - coef @ x_mean
-        model = cls(lags=lags, coef=coef, intercept=intercept)
+        coef_kept = (sol / x_std[:, None]).T  # (2, d kept)
+        intercept = y_mean - coef_kept @ x_mean
+        if constant_inputs:
+            coef = np.zeros((lagmod.N_CV, d))
+            coef[:, keep] = coef_kept
+        else:
+            coef = coef_kept
+        model = cls(lags=lags, coef=coef, intercept=intercept, constant_inputs=constant_inputs)
         y_std = target.std(axis=0)
         y_std = np.where(y_std > 0, y_std, 1.0)
 
@@ -149,6 +177,7 @@ class ArxModel:
             "lags": self.lags,
             "cv_names": list(CV_COLUMNS),
             "mv_names": list(MV_COLUMNS),
+            "constant_inputs": [MV_COLUMNS[j] for j in self.constant_inputs],
             "coef": self.coef.tolist(),
             "intercept": self.intercept.tolist(),
             "metrics": self.metrics,
@@ -188,12 +217,18 @@ class ArxModel:
                 f"{path}: format_version {meta.get('format_version')!r} is not supported "
                 f"(this version reads {FORMAT_VERSION}); refit the model"
             )
+        constant = meta.get("constant_inputs", [])
+        if not isinstance(constant, list) or not all(c in MV_COLUMNS for c in constant):
+            raise SagtwinError(
+                f"{path}: 'constant_inputs' must be a list of {list(MV_COLUMNS)}, got {constant!r}"
+            )
         try:
             return cls(
                 lags=meta.get("lags"),
                 coef=np.array(meta.get("coef"), dtype=float),
                 intercept=np.array(meta.get("intercept"), dtype=float),
                 metrics=dict(meta.get("metrics") or {}),
+                constant_inputs=tuple(MV_COLUMNS.index(c) for c in constant),
             )
         except SagtwinError as exc:
             raise SagtwinError(f"{path}: incompatible ARX model: {exc}") from None

@@ -162,17 +162,18 @@ def regulatory_forecasts(
 
 
 def targets(report: dict[str, Any], steps: int) -> dict[str, Any]:
-    """Check the issue's accuracy targets on a report (see README)."""
+    """Check the issue's accuracy targets on a report (see README); keys name the horizons in s."""
     cl = report["closed_loop"]
+    dt = float(report["step_s"])
     out: dict[str, Any] = {}
     lim_last = {"bearing_pressure_kpa": 1.0, "motor_power_kw": 5.0}
     for cv in CV_NAMES:
         s1 = cl[cv]["1"]
         sn = cl[cv][str(steps)]
-        out[f"{cv}_30s_within_1pct"] = bool(
+        out[f"{cv}_{dt:g}s_within_1pct"] = bool(
             s1["p005"] is not None and s1["p005"] >= -1.0 and s1["p995"] <= 1.0
         )
-        out[f"{cv}_{steps * 30}s_within_{lim_last[cv]:g}pct"] = bool(
+        out[f"{cv}_{steps * dt:g}s_within_{lim_last[cv]:g}pct"] = bool(
             sn["p005"] is not None and sn["p005"] >= -lim_last[cv] and sn["p995"] <= lim_last[cv]
         )
         better = True
@@ -206,6 +207,7 @@ def evaluate(
     reg = regulatory_forecasts(twin, seg, steps, cl_starts)
     pers = persistence(twin, seg, steps)
     report: dict[str, Any] = {
+        "step_s": seg.dt_s,
         "closed_loop": stats_table(cl_y, CV_NAMES),
         "plant_only": stats_table(po_y, CV_NAMES),
         "regulatory": stats_table(reg, MV_NAMES),
@@ -245,6 +247,11 @@ def run_evaluate(
     twin_cfg = tm.metadata.get("twin", {})
     steps = int(twin_cfg.get("steps", 5))
     n_e = int(twin_cfg.get("n_e", 120))
+    if tm.regulatory is None:
+        raise SagtwinError(
+            f"{tm.path}: a plant-only model ({tm.closed_loop_reason}); the closed-loop evaluation needs a "
+            "regulatory model"
+        )
     _train, test = load_dataset(dataset, tm.expert.default_limits)
     if test.usp is None:
         raise SagtwinError(f"{test.source}: no setpoint columns; the closed-loop evaluation needs them")
@@ -278,7 +285,6 @@ def run_evaluate(
     }
     report["test"] = {"file": test.source, "data_sha256": test.sha256, "instants": len(test)}
     report["steps"] = steps
-    report["step_s"] = test.dt_s
     report["evaluate_s"] = round(time.perf_counter() - t0, 2)
     if json_out is not None:
         write_json_atomic(json_out, report, sort_keys=True)
@@ -303,7 +309,8 @@ def summary_text(
     rows += [(k.replace("_", " "), v) for k, v in report["baselines"].items()]
     for cv in CV_NAMES:
         lines.append(f"  {cv}: 99 % interval of the error [%] (p0.5 .. p99.5) / RMSE [%], by horizon")
-        head = "    " + f"{'model':20s}" + "".join(f"{(h * 30):>22d} s" for h in range(1, steps + 1))
+        dt = float(report["step_s"])
+        head = "    " + f"{'model':20s}" + "".join(f"{h * dt:>22g} s" for h in range(1, steps + 1))
         lines.append(head)
         for name, table in rows:
             cells = ""

@@ -1,7 +1,8 @@
 """The digital twin h (paper Eq. 1): expert -> regulatory -> mill model, in closed loop.
 
-Timing (30-s instants, as the real plant runs): at instant ``k`` the measured history goes up to
-``k - 1``. For ``i = 0 .. N-1`` (horizon step ``h = i + 1``, i.e. 30 s .. N x 30 s ahead):
+Timing (instants of the prepared data's period ``dt``, e.g. 30 s, the expert's cycle): at instant
+``k`` the measured history goes up to ``k - 1``. For ``i = 0 .. N-1`` (horizon step ``h = i + 1``,
+i.e. ``dt`` .. ``N dt`` ahead):
 
 1. the expert model proposes the setpoints of instant ``k+i`` from the CVs and MVs of instant
    ``k+i-1`` (measured for ``i = 0``, predicted after), their least-squares slopes over
@@ -12,8 +13,11 @@ Timing (30-s instants, as the real plant runs): at instant ``k`` the measured hi
    MVs of ``k+i .. k+i-n+1``, predictions fed back where there are no measurements.
 
 ``plant_only`` mode feeds the mill model the measured MVs instead (no expert, no regulatory
-model). Every path is batched: leading dimension ``B`` = scenarios or instants; a single forecast
-is the batch of one. A free run is simply a long horizon with a y^LIM trajectory.
+model). A twin without a regulatory model (``regulatory=None``: a plant-only model directory, whose
+training data had no setpoints) runs ``plant_only`` forecasts and refuses every closed-loop start
+with :class:`ForecastRefused` giving the reason. Every path is batched: leading dimension ``B`` =
+scenarios or instants; a single forecast is the batch of one. A free run is simply a long horizon
+with a y^LIM trajectory.
 """
 
 from __future__ import annotations
@@ -107,19 +111,24 @@ class DigitalTwin:
 
     Args:
         expert: the expert model (the same engine and rule base as the plant's expert).
-        regulatory: the identified regulatory model.
+        regulatory: the identified regulatory model, or None (plant-only: closed loop refused).
         plant: the mill model (NARX, or the ARX baseline).
         n_e: Eq. 6 estimation horizon, instants.
-        steps: default horizon N, instants (5 x 30 s = 2.5 min).
+        steps: default horizon N, instants (e.g. 5 x 30 s = 2.5 min).
+        closed_loop_reason: why there is no closed loop (the message of the refusals) when
+            ``regulatory`` is None; default "the model has no regulatory model".
+        dt_s: the instant period, s (for :attr:`horizon_s`; default the regulatory model's, if any).
     """
 
     def __init__(
         self,
         expert: ExpertSystem,
-        regulatory: RegulatoryLike,
+        regulatory: RegulatoryLike | None,
         plant: PlantModel,
         n_e: int = 120,
         steps: int = 5,
+        closed_loop_reason: str | None = None,
+        dt_s: float | None = None,
     ) -> None:
         if n_e < 1 or steps < 1:
             raise SagtwinError("twin: n_e and steps must be >= 1")
@@ -128,8 +137,28 @@ class DigitalTwin:
         self.plant = plant
         self.n_e = int(n_e)
         self.steps = int(steps)
+        self.closed_loop_reason = (
+            None if regulatory is not None else (closed_loop_reason or "the model has no regulatory model")
+        )
+        if dt_s is None and regulatory is not None:
+            dt_s = getattr(regulatory, "dt_s", None)
+        self.dt_s = None if dt_s is None else float(dt_s)
         self._s = expert.slope_instants
         self.history = max(plant.lags, self._s + 1)
+
+    @property
+    def closed_loop(self) -> bool:
+        """True when the twin can run the closed loop (it has a regulatory model)."""
+        return self.regulatory is not None
+
+    @property
+    def horizon_s(self) -> float | None:
+        """The default horizon in seconds, ``steps * dt_s`` (None when the period is unknown)."""
+        return None if self.dt_s is None else self.steps * self.dt_s
+
+    def _refuse_closed_loop(self) -> None:
+        if self.regulatory is None:
+            raise ForecastRefused(f"closed-loop forecast refused: {self.closed_loop_reason}")
 
     @property
     def warmup(self) -> int:
@@ -144,6 +173,10 @@ class DigitalTwin:
 
         Raises :class:`ForecastRefused` when the history is too short or holds NaN.
         """
+        if mode not in ("closed_loop", "plant_only"):
+            raise SagtwinError(f"twin: mode must be 'closed_loop' or 'plant_only', got {mode!r}")
+        if mode == "closed_loop":
+            self._refuse_closed_loop()
         h = self.history
         need = self.warmup if mode == "closed_loop" else h
         if k < need:
@@ -152,7 +185,7 @@ class DigitalTwin:
         uh = u[k - h : k]
         if not (np.isfinite(yh).all() and np.isfinite(uh).all()):
             raise ForecastRefused(f"instant {k}: NaN or Inf in the CV/MV history window (last {h} instants)")
-        n_x = int(self.regulatory.order) if mode == "closed_loop" else 0
+        n_x = int(self.regulatory.order) if mode == "closed_loop" else 0  # type: ignore[union-attr]
         if mode == "closed_loop":
             if usp is None:
                 raise ForecastRefused("closed-loop forecast needs setpoints; the data set has none")
@@ -160,7 +193,7 @@ class DigitalTwin:
             u_win = u[k - self.n_e : k]
             if not np.isfinite(usp[k - 1]).all():
                 raise ForecastRefused(f"instant {k}: NaN setpoint at instant {k - 1}")
-            st = self.regulatory.estimate(sp_win, u_win)
+            st = self.regulatory.estimate(sp_win, u_win)  # type: ignore[union-attr]
             x = np.asarray(st.x, dtype=float)[None, :]
             e = np.asarray(st.e, dtype=float)[None, :]
             sp_prev = usp[k - 1][None, :]
@@ -189,6 +222,8 @@ class DigitalTwin:
             measured_sp: ``(B, N, 3)`` reported as ``sp`` in plant-only mode.
         """
         n_steps = self.steps if steps is None else int(steps)
+        if measured_u is None:
+            self._refuse_closed_loop()
         b, h = start.y_hist.shape[:2]
         lim = np.asarray(limits, dtype=float)
         if lim.ndim == 1:
@@ -218,7 +253,7 @@ class DigitalTwin:
             u_tail = U[:, h - m + 1 : h][:, ::-1].reshape(b, -1)
         expert = self.expert
         slopes, raw_vector, decide_raw = expert.slopes, expert.raw_vector, expert.decide_raw
-        reg_step = self.regulatory.step
+        reg_step = self.regulatory.step if self.regulatory is not None else None
         for i in range(n_steps):
             j = h + i
             if measured_u is None:
@@ -233,7 +268,7 @@ class DigitalTwin:
                 dec = decide_raw(z)
                 sp = dec.setpoints
                 ST[:, i] = dec.state
-                x, U[:, j] = reg_step(x, e, sp)
+                x, U[:, j] = reg_step(x, e, sp)  # type: ignore[misc]
             else:
                 U[:, j] = measured_u[:, i]
                 if measured_sp is not None:

@@ -4,12 +4,39 @@ Both with order selection (the smallest order whose fit is not significantly wor
 ones); the tables of orders tried are saved in the model directory. Parameters in
 ``config/twin.yaml``; the expert rule base (``config/expert.yaml`` by default) is copied into the
 model directory as the twin's expert model.
+
+What the data decide:
+
+* **Plant-only.** Without setpoint columns in the training data (or with ``plant_only``), only
+  the mill model (NARX and its ARX peer) is identified; the model directory says why there is no
+  closed loop (``metadata.json: closed_loop``) and the twin refuses closed-loop forecasts with
+  that reason. With setpoints, the closed loop needs the expert rule base to run at the data's
+  instant period: its ``cycle_s`` must equal the period, or the identification is refused.
+* **Constant inputs.** An MV constant over the training segment
+  (:func:`~sagtwin_ros.twin.dataset.constant_columns`, e.g. the speed of a fixed-speed mill) is
+  dropped from the NARX and ARX regressors (weights exactly 0) and from the regulatory model; the
+  summary says so in one line and ``metadata.json: constant_inputs`` holds its value. A constant
+  CV cannot be modelled: refused.
+* **The sample period.** The instant period is the training data's own (``training.dt_s``; the
+  rows must be consecutive instants); the horizon is ``steps`` instants of it
+  (``twin.horizon_s``).
+* **The envelope.** ``metadata.json: envelope`` holds the training range of every CV, MV and
+  setpoint (:class:`~sagtwin_ros.twin.model_dir.Envelope`).
+
+Speed: the order grids of both models run as one set of jobs in ``workers`` worker processes
+(:mod:`sagtwin_ros.twin.jobs`, config ``workers``, default 2): the regulatory orders in a thread
+of this process that waits for them while the NARX grid is submitted to the same pool, then the
+final fits of both. Results do not depend on the number of workers. Numerical warnings raised by
+the fits become counted one-line notes in the summary and ``metadata.json: warnings``.
 """
 
 from __future__ import annotations
 
 import os
+import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime
 from typing import Any
 
@@ -18,12 +45,26 @@ import numpy as np
 from sagtwin_ros.config import default_config_path, load_config
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import ExpertSystem
-from sagtwin_ros.historian import iso_times
+from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS, SP_COLUMNS, UNITS, iso_times
 from sagtwin_ros.twin import arx as arx_mod
 from sagtwin_ros.twin import narx as narx_mod
 from sagtwin_ros.twin import regulatory as reg_mod
-from sagtwin_ros.twin.dataset import load_dataset
-from sagtwin_ros.twin.model_dir import save_model
+from sagtwin_ros.twin.dataset import constant_columns, load_dataset
+from sagtwin_ros.twin.jobs import (
+    Note,
+    WarningRecorder,
+    default_workers,
+    is_parallel,
+    job_pool,
+    summarise_notes,
+)
+from sagtwin_ros.twin.model_dir import Envelope, check_model_out, save_model
+
+NO_SETPOINTS_REASON = (
+    f"the training data have no setpoint columns ({', '.join(SP_COLUMNS)}): "
+    "the regulatory model cannot be identified"
+)
+PLANT_ONLY_REASON = "identified with --plant-only: no regulatory model"
 
 
 def twin_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
@@ -37,9 +78,11 @@ def twin_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
         orders = [int(o) for o in reg["orders"]]
         lags = [int(v) for v in nx["lags"]]
         neurons = [int(v) for v in nx["neurons"]]
+        workers = cfg.get("workers")
         out = {
             "steps": steps,
             "n_e": n_e,
+            "workers": None if workers is None else int(workers),
             "regulatory": {"orders": orders, "alpha": float(reg["alpha"])},
             "narx": {
                 "lags": lags,
@@ -55,7 +98,37 @@ def twin_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
         raise SagtwinError(
             "twin config: steps >= 1, n_e >= 2 and non-empty positive orders, lags and neurons"
         )
+    if out["workers"] is not None and out["workers"] < 1:
+        raise SagtwinError(f"twin config: workers must be >= 1 or null (default), got {out['workers']}")
     return out
+
+
+def _check_cycle(expert: ExpertSystem, expert_path: Any, dt: float) -> None:
+    """The expert model runs once per instant: its cycle must be the data's instant period."""
+    if abs(expert.cycle_s - dt) > 1e-6 * dt:
+        raise SagtwinError(
+            f"{expert_path}: cycle_s is {expert.cycle_s:g} s but the training instants are {dt:g} s apart; "
+            f"set cycle_s: {dt:g} in the expert YAML (the expert model decides once per instant), "
+            "or identify with --plant-only"
+        )
+
+
+def _check_setpoints(usp: np.ndarray, constant_mvs: tuple[int, ...], source: str) -> None:
+    """Refuse (before any fit) setpoints from which no loop can be identified."""
+    for j, name in enumerate(SP_COLUMNS):
+        if not np.isfinite(usp[:, j]).any():
+            raise SagtwinError(
+                f"{source}: setpoint column {name} has no value; the regulatory model needs every setpoint "
+                "(identify with --plant-only to fit the mill model alone)"
+            )
+    varying = [
+        j for j in range(3) if j not in constant_mvs and not constant_columns(usp[:, j : j + 1], ("x",))
+    ]
+    if not varying:
+        raise SagtwinError(
+            f"{source}: the setpoints are constant over the training data; no loop can be identified "
+            "(identify with --plant-only to fit the mill model alone)"
+        )
 
 
 def run_identify(
@@ -64,49 +137,145 @@ def run_identify(
     expert_config: str | os.PathLike[str] | None = None,
     config_path: str | os.PathLike[str] | None = None,
     progress: bool = True,
+    plant_only: bool = False,
+    workers: int | None = None,
 ) -> dict[str, Any]:
-    """Identify both models on ``dataset/train.csv`` and write the model directory ``out``."""
+    """Identify the models on ``dataset/train.csv`` and write the model directory ``out``.
+
+    ``plant_only``: identify the mill model alone even if the data have setpoints. ``workers``:
+    worker processes of the order grids (default: the config's ``workers``, else 2). Everything a
+    user can get wrong (``out``, the data, the configs) is checked before the first fit. Returns
+    the metadata plus ``model_dir``, ``total_s``, ``workers``, ``notes`` and the printable ``text``.
+    """
     cfg = twin_config(config_path)
     expert_path = expert_config if expert_config is not None else default_config_path("expert.yaml")
+    inputs = [p for p in (dataset, expert_config, config_path) if p is not None]
+    check_model_out(out, inputs)
     expert = ExpertSystem.from_yaml(expert_path)
     train, _test = load_dataset(dataset, expert.default_limits)
-    if train.usp is None:
-        raise SagtwinError(
-            f"{train.source}: no setpoint columns (feed_sp_tph, solids_sp_pct, speed_sp_rpm); "
-            "the regulatory model needs them"
-        )
+    dt = train.check_uniform()
     need = max(cfg["narx"]["lags"]) + cfg["steps"] + 50
     if len(train) < need:
         raise SagtwinError(
             f"{train.source}: {len(train)} instants is too short for lags up to {max(cfg['narx']['lags'])}"
         )
+    for j, name in enumerate(MV_COLUMNS):
+        if not np.isfinite(train.u[:, j]).any():
+            raise SagtwinError(
+                f"{train.source}: MV column {name} has no value; the mill model needs all three"
+            )
+    const_cv = constant_columns(train.y, CV_COLUMNS)
+    if const_cv:
+        name, value = next(iter(const_cv.items()))
+        raise SagtwinError(
+            f"{train.source}: the CV {name} is constant ({value:g} {UNITS[name]}) over the training data: "
+            "a dead or stuck sensor? the mill model cannot be identified"
+        )
+    constant = constant_columns(train.u, MV_COLUMNS)
+    constant_mvs = tuple(MV_COLUMNS.index(c) for c in constant)
+    closed_loop = not plant_only and train.usp is not None
+    reason = None if closed_loop else (PLANT_ONLY_REASON if plant_only else NO_SETPOINTS_REASON)
+    if closed_loop:
+        _check_cycle(expert, expert_path, dt)
+        _check_setpoints(train.usp, constant_mvs, train.source)  # type: ignore[arg-type]
+    n_workers = cfg["workers"] if workers is None else int(workers)
+    n_workers = default_workers() if n_workers is None else max(1, n_workers)
+
     t0 = time.perf_counter()
 
-    def say(msg: str) -> None:
+    def say(msg: str) -> None:  # progress on stderr: stdout is the summary (or its JSON)
         if progress:
-            print(msg, flush=True)
+            print(msg, file=sys.stderr, flush=True)
 
-    say(f"identify: regulatory model, orders {cfg['regulatory']['orders']} on {len(train):,} instants")
-    reg, reg_table = reg_mod.select_order(
-        train.usp, train.u, orders=cfg["regulatory"]["orders"], alpha=cfg["regulatory"]["alpha"]
+    horizon_s = cfg["steps"] * dt
+    say(
+        f"identify: {len(train):,} instants of {dt:g} s ({len(train) * dt / 3600:.1f} h); "
+        + (f"regulatory orders {cfg['regulatory']['orders']}, " if closed_loop else "plant only, ")
+        + f"NARX lags {cfg['narx']['lags']} x neurons {cfg['narx']['neurons']}; {n_workers} worker(s)"
     )
-    t_reg = time.perf_counter() - t0
-    say(f"          selected order {reg.order} ({t_reg:.1f} s)")
-    say(f"identify: NARX mill model, lags {cfg['narx']['lags']} x neurons {cfg['narx']['neurons']}")
-    t1 = time.perf_counter()
-    narx, narx_table = narx_mod.select_order(
-        train.y,
-        train.u,
-        lags_grid=cfg["narx"]["lags"],
-        neurons_grid=cfg["narx"]["neurons"],
-        restarts=cfg["narx"]["restarts"],
-        alpha=cfg["narx"]["alpha"],
-        seed=cfg["narx"]["seed"],
-        progress=progress,
+    if not closed_loop:
+        say(f"          no closed loop: {reason}")
+    for name, value in constant.items():
+        say(
+            f"          constant input {name} = {value:g} {UNITS[name]} over the training data: dropped "
+            "from the NARX/ARX regressors" + (" and the regulatory model" if closed_loop else "")
+        )
+    notes: list[Note] = []
+    timing: dict[str, float] = {}
+    bar = None
+    n_jobs = (
+        (len(cfg["regulatory"]["orders"]) + 2 if closed_loop else 0)
+        + len(cfg["narx"]["lags"]) * len(cfg["narx"]["neurons"])
+        + 1
     )
-    t_narx = time.perf_counter() - t1
-    say(f"          selected {narx.lags} lags, {narx.neurons} neurons ({t_narx:.1f} s)")
-    arx = arx_mod.ArxModel.fit(train.y, train.u, narx.lags)
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_jobs, desc="identify", unit="fit", file=sys.stderr, leave=False)
+    lock = threading.Lock()
+
+    def tick(msg: str) -> None:  # called from the regulatory thread too
+        if bar is not None:
+            with lock:
+                bar.set_postfix_str(msg[:60], refresh=False)
+                bar.update(1)
+
+    recorder = WarningRecorder("identify")
+    reg = reg_table = None
+    with recorder, job_pool(n_workers) as pool:
+        reg_kw: dict[str, Any] = {
+            "orders": cfg["regulatory"]["orders"],
+            "alpha": cfg["regulatory"]["alpha"],
+            "dt_s": dt,
+            "constant_mvs": constant_mvs,
+            "executor": pool,
+            "notes": notes,
+            "progress": tick,
+        }
+        narx_kw: dict[str, Any] = {
+            "lags_grid": cfg["narx"]["lags"],
+            "neurons_grid": cfg["narx"]["neurons"],
+            "restarts": cfg["narx"]["restarts"],
+            "alpha": cfg["narx"]["alpha"],
+            "seed": cfg["narx"]["seed"],
+            "constant_inputs": constant_mvs,
+            "executor": pool,
+            "notes": notes,
+            "progress": tick,
+        }
+
+        def reg_selection() -> tuple[Any, Any, float]:
+            t = time.perf_counter()
+            model, table = reg_mod.select_order(train.usp, train.u, **reg_kw)
+            return model, table, time.perf_counter() - t
+
+        try:
+            if closed_loop and is_parallel(pool):
+                # the regulatory orders wait in a thread while the NARX grid fills the same pool
+                with ThreadPoolExecutor(1, thread_name_prefix="regulatory") as th:
+                    reg_future = th.submit(reg_selection)
+                    t1 = time.perf_counter()
+                    narx, narx_table = narx_mod.select_order(train.y, train.u, **narx_kw)
+                    timing["narx"] = round(time.perf_counter() - t1, 2)
+                    reg, reg_table, t_reg = reg_future.result()
+                    timing["regulatory"] = round(t_reg, 2)
+            else:
+                if closed_loop:
+                    reg, reg_table, t_reg = reg_selection()
+                    timing["regulatory"] = round(t_reg, 2)
+                t1 = time.perf_counter()
+                narx, narx_table = narx_mod.select_order(train.y, train.u, **narx_kw)
+                timing["narx"] = round(time.perf_counter() - t1, 2)
+        finally:
+            if bar is not None:
+                bar.close()
+        t1 = time.perf_counter()
+        arx = arx_mod.ArxModel.fit(train.y, train.u, narx.lags, constant_inputs=constant_mvs)
+        envelope = Envelope.from_segment(train)
+        timing["arx_envelope"] = round(time.perf_counter() - t1, 2)
+    notes = summarise_notes(notes + recorder.drain())
+    t_fit = time.perf_counter() - t0
+    timing["total"] = round(t_fit, 2)
     start, end = iso_times(np.array([train.epoch_s[0], train.epoch_s[-1]]))
     meta = {
         "created_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -117,22 +286,51 @@ def run_identify(
             "start_utc": str(start),
             "end_utc": str(end),
             "instants": len(train),
-            "dt_s": train.dt_s,
+            "dt_s": dt,
         },
-        "twin": {"steps": cfg["steps"], "n_e": cfg["n_e"]},
-        "regulatory": {"order": reg.order},
+        "twin": {"steps": cfg["steps"], "n_e": cfg["n_e"], "horizon_s": horizon_s},
+        "closed_loop": (
+            {"available": True, "order": reg.order}
+            if reg is not None
+            else {"available": False, "reason": reason}
+        ),
+        "regulatory": {"order": reg.order} if reg is not None else None,
         "narx": {"lags": narx.lags, "neurons": narx.neurons},
-        "timing_s": {"regulatory": round(t_reg, 2), "narx": round(t_narx, 2)},
+        "constant_inputs": constant,
+        "envelope": envelope.to_dict(),
+        "warnings": [n.to_dict() for n in notes],
+        "timing_s": timing,
+        "workers": n_workers,
         "config": cfg,
     }
-    path = save_model(out, expert_path, reg, narx, arx, meta, {"regulatory": reg_table, "narx": narx_table})
+    tables: dict[str, Any] = {"narx": narx_table}
+    if reg_table is not None:
+        tables["regulatory"] = reg_table
+    path = save_model(out, expert_path, reg, narx, arx, meta, tables, inputs=inputs)
     total = time.perf_counter() - t0
-    text = "\n".join(
-        [
-            f"identified on {train.source}: {len(train):,} instants ({len(train) * train.dt_s / 3600:.1f} h)",
-            f"  regulatory model: order {reg.order} (of {cfg['regulatory']['orders']}), {t_reg:.1f} s",
-            f"  NARX mill model:  {narx.lags} lags, {narx.neurons} neurons, {t_narx:.1f} s",
-            f"  model directory:  {path}  [{total:.1f} s]",
-        ]
-    )
-    return {**meta, "model_dir": str(path), "total_s": round(total, 2), "text": text}
+    orders = cfg["regulatory"]["orders"]
+    text = [
+        f"identified on {train.source}: {len(train):,} instants of {dt:g} s ({len(train) * dt / 3600:.1f} h)",
+        (
+            f"  regulatory model: order {reg.order} (of {orders}), {timing['regulatory']:.1f} s"
+            if reg is not None
+            else f"  regulatory model: none ({reason}); closed-loop forecasts are refused"
+        ),
+        f"  NARX mill model:  {narx.lags} lags, {narx.neurons} neurons, {timing['narx']:.1f} s",
+        f"  horizon:          {cfg['steps']} instants x {dt:g} s = {horizon_s:g} s",
+    ]
+    for name, value in constant.items():
+        text.append(
+            f"  note: constant input {name} = {value:g} {UNITS[name]}: dropped from the regressors"
+            + (" and the regulatory model" if reg is not None else "")
+        )
+    for n in notes:
+        text.append(f"  note: {n.text()}")
+    text.append(f"  model directory:  {path}  [{total:.1f} s, {n_workers} worker(s)]")
+    return {
+        **meta,
+        "model_dir": str(path),
+        "total_s": round(total, 2),
+        "notes": [n.text() for n in notes],
+        "text": "\n".join(text),
+    }

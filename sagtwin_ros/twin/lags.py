@@ -84,6 +84,42 @@ def regressor(y_hist: np.ndarray, u_hist: np.ndarray) -> np.ndarray:
     return np.concatenate((y_hist.reshape(*lead, -1), u_hist.reshape(*lead, -1)), axis=-1)
 
 
+def check_mvs(mvs: object) -> tuple[int, ...]:
+    """MV indices (0 feed, 1 solids, 2 speed) as a sorted tuple of distinct ints, or SagtwinError."""
+    try:
+        out = tuple(sorted({int(j) for j in mvs}))  # type: ignore[union-attr]
+    except (TypeError, ValueError):
+        raise SagtwinError(f"MV indices must be integers 0..{N_MV - 1}, got {mvs!r}") from None
+    if any(j < 0 or j >= N_MV for j in out) or any(isinstance(j, bool) for j in mvs):  # type: ignore[union-attr]
+        raise SagtwinError(f"MV indices must be integers 0..{N_MV - 1}, got {mvs!r}")
+    return out
+
+
+def mv_columns(lags: int, mvs: tuple[int, ...]) -> np.ndarray:
+    """Regressor columns (sorted ``int`` indices) holding the MVs ``mvs`` at every lag."""
+    m = int(lags)
+    cols = [N_CV * m + N_MV * i + j for i in range(m) for j in mvs]
+    return np.array(sorted(cols), dtype=np.int64)
+
+
+def hold_constant(u: np.ndarray, mvs: tuple[int, ...], values: np.ndarray | None = None) -> np.ndarray:
+    """``u (T, 3)`` with the constant MVs ``mvs`` replaced by one value each (a copy if any).
+
+    ``values`` ``(3,)``: the value of each (e.g. the training value stored with a model); default:
+    the median of the column's finite values. A dropped input then never makes a row invalid.
+    """
+    if not mvs:
+        return u
+    out = np.array(u, dtype=float)
+    for j in mvs:
+        if values is not None:
+            out[:, j] = float(values[j])
+        else:
+            col = out[:, j][np.isfinite(out[:, j])]
+            out[:, j] = float(np.median(col)) if col.size else 0.0
+    return out
+
+
 def split_regressor(x: np.ndarray, lags: int) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of :func:`regressor`: ``(y_hist (..., m, 2), u_hist (..., n, 3))``."""
     x = np.asarray(x, dtype=float)

@@ -170,7 +170,9 @@ import math
 import os
 import sys
 import time
+import warnings
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Executor, as_completed
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -181,6 +183,7 @@ import numpy as np
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS
 from sagtwin_ros.twin import lags as lagmod
+from sagtwin_ros.twin.jobs import JobResult, Note, is_parallel, job_pool, run_job, summarise_notes
 
 FORMAT = "sagtwin-narx"
 FORMAT_VERSION = 2
@@ -274,6 +277,9 @@ class NarxModel:
         y_mean, y_std: ``(2,)`` CV scaling (kPa, kW).
         u_mean, u_std: ``(3,)`` MV scaling (t/h, %, rpm).
         metrics: fit summary (training/validation MSE, times, settings); JSON-serialisable.
+        constant_inputs: MVs (0 feed, 1 solids, 2 speed) that were constant over the training data
+            and are dropped from the regressors: their columns of ``L`` and ``W1`` are exactly 0,
+            so their value never moves a prediction (it must still be finite).
     """
 
     lags: int
@@ -288,10 +294,12 @@ class NarxModel:
     u_mean: np.ndarray
     u_std: np.ndarray
     metrics: dict[str, Any] = field(default_factory=dict)
+    constant_inputs: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         self.lags = lagmod.check_lags(self.lags)
         self.neurons = check_neurons(self.neurons)
+        self.constant_inputs = lagmod.check_mvs(self.constant_inputs)
         c, d, h = lagmod.N_CV, lagmod.n_features(self.lags), self.neurons
         shapes = {
             "L": (c, d),
@@ -315,6 +323,10 @@ class NarxModel:
             setattr(self, name, arr)
         if (self.y_std <= 0).any() or (self.u_std <= 0).any():
             raise SagtwinError("NARX scaling has a non-positive standard deviation")
+        cols = lagmod.mv_columns(self.lags, self.constant_inputs)
+        if cols.size and (np.any(self.L[:, cols]) or np.any(self.W1[:, cols, :])):
+            names = ", ".join(MV_COLUMNS[j] for j in self.constant_inputs)
+            raise SagtwinError(f"NARX weights of the dropped constant input(s) {names} are not zero")
         self._build_inference()
 
     # -- inference
@@ -388,24 +400,32 @@ class NarxModel:
         ``outputs``: the CVs (0 pressure, 1 power) to re-estimate; the others keep the live weights
         (default: both). Each CV has its own weights, so this is exact, not an approximation.
         """
-        reg = lagmod.regression_matrix(y, u, self.lags)
+        ci = self.constant_inputs
+        reg = lagmod.regression_matrix(y, lagmod.hold_constant(u, ci, self.u_mean), self.lags)
         rows = reg.valid
         if int(rows.sum()) < 10:
             raise SagtwinError(f"retrain: only {int(rows.sum())} valid regression rows (lags {self.lags})")
         x_mean, x_std = self.x_scaling()
         xn = (reg.x[rows] - x_mean) / x_std
+        keep = np.ones(self.n_features, bool)
+        keep[lagmod.mv_columns(self.lags, ci)] = False
         L = self.L.copy()
         b2 = self.b2.copy()
         lam = float(prior_rows)
         for j in range(lagmod.N_CV) if outputs is None else outputs:
             hidden = np.tanh(xn @ self.W1[j] + self.b1[j]) @ self.W2[j] if self.neurons else 0.0
             r = (reg.y[rows, j] - self.y_mean[j]) / self.y_std[j] - hidden
-            a = np.column_stack([xn, np.ones(len(xn))])
+            xa = xn[:, keep] if ci else xn  # the dropped inputs stay out (their weights stay 0)
+            a = np.column_stack([xa, np.ones(len(xa))])
             pen = np.full(a.shape[1], lam)
             pen[-1] = 0.0
-            theta0 = np.concatenate([self.L[j], [self.b2[j]]])
+            theta0 = np.concatenate([self.L[j][keep] if ci else self.L[j], [self.b2[j]]])
             theta = np.linalg.solve(a.T @ a + np.diag(pen), a.T @ r + pen * theta0)
-            L[j], b2[j] = theta[:-1], theta[-1]
+            if ci:
+                L[j, keep] = theta[:-1]
+            else:
+                L[j] = theta[:-1]
+            b2[j] = theta[-1]
         metrics = dict(self.metrics) | {"adapted_rows": int(rows.sum()), "adapted_prior_rows": lam}
         return NarxModel(
             lags=self.lags,
@@ -420,6 +440,7 @@ class NarxModel:
             u_mean=self.u_mean.copy(),
             u_std=self.u_std.copy(),
             metrics=metrics,
+            constant_inputs=self.constant_inputs,
         )
 
     def simulate_one_step(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -449,6 +470,7 @@ class NarxModel:
             "neurons": self.neurons,
             "cv_names": list(CV_COLUMNS),
             "mv_names": list(MV_COLUMNS),
+            "constant_inputs": [MV_COLUMNS[j] for j in self.constant_inputs],
             "scaling": {name: getattr(self, name).tolist() for name in _SCALING},
             "metrics": self.metrics,
             "torch_version": torch.__version__,
@@ -513,6 +535,11 @@ class NarxModel:
         scaling = meta.get("scaling")
         if not isinstance(scaling, dict) or set(scaling) != set(_SCALING):
             raise SagtwinError(f"{meta_path}: scaling must have {list(_SCALING)}")
+        constant = meta.get("constant_inputs", [])
+        if not isinstance(constant, list) or not all(c in MV_COLUMNS for c in constant):
+            raise SagtwinError(
+                f"{meta_path}: 'constant_inputs' must be a list of {list(MV_COLUMNS)}, got {constant!r}"
+            )
         try:
             for name in _SCALING:
                 arrays[name] = np.array(scaling[name], dtype=float)
@@ -520,6 +547,7 @@ class NarxModel:
                 lags=meta.get("lags"),
                 neurons=meta.get("neurons"),
                 metrics=dict(meta.get("metrics") or {}),
+                constant_inputs=tuple(MV_COLUMNS.index(c) for c in constant),
                 **arrays,
             )
         except SagtwinError as exc:
@@ -576,6 +604,7 @@ class _Prepared:
     u_std: np.ndarray
     k_split: int
     n_instants: int
+    constant_inputs: tuple[int, ...] = ()
 
     @property
     def x_train(self) -> np.ndarray:
@@ -604,11 +633,19 @@ def _safe_std(a: np.ndarray) -> np.ndarray:
     return np.where(s > 1e-12 * np.maximum(1.0, np.abs(a.mean(axis=0))), s, 1.0)
 
 
-def _prepare(y: np.ndarray, u: np.ndarray, lags: int, val_fraction: float) -> _Prepared:
+def _prepare(
+    y: np.ndarray, u: np.ndarray, lags: int, val_fraction: float, constant_inputs: tuple[int, ...] = ()
+) -> _Prepared:
+    """The regression rows of a segment, normalised; constant inputs held at one value (their median).
+
+    A held input's normalised columns are exactly 0 (mean = the value, std 1), so its weights have
+    no effect on the fit; :func:`train_narx` sets them to 0.
+    """
     if not 0.0 <= float(val_fraction) < 1.0:
         raise SagtwinError(f"val_fraction must be in [0, 1), got {val_fraction}")
-    reg = lagmod.regression_matrix(y, u, lags)
     y_arr, u_arr = lagmod.check_series(y, u)
+    u_arr = lagmod.hold_constant(u_arr, constant_inputs)
+    reg = lagmod.regression_matrix(y_arr, u_arr, lags)
     t = len(y_arr)
     k_split = split_index(t, val_fraction)
     tr = reg.valid & (reg.k < k_split)
@@ -622,6 +659,8 @@ def _prepare(y: np.ndarray, u: np.ndarray, lags: int, val_fraction: float) -> _P
     k_tr = reg.k[tr]
     y_mean, y_std = y_arr[k_tr].mean(axis=0), _safe_std(y_arr[k_tr])
     u_mean, u_std = u_arr[k_tr].mean(axis=0), _safe_std(u_arr[k_tr])
+    for j in constant_inputs:  # exactly the held value: the normalised column is exactly 0
+        u_mean[j], u_std[j] = u_arr[0, j], 1.0
     x_mean, x_std = _x_scaling(lags, y_mean, y_std, u_mean, u_std)
     return _Prepared(
         lags=lags,
@@ -637,7 +676,18 @@ def _prepare(y: np.ndarray, u: np.ndarray, lags: int, val_fraction: float) -> _P
         u_std=u_std,
         k_split=k_split,
         n_instants=t,
+        constant_inputs=tuple(constant_inputs),
     )
+
+
+def _drop_constant(net: list[np.ndarray], cols: np.ndarray) -> list[np.ndarray]:
+    """One CV's network with the rows of ``L`` and ``W1`` of the dropped inputs set to exactly 0."""
+    if not cols.size:
+        return net
+    L, W1, b1, W2, b2 = (np.array(a) for a in net)
+    L[cols] = 0.0
+    W1[cols] = 0.0
+    return [L, W1, b1, W2, b2]
 
 
 def _restart_generator(seed: int, cv: int, restart: int) -> Any:
@@ -988,6 +1038,7 @@ def train_narx(
     prune: bool = True,
     alpha: float = 0.05,
     tolerance: float = 0.02,
+    constant_inputs: tuple[int, ...] = (),
 ) -> NarxModel:
     """Train the NARX of one segment ``y (T, 2)``, ``u (T, 3)`` (see the module docstring).
 
@@ -1014,10 +1065,13 @@ def train_narx(
         prune: switch a CV's tanh units off (the model becomes the ARX of the training rows)
             unless its validation MSE beats that ARX's by more than ``tolerance`` with one-sided
             Diebold-Mariano ``p < alpha``.
+        constant_inputs: MVs (0 feed, 1 solids, 2 speed) dropped from the regressors: held at
+            their median over the segment for the fit, their weights exactly 0 in the model.
 
     Raises SagtwinError for malformed data or a segment too short for ``lags`` (message names both).
     """
     lags = lagmod.check_lags(lags)
+    constant_inputs = lagmod.check_mvs(constant_inputs)
     neurons = check_neurons(neurons)
     refine_steps = check_refine_steps(refine_steps)
     if restarts < 1:
@@ -1025,7 +1079,9 @@ def train_narx(
     if refit and not 0.0 < float(val_fraction) < 1.0:
         raise SagtwinError(f"refit needs a validation fraction in (0, 1), got {val_fraction}")
     t0 = time.perf_counter()
-    prep = _prepare(y, u, lags, val_fraction)
+    prep = _prepare(y, u, lags, val_fraction, constant_inputs)
+    u = lagmod.hold_constant(np.asarray(u, dtype=float), constant_inputs)
+    dropped = lagmod.mv_columns(lags, constant_inputs)
     c = lagmod.N_CV
     fits: list[_CvFit] = []
     per_restart: list[list[float | None]] = []
@@ -1054,6 +1110,7 @@ def train_narx(
         if refine_steps:
             ref_kw = dict(opt_kw, max_iter=refine_max_iter)
             nets, refine_info = _refine(prep, nets, refine_steps, weight_decay, **ref_kw)
+    nets = [_drop_constant(net, dropped) for net in nets]
     params = {
         name: np.stack([net[i][..., 0] if name in ("L", "W2") else net[i] for net in nets])
         for i, name in enumerate(_WEIGHTS)
@@ -1070,6 +1127,7 @@ def train_narx(
         y_std=prep.y_std,
         u_mean=prep.u_mean,
         u_std=prep.u_std,
+        constant_inputs=constant_inputs,
     )
     # Fit metrics of the final model on the validated split (normalised by the training rows).
     y_arr, _ = lagmod.check_series(y, u)
@@ -1147,40 +1205,25 @@ def _progress_bar(total: int, enabled: bool) -> Any:
     return tqdm(total=total, desc="NARX order", unit="fit", file=sys.stderr, leave=False)
 
 
-def _grid_fit(job: tuple[np.ndarray, np.ndarray, int, int, dict[str, Any]]) -> tuple[NarxModel, float]:
-    """One grid point (module level so that a spawned worker process can run it)."""
-    y, u, m, h, kw = job
-    t0 = time.perf_counter()
-    model = train_narx(y, u, m, h, **kw)
-    return model, time.perf_counter() - t0
-
-
 def _run_grid(
-    jobs: dict[tuple[int, int], tuple], workers: int, bar: Any
-) -> dict[tuple[int, int], tuple[NarxModel, float]]:
-    """Fit every grid point, serially or in ``workers`` spawned processes (same results either way)."""
-    out: dict[tuple[int, int], tuple[NarxModel, float]] = {}
-
-    def done(key: tuple[int, int], res: tuple[NarxModel, float]) -> None:
-        out[key] = res
-        if bar is not None:
-            bar.set_postfix_str(f"lags={key[0]} neurons={key[1]}")
-            bar.update(1)
-
-    if workers <= 1 or len(jobs) <= 1:
-        for key, job in jobs.items():
-            done(key, _grid_fit(job))
-        return out
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    # spawn, not fork: a forked child of a process whose OpenMP pool is running can hang.
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-        # Largest fits first balances the two workers.
-        order = sorted(jobs, key=lambda k: (-k[0] * k[1], k))
-        futures = {pool.submit(_grid_fit, jobs[key]): key for key in order}
-        for fut in as_completed(futures):
-            done(futures[fut], fut.result())
+    y: np.ndarray,
+    u: np.ndarray,
+    combos: Sequence[tuple[int, int]],
+    kw: dict[str, Any],
+    executor: Executor,
+    done: Callable[[tuple[int, int], JobResult], None],
+) -> dict[tuple[int, int], JobResult]:
+    """Fit every grid point through ``executor`` (largest fits first: that balances the workers)."""
+    order = sorted(combos, key=lambda k: (-k[0] * k[1], k))
+    futures = {
+        executor.submit(run_job, f"NARX lags {m} neurons {h}", train_narx, y, u, m, h, **kw): (m, h)
+        for m, h in order
+    }
+    out: dict[tuple[int, int], JobResult] = {}
+    for fut in as_completed(futures) if is_parallel(executor) else futures:
+        key = futures[fut]
+        out[key] = fut.result()
+        done(key, out[key])
     return out
 
 
@@ -1198,9 +1241,12 @@ def select_order(
     val_fraction: float = 0.2,
     threads: int = DEFAULT_THREADS,
     workers: int | None = None,
-    progress: bool = False,
+    progress: bool | Callable[[str], None] = False,
     refine_steps: int = 0,
     refit: bool = True,
+    constant_inputs: tuple[int, ...] = (),
+    executor: Executor | None = None,
+    notes: list[Note] | None = None,
     **train_kw: Any,
 ) -> tuple[NarxModel, list[dict[str, Any]]]:
     """Select (lags, neurons) jointly for both CVs and train the chosen order (module docstring).
@@ -1215,12 +1261,19 @@ def select_order(
             chosen order.
         threads: torch threads per fit; workers: processes fitting grid points in parallel
             (default ``min(2, cpu_count)``; results do not depend on it).
-        progress: tqdm bar on stderr.
+        progress: tqdm bar on stderr (True), or a callable given one line per finished fit.
         refine_steps: parallel-mode refinement horizon of the chosen order (default 0: off; the
             grid is always compared on the one-step fits of Eq. 5). ``refine_steps=5`` matches
             the twin's horizon.
         refit: re-solve the chosen order's bypass on all rows (default on, as the ARX peer is
             fitted on the whole segment).
+        constant_inputs: MVs dropped from the regressors (see :func:`train_narx`).
+        executor: run the fits (the grid and the chosen order) through this executor (e.g. the
+            identification's :func:`~sagtwin_ros.twin.jobs.job_pool`, shared with the regulatory
+            order selection) instead of a pool of ``workers`` made here.
+        notes: the warnings raised by the fits are appended here as
+            :class:`~sagtwin_ros.twin.jobs.Note`; without it, those raised in worker processes
+            are re-issued here as ``RuntimeWarning`` (one per kind, counted).
         train_kw: further :func:`train_narx` arguments (e.g. ``prune``, ``weight_decay``,
             ``linear_init``), for the grid and the chosen order.
 
@@ -1235,10 +1288,12 @@ def select_order(
     neurons_list = sorted({int(v) for v in neurons_grid})
     if not lags_list or not neurons_list or neurons_list[0] < 1:
         raise SagtwinError("order selection needs non-empty grids of lags >= 1 and neurons >= 1")
+    constant_inputs = lagmod.check_mvs(constant_inputs)
     y_arr, u_arr = lagmod.check_series(y, u)
+    u_held = lagmod.hold_constant(u_arr, constant_inputs)
     t = len(y_arr)
     max_lag = lags_list[-1]
-    reg_max = lagmod.regression_matrix(y_arr, u_arr, max_lag)
+    reg_max = lagmod.regression_matrix(y_arr, u_held, max_lag)
     k_split = split_index(t, val_fraction)
     k_val = reg_max.k[reg_max.valid & (reg_max.k >= k_split)]
     if k_val.size < 2:
@@ -1249,8 +1304,6 @@ def select_order(
     tr_rows = ~np.isnan(y_arr[:k_split]).any(axis=1)
     scale = _safe_std(y_arr[:k_split][tr_rows])
     mean = y_arr[:k_split][tr_rows].mean(axis=0)
-    if workers is None:
-        workers = min(2, os.cpu_count() or 1)
 
     combos = [(m, h) for m in lags_list for h in neurons_list]
     kw = dict(
@@ -1261,12 +1314,31 @@ def select_order(
         threads=threads,
         alpha=alpha,
         tolerance=tolerance,
+        constant_inputs=constant_inputs,
     )
     for m, _ in combos:  # fail early (with the lags and length) rather than in a worker
-        _prepare(y_arr, u_arr, m, val_fraction)
-    bar = _progress_bar(len(combos), progress)
+        _prepare(y_arr, u_arr, m, val_fraction, constant_inputs)
+    if executor is None:
+        with job_pool(workers) as pool:
+            return select_order(
+                y_arr, u_arr, lags_list, neurons_list, alpha=alpha, tolerance=tolerance,
+                grid_restarts=grid_restarts, restarts=restarts, seed=seed, val_fraction=val_fraction,
+                threads=threads, progress=progress, refine_steps=refine_steps, refit=refit,
+                constant_inputs=constant_inputs, executor=pool, notes=notes, **train_kw,
+            )  # fmt: skip
+    collected: list[Note] = []
+    bar = _progress_bar(len(combos), progress is True)
+
+    def done(key: tuple[int, int], res: JobResult) -> None:
+        collected.extend(res.notes)
+        if bar is not None:
+            bar.set_postfix_str(f"lags={key[0]} neurons={key[1]}")
+            bar.update(1)
+        elif callable(progress):
+            progress(f"NARX lags {key[0]} neurons {key[1]}: {res.seconds:.1f} s")
+
     try:
-        fitted = _run_grid({c: (y_arr, u_arr, c[0], c[1], kw) for c in combos}, int(workers), bar)
+        fitted = _run_grid(y_arr, u_arr, combos, kw, executor, done)
     finally:
         if bar is not None:
             bar.close()
@@ -1274,8 +1346,8 @@ def select_order(
     rows: list[dict[str, Any]] = []
     losses: dict[tuple[int, int], np.ndarray] = {}
     for m, h in combos:
-        model, fit_s = fitted[(m, h)]
-        err = (model.simulate_one_step(y_arr, u_arr) - y_arr) / scale
+        model, fit_s = fitted[(m, h)].value, fitted[(m, h)].seconds
+        err = (model.simulate_one_step(y_arr, u_held) - y_arr) / scale
         k_tr = np.arange(m, k_split)
         k_tr = k_tr[~np.isnan(err[k_tr]).any(axis=1)]
         mse_tr = (err[k_tr] ** 2).mean(axis=0)
@@ -1314,9 +1386,20 @@ def select_order(
     final_restarts = max(int(restarts), int(grid_restarts))
     if final_restarts > grid_restarts or refine_steps or refit:
         final_kw = dict(kw, restarts=final_restarts, refine_steps=refine_steps, refit=bool(refit))
-        model = train_narx(y_arr, u_arr, m, h, **final_kw)
+        res = executor.submit(
+            run_job, "NARX chosen order", train_narx, y_arr, u_arr, m, h, **final_kw
+        ).result()
+        collected.extend(res.notes)
+        model = res.value
+        if callable(progress):
+            progress(f"NARX chosen order retrained: {res.seconds:.1f} s")
     else:
-        model = fitted[chosen][0]
+        model = fitted[chosen].value
+    if notes is not None:
+        notes.extend(collected)
+    else:
+        for note in summarise_notes(collected):
+            warnings.warn(note.text(), RuntimeWarning, stacklevel=2)
     model.metrics["order_selection"] = {
         "lags_grid": lags_list,
         "neurons_grid": neurons_list,

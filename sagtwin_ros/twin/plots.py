@@ -42,25 +42,26 @@ def figure2(
     fc = forecasts[mode]
     err = fc.errors_pct()
     steps = err.shape[1]
+    dt = float(report["step_s"])  # the instant period, s
     t_h = (epoch_s[fc.ks] - epoch_s[0]) / 3600.0
     fig, axes = plt.subplots(4, 2, figsize=(13, 14))
     for j, cv in enumerate(CV_NAMES):
         ax = axes[0, j]
         ax.plot(t_h, fc.truth[:, 0, j], lw=0.6, color="k", label="test data")
-        ax.plot(t_h, fc.pred[:, 0, j], lw=0.5, color="tab:blue", label="30 s ahead")
+        ax.plot(t_h, fc.pred[:, 0, j], lw=0.5, color="tab:blue", label=f"{dt:g} s ahead")
         ax.plot(
-            t_h + (steps - 1) * 0.5 / 60.0,
+            t_h + (steps - 1) * dt / 3600.0,
             fc.pred[:, -1, j],
             lw=0.5,
             color="tab:orange",
-            label=f"{steps * 30} s ahead",
+            label=f"{steps * dt:g} s ahead",
         )
         ax.set_ylabel(_LABEL[cv])
         ax.set_xlabel("time in test set [h]")
         ax.legend(loc="upper right", fontsize=8)
         ax = axes[1, j]
-        ax.plot(t_h, err[:, 0, j], lw=0.4, color="tab:blue", label="30 s")
-        ax.plot(t_h, err[:, -1, j], lw=0.4, color="tab:orange", alpha=0.7, label=f"{steps * 30} s")
+        ax.plot(t_h, err[:, 0, j], lw=0.4, color="tab:blue", label=f"{dt:g} s")
+        ax.plot(t_h, err[:, -1, j], lw=0.4, color="tab:orange", alpha=0.7, label=f"{steps * dt:g} s")
         ax.axhline(0, color="k", lw=0.5)
         ax.set_ylabel("prediction error [%]")
         ax.set_xlabel("time in test set [h]")
@@ -69,13 +70,13 @@ def figure2(
         lim = np.nanpercentile(np.abs(err[:, :, j]), 99.9) if err.size else 1.0
         bins = np.linspace(-lim, lim, 80)
         for h in range(steps):
-            ax.hist(err[:, h, j], bins=bins, histtype="step", lw=1.0, label=f"{(h + 1) * 30} s")
+            ax.hist(err[:, h, j], bins=bins, histtype="step", lw=1.0, label=f"{(h + 1) * dt:g} s")
         ax.set_xlabel("prediction error [%]")
         ax.set_ylabel("count")
         ax.legend(fontsize=8)
         ax = axes[3, j]
         stats = report[mode][cv]
-        hs = np.arange(1, steps + 1) * 30
+        hs = np.arange(1, steps + 1) * dt
         lo = [stats[str(h)]["p005"] for h in range(1, steps + 1)]
         hi = [stats[str(h)]["p995"] for h in range(1, steps + 1)]
         mean = [stats[str(h)]["mean"] for h in range(1, steps + 1)]
@@ -106,7 +107,7 @@ def baselines_chart(report: dict[str, Any], out_dir: Path, steps: int) -> Path:
     series = {"twin (closed loop)": report["closed_loop"], "NARX plant only": report["plant_only"]}
     for name, table in report.get("baselines", {}).items():
         series[name.replace("_", " ")] = table
-    hs = np.arange(1, steps + 1) * 30
+    hs = np.arange(1, steps + 1) * float(report["step_s"])
     for j, cv in enumerate(CV_NAMES):
         ax = axes[j]
         for name, table in series.items():

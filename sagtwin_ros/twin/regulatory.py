@@ -1,7 +1,7 @@
 """The regulatory control model (paper Eq. 2, 4, 6): MV setpoints -> MVs, a discrete state space.
 
 The DCS loops of the three manipulated variables (MVs) are modelled as one linear MIMO system
-sampled at the 30-s instants of the prepared data::
+sampled at the instants of the prepared data (``dt_s``, e.g. 30 s)::
 
     x[k+1] = A x[k] + B usp[k] + K e          (Eq. 2)
     u[k]   = C x[k] + D usp[k] + e
@@ -52,6 +52,13 @@ minimised by iteratively reweighted Gauss-Newton within the LM, in two stages (`
 initial guess, then from the refined model). ``loss="huber"`` (convex, linear tails) and
 ``loss="l2"`` (plain least squares) are available.
 
+Constant MVs. An MV that is constant over the training data (``constant_mvs``, e.g. the speed of
+a fixed-speed mill) is dropped from the identification: the MV and its setpoint are held at their
+median, the setpoint's ``B`` and ``D`` columns and the MV's ``C`` and ``D`` rows and offset are
+fixed at 0, so the model predicts the training value plus the Eq. 6 bias (i.e. the MV's current
+value); it is left out of the order test. An MV whose normalised variation is below ``1e-6``
+is treated the same way, and so is a setpoint's input column (``B``, ``D`` at 0).
+
 Stability is checked, not imposed: a diverging trial model is rejected, and a refined model with
 spectral radius ``>= 1`` is replaced by the stable initial guess (or the order fails). There is no
 randomness anywhere: the result is a deterministic function of the data.
@@ -96,7 +103,9 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+import warnings
 from collections.abc import Callable, Iterable, Mapping
+from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import Any
 
@@ -106,6 +115,7 @@ from scipy import linalg, stats
 from scipy.fft import irfft, next_fast_len, rfft
 
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.twin.jobs import InlineExecutor, Note, run_job, summarise_notes
 
 try:  # optional: keeps BLAS single-threaded during identification (see _blas_single_thread)
     from threadpoolctl import ThreadpoolController
@@ -113,7 +123,7 @@ except ImportError:  # pragma: no cover - the fallback only loses speed on a loa
     ThreadpoolController = None
 
 DT_S = 30.0
-"""Sampling period of the model, s (the prepared data's instants)."""
+"""Default sampling period of a model, s; :func:`select_order` and ``identify`` take the data's own."""
 N_MV = 3
 MV_NAMES = ("feed_tph", "solids_pct", "speed_rpm")
 """The MVs ``u`` (and, with ``_sp``, their setpoints), in this order."""
@@ -315,6 +325,8 @@ class RegulatoryModel:
         max_iter: int = 60,
         loss: str = "cauchy",
         init: RegulatoryModel | None = None,
+        dt_s: float = DT_S,
+        constant_mvs: tuple[int, ...] = (),
     ) -> RegulatoryModel:
         """Identify a model of ``order`` states on one contiguous record (Eq. 4).
 
@@ -337,6 +349,10 @@ class RegulatoryModel:
         init : RegulatoryModel, optional
             Start from this model (same order, its scaling and ``x0``) instead of the subspace
             guess; used to re-fit a selected order on a longer record.
+        dt_s : float
+            The record's instant period, s (stored with the model).
+        constant_mvs : tuple of int
+            MVs (0 feed, 1 solids, 2 speed) constant over the record, dropped (module docstring).
 
         Returns
         -------
@@ -352,12 +368,12 @@ class RegulatoryModel:
         if order < 1:
             raise SagtwinError(f"regulatory identification: order must be >= 1, got {order}")
         _Loss(loss)  # fail early on a bad name
-        data = _Data.from_arrays(usp, u, "regulatory identification")
+        data = _Data.from_arrays(usp, u, "regulatory identification", constant_mvs)
         if init is not None:
             if init.order != order:
                 raise SagtwinError(f"regulatory identification: init has order {init.order}, not {order}")
             data = data.rescaled(np.array(init.usp_center), np.array(init.u_center), np.array(init.scale))
-        need = max(_MIN_FIT_ROWS, 2 * _n_params(order, feedthrough))
+        need = max(_MIN_FIT_ROWS, 2 * _n_params(order, feedthrough, *data.n_active))
         if data.n_valid < need:
             raise SagtwinError(
                 f"regulatory identification: {data.n_valid} valid instants; order {order} needs {need}"
@@ -375,6 +391,7 @@ class RegulatoryModel:
             usp_center=data.usp_center,
             u_center=data.u_center + data.scale * d0,
             scale=data.scale,
+            dt_s=dt_s,
             x0=x0,
             info=fit.info,
         )
@@ -771,8 +788,9 @@ def nrmse(u: Any, u_hat: Any) -> np.ndarray:
     ok = np.isfinite(u).all(axis=-1) & np.isfinite(u_hat).all(axis=-1)
     err = (u_hat - u)[ok]
     sd = u[ok].std(axis=0)
+    varies = sd > 1e-12 * np.maximum(np.abs(u[ok].mean(axis=0)), 1.0)  # not constant (to rounding)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.sqrt((err**2).mean(axis=0)) / np.where(sd > 0, sd, np.nan)
+        return np.sqrt((err**2).mean(axis=0)) / np.where(varies, sd, np.nan)
 
 
 def select_order(
@@ -787,6 +805,10 @@ def select_order(
     max_iter: int = 60,
     loss: str = "cauchy",
     progress: Callable[[str], None] | None = None,
+    dt_s: float = DT_S,
+    constant_mvs: tuple[int, ...] = (),
+    executor: Executor | None = None,
+    notes: list[Note] | None = None,
 ) -> tuple[RegulatoryModel, list[dict[str, Any]]]:
     """Identify every order and keep the smallest whose fit no higher order beats significantly.
 
@@ -807,6 +829,17 @@ def select_order(
         As in :meth:`RegulatoryModel.identify`.
     progress : callable, optional
         Called with a one-line message after each order.
+    dt_s : float
+        The record's instant period, s.
+    constant_mvs : tuple of int
+        MVs constant over the record, dropped from the models and from the test (module docstring).
+    executor : concurrent.futures.Executor, optional
+        Run the fits (every order, then the two final fits) through this executor, e.g. a
+        :func:`~sagtwin_ros.twin.jobs.job_pool` of worker processes (default: one at a time, in
+        this process). The results do not depend on it.
+    notes : list, optional
+        Warnings raised in worker processes are appended here as
+        :class:`~sagtwin_ros.twin.jobs.Note` (without it, re-issued here as ``RuntimeWarning``).
 
     Returns
     -------
@@ -849,7 +882,9 @@ def select_order(
         raise SagtwinError(f"regulatory order selection: alpha must be in (0, 1), got {alpha}")
     if not 0.0 <= min_gain < 1.0:
         raise SagtwinError(f"regulatory order selection: min_gain must be in [0, 1), got {min_gain}")
-    data = _Data.from_arrays(usp, u, "regulatory order selection")
+    data = _Data.from_arrays(usp, u, "regulatory order selection", constant_mvs)
+    m_act, l_act = data.n_active
+    outs = data.out_active  # the MVs the test compares (not the constant ones)
     t_all = data.usp.shape[0]
     t_fit = int(round(t_all * (1.0 - holdout)))
     if t_all - t_fit < 20:
@@ -864,36 +899,50 @@ def select_order(
     models: dict[int, RegulatoryModel] = {}
     resid: dict[int, np.ndarray] = {}
     fit_resid: dict[int, np.ndarray] = {}
+    collected: list[Note] = []
+    kw = {
+        "feedthrough": feedthrough,
+        "max_iter": max_iter,
+        "loss": loss,
+        "dt_s": dt_s,
+        "constant_mvs": constant_mvs,
+    }
+    pool = executor if executor is not None else InlineExecutor()
+    futures = {  # largest orders first: that balances the workers
+        n: pool.submit(run_job, f"regulatory order {n}", _order_job, fit_usp, fit_u, data.raw_usp, n, kw)
+        for n in sorted(orders, reverse=True)
+    }
     for n in orders:
-        row: dict[str, Any] = {"order": n, "n_params": _n_params(n, feedthrough)}
-        t0 = time.perf_counter()
+        row: dict[str, Any] = {"order": n, "n_params": _n_params(n, feedthrough, m_act, l_act)}
         try:
-            mdl = RegulatoryModel.identify(
-                fit_usp, fit_u, n, feedthrough=feedthrough, max_iter=max_iter, loss=loss
-            )
+            res = futures[n].result()
         except SagtwinError as exc:
-            row.update(status=f"failed: {exc}", selected=False, fit_s=round(time.perf_counter() - t0, 3))
+            row.update(status=f"failed: {exc}", selected=False, fit_s=None)
             rows.append(row)
             if progress:
                 progress(f"order {n}: failed ({exc})")
             continue
-        u_hat = mdl.simulate(data.raw_usp)  # continues from the fit's x0 through the tail, e = 0
+        collected.extend(res.notes)
+        mdl, u_hat = res.value
         nr = nrmse(u_tail, u_hat[t_fit:])
+        total = float(np.sqrt(np.mean(nr**2))) if outs.all() else float(np.sqrt(np.mean(nr[outs] ** 2)))
         row.update(
-            {f"nrmse_{name}": float(v) for name, v in zip(MV_NAMES, nr)},
-            nrmse_total=float(np.sqrt(np.mean(nr**2))),
+            {f"nrmse_{name}": float(v) if np.isfinite(v) else None for name, v in zip(MV_NAMES, nr)},
+            nrmse_total=total,
             rho=mdl.spectral_radius,
-            fit_s=round(time.perf_counter() - t0, 3),
+            fit_s=round(res.seconds, 3),
             status="ok",
         )
         rows.append(row)
         models[n] = mdl
-        resid[n] = (u_hat[t_fit:] - u_tail)[tail_ok] / sd_tail[None, :]
-        fit_resid[n] = (u_hat[:t_fit] - fit_u)[fit_ok] / sd_tail[None, :]
+        r_tail = (u_hat[t_fit:] - u_tail)[tail_ok] / sd_tail[None, :]
+        r_fit = (u_hat[:t_fit] - fit_u)[fit_ok] / sd_tail[None, :]
+        resid[n] = r_tail if outs.all() else r_tail[:, outs]
+        fit_resid[n] = r_fit if outs.all() else r_fit[:, outs]
         if progress:
             progress(
                 f"order {n}: held-out NRMSE "
-                + " ".join(f"{v:.4f}" for v in nr)
+                + " ".join("-" if not np.isfinite(v) else f"{v:.4f}" for v in nr)
                 + f" (total {row['nrmse_total']:.4f}), {row['fit_s']:.1f} s"
             )
     if not models:
@@ -940,10 +989,17 @@ def select_order(
         r["selected"] = r["order"] == chosen
     # Eq. 4 on the whole record: from the subspace guess and from the held-out fit (simulation
     # error surfaces have local minima); the lower cost under a common residual scale wins.
-    kw = {"feedthrough": feedthrough, "max_iter": max_iter, "loss": loss}
-    final = RegulatoryModel.identify(data.raw_usp, data.raw_u, chosen, **kw)
+    cold_f = pool.submit(run_job, f"regulatory order {chosen} (all instants)", _identify_job, data.raw_usp,
+                         data.raw_u, chosen, kw, None)  # fmt: skip
+    warm_f = pool.submit(run_job, f"regulatory order {chosen} (all instants, warm start)", _identify_job,
+                         data.raw_usp, data.raw_u, chosen, kw, models[chosen])  # fmt: skip
+    res = cold_f.result()
+    collected.extend(res.notes)
+    final = res.value
     try:
-        warm = RegulatoryModel.identify(data.raw_usp, data.raw_u, chosen, init=models[chosen], **kw)
+        res = warm_f.result()
+        collected.extend(res.notes)
+        warm = res.value
     except SagtwinError:
         warm = None
     if warm is not None:
@@ -960,7 +1016,27 @@ def select_order(
     }
     if progress:
         progress(f"selected order {chosen}; re-identified on all {t_all} instants")
+    if notes is not None:
+        notes.extend(collected)
+    else:
+        for note in summarise_notes(collected):
+            warnings.warn(note.text(), RuntimeWarning, stacklevel=2)
     return final, rows
+
+
+def _order_job(
+    usp_fit: np.ndarray, u_fit: np.ndarray, usp_all: np.ndarray, n: int, kw: dict[str, Any]
+) -> tuple[RegulatoryModel, np.ndarray]:
+    """One order of :func:`select_order`: identified on the fitted part, free run over the record."""
+    mdl = RegulatoryModel.identify(usp_fit, u_fit, n, **kw)
+    return mdl, mdl.simulate(usp_all)  # continues from the fit's x0 through the tail, e = 0
+
+
+def _identify_job(
+    usp: np.ndarray, u: np.ndarray, n: int, kw: dict[str, Any], init: RegulatoryModel | None
+) -> RegulatoryModel:
+    """:meth:`RegulatoryModel.identify` as a job (module level: a worker process can run it)."""
+    return RegulatoryModel.identify(usp, u, n, init=init, **kw)
 
 
 def _record_cost(model: RegulatoryModel, data: _Data, loss: str, sigma: np.ndarray) -> float:
@@ -1010,8 +1086,9 @@ def _autocorr_time(r: np.ndarray, max_lag: int = 200) -> float:
     return tau
 
 
-def _n_params(order: int, feedthrough: bool) -> int:
-    return order * 2 * N_MV + (N_MV * N_MV if feedthrough else 0)
+def _n_params(order: int, feedthrough: bool, m_act: int = N_MV, l_act: int = N_MV) -> int:
+    """Identifiable parameters ``n (m + l) + l m`` with ``m`` active inputs and ``l`` active outputs."""
+    return order * (m_act + l_act) + (l_act * m_act if feedthrough else 0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1031,29 +1108,51 @@ class _Data:
     u_center: np.ndarray
     scale: np.ndarray
     active: np.ndarray  # inputs with variation
+    out_active: np.ndarray  # outputs (MVs) with variation, not dropped as constant
+    constant: np.ndarray  # MVs dropped as constant (constant_mvs)
 
     @property
     def n_valid(self) -> int:
         return int(self.valid.sum())
 
+    @property
+    def n_active(self) -> tuple[int, int]:
+        """Active inputs and active outputs."""
+        return int(self.active.sum()), int(self.out_active.sum())
+
     @classmethod
-    def from_arrays(cls, usp: Any, u: Any, where: str) -> _Data:
-        """Validate ``(T, 3)`` arrays; centres = means, scale = pooled std of setpoint and MV."""
+    def from_arrays(cls, usp: Any, u: Any, where: str, constant_mvs: tuple[int, ...] = ()) -> _Data:
+        """Validate ``(T, 3)`` arrays; centres = means, scale = pooled std of setpoint and MV.
+
+        The constant MVs and their setpoints are held at their median (module docstring).
+        """
         sp = _rows(usp, f"{where}: usp")
         uu = _rows(u, f"{where}: u")
         if sp.shape != uu.shape:
             raise SagtwinError(f"{where}: usp and u must have the same shape, got {sp.shape} and {uu.shape}")
+        constant = np.zeros(N_MV, bool)
+        for j in constant_mvs:
+            constant[int(j)] = True
+            col = uu[:, j][np.isfinite(uu[:, j])]
+            if not col.size:
+                raise SagtwinError(f"{where}: {MV_NAMES[j]} has no finite value")
+            uu[:, j] = float(np.median(col))
+            col_sp = sp[:, j][np.isfinite(sp[:, j])]
+            sp[:, j] = float(np.median(col_sp)) if col_sp.size else uu[0, j]
         valid = np.isfinite(sp).all(axis=1) & np.isfinite(uu).all(axis=1)
         if valid.sum() < 2:
             raise SagtwinError(f"{where}: fewer than 2 instants without NaN")
         c_sp = sp[valid].mean(axis=0)
         c_u = uu[valid].mean(axis=0)
+        c_sp[constant], c_u[constant] = sp[0, constant], uu[0, constant]  # exactly the held values
         scale = np.sqrt(0.5 * (sp[valid].var(axis=0) + uu[valid].var(axis=0)))
         scale = np.where(scale > 1e-9 * np.maximum(np.abs(c_u), 1.0), scale, 1.0)
-        return cls._build(sp, uu, valid, c_sp, c_u, scale, where)
+        return cls._build(sp, uu, valid, c_sp, c_u, scale, where, constant)
 
     def rescaled(self, usp_center: np.ndarray, u_center: np.ndarray, scale: np.ndarray) -> _Data:
-        return self._build(self.raw_usp, self.raw_u, self.valid, usp_center, u_center, scale, "regulatory")
+        return self._build(
+            self.raw_usp, self.raw_u, self.valid, usp_center, u_center, scale, "regulatory", self.constant
+        )
 
     @classmethod
     def _build(
@@ -1065,17 +1164,21 @@ class _Data:
         u_center: np.ndarray,
         scale: np.ndarray,
         where: str,
+        constant: np.ndarray,
     ) -> _Data:
         held = _hold(sp)
         if not np.isfinite(held).all():
             raise SagtwinError(f"{where}: a setpoint column is entirely NaN")
         usp_n = (held - usp_center) / scale
         u_n = (uu - u_center) / scale
-        active = usp_n[valid].std(axis=0) > 1e-6
+        active = (usp_n[valid].std(axis=0) > 1e-6) & ~constant
+        out_active = (u_n[valid].std(axis=0) > 1e-6) & ~constant
         if not active.any():
             raise SagtwinError(f"{where}: the setpoints are constant; no loop can be identified")
+        if not out_active.any():
+            raise SagtwinError(f"{where}: the MVs are constant; no loop can be identified")
         u_n = np.where(np.isfinite(u_n), u_n, 0.0)
-        return cls(sp, uu, usp_n, u_n, valid, usp_center, u_center, scale, active)
+        return cls(sp, uu, usp_n, u_n, valid, usp_center, u_center, scale, active, out_active, constant)
 
 
 @dataclass
@@ -1100,6 +1203,10 @@ def _identify(
     inactive = [MV_NAMES[j] for j in range(m) if not data.active[j]]
     if inactive:
         notes.append("constant setpoint(s), their B and D columns fixed at 0: " + ", ".join(inactive))
+    out_act = data.out_active
+    dropped = [MV_NAMES[j] for j in range(m) if not out_act[j]]
+    if dropped:
+        notes.append("constant MV(s), held at their value (C and D rows and offset 0): " + ", ".join(dropped))
     if init is not None:
         theta0 = _pack(init.A, init.B, init.C, init.D, init.x0, np.zeros(N_MV))
         source = "init"
@@ -1107,13 +1214,18 @@ def _identify(
         i = max(10, 2 * n) if horizon is None else int(horizon)
         if i <= n:
             raise SagtwinError(f"regulatory identification: horizon {i} must exceed the order {n}")
-        A, C = _moesp(us[:, data.active], ys, ok, n, i)
+        if out_act.all():
+            A, C = _moesp(us[:, data.active], ys, ok, n, i)
+        else:
+            A, C_act = _moesp(us[:, data.active], ys[:, out_act], ok, n, i)
+            C = np.zeros((N_MV, n))
+            C[out_act] = C_act
         A, flipped = _stabilise(A)
         if flipped:
             notes.append("unstable subspace poles reflected into the unit disc")
-        theta0 = _fit_linear(A, C, us, ys, ok, data.active, feedthrough)
+        theta0 = _fit_linear(A, C, us, ys, ok, data.active, feedthrough, out_act)
         source = "moesp"
-    free = _free_mask(n, data.active, feedthrough)
+    free = _free_mask(n, data.active, feedthrough, out_act)
     loss_fn = _Loss(loss)
     sigma = _robust_scale(theta0, n, us, ys, ok)
     cost0 = loss_fn.cost(theta0, n, us, ys, ok, sigma)
@@ -1134,7 +1246,9 @@ def _identify(
         )
     err = (_Sim(theta, n, us).y - ys)[ok]
     sd = ys[ok].std(axis=0)
-    nr = np.sqrt((err**2).mean(axis=0)) / np.where(sd > 0, sd, np.nan)
+    varies = sd > 1e-12 * np.maximum(np.abs(ys[ok].mean(axis=0)), 1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nr = np.sqrt((err**2).mean(axis=0)) / np.where(varies, sd, np.nan)
     info = {
         "order": n,
         "instants": int(len(us)),
@@ -1148,7 +1262,7 @@ def _identify(
         "feedthrough": feedthrough,
         "loss": loss,
         "sigma": sigma.tolist(),
-        "train_nrmse": {name: float(v) for name, v in zip(MV_NAMES, nr)},
+        "train_nrmse": {name: float(v) if np.isfinite(v) else None for name, v in zip(MV_NAMES, nr)},
         "K": "zero (e is an output bias)",
         "notes": notes,
     }
@@ -1237,6 +1351,7 @@ def _fit_linear(
     ok: np.ndarray,
     active: np.ndarray,
     feedthrough: bool,
+    out_active: np.ndarray | None = None,
 ) -> np.ndarray:
     """Exact least squares of the simulation error over ``B, D, x0, d0`` for given ``A, C``: theta."""
     n = A.shape[0]
@@ -1245,22 +1360,29 @@ def _fit_linear(
     lin = np.zeros(theta.size, bool)
     lin[n * n : n * n + n * N_MV] = True
     lin[n * n + n * N_MV + N_MV * n :] = True
-    lin &= _free_mask(n, active, feedthrough)
+    lin &= _free_mask(n, active, feedthrough, out_active)
     sol = linalg.lstsq(J[ok][:, :, lin].reshape(-1, int(lin.sum())), ys[ok].reshape(-1))[0]
     theta[lin] = sol
     return theta
 
 
-def _free_mask(n: int, active: np.ndarray, feedthrough: bool) -> np.ndarray:
-    """Parameters that are estimated (constant inputs and, without feed-through, D stay 0)."""
+def _free_mask(
+    n: int, active: np.ndarray, feedthrough: bool, out_active: np.ndarray | None = None
+) -> np.ndarray:
+    """Parameters that are estimated (constant inputs, constant outputs and, without feed-through,
+    D stay 0)."""
     m = l = N_MV
+    out = np.ones(l, bool) if out_active is None else np.asarray(out_active, bool)
     return np.concatenate(
         [
             np.ones(n * n, bool),
             np.tile(active, n),
-            np.ones(l * n, bool),
-            np.tile(active, l) if feedthrough else np.zeros(l * m, bool),
-            np.ones(n + l, bool),
+            np.repeat(out, n),
+            (out[:, None] & np.asarray(active, bool)[None, :]).ravel()
+            if feedthrough
+            else np.zeros(l * m, bool),
+            np.ones(n, bool),
+            out,
         ]
     )
 
