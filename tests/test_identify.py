@@ -441,3 +441,21 @@ def test_numerical_warnings_become_counted_notes(capfd):
         assert "\n" not in log_note.text() and log_note.text().startswith("1 x RuntimeWarning in job log (")
     out, err = capfd.readouterr()
     assert "Warning" not in err and "Warning" not in out  # recorded, never printed
+
+
+def test_a_failed_regulatory_selection_ends_the_parallel_run(small_dataset, work):
+    """Worker processes, the regulatory orders in their thread: its error ends the run at once."""
+    ds = _export(small_dataset, work / "sparse_sp_ds", setpoints=True, fixed_speed=False)
+    d = read_csv(ds / "train.csv", check_units=False)
+    cols = dict(d.columns)
+    for c in SP_COLUMNS:  # setpoints logged on 40 instants only: no loop can be identified
+        cols[c] = np.where(np.arange(len(d.epoch_s)) % 100 == 0, cols[c], np.nan)
+    write_csv(ds / "train.csv", d.epoch_s, cols)
+    config = work / "two_workers.yaml"
+    config.write_text(
+        "steps: 5\nn_e: 60\nworkers: 2\nregulatory: {orders: [2, 3], alpha: 0.05}\n"
+        "narx: {lags: [4, 6, 8, 12], neurons: [1, 2, 4, 8], restarts: 1, alpha: 0.05, seed: 0}\n"
+    )
+    with pytest.raises(SagtwinError, match="regulatory order selection: no order could be identified"):
+        run_identify(dataset=ds, out=work / "sparse_model", config_path=config, progress=False)
+    assert not (work / "sparse_model").exists()

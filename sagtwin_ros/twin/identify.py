@@ -254,8 +254,18 @@ def run_identify(
                 # the regulatory orders wait in a thread while the NARX grid fills the same pool
                 with ThreadPoolExecutor(1, thread_name_prefix="regulatory") as th:
                     reg_future = th.submit(reg_selection)
+                    # a failed regulatory selection stops the NARX grid too (its error is the news)
+                    reg_future.add_done_callback(
+                        lambda f: f.exception() and pool.shutdown(wait=False, cancel_futures=True)
+                    )
                     t1 = time.perf_counter()
-                    narx, narx_table = narx_mod.select_order(train.y, train.u, **narx_kw)
+                    try:
+                        narx, narx_table = narx_mod.select_order(train.y, train.u, **narx_kw)
+                    except BaseException:  # do not wait for the queued regulatory fits
+                        pool.shutdown(wait=False, cancel_futures=True)
+                        if reg_future.done() and reg_future.exception() is not None:
+                            raise reg_future.exception() from None
+                        raise
                     timing["narx"] = round(time.perf_counter() - t1, 2)
                     reg, reg_table, t_reg = reg_future.result()
                     timing["regulatory"] = round(t_reg, 2)

@@ -23,7 +23,7 @@ import os
 import time
 import warnings
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -179,6 +179,26 @@ class InlineExecutor(Executor):
 
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:  # type: ignore[override]
         return _Deferred(fn, args, kwargs)
+
+
+def completed(futures: Iterable[Future], poll_s: float = 0.5) -> Iterator[Future]:
+    """``futures`` as they finish, cancelled ones included (then their ``result()`` raises).
+
+    Like :func:`concurrent.futures.as_completed`, which never wakes for a future cancelled by
+    ``shutdown(cancel_futures=True)`` (its waiters are not notified): this one re-checks every
+    ``poll_s`` seconds. With :class:`InlineExecutor` futures it yields them in order (each then
+    runs when its result is asked for).
+    """
+    pending = list(futures)
+    if pending and isinstance(pending[0], _Deferred):
+        yield from pending
+        return
+    while pending:
+        done, _ = wait(pending, timeout=poll_s, return_when=FIRST_COMPLETED)
+        done |= {f for f in pending if f.done()}
+        for f in [f for f in pending if f in done]:
+            pending.remove(f)
+            yield f
 
 
 def default_workers() -> int:

@@ -172,7 +172,7 @@ import sys
 import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Executor, as_completed
+from concurrent.futures import Executor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -183,7 +183,7 @@ import numpy as np
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS
 from sagtwin_ros.twin import lags as lagmod
-from sagtwin_ros.twin.jobs import JobResult, Note, is_parallel, job_pool, run_job, summarise_notes
+from sagtwin_ros.twin.jobs import JobResult, Note, completed, job_pool, run_job, summarise_notes
 
 FORMAT = "sagtwin-narx"
 FORMAT_VERSION = 2
@@ -1220,7 +1220,7 @@ def _run_grid(
         for m, h in order
     }
     out: dict[tuple[int, int], JobResult] = {}
-    for fut in as_completed(futures) if is_parallel(executor) else futures:
+    for fut in completed(futures):
         key = futures[fut]
         out[key] = fut.result()
         done(key, out[key])
