@@ -9,8 +9,8 @@ Figures, each with a ratio against a naive baseline measured in the same process
   and the table prints the largest difference;
 - a batch of 1,024 y^LIM scenarios x 5 steps in one vectorised call, target <= 10 ms; the naive
   baseline is a Python loop over the scenarios through the single-forecast path;
-- identification with order selection and the chosen NARX order's training are timed by
-  ``sagtwin identify`` itself (``metadata.json: timing_s``) and printed here.
+- identification with order selection is timed by ``sagtwin identify`` itself (``metadata.json:
+  timing_s``) and printed here (``benchmarks/bench_identify.py`` measures it on 25,920 instants).
 
     .venv/bin/python benchmarks/bench_twin.py [--model runs/default/model] [--dataset runs/default/dataset]
 """
@@ -139,7 +139,9 @@ def main() -> None:
         f"{loop_1024 * 1e3 / b_med:.0f}x faster than a loop of single forecasts ({loop_1024 * 1e3:.0f} ms) |"
     )
     print(f"| 1,024 scenarios x {steps} steps, p99 | {b_p99:.2f} ms | | |")
-    print(f"| identify with order selection | {sum(timing.values()):.0f} s | <= 300 s | |")
+    total = timing.get("total", sum(timing.values()))  # models of before the total was stored
+    n = tm.metadata.get("training", {}).get("instants", 0)
+    print(f"| identify with order selection ({n:,} instants) | {total:.0f} s | <= 180 s at 25,000 | |")
     narx_t = tm.metadata.get("narx_train_s")
     if narx_t is not None:
         print(f"| training the chosen NARX order | {narx_t:.1f} s | <= 30 s | |")
