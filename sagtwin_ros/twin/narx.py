@@ -156,7 +156,13 @@ Files
 -----
 :meth:`NarxModel.save` writes ``narx.pt`` (a torch state dict of float64 tensors ``L (2, d)``,
 ``W1 (2, d, h)``, ``b1 (2, h)``, ``W2 (2, h)``, ``b2 (2,)``: the per-CV networks on normalised
-data) and ``narx.json`` (format, version 2, lags, neurons, scaling, fit metrics, torch version).
+data) and ``narx.json`` (format, version 2, lags, neurons, scaling, ``constant_inputs``, fit
+metrics, torch version; a file without ``constant_inputs`` has none).
+
+Constant inputs (``constant_inputs``): MVs that were constant over the training data (a
+fixed-speed mill's speed) are held at one value for the fit (their normalised regressor columns
+are exactly 0) and their rows of ``L`` and ``W1`` are set to exactly 0, in training and in
+:meth:`NarxModel.adapted`; :class:`NarxModel` refuses a model whose weights on them are not 0.
 :meth:`NarxModel.load` uses ``torch.load(weights_only=True)`` and raises
 :class:`~sagtwin_ros.errors.SagtwinError` with a one-line message for a missing, corrupt or
 incompatible model, including a version-1 model (no bypass): retrain it.
