@@ -74,7 +74,7 @@ def main() -> int:
     from sagtwin_ros.twin.model_dir import load_model
 
     tm = load_model(a.model)
-    _, test = load_dataset(a.dataset, tm.expert.default_limits)
+    _, test = load_dataset(a.dataset, tm.default_limits)
     twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=int(tm.metadata["twin"]["n_e"]), steps=5)
 
     # ---- simulation mode

@@ -137,7 +137,7 @@ def in_process(model: str, dataset: str, hours: float) -> dict[str, Any]:
 
     tm = load_model(model)
     det_cfg = load_detector_config(None)
-    _, test = load_dataset(dataset, tm.expert.default_limits)
+    _, test = load_dataset(dataset, tm.default_limits)
     if hours:
         test = test.slice(0, min(len(test), int(round(hours * 120))))
     insts = instants_from_segment(test)

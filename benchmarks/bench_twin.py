@@ -87,7 +87,7 @@ def main() -> None:
     if not Path(args.model, "metadata.json").is_file():
         raise SystemExit(f"no model at {args.model}: run 'make run' first (or pass --model/--dataset)")
     tm = load_model(args.model)
-    _, test = load_dataset(args.dataset, tm.expert.default_limits)
+    _, test = load_dataset(args.dataset, tm.default_limits)
     steps = int(tm.metadata["twin"]["steps"])
     twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=int(tm.metadata["twin"]["n_e"]), steps=steps)
     ks = np.arange(twin.warmup, len(test) - steps)

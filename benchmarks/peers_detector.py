@@ -109,14 +109,14 @@ def scenario_streams(model: str, dataset: str, log) -> tuple[list[Stream], dict[
 
     tm = load_model(model)
     det_cfg, m_d, n_e = _detector_setup(tm, None)
-    train, test = load_dataset(dataset, tm.expert.default_limits)
+    train, test = load_dataset(dataset, tm.default_limits)
     refs = references(tm, train, int(det_cfg.horizon_step), list(det_cfg.explanatory), det_cfg.error_mode)
     streams = []
     for name in SCENARIOS:
         t0 = time.perf_counter()
         if name.startswith("physics_"):  # the constants of run_scenario
             seg, onset_epoch = physics_segment(
-                name, days=3.0, onset_day=1.5, seed=7, default_limits=tm.expert.default_limits
+                name, days=3.0, onset_day=1.5, seed=7, default_limits=tm.default_limits
             )
             onset = int(np.searchsorted(seg.epoch_s, onset_epoch))
         else:

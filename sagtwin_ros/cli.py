@@ -87,13 +87,22 @@ def _cmd_onboard(args: argparse.Namespace) -> int:
 def _cmd_identify(args: argparse.Namespace) -> int:
     from sagtwin_ros.twin.identify import run_identify
 
+    plant_only, limits = args.plant_only, None
+    mill = getattr(args, "mill_dir", None)
+    if mill is not None:
+        # the mill's closed loop was refused at onboarding (no setpoints): the mill model alone
+        plant_only = plant_only or not mill.closed_loop[0]
+        lim = mill.meta.get("limits") or {}
+        if "bearing_pressure_kpa" in lim and "motor_power_kw" in lim:
+            limits = [lim["bearing_pressure_kpa"], lim["motor_power_kw"]]
     summary = run_identify(
         dataset=args.dataset,
         out=args.out,
         expert_config=args.expert_config,
         config_path=args.config,
         progress=not args.quiet,
-        plant_only=args.plant_only,
+        plant_only=plant_only,
+        default_limits=limits,
     )
     _print_summary(summary, args.json)
     return 0

@@ -1223,6 +1223,29 @@ def dataset_status(directory: str | os.PathLike[str]) -> tuple[bool, str]:
     return True, f"{d}: prepared data set" + (f" ({', '.join(sizes)})" if sizes else "")
 
 
+def qualification(directory: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The data criteria a prepared data set was made with, absolute, for the online tracker
+    (:class:`sagtwin_ros.tracking.Qualifier`): ``feed_min_tph``, ``solids_min_pct``,
+    ``running_power_min_kw`` (only when the running rule was derived from the power), ``stop_min_s``
+    and ``stop_margin_after_s``. None when the directory holds no such summary (older outputs)."""
+    path = Path(directory) / "summary.json"
+    try:
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    if not isinstance(summary, dict) or not isinstance(summary.get("thresholds"), dict):
+        return None
+    out: dict[str, Any] = {}
+    for key, th in summary["thresholds"].items():
+        if isinstance(th, dict) and isinstance(th.get("value"), int | float):
+            out[key] = float(th["value"])
+    cfg = summary.get("config") if isinstance(summary.get("config"), dict) else {}
+    for key in ("stop_min_s", "stop_margin_after_s"):
+        if isinstance(cfg.get(key), int | float):
+            out[key] = float(cfg[key])
+    return out
+
+
 def require_dataset(directory: str | os.PathLike[str]) -> Path:
     """``directory`` as a Path if :func:`dataset_status` says it is usable, else raise its reason."""
     ok, reason = dataset_status(directory)

@@ -565,7 +565,7 @@ def run_calibrate(
 
     tm = load_model(model)
     det_cfg = load_detector_config(config)
-    train, test = load_dataset(dataset, tm.expert.default_limits)
+    train, test = load_dataset(dataset, tm.default_limits)
     horizon = int(det_cfg.horizon_step)
     refs = references(tm, train, horizon, list(det_cfg.explanatory), det_cfg.error_mode)
     names = explanatory_names(refs)
@@ -686,11 +686,11 @@ def run_scenario(
     t0 = time.perf_counter()
     tm = load_model(model)
     det_cfg, m_d, n_e = _detector_setup(tm, config)
-    train, test = load_dataset(dataset, tm.expert.default_limits)
+    train, test = load_dataset(dataset, tm.default_limits)
     refs = references(tm, train, int(det_cfg.horizon_step), list(det_cfg.explanatory), det_cfg.error_mode)
     if name.startswith("physics_"):
         seg, onset_epoch = physics_segment(
-            name, days=3.0, onset_day=1.5, seed=7, default_limits=tm.expert.default_limits
+            name, days=3.0, onset_day=1.5, seed=7, default_limits=tm.default_limits
         )
         onset = int(np.searchsorted(seg.epoch_s, onset_epoch))
     else:

@@ -114,7 +114,7 @@ def training_segment(tm: TwinModel, dataset: str | os.PathLike[str] | None = Non
             f"{path}: no such file (the model's training data set; pass --dataset DIR, the output of "
             "'sagtwin prepare' the model was identified on)"
         )
-    seg = load_segment(path, tm.expert.default_limits)
+    seg = load_segment(path, tm.default_limits)
     want = training.get("data_sha256")
     if want and seg.sha256 != want:
         raise SagtwinError(
@@ -265,7 +265,7 @@ def run_soak(
     twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=int(tm.metadata["twin"]["n_e"]), steps=horizon)
     min_len = int(twin.history) + horizon
     say(f"soak: preparing {data.n_rows:,} rows")
-    segments, summary = prepared_segments(data, tm.expert.default_limits, min_len, prepare_config)
+    segments, summary = prepared_segments(data, tm.default_limits, min_len, prepare_config)
     lengths = [int(v) for v in summary.get("segment_lengths", [])]
     short = [v for v in lengths if v < min_len]
     t_prep = time.perf_counter()

@@ -727,7 +727,7 @@ def detector_bank(
     from sagtwin_ros.twin.dataset import load_dataset
 
     det_cfg, m_d, n_e = _detector_setup(tm, detector_config or None)
-    train, _ = load_dataset(dataset, tm.expert.default_limits)
+    train, _ = load_dataset(dataset, tm.default_limits)
     refs = references(tm, train, int(det_cfg.horizon_step), list(det_cfg.explanatory), det_cfg.error_mode)
     return DetectorBank(refs, det_cfg, m_d, n_e)
 

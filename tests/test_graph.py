@@ -120,7 +120,7 @@ def test_simulation_graph_reproduces_the_free_run(model, tmp_path):
     model_dir, dataset = model
     tm = load_model(model_dir)
     twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=int(tm.metadata["twin"]["n_e"]), steps=5)
-    _, test = load_dataset(dataset, tm.expert.default_limits)
+    _, test = load_dataset(dataset, tm.default_limits)
     st = sim_start(twin, test)
     n = int(SIM_HOURS * 120)
     ref = free_run(twin, st, n)

@@ -103,7 +103,7 @@ def test_plant_only_model_without_setpoints(pilot):
     )
     tm = load_model(model_dir)
     assert tm.regulatory is None and tm.closed_loop_reason == NO_SETPOINTS_REASON
-    train, test = load_dataset(ds, tm.expert.default_limits)
+    train, test = load_dataset(ds, tm.default_limits)
     assert train.usp is None and test.usp is None
     twin = tm.twin()
     assert not twin.closed_loop and twin.horizon_s == 150.0
@@ -167,7 +167,7 @@ def test_constant_speed_is_dropped_everywhere(pilot, minute):
         assert tm.narx.L.any() and tm.arx.coef.any()
     # another constant value later does not move a plant-only forecast, bit for bit
     tm = load_model(minute_dir)
-    _, test = load_dataset(ds, tm.expert.default_limits)
+    _, test = load_dataset(ds, tm.default_limits)
     twin = tm.twin()
     u_other = test.u.copy()
     u_other[:, SPEED] = 10.1
@@ -222,7 +222,7 @@ def test_sixty_second_data(minute, config, work):
     assert "cycle_s is 30 s but the training instants are 60 s apart; set cycle_s: 60" in r.stderr
     assert not (work / "m60_refused").exists()
     # a data set with a gap in its instants is refused (lags count rows)
-    seg = load_segment(ds / "train.csv", tm.expert.default_limits)
+    seg = load_segment(ds / "train.csv", tm.default_limits)
     gap = seg.slice(0, len(seg))
     gap.epoch_s = np.r_[seg.epoch_s[:100], seg.epoch_s[101:]]
     gap.y = np.r_[seg.y[:100], seg.y[101:]]
@@ -252,7 +252,7 @@ def test_envelope(pilot):
     np.testing.assert_array_equal(back.stats, env.stats)
     # the model's envelope: CVs and MVs of the training data (no setpoints in this plant)
     tm = load_model(model_dir)
-    train, _ = load_dataset(ds, tm.expert.default_limits)
+    train, _ = load_dataset(ds, tm.default_limits)
     assert set(tm.envelope.names) == {"bearing_pressure_kpa", "motor_power_kw", *MV_COLUMNS}
     lo, hi = tm.envelope.limits(["feed_tph"])
     np.testing.assert_allclose([lo[0], hi[0]], np.percentile(train.u[:, 0], [0.5, 99.5]))

@@ -72,7 +72,7 @@ def test_bad_samples_give_diagnostics_and_never_a_nan_forecast(graph, small_mode
     while pub.get_subscription_count() < 1 and time.monotonic() < end:
         time.sleep(0.05)
     tm = load_model(small_model)
-    _, test = load_dataset(small_dataset, tm.expert.default_limits)
+    _, test = load_dataset(small_dataset, tm.default_limits)
     v = np.column_stack([test.y, test.u, test.usp, test.lim])
     t = test.epoch_s
     n_good = 160

@@ -35,7 +35,7 @@ def test_calibration_follows_algorithm_1(calibrated):
 
 def test_disturbances_follow_the_paper(small_model, small_dataset):
     tm = load_model(small_model)
-    _, test = load_dataset(small_dataset, tm.expert.default_limits)
+    _, test = load_dataset(small_dataset, tm.default_limits)
     onset = len(test) // 4
     lw = disturb("liner_wear_5m", test, onset)
     np.testing.assert_array_equal(lw.y[:onset], test.y[:onset])
@@ -95,7 +95,7 @@ def test_retrain_adapts_to_a_level_shift_and_the_gate_refuses_a_useless_candidat
     from sagtwin_ros.scenarios import retrain_narx
 
     tm = load_model(small_model)
-    _, test = load_dataset(small_dataset, tm.expert.default_limits)
+    _, test = load_dataset(small_dataset, tm.default_limits)
     shifted = disturb("ore_hardness_10", test, 0)  # +10 % on both CVs after one hour
     end = len(test) - 1
     res = retrain_narx(tm.narx, shifted, end, 200)
@@ -144,7 +144,7 @@ def test_retrain_gate_needs_significance(small_model, small_dataset):
     from sagtwin_ros.scenarios import RETRAIN_MIN_HOLDOUT, retrain_narx
 
     tm = load_model(small_model)
-    _, test = load_dataset(small_dataset, tm.expert.default_limits)
+    _, test = load_dataset(small_dataset, tm.default_limits)
     shifted = disturb("ore_hardness_10", test, 0)
     end = len(test) - 1
     res = retrain_narx(tm.narx, shifted, end, 200)
@@ -216,7 +216,7 @@ def test_calibration_copies_its_settings_and_names_constant_explanatory_variable
     assert "note: explanatory variable speed_rpm is constant" in out["text"]
     assert (model / "detector.yaml").read_text() == default_config_path("detector.yaml").read_text()
     tm = load_model(model)
-    train, _ = load_dataset(ds, tm.expert.default_limits)
+    train, _ = load_dataset(ds, tm.default_limits)
     refs = references(tm, train, 1, list(load_detector_config().explanatory), "plant_only")
     assert explanatory_names(refs) == ["cv", "feed_tph", "solids_pct"]
     assert refs["motor_power_kw"].names == ("cv", "feed_tph", "solids_pct")

@@ -40,7 +40,7 @@ def test_every_qualifying_instant_is_tracked(model, soak):
     twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=tm.metadata["twin"]["n_e"], steps=1)
     # the same data, independently: the default plant and prepare configs
     data, events = simulate_nominal(DAYS, SEED)
-    segs, summary = prepared_segments(data, tm.expert.default_limits, twin.history + 1)
+    segs, summary = prepared_segments(data, tm.default_limits, twin.history + 1)
     assert rep["plant_events"] == events
     assert rep["simulated_rows"] == data.n_rows
     assert rep["instants_prepared"] == sum(summary["segment_lengths"]) <= DAYS * 2880

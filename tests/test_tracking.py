@@ -88,7 +88,7 @@ def setup(small_model, small_dataset):
     sc.run_calibrate(small_model, small_dataset, progress=False)
     tm = load_model(small_model)
     det_cfg, m_d, n_e = sc._detector_setup(tm, None)
-    train, test = load_dataset(small_dataset, tm.expert.default_limits)
+    train, test = load_dataset(small_dataset, tm.default_limits)
     refs = sc.references(tm, train, 1, list(det_cfg.explanatory), det_cfg.error_mode)
     return tm, det_cfg, m_d, n_e, refs, test
 

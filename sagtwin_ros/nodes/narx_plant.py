@@ -93,7 +93,7 @@ def sim_setup(node: Node, model_dir: str, steps: int = 0) -> tuple[Any, Any, Any
 
     p = declare_sim(node)
     tm, twin = load_twin(model_dir, steps)
-    _, test = load_dataset(p["dataset"], tm.expert.default_limits)
+    _, test = load_dataset(p["dataset"], tm.default_limits)
     st = sim_start(twin, test, int(p["start_index"]))
     n = int(round(float(p["hours"]) * 3600.0 / st.dt_s))
     if n < 1:

@@ -151,7 +151,7 @@ def load_segment(path: str | os.PathLike[str], default_limits: np.ndarray) -> Se
 
 def load_dataset(directory: str | os.PathLike[str], default_limits: np.ndarray) -> tuple[Segment, Segment]:
     """``(train, test)`` from a ``sagtwin prepare`` output directory."""
-    d = Path(directory)
-    if not d.is_dir():
-        raise SagtwinError(f"{d}: not a directory (expected the output of 'sagtwin prepare')")
+    from sagtwin_ros.prepare import require_dataset
+
+    d = require_dataset(directory)
     return load_segment(d / "train.csv", default_limits), load_segment(d / "test.csv", default_limits)

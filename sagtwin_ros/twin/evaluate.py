@@ -252,7 +252,7 @@ def run_evaluate(
             f"{tm.path}: a plant-only model ({tm.closed_loop_reason}); the closed-loop evaluation needs a "
             "regulatory model"
         )
-    _train, test = load_dataset(dataset, tm.expert.default_limits)
+    _train, test = load_dataset(dataset, tm.default_limits)
     if test.usp is None:
         raise SagtwinError(f"{test.source}: no setpoint columns; the closed-loop evaluation needs them")
     twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=n_e, steps=steps)

@@ -46,6 +46,7 @@ from sagtwin_ros.config import default_config_path, load_config
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import ExpertSystem
 from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS, SP_COLUMNS, UNITS, iso_times
+from sagtwin_ros.prepare import qualification as prepare_qualification
 from sagtwin_ros.twin import arx as arx_mod
 from sagtwin_ros.twin import narx as narx_mod
 from sagtwin_ros.twin import regulatory as reg_mod
@@ -139,6 +140,7 @@ def run_identify(
     progress: bool = True,
     plant_only: bool = False,
     workers: int | None = None,
+    default_limits: Any = None,
 ) -> dict[str, Any]:
     """Identify the models on ``dataset/train.csv`` and write the model directory ``out``.
 
@@ -152,7 +154,10 @@ def run_identify(
     inputs = [p for p in (dataset, expert_config, config_path) if p is not None]
     check_model_out(out, inputs)
     expert = ExpertSystem.from_yaml(expert_path)
-    train, _test = load_dataset(dataset, expert.default_limits)
+    limits = expert.default_limits if default_limits is None else np.asarray(default_limits, dtype=float)
+    if limits.shape != (2,) or not (np.isfinite(limits).all() and (limits > 0).all()):
+        raise SagtwinError(f"identify: y^LIM must be two positive numbers [kPa, kW], got {default_limits!r}")
+    train, _test = load_dataset(dataset, limits)
     dt = train.check_uniform()
     need = max(cfg["narx"]["lags"]) + cfg["steps"] + 50
     if len(train) < need:
@@ -174,7 +179,7 @@ def run_identify(
     constant = constant_columns(train.u, MV_COLUMNS)
     constant_mvs = tuple(MV_COLUMNS.index(c) for c in constant)
     closed_loop = not plant_only and train.usp is not None
-    reason = None if closed_loop else (PLANT_ONLY_REASON if plant_only else NO_SETPOINTS_REASON)
+    reason = None if closed_loop else (NO_SETPOINTS_REASON if train.usp is None else PLANT_ONLY_REASON)
     if closed_loop:
         _check_cycle(expert, expert_path, dt)
         _check_setpoints(train.usp, constant_mvs, train.source)  # type: ignore[arg-type]
@@ -307,6 +312,8 @@ def run_identify(
         "regulatory": {"order": reg.order} if reg is not None else None,
         "narx": {"lags": narx.lags, "neurons": narx.neurons},
         "constant_inputs": constant,
+        "limits": {"bearing_pressure_kpa": float(limits[0]), "motor_power_kw": float(limits[1])},
+        "qualification": prepare_qualification(dataset),
         "envelope": envelope.to_dict(),
         "warnings": [n.to_dict() for n in notes],
         "timing_s": timing,

@@ -211,6 +211,15 @@ class TwinModel:
         return str(cl.get("reason") or "the model has no regulatory model")
 
     @property
+    def default_limits(self) -> np.ndarray:
+        """y^LIM [kPa, kW] in force when the data hold none: the mill's own (``metadata["limits"]``,
+        from ``sagtwin onboard`` / ``identify --mill``), else the expert rule base's."""
+        lim = self.metadata.get("limits")
+        if isinstance(lim, dict):
+            return np.array([float(lim["bearing_pressure_kpa"]), float(lim["motor_power_kw"])])
+        return np.asarray(self.expert.default_limits, dtype=float)
+
+    @property
     def dt_s(self) -> float:
         """The training data's instant period, s."""
         return float(self.metadata["training"]["dt_s"])
@@ -440,6 +449,15 @@ def _check_metadata(meta: dict[str, Any], meta_p: Path) -> None:
             raise SagtwinError(f"{meta_p}: 'closed_loop.reason' must say why there is no closed loop")
     if cl is None or cl["available"]:
         integer("regulatory.order", 1)
+    if meta.get("limits") is not None:
+        number("limits.bearing_pressure_kpa", 0.0)
+        number("limits.motor_power_kw", 0.0)
+    if meta.get("qualification") is not None:
+        if not isinstance(meta["qualification"], Mapping):
+            raise SagtwinError(f"{meta_p}: 'qualification' must be a mapping of thresholds")
+        for key in ("feed_min_tph", "solids_min_pct", "running_power_min_kw"):
+            if _get_or_none(meta, f"qualification.{key}") is not None:
+                number(f"qualification.{key}", -1e-300)
     const = meta.get("constant_inputs")
     if const is not None:
         if not isinstance(const, Mapping) or not all(k in MV_COLUMNS for k in const):
@@ -462,6 +480,13 @@ def _check_metadata(meta: dict[str, Any], meta_p: Path) -> None:
         alpha = number("detector.alpha", 0.0, required=False)
         if alpha is not None and not alpha < 1.0:
             raise SagtwinError(f"{meta_p}: 'detector.alpha' must be in (0, 1), got {alpha!r}")
+
+
+def _get_or_none(meta: Mapping[str, Any], key: str) -> Any:
+    try:
+        return _get(meta, key)
+    except KeyError:
+        return None
 
 
 def load_model(path: str | os.PathLike[str]) -> TwinModel:
