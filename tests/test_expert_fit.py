@@ -35,6 +35,7 @@ from sagtwin_ros.expert_fit import (
     write_rule_base,
 )
 from sagtwin_ros.historian import HistorianData, write_csv
+from sagtwin_ros.plant import load_plant
 from sagtwin_ros.plant.simulate import simulate
 from sagtwin_ros.prepare import load_prepare_config, prepare_data
 from sagtwin_ros.twin.dataset import Segment, segment_from_historian
@@ -46,7 +47,7 @@ SMALL_MV = np.array([0.05, 0.95, 1.9])
 
 
 def _simulate(expert: ExpertSystem, days: float, seed: int, limits=None):
-    cfg = load_config("plant.yaml")
+    cfg = load_plant("reference").cfg
     for ev in ("trip", "manual", "starvation", "valve_fault", "comm_outage", "stuck_sensor"):
         cfg["events"][ev]["per_day"] = 0.0
     if limits is not None:

@@ -45,6 +45,7 @@ def _export(src: Path, out: Path, *, setpoints: bool, fixed_speed: bool, every: 
             if "speed_sp_rpm" in cols:
                 cols["speed_sp_rpm"] = np.full(len(cols["speed_rpm"]), 9.3)
         write_csv(out / name, d.epoch_s[::every], cols)
+    shutil.copyfile(src / "summary.json", out / "summary.json")  # a prepare output
     return out
 
 
@@ -129,10 +130,14 @@ def test_plant_only_model_without_setpoints(pilot):
     bare = DigitalTwin(tm.expert, None, tm.narx)
     with pytest.raises(ForecastRefused, match="no regulatory model"):
         bare.start(test.y, test.u, test.usp, k)
-    # evaluate (closed loop) says why in one line
-    r = _cli("evaluate", "--model", str(model_dir), "--dataset", str(ds))
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
-    assert "plant-only model" in r.stderr and "Traceback" not in r.stderr
+    # evaluate scores the plant-only model and its peers, and says why there is no closed loop
+    ev_json = Path(model_dir).parent / "ev.json"
+    r = _cli("evaluate", "--model", str(model_dir), "--dataset", str(ds), "--json", str(ev_json))
+    assert r.returncode == 0, r.stderr
+    assert "closed loop REFUSED: the training data have no setpoint columns" in r.stdout
+    rep = json.loads(ev_json.read_text())
+    assert rep["closed_loop"] is None and rep["plant_only"]["motor_power_kw"]["1"]["n"] > 100
+    assert "arx_closed_loop" not in rep["baselines"] and "arx_plant_only" in rep["baselines"]
 
 
 def test_plant_only_option_on_data_with_setpoints(small_dataset, work):

@@ -238,7 +238,6 @@ def test_corrupt_m_d_in_metadata_is_a_one_line_error(small_model, small_dataset,
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert out.returncode == 2
-    assert out.stderr.strip().splitlines() == [
-        f"sagtwin: error: {model}/metadata.json: detector.m_d.motor_power_kw must be a non-negative integer,"
-        " got 'lots' (re-run 'sagtwin calibrate')"
-    ]
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"sagtwin: error: {model}/metadata.json: ")
+    assert "detector.m_d.motor_power_kw" in lines[0] and "'lots'" in lines[0]

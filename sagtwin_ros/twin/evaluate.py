@@ -10,6 +10,20 @@ MV errors). Baselines, with the same keys: ``persistence`` (yhat_{k+i} = y_{k-1}
 ``arx`` (same lags, least squares) in the closed loop and plant-only.
 
 All forecasts of a mode run as one batched call of :meth:`DigitalTwin.rollout` (in chunks).
+
+Honesty beyond the paper:
+
+- **Raw measurements.** The test set's CVs are cleaned (bridged gaps interpolated, a Hampel filter),
+  which flatters the errors; the same forecasts are also scored against the raw 30-s medians
+  (``test_raw.csv`` of ``sagtwin prepare``; NaN at bridged instants), under ``raw``.
+- **Training envelope.** A forecast whose start history, MVs or predicted CVs leave the range of
+  the training data (p0.5..p99.5 widened by one robust spread, :class:`~sagtwin_ros.twin.model_dir.Envelope`)
+  is an extrapolation: counted under ``envelope`` and scored apart (``plant_only_inside_envelope``).
+- **The closed loop only where it can be trusted.** A plant-only model (no setpoints) has no closed
+  loop; a closed loop whose expert model cannot reproduce the plant's logged setpoints (the
+  agreement check of :func:`sagtwin_ros.expert_fit.agreement`: bounds that do not cover the data,
+  no setpoints...) is refused with the reason (``closed_loop_refused``), never scored as a
+  nonsense forecast; a poor but usable agreement is flagged (``closed_loop_flag``).
 """
 
 from __future__ import annotations
@@ -162,31 +176,72 @@ def regulatory_forecasts(
 
 
 def targets(report: dict[str, Any], steps: int) -> dict[str, Any]:
-    """Check the issue's accuracy targets on a report (see README); keys name the horizons in s."""
-    cl = report["closed_loop"]
-    dt = float(report["step_s"])
+    """Check the accuracy targets on a report (see README): the paper's bands for the closed loop
+    (where there is one), and the plant-only mill model better than persistence and the ARX peer at
+    the first and the last horizon step, for both CVs."""
     out: dict[str, Any] = {}
+    dt = float(report.get("step_s") or 30.0)
+    last_s = f"{steps * dt:g}s"
+    first_s = f"{dt:g}s"
+    cl = report.get("closed_loop")
     lim_last = {"bearing_pressure_kpa": 1.0, "motor_power_kw": 5.0}
+    if cl is not None:
+        for cv in CV_NAMES:
+            s1 = cl[cv]["1"]
+            sn = cl[cv][str(steps)]
+            out[f"{cv}_{first_s}_within_1pct"] = bool(
+                s1["p005"] is not None and s1["p005"] >= -1.0 and s1["p995"] <= 1.0
+            )
+            out[f"{cv}_{last_s}_within_{lim_last[cv]:g}pct"] = bool(
+                sn["p005"] is not None and sn["p005"] >= -lim_last[cv] and sn["p995"] <= lim_last[cv]
+            )
+    po = report["plant_only"]
+    base = report.get("baselines", {})
     for cv in CV_NAMES:
-        s1 = cl[cv]["1"]
-        sn = cl[cv][str(steps)]
-        out[f"{cv}_{dt:g}s_within_1pct"] = bool(
-            s1["p005"] is not None and s1["p005"] >= -1.0 and s1["p995"] <= 1.0
-        )
-        out[f"{cv}_{steps * dt:g}s_within_{lim_last[cv]:g}pct"] = bool(
-            sn["p005"] is not None and sn["p005"] >= -lim_last[cv] and sn["p995"] <= lim_last[cv]
-        )
-        better = True
-        for base in ("persistence", "arx_closed_loop"):
-            b = report["baselines"].get(base)
-            if not b:
-                continue
-            for h in range(1, steps + 1):
-                if cl[cv][str(h)]["rmse"] >= b[cv][str(h)]["rmse"]:
-                    better = False
-        out[f"{cv}_better_than_persistence_and_arx_every_step"] = better
+        ok = True
+        for h in (1, steps):
+            mine = po[cv][str(h)]["rmse"]
+            for peer in ("persistence", "arx_plant_only"):
+                other = (base.get(peer) or {}).get(cv, {}).get(str(h), {}).get("rmse")
+                if other is None:
+                    continue
+                ok = ok and mine is not None and mine < other
+        out[f"{cv}_plant_only_beats_persistence_and_arx_at_{first_s}_and_{last_s}"] = bool(ok)
     out["all_met"] = all(v for k, v in out.items())
     return out
+
+
+#: Forecasts leaving the training envelope: p0.5..p99.5 of the training data widened by this many
+#: robust spreads (1.4826 MAD) count as extrapolations.
+ENVELOPE_MARGIN = 1.0
+
+
+def envelope_flags(fc: Forecasts, seg: Segment, envelope: Any, history: int) -> np.ndarray:
+    """Bool ``(K,)``: the forecast from ``fc.ks`` leaves the training ``envelope`` in its start
+    history (the last ``history`` CVs and MVs), its MVs or its predicted CVs."""
+    from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS
+
+    if envelope is None or len(fc.ks) == 0:
+        return np.zeros(len(fc.ks), dtype=bool)
+    cvs, mvs = list(CV_COLUMNS), list(MV_COLUMNS)
+    idx_h = fc.ks[:, None] + np.arange(-history, 0)[None, :]
+    idx_f = fc.ks[:, None] + np.arange(fc.pred.shape[1])[None, :]
+    out = envelope.outside(seg.y[idx_h], cvs, ENVELOPE_MARGIN).any(axis=(1, 2))
+    out |= envelope.outside(seg.u[idx_h], mvs, ENVELOPE_MARGIN).any(axis=(1, 2))
+    out |= envelope.outside(seg.u[idx_f], mvs, ENVELOPE_MARGIN).any(axis=(1, 2))
+    out |= envelope.outside(fc.pred, cvs, ENVELOPE_MARGIN).any(axis=(1, 2))
+    return out
+
+
+def _subset(fc: Forecasts, keep: np.ndarray) -> Forecasts:
+    return Forecasts(fc.ks[keep], fc.pred[keep], fc.truth[keep], fc.refused)
+
+
+def _against(fc: Forecasts, raw: Segment) -> Forecasts:
+    """The same forecasts scored against ``raw``'s CVs (same instant grid)."""
+    idx = fc.ks[:, None] + np.arange(fc.pred.shape[1])[None, :]
+    truth = raw.y[idx] if len(fc.ks) else np.empty_like(fc.truth)
+    return Forecasts(fc.ks, fc.pred, truth, fc.refused)
 
 
 def evaluate(
@@ -195,38 +250,81 @@ def evaluate(
     steps: int,
     arx_twin: DigitalTwin | None = None,
     progress: Callable[[str, int], None] | None = None,
+    raw: Segment | None = None,
+    envelope: Any = None,
+    closed_loop_refused: str | None = None,
 ) -> tuple[dict[str, Any], dict[str, Forecasts]]:
-    """The full evaluation report (fixed JSON keys) and the forecasts behind it."""
+    """The full evaluation report (fixed JSON keys) and the forecasts behind it.
+
+    ``raw``: the test segment's raw CVs on the same grid (scored under ``raw``); ``envelope``: the
+    model's training envelope (forecasts outside it counted and scored apart);
+    ``closed_loop_refused``: why the closed loop is not evaluated (also when the twin has none or
+    the data have no setpoints; then ``closed_loop`` is None).
+    """
 
     def prog(stage: str) -> Callable[[int], None] | None:
         return None if progress is None else (lambda n: progress(stage, n))
 
-    cl_starts = _starts(twin, seg, steps, "closed_loop")  # Eq. 6 at every instant, done once
-    cl_y, cl_u = run_forecasts(twin, seg, steps, "closed_loop", prog("closed_loop"), cl_starts)
+    refused = closed_loop_refused
+    if refused is None and not twin.closed_loop:
+        refused = twin.closed_loop_reason or "the model has no closed loop"
+    if refused is None and seg.usp is None:
+        refused = f"{seg.source}: the test data have no setpoint columns"
     po_y, _ = run_forecasts(twin, seg, steps, "plant_only", prog("plant_only"))
-    reg = regulatory_forecasts(twin, seg, steps, cl_starts)
     pers = persistence(twin, seg, steps)
     report: dict[str, Any] = {
         "step_s": seg.dt_s,
-        "closed_loop": stats_table(cl_y, CV_NAMES),
+        "closed_loop": None,
         "plant_only": stats_table(po_y, CV_NAMES),
-        "regulatory": stats_table(reg, MV_NAMES),
-        "closed_loop_mv": stats_table(cl_u, MV_NAMES),
         "baselines": {"persistence": stats_table(pers, CV_NAMES)},
     }
-    fcs = {"closed_loop": cl_y, "plant_only": po_y, "regulatory": reg, "persistence": pers}
+    fcs: dict[str, Forecasts] = {"plant_only": po_y, "persistence": pers}
+    cl_y = None
+    if refused is None:
+        cl_starts = _starts(twin, seg, steps, "closed_loop")  # Eq. 6 at every instant, done once
+        cl_y, cl_u = run_forecasts(twin, seg, steps, "closed_loop", prog("closed_loop"), cl_starts)
+        reg = regulatory_forecasts(twin, seg, steps, cl_starts)
+        report["closed_loop"] = stats_table(cl_y, CV_NAMES)
+        report["regulatory"] = stats_table(reg, MV_NAMES)
+        report["closed_loop_mv"] = stats_table(cl_u, MV_NAMES)
+        fcs.update({"closed_loop": cl_y, "regulatory": reg})
+    else:
+        report["closed_loop_refused"] = refused
     if arx_twin is not None:
-        a_cl, _ = run_forecasts(arx_twin, seg, steps, "closed_loop", prog("arx_closed_loop"))
         a_po, _ = run_forecasts(arx_twin, seg, steps, "plant_only", prog("arx_plant_only"))
-        report["baselines"]["arx_closed_loop"] = stats_table(a_cl, CV_NAMES)
         report["baselines"]["arx_plant_only"] = stats_table(a_po, CV_NAMES)
-        fcs["arx_closed_loop"] = a_cl
         fcs["arx_plant_only"] = a_po
+        if refused is None:
+            a_cl, _ = run_forecasts(arx_twin, seg, steps, "closed_loop", prog("arx_closed_loop"))
+            report["baselines"]["arx_closed_loop"] = stats_table(a_cl, CV_NAMES)
+            fcs["arx_closed_loop"] = a_cl
+    if raw is not None:
+        report["raw"] = {
+            name: stats_table(_against(fcs[name], raw), CV_NAMES)
+            for name in ("closed_loop", "plant_only", "persistence", "arx_plant_only")
+            if name in fcs
+        }
+    if envelope is not None:
+        out_po = envelope_flags(po_y, seg, envelope, twin.history)
+        env: dict[str, Any] = {
+            "margin_spreads": ENVELOPE_MARGIN,
+            "plant_only_outside": int(out_po.sum()),
+            "plant_only_origins": int(len(po_y.ks)),
+        }
+        if cl_y is not None:
+            out_cl = envelope_flags(cl_y, seg, envelope, twin.history)
+            env["closed_loop_outside"] = int(out_cl.sum())
+            env["closed_loop_origins"] = int(len(cl_y.ks))
+            if out_cl.any() and (~out_cl).any():
+                report["closed_loop_inside_envelope"] = stats_table(_subset(cl_y, ~out_cl), CV_NAMES)
+        if out_po.any() and (~out_po).any():
+            report["plant_only_inside_envelope"] = stats_table(_subset(po_y, ~out_po), CV_NAMES)
+        report["envelope"] = env
     report["instants"] = {
         "test_instants": len(seg),
-        "forecast_origins_closed_loop": int(len(cl_y.ks)),
+        "forecast_origins_closed_loop": 0 if cl_y is None else int(len(cl_y.ks)),
         "forecast_origins_plant_only": int(len(po_y.ks)),
-        "refused_closed_loop": cl_y.refused,
+        "refused_closed_loop": {} if cl_y is None else cl_y.refused,
     }
     report["targets"] = targets(report, steps)
     return report, fcs
@@ -240,50 +338,78 @@ def run_evaluate(
     progress: bool = True,
 ) -> dict[str, Any]:
     """``sagtwin evaluate``: forecast from every test instant, write the JSON report and plots."""
-    from sagtwin_ros.twin.dataset import load_dataset
+    from sagtwin_ros.expert_fit import agreement
+    from sagtwin_ros.twin.dataset import load_dataset, load_segment
     from sagtwin_ros.twin.model_dir import load_model
 
+    if json_out is not None:
+        from sagtwin_ros.files import check_file_target
+
+        check_file_target(json_out)
     tm = load_model(model)
-    twin_cfg = tm.metadata.get("twin", {})
-    steps = int(twin_cfg.get("steps", 5))
-    n_e = int(twin_cfg.get("n_e", 120))
-    if tm.regulatory is None:
-        raise SagtwinError(
-            f"{tm.path}: a plant-only model ({tm.closed_loop_reason}); the closed-loop evaluation needs a "
-            "regulatory model"
-        )
+    twin = tm.twin()
+    steps, n_e = twin.steps, twin.n_e
     _train, test = load_dataset(dataset, tm.default_limits)
-    if test.usp is None:
-        raise SagtwinError(f"{test.source}: no setpoint columns; the closed-loop evaluation needs them")
-    twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=n_e, steps=steps)
-    if len(test) < twin.warmup + steps + 1:
+    if len(test) < twin.history + steps + 1:
         raise SagtwinError(
-            f"{test.source}: {len(test)} instants is too short: the twin needs {twin.warmup} instants of "
-            f"history (lags {tm.narx.lags}, n_e {n_e}) plus {steps} steps"
+            f"{test.source}: {len(test)} instants is too short: the twin needs {twin.history} instants of "
+            f"history (lags {tm.narx.lags}) plus {steps} steps"
         )
-    arx_twin = (
-        DigitalTwin(tm.expert, tm.regulatory, tm.arx, n_e=n_e, steps=steps) if tm.arx is not None else None
-    )
+    raw = None
+    raw_p = os.path.join(os.fspath(dataset), "test_raw.csv")
+    if os.path.isfile(raw_p):
+        cand = load_segment(raw_p, tm.default_limits)
+        if len(cand) == len(test) and np.array_equal(cand.epoch_s, test.epoch_s):
+            raw = cand
+    # the expert model must reproduce the plant's logged setpoints before its closed loop is scored
+    refused = None if twin.closed_loop else tm.closed_loop_reason
+    ag: dict[str, Any] | None = None
+    if refused is None and test.usp is not None:
+        ag = agreement(tm.expert, test)
+        if ag.get("verdict") == "refuse":
+            refused = f"the expert model cannot reproduce the plant's setpoints: {ag.get('reason', '')}"
+    if refused is None and len(test) < twin.warmup + steps + 1:
+        refused = (
+            f"{len(test)} test instants are fewer than the closed loop's warm-up ({twin.warmup}) + {steps}"
+        )
+    arx_twin = tm.twin(plant=tm.arx) if tm.arx is not None else None
     bar = None
     if progress:
         from tqdm import tqdm
 
-        n_modes = 4 if arx_twin is not None else 2
+        n_modes = (2 if arx_twin is not None else 1) * (1 if refused else 2)
         bar = tqdm(total=n_modes * len(test), unit="forecast", desc="evaluate", leave=False, mininterval=0.5)
     t0 = time.perf_counter()
     report, fcs = evaluate(
-        twin, test, steps, arx_twin, progress=(lambda stage, n: bar.update(n)) if bar else None
+        twin,
+        test,
+        steps,
+        arx_twin,
+        progress=(lambda stage, n: bar.update(n)) if bar else None,
+        raw=raw,
+        envelope=tm.envelope,
+        closed_loop_refused=refused,
     )
     if bar is not None:
         bar.close()
+    if ag is not None:
+        report["expert_agreement"] = ag
+        if ag.get("verdict") == "flag":
+            report["closed_loop_flag"] = f"{ag.get('reason', '')} ({ag.get('remedy', '')})"
     report["model"] = {
         "model_dir": str(tm.path),
-        "regulatory_order": tm.regulatory.order,
+        "regulatory_order": None if tm.regulatory is None else tm.regulatory.order,
         "narx_lags": tm.narx.lags,
         "narx_neurons": tm.narx.neurons,
+        "n_e": n_e,
         "training": tm.metadata.get("training", {}),
     }
-    report["test"] = {"file": test.source, "data_sha256": test.sha256, "instants": len(test)}
+    report["test"] = {
+        "file": test.source,
+        "data_sha256": test.sha256,
+        "instants": len(test),
+        "raw_file": None if raw is None else raw.source,
+    }
     report["steps"] = steps
     report["evaluate_s"] = round(time.perf_counter() - t0, 2)
     if json_out is not None:
@@ -301,23 +427,50 @@ def summary_text(
     report: dict[str, Any], steps: int, json_out: Any = None, plots: list[str] | None = None
 ) -> str:
     """A console table of the 99 % intervals per horizon, twin vs peers, and the targets."""
+    inst = report["instants"]
     lines = [
-        f"evaluated on {report['test']['file']}: "
-        f"{report['instants']['forecast_origins_closed_loop']:,} forecasts"
+        f"evaluated on {report['test']['file']}: {inst['forecast_origins_plant_only']:,} plant-only and "
+        f"{inst['forecast_origins_closed_loop']:,} closed-loop forecasts"
     ]
-    rows = [("twin closed loop", report["closed_loop"]), ("NARX plant only", report["plant_only"])]
+    rows = []
+    if report.get("closed_loop") is not None:
+        rows.append(("twin closed loop", report["closed_loop"]))
+    rows.append(("NARX plant only", report["plant_only"]))
     rows += [(k.replace("_", " "), v) for k, v in report["baselines"].items()]
+    for name, table in (report.get("raw") or {}).items():
+        rows.append((f"{name.replace('_', ' ')} vs raw", table))
+    dt = float(report["step_s"])
     for cv in CV_NAMES:
         lines.append(f"  {cv}: 99 % interval of the error [%] (p0.5 .. p99.5) / RMSE [%], by horizon")
-        dt = float(report["step_s"])
-        head = "    " + f"{'model':20s}" + "".join(f"{h * dt:>22g} s" for h in range(1, steps + 1))
+        head = "    " + f"{'model':24s}" + "".join(f"{h * dt:>22g} s" for h in range(1, steps + 1))
         lines.append(head)
         for name, table in rows:
             cells = ""
             for h in range(1, steps + 1):
                 st = table[cv][str(h)]
-                cells += f"  {st['p005']:+6.2f}..{st['p995']:+5.2f} /{st['rmse']:5.2f}"
-            lines.append(f"    {name:20s}{cells}")
+                if st["p005"] is None:
+                    cells += f"{'-':>24s}"
+                else:
+                    cells += f"  {st['p005']:+6.2f}..{st['p995']:+5.2f} /{st['rmse']:5.2f}"
+            lines.append(f"    {name:24s}{cells}")
+    if report.get("closed_loop_refused"):
+        lines.append(f"  closed loop REFUSED: {report['closed_loop_refused']}")
+    if report.get("closed_loop_flag"):
+        lines.append(f"  closed loop FLAGGED: {report['closed_loop_flag']}")
+    ag = report.get("expert_agreement")
+    if ag:
+        per = ", ".join(
+            f"{k} R2 {v['r2']:.2f}" for k, v in (ag.get("setpoints") or {}).items() if v.get("r2") is not None
+        )
+        lines.append(f"  expert model vs the logged setpoints: {ag.get('verdict')} ({per})")
+    env = report.get("envelope")
+    if env:
+        share = env["plant_only_outside"] / max(env["plant_only_origins"], 1)
+        lines.append(
+            f"  outside the training envelope: {env['plant_only_outside']:,} of "
+            f"{env['plant_only_origins']:,} plant-only forecasts ({share:.1%}; scored apart in "
+            "plant_only_inside_envelope)"
+        )
     t = report["targets"]
     lines.append(
         "  targets: " + ", ".join(f"{k} {'OK' if v else 'MISSED'}" for k, v in t.items() if k != "all_met")

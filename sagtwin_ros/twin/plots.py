@@ -104,14 +104,38 @@ def baselines_chart(report: dict[str, Any], out_dir: Path, steps: int) -> Path:
     """RMSE per horizon of the twin and its peers, per CV."""
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
-    series = {"twin (closed loop)": report["closed_loop"], "NARX plant only": report["plant_only"]}
+    series: dict[str, Any] = {}
+    if report.get("closed_loop") is not None:
+        series["twin (closed loop)"] = report["closed_loop"]
+    series["NARX plant only"] = report["plant_only"]
     for name, table in report.get("baselines", {}).items():
         series[name.replace("_", " ")] = table
     hs = np.arange(1, steps + 1) * float(report["step_s"])
     for j, cv in enumerate(CV_NAMES):
         ax = axes[j]
-        for name, table in series.items():
-            ax.plot(hs, [table[cv][str(h)]["rmse"] for h in range(1, steps + 1)], marker="o", label=name)
+        curves = {
+            name: np.array([_num(table[cv][str(h)]["rmse"]) for h in range(1, steps + 1)])
+            for name, table in series.items()
+        }
+        # the scale follows the useful curves: the twin's and persistence; a peer far above them
+        # (e.g. a refused or broken closed loop) is drawn clipped and named, not allowed to
+        # flatten the others
+        useful = [
+            c for n, c in curves.items() if n in ("twin (closed loop)", "NARX plant only", "persistence")
+        ]
+        top = (
+            1.5 * np.nanmax(np.concatenate(useful))
+            if useful and np.isfinite(np.concatenate(useful)).any()
+            else None
+        )
+        for name, c in curves.items():
+            label = name
+            if top is not None and np.nanmax(c) > top:
+                label = f"{name} (off scale, max {np.nanmax(c):.3g} %)"
+                c = np.minimum(c, top)
+            ax.plot(hs, c, marker="o", label=label)
+        if top is not None:
+            ax.set_ylim(0.0, top)
         ax.set_title(_TITLE[cv])
         ax.set_xlabel("prediction horizon [s]")
         ax.set_ylabel("RMSE of the error [%]")
@@ -123,6 +147,10 @@ def baselines_chart(report: dict[str, Any], out_dir: Path, steps: int) -> Path:
     return path
 
 
+def _num(v: Any) -> float:
+    return float("nan") if v is None else float(v)
+
+
 def write_plots(
     forecasts: Any, epoch_s: np.ndarray, report: dict[str, Any], out_dir: str | os.PathLike[str], steps: int
 ) -> list[Path]:
@@ -130,8 +158,7 @@ def write_plots(
     d = Path(out_dir)
     d.mkdir(parents=True, exist_ok=True)
     paths = [
-        figure2(forecasts, epoch_s, report, d, "closed_loop"),
-        figure2(forecasts, epoch_s, report, d, "plant_only"),
+        figure2(forecasts, epoch_s, report, d, m) for m in ("closed_loop", "plant_only") if m in forecasts
     ]
     paths.append(baselines_chart(report, d, steps))
     return paths
