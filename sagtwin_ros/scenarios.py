@@ -376,7 +376,7 @@ def references(
     tm: TwinModel, train: Segment, horizon: int, names: list[str], mode: str = "closed_loop"
 ) -> dict[str, TrainingReference]:
     """The training errors T of the twin at ``horizon`` and their explanatory variables, per CV."""
-    twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=tm.metadata["twin"]["n_e"], steps=horizon)
+    twin = tm.twin(steps=horizon)
     es = error_stream(twin, train, horizon, names, mode=mode)
     # An explanatory variable constant over the training errors (the speed of a fixed-speed mill)
     # has no correlation with them: it is dropped for both CVs (see explanatory_names).
@@ -424,12 +424,11 @@ def track(
     """Tracking mode over ``seg``: forecast, detect, retrain on demand, continue."""
     horizon = int(det_cfg.horizon_step)
     names = explanatory_names(refs)
-    n_tw = int(tm.metadata["twin"]["n_e"])
     detectors = {
         cv: DisturbanceDetector.from_config(refs[cv], det_cfg, cv=cv, m_d=m_d[cv]) for cv in CV_NAMES
     }
     narx = tm.narx
-    twin = DigitalTwin(tm.expert, tm.regulatory, narx, n_e=n_tw, steps=horizon)
+    twin = tm.twin(plant=narx, steps=horizon)
     start = 0
     t_all, e_all, m_all = [], [], []
     events: list[dict[str, Any]] = []
@@ -479,7 +478,7 @@ def track(
                 narx = res.model
                 versions += 1
                 ev["model_version"] = versions
-                twin = DigitalTwin(tm.expert, tm.regulatory, narx, n_e=n_tw, steps=horizon)
+                twin = tm.twin(plant=narx, steps=horizon)
         if log is not None:
             log(
                 f"  retrain request: {cv} at t={ev['t_s']:.0f} s, M={ev['M']}, "
@@ -570,7 +569,7 @@ def run_calibrate(
     refs = references(tm, train, horizon, list(det_cfg.explanatory), det_cfg.error_mode)
     names = explanatory_names(refs)
     notes = dropped_explanatory(refs, list(det_cfg.explanatory))
-    twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=tm.metadata["twin"]["n_e"], steps=horizon)
+    twin = tm.twin(steps=horizon)
     es = error_stream(twin, test, horizon, names, mode=det_cfg.error_mode)
     out: dict[str, Any] = {
         "n_d": det_cfg.n_d,

@@ -240,7 +240,6 @@ def run_soak(
     import math
 
     from sagtwin_ros.scenarios import _detector_setup, references
-    from sagtwin_ros.twin.forecast import DigitalTwin
     from sagtwin_ros.twin.model_dir import load_model
 
     if not math.isfinite(days) or days <= 0:
@@ -262,7 +261,7 @@ def run_soak(
     say(f"soak: simulating {days:g} days of the {plant or 'reference'} plant (seed {seed}, its events on)")
     data, events = simulate_nominal(days, seed, plant_config, progress=progress, plant=plant)
     t_sim = time.perf_counter()
-    twin = DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=int(tm.metadata["twin"]["n_e"]), steps=horizon)
+    twin = tm.twin(steps=horizon)
     min_len = int(twin.history) + horizon
     say(f"soak: preparing {data.n_rows:,} rows")
     segments, summary = prepared_segments(data, tm.default_limits, min_len, prepare_config)

@@ -40,7 +40,7 @@ from sagtwin_ros.scenarios import (
     retrain_narx,
 )
 from sagtwin_ros.twin.dataset import Segment
-from sagtwin_ros.twin.forecast import DigitalTwin, ForecastRefused, TwinForecast
+from sagtwin_ros.twin.forecast import ForecastRefused, TwinForecast
 
 CV_NAMES = ("bearing_pressure_kpa", "motor_power_kw")
 #: physical ranges of a plausible measurement (outside: the field is treated as bad, NaN)
@@ -354,7 +354,7 @@ class PlantTracker:
         swap_delay: int = 4,
         max_gap: int = 40,
         keep: int = 4000,
-        instant_s: float = 30.0,
+        instant_s: float | None = None,
     ) -> None:
         if error_mode not in ("plant_only", "closed_loop"):
             raise SagtwinError(f"error_mode must be plant_only or closed_loop, got {error_mode!r}")
@@ -365,11 +365,11 @@ class PlantTracker:
         self.error_mode = error_mode
         self.swap_delay = int(swap_delay)
         self.max_gap = int(max_gap)
-        self.instant_s = float(instant_s)
+        self.instant_s = float(instant_s) if instant_s is not None else model_instant_s(tm)
         self.narx = tm.narx
         self.version = 1
         self._n_e = int(tm.metadata["twin"]["n_e"])
-        self.twin = DigitalTwin(tm.expert, tm.regulatory, self.narx, n_e=self._n_e, steps=self.steps)
+        self.twin = tm.twin(plant=self.narx, n_e=self._n_e, steps=self.steps)
         self.keep = max(int(keep), 2 * self.twin.warmup + 10)
         cap = 2 * self.keep
         self._t = np.full(cap, np.nan)
@@ -488,9 +488,7 @@ class PlantTracker:
         if res.accepted:
             self.narx = res.model
             self.version += 1
-            self.twin = DigitalTwin(
-                self.tm.expert, self.tm.regulatory, self.narx, n_e=self._n_e, steps=self.steps
-            )
+            self.twin = self.tm.twin(plant=self.narx, n_e=self._n_e, steps=self.steps)
 
     # ---- one instant -----------------------------------------------------------------------------
     def _gap(self, t_s: float) -> None:
@@ -547,12 +545,32 @@ class PlantTracker:
         fc: TwinForecast | None = None
         fc_note = ""
         try:
-            fc = self.twin.forecast(seg.y, seg.u, seg.usp, seg.lim, k_loc + 1, self.steps)
+            if self.twin.closed_loop:
+                fc = self.twin.forecast(seg.y, seg.u, seg.usp, seg.lim, k_loc + 1, self.steps)
+            else:
+                fc = self._hold_forecast(seg, k_loc + 1)
             if not np.isfinite(fc.y).all():
                 fc, fc_note = None, "the model produced a non-finite forecast"
         except ForecastRefused as exc:
             fc_note = str(exc)
         return TrackStep(k, inst.t_s, inst, err, note, fc, fc_note, self.version, swapped)
+
+    #: The forecast mode of a model without a closed loop (see :meth:`forecast_mode`).
+    HOLD_MODE = "plant_only_hold_mv"
+
+    @property
+    def forecast_mode(self) -> str:
+        """``closed_loop`` (Eq. 1: expert -> regulatory -> NARX), or, for a plant-only model (no
+        setpoints, hence no expert and no regulatory model), ``plant_only_hold_mv``: the mill model
+        with the MVs held at their last measured values over the horizon."""
+        return "closed_loop" if self.twin.closed_loop else self.HOLD_MODE
+
+    def _hold_forecast(self, seg: Segment, k: int) -> TwinForecast:
+        st = self.twin.start(seg.y, seg.u, seg.usp, k, mode="plant_only")
+        u_hold = np.repeat(seg.u[k - 1][None, None, :], self.steps, axis=1)
+        sp = None if seg.usp is None else np.repeat(seg.usp[k - 1][None, None, :], self.steps, axis=1)
+        out = self.twin.rollout(st, seg.lim[k - 1], self.steps, measured_u=u_hold, measured_sp=sp)
+        return TwinForecast(y=out.y[0], u=out.u[0], sp=out.sp[0], state=out.state[0])
 
 
 # ---------------------------------------------------------------------------------- detectors
@@ -732,9 +750,18 @@ def detector_bank(
     return DetectorBank(refs, det_cfg, m_d, n_e)
 
 
-def instants_from_stream(stream: Any, sample_period_s: float = 0.0) -> list[Instant]:
+def model_instant_s(tm: Any) -> float:
+    """The instant period of a model's training data, s (30 s for models that do not record it)."""
+    try:
+        dt = float(tm.metadata["training"]["dt_s"])
+    except (KeyError, TypeError, ValueError):
+        return 30.0
+    return dt if math.isfinite(dt) and dt > 0 else 30.0
+
+
+def instants_from_stream(stream: Any, sample_period_s: float = 0.0, instant_s: float = 30.0) -> list[Instant]:
     """The instants ``narx_plant`` builds from a :class:`~sagtwin_ros.measurements.SampleStream`."""
-    builder = InstantBuilder(30.0, sample_period_s)
+    builder = InstantBuilder(instant_s, sample_period_s)
     out: list[Instant] = []
     for i in range(len(stream)):
         v = builder.push(

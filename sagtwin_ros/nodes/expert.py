@@ -154,15 +154,27 @@ class ExpertNode(Node):
 
     # ---- tracking --------------------------------------------------------------------------------
     def _init_tracking(self, model_dir: str) -> None:
+        from sagtwin_ros.tracking import model_instant_s
         from sagtwin_ros.twin.model_dir import load_model
 
-        self.expert = load_model(model_dir).expert
-        self.recent = RecentInstants(self.expert.slope_instants + 1)  # the slopes' window
+        tm = load_model(model_dir)
+        self.expert = tm.expert
+        self.instant_s = model_instant_s(tm)
+        # a plant-only model (a mill without setpoints) has no expert model to run: the node idles,
+        # says why on /diagnostics, and still takes the samples (the graph waits for its subscription)
+        self.idle_reason = tm.closed_loop_reason
+        self.recent = RecentInstants(self.expert.slope_instants + 1, self.instant_s)  # the slopes' window
         self.proposed: dict[float, np.ndarray] = {}
         self.agree: list[np.ndarray] = []
-        self.input = SampleInput(self, self.diag, lambda insts: [self._instant(i) for i in insts])
+        self.input = SampleInput(
+            self, self.diag, lambda insts: [self._instant(i) for i in insts], instant_s=self.instant_s
+        )
+        if self.idle_reason:
+            self.get_logger().warning(f"no expert model for this mill: {self.idle_reason}; idle")
 
     def _instant(self, inst: Any) -> None:
+        if self.idle_reason:
+            return
         w = self.recent.push(inst)
         Y, U = w[None, :, 0:2], w[None, :, 2:5]
         prev = self.proposed.pop(round(inst.t_s, 3), None)
@@ -174,12 +186,14 @@ class ExpertNode(Node):
         ex = self.expert
         z = ex.raw_vector(Y[:, -1], ex.slopes(Y), U[:, -1], ex.slopes(U), inst.sp[None], lim[None])
         sp = ex.decide_raw(z).setpoints[0]
-        t_next = inst.t_s + 30.0
+        t_next = inst.t_s + self.instant_s
         self.proposed[round(t_next, 3)] = sp
         self.pub.publish(sp_msg(sp, t_next))
 
     def _diag_tick(self) -> None:
-        if self.mode == "tracking":
+        if self.mode == "tracking" and self.idle_reason:
+            self.diag.set("expert_model", c.OK, f"idle: no expert model for this mill ({self.idle_reason})")
+        elif self.mode == "tracking":
             a = np.array(self.agree[-2880:]) if self.agree else np.full((1, 3), np.nan)
             self.diag.set(
                 "expert_model",

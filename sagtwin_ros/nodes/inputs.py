@@ -1,4 +1,5 @@
-"""The measurement input every tracking node shares: ``process/sample`` -> 30-s instants."""
+"""The measurement input every tracking node shares: ``process/sample`` -> instants (30 s, or the
+model's own instant period)."""
 
 from __future__ import annotations
 
@@ -30,11 +31,12 @@ class SampleInput:
         *,
         counts: dict[str, int] | None = None,
         report_bad: bool = False,
+        instant_s: float = 30.0,
     ) -> None:
         period = c.declare(
             node, "sample_period_s", 0.0, "sample period of the source, s (0 = learn)", read_only=True
         )
-        self.builder = InstantBuilder(30.0, period)
+        self.builder = InstantBuilder(float(instant_s), period)
         self.diag = diag
         self.on_instants = on_instants
         self.counts = counts if counts is not None else {}

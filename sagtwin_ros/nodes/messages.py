@@ -104,10 +104,11 @@ def forecast_msg(
     sp: np.ndarray,
     lim: np.ndarray,
     version: int,
+    mode: str = "closed_loop",
 ) -> Forecast:
     """A Forecast made at instant ``t_s``: entry 0 is the measured instant, 1..N the forecast."""
     n = len(y)
-    m = Forecast(step_s=float(step_s), steps=n, model_version=int(version))
+    m = Forecast(step_s=float(step_s), steps=n, model_version=int(version), mode=str(mode))
     m.cv = [cv_msg(y0, t_s)] + [cv_msg(y[i], t_s + (i + 1) * step_s) for i in range(n)]
     m.mv = [mv_msg(u0, t_s)] + [mv_msg(u[i], t_s + (i + 1) * step_s) for i in range(n)]
     m.sp = [sp_msg(sp0, t_s)] + [sp_msg(sp[i], t_s + (i + 1) * step_s) for i in range(n)]

@@ -61,12 +61,11 @@ from sagtwin_ros.tracking import CV_NAMES, Instant, PlantTracker
 
 def load_twin(model_dir: str, steps: int = 0) -> tuple[Any, Any]:
     """``(TwinModel, DigitalTwin)`` of a model directory (steps 0 = the model's default)."""
-    from sagtwin_ros.twin.forecast import DigitalTwin
     from sagtwin_ros.twin.model_dir import load_model
 
     tm = load_model(model_dir)
     n = int(steps) or int(tm.metadata["twin"].get("steps", 5))
-    return tm, DigitalTwin(tm.expert, tm.regulatory, tm.narx, n_e=int(tm.metadata["twin"]["n_e"]), steps=n)
+    return tm, tm.twin(steps=n)
 
 
 def declare_sim(node: Node) -> dict[str, Any]:
@@ -93,6 +92,10 @@ def sim_setup(node: Node, model_dir: str, steps: int = 0) -> tuple[Any, Any, Any
 
     p = declare_sim(node)
     tm, twin = load_twin(model_dir, steps)
+    if not twin.closed_loop:
+        raise SagtwinError(
+            f"simulation mode runs the twin's closed loop, and this model has none: {tm.closed_loop_reason}"
+        )
     _, test = load_dataset(p["dataset"], tm.default_limits)
     st = sim_start(twin, test, int(p["start_index"]))
     n = int(round(float(p["hours"]) * 3600.0 / st.dt_s))
@@ -206,7 +209,14 @@ class NarxPlantNode(Node):
         self.pub_err = self.create_publisher(PredictionError, c.PREDICTION_ERROR, c.QOS_STREAM)
         self.pub_fc = self.create_publisher(Forecast, c.FORECAST, c.QOS_STREAM)
         self.pub_ev = self.create_publisher(RetrainEvent, c.RETRAIN_EVENTS, c.QOS_STREAM)
-        self.input = SampleInput(self, self.diag, self._on_instants, counts=self.counts, report_bad=True)
+        self.input = SampleInput(
+            self,
+            self.diag,
+            self._on_instants,
+            counts=self.counts,
+            report_bad=True,
+            instant_s=self.tracker.instant_s,
+        )
         self.create_subscription(DetectorStatus, c.DETECTOR_STATUS, self._on_status, c.QOS_STREAM)
         self.create_service(Retrain, c.RETRAIN_SERVICE, self._on_retrain)
         # with detector_sync, instants wait (queued, up to 60 s) until the detector is configured
@@ -335,7 +345,17 @@ class NarxPlantNode(Node):
         inst = step.instant
         self.pub_fc.publish(
             forecast_msg(
-                step.t_s, 30.0, inst.y, inst.u, inst.sp, fc.y, fc.u, fc.sp, inst.lim, step.model_version
+                step.t_s,
+                self.tracker.instant_s,
+                inst.y,
+                inst.u,
+                inst.sp,
+                fc.y,
+                fc.u,
+                fc.sp,
+                inst.lim,
+                step.model_version,
+                self.tracker.forecast_mode,
             )
         )
         self.counts["forecasts"] += 1

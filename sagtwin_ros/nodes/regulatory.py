@@ -42,14 +42,22 @@ class RegulatoryNode(Node):
             self.i = 0
             self.create_subscription(Setpoints, c.SETPOINTS, self._on_setpoints, c.QOS_STREAM)
         elif self.mode == "tracking":
+            from sagtwin_ros.tracking import model_instant_s
             from sagtwin_ros.twin.model_dir import load_model
 
             tm = load_model(model_dir)
             self.model = tm.regulatory
+            # a plant-only model has no regulatory model: the node idles and says why
+            self.idle_reason = tm.closed_loop_reason
+            if self.idle_reason:
+                self.get_logger().warning(f"no regulatory model for this mill: {self.idle_reason}; idle")
             # Eq. 6 window: the N_E instants before the current one, plus the current one
-            self.recent = RecentInstants(int(tm.metadata["twin"]["n_e"]) + 1)
+            dt = model_instant_s(tm)
+            self.recent = RecentInstants(int(tm.metadata["twin"]["n_e"]) + 1, dt)
             self.err: list[np.ndarray] = []
-            self.input = SampleInput(self, self.diag, lambda insts: [self._instant(i) for i in insts])
+            self.input = SampleInput(
+                self, self.diag, lambda insts: [self._instant(i) for i in insts], instant_s=dt
+            )
         else:
             raise SagtwinError(f"mode must be tracking or simulation, got {self.mode!r}")
         c.wall_timer(self, 1.0, self._diag_tick)
@@ -77,11 +85,17 @@ class RegulatoryNode(Node):
 
     # ---- tracking --------------------------------------------------------------------------------
     def _instant(self, inst: Any) -> None:
+        if self.model is None:
+            return
         w = self.recent.push(inst)
         past_sp, past_u = w[:-1, 5:8], w[:-1, 2:5]
         if not (np.isfinite(past_sp).all() and np.isfinite(past_u).all() and np.isfinite(inst.sp).all()):
             return
-        st = self.model.estimate(past_sp, past_u)
+        try:
+            st = self.model.estimate(past_sp, past_u)
+        except SagtwinError as exc:  # a thin window after a stop: no prediction for this instant
+            self.diag.report("regulatory_model", c.OK, f"warming up at {inst.t_s:.0f} s: {exc}")
+            return
         _, u = self.model.step(
             np.asarray(st.x, dtype=float)[None, :], np.asarray(st.e, dtype=float)[None, :], inst.sp[None, :]
         )
@@ -91,7 +105,11 @@ class RegulatoryNode(Node):
         self.pub.publish(mv_msg(u, inst.t_s))
 
     def _diag_tick(self) -> None:
-        if self.mode == "tracking":
+        if self.mode == "tracking" and self.model is None:
+            self.diag.set(
+                "regulatory_model", c.OK, f"idle: no regulatory model for this mill ({self.idle_reason})"
+            )
+        elif self.mode == "tracking":
             e = np.array(self.err[-2880:]) if self.err else np.full((1, 3), np.nan)
             self.diag.set(
                 "regulatory_model",

@@ -193,7 +193,10 @@ class DigitalTwin:
             u_win = u[k - self.n_e : k]
             if not np.isfinite(usp[k - 1]).all():
                 raise ForecastRefused(f"instant {k}: NaN setpoint at instant {k - 1}")
-            st = self.regulatory.estimate(sp_win, u_win)  # type: ignore[union-attr]
+            try:
+                st = self.regulatory.estimate(sp_win, u_win)  # type: ignore[union-attr]
+            except SagtwinError as exc:  # too few valid rows after a stop or an outage: warming up
+                raise ForecastRefused(f"instant {k}: warming up: {exc}") from None
             x = np.asarray(st.x, dtype=float)[None, :]
             e = np.asarray(st.e, dtype=float)[None, :]
             sp_prev = usp[k - 1][None, :]

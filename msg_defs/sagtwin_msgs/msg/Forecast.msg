@@ -9,3 +9,6 @@ ManipulatedVariables[] mv   # MVs used for the prediction, i = 0..N
 Setpoints[] sp              # setpoints used for the prediction, i = 0..N
 Limits limits               # limits in force at instant k
 uint32 model_version        # version of the model that made the forecast
+string mode                 # "closed_loop" (expert -> regulatory -> mill model, Eq. 1) or
+                            # "plant_only_hold_mv" (a mill without setpoints: the mill model with
+                            # the MVs held at their last measured values)
