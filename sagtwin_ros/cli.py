@@ -92,9 +92,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     if mill is not None:
         # the mill's closed loop was refused at onboarding (no setpoints): the mill model alone
         plant_only = plant_only or not mill.closed_loop[0]
-        lim = mill.meta.get("limits") or {}
-        if "bearing_pressure_kpa" in lim and "motor_power_kw" in lim:
-            limits = [lim["bearing_pressure_kpa"], lim["motor_power_kw"]]
+        limits = _mill_limits(args)
     summary = run_identify(
         dataset=args.dataset,
         out=args.out,
@@ -186,10 +184,26 @@ def _cmd_bag_from_csv(args: argparse.Namespace) -> int:
     from sagtwin_ros.bag.from_csv import csv_to_bag
 
     _print_summary(
-        csv_to_bag(args.history, args.out, tags=args.tags, namespace=args.namespace, overwrite=args.force),
+        csv_to_bag(
+            args.history,
+            args.out,
+            tags=args.tags,
+            namespace=args.namespace,
+            overwrite=args.force,
+            default_limits=_mill_limits(args),
+        ),
         args.json,
     )
     return 0
+
+
+def _mill_limits(args: argparse.Namespace) -> list[float] | None:
+    """y^LIM [kPa, kW] of ``--mill`` (``mill.yaml: limits``), or None."""
+    mill = getattr(args, "mill_dir", None)
+    lim = (mill.meta.get("limits") or {}) if mill is not None else {}
+    if "bearing_pressure_kpa" in lim and "motor_power_kw" in lim:
+        return [float(lim["bearing_pressure_kpa"]), float(lim["motor_power_kw"])]
+    return None
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:

@@ -515,9 +515,12 @@ class PlantTracker:
         if swapped is not None:
             self._apply(swapped)
         values = inst.values.copy()
-        if not np.isfinite(values[8:10]).all() and self._n > 0:
-            # y^LIM are operator settings: a missing reading keeps the limits in force
-            values[8:10] = np.where(np.isfinite(values[8:10]), values[8:10], self._v[self._n - 1, 8:10])
+        if not np.isfinite(values[8:10]).all():
+            # y^LIM are operator settings: a missing reading keeps the limits in force, and before any
+            # reading the model's (the mill's own, from onboarding)
+            held = self._v[self._n - 1, 8:10] if self._n > 0 else np.full(2, np.nan)
+            held = np.where(np.isfinite(held), held, self.tm.default_limits)
+            values[8:10] = np.where(np.isfinite(values[8:10]), values[8:10], held)
         qualifies, why = self.qualifier.check(inst)
         if not qualifies:
             values[:5] = np.nan  # a non-qualifying instant is not used as history nor as a target

@@ -5,8 +5,10 @@ through a tag map as for ``sagtwin prepare --tags``). Every row becomes, as the 
 publishes it:
 
 - ``/<ns>/process/sample``: ``sagtwin_msgs/msg/ProcessSample`` stamped with the row time (the
-  header and every sub-message; missing setpoints NaN; missing limits: the expert's default
-  y^LIM; missing flags: true; quality ``good``, or ``bad`` when a CV or an MV is missing);
+  header and every sub-message; missing setpoints NaN; missing limits: the mill's y^LIM given
+  (``--mill``: the one ``sagtwin onboard`` derived), else NaN (the twin then uses its model's);
+  missing flags: true (the twin qualifies instants by its model's own data criteria); quality
+  ``good``, or ``bad`` when a CV or an MV is missing);
 - ``/clock``: ``rosgraph_msgs/msg/Clock`` with the row time;
 - ``/<ns>/limits``: ``sagtwin_msgs/msg/Limits``, latched (transient local), whenever y^LIM
   changes.
@@ -139,9 +141,7 @@ def historian_stream(
     n = data.n_rows
     cols = data.columns
     if default_limits is None:
-        from sagtwin_ros.expert import ExpertSystem
-
-        default_limits = ExpertSystem.from_yaml().default_limits
+        default_limits = np.full(2, np.nan)  # unknown: no mill's y^LIM assumed
     parts = []
     for name in (*CV_COLUMNS, *MV_COLUMNS, *SP_COLUMNS):
         parts.append(np.asarray(cols[name], dtype=float) if name in cols else np.full(n, np.nan))
@@ -176,8 +176,11 @@ def csv_to_bag(
     tags: str | os.PathLike[str] | None = None,
     namespace: str = "sag",
     overwrite: bool = False,
+    default_limits: Any = None,
 ) -> dict[str, Any]:
     """Convert the historian CSV ``history`` into the measurement bag ``out`` (module docstring).
+
+    ``default_limits``: y^LIM [kPa, kW] for an export without limit columns (None: NaN, unknown).
 
     Returns a summary: ``path``, ``samples``, ``topics``, ``start_s``/``end_s``, ``warnings``
     and ``text``. Raises :class:`SagtwinError` on a bad CSV, tag map or output path.
@@ -187,7 +190,8 @@ def csv_to_bag(
         raise SagtwinError(f"--out must end in .mcap: {out_p}")
     if out_p.exists() and not overwrite:
         raise SagtwinError(f"{out_p} exists already; not overwriting (use --force)")
-    stream = historian_stream(history, tags)
+    lim = None if default_limits is None else np.asarray(default_limits, dtype=float)
+    stream = historian_stream(history, tags, lim)
     res = write_stream_bag(
         stream,
         out_p,
