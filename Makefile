@@ -3,6 +3,7 @@
 #   make run     the main job (.venv/bin/sagtwin run $(RUN_ARGS)); ROS_DOMAIN_ID defaults to 42
 #   make test    ruff check, ruff format --check, pytest
 #   make bench   every benchmarks/bench_*.py
+#   make mills   the three simulated mills end to end (onboard ... replay, soak)
 #   make lint | format | clean
 #
 # Set-up is done once and then skipped. Every step leaves a stamp file inside .venv, so deleting
@@ -156,6 +157,14 @@ soak: venv
 	@[ -f runs/default/model/metadata.json ] || { echo "make: no runs/default/model; run 'make run' first" >&2; exit 1; }
 	@mkdir -p runs/soak
 	$(VENV)/bin/sagtwin soak --model runs/default/model --days $(SOAK_DAYS) --seed $(SOAK_SEED) --json runs/soak/soak.json
+
+# Issue 10's path on the three simulated mills (config/plants: pilot, large, reference), each exported
+# in its own names and units: onboard -> prepare -> identify -> evaluate -> calibrate -> bag from-csv
+# -> replay -> a 30-day soak, no hand-edited config. Report: runs/mills/report.md (about 30 min).
+MILLS_ARGS ?=
+.PHONY: mills
+mills: venv interfaces
+	$(PY) benchmarks/mills_end_to_end.py $(MILLS_ARGS)
 
 lint: venv
 	$(RUFF) check .
