@@ -112,8 +112,10 @@ def mill(plant: str, args: argparse.Namespace, work: Path) -> dict[str, Any]:
         steps["replay"] = run(["replay", str(bag), "--mill", str(d), "--max", "--report", str(d / "replay"),
                                "--bag-dir", str(work / "bags")], log)  # fmt: skip
     if all(s["status"] == 0 for s in steps.values()) and args.soak_days > 0:
-        steps["soak"] = run(["soak", "--mill", str(d), "--plant", plant, "--days", str(args.soak_days),
-                             "--seed", str(args.soak_seed), "--json", str(d / "soak.json"), "-q"], log)  # fmt: skip
+        steps["soak"] = run(
+            ["soak", "--mill", str(d), "--plant", plant, "--days", str(args.soak_days),
+             "--seed", str(args.soak_seed), "--json", str(d / "soak.json"), "-q"], log,
+        )  # fmt: skip
     out: dict[str, Any] = {"steps": steps, "ok": all(s["status"] == 0 for s in steps.values())}
     if (d / "onboard.json").is_file():
         ob = json.loads((d / "onboard.json").read_text())
@@ -139,8 +141,8 @@ def mill(plant: str, args: argparse.Namespace, work: Path) -> dict[str, Any]:
     soak = d / "soak.json"
     if soak.is_file():
         s = json.loads(soak.read_text())
-        out["soak"] = {k: s.get(k) for k in ("headline", "instants_tracked", "false_retrains", "retrain_requests",
-                                             "days")}  # fmt: skip
+        keys = ("headline", "instants_tracked", "false_retrains", "retrain_requests", "days")
+        out["soak"] = {k: s.get(k) for k in keys}
     return out
 
 
