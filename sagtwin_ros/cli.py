@@ -84,6 +84,27 @@ def _cmd_onboard(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_expert(args: argparse.Namespace) -> int:
+    from sagtwin_ros.expert_fit import run_expert_command
+
+    summary = run_expert_command(
+        args.expert_command,
+        args.dataset,
+        set_name=getattr(args, "set", "test"),
+        template=getattr(args, "template", None),
+        limits=getattr(args, "limits", None),
+        fit=not getattr(args, "no_fit", False),
+        first_order=getattr(args, "first_order", False),
+        fixed=getattr(args, "fixed", ()) or (),
+        out=getattr(args, "out", None),
+        report=getattr(args, "report", None),
+        expert=getattr(args, "expert", None),
+        progress=not args.quiet,
+    )
+    _print_summary(summary, False)
+    return 0
+
+
 def _cmd_identify(args: argparse.Namespace) -> int:
     from sagtwin_ros.twin.identify import run_identify
 
@@ -514,6 +535,45 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--force", action="store_true", help="replace an existing mill directory")
     p.set_defaults(func=_cmd_onboard)
+
+    from sagtwin_ros.expert import MV_NAMES
+
+    p = sub.add_parser(
+        "expert",
+        help="the expert rule base for a mill: its scales, the template scaled and fitted, the agreement",
+        description="Work on the twin's expert model from a prepared data set: 'scales' prints the "
+        "reference_scales block of the data; 'fit' scales a rule-base template to the data's mill and fits "
+        "its Sugeno consequents to the logged setpoint moves; 'agreement' replays the logged setpoints "
+        "with a rule base and says how well it reproduces them (ok / flag / refuse). 'sagtwin onboard' "
+        "runs the same steps.",
+    )
+    esub = p.add_subparsers(dest="expert_command", metavar="ACTION", parser_class=_Parser, required=True)
+    q = esub.add_parser("scales", parents=[quiet], help="the reference_scales block of a prepared data set")
+    q.add_argument("dataset", help="output directory of 'sagtwin prepare'")
+    q.add_argument("--set", choices=("train", "test", "both"), default="both")
+    q.set_defaults(func=_cmd_expert)
+    q = esub.add_parser("fit", parents=[quiet], help="scale a template to the data's mill and fit it")
+    q.add_argument("--dataset", required=True, help="output directory of 'sagtwin prepare'")
+    q.add_argument("--template", default=None, help="rule-base template (default config/expert.yaml)")
+    q.add_argument(
+        "--limits",
+        nargs=2,
+        type=float,
+        metavar=("BP_KPA", "PW_KW"),
+        help="the mill's y^LIM (default: the median of the data's limit columns)",
+    )
+    q.add_argument("--no-fit", action="store_true", help="scale only (even when setpoints are logged)")
+    q.add_argument("--first-order", action="store_true", help="also fit first-order terms on every input")
+    q.add_argument("--fixed", nargs="*", default=[], choices=MV_NAMES, help="MVs to pin (fixed speed, ...)")
+    q.add_argument("--out", required=True, help="the rule base to write (YAML, atomically)")
+    q.add_argument("--report", default=None, help="also write the full report (JSON)")
+    q.set_defaults(func=_cmd_expert)
+    q = esub.add_parser("agreement", parents=[quiet], help="replay the logged setpoints with a rule base")
+    q.add_argument("--expert", default=None, help="rule base (default config/expert.yaml)")
+    q.add_argument("--dataset", required=True, help="output directory of 'sagtwin prepare'")
+    q.add_argument("--set", choices=("train", "test", "both"), default="test")
+    q.add_argument("--json", dest="report", default=None, help="also write the report (JSON)")
+    q.set_defaults(func=_cmd_expert)
 
     p = sub.add_parser(
         "identify",

@@ -77,7 +77,6 @@ Units: the rule base's (kPa, kW, t/h, %, rpm; slopes per minute; setpoint change
 
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 import math
@@ -1354,7 +1353,7 @@ def agreement(
         return refuse(
             f"the rule base's cycle_s is {expert.cycle_s:g} s but the data's instants are {dt:g} s apart",
             "prepare the data with instant_s equal to the expert's cycle, or scale the rule base to the "
-            "data (python -m sagtwin_ros.expert_fit fit)",
+            "data (sagtwin expert fit)",
         )
     if len(rep) < th["min_instants"]:
         c = rep.counts
@@ -1378,7 +1377,7 @@ def agreement(
         return refuse(
             "the rule base's setpoint bounds do not cover the data (forecasts would be clamped): "
             + "; ".join(uncovered),
-            "use this mill's own rule base, or scale the template to it (python -m sagtwin_ros.expert_fit "
+            "use this mill's own rule base, or scale the template to it (sagtwin expert "
             "fit); check setpoint_limits",
         )
     flags = []
@@ -1404,8 +1403,7 @@ def agreement(
         out.update(
             verdict="flag",
             reason="the rule base reproduces the logged setpoints poorly: " + "; ".join(flags),
-            remedy="fit it to the logged setpoints (python -m sagtwin_ros.expert_fit fit) or write the "
-            "plant's own rule base",
+            remedy="fit it to the logged setpoints (sagtwin expert fit) or write the plant's own rule base",
         )
     else:
         out["reason"] = "the rule base reproduces the logged setpoint moves"
@@ -1626,75 +1624,58 @@ def _load_segments(
     return segs, lim
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m sagtwin_ros.expert_fit``: scales, fit and agreement from a prepared data set."""
-    ap = argparse.ArgumentParser(
-        prog="python -m sagtwin_ros.expert_fit",
-        description="The expert rule base for another mill: measure its scales, scale and fit a template, "
-        "check a rule base's agreement with the logged setpoints (README: the expert model of another "
-        "plant).",
-    )
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("scales", help="print the reference_scales block of a prepared data set")
-    p.add_argument("dataset", help="output directory of 'sagtwin prepare'")
-    p.add_argument("--set", choices=("train", "test", "both"), default="both")
-    p = sub.add_parser("fit", help="scale a template to the data set's mill and fit its consequents")
-    p.add_argument("--dataset", required=True, help="output directory of 'sagtwin prepare'")
-    p.add_argument("--template", default=None, help="rule-base template (default config/expert.yaml)")
-    p.add_argument("--limits", nargs=2, type=float, metavar=("BP_KPA", "PW_KW"),
-                   help="the mill's y^LIM (default: the median of the data's limit columns)")  # fmt: skip
-    p.add_argument("--no-fit", action="store_true", help="scale only (even when setpoints are logged)")
-    p.add_argument("--first-order", action="store_true", help="also fit c1 terms on every input")
-    p.add_argument("--fixed", nargs="*", default=[], choices=MV_NAMES, help="MVs to pin (fixed speed ...)")
-    p.add_argument("--out", required=True, help="the rule base to write (YAML)")
-    p.add_argument("--report", default=None, help="also write the full report (JSON)")
-    p = sub.add_parser("agreement", help="one-step replay of the logged setpoints by a rule base")
-    p.add_argument("--expert", default=None, help="rule base (default config/expert.yaml)")
-    p.add_argument("--dataset", required=True, help="output directory of 'sagtwin prepare'")
-    p.add_argument("--set", choices=("train", "test", "both"), default="test")
-    p.add_argument("--json", default=None, help="also write the report (JSON)")
-    args = ap.parse_args(argv)
-    try:
-        if args.cmd == "scales":
-            segs, _ = _load_segments(args.dataset, args.set, (np.nan, np.nan))
-            block = scales_block(measure_scales(segs))
-            print("reference_scales:\n" + "\n".join(f"  {k}: {_flow(v)}" for k, v in block.items()))
-        elif args.cmd == "fit":
-            template = load_config("expert.yaml", args.template)
-            train, lim = _load_segments(args.dataset, "train", args.limits)
-            test, _ = _load_segments(args.dataset, "test", lim)
-            res = rule_base_for_mill(template, train, lim, test, fit=not args.no_fit,
-                                     first_order=args.first_order, fixed=args.fixed,
-                                     progress=lambda line: print(line, file=sys.stderr))  # fmt: skip
-            ag = res.report["agreement"]
-            header = [
-                f"Rule base scaled{' and fitted' if res.report['fit'] else ''} to {args.dataset} "
-                f"from {args.template or 'config/expert.yaml'} by sagtwin_ros.expert_fit.",
-                *res.report["scaling"]["notes"],
-                f"Agreement on test.csv: {ag['verdict']} - {ag['reason']}",
-            ]
-            write_rule_base(args.out, res.spec, header)
-            if args.report:
-                write_json_atomic(args.report, res.report)
-            print("\n".join(res.report["scaling"]["notes"]))
-            print("template, scaled: " + agreement_text(res.report["agreement_scaled"]))
-            print(("fitted: " if res.report["fit"] else "") + agreement_text(ag))
-            print(f"wrote {args.out}")
-        else:
-            expert = ExpertSystem.from_yaml(args.expert)
-            segs, _ = _load_segments(args.dataset, args.set, expert.default_limits)
-            rep = agreement(expert, segs)
-            if args.json:
-                write_json_atomic(args.json, rep)
-            print(agreement_text(rep))
-    except SagtwinError as exc:
-        print(f"sagtwin: error: {exc}", file=sys.stderr)
-        return 2
-    except BrokenPipeError:  # the output piped into a reader that stopped (e.g. head)
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+def run_expert_command(
+    cmd: str,
+    dataset: str | os.PathLike[str],
+    *,
+    set_name: str = "test",
+    template: str | os.PathLike[str] | None = None,
+    limits: Sequence[float] | None = None,
+    fit: bool = True,
+    first_order: bool = False,
+    fixed: Sequence[str] = (),
+    out: str | os.PathLike[str] | None = None,
+    report: str | os.PathLike[str] | None = None,
+    expert: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """``sagtwin expert scales|fit|agreement`` on a prepared data set; returns a summary whose
+    ``text`` is printable (see :mod:`sagtwin_ros.cli`)."""
+    if cmd == "scales":
+        segs, _ = _load_segments(dataset, set_name, (np.nan, np.nan))
+        block = scales_block(measure_scales(segs))
+        text = "reference_scales:\n" + "\n".join(f"  {k}: {_flow(v)}" for k, v in block.items())
+        return {"reference_scales": block, "text": text}
+    if cmd == "fit":
+        if out is None:
+            raise SagtwinError("expert fit: --out is required (the rule base to write)")
+        spec = load_config("expert.yaml", template)
+        train, lim = _load_segments(dataset, "train", limits)
+        test, _ = _load_segments(dataset, "test", lim)
+        say = (lambda line: print(line, file=sys.stderr)) if progress else None
+        res = rule_base_for_mill(
+            spec, train, lim, test, fit=fit, first_order=first_order, fixed=fixed, progress=say
+        )
+        ag = res.report["agreement"]
+        header = [
+            f"Rule base scaled{' and fitted' if res.report['fit'] else ''} to {dataset} "
+            f"from {template or 'config/expert.yaml'} by 'sagtwin expert fit'.",
+            *res.report["scaling"]["notes"],
+            f"Agreement on test.csv: {ag['verdict']} - {ag['reason']}",
+        ]
+        write_rule_base(out, res.spec, header)
+        if report is not None:
+            write_json_atomic(report, res.report)
+        lines = [*res.report["scaling"]["notes"]]
+        lines.append("template, scaled: " + agreement_text(res.report["agreement_scaled"]))
+        lines.append(("fitted: " if res.report["fit"] else "") + agreement_text(ag))
+        lines.append(f"wrote {out}")
+        return {**res.report, "text": "\n".join(lines)}
+    if cmd == "agreement":
+        ex = ExpertSystem.from_yaml(expert)
+        segs, _ = _load_segments(dataset, set_name, ex.default_limits)
+        rep = agreement(ex, segs)
+        if report is not None:
+            write_json_atomic(report, rep)
+        return {**rep, "text": agreement_text(rep)}
+    raise SagtwinError(f"expert: unknown command {cmd!r} (scales, fit, agreement)")

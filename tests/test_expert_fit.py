@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import copy
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -24,7 +26,6 @@ from sagtwin_ros.expert_fit import (
     calibrate_maps,
     confirm_bounds,
     fit_consequents,
-    main,
     measure_scales,
     replay_instants,
     rule_base_for_mill,
@@ -271,7 +272,7 @@ def test_small_mill_from_scales_only_is_covered_and_the_template_refused(templat
     assert "do not cover the data" in bad["reason"]
     assert "feed_sp_tph: 0 % of the logged setpoints" in bad["reason"] and "1800..3400" in bad["reason"]
     assert bad["setpoints"]["feed_sp_tph"]["coverage"] == 0.0
-    assert "python -m sagtwin_ros.expert_fit fit" in bad["remedy"]
+    assert "sagtwin expert fit" in bad["remedy"]
 
 
 def test_a_fixed_speed_mill_pins_the_speed(template, reference):
@@ -427,27 +428,37 @@ def _dataset(directory, seg: Segment, with_limits: bool) -> None:
         write_csv(directory / name, part.epoch_s, cols)
 
 
-def test_command_line(tmp_path, capsys, reference):
+def test_command_line(tmp_path, reference):
     ex, _, seg = reference
     ds = tmp_path / "dataset"
     _dataset(ds, seg, with_limits=True)
     out = tmp_path / "expert.yaml"
-    rc = main(["fit", "--dataset", str(ds), "--out", str(out), "--report", str(tmp_path / "r.json")])
-    text = capsys.readouterr().out
-    assert rc == 0, text
-    assert "calibrated on" in text and f"wrote {out}" in text
+
+    def cli(*argv: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-m", "sagtwin_ros", "expert", *argv],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+
+    r = cli("fit", "--dataset", str(ds), "--out", str(out), "--report", str(tmp_path / "r.json"))
+    assert r.returncode == 0, r.stderr
+    assert "calibrated on" in r.stdout and f"wrote {out}" in r.stdout
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["agreement"]["verdict"] == "ok"
     assert out.read_text().startswith("# Rule base scaled and fitted to")
-    assert main(["agreement", "--expert", str(out), "--dataset", str(ds)]) == 0
-    assert "expert model agreement: ok" in capsys.readouterr().out
-    assert main(["scales", str(ds)]) == 0
-    block = yaml.safe_load(capsys.readouterr().out)["reference_scales"]
+    r = cli("agreement", "--expert", str(out), "--dataset", str(ds))
+    assert r.returncode == 0 and "expert model agreement: ok" in r.stdout
+    r = cli("scales", str(ds))
+    assert r.returncode == 0
+    block = yaml.safe_load(r.stdout)["reference_scales"]
     assert block["feed_tph"]["level"] == pytest.approx(measure_scales(seg)["feed_tph"].level, rel=0.05)
     # no limit columns and no --limits: a one-line error naming the option
     bare = tmp_path / "bare"
     _dataset(bare, seg, with_limits=False)
-    assert main(["fit", "--dataset", str(bare), "--out", str(tmp_path / "x.yaml")]) == 2
-    err = capsys.readouterr().err.strip()
+    r = cli("fit", "--dataset", str(bare), "--out", str(tmp_path / "x.yaml"))
+    assert r.returncode == 2
+    err = r.stderr.strip()
     assert err.startswith("sagtwin: error:") and "--limits" in err and "\n" not in err
     assert not (tmp_path / "x.yaml").exists()
