@@ -50,10 +50,13 @@ mill of any scale (no threshold assumes the reference mill's numbers):
 Output (written to a temporary directory beside ``out`` and renamed into place, replacing an
 existing ``out``): ``train.csv`` and ``test.csv`` in the historian schema (the columns present in
 the input), ``train_raw.csv`` and ``test_raw.csv`` on the same instants (the 30-s medians before
-the Hampel filter, NaN at bridged instants: the raw measurements an evaluation scores against) and
-``summary.json`` (``"status": "ok"``). When filtering leaves no valid instant or a single segment,
-``out`` becomes a directory holding only ``summary.json`` with ``"status": "failed"``, the reason
-and every count, and the error names it; :func:`dataset_status` tells the two apart.
+the Hampel filter, NaN at bridged instants: the raw measurements an evaluation scores against),
+``pool.csv`` (every segment except the test set, cleaned like ``train.csv``, in time order, each
+a run of consecutive instants, two segments at least two instants apart: the mill model's
+training pool, :func:`training_pool`) and ``summary.json`` (``"status": "ok"``). When filtering
+leaves no valid instant or a single segment, ``out`` becomes a directory holding only
+``summary.json`` with ``"status": "failed"``, the reason and every count, and the error names it;
+:func:`dataset_status` tells the two apart.
 
 Counting: ``dropped_rows`` partitions the rows that were not fully used by the first reason that
 applies, in the order of :data:`DROP_REASONS`; for out_of_range, nan and stuck only that value is
@@ -644,7 +647,10 @@ def constant_columns(
 
 
 def prepare_data(
-    data: HistorianData, cfg: Mapping[str, Any], keep_segments: int | None = None
+    data: HistorianData,
+    cfg: Mapping[str, Any],
+    keep_segments: int | None = None,
+    single_segment_ok: bool | None = None,
 ) -> PrepareResult:
     """Filter ``data`` into training and test sets following paper section 2.2 (module docstring).
 
@@ -653,7 +659,7 @@ def prepare_data(
     segment exists; its message names the criterion and column that removed most and the key to
     change. With ``keep_segments=L`` every segment of at least ``L`` instants is also returned
     (``segments``, longest first), e.g. for soak runs and simulated scenarios; a single segment is
-    then allowed (it is both ``train`` and ``test``).
+    then allowed (it is both ``train`` and ``test``) unless ``single_segment_ok`` is False.
     """
     t = data.epoch_s
     n = data.n_rows
@@ -827,7 +833,9 @@ def prepare_data(
     base["segment_count"] = int(len(lengths))
     base["segment_lengths"] = [int(v) for v in lengths[order]]
     base["bridged_instants"] = int(bridged_each.sum())
-    if len(lengths) < 2 and keep_segments is None:
+    if single_segment_ok is None:
+        single_segment_ok = keep_segments is not None
+    if len(lengths) < 2 and not single_segment_ok:
         why = _diagnosis(base, cfg)
         raise _failed(
             base,
@@ -1093,7 +1101,10 @@ def summary_text(summary: Mapping[str, Any]) -> str:
     for note in summary.get("input_warnings", []):
         lines.append(f"warning: {note}")
     if "out" in summary and summary.get("status") != "failed":
-        lines.append(f"wrote {summary['out']}/train.csv, test.csv, train_raw.csv, test_raw.csv, summary.json")
+        files = "train.csv, test.csv, train_raw.csv, test_raw.csv, " + (
+            "pool.csv, " if "pool" in summary else ""
+        )
+        lines.append(f"wrote {summary['out']}/{files}summary.json")
     return "\n".join(lines)
 
 
@@ -1160,7 +1171,7 @@ def run_prepare(
         stages.done()
         stages.start("filtering")
         try:
-            result = prepare_data(data, cfg)
+            result = prepare_data(data, cfg, keep_segments=1, single_segment_ok=False)
         except PrepareFailed as exc:
             summary = exc.summary
             summary["tags"] = None if tags is None else str(tags)
@@ -1172,6 +1183,13 @@ def run_prepare(
         stages.done()
         stages.start("writing")
         summary = result.summary
+        pool = training_pool(result)
+        summary["pool"] = {
+            "file": POOL_FILE,
+            "segments": int(summary["segment_count"]) - 1,
+            "instants": int(pool.n_rows),
+            "hours": round(pool.n_rows * float(summary["instant_s"]) / 3600.0, 3),
+        }
         summary["tags"] = None if tags is None else str(tags)
         summary["out"] = str(out_dir)
         summary["text"] = summary_text(summary)
@@ -1179,11 +1197,35 @@ def run_prepare(
             for name in ("train", "test"):
                 for suffix, d in (("", getattr(result, name)), ("_raw", getattr(result, f"{name}_raw"))):
                     write_csv(tmp / f"{name}{suffix}.csv", d.epoch_s, d.columns)
+            write_csv(tmp / POOL_FILE, pool.epoch_s, pool.columns)
             (tmp / "summary.json").write_text(_json_text(summary), encoding="utf-8")
         stages.done()
     finally:
         stages.close()
     return summary
+
+
+POOL_FILE = "pool.csv"
+
+
+def training_pool(result: PrepareResult) -> HistorianData:
+    """Every prepared segment except the test set, in time order, as one series (``pool.csv``).
+
+    ``result`` from :func:`prepare_data` with ``keep_segments``. The segments are cleaned as
+    ``train.csv`` is (it is one of them); two segments are at least two instants apart (an invalid
+    window or a gap separates them), so the time steps tell them apart.
+    """
+    if result.segments is None:
+        raise ValueError("training_pool needs a prepare_data result with keep_segments")
+    test_start = float(result.test.epoch_s[0])
+    segs = sorted(
+        (s for s in result.segments if float(s.epoch_s[0]) != test_start), key=lambda s: float(s.epoch_s[0])
+    )
+    return HistorianData(
+        epoch_s=np.concatenate([s.epoch_s for s in segs]),
+        columns={c: np.concatenate([s.columns[c] for s in segs]) for c in segs[0].columns},
+        source=f"{result.train.source.rsplit(' [', 1)[0]} [pool]",
+    )
 
 
 def dataset_status(directory: str | os.PathLike[str]) -> tuple[bool, str]:
@@ -1267,7 +1309,7 @@ def _json_text(summary: Mapping[str, Any]) -> str:
 
 
 #: Files of a previous ``sagtwin prepare`` output; a directory holding ``summary.json`` is one.
-OUTPUT_FILES = ("train.csv", "test.csv", "train_raw.csv", "test_raw.csv", "summary.json")
+OUTPUT_FILES = ("train.csv", "test.csv", "train_raw.csv", "test_raw.csv", POOL_FILE, "summary.json")
 
 
 def _check_out(out: Path, inputs: list[str | os.PathLike[str]]) -> None:

@@ -327,7 +327,7 @@ def test_summary_json_and_outputs(tmp_path: Path) -> None:
     summary = _run(tmp_path, t, cols)
 
     files = sorted(p.name for p in (tmp_path / "out").iterdir())
-    assert files == ["summary.json", "test.csv", "test_raw.csv", "train.csv", "train_raw.csv"]
+    assert files == ["pool.csv", "summary.json", "test.csv", "test_raw.csv", "train.csv", "train_raw.csv"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["history.csv", "out", "prepare_test.yaml"]
     saved = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert saved == json.loads(json.dumps(summary))
@@ -360,6 +360,28 @@ def test_summary_json_and_outputs(tmp_path: Path) -> None:
         assert set(data.columns) == set(cols)
         np.testing.assert_allclose(np.diff(data.epoch_s), 30.0)
         assert not any(np.isnan(x).any() for x in data.columns.values())
+
+
+def test_pool_holds_every_segment_but_the_test_set(tmp_path: Path) -> None:
+    """pool.csv: the segments other than the test set, in time order, cleaned as train.csv."""
+    t, cols = _history(4.0)
+    cols["expert_online"][600:660] = 0  # in time order: segments of 100, 150 (test), 200 (train), 4 instants
+    cols["expert_online"][1560:1620] = 0
+    cols["expert_online"][2820:2856] = 0
+    summary = _run(tmp_path, t, cols)
+    assert summary["segment_lengths"] == [200, 150, 100, 4]
+    assert summary["pool"] == {"file": "pool.csv", "segments": 3, "instants": 304, "hours": 2.533}
+    assert "pool.csv" in summary["text"]
+    pool = read_csv(tmp_path / "out" / "pool.csv")
+    train = read_csv(tmp_path / "out" / "train.csv")
+    test = read_csv(tmp_path / "out" / "test.csv")
+    assert pool.n_rows == 304 and set(pool.columns) == set(train.columns)
+    steps = np.diff(pool.epoch_s)
+    assert (steps > 0).all() and np.count_nonzero(steps != 30.0) == 2 and steps.max() >= 60.0
+    assert not np.isin(test.epoch_s, pool.epoch_s).any()  # the test set is never in the pool
+    at = np.flatnonzero(pool.epoch_s == train.epoch_s[0])[0]  # train.csv is one of its segments
+    for c in train.columns:
+        np.testing.assert_array_equal(pool.columns[c][at : at + train.n_rows], train.columns[c])
 
 
 def test_nothing_left(tmp_path: Path) -> None:

@@ -6,6 +6,16 @@ t/h, solids %, speed rpm], ``usp`` (T, 3) their setpoints (``None`` when the exp
 mill model can still be trained, the regulatory model cannot), ``lim`` (T, 2) = y^LIM [kPa, kW]
 (the expert rule base's defaults when the export had no limit columns).
 
+The training pool. ``sagtwin prepare`` also writes ``pool.csv``: every nominal segment except the
+test set, in time order (:func:`load_pool` splits it back into segments at its time gaps). The mill
+model is fitted on a selection of it (:func:`training_segments`): every segment of at least
+``min_instants`` contributes, and when together they exceed ``max_instants`` each contributes at
+most a common share ``s`` of instants, a longer segment its middle ``s`` instants (water-filling:
+the largest ``s`` with ``sum(min(T_i, s)) <= max_instants``). So the fit sees every operating point
+of the history, not the one of its largest segment, within a bounded cost; the middle of a segment
+is the part farthest from the transients that end it. :func:`join_segments` makes one series of
+them with an all-NaN instant between two segments (no regression row spans two).
+
 Constant columns. :func:`constant_columns` says which columns of a segment are *constant*: their
 finite values between the 0.5 and 99.5 percentiles span at most ``CONSTANT_RTOL`` (1e-4) of their
 magnitude, i.e. at least 99 % of the instants sit at one value (the speed of a fixed-speed mill).
@@ -19,6 +29,7 @@ import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -104,6 +115,116 @@ def constant_columns(
             col = a[:, j][np.isfinite(a[:, j])]
             out[name] = float(np.median(col)) if col.size else float("nan")
     return out
+
+
+def split_segments(seg: Segment, rtol: float = 0.5) -> list[Segment]:
+    """The runs of consecutive instants of ``seg``: a new one starts where the time step exceeds
+    ``(1 + rtol)`` times the median step (a ``pool.csv`` holds several segments)."""
+    if len(seg) < 2:
+        return [seg] if len(seg) else []
+    steps = np.diff(seg.epoch_s)
+    dt = float(np.median(steps))
+    cuts = np.flatnonzero(steps > (1.0 + rtol) * dt) + 1
+    bounds = [0, *cuts.tolist(), len(seg)]
+    return [seg.slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+
+
+def load_pool(directory: str | os.PathLike[str], default_limits: np.ndarray) -> list[Segment] | None:
+    """The segments of ``directory/pool.csv`` (time order), or None when the data set has none (a
+    data set prepared before the file existed: the training set is ``train.csv`` alone)."""
+    from sagtwin_ros.prepare import POOL_FILE
+
+    p = Path(directory) / POOL_FILE
+    if not p.is_file():
+        return None
+    segs = split_segments(load_segment(p, default_limits))
+    for i, s in enumerate(segs):
+        s.source = f"{p} [segment {i + 1} of {len(segs)}]"
+    return segs
+
+
+def water_fill(lengths: list[int] | np.ndarray, budget: int) -> np.ndarray:
+    """Instants taken from each of segments of ``lengths`` so that at most ``budget`` are taken:
+    ``min(T_i, s)`` with the largest integer share ``s`` that fits (all of them when they fit)."""
+    n = np.asarray(lengths, dtype=np.int64)
+    if n.size == 0 or int(n.sum()) <= budget:
+        return n.copy()
+    lo, hi = 0, int(n.max())  # sum(min(n, lo)) <= budget < sum(min(n, hi))
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if int(np.minimum(n, mid).sum()) <= budget:
+            lo = mid
+        else:
+            hi = mid
+    return np.minimum(n, lo)
+
+
+def training_segments(
+    segments: list[Segment], max_instants: int, min_instants: int
+) -> tuple[list[Segment], dict[str, Any]]:
+    """The segments the mill model is fitted on and a summary (module docstring, water-filling).
+
+    Segments shorter than ``min_instants`` are left out; ``segments`` in time order stay in it.
+    SagtwinError when none is left.
+    """
+    kept = [s for s in segments if len(s) >= min_instants]
+    if not kept:
+        longest = max((len(s) for s in segments), default=0)
+        raise SagtwinError(
+            f"no training segment of at least {min_instants} instants (the longest has {longest}); "
+            "a longer nominal run of the mill is needed"
+        )
+    take = water_fill([len(s) for s in kept], int(max_instants))
+    out = []
+    for s, n in zip(kept, take, strict=True):
+        a = (len(s) - int(n)) // 2
+        out.append(s if n == len(s) else s.slice(a, a + int(n)))
+    capped = int(take.sum()) < sum(len(s) for s in kept)
+    info = {
+        "segments_available": len(segments),
+        "instants_available": int(sum(len(s) for s in segments)),
+        "segments": len(out),
+        "instants": int(take.sum()),
+        "min_instants": int(min_instants),
+        "max_instants": int(max_instants),
+        "share_instants": int(take.max()) if capped else None,
+        "segments_trimmed": int(sum(1 for s, n in zip(kept, take, strict=True) if n < len(s))),
+    }
+    return out, info
+
+
+def join_segments(segments: list[Segment]) -> Segment:
+    """One :class:`Segment` of ``segments`` with an all-NaN instant between two of them (its time is
+    one median step after the instant before it); setpoints only when every segment has them."""
+    if not segments:
+        raise SagtwinError("no segment to join")
+    if len(segments) == 1:
+        return segments[0]
+    dt = float(np.nanmedian([s.dt_s for s in segments])) if any(len(s) > 1 for s in segments) else 1.0
+    with_sp = all(s.usp is not None for s in segments)
+
+    def stack(get: Any, width: int) -> np.ndarray:
+        parts: list[np.ndarray] = []
+        for i, s in enumerate(segments):
+            if i:
+                parts.append(np.full((1, width), np.nan))
+            parts.append(get(s))
+        return np.concatenate(parts)
+
+    epoch: list[np.ndarray] = []
+    for i, s in enumerate(segments):
+        if i:
+            epoch.append(np.array([segments[i - 1].epoch_s[-1] + dt]))
+        epoch.append(s.epoch_s)
+    return Segment(
+        epoch_s=np.concatenate(epoch),
+        y=stack(lambda s: s.y, 2),
+        u=stack(lambda s: s.u, 3),
+        usp=stack(lambda s: s.usp, 3) if with_sp else None,
+        lim=stack(lambda s: s.lim, 2),
+        source=segments[0].source.rsplit(" [", 1)[0],
+        sha256=segments[0].sha256,
+    )
 
 
 def file_sha256(path: str | os.PathLike[str]) -> str:

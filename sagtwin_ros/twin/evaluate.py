@@ -175,10 +175,17 @@ def regulatory_forecasts(
     return Forecasts(ks, pred, seg.u[idx] if n else np.empty((0, steps, 3)), refused)
 
 
+#: "Better than a peer" means an RMSE lower by more than this fraction of the peer's: below it the
+#: two are the same model up to rounding (a NARX whose tanh units were pruned is its ARX peer, fitted
+#: by another least-squares routine), a tie, not a win.
+TIE_RTOL = 1e-6
+
+
 def targets(report: dict[str, Any], steps: int) -> dict[str, Any]:
     """Check the accuracy targets on a report (see README): the paper's bands for the closed loop
     (where there is one), and the plant-only mill model better than persistence and the ARX peer at
-    the first and the last horizon step, for both CVs."""
+    the first and the last horizon step, for both CVs (strictly: a tie within :data:`TIE_RTOL` is
+    not better)."""
     out: dict[str, Any] = {}
     dt = float(report.get("step_s") or 30.0)
     last_s = f"{steps * dt:g}s"
@@ -205,7 +212,7 @@ def targets(report: dict[str, Any], steps: int) -> dict[str, Any]:
                 other = (base.get(peer) or {}).get(cv, {}).get(str(h), {}).get("rmse")
                 if other is None:
                     continue
-                ok = ok and mine is not None and mine < other
+                ok = ok and mine is not None and mine < other * (1.0 - TIE_RTOL)
         out[f"{cv}_plant_only_beats_persistence_and_arx_at_{first_s}_and_{last_s}"] = bool(ok)
     out["all_met"] = all(v for k, v in out.items())
     return out
@@ -401,6 +408,9 @@ def run_evaluate(
         "regulatory_order": None if tm.regulatory is None else tm.regulatory.order,
         "narx_lags": tm.narx.lags,
         "narx_neurons": tm.narx.neurons,
+        "narx_tanh_kept": {
+            cv: bool(p.get("kept")) for cv, p in zip(CV_NAMES, tm.narx.metrics.get("prune") or [])
+        },
         "n_e": n_e,
         "training": tm.metadata.get("training", {}),
     }
@@ -470,6 +480,13 @@ def summary_text(
             f"  outside the training envelope: {env['plant_only_outside']:,} of "
             f"{env['plant_only_origins']:,} plant-only forecasts ({share:.1%}; scored apart in "
             "plant_only_inside_envelope)"
+        )
+    kept = (report.get("model") or {}).get("narx_tanh_kept") or {}
+    pruned = [cv for cv, k in kept.items() if not k]
+    if pruned:
+        lines.append(
+            f"  NARX tanh units pruned for {', '.join(pruned)}: there the NARX is its ARX peer "
+            "(a tie, not a win; the units did not beat the ARX on the validation data)"
         )
     t = report["targets"]
     lines.append(

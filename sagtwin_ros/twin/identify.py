@@ -46,11 +46,21 @@ from sagtwin_ros.config import default_config_path, load_config
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import ExpertSystem
 from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS, SP_COLUMNS, UNITS, iso_times
+from sagtwin_ros.prepare import POOL_FILE
 from sagtwin_ros.prepare import qualification as prepare_qualification
 from sagtwin_ros.twin import arx as arx_mod
+from sagtwin_ros.twin import lags as lagmod
 from sagtwin_ros.twin import narx as narx_mod
 from sagtwin_ros.twin import regulatory as reg_mod
-from sagtwin_ros.twin.dataset import constant_columns, load_dataset
+from sagtwin_ros.twin.dataset import (
+    Segment,
+    constant_columns,
+    file_sha256,
+    join_segments,
+    load_dataset,
+    load_pool,
+    training_segments,
+)
 from sagtwin_ros.twin.jobs import (
     Note,
     WarningRecorder,
@@ -66,6 +76,17 @@ NO_SETPOINTS_REASON = (
     "the regulatory model cannot be identified"
 )
 PLANT_ONLY_REASON = "identified with --plant-only: no regulatory model"
+
+#: ``narx.data``: ``pool`` fits the mill model on every nominal segment but the test set
+#: (``pool.csv``, within ``max_instants``), ``train`` on ``train.csv`` alone (the paper).
+NARX_DATA: tuple[str, ...] = ("pool", "train")
+#: ``narx.validation``: ``blocks`` holds 20 % out in blocks spread over the data, ``tail`` its last 20 %.
+NARX_VALIDATION: tuple[str, ...] = ("blocks", "tail")
+DEFAULT_MAX_INSTANTS = 25_000
+VAL_FRACTION = 0.2
+VAL_BLOCKS = 4
+#: Segments shorter than this many times the largest lag are left out of the mill model's data.
+MIN_SEGMENT_LAGS = 4
 
 
 def twin_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
@@ -91,10 +112,25 @@ def twin_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
                 "restarts": int(nx["restarts"]),
                 "alpha": float(nx["alpha"]),
                 "seed": int(nx["seed"]),
+                "data": str(nx.get("data", "pool")),
+                "max_instants": int(nx.get("max_instants", DEFAULT_MAX_INSTANTS)),
+                "validation": str(nx.get("validation", "blocks")),
             },
         }
     except (KeyError, TypeError, ValueError) as exc:
         raise SagtwinError(f"twin config: missing or invalid entry ({exc})") from None
+    nxo = out["narx"]
+    if nxo["data"] not in NARX_DATA:
+        raise SagtwinError(
+            f"twin config: narx.data must be one of {', '.join(NARX_DATA)}, got {nxo['data']!r}"
+        )
+    if nxo["validation"] not in NARX_VALIDATION:
+        raise SagtwinError(
+            f"twin config: narx.validation must be one of {', '.join(NARX_VALIDATION)}, "
+            f"got {nxo['validation']!r}"
+        )
+    if nxo["max_instants"] < 1:
+        raise SagtwinError(f"twin config: narx.max_instants must be >= 1, got {nxo['max_instants']}")
     if steps < 1 or n_e < 2 or not orders or not lags or not neurons or min(orders + lags + neurons) < 1:
         raise SagtwinError(
             "twin config: steps >= 1, n_e >= 2 and non-empty positive orders, lags and neurons"
@@ -102,6 +138,71 @@ def twin_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     if out["workers"] is not None and out["workers"] < 1:
         raise SagtwinError(f"twin config: workers must be >= 1 or null (default), got {out['workers']}")
     return out
+
+
+def mill_model_data(
+    dataset: str | os.PathLike[str], train: Segment, limits: np.ndarray, nx: dict[str, Any], dt: float
+) -> tuple[Segment, np.ndarray | None, dict[str, Any]]:
+    """The mill model's training data (``narx.data``, ``narx.max_instants``, ``narx.validation``):
+    the segments of ``pool.csv`` (or ``train.csv``) selected by
+    :func:`~sagtwin_ros.twin.dataset.training_segments`, joined; the validation mask over its
+    instants (None: the tail split); the summary for ``metadata.json: training.mill_model``."""
+    source = load_pool(dataset, limits) if nx["data"] == "pool" else None
+    file = POOL_FILE if source else "train.csv"
+    if not source:
+        source = [train]
+    for seg in source:
+        step = seg.check_uniform() if len(seg) > 1 else dt
+        if abs(step - dt) > 1e-6 * dt:
+            raise SagtwinError(
+                f"{seg.source}: instants {step:g} s apart, but train.csv's are {dt:g} s; "
+                "run 'sagtwin prepare' again"
+            )
+    segs, info = training_segments(source, nx["max_instants"], MIN_SEGMENT_LAGS * max(nx["lags"]))
+    fit = join_segments(segs)
+    path = os.path.join(os.fspath(dataset), file)
+    info = {"file": file, "data_sha256": file_sha256(path) if os.path.isfile(path) else train.sha256, **info}
+    if nx["validation"] == "blocks":
+        present = ~(np.isnan(fit.y).all(axis=1) & np.isnan(fit.u).all(axis=1))
+        mask = lagmod.blocked_validation(present, VAL_FRACTION, VAL_BLOCKS)
+        held = mask[present].view(np.int8)  # the blocks are runs over the data instants
+        n_blocks = int(np.count_nonzero(np.diff(np.concatenate(([0], held))) == 1))
+        info["validation"] = {
+            "kind": "blocks",
+            "fraction": VAL_FRACTION,
+            "blocks": n_blocks,
+            "instants": int(mask.sum()),
+        }
+    else:
+        mask = None
+        info["validation"] = {"kind": "tail", "fraction": VAL_FRACTION}
+    return fit, mask, info
+
+
+def data_text(info: dict[str, Any], dt: float) -> str:
+    """One line: what the mill model was fitted on."""
+    share = (
+        f", each segment at most {info['share_instants']:,} instants (its middle; narx.max_instants "
+        f"{info['max_instants']:,})"
+        if info["share_instants"] is not None
+        else ""
+    )
+    val = info["validation"]
+    held = (
+        f"{val['fraction']:.0%} held out in {val['blocks']} blocks spread over them"
+        if val["kind"] == "blocks"
+        else f"the last {val['fraction']:.0%} held out"
+    )
+    return (
+        f"{info['instants']:,} instants ({info['instants'] * dt / 3600:.1f} h) from {info['segments']} of "
+        f"the {info['segments_available']} segments of {info['file']}{share}; {held}"
+    )
+
+
+def _kept_text(narx: Any) -> str:
+    prune = narx.metrics.get("prune") or []
+    kept = [k for k, p in zip(CV_COLUMNS, prune) if p.get("kept")]
+    return ", ".join(kept) if kept else "no CV (pruned: the NARX is the ARX)"
 
 
 def _check_cycle(expert: ExpertSystem, expert_path: Any, dt: float) -> None:
@@ -159,30 +260,33 @@ def run_identify(
         raise SagtwinError(f"identify: y^LIM must be two positive numbers [kPa, kW], got {default_limits!r}")
     train, _test = load_dataset(dataset, limits)
     dt = train.check_uniform()
-    need = max(cfg["narx"]["lags"]) + cfg["steps"] + 50
+    nx = cfg["narx"]
+    max_lag = max(nx["lags"])
+    need = max_lag + cfg["steps"] + 50
     if len(train) < need:
-        raise SagtwinError(
-            f"{train.source}: {len(train)} instants is too short for lags up to {max(cfg['narx']['lags'])}"
-        )
+        raise SagtwinError(f"{train.source}: {len(train)} instants is too short for lags up to {max_lag}")
+    fit, validation, data_info = mill_model_data(dataset, train, limits, nx, dt)
     for j, name in enumerate(MV_COLUMNS):
-        if not np.isfinite(train.u[:, j]).any():
-            raise SagtwinError(
-                f"{train.source}: MV column {name} has no value; the mill model needs all three"
-            )
-    const_cv = constant_columns(train.y, CV_COLUMNS)
+        if not np.isfinite(fit.u[:, j]).any():
+            raise SagtwinError(f"{fit.source}: MV column {name} has no value; the mill model needs all three")
+    const_cv = constant_columns(fit.y, CV_COLUMNS)
     if const_cv:
         name, value = next(iter(const_cv.items()))
         raise SagtwinError(
-            f"{train.source}: the CV {name} is constant ({value:g} {UNITS[name]}) over the training data: "
+            f"{fit.source}: the CV {name} is constant ({value:g} {UNITS[name]}) over the training data: "
             "a dead or stuck sensor? the mill model cannot be identified"
         )
-    constant = constant_columns(train.u, MV_COLUMNS)
+    constant = constant_columns(fit.u, MV_COLUMNS)
     constant_mvs = tuple(MV_COLUMNS.index(c) for c in constant)
+    # the regulatory model is identified on train.csv: an MV constant there is dropped from it too
+    reg_constant = tuple(
+        sorted(set(constant_mvs) | {MV_COLUMNS.index(c) for c in constant_columns(train.u, MV_COLUMNS)})
+    )
     closed_loop = not plant_only and train.usp is not None
     reason = None if closed_loop else (NO_SETPOINTS_REASON if train.usp is None else PLANT_ONLY_REASON)
     if closed_loop:
         _check_cycle(expert, expert_path, dt)
-        _check_setpoints(train.usp, constant_mvs, train.source)  # type: ignore[arg-type]
+        _check_setpoints(train.usp, reg_constant, train.source)  # type: ignore[arg-type]
     n_workers = cfg["workers"] if workers is None else int(workers)
     n_workers = default_workers() if n_workers is None else max(1, n_workers)
 
@@ -198,6 +302,7 @@ def run_identify(
         + (f"regulatory orders {cfg['regulatory']['orders']}, " if closed_loop else "plant only, ")
         + f"NARX lags {cfg['narx']['lags']} x neurons {cfg['narx']['neurons']}; {n_workers} worker(s)"
     )
+    say(f"          mill model data: {data_text(data_info, dt)}")
     if not closed_loop:
         say(f"          no closed loop: {reason}")
     for name, value in constant.items():
@@ -232,7 +337,7 @@ def run_identify(
             "orders": cfg["regulatory"]["orders"],
             "alpha": cfg["regulatory"]["alpha"],
             "dt_s": dt,
-            "constant_mvs": constant_mvs,
+            "constant_mvs": reg_constant,
             "executor": pool,
             "notes": notes,
             "progress": tick,
@@ -244,6 +349,7 @@ def run_identify(
             "alpha": cfg["narx"]["alpha"],
             "seed": cfg["narx"]["seed"],
             "constant_inputs": constant_mvs,
+            "validation": validation,
             "executor": pool,
             "notes": notes,
             "progress": tick,
@@ -265,7 +371,7 @@ def run_identify(
                     )
                     t1 = time.perf_counter()
                     try:
-                        narx, narx_table = narx_mod.select_order(train.y, train.u, **narx_kw)
+                        narx, narx_table = narx_mod.select_order(fit.y, fit.u, **narx_kw)
                     except BaseException:  # do not wait for the queued regulatory fits
                         pool.shutdown(wait=False, cancel_futures=True)
                         if reg_future.done() and reg_future.exception() is not None:
@@ -279,14 +385,14 @@ def run_identify(
                     reg, reg_table, t_reg = reg_selection()
                     timing["regulatory"] = round(t_reg, 2)
                 t1 = time.perf_counter()
-                narx, narx_table = narx_mod.select_order(train.y, train.u, **narx_kw)
+                narx, narx_table = narx_mod.select_order(fit.y, fit.u, **narx_kw)
                 timing["narx"] = round(time.perf_counter() - t1, 2)
         finally:
             if bar is not None:
                 bar.close()
         t1 = time.perf_counter()
-        arx = arx_mod.ArxModel.fit(train.y, train.u, narx.lags, constant_inputs=constant_mvs)
-        envelope = Envelope.from_segment(train)
+        arx = arx_mod.ArxModel.fit(fit.y, fit.u, narx.lags, constant_inputs=constant_mvs)
+        envelope = Envelope.from_segment(fit)
         timing["arx_envelope"] = round(time.perf_counter() - t1, 2)
     notes = summarise_notes(notes + recorder.drain())
     t_fit = time.perf_counter() - t0
@@ -302,6 +408,7 @@ def run_identify(
             "end_utc": str(end),
             "instants": len(train),
             "dt_s": dt,
+            "mill_model": data_info,
         },
         "twin": {"steps": cfg["steps"], "n_e": cfg["n_e"], "horizon_s": horizon_s},
         "closed_loop": (
@@ -333,7 +440,9 @@ def run_identify(
             if reg is not None
             else f"  regulatory model: none ({reason}); closed-loop forecasts are refused"
         ),
-        f"  NARX mill model:  {narx.lags} lags, {narx.neurons} neurons, {timing['narx']:.1f} s",
+        f"  NARX mill model:  {narx.lags} lags, {narx.neurons} neurons, {timing['narx']:.1f} s; "
+        f"tanh units kept for {_kept_text(narx)}",
+        f"  mill model data:  {data_text(data_info, dt)}",
         f"  horizon:          {cfg['steps']} instants x {dt:g} s = {horizon_s:g} s",
     ]
     for name, value in constant.items():

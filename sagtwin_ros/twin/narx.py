@@ -608,7 +608,7 @@ class _Prepared:
     y_std: np.ndarray
     u_mean: np.ndarray
     u_std: np.ndarray
-    k_split: int
+    k_split: int  # first validation instant of a tail split; -1 for a validation mask
     n_instants: int
     constant_inputs: tuple[int, ...] = ()
 
@@ -639,13 +639,43 @@ def _safe_std(a: np.ndarray) -> np.ndarray:
     return np.where(s > 1e-12 * np.maximum(1.0, np.abs(a.mean(axis=0))), s, 1.0)
 
 
+def check_validation(validation: Any, n_instants: int) -> np.ndarray:
+    """A validation mask as a bool array ``(n_instants,)`` (True: a held-out instant), or SagtwinError."""
+    v = np.asarray(validation)
+    if v.shape != (n_instants,) or v.dtype != bool:
+        raise SagtwinError(
+            f"the validation mask must be a bool array of one value per instant ({n_instants}), "
+            f"got {v.dtype} {v.shape}"
+        )
+    return v
+
+
+def split_rows(reg: lagmod.Regression, validation: np.ndarray, lags: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(train, val)`` row masks of a regression for a validation mask over its instants.
+
+    A valid row is a validation row when its target instant is held out, a training row when none
+    of the instants it touches (``k - lags .. k``) is: the rows whose history reaches into a
+    held-out block are in neither part, so no held-out value enters a training row.
+    """
+    held = np.concatenate(([0], np.cumsum(validation, dtype=np.int64)))
+    touched = held[reg.k + 1] - held[reg.k - lags]  # held-out instants among k - lags .. k
+    return reg.valid & (touched == 0), reg.valid & validation[reg.k]
+
+
 def _prepare(
-    y: np.ndarray, u: np.ndarray, lags: int, val_fraction: float, constant_inputs: tuple[int, ...] = ()
+    y: np.ndarray,
+    u: np.ndarray,
+    lags: int,
+    val_fraction: float,
+    constant_inputs: tuple[int, ...] = (),
+    validation: np.ndarray | None = None,
 ) -> _Prepared:
     """The regression rows of a segment, normalised; constant inputs held at one value (their median).
 
-    A held input's normalised columns are exactly 0 (mean = the value, std 1), so its weights have
-    no effect on the fit; :func:`train_narx` sets them to 0.
+    ``validation`` (bool per instant) holds those instants out (:func:`split_rows`); without it the
+    last ``val_fraction`` of the instants is held out. A held input's normalised columns are
+    exactly 0 (mean = the value, std 1), so its weights have no effect on the fit;
+    :func:`train_narx` sets them to 0.
     """
     if not 0.0 <= float(val_fraction) < 1.0:
         raise SagtwinError(f"val_fraction must be in [0, 1), got {val_fraction}")
@@ -653,14 +683,20 @@ def _prepare(
     u_arr = lagmod.hold_constant(u_arr, constant_inputs)
     reg = lagmod.regression_matrix(y_arr, u_arr, lags)
     t = len(y_arr)
-    k_split = split_index(t, val_fraction)
-    tr = reg.valid & (reg.k < k_split)
-    va = reg.valid & (reg.k >= k_split)
+    if validation is not None:
+        k_split = -1
+        tr, va = split_rows(reg, check_validation(validation, t), lags)
+        held_out = bool(validation.any())
+    else:
+        k_split = split_index(t, val_fraction)
+        tr = reg.valid & (reg.k < k_split)
+        va = reg.valid & (reg.k >= k_split)
+        held_out = val_fraction > 0
     need = lagmod.n_features(lags) + 1
-    if tr.sum() < need or (val_fraction > 0 and va.sum() < 1):
+    if tr.sum() < need or (held_out and va.sum() < 1):
         raise SagtwinError(
-            f"lags={lags} need at least {need} NaN-free regression rows before the validation split and "
-            f"one after; the segment has {t} instants ({int(tr.sum())} and {int(va.sum())} usable rows)"
+            f"lags={lags} need at least {need} NaN-free training regression rows and one validation row; "
+            f"the data have {t} instants ({int(tr.sum())} and {int(va.sum())} usable rows)"
         )
     k_tr = reg.k[tr]
     y_mean, y_std = y_arr[k_tr].mean(axis=0), _safe_std(y_arr[k_tr])
@@ -883,14 +919,11 @@ def _fit_cv(
 
 
 def _windows(prep: _Prepared, steps: int, part: str) -> np.ndarray:
-    """First rows of the free-run windows (``steps`` consecutive valid rows) inside one part."""
+    """First rows of the free-run windows (``steps`` consecutive rows, all of one part)."""
     if len(prep.k) < steps:
         return np.empty(0, dtype=np.int64)
-    ok = np.lib.stride_tricks.sliding_window_view(prep.valid, steps).all(axis=1)
-    starts = np.flatnonzero(ok)
-    if part == "train":
-        return starts[prep.k[starts + steps - 1] < prep.k_split]
-    return starts[prep.k[starts] >= prep.k_split]
+    rows = prep.train if part == "train" else prep.val
+    return np.flatnonzero(np.lib.stride_tricks.sliding_window_view(rows, steps).all(axis=1))
 
 
 def _free_run(nets: Sequence[Sequence[Any]], xw: Any, m: int) -> Any:
@@ -1045,6 +1078,7 @@ def train_narx(
     alpha: float = 0.05,
     tolerance: float = 0.02,
     constant_inputs: tuple[int, ...] = (),
+    validation: np.ndarray | None = None,
 ) -> NarxModel:
     """Train the NARX of one segment ``y (T, 2)``, ``u (T, 3)`` (see the module docstring).
 
@@ -1073,6 +1107,9 @@ def train_narx(
             Diebold-Mariano ``p < alpha``.
         constant_inputs: MVs (0 feed, 1 solids, 2 speed) dropped from the regressors: held at
             their median over the segment for the fit, their weights exactly 0 in the model.
+        validation: bool per instant, True where held out (e.g. :func:`lags.blocked_validation`
+            over segments joined by :func:`lags.join`); replaces the tail split of ``val_fraction``
+            for early stopping, restarts and pruning (:func:`split_rows`).
 
     Raises SagtwinError for malformed data or a segment too short for ``lags`` (message names both).
     """
@@ -1082,10 +1119,10 @@ def train_narx(
     refine_steps = check_refine_steps(refine_steps)
     if restarts < 1:
         raise SagtwinError(f"restarts must be >= 1, got {restarts}")
-    if refit and not 0.0 < float(val_fraction) < 1.0:
+    if refit and validation is None and not 0.0 < float(val_fraction) < 1.0:
         raise SagtwinError(f"refit needs a validation fraction in (0, 1), got {val_fraction}")
     t0 = time.perf_counter()
-    prep = _prepare(y, u, lags, val_fraction, constant_inputs)
+    prep = _prepare(y, u, lags, val_fraction, constant_inputs, validation)
     u = lagmod.hold_constant(np.asarray(u, dtype=float), constant_inputs)
     dropped = lagmod.mv_columns(lags, constant_inputs)
     c = lagmod.N_CV
@@ -1155,7 +1192,8 @@ def train_narx(
         "n_train_rows": int(prep.train.sum()),
         "n_val_rows": int(prep.val.sum()),
         "n_instants": prep.n_instants,
-        "val_start_instant": prep.k_split,
+        "val_start_instant": prep.k_split if validation is None else None,
+        "validation": "tail" if validation is None else "mask",
         "restarts": int(restarts),
         "seed": int(seed),
         "val_fraction": float(val_fraction),
@@ -1253,6 +1291,7 @@ def select_order(
     constant_inputs: tuple[int, ...] = (),
     executor: Executor | None = None,
     notes: list[Note] | None = None,
+    validation: np.ndarray | None = None,
     **train_kw: Any,
 ) -> tuple[NarxModel, list[dict[str, Any]]]:
     """Select (lags, neurons) jointly for both CVs and train the chosen order (module docstring).
@@ -1277,6 +1316,9 @@ def select_order(
         executor: run the fits (the grid and the chosen order) through this executor (e.g. the
             identification's :func:`~sagtwin_ros.twin.jobs.job_pool`, shared with the regulatory
             order selection) instead of a pool of ``workers`` made here.
+        validation: bool per instant, True where held out (see :func:`train_narx`): the grid is
+            compared, early-stopped and pruned on those instants instead of the last
+            ``val_fraction`` of the series.
         notes: the warnings raised by the fits are appended here as
             :class:`~sagtwin_ros.twin.jobs.Note`; without it, those raised in worker processes
             are re-issued here as ``RuntimeWarning`` (one per kind, counted).
@@ -1287,7 +1329,7 @@ def select_order(
     ``val_loss`` is the joint normalised validation MSE, ``p_value`` the DM p-value against the
     best, ``selected`` marks the choice).
     """
-    if not 0.0 < float(val_fraction) < 1.0:
+    if validation is None and not 0.0 < float(val_fraction) < 1.0:
         raise SagtwinError(f"order selection needs a validation fraction in (0, 1), got {val_fraction}")
     refine_steps = check_refine_steps(refine_steps)
     lags_list = sorted({lagmod.check_lags(v) for v in lags_grid})
@@ -1300,16 +1342,20 @@ def select_order(
     t = len(y_arr)
     max_lag = lags_list[-1]
     reg_max = lagmod.regression_matrix(y_arr, u_held, max_lag)
-    k_split = split_index(t, val_fraction)
-    k_val = reg_max.k[reg_max.valid & (reg_max.k >= k_split)]
+    if validation is not None:
+        held = check_validation(validation, t)
+    else:
+        held = np.arange(t) >= split_index(t, val_fraction)
+    k_val = reg_max.k[reg_max.valid & held[reg_max.k]]
     if k_val.size < 2:
         raise SagtwinError(
-            f"lags={max_lag} leave {k_val.size} NaN-free validation instants in a segment of {t} instants"
+            f"lags={max_lag} leave {k_val.size} NaN-free validation instants in data of {t} instants"
         )
     # Common scale of the joint loss: the CVs' spread over the training instants.
-    tr_rows = ~np.isnan(y_arr[:k_split]).any(axis=1)
-    scale = _safe_std(y_arr[:k_split][tr_rows])
-    mean = y_arr[:k_split][tr_rows].mean(axis=0)
+    y_fit = y_arr[~held]
+    y_fit = y_fit[~np.isnan(y_fit).any(axis=1)]
+    scale = _safe_std(y_fit)
+    mean = y_fit.mean(axis=0)
 
     combos = [(m, h) for m in lags_list for h in neurons_list]
     kw = dict(
@@ -1322,15 +1368,18 @@ def select_order(
         tolerance=tolerance,
         constant_inputs=constant_inputs,
     )
+    if validation is not None:
+        kw["validation"] = held
     for m, _ in combos:  # fail early (with the lags and length) rather than in a worker
-        _prepare(y_arr, u_arr, m, val_fraction, constant_inputs)
+        _prepare(y_arr, u_arr, m, val_fraction, constant_inputs, kw.get("validation"))
     if executor is None:
         with job_pool(workers) as pool:
             return select_order(
                 y_arr, u_arr, lags_list, neurons_list, alpha=alpha, tolerance=tolerance,
                 grid_restarts=grid_restarts, restarts=restarts, seed=seed, val_fraction=val_fraction,
                 threads=threads, progress=progress, refine_steps=refine_steps, refit=refit,
-                constant_inputs=constant_inputs, executor=pool, notes=notes, **train_kw,
+                constant_inputs=constant_inputs, executor=pool, notes=notes, validation=validation,
+                **train_kw,
             )  # fmt: skip
     collected: list[Note] = []
     bar = _progress_bar(len(combos), progress is True)
@@ -1354,7 +1403,8 @@ def select_order(
     for m, h in combos:
         model, fit_s = fitted[(m, h)].value, fitted[(m, h)].seconds
         err = (model.simulate_one_step(y_arr, u_held) - y_arr) / scale
-        k_tr = np.arange(m, k_split)
+        k_tr = np.flatnonzero(~held)
+        k_tr = k_tr[k_tr >= m]
         k_tr = k_tr[~np.isnan(err[k_tr]).any(axis=1)]
         mse_tr = (err[k_tr] ** 2).mean(axis=0)
         mse_va = (err[k_val] ** 2).mean(axis=0)
@@ -1415,6 +1465,7 @@ def select_order(
         "best": {"lags": best[0], "neurons": best[1], "val_loss": best_loss},
         "selected": {"lags": m, "neurons": h},
         "n_val_instants": int(k_val.size),
+        "validation": "tail" if validation is None else "mask",
         "test": "one-sided Diebold-Mariano, Newey-West HAC variance, HLN correction, t(N-1)",
         "final": {"restarts": final_restarts, "refit": bool(refit), "refine_steps": refine_steps},
     }

@@ -1,0 +1,217 @@
+"""What the mill model is fitted on: the training pool (every nominal segment but the test set),
+water-filling within ``narx.max_instants``, blocked validation over other operating points, and
+the ARX peer fitted on exactly the same data.
+
+Real files: the prepared 2.5 simulated days of ``conftest.small_dataset``, whose ``pool.csv`` is
+cut into three segments by two gaps (as a history with more stops would give it), identified
+with a one-point grid in one process.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.historian import read_csv, write_csv
+from sagtwin_ros.twin import lags as lagmod
+from sagtwin_ros.twin.arx import ArxModel
+from sagtwin_ros.twin.dataset import (
+    join_segments,
+    load_dataset,
+    load_pool,
+    load_segment,
+    split_segments,
+    training_segments,
+    water_fill,
+)
+from sagtwin_ros.twin.identify import run_identify, twin_config
+from sagtwin_ros.twin.model_dir import load_model
+from sagtwin_ros.twin.narx import split_rows, train_narx
+
+LIM = np.array([6500.0, 19500.0])
+
+
+# ------------------------------------------------------------------------------ joining and blocks
+def test_join_keeps_every_row_inside_one_segment() -> None:
+    rng = np.random.default_rng(0)
+    parts = [(rng.normal(size=(n, 2)), rng.normal(size=(n, 3))) for n in (30, 5, 40)]
+    y, u = lagmod.join(parts)
+    assert y.shape == (77, 2) and u.shape == (77, 3)
+    assert np.isnan(y[[30, 36]]).all() and np.isnan(u[[30, 36]]).all()
+    np.testing.assert_array_equal(y[37:], parts[2][0])
+    reg = lagmod.regression_matrix(y, u, 4)
+    seg_of = np.cumsum(np.isnan(y[:, 0]))  # segment index of each instant (separators count up)
+    for row in np.flatnonzero(reg.valid):
+        k = reg.k[row]
+        assert np.unique(seg_of[k - 4 : k + 1]).size == 1  # a valid row never spans a separator
+    assert reg.valid.sum() == (30 - 4) + (5 - 4) + (40 - 4)
+    with pytest.raises(SagtwinError, match="no segment"):
+        lagmod.join([])
+
+
+def test_blocked_validation_spreads_the_held_out_blocks() -> None:
+    present = np.ones(1000, bool)
+    present[[100, 500, 501]] = False  # separators are never held out
+    mask = lagmod.blocked_validation(present, 0.2, 4)
+    assert not mask[~present].any()
+    held = mask[present]
+    assert held.sum() == pytest.approx(0.2 * present.sum(), abs=4)
+    starts = np.flatnonzero(np.diff(np.r_[0, held.view(np.int8)]) == 1)
+    assert len(starts) == 4  # four blocks, one in the middle of every fifth of the data
+    for i, s in enumerate(starts):
+        assert (2 + 5 * i) * len(held) // 20 - 1 <= s <= (2 + 5 * i) * len(held) // 20 + 1
+    # short data: fewer blocks (each run at least 8 instants), never more than the data allow
+    short = lagmod.blocked_validation(np.ones(60, bool), 0.2, 4)
+    assert short.sum() == 12 and np.count_nonzero(np.diff(np.r_[0, short.view(np.int8)]) == 1) == 1
+    assert not lagmod.blocked_validation(np.ones(3, bool), 0.2, 4).any()
+    for bad in ({"fraction": 0.0}, {"fraction": 1.0}, {"blocks": 0}):
+        with pytest.raises(SagtwinError):
+            lagmod.blocked_validation(present, **({"fraction": 0.2, "blocks": 4} | bad))
+
+
+def test_split_rows_keeps_held_out_values_out_of_training_rows() -> None:
+    rng = np.random.default_rng(1)
+    y, u = rng.normal(size=(200, 2)), rng.normal(size=(200, 3))
+    y[50] = np.nan
+    held = np.zeros(200, bool)
+    held[100:120] = True
+    reg = lagmod.regression_matrix(y, u, 6)
+    tr, va = split_rows(reg, held, 6)
+    np.testing.assert_array_equal(reg.k[va], np.arange(100, 120))
+    assert not (tr & va).any() and not (tr & ~reg.valid).any()
+    for row in np.flatnonzero(tr):  # no held-out instant in the window of a training row
+        assert not held[reg.k[row] - 6 : reg.k[row] + 1].any()
+    assert not tr[reg.k == 125].any() and tr[reg.k == 127].any()  # 120..126: guard rows
+
+
+def test_a_tail_mask_is_the_tail_split(small_dataset) -> None:
+    """The validation mask generalises the tail split: the same rows give bit-identical weights."""
+    train, _ = load_dataset(small_dataset, LIM)
+    y, u = train.y[:1500], train.u[:1500]
+    kw = {"lags": 4, "neurons": 1, "restarts": 1, "max_iter": 100}
+    tail = train_narx(y, u, **kw, val_fraction=0.2)
+    mask = train_narx(y, u, **kw, validation=np.arange(1500) >= 1200)
+    for name in ("L", "W1", "b1", "W2", "b2"):
+        np.testing.assert_array_equal(getattr(tail, name), getattr(mask, name))
+    assert mask.metrics["validation"] == "mask" and tail.metrics["validation"] == "tail"
+    with pytest.raises(SagtwinError, match="one value per instant"):
+        train_narx(y, u, **kw, validation=np.zeros(10, bool))
+
+
+# ------------------------------------------------------------------------------ segments
+def test_water_fill_and_training_segments(small_dataset) -> None:
+    np.testing.assert_array_equal(water_fill([10, 50, 200], 1000), [10, 50, 200])  # all fit
+    take = water_fill([10, 50, 200], 100)
+    np.testing.assert_array_equal(take, [10, 45, 45])  # the largest share that fits
+    assert water_fill([10, 50, 200], 9).tolist() == [3, 3, 3]
+    train, _ = load_dataset(small_dataset, LIM)
+    parts = [train.slice(0, 40), train.slice(100, 600), train.slice(700, 2700)]
+    segs, info = training_segments(parts, 1000, 64)
+    assert [len(s) for s in segs] == [500, 500]  # the 40-instant segment is too short
+    np.testing.assert_array_equal(segs[1].epoch_s, train.epoch_s[1450:1950])  # the middle 500
+    assert info["segments"] == 2 and info["segments_available"] == 3 and info["share_instants"] == 500
+    assert info["instants"] == 1000 and info["segments_trimmed"] == 1
+    all_in, info = training_segments(parts, 10_000, 10)
+    assert [len(s) for s in all_in] == [40, 500, 2000] and info["share_instants"] is None
+    with pytest.raises(SagtwinError, match="no training segment of at least 5000 instants"):
+        training_segments(parts, 10_000, 5000)
+    joined = join_segments(segs)
+    assert len(joined) == 1001 and np.isnan(joined.y[500]).all() and np.isnan(joined.usp[500]).all()
+    assert np.all(np.diff(joined.epoch_s) > 0)
+
+
+def _pool_dataset(src: Path, out: Path) -> Path:
+    """``src`` with its pool.csv cut into three segments by two gaps of 10 instants."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("train.csv", "test.csv", "test_raw.csv", "summary.json"):
+        shutil.copyfile(src / name, out / name)
+    pool = read_csv(src / "pool.csv", check_units=False)
+    keep = np.ones(pool.n_rows, bool)
+    keep[1000:1010] = keep[2500:2510] = False
+    write_csv(out / "pool.csv", pool.epoch_s[keep], {k: v[keep] for k, v in pool.columns.items()})
+    return out
+
+
+@pytest.fixture(scope="module")
+def pooled(small_dataset, tmp_path_factory) -> tuple[Path, Path]:
+    work = tmp_path_factory.mktemp("pool")
+    ds = _pool_dataset(small_dataset, work / "ds")
+    cfg = work / "twin.yaml"
+    cfg.write_text(
+        "steps: 5\nn_e: 60\nworkers: 1\nregulatory: {orders: [2], alpha: 0.05}\n"
+        "narx: {lags: [4], neurons: [1], restarts: 1, alpha: 0.05, seed: 0, max_instants: 2400}\n"
+    )
+    run_identify(dataset=ds, out=work / "model", config_path=cfg, progress=False)
+    return ds, work / "model"
+
+
+def test_the_mill_model_and_its_peer_are_fitted_on_the_pool(pooled) -> None:
+    ds, model_dir = pooled
+    segs = load_pool(ds, LIM)
+    assert [len(s) for s in segs] == [1000, 1490, 1136]
+    meta = json.loads((model_dir / "metadata.json").read_text())
+    mm = meta["training"]["mill_model"]
+    assert mm["file"] == "pool.csv" and mm["segments"] == 3 and mm["segments_available"] == 3
+    assert mm["instants"] == 2400 and mm["share_instants"] == 800 and mm["segments_trimmed"] == 3
+    assert mm["validation"]["kind"] == "blocks" and mm["validation"]["fraction"] == 0.2
+    assert mm["validation"]["instants"] == pytest.approx(480, abs=3)
+    # the ARX peer: least squares on exactly the NARX's training data
+    fit = join_segments(training_segments(segs, 2400, 16)[0])
+    assert len(fit) == 2402
+    tm = load_model(model_dir)
+    peer = ArxModel.fit(fit.y, fit.u, tm.narx.lags)
+    np.testing.assert_array_equal(tm.arx.coef, peer.coef)
+    np.testing.assert_array_equal(tm.arx.intercept, peer.intercept)
+    assert tm.narx.metrics["n_train_rows"] + tm.narx.metrics["n_val_rows"] < 2402 - 3 * 4
+    # the envelope is the pool's (feed over the three trimmed segments), not train.csv's
+    lo, hi = tm.envelope.limits(["feed_tph"])
+    np.testing.assert_allclose([lo[0], hi[0]], np.nanpercentile(fit.u[:, 0], [0.5, 99.5]))
+    # the regulatory model stays on train.csv (one contiguous segment)
+    assert meta["training"]["file"].endswith("train.csv") and meta["training"]["instants"] == 3646
+
+
+def test_paper_mode_and_config_errors(pooled, tmp_path) -> None:
+    ds, _ = pooled
+    cfg = tmp_path / "twin.yaml"
+    base = "steps: 5\nn_e: 60\nworkers: 1\nregulatory: {orders: [2], alpha: 0.05}\n"
+    cfg.write_text(
+        base + "narx: {lags: [4], neurons: [1], restarts: 1, alpha: 0.05, seed: 0, data: train, "
+        "validation: tail}\n"
+    )
+    out = run_identify(dataset=ds, out=tmp_path / "m", config_path=cfg, progress=False, plant_only=True)
+    mm = out["training"]["mill_model"]
+    assert mm["file"] == "train.csv" and mm["instants"] == 3646 and mm["validation"]["kind"] == "tail"
+    assert "the last 20% held out" in out["text"]
+    tm = load_model(tmp_path / "m")
+    train = load_segment(ds / "train.csv", LIM)
+    np.testing.assert_array_equal(tm.arx.coef, ArxModel.fit(train.y, train.u, 4).coef)
+    assert tm.narx.metrics["val_start_instant"] == int(round(0.8 * 3646))
+    # a data set prepared before pool.csv existed: train.csv
+    old = tmp_path / "old"
+    shutil.copytree(ds, old)
+    (old / "pool.csv").unlink()
+    assert load_pool(old, LIM) is None
+    for key, value, msg in (
+        ("data", "everything", "narx.data must be one of pool, train"),
+        ("validation", "random", "narx.validation must be one of blocks, tail"),
+        ("max_instants", 0, "narx.max_instants must be >= 1"),
+    ):
+        narx = f"narx: {{lags: [4], neurons: [1], restarts: 1, alpha: 0.05, seed: 0, {key}: {value}}}\n"
+        cfg.write_text(base + narx)
+        with pytest.raises(SagtwinError, match=msg):
+            twin_config(cfg)
+
+
+def test_split_segments_at_time_gaps(pooled) -> None:
+    ds, _ = pooled
+    whole = load_segment(ds / "pool.csv", LIM)
+    parts = split_segments(whole)
+    assert [len(p) for p in parts] == [1000, 1490, 1136]
+    for p in parts:
+        assert p.check_uniform() == 30.0
+    assert split_segments(whole.slice(0, 0)) == []
