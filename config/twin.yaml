@@ -16,3 +16,7 @@ narx:
   restarts: 3                        # random restarts of the chosen order (best kept)
   alpha: 0.05                        # significance of "fits better than the smaller combination"
   seed: 0                            # seed of the restarts' initial weights
+  # What the mill model (the NARX and its ARX peer, on the same data) is fitted on:
+  data: pool                         # pool: every nominal segment but the test set (dataset/pool.csv); train: train.csv only (the paper)
+  max_instants: 25000                # at most this many instants: each segment gives at most a common share, from its middle
+  validation: blocks                 # blocks: 20 % held out in 4 blocks spread over the data; tail: the last 20 %
