@@ -215,3 +215,27 @@ def test_split_segments_at_time_gaps(pooled) -> None:
     for p in parts:
         assert p.check_uniform() == 30.0
     assert split_segments(whole.slice(0, 0)) == []
+
+
+def test_one_segment_is_validated_on_its_tail(small_dataset, tmp_path) -> None:
+    """Blocks inside one segment validate on the fitted operating point (a tanh unit that
+    extrapolates passed the gate, and calibrate then refused the M_D): one segment -> the tail."""
+    ds = tmp_path / "ds"
+    ds.mkdir()
+    for name in ("train.csv", "test.csv", "test_raw.csv", "summary.json"):
+        shutil.copyfile(small_dataset / name, ds / name)
+    pool = read_csv(small_dataset / "pool.csv", check_units=False)
+    write_csv(ds / "pool.csv", pool.epoch_s[:1500], {k: v[:1500] for k, v in pool.columns.items()})
+    cfg = tmp_path / "twin.yaml"
+    cfg.write_text(
+        "steps: 5\nn_e: 60\nworkers: 1\nregulatory: {orders: [2], alpha: 0.05}\n"
+        "narx: {lags: [4], neurons: [1], restarts: 1, alpha: 0.05, seed: 0}\n"
+    )
+    run_identify(dataset=ds, out=tmp_path / "model", config_path=cfg, progress=False)
+    mm = json.loads((tmp_path / "model" / "metadata.json").read_text())["training"]["mill_model"]
+    assert mm["segments"] == 1
+    assert mm["validation"] == {
+        "kind": "tail",
+        "fraction": 0.2,
+        "note": "one segment: narx.validation blocks falls back on the tail",
+    }

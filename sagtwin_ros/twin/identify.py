@@ -162,7 +162,7 @@ def mill_model_data(
     fit = join_segments(segs)
     path = os.path.join(os.fspath(dataset), file)
     info = {"file": file, "data_sha256": file_sha256(path) if os.path.isfile(path) else train.sha256, **info}
-    if nx["validation"] == "blocks":
+    if nx["validation"] == "blocks" and len(segs) >= 2:
         present = ~(np.isnan(fit.y).all(axis=1) & np.isnan(fit.u).all(axis=1))
         mask = lagmod.blocked_validation(present, VAL_FRACTION, VAL_BLOCKS)
         held = mask[present].view(np.int8)  # the blocks are runs over the data instants
@@ -174,8 +174,12 @@ def mill_model_data(
             "instants": int(mask.sum()),
         }
     else:
+        # Blocks inside a single segment validate on the operating point that is fitted around them
+        # (a tanh unit that extrapolates passes): with one segment the tail split is the honest one.
         mask = None
         info["validation"] = {"kind": "tail", "fraction": VAL_FRACTION}
+        if nx["validation"] == "blocks":
+            info["validation"]["note"] = "one segment: narx.validation blocks falls back on the tail"
     return fit, mask, info
 
 
