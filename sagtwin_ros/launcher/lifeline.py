@@ -27,6 +27,14 @@ which nodes are still starting) and ``{"progress": done, "total": n, "running": 
 The launcher also tells the child which start of the node it is (``$SAGTWIN_LAUNCH_START``,
 1 = first) and how the previous process ended (``$SAGTWIN_LAUNCH_LAST_EXIT``): see
 :func:`start_info`.
+
+Checkpoints: a node may tell the launcher where its work stands (:func:`checkpoint`, e.g. the stamp
+of the last instant whose outputs it published). The launcher keeps the last checkpoint of each
+node and hands it to the node's next process when it respawns it (``$SAGTWIN_LAUNCH_CHECKPOINT``,
+JSON; :func:`start_info` ``["checkpoint"]``), so that a respawned node resumes where the dead one
+stopped and publishes neither an instant twice nor a gap (it rebuilds its state from the history
+its peers keep: :data:`sagtwin_ros.nodes.common.QOS_STREAM`). The launcher is the right keeper: it
+outlives every node, and the checkpoint of a process killed by SIGKILL is the last one it sent.
 """
 
 from __future__ import annotations
@@ -48,6 +56,7 @@ ENV_FD = "SAGTWIN_LAUNCH_FD"  #: file descriptor of the lifeline pipe's write en
 ENV_PID = "SAGTWIN_LAUNCHER_PID"  #: PID of the launcher process
 ENV_START = "SAGTWIN_LAUNCH_START"  #: which start of this node this process is (1 = first)
 ENV_LAST_EXIT = "SAGTWIN_LAUNCH_LAST_EXIT"  #: how the previous process of this node ended
+ENV_CHECKPOINT = "SAGTWIN_LAUNCH_CHECKPOINT"  #: the last checkpoint of the previous process (JSON)
 
 #: A node still running this long (s) after the SIGTERM the watch sent itself exits hard.
 DEFAULT_GRACE_S = 20.0
@@ -119,13 +128,19 @@ def same_process(pid: int, start_ticks: int | None) -> bool:
     return process_start_ticks(pid) == start_ticks
 
 
-def child_env(base: Mapping[str, str], fd: int, start: int, last_exit: str) -> dict[str, str]:
-    """The environment of a launched child: ``base`` plus the lifeline variables."""
+def child_env(
+    base: Mapping[str, str], fd: int, start: int, last_exit: str, checkpoint: Mapping[str, Any] | None = None
+) -> dict[str, str]:
+    """The environment of a launched child: ``base`` plus the lifeline variables (and the last
+    checkpoint of the node's previous process, if it sent one)."""
     env = dict(base)
     env[ENV_FD] = str(fd)
     env[ENV_PID] = str(os.getpid())
     env[ENV_START] = str(int(start))
     env[ENV_LAST_EXIT] = last_exit
+    env.pop(ENV_CHECKPOINT, None)
+    if checkpoint:
+        env[ENV_CHECKPOINT] = json.dumps(dict(checkpoint), separators=(",", ":"), default=str)
     return env
 
 
@@ -292,16 +307,37 @@ def notify(**fields: Any) -> bool:
         return False
 
 
-def start_info() -> dict[str, Any]:
-    """``{"start": n, "respawns": n - 1, "last_exit": text}`` of this process in its launch.
+def checkpoint(**fields: Any) -> bool:
+    """Tell the launcher where this node's work stands (see the module docstring); never blocks.
 
-    ``start`` is 1 when the process was not started by ``sagtwin launch``.
+    The fields (JSON-able; the whole line must stay under ``PIPE_BUF``, 4 KiB) replace the node's
+    previous checkpoint. Returns False when no launcher listens or the line could not be written
+    (a later checkpoint replaces it).
+    """
+    return notify(checkpoint=fields)
+
+
+def start_info() -> dict[str, Any]:
+    """``{"start": n, "respawns": n - 1, "last_exit": text, "checkpoint": dict}`` of this process.
+
+    ``start`` is 1 when the process was not started by ``sagtwin launch``; ``checkpoint`` is the
+    last :func:`checkpoint` the node's previous process sent (``{}`` for none: a first start, or a
+    process that died before it had anything to tell).
     """
     try:
         start = max(1, int(os.environ.get(ENV_START, "1")))
     except ValueError:
         start = 1
-    return {"start": start, "respawns": start - 1, "last_exit": os.environ.get(ENV_LAST_EXIT, "")}
+    try:
+        cp = json.loads(os.environ.get(ENV_CHECKPOINT, "") or "{}")
+    except ValueError:
+        cp = {}
+    return {
+        "start": start,
+        "respawns": start - 1,
+        "last_exit": os.environ.get(ENV_LAST_EXIT, ""),
+        "checkpoint": cp if isinstance(cp, dict) and start > 1 else {},
+    }
 
 
 def parse_status_line(line: bytes) -> dict[str, Any] | None:

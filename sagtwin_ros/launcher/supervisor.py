@@ -29,8 +29,13 @@ Exits
     restarts it with a backoff (:class:`RespawnPolicy`: the node's ``respawn_delay``, doubled for
     every consecutive failure up to ``max_delay_s``, reset once a process ran ``reset_after_s``);
     after ``max_tries`` consecutive respawns the launcher gives up and stops the launch (status
-    1). A ``shutdown_on_exit`` node that exits ends the launch (it wins over ``respawn``); the
-    launch also ends when no child is left running or waiting to respawn.
+    1). A ``shutdown_on_exit`` node that exits ends the launch; if it is also a ``respawn`` node,
+    only a clean exit (status 0: its job is done) ends the launch, and a crash respawns it (the
+    ``process`` node: a respawned source resumes from its checkpoint). The launch also ends when
+    no child is left running or waiting to respawn.
+Checkpoints
+    The last checkpoint a node sent over its lifeline (:func:`~sagtwin_ros.launcher.lifeline.checkpoint`)
+    is handed to its next process when it is respawned, so that the node resumes where it stopped.
 Lifeline
     Every child is started with ``PR_SET_PDEATHSIG`` = SIGTERM and a lifeline pipe
     (:mod:`sagtwin_ros.launcher.lifeline`): if the launcher dies, even by SIGKILL, every node
@@ -244,6 +249,7 @@ class _Child:
         self.ready = False  # the node said it is built (lifeline "ready")
         self.progress: dict | None = None  # last lifeline progress message
         self.progress_at = 0.0  # monotonic time the progress count last changed
+        self.checkpoint: dict | None = None  # last lifeline checkpoint (handed to the next process)
         self.config_error: str | None = None
         self.gave_up = False
 
@@ -453,7 +459,9 @@ class Supervisor:
         if self.log_dir is not None and child.log is None:
             child.log = open(self.log_dir / f"{child.label.replace('/', '.')}.log", "a", encoding="utf-8")
         read_fd, write_fd = os.pipe()  # the lifeline: the child gets the write end
-        env = lifeline.child_env(self._child_env(), write_fd, child.starts + 1, child.last_exit)
+        env = lifeline.child_env(
+            self._child_env(), write_fd, child.starts + 1, child.last_exit, child.checkpoint
+        )
         try:
             proc = subprocess.Popen(
                 child.cmd,
@@ -529,6 +537,8 @@ class Supervisor:
                     continue
                 if msg.get("ready"):
                     child.ready = True
+                if isinstance(msg.get("checkpoint"), dict):
+                    child.checkpoint = msg["checkpoint"]
                 if "progress" in msg:
                     old = child.progress
                     changed = (
@@ -643,7 +653,7 @@ class Supervisor:
             return
         if code != 0:
             self._say(self._crash_line(child, code))
-        if spec.shutdown_on_exit:
+        if spec.shutdown_on_exit and not (spec.respawn and code != 0):
             if code != 0:
                 self._failed = True
             self._say(f"{child.label} exited ({describe_exit(code)}); on_exit=shutdown: stopping the launch")
