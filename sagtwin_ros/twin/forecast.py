@@ -32,7 +32,18 @@ from sagtwin_ros.expert import ExpertSystem
 
 
 class ForecastRefused(SagtwinError):
-    """The twin refuses to forecast (e.g. NaN in the history window); the message says why."""
+    """The twin refuses to forecast (e.g. NaN in the history window); the message says why.
+
+    ``kind`` says what is missing: ``"history"`` (too few valid instants before ``k``: a start, a
+    stop, an outage; the refusal ends by itself as valid instants arrive), ``"setpoints"``,
+    ``"limits"``, ``"closed_loop"`` (the model has none); ``progress`` is ``(have, need)`` valid
+    instants for a ``"history"`` refusal (``None`` when not counted).
+    """
+
+    def __init__(self, message: str, kind: str = "history", progress: tuple[int, int] | None = None):
+        super().__init__(message)
+        self.kind = kind
+        self.progress = progress
 
 
 class PlantModel(Protocol):
@@ -158,7 +169,7 @@ class DigitalTwin:
 
     def _refuse_closed_loop(self) -> None:
         if self.regulatory is None:
-            raise ForecastRefused(f"closed-loop forecast refused: {self.closed_loop_reason}")
+            raise ForecastRefused(f"closed-loop forecast refused: {self.closed_loop_reason}", "closed_loop")
 
     @property
     def warmup(self) -> int:
@@ -180,23 +191,37 @@ class DigitalTwin:
         h = self.history
         need = self.warmup if mode == "closed_loop" else h
         if k < need:
-            raise ForecastRefused(f"instant {k}: needs {need} instants of history, has {k}")
+            raise ForecastRefused(
+                f"instant {k}: needs {need} instants of history, has {k}", progress=(k, need)
+            )
         yh = y[k - h : k]
         uh = u[k - h : k]
         if not (np.isfinite(yh).all() and np.isfinite(uh).all()):
-            raise ForecastRefused(f"instant {k}: NaN or Inf in the CV/MV history window (last {h} instants)")
+            ok = np.isfinite(yh).all(axis=-1) & np.isfinite(uh).all(axis=-1)
+            trailing = int(np.argmin(ok[::-1])) if not ok.all() else h  # valid instants just before k
+            raise ForecastRefused(
+                f"instant {k}: NaN or Inf in the CV/MV history window (last {h} instants)",
+                progress=(trailing, h),
+            )
         n_x = int(self.regulatory.order) if mode == "closed_loop" else 0  # type: ignore[union-attr]
         if mode == "closed_loop":
             if usp is None:
-                raise ForecastRefused("closed-loop forecast needs setpoints; the data set has none")
+                raise ForecastRefused(
+                    "closed-loop forecast needs setpoints; the data set has none", "setpoints"
+                )
             sp_win = usp[k - self.n_e : k]
             u_win = u[k - self.n_e : k]
             if not np.isfinite(usp[k - 1]).all():
-                raise ForecastRefused(f"instant {k}: NaN setpoint at instant {k - 1}")
+                raise ForecastRefused(f"instant {k}: NaN setpoint at instant {k - 1}", "setpoints")
             try:
                 st = self.regulatory.estimate(sp_win, u_win)  # type: ignore[union-attr]
             except SagtwinError as exc:  # too few valid rows after a stop or an outage: warming up
-                raise ForecastRefused(f"instant {k}: warming up: {exc}") from None
+                rows = np.isfinite(sp_win).all(axis=-1) & np.isfinite(u_win).all(axis=-1)
+                min_valid = getattr(self.regulatory, "min_valid", None)
+                need_rows = int(min_valid(self.n_e)) if callable(min_valid) else self.n_e
+                raise ForecastRefused(
+                    f"instant {k}: warming up: {exc}", progress=(int(rows.sum()), need_rows)
+                ) from None
             x = np.asarray(st.x, dtype=float)[None, :]
             e = np.asarray(st.e, dtype=float)[None, :]
             sp_prev = usp[k - 1][None, :]
@@ -306,7 +331,7 @@ class DigitalTwin:
         st = self.start(y, u, usp, k)
         lim_f = np.asarray(lim[k - 1] if limits is None else limits, dtype=float)
         if not np.isfinite(lim_f).all():
-            raise ForecastRefused(f"instant {k}: limits y^LIM are not finite")
+            raise ForecastRefused(f"instant {k}: limits y^LIM are not finite", "limits")
         out = self.rollout(st, lim_f if lim_f.ndim == 1 else lim_f[None], n_steps)
         return TwinForecast(y=out.y[0], u=out.u[0], sp=out.sp[0], state=out.state[0])
 

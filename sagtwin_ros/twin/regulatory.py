@@ -562,6 +562,11 @@ class RegulatoryModel:
         return np.linalg.solve(np.eye(self.order) - self.A, rhs[..., None])[..., 0]
 
     # ------------------------------------------------------------------ Eq. 6
+    def min_valid(self, n_e: int) -> int:
+        """Fewest rows without NaN an Eq. 6 window of ``n_e`` instants must keep (the default of
+        :meth:`estimate`)."""
+        return max(self.order + 1, int(n_e) // 2, 1)
+
     def estimate(self, usp_past: Any, u_past: Any, *, min_valid: int | None = None) -> RegulatoryState:
         """Eq. 6: re-estimate ``x0`` and ``e`` on a window and return the state after it.
 
@@ -591,8 +596,7 @@ class RegulatoryModel:
                 f"regulatory estimate: usp_past and u_past must be (..., N_E, 3), got {sp.shape}, {uu.shape}"
             )
         n_e = sp.shape[-2]
-        need = max(self.order + 1, n_e // 2) if min_valid is None else int(min_valid)
-        need = max(need, 1)
+        need = self.min_valid(n_e) if min_valid is None else max(int(min_valid), 1)
         n = self.order
         if sp.ndim == 2 and n_e >= need and np.isfinite(sp).all() and np.isfinite(uu).all():
             G, g0, _ = self._estimator(n_e)  # one window without NaN: one matrix-vector product
