@@ -59,6 +59,34 @@ RANGES: dict[str, tuple[float, float]] = {
 #: order of the 10 values of a sample / an instant
 FIELDS = tuple(RANGES)
 
+#: Why an instant has no forecast: category -> (short label, what it means), as ``narx_plant``
+#: tells it in the note of the instant's PredictionError (:func:`step_note`) and the run's report
+#: counts it (:func:`sagtwin_ros.graph_report.instant_account`).
+NO_FORECAST: dict[str, tuple[str, str]] = {
+    "warming_up": (
+        "warming up",
+        "too few valid instants in the history window yet (after the start, a stop, an outage); the "
+        "forecasts resume by themselves",
+    ),
+    "mill_stopped": ("mill stopped", "the mill stopped, or ran below its feed/solids/power minimums"),
+    "restart_transient": ("restart transient", "the restart transient after a stop (the model's margin)"),
+    "expert_offline": ("expert offline", "the expert control system was offline (the operator in manual)"),
+    "no_data": ("no valid data", "no valid measurement of a CV or an MV (an outage, a dropout, a bad value)"),
+    "no_setpoints": ("no setpoints", "the setpoints were missing"),
+    "no_limits": ("no limits", "the limits y^LIM were missing"),
+    "model": ("refused by the model", "the model refused the forecast or produced a non-finite one"),
+    "internal_error": ("internal error", "an error in narx_plant (reported on /diagnostics)"),
+    "lost": ("lost", "no output at all for the instant (narx_plant was down and could not make it up)"),
+}
+#: what the stretch of invalid instants before a warm-up was, for the warm-up's message
+_AFTER = {
+    "": "the start",
+    "mill_stopped": "a mill stop",
+    "restart_transient": "a restart transient",
+    "expert_offline": "an expert-offline period",
+    "no_data": "missing data",
+}
+
 
 # ---------------------------------------------------------------------------------- samples -> instants
 @dataclass
@@ -75,6 +103,7 @@ class Instant:
     qualifies: bool
     note: str = ""
     running: bool = True  # every sample of the window said mill_running
+    cause: str = ""  # a :data:`NO_FORECAST` category when it does not qualify ("" otherwise)
 
     @property
     def y(self) -> np.ndarray:
@@ -154,15 +183,15 @@ class InstantBuilder:
         need = max(1, math.ceil(self.min_fraction * expected))
         counts = np.isfinite(m).sum(axis=0)
         med = np.where(counts >= min(need, len(self._rows)), med, np.nan)
-        note = ""
+        note = cause = ""
         ok = self._running_ok and self._online_ok and bool(np.isfinite(med[:5]).all())
         if not self._running_ok:
-            note = "mill stopped in the window"
+            note, cause = "mill stopped in the window", "mill_stopped"
         elif not self._online_ok:
-            note = "expert offline in the window"
+            note, cause = "expert offline in the window", "expert_offline"
         elif not ok:
-            note = "no valid CV/MV sample in the window"
-        inst = Instant(self._window * self.instant_s, med, len(self._rows), ok, note, self._running_ok)
+            note, cause = "no valid CV/MV sample in the window", "no_data"
+        inst = Instant(self._window * self.instant_s, med, len(self._rows), ok, note, self._running_ok, cause)
         self._closed = self._window
         self._window = None
         self._rows = []
@@ -235,6 +264,103 @@ class RecentInstants:
         return self.values
 
 
+class ExpertTracker:
+    """The expert model beside the measured instants (the ``expert`` node in tracking mode): at
+    every instant it proposes the setpoints of the next instant, as the plant's expert would, and
+    measures its agreement with the setpoints the plant then applied.
+
+    Args:
+        expert: the expert model (:class:`sagtwin_ros.expert.ExpertSystem`).
+        instant_s: the instant period, s.
+        keep: instants of agreement kept for the statistics.
+    """
+
+    def __init__(self, expert: Any, instant_s: float = 30.0, keep: int = 2880) -> None:
+        from collections import deque
+
+        self.expert = expert
+        self.instant_s = float(instant_s)
+        self.recent = RecentInstants(expert.slope_instants + 1, self.instant_s)  # the slopes' window
+        self.proposed: dict[float, np.ndarray] = {}
+        self.agree: deque[np.ndarray] = deque(maxlen=int(keep))
+        """Percent differences ``|proposed - applied| / |applied|`` [feed, solids, speed]."""
+        self._lim: np.ndarray | None = None
+
+    def step(self, inst: Instant, lim: np.ndarray | None = None) -> tuple[float, np.ndarray] | None:
+        """``(t_next, setpoints (3,))`` proposed after ``inst``, or None (an incomplete window, no
+        limits yet, a non-finite result). ``lim`` [kPa, kW] overrides the instant's y^LIM; a missing
+        y^LIM keeps the last one in force."""
+        w = self.recent.push(inst)
+        t = round(inst.t_s, 3)
+        prev = self.proposed.pop(t, None)
+        for old in [key for key in self.proposed if key < t]:  # a gap: never answered
+            del self.proposed[old]
+        if prev is not None and np.isfinite(inst.sp).all() and (np.abs(inst.sp) > 0).all():
+            self.agree.append(np.abs(prev - inst.sp) / np.abs(inst.sp) * 100.0)
+        cand = np.asarray(inst.lim if lim is None else lim, dtype=float)
+        if np.isfinite(cand).all():
+            self._lim = cand
+        if self._lim is None or not (np.isfinite(w[:, 0:5]).all() and np.isfinite(inst.sp).all()):
+            return None
+        ex = self.expert
+        Y, U = w[None, :, 0:2], w[None, :, 2:5]
+        z = ex.raw_vector(Y[:, -1], ex.slopes(Y), U[:, -1], ex.slopes(U), inst.sp[None], self._lim[None])
+        sp = np.asarray(ex.decide_raw(z).setpoints[0], dtype=float)
+        if not np.isfinite(sp).all():
+            return None
+        t_next = inst.t_s + self.instant_s
+        self.proposed[round(t_next, 3)] = sp
+        return t_next, sp
+
+
+class RegulatoryTracker:
+    """The regulatory model beside the measured instants (the ``regulatory`` node in tracking
+    mode): at every instant it re-estimates state and bias over the ``n_e`` instants before it (Eq.
+    6, the twin's own rule for a window with NaN rows) and predicts the instant's MVs from its
+    measured setpoints.
+
+    Args:
+        model: the regulatory model (:class:`sagtwin_ros.twin.regulatory.RegulatoryModel`).
+        n_e: the Eq. 6 window, instants.
+        instant_s: the instant period, s.
+        keep: instants of prediction error kept for the statistics.
+    """
+
+    def __init__(self, model: Any, n_e: int, instant_s: float = 30.0, keep: int = 2880) -> None:
+        from collections import deque
+
+        self.model = model
+        self.recent = RecentInstants(int(n_e) + 1, instant_s)
+        self.err: deque[np.ndarray] = deque(maxlen=int(keep))
+        """Percent errors of the predicted MVs against the measured ones [feed, solids, speed]."""
+        self.note = ""
+        """Why the last :meth:`step` gave no MVs ("" when it did)."""
+
+    def step(self, inst: Instant) -> np.ndarray | None:
+        """The MVs (3,) [t/h, %, rpm] predicted for ``inst``, or None (see :attr:`note`)."""
+        w = self.recent.push(inst)
+        past_sp, past_u = w[:-1, 5:8], w[:-1, 2:5]
+        self.note = ""
+        if not np.isfinite(inst.sp).all():
+            self.note = "no measured setpoints at this instant"
+            return None
+        try:
+            st = self.model.estimate(past_sp, past_u)
+        except SagtwinError as exc:  # a thin window after a stop or an outage: warming up
+            self.note = f"warming up: {exc}"
+            return None
+        _, u = self.model.step(
+            np.asarray(st.x, dtype=float)[None, :], np.asarray(st.e, dtype=float)[None, :], inst.sp[None, :]
+        )
+        u = np.asarray(u, dtype=float)[0]
+        if not np.isfinite(u).all():
+            self.note = "the model produced non-finite MVs"
+            return None
+        if np.isfinite(inst.u).all() and (np.abs(inst.u) > 0).all():
+            self.err.append(100.0 * (u - inst.u) / inst.u)
+        return u
+
+
 # ---------------------------------------------------------------------------------- qualification
 class Qualifier:
     """Which measured instants are nominal operation, by the model's own data criteria.
@@ -263,8 +389,9 @@ class Qualifier:
     def of_model(cls, tm: Any, instant_s: float = 30.0) -> Qualifier:
         return cls(tm.metadata.get("qualification"), instant_s)
 
-    def check(self, inst: Instant) -> tuple[bool, str]:
-        """``(qualifies, note)`` of an instant, in time order (the restart margin is counted here)."""
+    def check(self, inst: Instant) -> tuple[bool, str, str]:
+        """``(qualifies, note, cause)`` of an instant, in time order (the restart margin is counted
+        here); ``cause`` is a :data:`NO_FORECAST` category ("" when it qualifies)."""
         v = inst.values
         reason = ""
         if self.power_min is not None and not (v[1] >= self.power_min):
@@ -279,15 +406,19 @@ class Qualifier:
             self._below += 1
             if self.stop_min and self._below >= self.stop_min:
                 self._restart_left = self.margin_after
-            return False, reason
+            return False, reason, "mill_stopped"
         self._below = 0
         if self._restart_left > 0:
             self._restart_left -= 1
-            return False, (
+            return (
+                False,
                 f"restart transient after a stop ({self.margin_after - self._restart_left} of "
-                f"{self.margin_after} instants)"
+                f"{self.margin_after} instants)",
+                "restart_transient",
             )
-        return inst.qualifies, inst.note
+        if inst.qualifies:
+            return True, inst.note, ""
+        return False, inst.note, inst.cause or "no_data"
 
 
 def _opt_float(x: Any) -> float | None:
@@ -332,6 +463,26 @@ class TrackStep:
     forecast_note: str
     model_version: int
     swapped: RetrainJob | None = None
+    forecast_reason: str = ""  # the :data:`NO_FORECAST` category when ``forecast`` is None
+
+
+def step_note(error_note: str, forecast_reason: str = "", forecast_note: str = "") -> str:
+    """The note of an instant's PredictionError: why its errors are NaN (``error: ...``) and why it
+    has no forecast (``forecast [category]: ...``), joined by `` | ``; "" when it has both."""
+    parts = []
+    if error_note:
+        parts.append(f"error: {error_note}")
+    if forecast_reason:
+        parts.append(f"forecast [{forecast_reason}]: {forecast_note}")
+    return " | ".join(parts)
+
+
+def note_forecast_reason(note: str) -> str | None:
+    """The :data:`NO_FORECAST` category in a PredictionError note (:func:`step_note`), or None."""
+    for part in str(note).split(" | "):
+        if part.startswith("forecast [") and "]" in part:
+            return part[len("forecast [") : part.index("]")]
+    return None
 
 
 class PlantTracker:
@@ -344,6 +495,10 @@ class PlantTracker:
         swap_delay: instants between the detection and the model swap (see the module docstring).
         max_gap: missing instants filled with NaN rows; a longer gap restarts the history.
         keep: instants of history kept (at least the twin's warm-up and the longest N_E).
+        instant_s: the instant period, s (default the model's).
+        narx, version: the mill model in service and its version (default the model directory's,
+            version 1; a respawned ``narx_plant`` passes the live version of its version store).
+        next_job: the id of the next retrain job (a respawned node continues the numbering).
     """
 
     def __init__(
@@ -355,6 +510,9 @@ class PlantTracker:
         max_gap: int = 40,
         keep: int = 4000,
         instant_s: float | None = None,
+        narx: Any = None,
+        version: int = 1,
+        next_job: int = 1,
     ) -> None:
         if error_mode not in ("plant_only", "closed_loop"):
             raise SagtwinError(f"error_mode must be plant_only or closed_loop, got {error_mode!r}")
@@ -366,8 +524,8 @@ class PlantTracker:
         self.swap_delay = int(swap_delay)
         self.max_gap = int(max_gap)
         self.instant_s = float(instant_s) if instant_s is not None else model_instant_s(tm)
-        self.narx = tm.narx
-        self.version = 1
+        self.narx = tm.narx if narx is None else narx
+        self.version = int(version)
         self._n_e = int(tm.metadata["twin"]["n_e"])
         self.twin = tm.twin(plant=self.narx, n_e=self._n_e, steps=self.steps)
         self.keep = max(int(keep), 2 * self.twin.warmup + 10)
@@ -377,9 +535,11 @@ class PlantTracker:
         self._n = 0  # rows in the buffers
         self.base = 0  # absolute index of row 0
         self.jobs: list[RetrainJob] = []
-        self._next_job = 1
+        self._next_job = max(1, int(next_job))
         self.restarts = 0
         self.qualifier = Qualifier.of_model(tm, self.instant_s)
+        self._valid_run = 0  # qualifying instants since the last one that did not qualify
+        self._after = ""  # the cause of the last instant that did not qualify ("" = none yet)
 
     # ---- history -------------------------------------------------------------------------------
     @property
@@ -411,6 +571,11 @@ class PlantTracker:
         """Absolute index of the kept instant at time ``t_s`` (epoch s), or None."""
         hit = np.flatnonzero(np.abs(self._t[: self._n] - t_s) < 1e-3)
         return int(self.base + hit[-1]) if hit.size else None
+
+    @property
+    def next_job(self) -> int:
+        """The id the next scheduled retrain job will get."""
+        return self._next_job
 
     def pending_job(self) -> RetrainJob | None:
         """The scheduled job whose outcome is not yet applied, if any."""
@@ -454,15 +619,19 @@ class PlantTracker:
         self.jobs.append(job)
         return job, f"job {job.job_id} queued: trains on {len(window)} instants up to instant {k}"
 
-    def train(self, job: RetrainJob) -> Any:
-        """Run the job's training (Eq. 5 on its window, gated on held-out data). Safe to call from
-        a worker thread while :meth:`push` runs: it reads only the job's own window copy and the
-        live model, which is replaced (not modified) by a swap."""
+    def train(self, job: RetrainJob, assign: bool = True) -> Any:
+        """Run the job's training (Eq. 5 on its window, gated on held-out data) and return its
+        result (also set as ``job.result`` unless ``assign`` is False: the caller then sets it when
+        it is done with it, e.g. after keeping an accepted candidate durably). Safe to call from a
+        worker thread while :meth:`push` runs: it reads only the job's own window copy and the live
+        model, which is replaced (not modified) by a swap."""
         assert job.window is not None
-        job.result = retrain_narx(
+        result = retrain_narx(
             self.narx, job.window, len(job.window), job.n_e, cv=job.cv if job.cv in CV_NAMES else None
         )
-        return job.result
+        if assign:
+            job.result = result
+        return result
 
     def _k_after_gap(self, t_s: float) -> int:
         if self._n == 0:
@@ -498,6 +667,7 @@ class PlantTracker:
         missing = int(round((t_s - last) / self.instant_s)) - 1
         if missing <= 0:
             return
+        self._valid_run, self._after = 0, "no_data"  # the missing instants: an outage
         if missing > self.max_gap:
             # too long a gap: the history before it says nothing about now; start again
             self.base += self._n
@@ -507,9 +677,8 @@ class PlantTracker:
         for i in range(missing):
             self._append(last + (i + 1) * self.instant_s, np.full(10, np.nan))
 
-    def push(self, inst: Instant) -> TrackStep:
-        """Process one measured instant (in time order). Apply a due job first (it must be trained:
-        the caller waits for it, see :meth:`due`)."""
+    def _ingest(self, inst: Instant) -> tuple[RetrainJob | None, Instant]:
+        """Apply a due job, fill a gap, qualify the instant and append it to the history."""
         swapped = self.due(inst.t_s)
         self._gap(inst.t_s)
         if swapped is not None:
@@ -521,11 +690,44 @@ class PlantTracker:
             held = self._v[self._n - 1, 8:10] if self._n > 0 else np.full(2, np.nan)
             held = np.where(np.isfinite(held), held, self.tm.default_limits)
             values[8:10] = np.where(np.isfinite(values[8:10]), values[8:10], held)
-        qualifies, why = self.qualifier.check(inst)
+        qualifies, why, cause = self.qualifier.check(inst)
         if not qualifies:
             values[:5] = np.nan  # a non-qualifying instant is not used as history nor as a target
-            inst = Instant(inst.t_s, inst.values, inst.n_samples, False, why)
+            inst = Instant(inst.t_s, inst.values, inst.n_samples, False, why, inst.running, cause)
+            self._valid_run = 0
+            self._after = cause
+        else:
+            self._valid_run += 1
         self._append(inst.t_s, values)
+        return swapped, inst
+
+    def absorb(self, inst: Instant) -> int:
+        """Take one measured instant into the history without predicting anything (a respawned
+        ``narx_plant`` rebuilding its history from the samples its peers keep: the outputs of these
+        instants were published before the crash). Returns its absolute index."""
+        _, inst = self._ingest(inst)
+        return self.next_k - 1
+
+    def _refusal(self, inst: Instant, exc: ForecastRefused) -> tuple[str, str]:
+        """``(category, text)`` of a refused forecast after instant ``inst`` (see :data:`NO_FORECAST`)."""
+        if exc.kind == "setpoints":
+            return "no_setpoints", str(exc)
+        if exc.kind == "limits":
+            return "no_limits", str(exc)
+        if exc.kind != "history":
+            return "model", str(exc)
+        if not inst.qualifies:
+            return inst.cause or "no_data", inst.note
+        have, need = exc.progress if exc.progress is not None else (self._valid_run, self.twin.warmup)
+        return "warming_up", (
+            f"no forecast yet, warming up after {_AFTER.get(self._after, self._after)} "
+            f"({have} of {need} instants): {exc}"
+        )
+
+    def push(self, inst: Instant) -> TrackStep:
+        """Process one measured instant (in time order). Apply a due job first (it must be trained:
+        the caller waits for it, see :meth:`due`)."""
+        swapped, inst = self._ingest(inst)
         k_loc = self._n - 1
         k = self.base + k_loc
         seg = self.segment()
@@ -546,17 +748,17 @@ class PlantTracker:
             except ForecastRefused as exc:
                 note = str(exc)
         fc: TwinForecast | None = None
-        fc_note = ""
+        fc_note = reason = ""
         try:
             if self.twin.closed_loop:
                 fc = self.twin.forecast(seg.y, seg.u, seg.usp, seg.lim, k_loc + 1, self.steps)
             else:
                 fc = self._hold_forecast(seg, k_loc + 1)
-            if not np.isfinite(fc.y).all():
-                fc, fc_note = None, "the model produced a non-finite forecast"
+            if not (np.isfinite(fc.y).all() and np.isfinite(fc.u).all()):
+                fc, fc_note, reason = None, "the model produced a non-finite forecast", "model"
         except ForecastRefused as exc:
-            fc_note = str(exc)
-        return TrackStep(k, inst.t_s, inst, err, note, fc, fc_note, self.version, swapped)
+            reason, fc_note = self._refusal(inst, exc)
+        return TrackStep(k, inst.t_s, inst, err, note, fc, fc_note, self.version, swapped, reason)
 
     #: The forecast mode of a model without a closed loop (see :meth:`forecast_mode`).
     HOLD_MODE = "plant_only_hold_mv"
