@@ -7,7 +7,8 @@
   tracking   : process (the simulated mill, a bag replay with source:=bag bag:=FILE, or replace it
                by a DCS bridge) ->
                expert, regulatory, narx_plant (forecast + prediction errors) -> detector ->
-               retrain service of narx_plant. Ends when the process has published its span.
+               retrain service of narx_plant. Ends when the process has published its span (a
+               crash of the process respawns it; its clean exit ends the launch).
   simulation : expert -> regulatory -> narx_plant -> expert, on their own topics, from instant
                start_index of the test set, for `hours` of plant time. Ends with narx_plant.
   Every run is recorded by the recorder to bag_dir/sagtwin_<start UTC>_<mode>.mcap.
@@ -46,9 +47,16 @@
   <arg name="rate" default="0.0" description="x real time (0 = as fast as the graph takes it)"/>
   <arg name="onset_fraction" default="0.25" description="scenario onset, fraction of the run"/>
   <arg name="bag_dir" default="bags" description="where the recorder writes its MCAP"/>
+  <arg name="model_versions" default="$(var bag_dir)/model_versions/$(var namespace)"
+       description="tracking: narx_plant's model version store (every accepted retrain and the live
+                    one; a respawned narx_plant reloads the live version); empty = none"/>
+  <arg name="resume_model" default="respawn"
+       description="tracking: respawn (a respawned narx_plant reloads the live version; a new launch
+                    starts from model_dir) or always (a new launch continues the live version too)"/>
   <arg name="respawn" default="true"
-       description="respawn a crashed twin node (expert, regulatory, narx_plant, detector); never one
-                    that exited with a configuration error (exit code 2)"/>
+       description="respawn a crashed node (expert, regulatory, narx_plant, detector, the recorder and
+                    the process, which resume where they stopped); never one that exited with a
+                    configuration error (exit code 2)"/>
   <arg name="respawn_delay" default="0.5"
        description="s before the first respawn of a node; doubled for every consecutive crash"/>
   <arg name="respawn_max_delay" default="30.0"
@@ -69,7 +77,8 @@
   <group>
     <push-ros-namespace namespace="$(var namespace)"/>
 
-    <node pkg="sagtwin_ros" exec="recorder" name="recorder" output="screen">
+    <node pkg="sagtwin_ros" exec="recorder" name="recorder" output="screen"
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)">
       <param from="$(var params_file)"/>
       <param name="output_dir" value="$(var bag_dir)"/>
       <param name="mode" value="$(var mode)"/>
@@ -101,6 +110,8 @@
       <param from="$(var params_file)"/>
       <param name="mode" value="tracking"/>
       <param name="model_dir" value="$(var model_dir)"/>
+      <param name="versions_dir" value="$(var model_versions)"/>
+      <param name="resume_model" value="$(var resume_model)"/>
       <param name="use_sim_time" value="true"/>
     </node>
 
@@ -130,6 +141,7 @@
     </node>
 
     <node pkg="sagtwin_ros" exec="process" name="process" output="screen" on_exit="shutdown"
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)"
           if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var measurements)' == 'process'&quot;)">
       <param from="$(var params_file)"/>
       <param name="source" value="$(var source)"/>

@@ -19,6 +19,7 @@ from sagtwin_msgs.msg import Forecast, PredictionError, ProcessSample
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import sample_msg
 from sagtwin_ros.nodes.narx_plant import NarxPlantNode
+from sagtwin_ros.tracking import note_forecast_reason
 from sagtwin_ros.twin.dataset import load_dataset
 from sagtwin_ros.twin.model_dir import load_model
 
@@ -105,12 +106,15 @@ def test_bad_samples_give_diagnostics_and_never_a_nan_forecast(graph, small_mode
     assert any("bad value(s) in bearing_pressure_kpa" in m for m in text)
     assert any("bad value(s) in motor_power_kw" in m for m in text)
     assert any("bad value(s) in speed_rpm" in m for m in text)
-    assert any("forecast refused" in m and "NaN" in m for m in text)
+    assert any("no forecast" in m and "NaN" in m for m in text)
     stale = [(lvl, m) for lvl, name, m in diags if name == "narx_plant: tracking" and "no sample" in m]
     assert stale and stale[-1][0] == c.STALE
     # every instant got its prediction-error message (NaN with a note where there is none) ...
     assert len(errors) == n_good + 10
     assert any(np.isnan(e.bearing_pressure_pct) and e.note for e in errors)
+    # ... and says why there is no forecast: the bad instant itself, then the warm-up after it
+    reasons = [note_forecast_reason(e.note) for e in errors[n_good:]]
+    assert "no_data" in reasons and "warming_up" in reasons, [e.note for e in errors[n_good:]]
     # ... the forecasts are finite, and refused while the bad instants are in the history window
     ys = np.array([[[cv.bearing_pressure_kpa, cv.motor_power_kw] for cv in f.cv] for f in forecasts])
     assert len(forecasts) >= 20 and np.isfinite(ys).all()

@@ -15,7 +15,7 @@ publishes it:
 
 Messages are serialized with :func:`rclpy.serialization.serialize_message` and written with
 :class:`sagtwin_ros.bag.writer.BagWriter` (log time = sample time; offered QoS as the process
-node offers them, :data:`sagtwin_ros.nodes.common.QOS_STREAM` / ``QOS_LATCHED`` / ``QOS_CLOCK``;
+node offers them, :func:`sagtwin_ros.nodes.common.sample_qos` / ``QOS_LATCHED`` / ``QOS_CLOCK``;
 RIHS01 type hashes of the installed interfaces). The output is atomic: it is written as
 ``<out>.active`` and renamed when complete; on any error the partial file is removed, so a file
 named ``<out>`` is always a whole conversion.
@@ -82,7 +82,7 @@ def write_stream_bag(
     extra = {} if chunk_size is None else {"chunk_size": int(chunk_size)}
     writer = BagWriter(out_p, overwrite=overwrite, custom_data={"sagtwin": "measurement bag"}, **extra)
     try:
-        writer.add_topic(t_sample, SAMPLE_TYPE, [_qos_dict(c.QOS_STREAM)], type_hash(SAMPLE_TYPE))
+        writer.add_topic(t_sample, SAMPLE_TYPE, [_qos_dict(c.sample_qos())], type_hash(SAMPLE_TYPE))
         writer.add_topic(t_limits, LIMITS_TYPE, [_qos_dict(c.QOS_LATCHED)], type_hash(LIMITS_TYPE))
         writer.add_topic(c.CLOCK, CLOCK_TYPE, [_qos_dict(c.QOS_CLOCK)], type_hash(CLOCK_TYPE))
         if hints:

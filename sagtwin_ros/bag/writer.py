@@ -386,6 +386,9 @@ class BagWriter:
         """Messages accepted by :meth:`write` so far."""
         self.messages_in_file = 0
         """Messages already in the file (in written chunks): what would survive a crash now."""
+        self.published_in_file: dict[str, int] = {}
+        """Per topic, the latest publish time (ns) of the messages already in the file."""
+        self._published_open: dict[str, int] = {}  # the same for the messages of the open chunk
         self.closed = False
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -519,6 +522,9 @@ class BagWriter:
         # add_message and _chunk_written() must see it counted.
         ch.count += 1
         self.message_count += 1
+        pub = log_time_ns if publish_time_ns is None else publish_time_ns
+        if pub > self._published_open.get(ch.topic, -1):
+            self._published_open[ch.topic] = pub
         if self._start_ns is None or log_time_ns < self._start_ns:
             self._start_ns = log_time_ns
         if self._end_ns is None or log_time_ns > self._end_ns:
@@ -536,6 +542,10 @@ class BagWriter:
         # the file now, and the open chunk (if any) is empty.
         self._chunk_open_since = None
         self.messages_in_file = self.message_count
+        for topic, pub in self._published_open.items():
+            if pub > self.published_in_file.get(topic, -1):
+                self.published_in_file[topic] = pub
+        self._published_open.clear()
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Write a Metadata record (key/value strings). The name ``rosbag2`` is reserved."""

@@ -6,9 +6,17 @@ and ``/diagnostics`` are absolute, as in every ROS 2 system.
 
 QoS (see the README's topic contract):
 
-- measurements and every per-instant stream (samples, CVs, MVs, setpoints, forecasts, errors,
-  detector status, retrain events): RELIABLE, VOLATILE, KEEP_LAST 1000. The deep queue lets a
-  recorder or a detector fall behind for a few seconds at ``--max`` rate without losing data;
+- every per-instant stream (CVs, MVs, setpoints, forecasts, errors, detector status, retrain
+  events): RELIABLE, TRANSIENT_LOCAL, KEEP_LAST 1000 (:data:`QOS_STREAM`). The deep queue lets a
+  recorder or a detector fall behind for a few seconds at ``--max`` rate without losing data, and
+  the publisher keeps its last 1000 messages for a late joiner: a respawned node (or recorder)
+  rebuilds its state from them and makes up what it missed while it was down;
+- the measurements ``process/sample``: the same with a deeper history, ``sample_history`` samples
+  (:func:`sample_qos`; parameter of the publishers and subscribers, default
+  :data:`SAMPLE_HISTORY`): enough for a respawned ``narx_plant`` to rebuild its history window and
+  its retrain windows. A subscriber can take ``sample_durability:=volatile`` for a source of its
+  own that publishes VOLATILE (a TRANSIENT_LOCAL subscription does not match a VOLATILE publisher;
+  the node says so on ``/diagnostics``);
 - limits y^LIM and model info: RELIABLE, TRANSIENT_LOCAL, KEEP_LAST 1 (latched: a late joiner
   gets the value in force);
 - ``/clock``: BEST_EFFORT, KEEP_LAST 1 (what rclpy's time source subscribes with);
@@ -48,12 +56,46 @@ CLOCK = "/clock"
 DIAGNOSTICS = "/diagnostics"
 
 # ---------------------------------------------------------------------------------- QoS
+STREAM_HISTORY = 1000  #: messages of every stream a publisher keeps for a late joiner
+SAMPLE_HISTORY = 3600  #: default samples of ``process/sample`` kept (5 h of 5-s samples)
 QOS_STREAM = QoSProfile(
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    history=HistoryPolicy.KEEP_LAST,
+    depth=STREAM_HISTORY,
+)
+
+QOS_STREAM_LIVE = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
     history=HistoryPolicy.KEEP_LAST,
-    depth=1000,
+    depth=STREAM_HISTORY,
 )
+"""A subscription to a stream that wants only what is published from now on (no history when it
+joins late: e.g. the DCS bridge writing the latest forecast to the DCS). Matches QOS_STREAM."""
+
+
+def sample_qos(depth: int = SAMPLE_HISTORY, durability: str = "transient_local") -> QoSProfile:
+    """The QoS of ``process/sample``: :data:`QOS_STREAM` with ``depth`` samples of history
+    (``durability`` ``"volatile"`` for a subscription to a VOLATILE source of one's own)."""
+    if durability not in ("transient_local", "volatile"):
+        from sagtwin_ros.errors import SagtwinError
+
+        raise SagtwinError(f"sample_durability must be transient_local or volatile, got {durability!r}")
+    if not (isinstance(depth, int) and depth >= 1):
+        from sagtwin_ros.errors import SagtwinError
+
+        raise SagtwinError(f"sample_history must be an integer >= 1 (samples), got {depth!r}")
+    return QoSProfile(
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL
+        if durability == "transient_local"
+        else DurabilityPolicy.VOLATILE,
+        history=HistoryPolicy.KEEP_LAST,
+        depth=int(depth),
+    )
+
+
 QOS_LATCHED = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
@@ -75,7 +117,7 @@ QOS_DIAGNOSTICS = QoSProfile(
 
 #: topic -> (message type name, QoS name) of the graph, for the README and the tests
 CONTRACT: dict[str, tuple[str, str]] = {
-    SAMPLE: ("sagtwin_msgs/msg/ProcessSample", "stream"),
+    SAMPLE: ("sagtwin_msgs/msg/ProcessSample", "samples"),
     CV: ("sagtwin_msgs/msg/ControlledVariables", "stream"),
     MV: ("sagtwin_msgs/msg/ManipulatedVariables", "stream"),
     SETPOINTS: ("sagtwin_msgs/msg/Setpoints", "stream"),
@@ -238,6 +280,7 @@ def announce_start(node: Node) -> dict[str, Any]:
     from sagtwin_ros.launcher import lifeline
 
     info = {"pid": os.getpid(), **lifeline.start_info()}
+    info.pop("checkpoint", None)  # the node says where it resumed itself
     diag = getattr(node, "diag", None)
     if isinstance(diag, Diagnostics):
         if info["respawns"]:
@@ -282,6 +325,64 @@ def report_progress(
         unit=unit,
         interval_s=interval,
     )
+
+
+def resume_point() -> dict[str, Any]:
+    """The checkpoint the previous process of this node left with the launcher (``{}`` for a first
+    start, or when the node runs outside ``sagtwin launch``): where a respawned node resumes. See
+    :func:`sagtwin_ros.launcher.lifeline.checkpoint`."""
+    from sagtwin_ros.launcher import lifeline
+
+    return dict(lifeline.start_info()["checkpoint"])
+
+
+def checkpoint(**fields: Any) -> None:
+    """Tell the launcher where this node's work stands (e.g. ``t_s``: the stamp of the last instant
+    whose outputs it published); a respawned process gets it from :func:`resume_point`. Call it
+    right after publishing: a process killed between the two publishes at most that instant twice."""
+    from sagtwin_ros.launcher import lifeline
+
+    lifeline.checkpoint(**fields)
+
+
+def one_line(exc: BaseException) -> str:
+    """``"Type: message"`` of an exception on one line (at most 300 characters)."""
+    text = " ".join(str(exc).split())
+    name = type(exc).__name__
+    return (name if not text else text if name == "SagtwinError" else f"{name}: {text}")[:300]
+
+
+def guarded(
+    node: Node,
+    diag: Diagnostics,
+    task: str,
+    fn: Callable[..., Any],
+    on_error: Callable[[BaseException], None] | None = None,
+) -> Callable[..., Any]:
+    """``fn`` (a callback on data) that never raises: an exception becomes an ERROR status
+    ``"<node>: <task>"`` on ``/diagnostics`` (counted in ``diag.counts``; the first traceback of
+    each task is logged), ``on_error(exc)`` runs (e.g. to publish the instant's output with the
+    reason), and the node goes on with its next input. A node of the graph never dies on data."""
+    logged: set[str] = set()
+
+    def run(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except Exception as exc:  # noqa: BLE001 - degrade, never die (the reason is reported)
+            diag.report(task, ERROR, f"error on an input, skipped: {one_line(exc)}")
+            if task not in logged:
+                import traceback
+
+                logged.add(task)
+                node.get_logger().error(f"{task}: {traceback.format_exc()}")
+            if on_error is not None:
+                try:
+                    on_error(exc)
+                except Exception as exc2:  # noqa: BLE001
+                    diag.report(task, ERROR, f"error while reporting an error: {one_line(exc2)}")
+            return None
+
+    return run
 
 
 def spin_node(
@@ -429,6 +530,10 @@ class PeerWatchdog:
 
     The timeout should span several heartbeats (default 10 s = 10 diagnostics periods), longer if
     the peer has callbacks that legitimately block its executor for longer.
+
+    ``on_restart(peer, old_pid, new_pid)`` is called when a peer announces another process id than
+    before (its ``"<peer>: process"`` status): it was respawned, and what it held in memory (e.g.
+    a retrain job in progress) is gone.
     """
 
     def __init__(
@@ -441,6 +546,7 @@ class PeerWatchdog:
         on_change: Callable[[str, bool, float], None] | None = None,
         period_s: float = 1.0,
         task: str = "peers",
+        on_restart: Callable[[str, str, str], None] | None = None,
     ) -> None:
         if not (timeout_s > 0 and math.isfinite(timeout_s)):
             raise ValueError(f"timeout_s must be a positive number of seconds, got {timeout_s}")
@@ -452,6 +558,9 @@ class PeerWatchdog:
         self._t0 = time.monotonic()
         self._last: dict[str, float | None] = {p: None for p in peers if p and p != node.get_name()}
         self._silent: set[str] = set()
+        self._on_restart = on_restart
+        self.pids: dict[str, str] = {}
+        """The process id each peer announced (its ``"<peer>: process"`` status, :func:`announce_start`)."""
         self.transitions: list[tuple[str, bool, float]] = []
         """Every change seen: ``(peer, silent, seconds silent)``."""
         self._sub = node.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diag, QOS_DIAGNOSTICS)
@@ -464,9 +573,18 @@ class PeerWatchdog:
 
     def _on_diag(self, msg: DiagnosticArray) -> None:
         for st in msg.status:
-            name = st.name.split(":", 1)[0].strip()
-            if name in self._last:
-                self._last[name] = time.monotonic()
+            name, _, task = st.name.partition(":")
+            name = name.strip()
+            if name not in self._last:
+                continue
+            self._last[name] = time.monotonic()
+            if task.strip() == "process":
+                pid = next((kv.value for kv in st.values if kv.key == "pid"), "")
+                old = self.pids.get(name)
+                if pid and pid != old:
+                    self.pids[name] = pid
+                    if old is not None and self._on_restart is not None:
+                        self._on_restart(name, old, pid)
 
     def heard(self, peer: str) -> None:
         """Note that ``peer`` was heard now (a watched peer; others are ignored)."""

@@ -3,7 +3,7 @@
 A thin ROS shell around :class:`sagtwin_ros.opcua.client.DcsClient`, which runs asyncua on its
 own asyncio thread (never in the rclpy executor) and hands over assembled samples:
 
-- publishes ``process/sample`` (ProcessSample, QOS_STREAM) from that thread as each sample is
+- publishes ``process/sample`` (ProcessSample, ``sample_qos``) from that thread as each sample is
   assembled; ``header.stamp`` is the OPC UA source timestamp of the sample, bad values are NaN
   with ``QUALITY_BAD``, stale ones NaN with ``QUALITY_STALE`` (booleans: False);
 - subscribes ``forecast`` (Forecast) and ``advisory/limits`` (Limits, latched) and, only when
@@ -112,9 +112,17 @@ class DcsBridgeNode(Node):
             assembly_timeout_s=float(assembly),
             silence_timeout_s=float(silence),
         )
-        self.pub = self.create_publisher(ProcessSample, c.SAMPLE, c.QOS_STREAM)
+        history = c.declare(
+            self,
+            "sample_history",
+            c.SAMPLE_HISTORY,
+            "samples kept for a late joiner (a respawned node rebuilds its history from them)",
+            read_only=True,
+        )
+        self.pub = self.create_publisher(ProcessSample, c.SAMPLE, c.sample_qos(int(history)))
         self.diag = c.Diagnostics(self)
-        self.create_subscription(Forecast, c.FORECAST, self._on_forecast, c.QOS_STREAM)
+        # only the forecasts made from now on go to the DCS (a respawned bridge must not write old ones)
+        self.create_subscription(Forecast, c.FORECAST, self._on_forecast, c.QOS_STREAM_LIVE)
         self.create_subscription(Limits, c.ADVISORY_LIMITS, self._on_limits, c.QOS_LATCHED)
         self._lock = threading.Lock()
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)

@@ -10,6 +10,18 @@ errors, counter M, threshold M_D from the model's calibration) and publishes one
 Determinism: errors are handled in stamp order; while a request is unanswered, and from a
 job's swap instant until its outcome (RetrainEvent) has arrived, later errors wait in a queue.
 NaN errors (dropouts, refused forecasts) are skipped and counted, never a rejection.
+
+Never waits forever: an unanswered request is dropped after ``request_timeout_s``; a job whose
+outcome does not come within ``outcome_timeout_s`` of its swap instant, or whose ``narx_plant``
+was respawned meanwhile (the job died with it: a new process id on its ``process`` status), is
+dropped with a diagnostic and the detectors that asked for it reset. An error on an input is
+reported and the instant's statuses are published as skipped (``narx_plant`` waits for them).
+
+Respawn: the node tells the launcher the stamp of the last instant it reported on (its
+checkpoint). A respawned process rebuilds its windows and counters from the prediction errors and
+retrain events ``narx_plant`` keeps (TRANSIENT_LOCAL, the last 1000): the errors up to the
+checkpoint are taken without publishing anything (a retrain they would ask for counts as asked),
+the later ones are reported as usual.
 """
 
 from __future__ import annotations
@@ -51,23 +63,55 @@ class DetectorNode(Node):
         self.request_timeout_s = c.declare(
             self, "request_timeout_s", 10.0, "retrain service answer timeout, s"
         )
+        self.outcome_timeout_s = c.declare(
+            self,
+            "outcome_timeout_s",
+            60.0,
+            "wall s to wait, once at a job's swap instant, for its outcome before dropping the job",
+        )
         from sagtwin_ros.twin.model_dir import load_model
 
         self.bank = detector_bank(load_model(model_dir), dataset, cfg)
         if int(self.bank.cfg.horizon_step) != 1:
             raise SagtwinError("the detector node takes the one-step errors (config horizon_step must be 1)")
-        self.pub = self.create_publisher(DetectorStatus, c.DETECTOR_STATUS, c.QOS_STREAM)
-        self.create_subscription(PredictionError, c.PREDICTION_ERROR, self._on_error, c.QOS_STREAM)
-        self.create_subscription(RetrainEvent, c.RETRAIN_EVENTS, self._on_event, c.QOS_STREAM)
-        self.client = self.create_client(Retrain, c.RETRAIN_SERVICE)
         self.diag = c.Diagnostics(self)
+        self.pub = self.create_publisher(DetectorStatus, c.DETECTOR_STATUS, c.QOS_STREAM)
+        self.create_subscription(
+            PredictionError,
+            c.PREDICTION_ERROR,
+            c.guarded(self, self.diag, "input", self._on_error),
+            c.QOS_STREAM,
+        )
+        self.create_subscription(
+            RetrainEvent, c.RETRAIN_EVENTS, c.guarded(self, self.diag, "input", self._on_event), c.QOS_STREAM
+        )
+        self.client = self.create_client(Retrain, c.RETRAIN_SERVICE)
         self.queue: deque[PredictionError] = deque()
         self.last_t = -math.inf
-        self.waiting: tuple[Any, float, str] | None = None  # (future, wall time, cv)
+        # a request in flight: [future (None until sent), wall time, cv, request]
+        self.waiting: list[Any] | None = None
         self.jobs: dict[int, float] = {}  # job id -> swap instant (s) of accepted requests
-        self.events: dict[int, RetrainEvent] = {}
-        self.counts = {"instants": 0, "skipped": 0, "requests": 0, "refused": 0, "out_of_order": 0}
-        c.wall_timer(self, 0.01, self._drain)
+        self._blocked_since: dict[int, float] = {}  # job id -> wall time its outcome became due
+        self.events: dict[int, RetrainEvent] = {}  # outcomes not applied yet
+        self.counts = {
+            "instants": 0,
+            "skipped": 0,
+            "requests": 0,
+            "refused": 0,
+            "out_of_order": 0,
+            "absorbed": 0,
+            "dropped_jobs": 0,
+            "errors": 0,
+        }
+        resume = c.resume_point()
+        self.resume_t: float | None = float(resume["t_s"]) if "t_s" in resume else None
+        self._hold_until: float | None = None  # a respawned process: let the history arrive first
+        if self.resume_t is not None:
+            text = f"respawned: resuming after instant {self.resume_t:.0f} s (rebuilding from the history)"
+            self.get_logger().warning(text)
+            self.diag.report("resume", c.WARN, text)
+        self.peers = c.PeerWatchdog(self, ["narx_plant"], 30.0, diag=self.diag, on_restart=self._restarted)
+        c.wall_timer(self, 0.01, c.guarded(self, self.diag, "detectors", self._drain))
         c.wall_timer(self, 1.0, self._diag_tick)
 
     def _on_error(self, msg: PredictionError) -> None:
@@ -78,6 +122,8 @@ class DetectorNode(Node):
                 "input", c.WARN, f"prediction error stamped {t:.1f} s is out of order or duplicated"
             )
             return
+        if self.resume_t is not None and self._hold_until is None:
+            self._hold_until = time.monotonic() + 1.0  # the retrain events of the history too
         self.queue.append(msg)
         self._drain()
 
@@ -85,12 +131,47 @@ class DetectorNode(Node):
         self.events[int(msg.job_id)] = msg
         self._drain()
 
+    def _restarted(self, peer: str, old_pid: str, new_pid: str) -> None:
+        """narx_plant was respawned: the jobs it had not answered died with it."""
+        if self.waiting is not None and self.waiting[0] is not None and not self.waiting[0].done():
+            self.waiting[0] = None  # sent to the dead process: send it again to the new one
+            self.waiting[1] = time.monotonic()
+            self.diag.report(
+                "retrain", c.WARN, "narx_plant was respawned: the unanswered request is sent again"
+            )
+        for job_id in [j for j in self.jobs if j not in self.events]:
+            self._drop_job(job_id, f"it died with narx_plant (respawned: pid {old_pid} -> {new_pid})")
+
+    def _drop_job(self, job_id: int, why: str) -> None:
+        self.jobs.pop(job_id, None)
+        self._blocked_since.pop(job_id, None)
+        self.bank.outcome(False)
+        self.counts["dropped_jobs"] += 1
+        text = f"retrain job {job_id} dropped: {why}; its outcome will never come, the detectors reset"
+        self.get_logger().warning(text)
+        self.diag.report("retrain", c.WARN, text)
+
+    def _apply_outcomes(self, t: float) -> None:
+        """Apply every outcome that applies at or before instant ``t`` (in swap-instant order)."""
+        for job_id, ev in sorted(self.events.items(), key=lambda kv: stamp_s(kv[1])):
+            if stamp_s(ev) > t + 1e-6:
+                break
+            self.bank.outcome(bool(ev.accepted))
+            del self.events[job_id]
+            self.jobs.pop(job_id, None)
+            self._blocked_since.pop(job_id, None)
+
     def _blocked(self, t: float) -> bool:
         if self.waiting is not None:
-            fut, since, cv = self.waiting
-            if not fut.done():
+            fut, since, cv, request = self.waiting
+            if fut is None and self.client.service_is_ready():
+                fut = self.waiting[0] = self.client.call_async(request)
+            if fut is None or not fut.done():
                 if time.monotonic() - since > self.request_timeout_s:
-                    self.diag.report("retrain", c.ERROR, "retrain service did not answer: request dropped")
+                    what = "did not answer" if fut is not None else "is not available"
+                    self.diag.report("retrain", c.ERROR, f"the retrain service {what}: request dropped")
+                    if fut is not None:
+                        self.client.remove_pending_request(fut)
                     self.bank.refused_now(cv)
                     self.waiting = None
                     return False
@@ -103,23 +184,64 @@ class DetectorNode(Node):
                 self.counts["refused"] += 1
                 self.bank.refused_now(cv)
                 self.get_logger().info(f"retrain request refused: {resp.message}")
+        self._apply_outcomes(t)
+        now = time.monotonic()
         for job_id, t_apply in sorted(self.jobs.items(), key=lambda kv: kv[1]):
             if t >= t_apply - 1e-6:
-                ev = self.events.get(job_id)
-                if ev is None:
-                    return True
-                self.bank.outcome(bool(ev.accepted))
-                del self.jobs[job_id]
+                since = self._blocked_since.setdefault(job_id, now)
+                if now - since > self.outcome_timeout_s:
+                    self._drop_job(job_id, f"no outcome {self.outcome_timeout_s:g} s after its swap instant")
+                    continue
+                return True
         return False
 
     def _drain(self) -> None:
+        if self._hold_until is not None and time.monotonic() < self._hold_until:
+            return
         while self.queue:
             msg = self.queue[0]
             t = stamp_s(msg)
+            if self.resume_t is not None and t <= self.resume_t + 1e-6:
+                self.queue.popleft()
+                self._absorb(msg, t)
+                continue
             if self._blocked(t):
                 return
             self.queue.popleft()
-            self._process(msg, t)
+            try:
+                self._process(msg, t)
+            except Exception as exc:  # noqa: BLE001 - degrade: the instant is reported as skipped
+                self.counts["errors"] += 1
+                self.diag.report("detectors", c.ERROR, f"instant {t:.0f} s skipped: {c.one_line(exc)}")
+                self._publish_skipped(t, msg)
+            c.checkpoint(t_s=t)
+
+    def _absorb(self, msg: PredictionError, t: float) -> None:
+        """An instant the previous process reported on: into the windows, nothing published."""
+        self.last_t = t
+        self._apply_outcomes(t)
+        err = np.array([msg.bearing_pressure_pct, msg.motor_power_pct], dtype=float)
+        _, req = self.bank.update(0, err, cv_array(msg.measured), mv_array(msg.measured_mv))
+        if req is not None and not any(stamp_s(ev) > t for ev in self.events.values()):
+            self.bank.refused_now(req.cv)  # asked by the previous process; no outcome in the history
+        self.counts["absorbed"] += 1
+
+    def _publish_skipped(self, t: float, msg: PredictionError) -> None:
+        for cv in CV_NAMES:
+            d = self.bank.detectors[cv]
+            out = DetectorStatus(
+                cv=cv,
+                m=0,
+                m_d=int(self.bank.m_d[cv]),
+                error_pct=math.nan,
+                p_correlation=math.nan,
+                p_pdf=math.nan,
+                p_variance=math.nan,
+                p_mean=math.nan,
+                retrain_pending=bool(getattr(d, "retrain_pending", False)),
+                skipped=True,
+            )
+            self.pub.publish(set_stamp(out, t))
 
     def _process(self, msg: PredictionError, t: float) -> None:
         self.last_t = t
@@ -132,12 +254,10 @@ class DetectorNode(Node):
             self.counts["requests"] += 1
             r = Retrain.Request(cv=req.cv, reason=req.reason, m=int(req.n_e))
             set_stamp(r, t)
-            if not self.client.service_is_ready():
-                self.diag.report("retrain", c.ERROR, "retrain service not available: request dropped")
-                self.bank.refused_now(req.cv)
-            else:
-                self.waiting = (self.client.call_async(r), time.monotonic(), req.cv)
-                self.get_logger().info(f"retrain requested for {req.cv} at {t:.0f} s: {req.reason}")
+            # sent now, or as soon as the service is there (a respawning narx_plant), within the timeout
+            fut = self.client.call_async(r) if self.client.service_is_ready() else None
+            self.waiting = [fut, time.monotonic(), req.cv, r]
+            self.get_logger().info(f"retrain requested for {req.cv} at {t:.0f} s: {req.reason}")
         for cv, st, e in zip(CV_NAMES, statuses, err, strict=True):
             out = DetectorStatus(
                 cv=cv,
@@ -163,7 +283,11 @@ class DetectorNode(Node):
             "detectors",
             c.OK,
             "waiting for a retrain outcome" if self.jobs or self.waiting else "monitoring",
-            {**self.counts, **{f"M_D {cv}": self.bank.m_d[cv] for cv in CV_NAMES}},
+            {
+                **self.counts,
+                **{f"M_D {cv}": self.bank.m_d[cv] for cv in CV_NAMES},
+                "last_instant_s": f"{self.last_t:.3f}" if math.isfinite(self.last_t) else "",
+            },
         )
         self.diag.publish()
 

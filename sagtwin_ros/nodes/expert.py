@@ -6,9 +6,12 @@ both the CVs (``cv``) and the MVs (``mv``) of instant ``t_i``, it publishes the 
 ``t_{i+1}`` on ``setpoints``. y^LIM comes from the ``limits`` parameter ([kPa, kW], changeable
 live with ``ros2 param set``) and from the latched ``limits`` topic (the latest of the two wins).
 
-Tracking mode: from the measured instants (``process/sample``) it proposes the setpoints of the
-next instant, as the real expert would, and publishes them on ``setpoints``; the agreement with
-the setpoints the plant then applied is reported on ``/diagnostics``.
+Tracking mode (:class:`~sagtwin_ros.tracking.ExpertTracker`): from the measured instants
+(``process/sample``) it proposes the setpoints of the next instant, as the real expert would, and
+publishes them on ``setpoints``; the agreement with the setpoints the plant then applied is
+reported on ``/diagnostics``. A respawned process rebuilds its window from the samples the source
+keeps and publishes the setpoints after the last ones the dead process published (its checkpoint
+with the launcher), so the instants it was down are made up.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.inputs import SampleInput
 from sagtwin_ros.nodes.messages import cv_array, limits_array, mv_array, sp_msg, stamp_s
-from sagtwin_ros.tracking import RecentInstants
+from sagtwin_ros.tracking import ExpertTracker
 
 
 class ExpertNode(Node):
@@ -163,11 +166,17 @@ class ExpertNode(Node):
         # a plant-only model (a mill without setpoints) has no expert model to run: the node idles,
         # says why on /diagnostics, and still takes the samples (the graph waits for its subscription)
         self.idle_reason = tm.closed_loop_reason
-        self.recent = RecentInstants(self.expert.slope_instants + 1, self.instant_s)  # the slopes' window
-        self.proposed: dict[float, np.ndarray] = {}
-        self.agree: list[np.ndarray] = []
+        self.tracker = ExpertTracker(self.expert, self.instant_s)
+        self.counts = {"published": 0, "absorbed": 0}
+        resume = c.resume_point()
+        self.resume_t: float | None = float(resume["t_s"]) if "t_s" in resume else None
+        if self.resume_t is not None:
+            text = f"respawned: resuming after the setpoints of {self.resume_t:.0f} s"
+            self.get_logger().warning(text)
+            self.diag.report("resume", c.WARN, text)
+        step = c.guarded(self, self.diag, "expert_model", self._instant)
         self.input = SampleInput(
-            self, self.diag, lambda insts: [self._instant(i) for i in insts], instant_s=self.instant_s
+            self, self.diag, lambda insts: [step(i) for i in insts], instant_s=self.instant_s
         )
         if self.idle_reason:
             self.get_logger().warning(f"no expert model for this mill: {self.idle_reason}; idle")
@@ -175,33 +184,31 @@ class ExpertNode(Node):
     def _instant(self, inst: Any) -> None:
         if self.idle_reason:
             return
-        w = self.recent.push(inst)
-        Y, U = w[None, :, 0:2], w[None, :, 2:5]
-        prev = self.proposed.pop(round(inst.t_s, 3), None)
-        if prev is not None and np.isfinite(inst.sp).all():
-            self.agree.append(np.abs(prev - inst.sp) / np.abs(inst.sp) * 100.0)
-        lim = inst.lim if self.lim is None else self.lim
-        if not (np.isfinite(w[:, 0:5]).all() and np.isfinite(inst.sp).all()):
+        out = self.tracker.step(inst, self.lim)
+        if out is None:
             return
-        ex = self.expert
-        z = ex.raw_vector(Y[:, -1], ex.slopes(Y), U[:, -1], ex.slopes(U), inst.sp[None], lim[None])
-        sp = ex.decide_raw(z).setpoints[0]
-        t_next = inst.t_s + self.instant_s
-        self.proposed[round(t_next, 3)] = sp
+        t_next, sp = out
+        if self.resume_t is not None and t_next <= self.resume_t + 1e-6:
+            self.counts["absorbed"] += 1  # published by the process that died
+            return
         self.pub.publish(sp_msg(sp, t_next))
+        self.counts["published"] += 1
+        c.checkpoint(t_s=t_next)
 
     def _diag_tick(self) -> None:
         if self.mode == "tracking" and self.idle_reason:
             self.diag.set("expert_model", c.OK, f"idle: no expert model for this mill ({self.idle_reason})")
         elif self.mode == "tracking":
-            a = np.array(self.agree[-2880:]) if self.agree else np.full((1, 3), np.nan)
+            agree = self.tracker.agree
+            a = np.array(agree) if agree else np.full((1, 3), np.nan)
             self.diag.set(
                 "expert_model",
                 c.OK,
                 "proposing setpoints",
                 {
-                    "instants": len(self.agree),
+                    "instants": len(agree),
                     "mean_abs_diff_pct[feed,solids,speed]": np.round(a.mean(axis=0), 4),
+                    **self.counts,
                 },
             )
         else:

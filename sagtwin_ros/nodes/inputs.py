@@ -21,6 +21,12 @@ class SampleInput:
     late) are reported on ``/diagnostics``, and so are bad fields when ``report_bad`` (one node of
     the graph reports them, not every one). ``counts["samples"]``/``counts["rejected"]`` count them;
     ``last_wall`` is the steady-clock time of the last sample (for staleness).
+
+    The subscription is TRANSIENT_LOCAL with ``sample_history`` samples (:func:`~common.sample_qos`):
+    a node that starts late (a respawned one) gets the last samples the source keeps and rebuilds
+    its history from them. ``sample_durability:=volatile`` subscribes VOLATILE instead (for a
+    source of one's own that does not keep a history); a source whose QoS does not match is
+    reported on ``/diagnostics``.
     """
 
     def __init__(
@@ -36,6 +42,20 @@ class SampleInput:
         period = c.declare(
             node, "sample_period_s", 0.0, "sample period of the source, s (0 = learn)", read_only=True
         )
+        self.history = c.declare(
+            node,
+            "sample_history",
+            c.SAMPLE_HISTORY,
+            "samples of process/sample a late joiner gets from the source (as the source keeps)",
+            read_only=True,
+        )
+        durability = c.declare(
+            node,
+            "sample_durability",
+            "transient_local",
+            "transient_local (resume from the source's history) or volatile",
+            read_only=True,
+        )
         self.builder = InstantBuilder(float(instant_s), period)
         self.diag = diag
         self.on_instants = on_instants
@@ -44,12 +64,33 @@ class SampleInput:
         self.counts.setdefault("rejected", 0)
         self.report_bad = report_bad
         self.last_wall = time.monotonic()
-        node.create_subscription(ProcessSample, c.SAMPLE, self._on_sample, c.QOS_STREAM)
+        self.last_t: float | None = None
+        """Stamp of the last sample taken, s since 1970."""
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
+        self._node = node
+        node.create_subscription(
+            ProcessSample,
+            c.SAMPLE,
+            c.guarded(node, diag, "input", self._on_sample),
+            c.sample_qos(int(self.history), str(durability)),
+            event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._incompatible),
+        )
+
+    def _incompatible(self, event: object) -> None:
+        self.diag.report(
+            "input",
+            c.ERROR,
+            f"a publisher of {c.SAMPLE} has a QoS this node's subscription cannot match (it asks "
+            "RELIABLE, TRANSIENT_LOCAL): its samples are not received; publish with "
+            "sagtwin_ros.nodes.common.sample_qos() or set the node's sample_durability:=volatile",
+        )
 
     def _on_sample(self, msg: ProcessSample) -> None:
         self.counts["samples"] += 1
         self.last_wall = time.monotonic()
         t = stamp_s(msg)
+        self.last_t = t
         v = self.builder.push(t, sample_values(msg), msg.expert_online, msg.mill_running)
         if v.rejected:
             self.counts["rejected"] += 1

@@ -12,7 +12,25 @@ no instant is dropped and the numbers do not depend on the speed. Outcomes go to
 
 With ``detector_sync`` the node processes an instant only after the detector has reported on the
 previous one (and, if that report asked for a retrain, after the request arrived), so detection,
-retrain and swap instants are deterministic.
+retrain and swap instants are deterministic. The wait is bounded: after
+``detector_sync_timeout_s`` without the report the node goes on without it and does not wait again
+until the detector reports (a dead or respawning detector).
+
+Degrade, never die: every instant gets its ``prediction_error`` message (the acknowledgement the
+process node's flow control waits for). When there is no forecast its note says why
+(``forecast [warming_up]: no forecast yet, warming up after a mill stop (12 of 60 instants)``;
+categories in :data:`sagtwin_ros.tracking.NO_FORECAST`), and the forecasts resume by themselves
+when enough valid instants have arrived. An error on an input is reported on ``/diagnostics`` and
+the instant is acknowledged with the reason; the node goes on.
+
+Versions and respawn: every accepted retrain is kept durably in the version store
+``versions_dir`` (:mod:`sagtwin_ros.twin.versions`: saved when the candidate passes the gate, made
+live at its swap instant, before any output of the new model). A process respawned by the
+launcher reloads the live version and resumes after the last instant the dead process published
+(its checkpoint, :func:`sagtwin_ros.nodes.common.resume_point`): it rebuilds its history from the
+samples the source keeps (``process/sample`` is TRANSIENT_LOCAL), absorbs the instants already
+published without publishing them again, and publishes the instants after them, so a crash costs
+no instant as long as the source's history reaches back to the checkpoint.
 
 Simulation mode (the twin alone, what-if runs): :class:`~sagtwin_ros.closed_loop.PlantHop`:
 subscribes ``mv``, publishes ``cv`` and ``/clock`` (it owns sim time), ``steps`` instants from
@@ -56,7 +74,8 @@ from sagtwin_ros.nodes.messages import (
     set_stamp,
     stamp_s,
 )
-from sagtwin_ros.tracking import CV_NAMES, Instant, PlantTracker
+from sagtwin_ros.tracking import CV_NAMES, Instant, PlantTracker, step_note
+from sagtwin_ros.twin.versions import VersionStore, crash_point
 
 
 def load_twin(model_dir: str, steps: int = 0) -> tuple[Any, Any]:
@@ -184,19 +203,56 @@ class NarxPlantNode(Node):
             self, "detector_sync", True, "wait for the detector before each instant"
         )
         self.sync_timeout_s = c.declare(
-            self, "detector_sync_timeout_s", 10.0, "give up waiting for it, s (wall)"
+            self, "detector_sync_timeout_s", 30.0, "give up waiting for it, s (wall)"
         )
         self.stale_s = c.declare(self, "stale_timeout_s", 120.0, "no sample for this long is stale, s (wall)")
         self.versions_dir = c.declare(
-            self, "versions_dir", "", "directory to keep retrained models ('' = none)"
+            self,
+            "versions_dir",
+            "",
+            "model version store: every accepted retrain kept, and the live one ('' = none)",
+            read_only=True,
         )
+        resume_model = c.declare(
+            self,
+            "resume_model",
+            "respawn",
+            "respawn: a respawned process reloads the live version (the first starts a new lineage); "
+            "always: the first process of a launch too",
+            read_only=True,
+        )
+        if resume_model not in ("respawn", "always"):
+            raise SagtwinError(f"resume_model must be respawn or always, got {resume_model!r}")
         self.tm, twin = load_twin(self.model_dir, steps)
         det_cfg = model_detector_config(self.tm, det_path or None)
         self.n_e = {
             cv: int(self.tm.metadata.get("detector", {}).get("n_e", {}).get(cv, 0) or 0) for cv in CV_NAMES
         }
         self.error_mode = det_cfg.error_mode
-        self.tracker = PlantTracker(self.tm, twin.steps, det_cfg.error_mode, self.swap_delay)
+        resume = c.resume_point()
+        self.resume_t: float | None = float(resume["t_s"]) if "t_s" in resume else None
+        narx, version = self.tm.narx, 1
+        self.store: VersionStore | None = None
+        self.resume_note = ""
+        if self.versions_dir:
+            self.store = VersionStore(self.versions_dir, self.tm)
+            if resume or resume_model == "always":
+                live = self.store.load_live()
+                narx, version, self.resume_note = live.narx, live.version, live.note
+            else:
+                self.store.start_lineage()
+            self.store.prune_temporaries()
+        elif resume:
+            self.resume_note = "no versions_dir: a respawned process starts again from the initial model"
+        self.tracker = PlantTracker(
+            self.tm,
+            twin.steps,
+            det_cfg.error_mode,
+            self.swap_delay,
+            narx=narx,
+            version=version,
+            next_job=int(resume.get("next_job", 1) or 1),
+        )
         self.queue: deque[Instant] = deque()
         self.status_seen: dict[str, float] = {cv: -math.inf for cv in CV_NAMES}
         self.requests_expected: set[float] = set()
@@ -205,7 +261,19 @@ class NarxPlantNode(Node):
         self._wait_since: float | None = None
         self._lock = threading.Lock()
         self._workers: list[threading.Thread] = []
-        self.counts = {"instants": 0, "forecasts": 0, "refused": 0, "samples": 0, "rejected": 0, "held": 0}
+        self.counts = {
+            "instants": 0,
+            "forecasts": 0,
+            "refused": 0,
+            "samples": 0,
+            "rejected": 0,
+            "held": 0,
+            "absorbed": 0,
+            "errors": 0,
+        }
+        self.refused_by: dict[str, int] = {}
+        self._sync_lost_at: float | None = None  # instant whose detector report never came
+        self._resumed_logged = False
         self.pub_err = self.create_publisher(PredictionError, c.PREDICTION_ERROR, c.QOS_STREAM)
         self.pub_fc = self.create_publisher(Forecast, c.FORECAST, c.QOS_STREAM)
         self.pub_ev = self.create_publisher(RetrainEvent, c.RETRAIN_EVENTS, c.QOS_STREAM)
@@ -217,11 +285,23 @@ class NarxPlantNode(Node):
             report_bad=True,
             instant_s=self.tracker.instant_s,
         )
-        self.create_subscription(DetectorStatus, c.DETECTOR_STATUS, self._on_status, c.QOS_STREAM)
+        self.create_subscription(
+            DetectorStatus,
+            c.DETECTOR_STATUS,
+            c.guarded(self, self.diag, "detector_sync", self._on_status),
+            c.QOS_STREAM,
+        )
         self.create_service(Retrain, c.RETRAIN_SERVICE, self._on_retrain)
         # with detector_sync, instants wait (queued, up to 60 s) until the detector is configured
         self.det_ready = c.GraphReady(self, ["detector"] if self.detector_sync else [], 60.0)
-        c.wall_timer(self, 0.005, self._drain)
+        c.wall_timer(self, 0.005, c.guarded(self, self.diag, "tracking", self._drain))
+        if resume:
+            where = f"after instant {self.resume_t:.0f} s" if self.resume_t is not None else "from the start"
+            text = f"respawned: resuming {where} with model version {version}"
+            self.get_logger().warning(text + (f" ({self.resume_note})" if self.resume_note else ""))
+            self.diag.report("resume", c.WARN, text, {"note": self.resume_note})
+        elif self.resume_note:
+            self.get_logger().info(self.resume_note)
 
     @property
     def version(self) -> int:
@@ -235,11 +315,20 @@ class NarxPlantNode(Node):
         t = stamp_s(msg)
         if msg.cv in self.status_seen:
             self.status_seen[msg.cv] = max(self.status_seen[msg.cv], t)
-        if msg.retrain_requested:
+        if msg.retrain_requested and (self.resume_t is None or t > self.resume_t + 1e-6):
+            # (a request for an instant the dead process had published went to that process)
             self.requests_expected.add(round(t, 3))
         self._drain()
 
     def _on_retrain(self, req: Retrain.Request, resp: Retrain.Response) -> Retrain.Response:
+        try:
+            return self._retrain_request(req, resp)
+        except Exception as exc:  # noqa: BLE001 - a bad request must not kill the node
+            self.diag.report("retrain", c.ERROR, f"retrain request failed: {c.one_line(exc)}")
+            resp.accepted, resp.message = False, f"the request failed: {c.one_line(exc)}"
+            return resp
+
+    def _retrain_request(self, req: Retrain.Request, resp: Retrain.Response) -> Retrain.Response:
         t = stamp_s(req)
         self.requests_seen.add(round(t, 3))
         with self._lock:
@@ -250,6 +339,8 @@ class NarxPlantNode(Node):
             cv = req.cv if req.cv in CV_NAMES else CV_NAMES[0]
             n_e = int(req.m) or self.n_e.get(cv) or 240
             job, message = self.tracker.schedule(req.cv, req.reason, k, n_e)
+        if job is not None and self.last_t is not None:
+            c.checkpoint(t_s=self.last_t, next_job=self.tracker.next_job)
         resp.message = message
         if job is None:
             resp.accepted = False
@@ -267,14 +358,32 @@ class NarxPlantNode(Node):
         return resp
 
     def _train(self, job: Any) -> None:
+        from sagtwin_ros.scenarios import RetrainResult
+
         t0 = time.perf_counter()
         try:
-            self.tracker.train(job)
+            res = self.tracker.train(job, assign=False)
+            if res.accepted and self.store is not None:
+                # step 1 of the swap: the candidate is kept durably before its swap instant
+                try:
+                    self.store.save(
+                        self.tracker.version + 1,
+                        res.model,
+                        job.job_id,
+                        {"cv": job.cv, "reason": job.reason, "t_end_s": job.t_end_s},
+                    )
+                except SagtwinError as exc:
+                    res = RetrainResult(
+                        False,
+                        f"the candidate passed the gate ({res.reason}) but could not be kept ({exc}): "
+                        "the live model stays",
+                        res.live_rmse_pct,
+                        res.candidate_rmse_pct,
+                    )
         except Exception as exc:  # noqa: BLE001 - a failed training must not kill the node
-            from sagtwin_ros.scenarios import RetrainResult
-
-            job.result = RetrainResult(False, f"training failed: {exc}", [], [])
-        job.result.train_s = time.perf_counter() - t0
+            res = RetrainResult(False, f"training failed: {c.one_line(exc)}", [], [])
+        res.train_s = time.perf_counter() - t0
+        job.result = res  # set last: the swap instant waits for it (and for the kept files)
 
     def _ready(self, inst: Instant) -> bool:
         """May ``inst`` be processed now (see detector_sync and the swap rule)?"""
@@ -291,6 +400,12 @@ class NarxPlantNode(Node):
         ok = all(seen >= lt - 1e-6 for seen in self.status_seen.values())
         if ok and round(lt, 3) in self.requests_expected and round(lt, 3) not in self.requests_seen:
             ok = False
+        if self._sync_lost_at is not None:
+            if min(self.status_seen.values()) > self._sync_lost_at + 1e-6:
+                self._sync_lost_at = None  # the detector reports again: wait for it again
+                self.diag.report("detector_sync", c.OK, "the detector reports again: detector_sync on")
+            else:
+                return True
         if ok:
             self._wait_since = None
             return True
@@ -299,66 +414,142 @@ class NarxPlantNode(Node):
             self._wait_since = now
         if now - self._wait_since > self.sync_timeout_s:
             self.diag.report(
-                "detector_sync", c.WARN, f"no detector status for {lt:.0f} s: going on without it"
+                "detector_sync",
+                c.WARN,
+                f"no detector status for instant {lt:.0f} s within {self.sync_timeout_s:g} s: going on "
+                "without the detector until it reports again",
             )
             self._wait_since = None
+            self._sync_lost_at = lt
             return True
         return False
 
     def _drain(self) -> None:
         while self.queue:
             inst = self.queue[0]
+            if self.resume_t is not None and inst.t_s <= self.resume_t + 1e-6:
+                # published by the process that died: into the history, not published again
+                self.queue.popleft()
+                with self._lock:
+                    self.tracker.absorb(inst)
+                self.counts["absorbed"] += 1
+                continue
             if not self._ready(inst):
                 due = self.tracker.due(inst.t_s)
                 if due is not None and due.result is None:
                     self.counts["held"] += 1
                 return
             self.queue.popleft()
-            with self._lock:
-                step = self.tracker.push(inst)
+            if self.resume_t is not None and not self._resumed_logged:
+                self._resumed_logged = True
+                self._log_resume(inst)
+            due = self.tracker.due(inst.t_s)
+            if due is not None and self.store is not None and due.result is not None and due.result.accepted:
+                # step 2 of the swap: the new version is live before any of its outputs is published
+                try:
+                    self.store.set_live(self.tracker.version + 1, due.job_id)
+                except SagtwinError as exc:
+                    self.diag.report("versions", c.ERROR, f"cannot make the new version live: {exc}")
+            try:
+                with self._lock:
+                    step = self.tracker.push(inst)
+            except Exception as exc:  # noqa: BLE001 - degrade, never die: the instant is acknowledged
+                self._publish_failed(inst, exc)
+                continue
+            if step.swapped is not None:
+                crash_point("swap_applied")
             self._publish_step(step)
+            if step.swapped is not None:
+                crash_point("swap_published")
+            c.checkpoint(t_s=step.t_s, next_job=self.tracker.next_job)
+
+    def _log_resume(self, inst: Instant) -> None:
+        gap = inst.t_s - float(self.resume_t or inst.t_s) - self.tracker.instant_s
+        text = (
+            f"resumed at instant {inst.t_s:.0f} s after absorbing {self.counts['absorbed']} instants of "
+            "the source's history"
+        )
+        if gap > 1e-3:
+            n = int(round(gap / self.tracker.instant_s))
+            text += (
+                f"; {n} instant(s) after the last published one ({self.resume_t:.0f} s) are lost: the "
+                "source's history does not reach back that far (sample_history)"
+            )
+            self.diag.report("resume", c.WARN, text)
+        else:
+            self.diag.report("resume", c.OK, text)
+        self.get_logger().info(text)
+
+    def _publish_failed(self, inst: Instant, exc: BaseException) -> None:
+        """Acknowledge an instant the tracker failed on: NaN errors and the reason."""
+        self.counts["errors"] += 1
+        self.counts["instants"] += 1
+        self.counts["refused"] += 1
+        self.refused_by["internal_error"] = self.refused_by.get("internal_error", 0) + 1
+        why = f"internal error: {c.one_line(exc)}"
+        self.diag.report("tracking", c.ERROR, f"instant {inst.t_s:.0f} s: {why}")
+        e = PredictionError(
+            horizon_step=1,
+            mode=self.error_mode,
+            bearing_pressure_pct=math.nan,
+            motor_power_pct=math.nan,
+            measured=cv_msg(inst.y, inst.t_s),
+            measured_mv=mv_msg(inst.u, inst.t_s),
+            model_version=self.tracker.version,
+            note=step_note(why, "internal_error", why),
+        )
+        self.last_t = inst.t_s
+        self.pub_err.publish(set_stamp(e, inst.t_s))
+        c.checkpoint(t_s=inst.t_s, next_job=self.tracker.next_job)
 
     def _publish_step(self, step: Any) -> None:
+        """Publish an instant's outputs: the retrain outcome that applies at it, the forecast, and
+        last the prediction error (the acknowledgement; the caller then checkpoints it)."""
         self.last_t = step.t_s
         self.counts["instants"] += 1
         if step.swapped is not None:
             self._publish_event(step.swapped, step.t_s)
+        inst = step.instant
+        if step.forecast is None:
+            self.counts["refused"] += 1
+            reason = step.forecast_reason or "model"
+            self.refused_by[reason] = self.refused_by.get(reason, 0) + 1
+            if (
+                reason != "warming_up"
+                or self.tracker.next_k > self.tracker.twin.warmup + self.tracker.base + 1
+            ):
+                self.diag.report(
+                    "forecast", c.WARN, f"no forecast at {step.t_s:.0f} s [{reason}]: {step.forecast_note}"
+                )
+        else:
+            fc = step.forecast
+            self.pub_fc.publish(
+                forecast_msg(
+                    step.t_s,
+                    self.tracker.instant_s,
+                    inst.y,
+                    inst.u,
+                    inst.sp,
+                    fc.y,
+                    fc.u,
+                    fc.sp,
+                    inst.lim,
+                    step.model_version,
+                    self.tracker.forecast_mode,
+                )
+            )
+            self.counts["forecasts"] += 1
         e = PredictionError(
             horizon_step=1,
             mode=self.error_mode,
             bearing_pressure_pct=float(step.error_pct[0]),
             motor_power_pct=float(step.error_pct[1]),
-            measured=cv_msg(step.instant.y, step.t_s),
-            measured_mv=mv_msg(step.instant.u, step.t_s),
+            measured=cv_msg(inst.y, step.t_s),
+            measured_mv=mv_msg(inst.u, step.t_s),
             model_version=step.model_version,
-            note=step.note,
+            note=step_note(step.note, step.forecast_reason, step.forecast_note),
         )
         self.pub_err.publish(set_stamp(e, step.t_s))
-        if step.forecast is None:
-            self.counts["refused"] += 1
-            if self.tracker.next_k > self.tracker.twin.warmup + self.tracker.base + 1:
-                self.diag.report(
-                    "forecast", c.WARN, f"forecast refused at {step.t_s:.0f} s: {step.forecast_note}"
-                )
-            return
-        fc = step.forecast
-        inst = step.instant
-        self.pub_fc.publish(
-            forecast_msg(
-                step.t_s,
-                self.tracker.instant_s,
-                inst.y,
-                inst.u,
-                inst.sp,
-                fc.y,
-                fc.u,
-                fc.sp,
-                inst.lim,
-                step.model_version,
-                self.tracker.forecast_mode,
-            )
-        )
-        self.counts["forecasts"] += 1
 
     def _publish_event(self, job: Any, t_s: float) -> None:
         res = job.result
@@ -383,20 +574,6 @@ class NarxPlantNode(Node):
         )
         if res.accepted:
             self._publish_info(f"retrained ({job.cv}: {job.reason})")
-            self._save_version()
-
-    def _save_version(self) -> None:
-        if not self.versions_dir:
-            return
-        import json
-        from pathlib import Path
-
-        import torch
-
-        d = Path(self.versions_dir) / f"v{self.tracker.version}"
-        d.mkdir(parents=True, exist_ok=True)
-        torch.save(self.tracker.narx.state_dict(), d / "narx.pt")
-        (d / "narx.json").write_text(json.dumps(self.tracker.narx.meta(), indent=1, default=float))
 
     def _publish_info(self, reason: str) -> None:
         tm = self.tm
@@ -420,7 +597,13 @@ class NarxPlantNode(Node):
                 "tracking",
                 c.STALE if stale else c.OK,
                 f"no sample for more than {self.stale_s:g} s" if stale else "tracking",
-                {**self.counts, "model_version": self.version, "queue": len(self.queue)},
+                {
+                    **self.counts,
+                    **{f"no forecast: {k}": v for k, v in sorted(self.refused_by.items())},
+                    "model_version": self.version,
+                    "queue": len(self.queue),
+                    "last_instant_s": "" if self.last_t is None else f"{self.last_t:.3f}",
+                },
             )
         else:
             self.diag.set("simulation", c.OK, "done" if self.finished else "running", {"steps": self.i})

@@ -9,17 +9,30 @@ shifted by the bag's span so that stamps keep increasing).
 
 Pacing: ``rate`` x real time, or 0 for as fast as the graph takes it: then at
 most ``max_in_flight`` instants are published ahead of the last prediction error seen on
-``prediction_error`` (flow control, so no queue overflows and nothing is lost).
+``prediction_error`` (flow control, so no queue overflows and nothing is lost). The flow control
+never waits forever: ``narx_plant`` is watched (:class:`~sagtwin_ros.nodes.common.PeerWatchdog`);
+silent for ``peer_timeout_s`` (dead, and not respawned in that time) the node stops waiting for
+its acknowledgements, says so on ``/diagnostics`` and goes on at the pace of the last minute of
+acknowledgements, and waits again once ``narx_plant`` is heard again (a respawned ``narx_plant``
+then makes up the instants the source's history still holds).
+
+The samples are published TRANSIENT_LOCAL with ``sample_history`` samples kept
+(:func:`~sagtwin_ros.nodes.common.sample_qos`): a respawned node rebuilds its history from them.
 
 The node starts publishing once the nodes named in ``wait_for`` are ready (they publish on
 ``/diagnostics`` once configured; plus ``settle_s``), and finishes (``finished``; exit status 0)
 after the last sample has been acknowledged or ``drain_timeout_s`` has passed.
+
+Respawn: the node tells the launcher the stamp of every sample it publishes (its checkpoint); a
+process respawned after a crash loads the same stream and resumes with the next sample, so that
+no sample is published twice or skipped.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -94,6 +107,19 @@ class ProcessNode(Node):
             "drain_timeout_s": c.declare(
                 self, "drain_timeout_s", 30.0, "wait for the last acknowledgement, s"
             ),
+            "peer_timeout_s": c.declare(
+                self,
+                "peer_timeout_s",
+                30.0,
+                "rate 0: narx_plant silent this long (wall s) -> stop waiting for its acknowledgements",
+            ),
+            "sample_history": c.declare(
+                self,
+                "sample_history",
+                c.SAMPLE_HISTORY,
+                "samples kept for a late joiner (a respawned node rebuilds its history from them)",
+                read_only=True,
+            ),
         }
         self.params = p
         if p["source"] == "bag":
@@ -124,26 +150,85 @@ class ProcessNode(Node):
         self._pass = 0
         st = self.stream
         self._shift_s = float(st.t_s[-1] - st.t_s[0]) + st.period_s if len(st) else 0.0
-        self.pub = self.create_publisher(ProcessSample, c.SAMPLE, c.QOS_STREAM)
+        self.pub = self.create_publisher(ProcessSample, c.SAMPLE, c.sample_qos(int(p["sample_history"])))
         self.pub_lim = self.create_publisher(Limits, c.LIMITS, c.QOS_LATCHED)
         self.pub_clock = self.create_publisher(Clock, c.CLOCK, c.QOS_CLOCK)
-        self.create_subscription(PredictionError, c.PREDICTION_ERROR, self._on_ack, c.QOS_STREAM)
+        # the acknowledgements: only the newest counts; latched, so a respawned process gets it
+        self.create_subscription(PredictionError, c.PREDICTION_ERROR, self._on_ack, c.QOS_LATCHED)
         self.diag = c.Diagnostics(self)
         self.i = 0
         self.acked_t = -math.inf
+        self._acks: deque[tuple[float, float]] = deque()  # (wall, acked stamp) over the last minute
+        self.flow_control = True
+        self._unacked_from: tuple[float, float] | None = None  # (wall, stamp) where flow control stopped
+        self.peers = c.PeerWatchdog(self, ["narx_plant"], float(p["peer_timeout_s"]), diag=self.diag)
+        self.resumed_at: float | None = None
+        resume = c.resume_point()
+        if "t_s" in resume:
+            self._resume(resume)
         self.finished = False
         self._started_wall: float | None = None
         self._created = time.monotonic()
         self._graph_ok_at: float | None = None
         self._done_at: float | None = None
         self._last_lim: np.ndarray | None = None
+        self._flow_t0: float | None = None  # stamp of the first sample this process publishes
         self.ready = c.GraphReady(self, p["wait_for"], p["start_timeout_s"])
         c.wall_timer(self, 0.002, self._tick)
         c.wall_timer(self, 1.0, self._diag_tick)
 
+    def _resume(self, resume: dict[str, Any]) -> None:
+        """A respawned process: go on after the last sample the dead one published."""
+        t_cp = float(resume["t_s"])
+        self._pass = int(resume.get("pass", 0) or 0)
+        t = self.stream.t_s + self._pass * self._shift_s
+        self.i = int(np.searchsorted(t, t_cp + 1e-6, side="left"))
+        self.resumed_at = t_cp
+        text = (
+            f"respawned: resuming after the sample of {t_cp:.1f} s (sample {self.i:,} of "
+            f"{len(self.stream):,}{f', pass {self._pass + 1}' if self._pass else ''})"
+        )
+        self.get_logger().warning(text)
+        self.diag.report("resume", c.WARN, text)
+
     # ---- acknowledgements (flow control at rate 0) ------------------------------------------
     def _on_ack(self, msg: PredictionError) -> None:
-        self.acked_t = max(self.acked_t, stamp_s(msg))
+        t = stamp_s(msg)
+        if t > self.acked_t:
+            self.acked_t = t
+            now = time.monotonic()
+            self._acks.append((now, t))
+            while self._acks and now - self._acks[0][0] > 60.0:
+                self._acks.popleft()
+        self.peers.heard("narx_plant")
+
+    def _check_peer(self) -> None:
+        """Rate 0: stop waiting for a silent narx_plant's acknowledgements; wait again once heard."""
+        alive = self.peers.alive("narx_plant")
+        if self.flow_control and not alive:
+            self.flow_control = False
+            t = float(self.stream.t_s[min(self.i, len(self.stream) - 1)]) + self._pass * self._shift_s
+            self._unacked_from = (time.monotonic(), t)
+            text = (
+                f"narx_plant silent for {self.peers.silent_for('narx_plant'):.0f} s: flow control off, "
+                f"publishing without its acknowledgements at {self._pace():,.0f} x real time (the last "
+                "minute's pace); the instants it misses are counted in the run's report"
+            )
+            self.get_logger().warning(text)
+            self.diag.report("flow_control", c.WARN, text)
+        elif alive and not self.flow_control:
+            self.flow_control = True
+            self._unacked_from = None
+            self.get_logger().info("narx_plant heard again: flow control on")
+            self.diag.report("flow_control", c.OK, "narx_plant heard again: flow control on")
+
+    def _pace(self) -> float:
+        """Plant seconds per wall second of the last minute's acknowledgements (100 if unknown)."""
+        if len(self._acks) >= 2:
+            (w0, t0), (w1, t1) = self._acks[0], self._acks[-1]
+            if w1 - w0 > 0.5 and t1 > t0:
+                return (t1 - t0) / (w1 - w0)
+        return 100.0
 
     # ---- start condition ---------------------------------------------------------------------
     def _graph_up(self) -> bool:
@@ -160,6 +245,7 @@ class ProcessNode(Node):
             self._last_lim = lim.copy()
         quality = 0 if s.quality is None else int(s.quality[i])
         self.pub.publish(sample_msg(t, v, bool(s.expert_online[i]), bool(s.mill_running[i]), quality))
+        c.checkpoint(t_s=t, i=i, **({"pass": self._pass} if self._pass else {}))
         clk = Clock()
         c.ns_to_stamp(c.seconds_to_ns(t), clk.clock)
         self.pub_clock.publish(clk)
@@ -193,18 +279,26 @@ class ProcessNode(Node):
             return
         rate = float(self.params["rate"])
         budget = 200
+        if self._flow_t0 is None and self.i < n:
+            self._flow_t0 = float(s.t_s[self.i]) + self._pass * self._shift_s
+        if rate <= 0:
+            self._check_peer()
         while self.i < n and budget > 0:
             t = float(s.t_s[self.i]) + self._pass * self._shift_s
             if rate > 0:
-                due = self._started_wall + (t - float(s.t_s[0])) / rate
+                due = self._started_wall + (t - self._flow_t0) / rate
                 if now < due:
+                    break
+            elif not self.flow_control and self._unacked_from is not None:
+                w0, t0 = self._unacked_from
+                if t > t0 + self._pace() * (now - w0):
                     break
             else:
                 ahead = self.params["max_in_flight"] * 30.0
                 if math.isfinite(self.acked_t):
                     if t > self.acked_t + ahead:
                         break
-                elif t > float(s.t_s[0]) + ahead:
+                elif t > self._flow_t0 + ahead:
                     break
             self._publish(self.i)
             self.i += 1
@@ -218,7 +312,13 @@ class ProcessNode(Node):
             "finished"
             if self.finished
             else ("publishing" if self._started_wall else "waiting for the graph"),
-            {"published": self.i, "samples": n, "source": self.stream.description},
+            {
+                "published": self.i,
+                "samples": n,
+                "source": self.stream.description,
+                "acknowledged_s": f"{self.acked_t:.3f}" if math.isfinite(self.acked_t) else "",
+                "flow_control": "on" if self.flow_control else "off (narx_plant silent)",
+            },
         )
         self.diag.publish()
         c.report_progress(

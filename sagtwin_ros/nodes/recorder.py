@@ -23,6 +23,18 @@ Diagnostics: ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics`` every 1 s, 
 in the file, i.e. safe from a crash), ``topics``, then one value per recorded topic (key: the
 topic name, value: its message count).
 
+Respawn: after every chunk written the node tells the launcher its checkpoint: the ``.active``
+file and, per topic, the publish time of the newest message already in the file (what a crash
+would keep). A recorder respawned after a crash (SIGKILL: the open chunk is lost) recovers the
+dead process's ``.active`` file into its finished bag (:func:`sagtwin_ros.bag.recover.recover`, in
+the background; the ``.active`` input is kept, as always) and records into a new part beside it,
+``<bag stem>_part<N>.mcap``. The streams of the graph are TRANSIENT_LOCAL (the publishers keep
+their last messages), so the new part gets again what the lost chunk and the time the recorder was
+down held; it skips the messages the recovered part already has (publish time not after the
+checkpoint's for that topic). Nothing the recorder had acknowledged (in the file) is lost, and
+of the streams nothing published while it was down either, as long as the publishers' history
+covers it; the VOLATILE topics (``/diagnostics``, ``/clock``) of that time are lost.
+
 Run: ``python -m sagtwin_ros.nodes.recorder --ros-args -p output_dir:=bags -p mode:=run``.
 """
 
@@ -130,9 +142,23 @@ class RecorderNode(Node):
         name = p["bag_name"] or default_bag_name(p["mode"], utc_now())
         if not name.endswith(".mcap"):
             name += ".mcap"
+        info = lifeline.start_info()
+        self._resume = info["checkpoint"] if isinstance(info["checkpoint"].get("in_file"), dict) else {}
+        self._skip_until: dict[str, int] = {}
+        self.skipped = 0
+        """Messages not recorded again: the recovered part of a dead recorder has them."""
+        out_dir = Path(p["output_dir"])
+        if self._resume:
+            first = Path(str(self._resume.get("final") or out_dir / name))
+            stem = first.name[: -len(".mcap")] if first.name.endswith(".mcap") else first.name
+            stem = re.sub(r"_part\d+$", "", stem)
+            name = f"{stem}_part{info['start']}.mcap"
+            out_dir = first.parent
+            self._skip_until = {str(k): int(v) for k, v in self._resume["in_file"].items()}
         self._lock = threading.Lock()
+        self._notified = -1
         self._writer = BagWriter(
-            Path(p["output_dir"]) / name,
+            out_dir / name,
             chunk_size=p["chunk_size_kib"] * 1024,
             chunk_interval_s=p["chunk_interval_s"],
             custom_data={
@@ -150,11 +176,52 @@ class RecorderNode(Node):
             f"recording to {self._writer.path} "
             f"(written as {self._writer.active_path.name} until the recorder stops)"
         )
+        self._recovery: threading.Thread | None = None
+        self.recovered: dict[str, Any] | None = None
+        if self._resume:
+            self._start_recovery(Path(str(self._resume.get("active", ""))))
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._discovery_timer = self.create_timer(p["discovery_period_s"], self._discover, clock=steady)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._on_diag_timer, clock=steady)
         self._discover()
+
+    def _start_recovery(self, active: Path) -> None:
+        """Recover the dead recorder's unfinished file in the background (see the module docstring)."""
+        from sagtwin_ros.bag.recover import recover
+        from sagtwin_ros.bag.writer import active_in_use
+
+        text = f"respawned: recording into {self._writer.path.name}"
+        if not active.name or not active.is_file():
+            self.get_logger().warning(f"{text} (the previous part {active} is not there to recover)")
+            return
+        if active_in_use(active):
+            self.get_logger().warning(f"{text}; {active} is still being written by another process")
+            return
+
+        def run() -> None:
+            try:
+                self.recovered = recover(active)
+                self._log_info(f"recovered the previous part: {self.recovered['text']}")
+            except (OSError, SagtwinError) as exc:
+                self.recovered = {"error": str(exc)}
+                self._log_error(f"cannot recover the previous part {active}: {exc}")
+
+        self.get_logger().warning(f"{text}; recovering the previous part {active}")
+        self._recovery = threading.Thread(target=run, name="recover-part", daemon=True)
+        self._recovery.start()
+
+    def _checkpoint(self) -> None:
+        """After a chunk reached the file: tell the launcher what is safe (call with the lock)."""
+        w = self._writer
+        if w.messages_in_file == self._notified or w.closed:
+            return
+        self._notified = w.messages_in_file
+        lifeline.checkpoint(
+            active=str(w.active_path.resolve()),
+            final=str(w.path.resolve()),
+            in_file=dict(w.published_in_file),
+        )
 
     def _declare_parameters(self) -> dict[str, Any]:
         """Declare the (read-only) parameters and return their checked values.
@@ -169,7 +236,12 @@ class RecorderNode(Node):
             ("include_regex", "", "record topics matching this Python regex (re.search); empty: all"),
             ("exclude_regex", DEFAULT_EXCLUDE, "do not record topics matching this Python regex (re.search)"),
             ("discovery_period_s", 0.2, "period of the topic discovery, s (> 0)"),
-            ("queue_depth", 1000, "subscription queue depth (keep last), messages (>= 1)"),
+            (
+                "queue_depth",
+                4000,
+                "subscription queue depth (keep last), messages (>= 1; at least the publishers' "
+                "history, so that a respawned recorder gets all they keep)",
+            ),
             (
                 "chunk_size_kib",
                 256,
@@ -235,6 +307,8 @@ class RecorderNode(Node):
                 return None
         counts = self._writer.counts()
         self._log_info(f"bag finished: {path} ({sum(counts.values())} messages on {len(counts)} topics)")
+        if self._recovery is not None:
+            self._recovery.join(timeout=600.0)  # the previous part must be finished before we exit
         return path
 
     def destroy_node(self) -> None:
@@ -340,14 +414,21 @@ class RecorderNode(Node):
         lock = self._lock
         now_ns = time.time_ns
 
+        skip_until = self._skip_until.get(topic)
+
         def record(data: bytes, info: dict) -> bool:
             received = info.get("received_timestamp") or now_ns()
             published = info.get("source_timestamp") or received
             with lock:
                 if self._closed or self._error:
                     return False
+                if skip_until is not None and published <= skip_until:
+                    self.skipped += 1  # in the recovered part already
+                    return True
                 try:
                     write(channel_id, received, data, published)
+                    if self._writer.messages_in_file != self._notified:
+                        self._checkpoint()
                 except (OSError, SagtwinError) as exc:
                     self._error = str(exc)
                     self._log_error(
@@ -379,6 +460,7 @@ class RecorderNode(Node):
             if not self._closed and not self._error:
                 try:
                     self._writer.flush_if_due()
+                    self._checkpoint()
                 except (OSError, SagtwinError) as exc:
                     self._error = str(exc)
                     self._log_error(f"recording stopped: {exc}")
@@ -390,6 +472,12 @@ class RecorderNode(Node):
                 "messages_in_file": str(w.messages_in_file),
                 "topics": str(len(self._subs)),
             }
+            if self._resume:
+                values["skipped_already_recorded"] = str(self.skipped)
+                rec = self.recovered
+                values["previous_part"] = (
+                    "recovering" if rec is None else rec.get("output", f"not recovered: {rec.get('error')}")
+                )
             values.update((topic, str(n)) for topic, n in w.counts().items())
         status = DiagnosticStatus(
             level=DiagnosticStatus.ERROR if self._error else DiagnosticStatus.OK,

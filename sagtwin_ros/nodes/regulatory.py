@@ -3,9 +3,12 @@
 Simulation mode (:class:`~sagtwin_ros.closed_loop.RegulatoryHop`): subscribes ``setpoints`` and
 publishes the MVs of the same instant on ``mv``; state and bias from Eq. 6 at the start instant.
 
-Tracking mode: at every measured instant (``process/sample``) it re-estimates the state and the
-bias over the last N_E instants (Eq. 6) and publishes the MVs it predicts for the instant from the
-measured setpoints on ``mv``; the error against the measured MVs is on ``/diagnostics``.
+Tracking mode (:class:`~sagtwin_ros.tracking.RegulatoryTracker`): at every measured instant
+(``process/sample``) it re-estimates the state and the bias over the last N_E instants (Eq. 6)
+and publishes the MVs it predicts for the instant from the measured setpoints on ``mv``; the error
+against the measured MVs is on ``/diagnostics``. A thin window (after a stop, an outage) means
+"warming up", not an error. A respawned process rebuilds its window from the samples the source
+keeps and publishes the MVs after the last ones the dead process published (its checkpoint).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.inputs import SampleInput
 from sagtwin_ros.nodes.messages import mv_msg, sp_array, stamp_s
-from sagtwin_ros.tracking import RecentInstants
+from sagtwin_ros.tracking import RegulatoryTracker
 
 
 class RegulatoryNode(Node):
@@ -53,11 +56,20 @@ class RegulatoryNode(Node):
                 self.get_logger().warning(f"no regulatory model for this mill: {self.idle_reason}; idle")
             # Eq. 6 window: the N_E instants before the current one, plus the current one
             dt = model_instant_s(tm)
-            self.recent = RecentInstants(int(tm.metadata["twin"]["n_e"]) + 1, dt)
-            self.err: list[np.ndarray] = []
-            self.input = SampleInput(
-                self, self.diag, lambda insts: [self._instant(i) for i in insts], instant_s=dt
+            self.tracker = (
+                RegulatoryTracker(self.model, int(tm.metadata["twin"]["n_e"]), dt)
+                if self.model is not None
+                else None
             )
+            self.counts = {"published": 0, "absorbed": 0, "warming_up": 0}
+            resume = c.resume_point()
+            self.resume_t: float | None = float(resume["t_s"]) if "t_s" in resume else None
+            if self.resume_t is not None:
+                text = f"respawned: resuming after the MVs of {self.resume_t:.0f} s"
+                self.get_logger().warning(text)
+                self.diag.report("resume", c.WARN, text)
+            step = c.guarded(self, self.diag, "regulatory_model", self._instant)
+            self.input = SampleInput(self, self.diag, lambda insts: [step(i) for i in insts], instant_s=dt)
         else:
             raise SagtwinError(f"mode must be tracking or simulation, got {self.mode!r}")
         c.wall_timer(self, 1.0, self._diag_tick)
@@ -85,24 +97,21 @@ class RegulatoryNode(Node):
 
     # ---- tracking --------------------------------------------------------------------------------
     def _instant(self, inst: Any) -> None:
-        if self.model is None:
+        if self.tracker is None:
             return
-        w = self.recent.push(inst)
-        past_sp, past_u = w[:-1, 5:8], w[:-1, 2:5]
-        if not (np.isfinite(past_sp).all() and np.isfinite(past_u).all() and np.isfinite(inst.sp).all()):
+        u = self.tracker.step(inst)
+        if u is None:
+            if self.tracker.note.startswith("warming up"):
+                self.counts["warming_up"] += 1
+                self._warming = f"warming up at {inst.t_s:.0f} s: {self.tracker.note}"
             return
-        try:
-            st = self.model.estimate(past_sp, past_u)
-        except SagtwinError as exc:  # a thin window after a stop: no prediction for this instant
-            self.diag.report("regulatory_model", c.OK, f"warming up at {inst.t_s:.0f} s: {exc}")
+        self._warming = ""
+        if self.resume_t is not None and inst.t_s <= self.resume_t + 1e-6:
+            self.counts["absorbed"] += 1  # published by the process that died
             return
-        _, u = self.model.step(
-            np.asarray(st.x, dtype=float)[None, :], np.asarray(st.e, dtype=float)[None, :], inst.sp[None, :]
-        )
-        u = np.asarray(u)[0]
-        if np.isfinite(inst.u).all():
-            self.err.append(100.0 * (u - inst.u) / inst.u)
         self.pub.publish(mv_msg(u, inst.t_s))
+        self.counts["published"] += 1
+        c.checkpoint(t_s=inst.t_s)
 
     def _diag_tick(self) -> None:
         if self.mode == "tracking" and self.model is None:
@@ -110,14 +119,16 @@ class RegulatoryNode(Node):
                 "regulatory_model", c.OK, f"idle: no regulatory model for this mill ({self.idle_reason})"
             )
         elif self.mode == "tracking":
-            e = np.array(self.err[-2880:]) if self.err else np.full((1, 3), np.nan)
+            err = self.tracker.err if self.tracker is not None else []
+            e = np.array(err) if err else np.full((1, 3), np.nan)
             self.diag.set(
                 "regulatory_model",
                 c.OK,
-                "predicting MVs",
+                getattr(self, "_warming", "") or "predicting MVs",
                 {
-                    "instants": len(self.err),
+                    "instants": len(err),
                     "rmse_pct[feed,solids,speed]": np.round(np.sqrt((e**2).mean(axis=0)), 4),
+                    **self.counts,
                 },
             )
         else:
