@@ -1,11 +1,16 @@
 """The report of a graph run, read back from its bag (ROS-free: decoded with rosbags).
 
-From a tracking-mode bag: the closed-loop forecast errors per horizon step (forecast of instant
-``k`` for ``k + i`` against the instant later measured), the one-step prediction errors, the
-detector's counters against M_D, the retrain events, the nodes the launcher respawned (from their
-start status on ``/diagnostics``) and the message count of every topic. Plots:
-errors and detector indicator over time (like the paper's Fig. 3) and the forecast error
-intervals per horizon step. Units: errors in percent of the measured value, times in s.
+From a tracking-mode bag (or the parts a respawned recorder wrote): the closed-loop forecast errors
+per horizon step (forecast of instant ``k`` for ``k + i`` against the instant later measured), the
+one-step prediction errors, the detector's counters against M_D, the retrain events, the nodes the
+launcher respawned (from their start status on ``/diagnostics``), the message count of every topic
+and the account of every measured instant (:func:`instant_account`): the instants without a
+forecast and why (the categories of :data:`sagtwin_ros.tracking.NO_FORECAST`, from the note of
+each instant's prediction error; ``lost`` when an instant has no output at all), whether the
+forecasts resumed after each stretch without one, and per node the instants it has no output for
+and the ones it published twice. Plots: errors and detector indicator over time (like the paper's
+Fig. 3) and the forecast error intervals per horizon step. Units: errors in percent of the
+measured value, times in s.
 """
 
 from __future__ import annotations
@@ -18,29 +23,37 @@ import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.files import write_json_atomic
-from sagtwin_ros.tracking import CV_NAMES
+from sagtwin_ros.tracking import CV_NAMES, NO_FORECAST, note_forecast_reason
 from sagtwin_ros.twin.evaluate import error_stats
 
 _CV_FIELDS = ("bearing_pressure_kpa", "motor_power_kw")
 
 
-def _reader(path: Path) -> Any:
+def _reader(paths: list[Path]) -> Any:
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
-    return AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY))
+    return AnyReader(paths, default_typestore=get_typestore(Stores.ROS2_JAZZY))
+
+
+def _paths(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> list[Path]:
+    return [Path(p) for p in path] if isinstance(path, list | tuple) else [Path(path)]
 
 
 def _t(msg: Any) -> float:
     return float(msg.header.stamp.sec) + float(msg.header.stamp.nanosec) * 1e-9
 
 
-def read_bag(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Decode the twin's topics of a bag into arrays (any namespace)."""
-    p = Path(path)
-    if not p.exists():
-        raise SagtwinError(f"no such bag: {p}")
+def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dict[str, Any]:
+    """Decode the twin's topics of a bag (or of the parts of one run, merged) into arrays (any
+    namespace)."""
+    ps = _paths(path)
+    for p in ps:
+        if not p.exists():
+            raise SagtwinError(f"no such bag: {p}")
+    p = ps[0]
     errs: list[tuple[float, float, float, int]] = []
+    notes: list[str] = []
     meas: dict[float, tuple[float, float]] = {}
     status: dict[str, list[tuple[float, int, int]]] = {cv: [] for cv in CV_NAMES}
     events: list[dict[str, Any]] = []
@@ -48,8 +61,10 @@ def read_bag(path: str | os.PathLike[str]) -> dict[str, Any]:
     counts: dict[str, int] = {}
     samples: list[float] = []
     starts: dict[str, int] = {}
+    stamps: dict[str, list[float]] = {"mv": [], "setpoints": []}
+    step_s: list[float] = []
     try:
-        with _reader(p) as reader:
+        with _reader(ps) as reader:
             for conn in reader.connections:
                 counts[conn.topic] = counts.get(conn.topic, 0) + conn.msgcount
             for conn, _, raw in reader.messages():
@@ -58,7 +73,10 @@ def read_bag(path: str | os.PathLike[str]) -> dict[str, Any]:
                     m = reader.deserialize(raw, conn.msgtype)
                     t = _t(m)
                     errs.append((t, m.bearing_pressure_pct, m.motor_power_pct, int(m.model_version)))
+                    notes.append(str(m.note))
                     meas[round(t, 3)] = (m.measured.bearing_pressure_kpa, m.measured.motor_power_kw)
+                elif topic.endswith("/mv") or topic.endswith("/setpoints"):
+                    stamps[topic.rsplit("/", 1)[1]].append(_t(reader.deserialize(raw, conn.msgtype)))
                 elif topic.endswith("/detector/status"):
                     m = reader.deserialize(raw, conn.msgtype)
                     if m.cv in status:
@@ -95,25 +113,44 @@ def read_bag(path: str | os.PathLike[str]) -> dict[str, Any]:
                     m = reader.deserialize(raw, conn.msgtype)
                     y = np.array([[c.bearing_pressure_kpa, c.motor_power_kw] for c in m.cv[1:]], dtype=float)
                     forecasts.append((_t(m), y))
+                    if len(step_s) < 10:
+                        step_s.append(float(m.step_s))
     except SagtwinError:
         raise
     except Exception as exc:  # noqa: BLE001 - rosbags raises many types for a bad file
         raise SagtwinError(f"{p}: cannot read the bag ({exc}); try 'sagtwin bag recover {p}'") from None
     e = np.array(errs, dtype=float).reshape(-1, 4)
+    order = np.argsort(e[:, 0], kind="stable")  # the parts of a respawned recorder interleave
     return {
-        "errors": e,
+        "errors": e[order],
+        "notes": [notes[i] for i in order],
         "measured": meas,
         "status": status,
         "events": events,
-        "forecasts": forecasts,
+        "forecasts": sorted(forecasts, key=lambda f: f[0]),
         "counts": counts,
-        "sample_t": np.array(samples),
+        "sample_t": np.sort(np.array(samples)),
         "node_starts": starts,
+        "stamps": {k: np.sort(np.array(v)) for k, v in stamps.items()},
+        "instant_s": _instant_period(step_s, e[order, 0]),
+        "bags": [str(q) for q in ps],
     }
 
 
+def _instant_period(step_s: list[float], t: np.ndarray) -> float:
+    """The instant period of the run, s: the forecasts' ``step_s``, else the spacing of the errors."""
+    good = [v for v in step_s if np.isfinite(v) and v > 0]
+    if good:
+        return float(np.median(good))
+    d = np.diff(t)
+    d = d[d > 0]
+    return float(np.median(d)) if d.size else 30.0
+
+
 def forecast_errors(
-    forecasts: list[tuple[float, np.ndarray]], measured: dict[float, tuple[float, float]]
+    forecasts: list[tuple[float, np.ndarray]],
+    measured: dict[float, tuple[float, float]],
+    instant_s: float = 30.0,
 ) -> np.ndarray:
     """(K, N, 2) percent errors of each forecast against the instants measured later (NaN if none)."""
     if not forecasts:
@@ -122,14 +159,115 @@ def forecast_errors(
     out = np.full((len(forecasts), n, 2), np.nan)
     for i, (t, y) in enumerate(forecasts):
         for h in range(len(y)):
-            m = measured.get(round(t + 30.0 * (h + 1), 3))
+            m = measured.get(round(t + instant_s * (h + 1), 3))
             if m is not None and all(np.isfinite(m)):
                 out[i, h] = 100.0 * (y[h] - np.array(m)) / np.array(m)
     return out
 
 
+def _keys(t: np.ndarray) -> np.ndarray:
+    return np.round(np.asarray(t, dtype=float), 3)
+
+
+def _runs(keys: np.ndarray, instant_s: float) -> list[tuple[float, float, int]]:
+    """Runs of consecutive instants ``(first, last, count)`` in sorted instant keys."""
+    out: list[tuple[float, float, int]] = []
+    for k in keys:
+        if out and abs(k - out[-1][1] - instant_s) < 1e-3:
+            out[-1] = (out[-1][0], float(k), out[-1][2] + 1)
+        else:
+            out.append((float(k), float(k), 1))
+    return out
+
+
+def instant_account(d: dict[str, Any]) -> dict[str, Any]:
+    """Every measured instant of a run accounted for (from :func:`read_bag`'s output).
+
+    The measured instants are the windows of the ``process/sample`` stamps (``instant_s``). Returns
+    ``measured`` (their number); ``no_forecast`` (instants without a Forecast per
+    :data:`~sagtwin_ros.tracking.NO_FORECAST` category: the category narx_plant gave in the
+    instant's PredictionError note, ``lost`` for an instant without a PredictionError at all);
+    ``stretches`` (each run of instants without a forecast: ``start_s``/``end_s`` relative to the
+    first instant, ``instants``, ``causes`` (category -> instants) and ``resumed``: a forecast came
+    after it); ``resumed_after_every_stretch`` (every stretch but one that runs to the end of the
+    data was followed by a forecast); ``lost`` (per output: ``prediction_error`` instants measured
+    without an error, ``detector/status`` errors without both statuses, each with ``count`` and
+    the ``runs`` ``[first_s, last_s, n]``); ``duplicates`` (per topic, stamps published twice).
+    """
+    dt = float(d.get("instant_s") or 30.0)
+    samples = np.asarray(d["sample_t"], dtype=float)
+    measured = np.unique(_keys(np.floor(samples / dt + 1e-9) * dt)) if samples.size else np.empty(0)
+    e = d["errors"]
+    err_keys = _keys(e[:, 0])
+    notes = dict(zip(err_keys.tolist(), d.get("notes") or [""] * len(err_keys), strict=False))
+    fc_keys = set(_keys(np.array([t for t, _ in d["forecasts"]], dtype=float)).tolist())
+    t0 = float(measured[0]) if measured.size else 0.0
+    no_fc: dict[str, int] = {}
+    missing: list[tuple[float, str]] = []
+    for k in measured.tolist():
+        if k in fc_keys:
+            continue
+        cause = "lost" if k not in notes else (note_forecast_reason(notes[k]) or "model")
+        no_fc[cause] = no_fc.get(cause, 0) + 1
+        missing.append((k, cause))
+    stretches = []
+    last_fc = max(fc_keys) if fc_keys else -np.inf
+    for first, last, n in _runs(np.array([k for k, _ in missing]), dt):
+        causes: dict[str, int] = {}
+        for k, cause in missing:
+            if first <= k <= last:
+                causes[cause] = causes.get(cause, 0) + 1
+        stretches.append(
+            {
+                "start_s": first - t0,
+                "end_s": last - t0,
+                "instants": n,
+                "causes": causes,
+                "resumed": bool(last_fc > last),
+            }
+        )
+    end = float(measured[-1]) if measured.size else 0.0
+    lost: dict[str, dict[str, Any]] = {}
+    err_set = set(err_keys.tolist())
+    lost_err = np.array([k for k in measured.tolist() if k not in err_set])
+    lost["prediction_error"] = {"count": int(lost_err.size), "runs": _runs(lost_err - t0, dt)}
+    st_counts: dict[float, int] = {}
+    for cv in CV_NAMES:
+        for t, _, _ in d["status"][cv]:
+            k = round(float(t), 3)
+            st_counts[k] = st_counts.get(k, 0) + 1
+    if any(st_counts.values()):
+        lost_st = np.array(sorted(k for k in err_set if st_counts.get(k, 0) < len(CV_NAMES)))
+        lost["detector/status"] = {"count": int(lost_st.size), "runs": _runs(lost_st - t0, dt)}
+    dups: dict[str, int] = {}
+    for name, keys in (
+        ("prediction_error", err_keys),
+        ("forecast", _keys(np.array([t for t, _ in d["forecasts"]], dtype=float))),
+        ("process/sample", _keys(samples)),
+        *((k, _keys(v)) for k, v in d.get("stamps", {}).items()),
+    ):
+        n = int(len(keys) - len(np.unique(keys)))
+        if n:
+            dups[name] = n
+    dup_st = sum(max(0, n - len(CV_NAMES)) for n in st_counts.values())
+    if dup_st:
+        dups["detector/status"] = dup_st
+    return {
+        "instant_s": dt,
+        "measured": int(measured.size),
+        "with_forecast": int(measured.size - len(missing)),
+        "no_forecast": dict(sorted(no_fc.items(), key=lambda kv: -kv[1])),
+        "stretches": stretches,
+        "resumed_after_every_stretch": all(
+            s["resumed"] for s in stretches if s["end_s"] + t0 < end - 1e-3 or s is not stretches[-1]
+        ),
+        "lost": lost,
+        "duplicates": dups,
+    }
+
+
 def graph_report(
-    bag: str | os.PathLike[str],
+    bag: str | os.PathLike[str] | list[str | os.PathLike[str]],
     onset_s: float | None = None,
     json_out: str | os.PathLike[str] | None = None,
     plots: str | os.PathLike[str] | None = None,
@@ -137,10 +275,11 @@ def graph_report(
     """Report of a tracking-mode bag (see the module docstring); ``onset_s`` epoch s or None."""
     d = read_bag(bag)
     e = d["errors"]
-    fe = forecast_errors(d["forecasts"], d["measured"])
+    fe = forecast_errors(d["forecasts"], d["measured"], d["instant_s"])
     t0 = float(e[0, 0]) if len(e) else 0.0
     rep: dict[str, Any] = {
-        "bag": str(bag),
+        "bag": str(bag) if not isinstance(bag, list | tuple) else ", ".join(str(b) for b in bag),
+        "bags": d["bags"],
         "topics": dict(sorted(d["counts"].items())),
         "instants": int(len(e)),
         "forecasts": int(len(d["forecasts"])),
@@ -155,6 +294,7 @@ def graph_report(
         "max_m": {cv: max((s[1] for s in d["status"][cv]), default=0) for cv in CV_NAMES},
         "m_d": {cv: (d["status"][cv][-1][2] if d["status"][cv] else None) for cv in CV_NAMES},
         "respawns": {node: n - 1 for node, n in sorted(d["node_starts"].items()) if n > 1},
+        "account": instant_account(d),
     }
     acc = [ev for ev in rep["retrain_events"] if ev["accepted"]]
     if acc and len(e):
@@ -203,10 +343,41 @@ def report_text(rep: dict[str, Any]) -> str:
                 f"  {cv} one-step error before -> after the first retrain: mean {b['mean']:+.3f} -> "
                 f"{a['mean']:+.3f} %, std {b['std']:.3f} -> {a['std']:.3f} %"
             )
+    lines += account_text(rep.get("account"))
     if rep.get("respawns"):
         lines.append("  respawned: " + ", ".join(f"{k} {v}x" for k, v in rep["respawns"].items()))
     lines.append("  topics: " + ", ".join(f"{k} {v}" for k, v in rep["topics"].items()))
     return "\n".join(lines)
+
+
+def account_text(acc: dict[str, Any] | None) -> list[str]:
+    """The console lines of :func:`instant_account`."""
+    if not acc or not acc.get("measured"):
+        return []
+    n, ok = acc["measured"], acc["with_forecast"]
+    miss = n - ok
+    lines = [
+        f"  instants measured {n:,}: {ok:,} with a forecast, {miss:,} without ({100.0 * miss / n:.1f} %)"
+        + (
+            ": " + ", ".join(f"{NO_FORECAST.get(k, (k,))[0]} {v:,}" for k, v in acc["no_forecast"].items())
+            if acc["no_forecast"]
+            else ""
+        )
+    ]
+    st = acc["stretches"]
+    if st:
+        resumed = sum(1 for s in st if s["resumed"])
+        lines.append(
+            f"  {len(st)} stretch(es) without a forecast, the longest {max(s['instants'] for s in st):,} "
+            f"instants; forecasts resumed after {resumed} of them"
+            + ("" if acc["resumed_after_every_stretch"] else " (NOT after every one that ended)")
+        )
+    for what, v in acc["lost"].items():
+        if v["count"]:
+            lines.append(f"  lost: {v['count']:,} instant(s) without {what} (in {len(v['runs'])} run(s))")
+    if acc["duplicates"]:
+        lines.append("  published twice: " + ", ".join(f"{k} {v:,}" for k, v in acc["duplicates"].items()))
+    return lines
 
 
 def _plots(d: dict[str, Any], fe: np.ndarray, rep: dict[str, Any], out: Path) -> list[str]:

@@ -88,14 +88,16 @@ def run_graph_tracking(
         "bag_dir": str(bag_dir.resolve()),
     }
     sink = None if progress else io.StringIO()
-    code, wall, bag, notes = launch_recorded(args, log_dir=report_dir / "logs", out=sink)
+    code, wall, parts, notes = launch_recorded(args, log_dir=report_dir / "logs", out=sink)
+    bag = parts[0] if len(parts) == 1 else parts
     if code != 0:
         raise SagtwinError(f"the graph run failed (exit status {code}); node logs in {report_dir / 'logs'}")
     rep = graph_report(bag, onset, report_dir / "graph_report.json", report_dir)
     rep["wall_s"] = round(wall, 1)
     rep["instants_per_s"] = round(rep["instants"] / wall, 1) if wall > 0 else None
     warnings = "".join(f"\n  warning: {n}" for n in notes)
-    rep["text"] += f"{warnings}\n  bag {bag}; {wall:.1f} s wall incl. start-up, plots in {report_dir}/"
+    where = ", ".join(str(p) for p in parts)
+    rep["text"] += f"{warnings}\n  bag {where}; {wall:.1f} s wall incl. start-up, plots in {report_dir}/"
     return rep
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -76,11 +77,13 @@ def launch_recorded(
     launch_file: str | os.PathLike[str] | None = None,
     log_dir: str | os.PathLike[str] | None = None,
     out: Any = None,
-) -> tuple[int, float, Path, list[str]]:
+) -> tuple[int, float, list[Path], list[str]]:
     """Run the graph with the launch arguments ``args`` (``bag_dir`` among them) and return its exit
-    status, the wall time (s), the bag its recorder wrote and notes. An unfinished recording (the
-    recorder did not get to close it) is recovered; no recording at all is an error. (The bags of
-    earlier runs that the launch recovers before it starts are not this run's.)"""
+    status, the wall time (s), the bag(s) its recorder wrote (in order: a respawned recorder writes
+    its run in parts, ``<bag>_part<N>.mcap``, the first recovered) and notes. An unfinished
+    recording (the recorder did not get to close it) is recovered; no recording at all is an error.
+    (The bags of earlier runs that the launch recovers before it starts are not this run's.)"""
+    from sagtwin_ros.bag.recover import recover
     from sagtwin_ros.launcher import run_launch
 
     out_dir = Path(args["bag_dir"])
@@ -90,18 +93,33 @@ def launch_recorded(
     wall = time.monotonic() - t0
     new = sorted(_bags(out_dir) - before)
     earlier = {p.name for p in before if p.name.endswith(".active")}
-    finished = [p for p in new if p.suffix == ".mcap" and p.name + ".active" not in earlier]
+    finished = {p for p in new if p.suffix == ".mcap" and p.name + ".active" not in earlier}
     notes: list[str] = []
-    if not finished:
-        active = [p for p in new if p.name.endswith(".active")]
-        if not active:
-            raise SagtwinError(f"the graph run (launch exit status {status}) recorded no bag in {out_dir}")
-        from sagtwin_ros.bag.recover import recover
-
-        rec = recover(active[-1])
+    for active in (p for p in new if p.name.endswith(".active")):
+        twin = active.with_name(active.name[: -len(".active")])
+        if twin in finished:
+            continue  # a part that a respawned recorder recovered
+        rec = recover(active)
         notes.append(f"the recorder did not finish its bag: {rec['text']}")
-        finished = [Path(rec["output"])]
-    return status, wall, finished[-1], notes
+        finished.add(Path(rec["output"]))
+    if not finished:
+        raise SagtwinError(f"the graph run (launch exit status {status}) recorded no bag in {out_dir}")
+    parts = sorted(finished, key=lambda p: (_part_stem(p), _part_number(p)))
+    if len(parts) > 1:
+        notes.append(
+            f"the recorder was respawned: the run is in {len(parts)} bags "
+            f"({', '.join(p.name for p in parts)})"
+        )
+    return status, wall, parts, notes
+
+
+def _part_stem(p: Path) -> str:
+    return re.sub(r"_part\d+$", "", p.name[: -len(".mcap")])
+
+
+def _part_number(p: Path) -> int:
+    m = re.search(r"_part(\d+)\.mcap$", p.name)
+    return int(m.group(1)) if m else 1
 
 
 def run_replay(
@@ -186,7 +204,8 @@ def run_replay(
         bag_dir=bag_dir,
     )
     args.update(extra_args or {})
-    status, wall, recorded, launch_notes = launch_recorded(args, launch_file=launch_file, log_dir=log_dir)
+    status, wall, parts, launch_notes = launch_recorded(args, launch_file=launch_file, log_dir=log_dir)
+    recorded = parts[0] if len(parts) == 1 else parts
     notes += launch_notes
     report_dir = Path(report) if report is not None else None
     if report_dir is not None:
@@ -201,8 +220,9 @@ def run_replay(
     span_s = float(stream.t_s[-1] - stream.t_s[0]) + stream.period_s
     if loop:  # several passes: the plant time is what was tracked
         span_s = max(span_s, 30.0 * float(rep["instants"]))
+    where = ", ".join(str(p) for p in parts)
     lines = [
-        f"replayed {bag} -> {recorded} (launch exit status {status}, {wall:.1f} s wall, "
+        f"replayed {bag} -> {where} (launch exit status {status}, {wall:.1f} s wall, "
         f"{span_s / 3600.0:.2f} h of plant time: {span_s / max(wall, 1e-9):,.0f}x real time "
         "including the graph's start-up)",
         *(f"  warning: {n}" for n in notes),
@@ -213,7 +233,8 @@ def run_replay(
         lines.append(where + (f", plots in {report_dir}" if plots else ""))
     return {
         "bag": str(bag),
-        "recorded_bag": str(recorded),
+        "recorded_bag": str(parts[0]),
+        "recorded_bags": [str(p) for p in parts],
         "status": int(status),
         "samples": len(stream),
         "plant_s": span_s,
