@@ -46,6 +46,7 @@
   <arg name="hours" default="24.0" description="plant hours to run"/>
   <arg name="rate" default="0.0" description="x real time (0 = as fast as the graph takes it)"/>
   <arg name="onset_fraction" default="0.25" description="scenario onset, fraction of the run"/>
+  <arg name="seed" default="11" description="tracking, source simulation: the simulated plant's seed"/>
   <arg name="bag_dir" default="bags" description="where the recorder writes its MCAP"/>
   <arg name="model_versions" default="$(var bag_dir)/model_versions/$(var namespace)"
        description="tracking: narx_plant's model version store (every accepted retrain and the live
@@ -150,6 +151,7 @@
       <param name="hours" value="$(var hours)"/>
       <param name="rate" value="$(var rate)"/>
       <param name="onset_fraction" value="$(var onset_fraction)"/>
+      <param name="seed" value="$(var seed)"/>
       <param name="bag" value="$(var bag)"/>
       <param name="bag_topic" value="$(var bag_topic)"/>
       <param name="start_s" value="$(var start_s)"/>

@@ -251,6 +251,27 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return int(summary["status"])  # the launch's: 0, 1, 2 (configuration), 3 (no progress), 130
 
 
+def _cmd_chaos(args: argparse.Namespace) -> int:
+    from sagtwin_ros.chaos import run_chaos
+    from sagtwin_ros.launcher.launch_file import parse_launch_arguments
+
+    rep = run_chaos(
+        args.model,
+        args.dataset,
+        args.out,
+        hours=args.hours,
+        source=args.source,
+        scenario=args.scenario,
+        plant_seed=args.plant_seed,
+        seed=args.seed,
+        rounds=args.rounds,
+        extra_args=parse_launch_arguments(args.launch_args),
+    )
+    _print_summary(rep, args.json)
+    bad = rep["launch_status"] != 0 or rep["bag_missing"] or not all(k["done"] for k in rep["kills"])
+    return 1 if bad else 0
+
+
 def _cmd_dcs_sim(args: argparse.Namespace) -> int:
     from sagtwin_ros.opcua import server as dcs_server
 
@@ -817,6 +838,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments")
     _add_mill(p)
     p.set_defaults(func=_cmd_replay)
+
+    p = sub.add_parser(
+        "chaos",
+        help="kill every node of a tracking run at seeded instants; account for every instant",
+        description="Run the graph in tracking mode at full speed (sagtwin launch, respawn on) and "
+        "kill (SIGKILL) each of expert, regulatory, narx_plant (during a retrain), detector, process "
+        "and recorder once per round, at instants drawn from --seed, waiting for each to come back "
+        "before the next kill. An observer records what the nodes publish; the report (OUT/chaos.json "
+        "and the printed summary) says per kill the instants lost and published twice, the respawn "
+        "and resume times, and whether the bag holds every message published.",
+        epilog="Exit status: 0 the run completed with every kill done and every stream message in "
+        "the bag; 1 otherwise (see the report); 2 a bad option.",
+    )
+    p.add_argument(
+        "--model", default="runs/default/model", help="calibrated model (default runs/default/model)"
+    )
+    p.add_argument(
+        "--dataset", default="runs/default/dataset", help="its data set (default runs/default/dataset)"
+    )
+    p.add_argument(
+        "--out", default="runs/chaos", help="work directory, must hold no bag (default runs/chaos)"
+    )
+    p.add_argument("--hours", type=_positive_float, default=72.0, help="plant hours to track (default 72)")
+    p.add_argument(
+        "--source", choices=("simulation", "dataset"), default="simulation", help="the process's data"
+    )
+    p.add_argument("--scenario", default="nominal", help="source dataset: scenario (default nominal)")
+    p.add_argument("--plant-seed", type=int, default=11, help="source simulation: the plant's seed (11)")
+    p.add_argument("--seed", type=int, default=0, help="the kills' seed: order and instants (default 0)")
+    p.add_argument("--rounds", type=int, default=2, help="each node is killed once per round (default 2)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments")
+    p.set_defaults(func=_cmd_chaos)
 
     p = sub.add_parser(
         "run",

@@ -1,0 +1,697 @@
+"""``sagtwin chaos``: kill the graph's nodes during a tracking run and account for every instant.
+
+A tracking run of the graph (``sagtwin launch``, one process per node, respawn on) at full speed,
+during which this harness kills (SIGKILL) a node at instants drawn from a seeded generator: each of
+``expert``, ``regulatory``, ``narx_plant`` (during a retrain: as soon as the detector asks for one
+after the planned instant), ``detector``, ``process`` and ``recorder`` at least once per round.
+After each kill it waits until the launcher has respawned the node and the node publishes again
+(the resume time) before the next kill. Meanwhile an observer node in this process records every
+message the nodes publish (a digest of its bytes, its stamp and when it came).
+
+The account, at the end (:func:`analyse`), from the recorded bag(s) and the observer's record:
+
+- per kill, the instants the killed node has no output for (``lost``; the design target is none:
+  a respawned node makes up what it missed from the history its peers keep) and the ones it
+  published twice (``duplicates``), the wall time to its respawn and to its first output
+  (``resume_s``), and for ``narx_plant`` whether the kill hit a retrain job and which model
+  version it resumed with;
+- the process (the source): every sample of the stream published once (``samples_lost``,
+  ``samples_duplicated``);
+- the recorder: every message of the streams the observer saw is in the bag (``bag_missing``
+  per topic; ``/clock`` and ``/diagnostics`` are VOLATILE: what they sent while the recorder was
+  down is lost and counted apart), and the recovered part holds at least the messages the killed
+  recorder had reported in its file (``messages_in_file``);
+- the launch's exit status, the instant account of :func:`sagtwin_ros.graph_report.instant_account`.
+
+What counts as an expected output: a prediction error and two detector statuses per measured
+instant, the setpoints and MVs the in-process expert and regulatory trackers make of the same
+stream (:class:`~sagtwin_ros.tracking.ExpertTracker`, :class:`~sagtwin_ros.tracking.RegulatoryTracker`).
+
+The report is ``<out>/chaos.json`` (written atomically) with a text summary.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sagtwin_ros.errors import SagtwinError
+
+#: the nodes a chaos run kills, and the topic whose messages show that each publishes again
+NODE_OUTPUT: dict[str, str] = {
+    "expert": "setpoints",
+    "regulatory": "mv",
+    "narx_plant": "prediction_error",
+    "detector": "detector/status",
+    "process": "process/sample",
+    "recorder": "",  # its own status on /diagnostics
+}
+#: the per-instant streams of the graph (TRANSIENT_LOCAL: nothing of them may be missing in the bag)
+STREAMS = (
+    "process/sample",
+    "setpoints",
+    "mv",
+    "forecast",
+    "prediction_error",
+    "detector/status",
+    "retrain/events",
+    "limits",
+    "model_info",
+)
+
+
+@dataclass
+class Kill:
+    """One planned kill and what happened."""
+
+    node: str
+    planned_instant: int  # the number of instants tracked when the kill is due
+    during_retrain: bool = False  # wait for the detector's next retrain request (narx_plant)
+    done: bool = False
+    pid: int = 0
+    wall_s: float = 0.0  # seconds after the run started
+    instant_s: float = 0.0  # stamp of the last instant acknowledged when it was killed (epoch s)
+    instants_before: int = 0
+    retrain_hit: bool = False  # a retrain request was in flight
+    retrain_request_s: float = 0.0  # stamp of that request's instant
+    respawn_s: float | None = None  # wall s from the kill to the respawned process
+    resume_s: float | None = None  # wall s from the kill to its first output
+    messages_in_file: int | None = None  # recorder: what it had reported as safe before the kill
+    lost: list[float] = field(default_factory=list)
+    duplicates: int = 0
+    note: str = ""
+
+
+def plan_kills(
+    seed: int,
+    n_instants: int,
+    rounds: int = 1,
+    nodes: Sequence[str] = tuple(NODE_OUTPUT),
+    span: tuple[float, float] = (0.05, 0.80),
+) -> list[Kill]:
+    """The kills of a run: every node once per round, in a seeded order, one per slot of the
+    ``span`` of the run (fractions), at a seeded instant of its slot. ``narx_plant``'s kill waits
+    in its slot for the detector's next retrain request (and is done at the slot's end without one).
+    A kill whose instant has passed while the previous node was coming back is done at once."""
+    if n_instants < 20:
+        raise SagtwinError(f"chaos: the run is too short ({n_instants} instants) for kills")
+    rng = np.random.default_rng(seed)
+    names = [str(n) for _ in range(max(1, rounds)) for n in rng.permutation(list(nodes))]
+    lo, hi = span
+    width = (hi - lo) / len(names)
+    at = [lo + (i + rng.uniform(0.0, 0.5)) * width for i in range(len(names))]
+    return [
+        Kill(n, int(a * n_instants), during_retrain=(n == "narx_plant"))
+        for n, a in zip(names, at, strict=True)
+    ]
+
+
+# ------------------------------------------------------------------------------------ observer
+def _stamp_ns(data: bytes) -> int:
+    """The header stamp of a serialized message starting with std_msgs/Header or Time (CDR)."""
+    if len(data) < 12:
+        return 0
+    sec, nsec = struct.unpack_from("<iI", data, 4)
+    return sec * 1_000_000_000 + nsec
+
+
+class Observer:
+    """An rclpy node in a thread that records every message of the graph's topics (``ns``)."""
+
+    def __init__(self, namespace: str = "sag") -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.ns = "/" + namespace.strip("/")
+        self.ctx = Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node("chaos_observer", context=self.ctx)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.lock = threading.Lock()
+        self.t0 = time.monotonic()
+        self.seen: dict[str, list[tuple[float, int, bytes]]] = {}  # topic -> (wall s, stamp ns, digest)
+        self.acked: list[float] = []  # distinct prediction_error stamps (s) as they came
+        self._acked_set: set[int] = set()
+        self.requests: list[tuple[float, float]] = []  # (wall s, instant stamp s) of retrain requests
+        """(filled by :class:`_Launch` from the detector's log line: cheaper than decoding statuses)"""
+        self.recorder: list[tuple[float, str, dict[str, str]]] = []  # (wall s, file, values)
+        self._subs: list[Any] = []
+        self._subscribe()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, name="chaos-observer", daemon=True)
+        self._thread.start()
+
+    def _subscribe(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rosgraph_msgs.msg import Clock
+
+        from sagtwin_msgs import msg as m
+        from sagtwin_ros.nodes import common as c
+
+        types = {
+            "process/sample": m.ProcessSample,
+            "setpoints": m.Setpoints,
+            "mv": m.ManipulatedVariables,
+            "forecast": m.Forecast,
+            "prediction_error": m.PredictionError,
+            "detector/status": m.DetectorStatus,
+            "retrain/events": m.RetrainEvent,
+            "limits": m.Limits,
+            "model_info": m.ModelInfo,
+        }
+        # TRANSIENT_LOCAL with a deep queue: a respawned publisher's first messages (sent before the
+        # match) come as its history, and a burst never overflows the queue
+        deep = c.sample_qos(_OBSERVER_DEPTH)
+        for rel, cls in types.items():
+            qos = deep if rel not in ("limits", "model_info") else c.QOS_LATCHED
+            topic = f"{self.ns}/{rel}"
+            self._subs.append(self.node.create_subscription(cls, topic, self._cb(topic), qos, raw=True))
+        self._subs.append(
+            self.node.create_subscription(Clock, "/clock", self._cb("/clock"), c.QOS_CLOCK, raw=True)
+        )
+        self._subs.append(
+            self.node.create_subscription(
+                DiagnosticArray, "/diagnostics", self._diag, c.QOS_DIAGNOSTICS, raw=True
+            )
+        )
+
+    def _cb(self, topic: str) -> Callable[[bytes], None]:
+        acks = topic.endswith("/prediction_error")
+
+        def record(data: bytes) -> None:
+            now = time.monotonic() - self.t0
+            st = _stamp_ns(data)
+            with self.lock:
+                self.seen.setdefault(topic, []).append((now, st, hashlib.sha1(data).digest()))
+                if acks and st not in self._acked_set:
+                    self._acked_set.add(st)
+                    self.acked.append(st / 1e9)
+
+        return record
+
+    def _diag(self, data: bytes) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.serialization import deserialize_message
+
+        now = time.monotonic() - self.t0
+        with self.lock:
+            self.seen.setdefault("/diagnostics", []).append(
+                (now, _stamp_ns(data), hashlib.sha1(data).digest())
+            )
+        for st in deserialize_message(data, DiagnosticArray).status:
+            if st.name == "recorder: bag":
+                values = {kv.key: kv.value for kv in st.values}
+                with self.lock:
+                    self.recorder.append((now, values.get("file", ""), values))
+
+    def _spin(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.ex.spin_once(timeout_sec=0.05)
+            except Exception:  # noqa: BLE001 - the context is shutting down
+                if self._stop.is_set():
+                    return
+                raise
+
+    def first_after(self, topic: str, t: float) -> float | None:
+        """Wall s of the first message on ``topic`` (relative name) received after ``t``."""
+        with self.lock:
+            for w, _, _ in self.seen.get(f"{self.ns}/{topic}", []):
+                if w > t:
+                    return w
+        return None
+
+    def close(self) -> None:
+        import rclpy
+
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self.node.destroy_node()
+        self.ex.shutdown()
+        rclpy.try_shutdown(context=self.ctx)
+
+
+# ------------------------------------------------------------------------------------ the run
+_PID = re.compile(r"\[launch\] (started|respawned) (\S+) \(exec \w+, pid (\d+)\)")
+_REQUEST = re.compile(r"\bdetector\]: retrain requested for \S+ at (\d+(?:\.\d+)?) s")
+_OBSERVER_DEPTH = 100_000  #: the observer's queue per topic, messages
+
+
+class _Launch:
+    """``sagtwin launch`` in a subprocess: its output to a log, the nodes' PIDs as they start."""
+
+    def __init__(self, cmd: list[str], log: Path, env: dict[str, str], t0: float, obs: Observer) -> None:
+        self.obs = obs
+        self.pids: dict[str, int] = {}
+        self.respawned: list[tuple[float, str, int]] = []
+        self.t0 = t0
+        self._log = open(log, "w", encoding="utf-8")  # noqa: SIM115 - closed in wait()
+        self.proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+        )
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self._log.write(line)
+            m = _PID.search(line)
+            if m:
+                node = m.group(2).rsplit("/", 1)[-1]
+                self.pids[node] = int(m.group(3))
+                if m.group(1) == "respawned":
+                    self.respawned.append((time.monotonic() - self.t0, node, int(m.group(3))))
+            r = _REQUEST.search(line)
+            if r:
+                with self.obs.lock:
+                    self.obs.requests.append((time.monotonic() - self.t0, float(r.group(1))))
+
+    def note(self, text: str) -> None:
+        self._log.write(f"#### chaos: {text}\n")
+        self._log.flush()
+
+    def wait(self, timeout: float) -> int:
+        try:
+            code = self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.note(f"the launch did not end within {timeout:.0f} s: SIGINT")
+            self.proc.send_signal(signal.SIGINT)
+            code = self.proc.wait(timeout=60)
+        self._thread.join(timeout=10)
+        self._log.close()
+        return int(code)
+
+
+def _wait(cond: Callable[[], bool], timeout: float, proc: subprocess.Popen[str]) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        if proc.poll() is not None:
+            return cond()
+        time.sleep(0.005)
+    return False
+
+
+def run_chaos(
+    model: str | os.PathLike[str],
+    dataset: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    *,
+    hours: float = 24.0,
+    source: str = "simulation",
+    scenario: str = "nominal",
+    plant_seed: int = 11,
+    seed: int = 0,
+    rounds: int = 1,
+    instants: int | None = None,
+    recover_timeout_s: float = 120.0,
+    run_timeout_s: float = 3600.0,
+    extra_args: dict[str, str] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run the graph with kills (see the module docstring) and return the account.
+
+    Parameters
+    ----------
+    model, dataset
+        A calibrated model directory and its data set.
+    out
+        Work directory (created): ``bags/``, ``launch.log``, ``chaos.json``.
+    hours, source, scenario, plant_seed
+        The tracking run: ``hours`` of plant time from ``source`` (``simulation``: a fresh plant
+        run with seed ``plant_seed``, 5-s samples; ``dataset``: the test set with ``scenario``).
+    seed
+        The kills' seed (order and instants).
+    rounds
+        Each node is killed once per round.
+    instants
+        The run's length in instants, for the kill plan (default ``hours`` of the model's period).
+    """
+    from sagtwin_ros.tracking import model_instant_s
+    from sagtwin_ros.twin.model_dir import load_model
+
+    out_p = Path(out)
+    out_p.mkdir(parents=True, exist_ok=True)
+    bag_dir = out_p / "bags"
+    if bag_dir.exists() and any(bag_dir.iterdir()):
+        raise SagtwinError(f"{bag_dir} is not empty: give a new --out directory")
+    tm = load_model(model)
+    dt = model_instant_s(tm)
+    n = int(instants or round(hours * 3600.0 / dt))
+    kills = plan_kills(seed, n, rounds)
+    args = {
+        "mode": "tracking",
+        "source": source,
+        "scenario": scenario,
+        "hours": repr(float(hours)),
+        "rate": "0.0",
+        "seed": str(int(plant_seed)),
+        "model_dir": str(Path(model).resolve()),
+        "dataset": str(Path(dataset).resolve()),
+        "bag_dir": str(bag_dir.resolve()),
+        **(extra_args or {}),
+    }
+    cmd = [sys.executable, "-m", "sagtwin_ros", "launch", *(f"{k}:={v}" for k, v in args.items())]
+    say = print if progress else (lambda *a, **k: None)
+    say(f"chaos: {n:,} instants ({hours:g} h, source {source}), {len(kills)} kills (seed {seed})", flush=True)
+    obs = Observer(args.get("namespace", "sag"))
+    t0 = obs.t0
+    launch = _Launch(cmd, out_p / "launch.log", dict(os.environ), t0, obs)
+    try:
+        for i, kill in enumerate(kills):
+            deadline = kills[i + 1].planned_instant if i + 1 < len(kills) else int(0.95 * n)
+            _do_kill(kill, obs, launch, recover_timeout_s, say, deadline)
+            if launch.proc.poll() is not None:
+                break
+        code = launch.wait(run_timeout_s)
+        time.sleep(0.5)
+    finally:
+        if launch.proc.poll() is None:
+            launch.proc.send_signal(signal.SIGINT)
+            launch.proc.wait(timeout=60)
+        obs.close()
+    wall = time.monotonic() - t0
+    report = analyse(kills, obs, bag_dir, tm, args, code, wall)
+    from sagtwin_ros.files import write_json_atomic
+
+    write_json_atomic(out_p / "chaos.json", {k: v for k, v in report.items() if k != "text"})
+    return report
+
+
+def _do_kill(
+    kill: Kill, obs: Observer, launch: _Launch, timeout: float, say: Callable[..., Any], deadline: int
+) -> None:
+    proc = launch.proc
+    if not _wait(lambda: len(obs.acked) >= kill.planned_instant, 3600.0, proc):
+        kill.note = "the run ended before the planned instant"
+        return
+    if kill.during_retrain:
+        n_req = len(obs.requests)
+        hit = _wait(lambda: len(obs.requests) > n_req or len(obs.acked) >= deadline, 3600.0, proc)
+        if hit and len(obs.requests) > n_req:
+            kill.retrain_hit = True
+            kill.retrain_request_s = obs.requests[-1][1]
+        else:
+            kill.note = "no retrain request came in its slot: killed without one in flight"
+    pid = launch.pids.get(kill.node)
+    if not pid or proc.poll() is not None:
+        kill.note = f"no running {kill.node} to kill"
+        return
+    topics_before = 0
+    if kill.node == "recorder":
+        with obs.lock:
+            last = obs.recorder[-1] if obs.recorder else None
+        kill.messages_in_file = int(last[2].get("messages_in_file", "0")) if last else None
+        topics_before = int(last[2].get("topics", "0")) if last else 0
+    try:
+        os.kill(pid, signal.SIGKILL)  # a node of the launch this harness started
+    except ProcessLookupError:
+        kill.note = f"{kill.node} (pid {pid}) had already exited"
+        return
+    kill.done = True
+    kill.pid = pid
+    kill.wall_s = time.monotonic() - obs.t0
+    with obs.lock:
+        kill.instants_before = len(obs.acked)
+        kill.instant_s = max(obs.acked) if obs.acked else 0.0
+    launch.note(f"SIGKILL {kill.node} pid {pid} at instant {kill.instants_before}")
+    say(f"chaos: killed {kill.node} (pid {pid}) at instant {kill.instants_before:,}", flush=True)
+    if not _wait(lambda: launch.pids.get(kill.node, pid) != pid, timeout, proc):
+        kill.note = f"{kill.node} was not respawned within {timeout:g} s"
+        return
+    kill.respawn_s = (
+        next(
+            (w for w, node, p in launch.respawned if node == kill.node and p != pid),
+            time.monotonic() - obs.t0,
+        )
+        - kill.wall_s
+    )
+    topic = NODE_OUTPUT[kill.node]
+
+    def resumed() -> bool:
+        if topic:
+            return obs.first_after(topic, kill.wall_s + kill.respawn_s) is not None
+        with obs.lock:  # recording again, every topic it had (a next kill must not come before)
+            return any(
+                w > kill.wall_s and "_part" in f and int(v.get("topics", "0")) >= topics_before
+                for w, f, v in obs.recorder
+            )
+
+    if _wait(resumed, timeout, proc):
+        if topic:
+            first = obs.first_after(topic, kill.wall_s + kill.respawn_s)
+        else:
+            with obs.lock:
+                first = next(
+                    w
+                    for w, f, v in obs.recorder
+                    if w > kill.wall_s and "_part" in f and int(v.get("topics", "0")) >= topics_before
+                )
+        kill.resume_s = float(first) - kill.wall_s
+    elif proc.poll() is None:
+        kill.note = f"{kill.node} did not publish within {timeout:g} s of its respawn"
+
+
+# ------------------------------------------------------------------------------------ the account
+def _bag_digests(parts: list[Path]) -> tuple[dict[str, Counter[bytes]], dict[str, int]]:
+    from mcap.reader import make_reader
+
+    out: dict[str, Counter[bytes]] = {}
+    per_file: dict[str, int] = {}
+    for p in parts:
+        n = 0
+        with open(p, "rb") as f:
+            for _, channel, message in make_reader(f).iter_messages():
+                out.setdefault(channel.topic, Counter())[hashlib.sha1(message.data).digest()] += 1
+                n += 1
+        per_file[str(p)] = n
+    return out, per_file
+
+
+def _expected_outputs(stream: Any, tm: Any, instant_s: float) -> dict[str, set[float]]:
+    """The stamps of the setpoints and MVs the expert and regulatory nodes make of ``stream``."""
+    from sagtwin_ros.tracking import ExpertTracker, RegulatoryTracker, instants_from_stream
+
+    out: dict[str, set[float]] = {"setpoints": set(), "mv": set()}
+    if tm.closed_loop_reason:
+        return out
+    ex = ExpertTracker(tm.expert, instant_s)
+    reg = RegulatoryTracker(tm.regulatory, int(tm.metadata["twin"]["n_e"]), instant_s)
+    for inst in instants_from_stream(stream, 0.0, instant_s):
+        sp = ex.step(inst)
+        if sp is not None:
+            out["setpoints"].add(round(sp[0], 3))
+        if reg.step(inst) is not None:
+            out["mv"].add(round(inst.t_s, 3))
+    return out
+
+
+def analyse(
+    kills: list[Kill], obs: Observer, bag_dir: Path, tm: Any, args: dict[str, str], code: int, wall: float
+) -> dict[str, Any]:
+    """The account of a chaos run (see the module docstring)."""
+    from sagtwin_ros.graph_report import instant_account, read_bag
+    from sagtwin_ros.measurements import load_stream
+    from sagtwin_ros.tracking import model_instant_s
+
+    ns = obs.ns
+    parts = sorted(p for p in bag_dir.glob("*.mcap"))
+    if not parts:
+        raise SagtwinError(f"chaos: no bag in {bag_dir} (launch exit status {code})")
+    d = read_bag(parts)
+    acc = instant_account(d)
+    dt = model_instant_s(tm)
+    stream = load_stream(
+        args["source"], args["dataset"], args["scenario"], 0.25, float(args["hours"]), int(args["seed"])
+    )
+    # outputs per node: stamps published (from the observer: what the nodes sent)
+    with obs.lock:
+        seen = {t: list(v) for t, v in obs.seen.items()}
+
+    def stamps(rel: str) -> list[float]:
+        return [round(st / 1e9, 3) for _, st, _ in seen.get(f"{ns}/{rel}", [])]
+
+    expected = _expected_outputs(stream, tm, dt)
+    measured = {round(float(t), 3) for t in np.floor(stream.t_s / dt + 1e-9) * dt}
+    want: dict[str, set[float]] = {
+        "narx_plant": measured,
+        "detector": measured,
+        "expert": expected["setpoints"],
+        "regulatory": expected["mv"],
+        "process": {round(float(t), 3) for t in stream.t_s},
+    }
+    got: dict[str, Counter[float]] = {
+        "narx_plant": Counter(stamps("prediction_error")),
+        "detector": Counter(
+            {k: v // 2 for k, v in Counter(stamps("detector/status")).items()}  # two CVs per instant
+        ),
+        "expert": Counter(stamps("setpoints")),
+        "regulatory": Counter(stamps("mv")),
+        "process": Counter(stamps("process/sample")),
+    }
+    lost = {node: sorted(w - set(got[node])) for node, w in want.items()}
+    dups = {node: sum(v - 1 for v in got[node].values() if v > 1) for node in got}
+    # the recorder: every stream message the observer saw is in the bag
+    bag, per_file = _bag_digests(parts)
+    missing: dict[str, int] = {}
+    volatile_missing: dict[str, int] = {}
+    extra: dict[str, int] = {}
+    down = [
+        (k.wall_s, k.wall_s + (k.resume_s if k.resume_s is not None else np.inf))
+        for k in kills
+        if k.done and k.node == "recorder"
+    ]
+    first_w = min((w for recs in seen.values() for w, _, _ in recs), default=0.0)
+    last_w = max((w for recs in seen.values() for w, _, _ in recs), default=0.0)
+    down_lost: dict[str, int] = {}
+    for topic, recs in seen.items():
+        rel = topic[len(ns) + 1 :] if topic.startswith(ns + "/") else topic
+        stream = rel in STREAMS
+        if not stream:
+            # a VOLATILE topic is only judged while the recorder runs: not while it was down (it
+            # cannot have those), nor in its first seconds (discovery) and the last (it stops first)
+            n_down = sum(1 for r in recs if any(a <= r[0] <= b for a, b in down))
+            if n_down:
+                down_lost[topic] = n_down
+            recs = [
+                r
+                for r in recs
+                if first_w + 10 < r[0] < last_w - 5 and not any(a <= r[0] <= b for a, b in down)
+            ]
+        c_seen = Counter(dig for _, _, dig in recs)
+        c_bag = bag.get(topic, Counter())
+        miss = sum((c_seen - c_bag).values())
+        plus = sum((c_bag - c_seen).values())
+        if miss:
+            (missing if stream else volatile_missing)[topic] = miss
+        if plus and stream:
+            extra[topic] = plus
+    # per kill: the node's losses from its kill to the next kill of anything (by plant time)
+    done = [k for k in kills if k.done]
+    for i, k in enumerate(done):
+        lo = k.instant_s - 2 * dt
+        hi = done[i + 1].instant_s if i + 1 < len(done) else np.inf
+        if k.node in lost:
+            k.lost = [t for t in lost[k.node] if lo <= t < hi + dt]
+            k.duplicates = sum(v - 1 for t, v in got[k.node].items() if v > 1 and lo <= t < hi + dt)
+    unattributed = {
+        node: [t for t in ts if not any(k.node == node and t in k.lost for k in done)]
+        for node, ts in lost.items()
+    }
+    rec_kills = [k for k in done if k.node == "recorder"]
+    recovered_ok = []
+    for k in rec_kills:
+        first = [p for p in parts if "_part" not in p.name]
+        n_first = per_file.get(str(first[0]), 0) if first else 0
+        recovered_ok.append(k.messages_in_file is None or n_first >= k.messages_in_file)
+    versions = _versions_after_kill(d, done)
+    rep = {
+        "launch_status": code,
+        "wall_s": round(wall, 1),
+        "instants": acc["measured"],
+        "kills": [asdict(k) for k in kills],
+        "lost": {n: len(v) for n, v in lost.items()},
+        "unattributed_lost": {n: len(v) for n, v in unattributed.items() if v},
+        "duplicates": dups,
+        "bag_missing": missing,
+        "bag_missing_volatile": volatile_missing,
+        "volatile_while_recorder_down": down_lost,
+        "bag_extra": extra,
+        "recorder_parts": [str(p) for p in parts],
+        "recorder_recovered_all_it_had_in_file": all(recovered_ok),
+        "model_versions_after_narx_plant_kills": versions,
+        "account": acc,
+    }
+    rep["text"] = chaos_text(rep)
+    return rep
+
+
+def _versions_after_kill(d: dict[str, Any], kills: list[Kill]) -> list[dict[str, Any]]:
+    """For each narx_plant kill: the model version of the last error before and the first after."""
+    e = d["errors"]
+    out = []
+    for k in kills:
+        if k.node != "narx_plant" or not len(e):
+            continue
+        before = e[e[:, 0] <= k.instant_s + 1e-6]
+        after = e[e[:, 0] > k.instant_s + 1e-6]
+        out.append(
+            {
+                "instant_s": k.instant_s,
+                "version_before": int(before[-1, 3]) if len(before) else None,
+                "version_after": int(after[0, 3]) if len(after) else None,
+                "retrain_hit": k.retrain_hit,
+            }
+        )
+    return out
+
+
+def chaos_text(rep: dict[str, Any]) -> str:
+    """The console summary of a chaos run."""
+    lines = [
+        f"chaos run: launch exit status {rep['launch_status']}, {rep['instants']:,} instants, "
+        f"{rep['wall_s']:.0f} s wall, {sum(1 for k in rep['kills'] if k['done'])} of "
+        f"{len(rep['kills'])} kills"
+    ]
+    for k in rep["kills"]:
+        if not k["done"]:
+            lines.append(f"  {k['node']}: not killed ({k['note']})")
+            continue
+        extra = ""
+        if k["node"] == "narx_plant":
+            extra = " during a retrain" if k["retrain_hit"] else " (no retrain in flight)"
+        resume = f"{k['resume_s']:.1f} s" if k["resume_s"] is not None else "never"
+        respawn = f"{k['respawn_s']:.1f} s" if k["respawn_s"] is not None else "never"
+        lines.append(
+            f"  {k['node']} killed at instant {k['instants_before']:,}{extra}: respawned after {respawn}, "
+            f"output again after {resume}; {len(k['lost'])} instant(s) lost, {k['duplicates']} "
+            "published twice" + (f" ({k['note']})" if k["note"] else "")
+        )
+    for v in rep["model_versions_after_narx_plant_kills"]:
+        lines.append(
+            f"  narx_plant resumed with model version {v['version_after']} (version {v['version_before']} "
+            "before the kill)"
+        )
+    miss = rep["bag_missing"]
+    lines.append(
+        "  bag: every stream message published is recorded"
+        if not miss
+        else f"  bag: MISSING stream messages {miss}"
+    )
+    if rep["volatile_while_recorder_down"]:
+        lines.append(
+            "  bag: VOLATILE messages sent while the recorder was down (not recorded, by design): "
+            f"{rep['volatile_while_recorder_down']}"
+        )
+    if rep["bag_missing_volatile"]:
+        lines.append(
+            f"  bag: VOLATILE messages missing while the recorder ran: {rep['bag_missing_volatile']}"
+        )
+    if rep["bag_extra"]:
+        lines.append(f"  bag: recorded twice {rep['bag_extra']}")
+    ok = rep["recorder_recovered_all_it_had_in_file"]
+    lines.append(f"  the recorder's recovered part holds all it had in its file: {'yes' if ok else 'NO'}")
+    if rep["unattributed_lost"]:
+        lines.append(f"  lost outside any kill: {rep['unattributed_lost']}")
+    from sagtwin_ros.graph_report import account_text
+
+    lines += account_text(rep["account"])
+    return "\n".join(lines)
