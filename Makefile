@@ -4,6 +4,7 @@
 #   make test    ruff check, ruff format --check, pytest
 #   make bench   every benchmarks/bench_*.py
 #   make mills   the three simulated mills end to end (onboard ... replay, soak)
+#   make chaos   the long chaos run: every node SIGKILLed during days of tracking (runs/chaos)
 #   make lint | format | clean
 #
 # Set-up is done once and then skipped. Every step leaves a stamp file inside .venv, so deleting
@@ -165,6 +166,24 @@ MILLS_ARGS ?=
 .PHONY: mills
 mills: venv interfaces
 	$(PY) benchmarks/mills_end_to_end.py $(MILLS_ARGS)
+
+# Issue 11's chaos run (the long one; a short one is in tests/test_chaos.py): CHAOS_HOURS of tracking
+# of a fresh simulated plant (seed CHAOS_PLANT_SEED) by the calibrated model of 'make run', at full
+# speed, every node (expert, regulatory, narx_plant during a retrain, detector, process, recorder)
+# SIGKILLed CHAOS_ROUNDS times at instants drawn from CHAOS_SEED. Its own ROS domain (not the one of
+# 'make run'). Report: runs/chaos/chaos.json and the summary printed; exit 1 if anything was lost.
+CHAOS_HOURS ?= 72
+CHAOS_ROUNDS ?= 2
+CHAOS_SEED ?= 0
+CHAOS_PLANT_SEED ?= 11
+CHAOS_DOMAIN ?= 43
+.PHONY: chaos
+chaos: venv interfaces
+	@[ -f runs/default/model/metadata.json ] || { echo "make: no runs/default/model; run 'make run' first" >&2; exit 1; }
+	rm -rf runs/chaos
+	ROS_DOMAIN_ID=$(CHAOS_DOMAIN) $(PY) -m sagtwin_ros chaos --model runs/default/model \
+	  --dataset runs/default/dataset --out runs/chaos --hours $(CHAOS_HOURS) --rounds $(CHAOS_ROUNDS) \
+	  --seed $(CHAOS_SEED) --plant-seed $(CHAOS_PLANT_SEED)
 
 lint: venv
 	$(RUFF) check .

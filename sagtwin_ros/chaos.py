@@ -33,6 +33,7 @@ The report is ``<out>/chaos.json`` (written atomically) with a text summary.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import re
 import signal
@@ -50,6 +51,7 @@ from typing import Any
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.launcher.lifeline import process_start_ticks, same_process
 
 #: the nodes a chaos run kills, and the topic whose messages show that each publishes again
 NODE_OUTPUT: dict[str, str] = {
@@ -259,8 +261,12 @@ class _Launch:
     def __init__(self, cmd: list[str], log: Path, env: dict[str, str], t0: float, obs: Observer) -> None:
         self.obs = obs
         self.pids: dict[str, int] = {}
+        self.started: list[tuple[str, int, int | None]] = []  # every node process: (node, pid, start ticks)
         self.respawned: list[tuple[float, str, int]] = []
         self.t0 = t0
+        #: called in the reader thread with the instant stamp (s) of the next retrain request as soon
+        #: as its log line comes (a kill "during a retrain" must land before the job's swap instant)
+        self.on_request: Callable[[float], None] | None = None
         self._log = open(log, "w", encoding="utf-8")  # noqa: SIM115 - closed in wait()
         self.proc = subprocess.Popen(
             cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
@@ -276,12 +282,30 @@ class _Launch:
             if m:
                 node = m.group(2).rsplit("/", 1)[-1]
                 self.pids[node] = int(m.group(3))
+                self.started.append((node, int(m.group(3)), process_start_ticks(int(m.group(3)))))
                 if m.group(1) == "respawned":
                     self.respawned.append((time.monotonic() - self.t0, node, int(m.group(3))))
             r = _REQUEST.search(line)
             if r:
                 with self.obs.lock:
                     self.obs.requests.append((time.monotonic() - self.t0, float(r.group(1))))
+                hook, self.on_request = self.on_request, None
+                if hook is not None:
+                    hook(float(r.group(1)))
+
+    def orphans(self, grace_s: float = 15.0) -> list[str]:
+        """The node processes of this launch still alive ``grace_s`` after it ended (SIGKILLed, then)."""
+        end = time.monotonic() + grace_s
+        left = [(n, p, t) for n, p, t in self.started if _alive(p, t)]
+        while left and time.monotonic() < end:
+            time.sleep(0.1)
+            left = [(n, p, t) for n, p, t in left if _alive(p, t)]
+        for _, pid, _ in left:
+            try:
+                os.kill(pid, signal.SIGKILL)  # a node process of the launch this harness started
+            except ProcessLookupError:
+                pass
+        return [f"{n} (pid {p})" for n, p, _ in left]
 
     def note(self, text: str) -> None:
         self._log.write(f"#### chaos: {text}\n")
@@ -297,6 +321,18 @@ class _Launch:
         self._thread.join(timeout=10)
         self._log.close()
         return int(code)
+
+
+def _alive(pid: int, ticks: int | None) -> bool:
+    """``pid`` is still the process started at ``ticks`` and not a zombie."""
+    if not same_process(pid, ticks):
+        return False
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            data = f.read()
+    except OSError:
+        return False
+    return data[data.rfind(b")") + 2 :][:1] != b"Z"
 
 
 def _wait(cond: Callable[[], bool], timeout: float, proc: subprocess.Popen[str]) -> bool:
@@ -321,6 +357,7 @@ def run_chaos(
     plant_seed: int = 11,
     seed: int = 0,
     rounds: int = 1,
+    rate: float = 0.0,
     instants: int | None = None,
     recover_timeout_s: float = 120.0,
     run_timeout_s: float = 3600.0,
@@ -342,12 +379,19 @@ def run_chaos(
         The kills' seed (order and instants).
     rounds
         Each node is killed once per round.
+    rate
+        x real time of the source (0: as fast as the graph takes it). A short run needs a rate for
+        its kills to fit: each waits until the previous node is back (a few s of wall time each).
     instants
         The run's length in instants, for the kill plan (default ``hours`` of the model's period).
     """
     from sagtwin_ros.tracking import model_instant_s
     from sagtwin_ros.twin.model_dir import load_model
 
+    if not (math.isfinite(rate) and rate >= 0.0):
+        raise SagtwinError(f"chaos: --rate must be >= 0 (0 = full speed), not {rate}")
+    if rounds < 1:
+        raise SagtwinError(f"chaos: --rounds must be >= 1, not {rounds}")
     out_p = Path(out)
     out_p.mkdir(parents=True, exist_ok=True)
     bag_dir = out_p / "bags"
@@ -362,7 +406,7 @@ def run_chaos(
         "source": source,
         "scenario": scenario,
         "hours": repr(float(hours)),
-        "rate": "0.0",
+        "rate": repr(float(rate)),
         "seed": str(int(plant_seed)),
         "model_dir": str(Path(model).resolve()),
         "dataset": str(Path(dataset).resolve()),
@@ -389,38 +433,26 @@ def run_chaos(
             launch.proc.wait(timeout=60)
         obs.close()
     wall = time.monotonic() - t0
+    orphans = launch.orphans()
     report = analyse(kills, obs, bag_dir, tm, args, code, wall)
+    report["orphans"] = orphans
+    report["text"] += (
+        f"\n  node processes left after the launch: {', '.join(orphans)}"
+        if orphans
+        else "\n  node processes left after the launch: none"
+    )
     from sagtwin_ros.files import write_json_atomic
 
     write_json_atomic(out_p / "chaos.json", {k: v for k, v in report.items() if k != "text"})
     return report
 
 
-def _do_kill(
-    kill: Kill, obs: Observer, launch: _Launch, timeout: float, say: Callable[..., Any], deadline: int
-) -> None:
-    proc = launch.proc
-    if not _wait(lambda: len(obs.acked) >= kill.planned_instant, 3600.0, proc):
-        kill.note = "the run ended before the planned instant"
-        return
-    if kill.during_retrain:
-        n_req = len(obs.requests)
-        hit = _wait(lambda: len(obs.requests) > n_req or len(obs.acked) >= deadline, 3600.0, proc)
-        if hit and len(obs.requests) > n_req:
-            kill.retrain_hit = True
-            kill.retrain_request_s = obs.requests[-1][1]
-        else:
-            kill.note = "no retrain request came in its slot: killed without one in flight"
+def _sigkill(kill: Kill, obs: Observer, launch: _Launch) -> None:
+    """SIGKILL the node's current process and note when and at which instant."""
     pid = launch.pids.get(kill.node)
-    if not pid or proc.poll() is not None:
+    if not pid:
         kill.note = f"no running {kill.node} to kill"
         return
-    topics_before = 0
-    if kill.node == "recorder":
-        with obs.lock:
-            last = obs.recorder[-1] if obs.recorder else None
-        kill.messages_in_file = int(last[2].get("messages_in_file", "0")) if last else None
-        topics_before = int(last[2].get("topics", "0")) if last else 0
     try:
         os.kill(pid, signal.SIGKILL)  # a node of the launch this harness started
     except ProcessLookupError:
@@ -432,6 +464,53 @@ def _do_kill(
     with obs.lock:
         kill.instants_before = len(obs.acked)
         kill.instant_s = max(obs.acked) if obs.acked else 0.0
+
+
+def _do_kill(
+    kill: Kill, obs: Observer, launch: _Launch, timeout: float, say: Callable[..., Any], deadline: int
+) -> None:
+    proc = launch.proc
+    if not _wait(lambda: len(obs.acked) >= kill.planned_instant, 3600.0, proc):
+        kill.note = "the run ended before the planned instant"
+        return
+    topics_before = 0
+    if kill.node == "recorder":
+        with obs.lock:
+            last = obs.recorder[-1] if obs.recorder else None
+        kill.messages_in_file = int(last[2].get("messages_in_file", "0")) if last else None
+        topics_before = int(last[2].get("topics", "0")) if last else 0
+    fired = threading.Event()
+    if kill.during_retrain:
+        # armed: the kill happens in the launch's reader thread the moment the detector logs its
+        # next request, i.e. while narx_plant trains the candidate or holds it for its swap instant
+        def on_request(t_req: float) -> None:
+            kill.retrain_request_s = t_req
+            _sigkill(kill, obs, launch)
+            fired.set()
+
+        launch.on_request = on_request
+        _wait(lambda: fired.is_set() or len(obs.acked) >= deadline, 3600.0, proc)
+        launch.on_request = None
+        time.sleep(0.05)  # a hook that was just taken finishes
+        if fired.is_set():
+            # in flight: no outcome of the job (retrain/events, sent at its swap instant) came
+            # between the request and the kill
+            req_w = obs.requests[-1][0] if obs.requests else kill.wall_s
+            with obs.lock:
+                events = obs.seen.get(f"{obs.ns}/retrain/events", [])
+                kill.retrain_hit = not any(req_w <= w <= kill.wall_s for w, _, _ in events)
+            if not kill.retrain_hit:
+                kill.note = "the job's outcome came before the kill"
+        else:
+            kill.note = "no retrain request came in its slot: killed without one in flight"
+    if not kill.done and not kill.note.startswith("no running") and not fired.is_set():
+        if proc.poll() is not None:
+            kill.note = f"no running {kill.node} to kill"
+            return
+        _sigkill(kill, obs, launch)
+    if not kill.done:
+        return
+    pid = kill.pid
     launch.note(f"SIGKILL {kill.node} pid {pid} at instant {kill.instants_before}")
     say(f"chaos: killed {kill.node} (pid {pid}) at instant {kill.instants_before:,}", flush=True)
     if not _wait(lambda: launch.pids.get(kill.node, pid) != pid, timeout, proc):
@@ -602,7 +681,7 @@ def analyse(
         first = [p for p in parts if "_part" not in p.name]
         n_first = per_file.get(str(first[0]), 0) if first else 0
         recovered_ok.append(k.messages_in_file is None or n_first >= k.messages_in_file)
-    versions = _versions_after_kill(d, done)
+    versions = _versions_after_kill(d, done, dt)
     rep = {
         "launch_status": code,
         "wall_s": round(wall, 1),
@@ -624,8 +703,10 @@ def analyse(
     return rep
 
 
-def _versions_after_kill(d: dict[str, Any], kills: list[Kill]) -> list[dict[str, Any]]:
-    """For each narx_plant kill: the model version of the last error before and the first after."""
+def _versions_after_kill(d: dict[str, Any], kills: list[Kill], dt: float) -> list[dict[str, Any]]:
+    """For each narx_plant kill: the model version of the last error before and the first after,
+    and for a kill during a retrain the outcome of that job (``instants_after_request``: its swap
+    instant, in instants after the request; the same as without a kill when the job was redone)."""
     e = d["errors"]
     out = []
     for k in kills:
@@ -633,12 +714,22 @@ def _versions_after_kill(d: dict[str, Any], kills: list[Kill]) -> list[dict[str,
             continue
         before = e[e[:, 0] <= k.instant_s + 1e-6]
         after = e[e[:, 0] > k.instant_s + 1e-6]
+        # the outcome of the job in flight (sent again by the detector to the respawned node)
+        ev = next((ev for ev in d["events"] if k.retrain_hit and ev["t_s"] > k.retrain_request_s), None)
         out.append(
             {
                 "instant_s": k.instant_s,
                 "version_before": int(before[-1, 3]) if len(before) else None,
                 "version_after": int(after[0, 3]) if len(after) else None,
                 "retrain_hit": k.retrain_hit,
+                "retrain_outcome": None
+                if ev is None
+                else {
+                    "instants_after_request": int(round((ev["t_s"] - k.retrain_request_s) / dt)),
+                    "job_id": ev["job_id"],
+                    "accepted": ev["accepted"],
+                    "model_version": ev["model_version"],
+                },
             }
         )
     return out
@@ -666,9 +757,17 @@ def chaos_text(rep: dict[str, Any]) -> str:
             "published twice" + (f" ({k['note']})" if k["note"] else "")
         )
     for v in rep["model_versions_after_narx_plant_kills"]:
+        o = v["retrain_outcome"]
+        job = (
+            ""
+            if o is None
+            else f"; the retrain in flight, asked again, was {'accepted' if o['accepted'] else 'refused'} "
+            f"(job {o['job_id']}) at its swap instant, {o['instants_after_request']} instants after "
+            "the request"
+        )
         lines.append(
             f"  narx_plant resumed with model version {v['version_after']} (version {v['version_before']} "
-            "before the kill)"
+            f"before the kill){job}"
         )
     miss = rep["bag_missing"]
     lines.append(

@@ -265,10 +265,16 @@ def _cmd_chaos(args: argparse.Namespace) -> int:
         plant_seed=args.plant_seed,
         seed=args.seed,
         rounds=args.rounds,
+        rate=args.rate,
         extra_args=parse_launch_arguments(args.launch_args),
     )
     _print_summary(rep, args.json)
-    bad = rep["launch_status"] != 0 or rep["bag_missing"] or not all(k["done"] for k in rep["kills"])
+    bad = (
+        rep["launch_status"] != 0
+        or rep["bag_missing"]
+        or rep["orphans"]
+        or not all(k["done"] for k in rep["kills"])
+    )
     return 1 if bad else 0
 
 
@@ -868,6 +874,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plant-seed", type=int, default=11, help="source simulation: the plant's seed (11)")
     p.add_argument("--seed", type=int, default=0, help="the kills' seed: order and instants (default 0)")
     p.add_argument("--rounds", type=int, default=2, help="each node is killed once per round (default 2)")
+    p.add_argument(
+        "--rate", type=float, default=0.0, help="x real time of the source (default 0: full speed)"
+    )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments")
     p.set_defaults(func=_cmd_chaos)

@@ -1,0 +1,99 @@
+"""The short chaos run (issue 11 item 3): every node of a tracking run SIGKILLed once, the run goes on.
+
+One ``sagtwin launch`` of the graph in tracking mode (respawn on, full speed) on the small data set's
+hardness scenario (:data:`CHAOS_HOURS` of plant time), during which :func:`sagtwin_ros.chaos.run_chaos`
+kills each of expert, regulatory, narx_plant (during the retrain the hardness step asks for),
+detector, process and recorder once, at seeded instants, each after the previous one is back. The
+long run is ``make chaos`` (several simulated days, every node killed twice).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from sagtwin_ros import scenarios as sc
+from sagtwin_ros.chaos import NODE_OUTPUT, run_chaos
+
+CHAOS_HOURS = 6.0  # 720 instants: the hardness step at 25 % asks for a retrain in narx_plant's slot
+#: x real time: 6 h in 2 min, so that six kills, each after the previous node is back, fit the run
+CHAOS_RATE = 180.0
+CHAOS_SEED = 1  # kills: process, expert, narx_plant (waits for the retrain request), regulatory, ...
+#: a killed node that makes up what it missed from its peers' history loses none; the bound allows
+#: for the instants of a restart under load (the figures of a run are in docs_drafts/reliability.md)
+MAX_LOST_PER_KILL = 3
+PINNED_M_D = {"bearing_pressure_kpa": 45, "motor_power_kw": 90}  # as tests/test_graph.py: a retrain
+
+
+@pytest.fixture(scope="module")
+def model(small_model, small_dataset):
+    sc.run_calibrate(small_model, small_dataset, progress=False)
+    meta_p = Path(small_model) / "metadata.json"
+    meta = json.loads(meta_p.read_text())
+    meta["detector"]["m_d"] = dict(PINNED_M_D)
+    meta_p.write_text(json.dumps(meta, indent=2, sort_keys=True))
+    return small_model, small_dataset
+
+
+def test_every_node_killed_once_the_run_completes_and_nothing_acknowledged_is_lost(model, tmp_path):
+    model_dir, dataset = model
+    out = tmp_path / "chaos"
+    rep = run_chaos(
+        model_dir,
+        dataset,
+        out,
+        hours=CHAOS_HOURS,
+        source="dataset",
+        scenario="ore_hardness_10",
+        seed=CHAOS_SEED,
+        rounds=1,
+        rate=CHAOS_RATE,
+        recover_timeout_s=120.0,
+        run_timeout_s=600.0,
+        progress=False,
+    )
+    text = rep["text"]
+    # the run completed, every node was killed once and came back with output
+    assert rep["launch_status"] == 0, text
+    kills = rep["kills"]
+    assert sorted(k["node"] for k in kills) == sorted(NODE_OUTPUT), text
+    for k in kills:
+        assert k["done"], text
+        assert k["respawn_s"] is not None and k["resume_s"] is not None, text
+        assert k["resume_s"] >= k["respawn_s"] > 0.0, text
+    assert rep["instants"] == int(CHAOS_HOURS * 120), text
+    # lost instants per kill: bounded, reported; none for the source and the recorder
+    for k in kills:
+        bound = 0 if k["node"] in ("process", "recorder") else MAX_LOST_PER_KILL
+        assert len(k["lost"]) <= bound, (k["node"], k["lost"], text)
+        assert f"{k['node']} killed at instant {k['instants_before']:,}" in text
+        assert f"{len(k['lost'])} instant(s) lost" in text
+    assert rep["unattributed_lost"] == {}, text
+    assert rep["duplicates"]["process"] == 0, text
+    # narx_plant was killed with the retrain job in flight and resumed with a model version
+    (narx,) = [k for k in kills if k["node"] == "narx_plant"]
+    assert narx["retrain_hit"], text
+    (v,) = rep["model_versions_after_narx_plant_kills"]
+    assert v["version_after"] is not None and v["version_after"] >= v["version_before"], text
+    # the job that died with it was asked again and swapped at its own swap instant: swap_delay 4
+    # (config/nodes.yaml), i.e. 5 instants after the request's, as without a kill
+    o = v["retrain_outcome"]
+    assert o is not None and o["instants_after_request"] == 5, text
+    assert o["model_version"] == v["version_before"] + (1 if o["accepted"] else 0), text
+    # the recorder: its killed part recovered with all it had in its file, and the bag (the parts
+    # read as one) holds every stream message the nodes published, each once
+    assert len(rep["recorder_parts"]) == 2, text
+    assert rep["recorder_recovered_all_it_had_in_file"], text
+    assert rep["bag_missing"] == {}, text
+    assert rep["bag_extra"] == {}, text
+    # every forecast-less instant has a reason, and forecasts resumed after every stretch
+    acc = rep["account"]
+    assert acc["measured"] == rep["instants"]
+    assert sum(acc["no_forecast"].values()) == acc["measured"] - acc["with_forecast"]
+    assert acc["resumed_after_every_stretch"], text
+    # no node process outlived the launch (the killed ones included)
+    assert rep["orphans"] == [], text
+    saved = json.loads((out / "chaos.json").read_text())
+    assert saved["kills"] == kills and saved["orphans"] == []
