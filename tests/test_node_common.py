@@ -166,3 +166,20 @@ def test_spin_node_exit_code_tells_a_configuration_error_from_a_runtime_failure(
     assert out.returncode == code, out.stderr
     assert out.stderr.strip().splitlines()[-1] == line
     assert "Traceback" not in out.stderr
+
+
+def test_a_parameter_of_the_wrong_type_is_a_configuration_error(graph):
+    """`sagtwin launch rate:=180` (an integer for a float parameter) crashed the process node with a
+    traceback and a respawn loop; it is a configuration error (one line, exit 2, no respawn)."""
+    from rclpy.parameter import Parameter
+
+    from sagtwin_ros.errors import SagtwinError
+
+    ctx, _, add = graph
+    node = add(Node(f"typed_{PID}", context=ctx, parameter_overrides=[Parameter("rate", value=180)]))
+    with pytest.raises(SagtwinError) as err:
+        c.declare(node, "rate", 0.0, "x real time")
+    msg = str(err.value)
+    assert msg.startswith("parameter rate: ") and "INTEGER" in msg and "DOUBLE" in msg, msg
+    assert msg.endswith("(write e.g. 0.0)"), msg
+    assert c.declare(node, "other", 1.5, "a float") == 1.5

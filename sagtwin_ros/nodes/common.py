@@ -187,7 +187,15 @@ def declare(
         desc.type = ParameterType.PARAMETER_DOUBLE_ARRAY
     elif isinstance(default, list) and all(isinstance(v, str) for v in default):
         desc.type = ParameterType.PARAMETER_STRING_ARRAY
-    return node.declare_parameter(name, default, desc).value
+    from rclpy.exceptions import InvalidParameterTypeException
+
+    try:
+        return node.declare_parameter(name, default, desc).value
+    except InvalidParameterTypeException as exc:  # a user's value of the wrong type: exit 2
+        from sagtwin_ros.errors import SagtwinError
+
+        hint = f" (write e.g. {default!r})" if isinstance(default, float) else ""
+        raise SagtwinError(f"parameter {name}: {str(exc).rsplit(': ', 1)[0]}{hint}") from None
 
 
 # ---------------------------------------------------------------------------------- diagnostics
