@@ -329,3 +329,57 @@ def test_window_and_rosbag2_sqlite3(stream, tmp_path):
     assert len(r) == 60
     assert np.array_equal(r.values, stream.values[:60], equal_nan=True)
     assert np.allclose(r.t_s, stream.t_s[:60], atol=1e-6, rtol=0)
+
+
+# ------------------------------------------------------------------------- stops and manual periods
+STOP_HOURS = 7.0
+STOP_SEED = 4  # expert offline at 0.96 h (26 min); a trip at 3.61 h restarted in manual (64 min offline)
+
+
+def test_replay_through_a_stop_and_a_manual_period_resumes_and_counts_every_instant(
+    model, small_dataset, tmp_path
+):
+    """Issue 11 (the two-day finding): `sagtwin simulate --days 2 --seed 11`, `bag from-csv`,
+    `replay --max` must run to the end with the forecasts resumed after every stop and the report
+    counting the instants without a forecast and why. Small data: 7 h with an expert-offline period
+    and a trip with its manual restart, from the CSV through the real CLI."""
+    import json
+
+    from sagtwin_ros.historian import write_csv
+    from sagtwin_ros.plant import load_plant
+
+    plant = load_plant()
+    cfg = plant.cfg
+    for ev in ("starvation", "valve_fault", "comm_outage", "stuck_sensor"):
+        cfg["events"][ev]["per_day"] = 0.0
+    cfg["events"]["trip"] = {"per_day": 3.0, "median_min": 20, "p90_min": 30}
+    cfg["events"]["manual"] = {"per_day": 4.0, "median_min": 30, "p90_min": 40}
+    res = plant.simulate(days=STOP_HOURS / 24.0, seed=STOP_SEED)
+    assert not res.columns["mill_running"].all() and not res.columns["expert_online"].all()
+    write_csv(tmp_path / "h.csv", res.epoch_s, res.columns)
+    conv = _sagtwin("bag", "from-csv", str(tmp_path / "h.csv"), "--out", str(tmp_path / "b.mcap"))
+    assert conv.returncode == 0, conv.stdout[-2000:] + conv.stderr[-2000:]
+    out = _replay(tmp_path / "b.mcap", model, small_dataset, tmp_path)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    acc = json.loads((tmp_path / "report" / "replay.json").read_text())["account"]
+    n = int(STOP_HOURS * 120)
+    assert acc["measured"] == n, acc
+    # every instant accounted for: a forecast, or a reason for none; no instant lost
+    assert acc["with_forecast"] + sum(acc["no_forecast"].values()) == n, acc
+    assert acc["lost"]["prediction_error"]["count"] == 0, acc
+    assert "lost" not in acc["no_forecast"] and "internal_error" not in acc["no_forecast"], acc
+    assert {"mill_stopped", "expert_offline", "warming_up"} <= set(acc["no_forecast"]), acc
+    # the stretches: the start's warm-up, the expert-offline period, the stop (its manual restart,
+    # the warm-up after it); the forecasts resumed after each and the run went on to the end
+    st = acc["stretches"]
+    assert len(st) >= 3 and acc["resumed_after_every_stretch"] and all(s["resumed"] for s in st), st
+    assert set(st[0]["causes"]) == {"warming_up"}, st
+    (manual,) = [s for s in st if 0.9 * 3600 <= s["start_s"] <= 1.1 * 3600]
+    assert set(manual["causes"]) == {"expert_offline", "warming_up"}, st
+    (stop,) = [s for s in st if "mill_stopped" in s["causes"]]
+    assert 3.4 * 3600 < stop["start_s"] < 3.8 * 3600 and "warming_up" in stop["causes"], st
+    assert acc["with_forecast"] > n // 2, acc
+    # the printed report says it
+    assert f"instants measured {n:,}: {acc['with_forecast']:,} with a forecast" in out.stdout
+    assert "mill stopped" in out.stdout and "expert offline" in out.stdout
+    assert f"forecasts resumed after {len(st)} of them" in out.stdout
