@@ -4,9 +4,10 @@ A tracking run of the graph (``sagtwin launch``, one process per node, respawn o
 during which this harness kills (SIGKILL) a node at instants drawn from a seeded generator: each of
 ``expert``, ``regulatory``, ``narx_plant`` (during a retrain: as soon as the detector asks for one
 after the planned instant), ``detector``, ``process`` and ``recorder`` at least once per round.
-After each kill it waits until the launcher has respawned the node and the node publishes again
-(the resume time) before the next kill. Meanwhile an observer node in this process records every
-message the nodes publish (a digest of its bytes, its stamp and when it came).
+After each kill it watches for the launcher to respawn the node and for the node to publish again
+(the resume time) while the run and the next kills go on (several nodes may be down together; a
+node is not killed again before it is back). An observer node in this process records every
+message the nodes publish (a digest of its bytes, its stamp and when it was published).
 
 The account, at the end (:func:`analyse`), from the recorded bag(s) and the observer's record:
 
@@ -93,6 +94,8 @@ class Kill:
     respawn_s: float | None = None  # wall s from the kill to the respawned process
     resume_s: float | None = None  # wall s from the kill to its first output
     messages_in_file: int | None = None  # recorder: what it had reported as safe before the kill
+    file: str = ""  # recorder: the file it was recording then
+    topics_before: int = 0  # recorder: the topics it recorded then
     lost: list[float] = field(default_factory=list)
     duplicates: int = 0
     note: str = ""
@@ -147,7 +150,8 @@ class Observer:
         self.ex.add_node(self.node)
         self.lock = threading.Lock()
         self.t0 = time.monotonic()
-        self.seen: dict[str, list[tuple[float, int, bytes]]] = {}  # topic -> (wall s, stamp ns, digest)
+        #: topic -> (wall s when published, stamp ns, digest), in the order taken
+        self.seen: dict[str, list[tuple[float, int, bytes]]] = {}
         self.acked: list[float] = []  # distinct prediction_error stamps (s) as they came
         self._acked_set: set[int] = set()
         self.requests: list[tuple[float, float]] = []  # (wall s, instant stamp s) of retrain requests
@@ -196,8 +200,8 @@ class Observer:
     def _cb(self, topic: str) -> Callable[[bytes], None]:
         acks = topic.endswith("/prediction_error")
 
-        def record(data: bytes) -> None:
-            now = time.monotonic() - self.t0
+        def record(data: bytes, info: Any) -> None:
+            now = self._published_at(info)
             st = _stamp_ns(data)
             with self.lock:
                 self.seen.setdefault(topic, []).append((now, st, hashlib.sha1(data).digest()))
@@ -207,11 +211,21 @@ class Observer:
 
         return record
 
-    def _diag(self, data: bytes) -> None:
+    def _published_at(self, info: Any) -> float:
+        """When a message was published (s after ``t0``): its source timestamp (the publisher's
+        clock, this host's), not when this observer took it: under load the observer's queue lags,
+        and a message a killed node sent before its death must not count as its successor's."""
+        now = time.monotonic() - self.t0
+        src = info.get("source_timestamp") if isinstance(info, dict) else None
+        if not src:
+            return now
+        return now - max(0.0, (time.time_ns() - int(src)) / 1e9)
+
+    def _diag(self, data: bytes, info: Any) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.serialization import deserialize_message
 
-        now = time.monotonic() - self.t0
+        now = self._published_at(info)
         with self.lock:
             self.seen.setdefault("/diagnostics", []).append(
                 (now, _stamp_ns(data), hashlib.sha1(data).digest())
@@ -232,12 +246,10 @@ class Observer:
                 raise
 
     def first_after(self, topic: str, t: float) -> float | None:
-        """Wall s of the first message on ``topic`` (relative name) received after ``t``."""
+        """Wall s of the first message on ``topic`` (relative name) published after ``t``."""
         with self.lock:
-            for w, _, _ in self.seen.get(f"{self.ns}/{topic}", []):
-                if w > t:
-                    return w
-        return None
+            after = [w for w, _, _ in self.seen.get(f"{self.ns}/{topic}", []) if w > t]
+        return min(after) if after else None
 
     def close(self) -> None:
         import rclpy
@@ -358,6 +370,7 @@ def run_chaos(
     seed: int = 0,
     rounds: int = 1,
     rate: float = 0.0,
+    span: tuple[float, float] = (0.05, 0.80),
     instants: int | None = None,
     recover_timeout_s: float = 120.0,
     run_timeout_s: float = 3600.0,
@@ -381,7 +394,10 @@ def run_chaos(
         Each node is killed once per round.
     rate
         x real time of the source (0: as fast as the graph takes it). A short run needs a rate for
-        its kills to fit: each waits until the previous node is back (a few s of wall time each).
+        the last killed node to be back (a few s of wall time, more on a loaded machine) before
+        the run ends.
+    span
+        The part of the run (fractions) the kills are planned in (:func:`plan_kills`).
     instants
         The run's length in instants, for the kill plan (default ``hours`` of the model's period).
     """
@@ -400,7 +416,7 @@ def run_chaos(
     tm = load_model(model)
     dt = model_instant_s(tm)
     n = int(instants or round(hours * 3600.0 / dt))
-    kills = plan_kills(seed, n, rounds)
+    kills = plan_kills(seed, n, rounds, span=span)
     args = {
         "mode": "tracking",
         "source": source,
@@ -420,12 +436,35 @@ def run_chaos(
     t0 = obs.t0
     launch = _Launch(cmd, out_p / "launch.log", dict(os.environ), t0, obs)
     try:
+        watching: dict[str, threading.Thread] = {}
         for i, kill in enumerate(kills):
-            deadline = kills[i + 1].planned_instant if i + 1 < len(kills) else int(0.95 * n)
-            _do_kill(kill, obs, launch, recover_timeout_s, say, deadline)
+            # a kill waits at most until the next one is due; narx_plant's, waiting for a retrain
+            # request, until the one after (requests are rare on a quiet plant)
+            j = i + (2 if kill.during_retrain else 1)
+            deadline = kills[j].planned_instant if j < len(kills) else int(0.95 * n)
+            # a node is back before it is killed again; and the recorder is never down together
+            # with another node: a publisher's history (what a respawned recorder records from)
+            # dies with it, so a double fault can lose what the recorder had not written yet
+            if kill.node == "recorder":
+                wait_for = list(watching.values())
+            else:
+                wait_for = [t for t in (watching.get(kill.node), watching.get("recorder")) if t]
+            for t in wait_for:
+                t.join(timeout=recover_timeout_s * 2)
+            if not _trigger(kill, obs, launch, deadline):
+                continue
+            say(f"chaos: killed {kill.node} (pid {kill.pid}) at instant {kill.instants_before:,}", flush=True)
+            # its respawn and resume are watched meanwhile: the next kill does not wait for them
+            # (the run's length does not depend on the machine's load), so nodes may be down together
+            watching[kill.node] = threading.Thread(
+                target=_watch_resume, args=(kill, obs, launch, recover_timeout_s), daemon=True
+            )
+            watching[kill.node].start()
             if launch.proc.poll() is not None:
                 break
         code = launch.wait(run_timeout_s)
+        for t in watching.values():
+            t.join(timeout=5.0)
         time.sleep(0.5)
     finally:
         if launch.proc.poll() is None:
@@ -466,18 +505,18 @@ def _sigkill(kill: Kill, obs: Observer, launch: _Launch) -> None:
         kill.instant_s = max(obs.acked) if obs.acked else 0.0
 
 
-def _do_kill(
-    kill: Kill, obs: Observer, launch: _Launch, timeout: float, say: Callable[..., Any], deadline: int
-) -> None:
+def _trigger(kill: Kill, obs: Observer, launch: _Launch, deadline: int) -> bool:
+    """Wait for the kill's instant (and, for narx_plant, the next retrain request) and kill."""
     proc = launch.proc
     if not _wait(lambda: len(obs.acked) >= kill.planned_instant, 3600.0, proc):
         kill.note = "the run ended before the planned instant"
-        return
+        return False
     topics_before = 0
     if kill.node == "recorder":
         with obs.lock:
             last = obs.recorder[-1] if obs.recorder else None
         kill.messages_in_file = int(last[2].get("messages_in_file", "0")) if last else None
+        kill.file = last[1] if last else ""
         topics_before = int(last[2].get("topics", "0")) if last else 0
     fired = threading.Event()
     if kill.during_retrain:
@@ -506,13 +545,20 @@ def _do_kill(
     if not kill.done and not kill.note.startswith("no running") and not fired.is_set():
         if proc.poll() is not None:
             kill.note = f"no running {kill.node} to kill"
-            return
+            return False
         _sigkill(kill, obs, launch)
-    if not kill.done:
-        return
+    kill.topics_before = topics_before
+    if kill.done:
+        launch.note(f"SIGKILL {kill.node} pid {kill.pid} at instant {kill.instants_before}")
+    return kill.done
+
+
+def _watch_resume(kill: Kill, obs: Observer, launch: _Launch, timeout: float) -> None:
+    """Wait for the killed node's respawn and its first output after it (``respawn_s``,
+    ``resume_s``: wall s after the kill)."""
+    proc = launch.proc
     pid = kill.pid
-    launch.note(f"SIGKILL {kill.node} pid {pid} at instant {kill.instants_before}")
-    say(f"chaos: killed {kill.node} (pid {pid}) at instant {kill.instants_before:,}", flush=True)
+    topics_before = kill.topics_before
     if not _wait(lambda: launch.pids.get(kill.node, pid) != pid, timeout, proc):
         kill.note = f"{kill.node} was not respawned within {timeout:g} s"
         return
@@ -550,6 +596,12 @@ def _do_kill(
 
 
 # ------------------------------------------------------------------------------------ the account
+def _part_number(p: Path) -> tuple[str, int]:
+    """Sort key of a recorder's parts: ``x.mcap`` first, then ``x_part2.mcap``, ``x_part3.mcap`` ..."""
+    m = re.match(r"^(.*?)(?:_part(\d+))?\.mcap$", p.name)
+    return (m.group(1), int(m.group(2) or 1)) if m else (p.name, 0)
+
+
 def _bag_digests(parts: list[Path]) -> tuple[dict[str, Counter[bytes]], dict[str, int]]:
     from mcap.reader import make_reader
 
@@ -592,7 +644,7 @@ def analyse(
     from sagtwin_ros.tracking import model_instant_s
 
     ns = obs.ns
-    parts = sorted(p for p in bag_dir.glob("*.mcap"))
+    parts = sorted(bag_dir.glob("*.mcap"), key=_part_number)
     if not parts:
         raise SagtwinError(f"chaos: no bag in {bag_dir} (launch exit status {code})")
     d = read_bag(parts)
@@ -667,7 +719,8 @@ def analyse(
     done = [k for k in kills if k.done]
     for i, k in enumerate(done):
         lo = k.instant_s - 2 * dt
-        hi = done[i + 1].instant_s if i + 1 < len(done) else np.inf
+        # to the node's next kill (kills of other nodes may overlap its outage)
+        hi = next((o.instant_s for o in done[i + 1 :] if o.node == k.node), np.inf)
         if k.node in lost:
             k.lost = [t for t in lost[k.node] if lo <= t < hi + dt]
             k.duplicates = sum(v - 1 for t, v in got[k.node].items() if v > 1 and lo <= t < hi + dt)
@@ -677,10 +730,12 @@ def analyse(
     }
     rec_kills = [k for k in done if k.node == "recorder"]
     recovered_ok = []
-    for k in rec_kills:
-        first = [p for p in parts if "_part" not in p.name]
-        n_first = per_file.get(str(first[0]), 0) if first else 0
-        recovered_ok.append(k.messages_in_file is None or n_first >= k.messages_in_file)
+    for i, k in enumerate(rec_kills):
+        # the part it was recording (by its name; else the i-th part of the run)
+        name = Path(k.file).name.removesuffix(".active")
+        match = [p for p in parts if p.name == name] or parts[i : i + 1]
+        n_part = per_file.get(str(match[0]), 0) if match else 0
+        recovered_ok.append(k.messages_in_file is None or n_part >= k.messages_in_file)
     versions = _versions_after_kill(d, done, dt)
     rep = {
         "launch_status": code,

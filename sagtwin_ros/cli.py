@@ -850,8 +850,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="kill every node of a tracking run at seeded instants; account for every instant",
         description="Run the graph in tracking mode at full speed (sagtwin launch, respawn on) and "
         "kill (SIGKILL) each of expert, regulatory, narx_plant (during a retrain), detector, process "
-        "and recorder once per round, at instants drawn from --seed, waiting for each to come back "
-        "before the next kill. An observer records what the nodes publish; the report (OUT/chaos.json "
+        "and recorder once per round, at instants drawn from --seed (the next kill does not wait for "
+        "the last node to be back; a node is not killed again before it is). An observer records what "
+        "the nodes publish; the report (OUT/chaos.json "
         "and the printed summary) says per kill the instants lost and published twice, the respawn "
         "and resume times, and whether the bag holds every message published.",
         epilog="Exit status: 0 the run completed with every kill done and every stream message in "

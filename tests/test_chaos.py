@@ -3,8 +3,8 @@
 One ``sagtwin launch`` of the graph in tracking mode (respawn on, full speed) on the small data set's
 hardness scenario (:data:`CHAOS_HOURS` of plant time), during which :func:`sagtwin_ros.chaos.run_chaos`
 kills each of expert, regulatory, narx_plant (during the retrain the hardness step asks for),
-detector, process and recorder once, at seeded instants, each after the previous one is back. The
-long run is ``make chaos`` (several simulated days, every node killed twice).
+detector, process and recorder once, at seeded instants (a node may be killed while another is
+still coming back). The long run is ``make chaos`` (several simulated days, every node killed twice).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from sagtwin_ros import scenarios as sc
 from sagtwin_ros.chaos import NODE_OUTPUT, run_chaos
 
 CHAOS_HOURS = 6.0  # 720 instants: the hardness step at 25 % asks for a retrain in narx_plant's slot
-#: x real time: 6 h in 2 min, so that six kills, each after the previous node is back, fit the run
+#: x real time: 6 h in 2 min, so that the last node killed (by mid-run) is back well before the end
 CHAOS_RATE = 180.0
 CHAOS_SEED = 1  # kills: process, expert, narx_plant (waits for the retrain request), regulatory, ...
 #: a killed node that makes up what it missed from its peers' history loses none; the bound allows
@@ -50,6 +50,7 @@ def test_every_node_killed_once_the_run_completes_and_nothing_acknowledged_is_lo
         seed=CHAOS_SEED,
         rounds=1,
         rate=CHAOS_RATE,
+        span=(0.05, 0.5),  # the last node killed has the second half of the run to come back
         recover_timeout_s=120.0,
         run_timeout_s=600.0,
         progress=False,
