@@ -92,6 +92,9 @@ class Kill:
     retrain_hit: bool = False  # a retrain request was in flight
     retrain_request_s: float = 0.0  # stamp of that request's instant
     respawn_s: float | None = None  # wall s from the kill to the respawned process
+    ready_s: float | None = None  # wall s from the kill to the respawned node's first status
+    caught_up_s: float | None = None  # recorder: wall s from the kill to its "caught_up: yes"
+    held_s: float = 0.0  # wall s the source was held for this kill (hold_source)
     resume_s: float | None = None  # wall s from the kill to its first output
     messages_in_file: int | None = None  # recorder: what it had reported as safe before the kill
     file: str = ""  # recorder: the file it was recording then
@@ -157,8 +160,12 @@ class Observer:
         self.requests: list[tuple[float, float]] = []  # (wall s, instant stamp s) of retrain requests
         """(filled by :class:`_Launch` from the detector's log line: cheaper than decoding statuses)"""
         self.recorder: list[tuple[float, str, dict[str, str]]] = []  # (wall s, file, values)
+        self.statuses: list[tuple[float, str]] = []  # (wall s, node) of every status on /diagnostics
         self._subs: list[Any] = []
         self._subscribe()
+        from rclpy.parameter_client import AsyncParameterClient
+
+        self._params = AsyncParameterClient(self.node, f"{self.ns}/process")  # the source's hold
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, name="chaos-observer", daemon=True)
         self._thread.start()
@@ -231,6 +238,8 @@ class Observer:
                 (now, _stamp_ns(data), hashlib.sha1(data).digest())
             )
         for st in deserialize_message(data, DiagnosticArray).status:
+            with self.lock:
+                self.statuses.append((now, st.name.split(":", 1)[0].strip()))
             if st.name == "recorder: bag":
                 values = {kv.key: kv.value for kv in st.values}
                 with self.lock:
@@ -244,6 +253,30 @@ class Observer:
                 if self._stop.is_set():
                     return
                 raise
+
+    def hold(self, on: bool, timeout: float = 30.0) -> bool:
+        """Hold (pause) or release the source: the process node's ``hold`` parameter. True once the
+        node has accepted it."""
+        from rclpy.parameter import Parameter
+
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if not self._params.wait_for_services(timeout_sec=min(2.0, max(0.1, end - time.monotonic()))):
+                continue
+            done = threading.Event()
+            fut = self._params.set_parameters([Parameter("hold", value=bool(on))])
+            fut.add_done_callback(lambda _f, d=done: d.set())
+            if done.wait(max(0.1, min(5.0, end - time.monotonic()))):
+                res = fut.result()
+                if res is not None and all(r.successful for r in res.results):
+                    return True
+            time.sleep(0.2)
+        return False
+
+    def status_after(self, node: str, t: float) -> float | None:
+        """Wall s of the first status of ``node`` on /diagnostics published after ``t``."""
+        with self.lock:
+            return next((w for w, n in self.statuses if n == node and w > t), None)
 
     def first_after(self, topic: str, t: float) -> float | None:
         """Wall s of the first message on ``topic`` (relative name) published after ``t``."""
@@ -374,6 +407,7 @@ def run_chaos(
     instants: int | None = None,
     recover_timeout_s: float = 120.0,
     run_timeout_s: float = 3600.0,
+    hold_source: bool = False,
     extra_args: dict[str, str] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -400,6 +434,18 @@ def run_chaos(
         The part of the run (fractions) the kills are planned in (:func:`plan_kills`).
     instants
         The run's length in instants, for the kill plan (default ``hours`` of the model's period).
+    recover_timeout_s
+        Wall s a killed node has to be respawned, ready and publishing again.
+    run_timeout_s
+        Wall s the launch has to end after the last kill (then SIGINT).
+    hold_source
+        Hold (pause) the source from each kill (but the process's own) until the killed node is
+        back and ready (the recorder: caught up): what the run measures is then the same whatever
+        the machine's load (the short test). Without it the plant goes on while a node is down
+        and the node makes up from its peers' history what it missed (the long run).
+
+    Whatever ``hold_source``, one node is down at a time: each kill waits for the node killed
+    before it to be back (ready, publishing again; the recorder caught up).
     """
     from sagtwin_ros.tracking import model_instant_s
     from sagtwin_ros.twin.model_dir import load_model
@@ -436,35 +482,30 @@ def run_chaos(
     t0 = obs.t0
     launch = _Launch(cmd, out_p / "launch.log", dict(os.environ), t0, obs)
     try:
-        watching: dict[str, threading.Thread] = {}
+        previous: threading.Thread | None = None
         for i, kill in enumerate(kills):
             # a kill waits at most until the next one is due; narx_plant's, waiting for a retrain
             # request, until the one after (requests are rare on a quiet plant)
             j = i + (2 if kill.during_retrain else 1)
             deadline = kills[j].planned_instant if j < len(kills) else int(0.95 * n)
-            # a node is back before it is killed again; and the recorder is never down together
-            # with another node: a publisher's history (what a respawned recorder records from)
-            # dies with it, so a double fault can lose what the recorder had not written yet
-            if kill.node == "recorder":
-                wait_for = list(watching.values())
-            else:
-                wait_for = [t for t in (watching.get(kill.node), watching.get("recorder")) if t]
-            for t in wait_for:
-                t.join(timeout=recover_timeout_s * 2)
+            # one node down at a time: the next kill only once the last killed node is back, ready
+            # and (the recorder) caught up with the publishers' history; a publisher's history (what
+            # a respawned node rebuilds from) dies with it, so a double fault can lose data
+            if previous is not None:
+                previous.join(timeout=recover_timeout_s * 3)
             if not _trigger(kill, obs, launch, deadline):
                 continue
+            held = hold_source and kill.node != "process" and obs.hold(True)
             say(f"chaos: killed {kill.node} (pid {kill.pid}) at instant {kill.instants_before:,}", flush=True)
-            # its respawn and resume are watched meanwhile: the next kill does not wait for them
-            # (the run's length does not depend on the machine's load), so nodes may be down together
-            watching[kill.node] = threading.Thread(
-                target=_watch_resume, args=(kill, obs, launch, recover_timeout_s), daemon=True
+            previous = threading.Thread(
+                target=_watch_resume, args=(kill, obs, launch, recover_timeout_s, held), daemon=True
             )
-            watching[kill.node].start()
+            previous.start()
             if launch.proc.poll() is not None:
                 break
+        if previous is not None:
+            previous.join(timeout=recover_timeout_s * 3)
         code = launch.wait(run_timeout_s)
-        for t in watching.values():
-            t.join(timeout=5.0)
         time.sleep(0.5)
     finally:
         if launch.proc.poll() is None:
@@ -553,46 +594,63 @@ def _trigger(kill: Kill, obs: Observer, launch: _Launch, deadline: int) -> bool:
     return kill.done
 
 
-def _watch_resume(kill: Kill, obs: Observer, launch: _Launch, timeout: float) -> None:
-    """Wait for the killed node's respawn and its first output after it (``respawn_s``,
-    ``resume_s``: wall s after the kill)."""
+def _watch_resume(kill: Kill, obs: Observer, launch: _Launch, timeout: float, held: bool = False) -> None:
+    """Wait for the killed node's respawn (``respawn_s``), its first status on /diagnostics
+    (``ready_s``; the recorder: ``caught_up`` ``yes``, ``caught_up_s``), then release the source
+    if it was held, and wait for its first output (``resume_s``); all in wall s after the kill."""
     proc = launch.proc
     pid = kill.pid
     topics_before = kill.topics_before
-    if not _wait(lambda: launch.pids.get(kill.node, pid) != pid, timeout, proc):
-        kill.note = f"{kill.node} was not respawned within {timeout:g} s"
-        return
-    kill.respawn_s = (
-        next(
-            (w for w, node, p in launch.respawned if node == kill.node and p != pid),
-            time.monotonic() - obs.t0,
-        )
-        - kill.wall_s
-    )
-    topic = NODE_OUTPUT[kill.node]
-
-    def resumed() -> bool:
-        if topic:
-            return obs.first_after(topic, kill.wall_s + kill.respawn_s) is not None
-        with obs.lock:  # recording again, every topic it had (a next kill must not come before)
-            return any(
-                w > kill.wall_s and "_part" in f and int(v.get("topics", "0")) >= topics_before
-                for w, f, v in obs.recorder
+    try:
+        if not _wait(lambda: launch.pids.get(kill.node, pid) != pid, timeout, proc):
+            kill.note = f"{kill.node} was not respawned within {timeout:g} s"
+            return
+        kill.respawn_s = (
+            next(
+                (w for w, node, p in launch.respawned if node == kill.node and p != pid),
+                time.monotonic() - obs.t0,
             )
+            - kill.wall_s
+        )
+        born = kill.wall_s + kill.respawn_s
+        if not _wait(lambda: obs.status_after(kill.node, born) is not None, timeout, proc):
+            kill.note = f"{kill.node} sent no status within {timeout:g} s of its respawn"
+            return
+        kill.ready_s = float(obs.status_after(kill.node, born) or 0.0) - kill.wall_s
+        topic = NODE_OUTPUT[kill.node]
 
-    if _wait(resumed, timeout, proc):
-        if topic:
-            first = obs.first_after(topic, kill.wall_s + kill.respawn_s)
-        else:
-            with obs.lock:
-                first = next(
-                    w
-                    for w, f, v in obs.recorder
-                    if w > kill.wall_s and "_part" in f and int(v.get("topics", "0")) >= topics_before
+        def caught_up() -> float | None:
+            with obs.lock:  # recording again, every topic it had, with the publishers' history
+                return next(
+                    (
+                        w
+                        for w, f, v in obs.recorder
+                        if w > born
+                        and "_part" in f
+                        and int(v.get("topics", "0")) >= topics_before
+                        and v.get("caught_up") == "yes"
+                    ),
+                    None,
                 )
-        kill.resume_s = float(first) - kill.wall_s
-    elif proc.poll() is None:
-        kill.note = f"{kill.node} did not publish within {timeout:g} s of its respawn"
+
+        if not topic:
+            if not _wait(lambda: caught_up() is not None, timeout, proc):
+                kill.note = f"the recorder did not catch up within {timeout:g} s of its respawn"
+                return
+            kill.caught_up_s = float(caught_up() or 0.0) - kill.wall_s
+        if held:
+            kill.held_s = time.monotonic() - obs.t0 - kill.wall_s
+            held = not obs.hold(False)
+        if not topic:
+            kill.resume_s = kill.caught_up_s
+            return
+        if _wait(lambda: obs.first_after(topic, born) is not None, timeout, proc):
+            kill.resume_s = float(obs.first_after(topic, born) or 0.0) - kill.wall_s
+        elif proc.poll() is None:
+            kill.note = f"{kill.node} did not publish within {timeout:g} s of its respawn"
+    finally:
+        if held and not obs.hold(False):  # never leave the source held
+            kill.note += "; the source could not be released"
 
 
 # ------------------------------------------------------------------------------------ the account
@@ -806,10 +864,15 @@ def chaos_text(rep: dict[str, Any]) -> str:
             extra = " during a retrain" if k["retrain_hit"] else " (no retrain in flight)"
         resume = f"{k['resume_s']:.1f} s" if k["resume_s"] is not None else "never"
         respawn = f"{k['respawn_s']:.1f} s" if k["respawn_s"] is not None else "never"
+        ready = f"{k['ready_s']:.1f} s" if k.get("ready_s") is not None else "never"
+        if k["node"] == "recorder":
+            cu = k.get("caught_up_s")
+            ready += f", caught up after {cu:.1f} s" if cu is not None else ", never caught up"
+        held = f"; source held {k['held_s']:.1f} s" if k.get("held_s") else ""
         lines.append(
             f"  {k['node']} killed at instant {k['instants_before']:,}{extra}: respawned after {respawn}, "
-            f"output again after {resume}; {len(k['lost'])} instant(s) lost, {k['duplicates']} "
-            "published twice" + (f" ({k['note']})" if k["note"] else "")
+            f"ready after {ready}, output again after {resume}{held}; {len(k['lost'])} instant(s) lost, "
+            f"{k['duplicates']} published twice" + (f" ({k['note']})" if k["note"] else "")
         )
     for v in rep["model_versions_after_narx_plant_kills"]:
         o = v["retrain_outcome"]

@@ -266,6 +266,7 @@ def _cmd_chaos(args: argparse.Namespace) -> int:
         seed=args.seed,
         rounds=args.rounds,
         rate=args.rate,
+        hold_source=args.hold_source,
         extra_args=parse_launch_arguments(args.launch_args),
     )
     _print_summary(rep, args.json)
@@ -850,8 +851,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="kill every node of a tracking run at seeded instants; account for every instant",
         description="Run the graph in tracking mode at full speed (sagtwin launch, respawn on) and "
         "kill (SIGKILL) each of expert, regulatory, narx_plant (during a retrain), detector, process "
-        "and recorder once per round, at instants drawn from --seed (the next kill does not wait for "
-        "the last node to be back; a node is not killed again before it is). An observer records what "
+        "and recorder once per round, at instants drawn from --seed (one node down at a time: the next "
+        "kill waits for the last killed node to be back and, the recorder, caught up with the "
+        "publishers' history). An observer records what "
         "the nodes publish; the report (OUT/chaos.json "
         "and the printed summary) says per kill the instants lost and published twice, the respawn "
         "and resume times, and whether the bag holds every message published.",
@@ -877,6 +879,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, default=2, help="each node is killed once per round (default 2)")
     p.add_argument(
         "--rate", type=float, default=0.0, help="x real time of the source (default 0: full speed)"
+    )
+    p.add_argument(
+        "--hold-source",
+        action="store_true",
+        help="pause the source from each kill until the killed node is back (a run whose figures do "
+        "not depend on the machine's load); default: the plant goes on while a node is down",
     )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments")

@@ -3,8 +3,12 @@
 One ``sagtwin launch`` of the graph in tracking mode (respawn on, full speed) on the small data set's
 hardness scenario (:data:`CHAOS_HOURS` of plant time), during which :func:`sagtwin_ros.chaos.run_chaos`
 kills each of expert, regulatory, narx_plant (during the retrain the hardness step asks for),
-detector, process and recorder once, at seeded instants (a node may be killed while another is
-still coming back). The long run is ``make chaos`` (several simulated days, every node killed twice).
+detector, process and recorder once, at seeded instants planned by instant, one node down at a
+time. The source is held (``hold_source``) from each kill until the killed node is back and ready
+(the recorder: caught up with the publishers' history), so that what is measured does not depend
+on the machine's load: the plant does not run ahead of a node that takes long to come back, and
+the run cannot end before the last kill. The long run is ``make chaos`` (several simulated days,
+every node killed twice, the plant going on while a node is down).
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from sagtwin_ros import scenarios as sc
 from sagtwin_ros.chaos import NODE_OUTPUT, run_chaos
 
 CHAOS_HOURS = 6.0  # 720 instants: the hardness step at 25 % asks for a retrain in narx_plant's slot
-#: x real time: 6 h in 2 min, so that the last node killed (by mid-run) is back well before the end
+#: x real time: 6 h in 2 min of publishing (plus the held time of the kills)
 CHAOS_RATE = 180.0
 CHAOS_SEED = 1  # kills: process, expert, narx_plant (waits for the retrain request), regulatory, ...
 #: a killed node that makes up what it missed from its peers' history loses none; the bound allows
@@ -50,9 +54,10 @@ def test_every_node_killed_once_the_run_completes_and_nothing_acknowledged_is_lo
         seed=CHAOS_SEED,
         rounds=1,
         rate=CHAOS_RATE,
-        span=(0.05, 0.5),  # the last node killed has the second half of the run to come back
-        recover_timeout_s=120.0,
+        span=(0.05, 0.6),  # the recorder, whatever its place, is not killed in the last part
+        recover_timeout_s=240.0,  # generous: a loaded machine only makes the run longer
         run_timeout_s=600.0,
+        hold_source=True,
         progress=False,
     )
     text = rep["text"]
@@ -62,8 +67,13 @@ def test_every_node_killed_once_the_run_completes_and_nothing_acknowledged_is_lo
     assert sorted(k["node"] for k in kills) == sorted(NODE_OUTPUT), text
     for k in kills:
         assert k["done"], text
-        assert k["respawn_s"] is not None and k["resume_s"] is not None, text
-        assert k["resume_s"] >= k["respawn_s"] > 0.0, text
+        assert k["respawn_s"] is not None and k["ready_s"] is not None and k["resume_s"] is not None, text
+        assert k["resume_s"] >= k["ready_s"] >= k["respawn_s"] > 0.0, text
+        if k["node"] != "process":  # the source was held until the node was back (and released)
+            assert k["held_s"] >= k["ready_s"], text
+    # the respawned recorder reported "caught up" (every publisher matched, its history in)
+    (rec,) = [k for k in kills if k["node"] == "recorder"]
+    assert rec["caught_up_s"] is not None and rec["caught_up_s"] >= rec["ready_s"], text
     assert rep["instants"] == int(CHAOS_HOURS * 120), text
     # lost instants per kill: bounded, reported; none for the source and the recorder
     for k in kills:

@@ -23,6 +23,12 @@ The node starts publishing once the nodes named in ``wait_for`` are ready (they 
 ``/diagnostics`` once configured; plus ``settle_s``), and finishes (``finished``; exit status 0)
 after the last sample has been acknowledged or ``drain_timeout_s`` has passed.
 
+Hold: the parameter ``hold`` (bool, settable at run time: ``ros2 param set /sag/process hold
+true``) pauses the source, as a pause of ``ros2 bag play``: no sample is published while it is
+true, and at a ``rate`` the pacing resumes where it stopped (the held time is not made up in a
+burst). The chaos run holds the source while a killed node comes back, so that what it measures
+does not depend on the machine's load.
+
 Respawn: the node tells the launcher the stamp of every sample it publishes (its checkpoint); a
 process respawned after a crash loads the same stream and resumes with the next sample, so that
 no sample is published twice or skipped.
@@ -102,6 +108,7 @@ class ProcessNode(Node):
                 self, "max_in_flight", 20, "instants ahead of the acknowledged one (rate 0)"
             ),
             "wait_for": c.declare(self, "wait_for", [""], "node names that must be up before the start"),
+            "hold": c.declare(self, "hold", False, "pause the source (settable at run time)"),
             "settle_s": c.declare(self, "settle_s", 1.0, "extra wait after the graph is up, s (wall)"),
             "start_timeout_s": c.declare(self, "start_timeout_s", 60.0, "give up waiting for wait_for, s"),
             "drain_timeout_s": c.declare(
@@ -173,6 +180,7 @@ class ProcessNode(Node):
         self._done_at: float | None = None
         self._last_lim: np.ndarray | None = None
         self._flow_t0: float | None = None  # stamp of the first sample this process publishes
+        self._held_since: float | None = None  # wall s when a hold began
         self.ready = c.GraphReady(self, p["wait_for"], p["start_timeout_s"])
         c.wall_timer(self, 0.002, self._tick)
         c.wall_timer(self, 1.0, self._diag_tick)
@@ -263,6 +271,8 @@ class ProcessNode(Node):
                 return
             self._started_wall = now
             self.get_logger().info("graph is up: publishing")
+        if self._held(now):
+            return
         s = self.stream
         n = len(s)
         if self.i >= n and self.params["source"] == "bag" and self.get_parameter("loop").value:
@@ -304,6 +314,21 @@ class ProcessNode(Node):
             self.i += 1
             budget -= 1
 
+    def _held(self, now: float) -> bool:
+        """The ``hold`` parameter: True while held; on release the pacing goes on where it stopped."""
+        held = bool(self.get_parameter("hold").value)
+        if held and self._held_since is None:
+            self._held_since = now
+            self.get_logger().info(f"held at sample {self.i:,}")
+        elif not held and self._held_since is not None:
+            if self._started_wall is not None:
+                self._started_wall += now - self._held_since
+            if self._done_at is not None:
+                self._done_at += now - self._held_since
+            self.get_logger().info(f"released after {now - self._held_since:.1f} s")
+            self._held_since = None
+        return held
+
     def _diag_tick(self) -> None:
         n = len(self.stream)
         self.diag.set(
@@ -311,7 +336,11 @@ class ProcessNode(Node):
             c.OK,
             "finished"
             if self.finished
-            else ("publishing" if self._started_wall else "waiting for the graph"),
+            else (
+                "held"
+                if self._held_since is not None
+                else ("publishing" if self._started_wall else "waiting for the graph")
+            ),
             {
                 "published": self.i,
                 "samples": n,

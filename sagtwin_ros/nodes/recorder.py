@@ -35,6 +35,16 @@ checkpoint's for that topic). Nothing the recorder had acknowledged (in the file
 of the streams nothing published while it was down either, as long as the publishers' history
 covers it; the VOLATILE topics (``/diagnostics``, ``/clock``) of that time are lost.
 
+Caught up: a respawned recorder reports ``caught_up`` ``yes`` on ``/diagnostics`` only once it has
+what the publishers keep: the previous part is recovered, and every topic of the dead part has a
+subscription matched to every publisher of the topic in the graph whose history (the
+TRANSIENT_LOCAL burst at the match) is in: a message published after this recorder started came
+(the history of that publisher precedes it), or the topic's messages stopped for
+:data:`CATCH_UP_QUIET_S` (the burst is over), or nothing came :data:`CATCH_UP_EMPTY_S` after the
+match (a publisher with an empty history, e.g. one respawned meanwhile). Until then the value
+says what it waits for (``no: ...``). A recorder that did not resume reports ``yes`` from the
+start. A second fault before ``yes`` can lose what only the dead publishers' history held.
+
 Run: ``python -m sagtwin_ros.nodes.recorder --ros-args -p output_dir:=bags -p mode:=run``.
 """
 
@@ -73,6 +83,10 @@ SHUTDOWN_DRAIN_S = 0.2
 DRAIN_MAX = 1000
 """Most messages a callback takes from its queue beyond the one it was called with."""
 STATUS_NAME = "recorder: bag"
+CATCH_UP_QUIET_S = 1.0
+"""A respawned recorder: a topic's history burst is over after this long without a message, s."""
+CATCH_UP_EMPTY_S = 5.0
+"""A respawned recorder: a matched topic with nothing at all after this long has an empty history, s."""
 
 
 def qos_to_dict(qos: QoSProfile) -> dict[str, Any]:
@@ -145,6 +159,11 @@ class RecorderNode(Node):
         info = lifeline.start_info()
         self._resume = info["checkpoint"] if isinstance(info["checkpoint"].get("in_file"), dict) else {}
         self._skip_until: dict[str, int] = {}
+        self._started_ns = time.time_ns()
+        self._matched_at: dict[str, float] = {}  # topic -> monotonic s when all its publishers matched
+        self._taken_at: dict[str, float] = {}  # topic -> monotonic s of its last message taken
+        self._newest_ns: dict[str, int] = {}  # topic -> newest publish time taken, ns
+        self._caught_up: str | None = None  # respawned: "yes" once caught up (see the docstring)
         self.skipped = 0
         """Messages not recorded again: the recovered part of a dead recorder has them."""
         out_dir = Path(p["output_dir"])
@@ -422,6 +441,9 @@ class RecorderNode(Node):
             with lock:
                 if self._closed or self._error:
                     return False
+                self._taken_at[topic] = time.monotonic()
+                if published > self._newest_ns.get(topic, 0):
+                    self._newest_ns[topic] = published
                 if skip_until is not None and published <= skip_until:
                     self.skipped += 1  # in the recovered part already
                     return True
@@ -455,7 +477,37 @@ class RecorderNode(Node):
 
         return on_message
 
+    def caught_up(self) -> str:
+        """``yes`` once a respawned recorder has the publishers' history (see the module docstring),
+        else ``no: <what it waits for>``; ``yes`` for a recorder that did not resume."""
+        if not self._resume or self._caught_up == "yes":
+            return "yes"
+        if self._recovery is not None and self._recovery.is_alive():
+            return "no: recovering the previous part"
+        now = time.monotonic()
+        waiting = []
+        for topic in sorted(self._skip_until):
+            sub = self._subs.get(topic)
+            n_pub = self.count_publishers(topic)
+            if sub is None or n_pub == 0 or sub.get_publisher_count() < n_pub:
+                self._matched_at.pop(topic, None)
+                waiting.append(f"{topic} (publishers)")
+                continue
+            matched = self._matched_at.setdefault(topic, now)
+            taken = self._taken_at.get(topic)
+            if taken is None:
+                if now - matched < CATCH_UP_EMPTY_S:
+                    waiting.append(f"{topic} (history)")
+            elif self._newest_ns.get(topic, 0) <= self._started_ns and now - taken < CATCH_UP_QUIET_S:
+                waiting.append(f"{topic} (history)")
+        if waiting:
+            return "no: " + ", ".join(waiting)
+        self._caught_up = "yes"
+        self._log_info("caught up: every publisher of the recorded topics matched and its history in")
+        return "yes"
+
     def _on_diag_timer(self) -> None:
+        caught_up = self.caught_up() if not self._closed else "yes"
         with self._lock:
             if not self._closed and not self._error:
                 try:
@@ -471,6 +523,7 @@ class RecorderNode(Node):
                 "messages": str(w.message_count),
                 "messages_in_file": str(w.messages_in_file),
                 "topics": str(len(self._subs)),
+                "caught_up": caught_up,
             }
             if self._resume:
                 values["skipped_already_recorded"] = str(self.skipped)
