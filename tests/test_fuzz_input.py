@@ -391,3 +391,22 @@ def test_cli_on_fuzzed_bad_exports(tmp_path_factory: pytest.TempPathFactory, dat
     proc = _cli("prepare", "--history", "export.csv", "--out", "ds", cwd=tmp)
     _assert_cli_error(proc)
     assert not (tmp / "ds").exists()
+
+
+def test_simulate_absurd_days_is_refused_before_allocating(tmp_path: Path) -> None:
+    """Issue 11: ``simulate --days 1e9`` asked numpy for a 126 TiB array (a MemoryError traceback)."""
+    for days in ("1e9", "1e300"):
+        proc = _cli("simulate", "--days", days, "--out", "h.csv", cwd=tmp_path)
+        line = _assert_cli_error(proc, f"--days {float(days):g}: ", "GiB of memory", "simulate fewer days")
+        assert "this machine's" in line
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_identify_out_existing_file_is_refused_before_the_fit(tmp_path: Path, small_dataset: Path) -> None:
+    """Issue 11: ``identify --out EXISTING_FILE`` was checked only after the full fit."""
+    target = tmp_path / "model"
+    target.write_text("not a model\n")
+    proc = _cli("identify", "--dataset", str(small_dataset), "--out", "model", "-q", cwd=tmp_path)
+    _assert_cli_error(proc, "model: exists and is not a directory; choose another --out")
+    assert target.read_text() == "not a model\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model"]

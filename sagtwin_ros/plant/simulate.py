@@ -49,6 +49,25 @@ from sagtwin_ros.plant.mill import MillModel, nominal_state, params_from_config,
 Supervisor = ExpertSystem | LoadController
 
 _NAN = float("nan")
+#: Peak memory per simulated sample, bytes: the disturbance, sensor and historian arrays plus the
+#: CSV text (about 1.6 kB measured on 1- and 4-day runs; rounded up).
+BYTES_PER_SAMPLE = 2048
+
+
+def check_memory(n_samples: int, dt_s: float, days: float) -> None:
+    """Refuse, before anything is allocated, a simulation whose arrays cannot fit in this machine's
+    physical memory (``sagtwin simulate --days 1e9`` asked for 126 TiB and died in numpy)."""
+    need = float(n_samples) * BYTES_PER_SAMPLE
+    try:
+        have = float(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, ValueError, OSError):  # not a POSIX system: no bound known
+        return
+    if need > have:
+        raise SagtwinError(
+            f"--days {days:g}: {n_samples:.3g} samples of {dt_s:g} s (with the warm-up) need about "
+            f"{need / 2**30:.3g} GiB of memory, more than this machine's {have / 2**30:.3g} GiB; "
+            "simulate fewer days"
+        )
 
 
 @dataclass
@@ -128,6 +147,7 @@ def simulate(
     if n_rec < per_cycle:
         raise SagtwinError(f"--days {days} is shorter than one expert cycle")
     n = n_warm + n_rec
+    check_memory(n, dt, days)
     t0 = start - n_warm * dt
 
     rng = np.random.default_rng(seed)
