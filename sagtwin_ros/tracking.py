@@ -264,6 +264,15 @@ class RecentInstants:
         return self.values
 
 
+def _append_pct(out: Any, diff: np.ndarray, ref: np.ndarray) -> None:
+    """Append ``100 diff / ref`` (percent) to ``out`` when it is finite: a reference of zero, NaN
+    or so close to zero that the ratio overflows (a bad reading) adds nothing to the statistics."""
+    with np.errstate(all="ignore"):
+        pct = 100.0 * np.asarray(diff, dtype=float) / np.asarray(ref, dtype=float)
+    if np.isfinite(pct).all():
+        out.append(pct)
+
+
 class ExpertTracker:
     """The expert model beside the measured instants (the ``expert`` node in tracking mode): at
     every instant it proposes the setpoints of the next instant, as the plant's expert would, and
@@ -295,8 +304,8 @@ class ExpertTracker:
         prev = self.proposed.pop(t, None)
         for old in [key for key in self.proposed if key < t]:  # a gap: never answered
             del self.proposed[old]
-        if prev is not None and np.isfinite(inst.sp).all() and (np.abs(inst.sp) > 0).all():
-            self.agree.append(np.abs(prev - inst.sp) / np.abs(inst.sp) * 100.0)
+        if prev is not None:
+            _append_pct(self.agree, np.abs(prev - inst.sp), inst.sp)
         cand = np.asarray(inst.lim if lim is None else lim, dtype=float)
         if np.isfinite(cand).all():
             self._lim = cand
@@ -356,8 +365,7 @@ class RegulatoryTracker:
         if not np.isfinite(u).all():
             self.note = "the model produced non-finite MVs"
             return None
-        if np.isfinite(inst.u).all() and (np.abs(inst.u) > 0).all():
-            self.err.append(100.0 * (u - inst.u) / inst.u)
+        _append_pct(self.err, u - inst.u, inst.u)
         return u
 
 
@@ -744,7 +752,11 @@ class PlantTracker:
                     out = self.twin.rollout(st, lim, 1)
                 else:
                     out = self.twin.rollout(st, lim, 1, measured_u=seg.u[k_loc : k_loc + 1][None])
-                err = 100.0 * (out.y[0, 0] - y_k) / y_k
+                with np.errstate(all="ignore"):
+                    err = 100.0 * (out.y[0, 0] - y_k) / y_k
+                if not np.isfinite(err).all():  # a measured CV of (nearly) zero: no percent error
+                    err = np.full(2, np.nan)
+                    note = f"no percent error: measured CV {y_k.tolist()} is (nearly) zero"
             except ForecastRefused as exc:
                 note = str(exc)
         fc: TwinForecast | None = None
