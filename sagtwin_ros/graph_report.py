@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.errors import SagtwinError, printable
 from sagtwin_ros.files import write_json_atomic
 from sagtwin_ros.tracking import CV_NAMES, NO_FORECAST, note_forecast_reason
 from sagtwin_ros.twin.evaluate import error_stats
@@ -118,7 +118,9 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
     except SagtwinError:
         raise
     except Exception as exc:  # noqa: BLE001 - rosbags raises many types for a bad file
-        raise SagtwinError(f"{p}: cannot read the bag ({exc}); try 'sagtwin bag recover {p}'") from None
+        text = str(exc).strip()
+        detail = printable(text.splitlines()[0], 200) if text else type(exc).__name__
+        raise SagtwinError(f"{p}: cannot read the bag ({detail}); try 'sagtwin bag recover {p}'") from None
     e = np.array(errs, dtype=float).reshape(-1, 4)
     order = np.argsort(e[:, 0], kind="stable")  # the parts of a respawned recorder interleave
     return {

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.errors import SagtwinError, printable
 from sagtwin_ros.historian import CV_COLUMNS, FLAG_COLUMNS, LIMIT_COLUMNS, MV_COLUMNS, SP_COLUMNS
 
 SOURCES = ("dataset", "simulation", "bag")
@@ -411,7 +411,8 @@ def _read_bag(
     except SagtwinError:
         raise
     except Exception as exc:  # noqa: BLE001 - rosbags/mcap/zstd raise many types for a bad file
-        detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        text = str(exc).strip()
+        detail = printable(text.splitlines()[0], 200) if text else type(exc).__name__
         raise SagtwinError(f"cannot read {shown} ({type(exc).__name__}: {detail})") from None
 
     if not ts:

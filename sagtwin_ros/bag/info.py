@@ -13,7 +13,7 @@ from typing import Any
 
 from sagtwin_ros.bag.recover import MCAP_MAGIC
 from sagtwin_ros.bag.writer import ACTIVE_SUFFIX
-from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.errors import SagtwinError, printable
 
 
 def _qos_dict(qos: Any) -> dict[str, Any]:
@@ -137,8 +137,11 @@ def bag_info(path: str | Path, *, scan_messages: bool = True) -> dict[str, Any]:
                 ros_distro = None
     except FileNotFoundError as exc:
         raise SagtwinError(f"cannot read {p}: {exc}") from None
-    except errors as exc:
-        detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    except Exception as exc:  # noqa: BLE001 - rosbags/mcap/zstd raise many types for a damaged file
+        text = str(exc).strip()
+        detail = printable(text.splitlines()[0], 200) if text else type(exc).__name__
+        if not isinstance(exc, errors):  # e.g. ZstdError, MemoryError (a damaged length field)
+            detail = f"{type(exc).__name__}: {detail}"
         raise SagtwinError(f"cannot read {p} ({detail}); {_recover_hint(p)}") from None
 
     if not ros_distro and p.is_file() and p.suffix == ".mcap":
