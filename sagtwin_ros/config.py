@@ -116,6 +116,28 @@ def number(value: Any, where: str) -> float:
     return out
 
 
+def whole(value: Any) -> int:
+    """A parsed YAML scalar as a whole number (an int, or a float with an integral value); TypeError
+    for a boolean or a non-number, ValueError/OverflowError for a fraction, NaN or infinity."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"expected a whole number, got {type(value).__name__}")
+    out = int(value)
+    if out != value:
+        raise ValueError("not a whole number")
+    return out
+
+
+def finite(value: Any) -> float:
+    """A parsed YAML scalar as a finite float (a numeric string as well, as ``float`` parses it);
+    TypeError for a boolean, ValueError/OverflowError for NaN, infinity or a huge integer."""
+    if isinstance(value, bool):
+        raise TypeError("expected a number, got bool")
+    out = float(value)
+    if not math.isfinite(out):
+        raise ValueError("not finite")
+    return out
+
+
 def keys_text(keys: Iterable[Any]) -> str:
     """Mapping keys of any type, sorted and comma-separated, for a one-line message."""
     return ", ".join(printable(k, 40) for k in sorted(keys, key=str))

@@ -47,13 +47,18 @@ from typing import Any
 
 import numpy as np
 
-from sagtwin_ros.config import load_config
-from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.config import load_config, whole
+from sagtwin_ros.errors import SagtwinError, printable
 
 #: Manipulated variables, in the order of every MV array (units: t/h, %, rpm).
 MV_NAMES: tuple[str, ...] = ("feed_tph", "solids_pct", "speed_rpm")
 #: Setpoints of the MVs, in the same order (units: t/h, %, rpm).
 SP_NAMES: tuple[str, ...] = ("feed_sp_tph", "solids_sp_pct", "speed_sp_rpm")
+#: Longest slope window of a rule base, instants (a window is a few minutes; a bound keeps a typo
+#: such as 1e9 from allocating gigabytes).
+MAX_SLOPE_INSTANTS = 10_000
+
+
 #: Controlled variables, in the order of every CV array (units: kPa, kW).
 CV_NAMES: tuple[str, ...] = ("bearing_pressure_kpa", "motor_power_kw")
 
@@ -131,25 +136,43 @@ class ExpertSystem:
         return cls(spec, source=where)
 
     def _err(self, msg: str) -> SagtwinError:
-        return SagtwinError(f"{self.source}: {msg}")
+        return SagtwinError(f"{self.source}: {printable(msg, 400)}")  # names from the file escaped
 
     def _compile(self, spec: Mapping[str, Any]) -> None:
-        try:
-            self.cycle_s = float(spec.get("cycle_s", 30.0))
-            self.slope_instants = int(spec.get("slope_instants", 4))
-            self.min_activation = float(spec.get("min_activation", 0.05))
-            limits = spec["default_limits"]
-            self.default_limits = np.array(
-                [float(limits["bearing_pressure_kpa"]), float(limits["motor_power_kw"])]
+        def get(path: str, conv: Any, default: Any = None) -> Any:
+            """The entry at ``path`` (keys joined by '.') converted by ``conv``; the error names it."""
+            node: Any = spec
+            keys = path.split(".")
+            for i, key in enumerate(keys):
+                if not isinstance(node, Mapping):
+                    raise self._err(f"'{'.'.join(keys[:i]) or 'the file'}' must be a mapping")
+                if key not in node:
+                    if default is not None and i == len(keys) - 1:
+                        node = default
+                        break
+                    raise self._err(f"missing key '{'.'.join(keys[: i + 1])}'")
+                node = node[key]
+            try:
+                return conv(node)
+            except (TypeError, ValueError, OverflowError):
+                raise self._err(f"'{path}': invalid value {printable(repr(node), 60)}") from None
+
+        self.cycle_s = get("cycle_s", float, 30.0)
+        self.slope_instants = get("slope_instants", whole, 4)
+        self.min_activation = get("min_activation", float, 0.05)
+        self.default_limits = np.array(
+            [get("default_limits.bearing_pressure_kpa", float), get("default_limits.motor_power_kw", float)]
+        )
+        self.sp_min = np.array([get(f"setpoint_limits.{m}.min", float) for m in SP_NAMES])
+        self.sp_max = np.array([get(f"setpoint_limits.{m}.max", float) for m in SP_NAMES])
+        self.max_step = np.array([get(f"setpoint_limits.{m}.max_step", float) for m in SP_NAMES])
+        inputs_spec = get("inputs", lambda v: v)
+        states_spec = get("states", lambda v: v)
+        if self.slope_instants > MAX_SLOPE_INSTANTS:
+            raise self._err(
+                f"slope_instants must be at most {MAX_SLOPE_INSTANTS} (instants of the slope window), "
+                f"got {self.slope_instants}"
             )
-            spl = spec["setpoint_limits"]
-            self.sp_min = np.array([float(spl[m]["min"]) for m in SP_NAMES])
-            self.sp_max = np.array([float(spl[m]["max"]) for m in SP_NAMES])
-            self.max_step = np.array([float(spl[m]["max_step"]) for m in SP_NAMES])
-            inputs_spec = spec["inputs"]
-            states_spec = spec["states"]
-        except (KeyError, TypeError, ValueError) as exc:
-            raise self._err(f"missing or invalid entry: {exc}") from None
         if not (math.isfinite(self.cycle_s) and self.cycle_s > 0) or self.slope_instants < 1:
             raise self._err("cycle_s must be > 0 and slope_instants >= 1")
         self.reference_scales = self._compile_scales(spec.get("reference_scales"))
@@ -183,7 +206,7 @@ class ExpertSystem:
             for label, abc in labels.items():
                 try:
                     a, b, c = (float(v) for v in abc)
-                except (TypeError, ValueError):
+                except (TypeError, ValueError, OverflowError):
                     raise self._err(f"{name}.{label}: expected [a, b, c], got {abc!r}") from None
                 if math.isnan(a) or math.isnan(b) or math.isnan(c) or not (a <= b <= c) or a == c:
                     raise self._err(f"{name}.{label}: need a <= b <= c with a < c, got {abc!r}")
@@ -234,7 +257,7 @@ class ExpertSystem:
                 s_name = str(st["name"])
                 rank = int(st["rank"])
                 rules = st.get("rules", [])
-            except (KeyError, TypeError, ValueError):
+            except (KeyError, TypeError, ValueError, OverflowError):
                 raise self._err(f"state #{s_i + 1}: needs 'name' and 'rank'") from None
             if s_name in self.state_names:
                 raise self._err(f"duplicate state '{s_name}'")
@@ -244,6 +267,8 @@ class ExpertSystem:
             if not rules:
                 raise self._err(f"state {s_name}: needs at least one rule (use a zero action to hold)")
             for r_i, rule in enumerate(rules):
+                if not isinstance(rule, Mapping):
+                    raise self._err(f"state {s_name}: rule {r_i + 1} must be a mapping, got {rule!r}")
                 r_name = f"{s_name}.{rule.get('name', r_i + 1)}"
                 self.rule_names.append(r_name)
                 rule_state.append(s_i)
@@ -303,7 +328,7 @@ class ExpertSystem:
                 )
             try:
                 level, spread = float(entry["level"]), float(entry["spread"])
-            except (KeyError, TypeError, ValueError):
+            except (KeyError, TypeError, ValueError, OverflowError):
                 raise self._err(
                     f"reference_scales.{name}: expected {{level: <number>, spread: <number>}}"
                 ) from None
@@ -348,7 +373,7 @@ class ExpertSystem:
                 for term, coef in val.items():
                     try:
                         coef = float(coef)
-                    except (TypeError, ValueError):
+                    except (TypeError, ValueError, OverflowError):
                         raise self._err(f"{where}: {mv}.{term} is not a number") from None
                     if term == "const":
                         c0[j] = coef
@@ -359,7 +384,7 @@ class ExpertSystem:
             else:
                 try:
                     c0[j] = float(val)
-                except (TypeError, ValueError):
+                except (TypeError, ValueError, OverflowError):
                     raise self._err(f"{where}: {mv} change is not a number: {val!r}") from None
         return c0, c1
 

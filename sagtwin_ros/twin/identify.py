@@ -36,14 +36,15 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
 
-from sagtwin_ros.config import default_config_path, load_config
-from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.config import default_config_path, finite, load_config, whole
+from sagtwin_ros.errors import SagtwinError, printable
 from sagtwin_ros.expert import ExpertSystem
 from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS, SP_COLUMNS, UNITS, iso_times
 from sagtwin_ros.prepare import qualification as prepare_qualification
@@ -71,36 +72,52 @@ PLANT_ONLY_REASON = "identified with --plant-only: no regulatory model"
 def twin_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     """Load and check ``config/twin.yaml`` (or ``path``)."""
     cfg = load_config("twin.yaml", path)
-    try:
-        steps = int(cfg["steps"])
-        n_e = int(cfg["n_e"])
-        reg = cfg["regulatory"]
-        nx = cfg["narx"]
-        orders = [int(o) for o in reg["orders"]]
-        lags = [int(v) for v in nx["lags"]]
-        neurons = [int(v) for v in nx["neurons"]]
-        workers = cfg.get("workers")
-        out = {
-            "steps": steps,
-            "n_e": n_e,
-            "workers": None if workers is None else int(workers),
-            "regulatory": {"orders": orders, "alpha": float(reg["alpha"])},
-            "narx": {
-                "lags": lags,
-                "neurons": neurons,
-                "restarts": int(nx["restarts"]),
-                "alpha": float(nx["alpha"]),
-                "seed": int(nx["seed"]),
-            },
-        }
-    except (KeyError, TypeError, ValueError) as exc:
-        raise SagtwinError(f"twin config: missing or invalid entry ({exc})") from None
+    shown = str(path if path is not None else default_config_path("twin.yaml"))
+
+    def get(key: str, conv: Any, section: str = "") -> Any:
+        """``cfg[section][key]`` converted by ``conv`` (a list of them for a list); errors name it."""
+        name = f"{section}.{key}" if section else key
+        m = cfg.get(section) if section else cfg
+        if not isinstance(m, Mapping):
+            raise SagtwinError(f"{shown}: '{section}' must be a mapping")
+        if key not in m:
+            raise SagtwinError(f"{shown}: missing key '{name}'")
+        value = m[key]
+        try:
+            if conv is list:
+                if not isinstance(value, list):
+                    raise TypeError
+                return [whole(v) for v in value]
+            return conv(value)
+        except (TypeError, ValueError, OverflowError):
+            raise SagtwinError(f"{shown}: '{name}': invalid value {printable(repr(value), 60)}") from None
+
+    steps = get("steps", whole)
+    n_e = get("n_e", whole)
+    orders = get("orders", list, "regulatory")
+    lags = get("lags", list, "narx")
+    neurons = get("neurons", list, "narx")
+    workers = None if cfg.get("workers") is None else get("workers", whole)
+    out = {
+        "steps": steps,
+        "n_e": n_e,
+        "workers": workers,
+        "regulatory": {"orders": orders, "alpha": get("alpha", finite, "regulatory")},
+        "narx": {
+            "lags": lags,
+            "neurons": neurons,
+            "restarts": get("restarts", whole, "narx"),
+            "alpha": get("alpha", finite, "narx"),
+            "seed": get("seed", whole, "narx"),
+        },
+    }
     if steps < 1 or n_e < 2 or not orders or not lags or not neurons or min(orders + lags + neurons) < 1:
         raise SagtwinError(
-            "twin config: steps >= 1, n_e >= 2 and non-empty positive orders, lags and neurons"
+            f"{shown}: need steps >= 1, n_e >= 2 and non-empty positive regulatory.orders, narx.lags and "
+            "narx.neurons"
         )
     if out["workers"] is not None and out["workers"] < 1:
-        raise SagtwinError(f"twin config: workers must be >= 1 or null (default), got {out['workers']}")
+        raise SagtwinError(f"{shown}: workers must be >= 1 or null (default), got {out['workers']}")
     return out
 
 
