@@ -5,6 +5,7 @@
 #   make bench   every benchmarks/bench_*.py
 #   make mills   the three simulated mills end to end (onboard ... replay, soak)
 #   make chaos   the long chaos run: every node SIGKILLed during days of tracking (runs/chaos)
+#   make soak-graph  30 plant days through the graph and through replay (SOAK_DAYS=30)
 #   make lint | format | clean
 #
 # Set-up is done once and then skipped. Every step leaves a stamp file inside .venv, so deleting
@@ -184,6 +185,16 @@ chaos: venv interfaces
 	ROS_DOMAIN_ID=$(CHAOS_DOMAIN) $(PY) -m sagtwin_ros chaos --model runs/default/model \
 	  --dataset runs/default/dataset --out runs/chaos --hours $(CHAOS_HOURS) --rounds $(CHAOS_ROUNDS) \
 	  --seed $(CHAOS_SEED) --plant-seed $(CHAOS_PLANT_SEED)
+# Issue 11's soak: SOAK_DAYS plant days (with the plant's events) through the whole graph at full
+# speed, then the same days through simulate -> bag from-csv -> replay --max: RSS of every node,
+# latency per instant, every instant and message accounted for. Report: runs/soak-graph/soak_graph.
+# {json,txt,png} (about 30-60 min for 30 days on 2 cores; a new run moves the old one aside).
+# SOAK_DAYS: as for 'make soak' (30).
+SOAK_ARGS ?=
+.PHONY: soak-graph
+soak-graph: venv interfaces
+	@if [ -e runs/soak-graph ]; then mv runs/soak-graph runs/soak-graph.$$(date +%Y%m%dT%H%M%S); fi
+	nice -n 10 $(PY) -m sagtwin_ros graph-soak --days $(SOAK_DAYS) --out runs/soak-graph $(SOAK_ARGS)
 
 lint: venv
 	$(RUFF) check .

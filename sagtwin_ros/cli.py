@@ -279,6 +279,28 @@ def _cmd_chaos(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
+def _cmd_graph_soak(args: argparse.Namespace) -> int:
+    from sagtwin_ros.graph_soak import run_graph_soak
+    from sagtwin_ros.launcher.launch_file import parse_launch_arguments
+
+    rep = run_graph_soak(
+        args.model,
+        args.dataset,
+        args.out,
+        days=args.days,
+        seed=args.seed,
+        runs=[r.strip() for r in args.runs.split(",") if r.strip()],
+        warmup_days=args.warmup_days,
+        rss_interval_s=args.rss_interval,
+        max_rss_slope_mb_day=args.max_rss_slope,
+        max_latency_growth=args.max_latency_growth,
+        extra_args=parse_launch_arguments(args.launch_args),
+        plots=not args.no_plots,
+    )
+    _print_summary(rep, args.json)
+    return 0 if rep["ok"] else 1
+
+
 def _cmd_dcs_sim(args: argparse.Namespace) -> int:
     from sagtwin_ros.opcua import server as dcs_server
 
@@ -889,6 +911,63 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments")
     p.set_defaults(func=_cmd_chaos)
+
+    from sagtwin_ros import graph_soak
+
+    p = sub.add_parser(
+        "graph-soak",
+        help="days of plant time through the whole graph and through replay: memory, latency, instants",
+        description="Run DAYS of the simulated plant (its events on) through the graph at full speed "
+        "(sagtwin launch, tracking, simulation source), then the same days through 'sagtwin simulate', "
+        "'bag from-csv' and 'replay --max'. Samples the RSS of every process of each run, measures the "
+        "latency of every instant and accounts for every instant and message; the report is "
+        "OUT/soak_graph.json, OUT/soak_graph.txt and OUT/soak_graph.png.",
+        epilog="Exit status: 0 every check passed (no lost instant, bag complete, RSS slopes and "
+        "latency growth within their bounds, no respawn); 1 a check failed (see the report); 2 a bad "
+        "option.",
+    )
+    p.add_argument(
+        "--model", default="runs/default/model", help="calibrated model (default runs/default/model)"
+    )
+    p.add_argument(
+        "--dataset", default="runs/default/dataset", help="its data set (default runs/default/dataset)"
+    )
+    p.add_argument(
+        "--out", default="runs/soak-graph", help="work directory, must be new (default runs/soak-graph)"
+    )
+    p.add_argument("--days", type=_positive_float, default=30.0, help="plant days (default 30)")
+    p.add_argument("--seed", type=int, default=2, help="the plant's seed, both runs (default 2)")
+    p.add_argument(
+        "--runs",
+        default=",".join(graph_soak.RUNS),
+        help="which runs, comma-separated: graph (the launch), replay (simulate, bag from-csv, replay) "
+        "(default %(default)s)",
+    )
+    p.add_argument(
+        "--warmup-days",
+        type=float,
+        default=None,
+        help="plant days left out of the slopes (default min(1, 10%% of the run))",
+    )
+    p.add_argument(
+        "--rss-interval", type=_positive_float, default=1.0, help="wall s between RSS samples (default 1)"
+    )
+    p.add_argument(
+        "--max-rss-slope",
+        type=float,
+        default=graph_soak.MAX_RSS_SLOPE_MB_DAY,
+        help="bound of every process's RSS slope after the warm-up, MB per plant day (default %(default)s)",
+    )
+    p.add_argument(
+        "--max-latency-growth",
+        type=float,
+        default=graph_soak.MAX_LATENCY_GROWTH,
+        help="bound of the latency p50's fitted growth over the run, x its median (default %(default)s)",
+    )
+    p.add_argument("--no-plots", action="store_true", help="no PNG")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments (graph run)")
+    p.set_defaults(func=_cmd_graph_soak)
 
     p = sub.add_parser(
         "run",

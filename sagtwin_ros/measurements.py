@@ -112,6 +112,12 @@ def dataset_stream(
 def simulation_stream(hours: float, seed: int = 11) -> SampleStream:
     """A fresh simulated plant run of ``hours`` with its raw 5-s samples (rows the historian
     logged; the communication outages are gaps)."""
+    return simulation_run(hours, seed)[0]
+
+
+def simulation_run(hours: float, seed: int = 11) -> tuple[SampleStream, list[tuple[str, float, float]]]:
+    """:func:`simulation_stream` and the plant's events of the same run: ``(kind, start, end)``,
+    epoch s (stops, starvation, manual periods, outages, stuck sensors, ...)."""
     from sagtwin_ros.plant import load_plant
 
     if not hours > 0:
@@ -123,7 +129,7 @@ def simulation_stream(hours: float, seed: int = 11) -> SampleStream:
     names = (*CV_COLUMNS, *MV_COLUMNS, *SP_COLUMNS, *LIMIT_COLUMNS)
     values = np.column_stack([np.asarray(cols[c], dtype=float)[keep] for c in names])
     flags = [np.asarray(cols[c])[keep] > 0.5 for c in FLAG_COLUMNS]
-    return SampleStream(
+    stream = SampleStream(
         res.epoch_s[keep],
         values,
         flags[0],
@@ -132,6 +138,7 @@ def simulation_stream(hours: float, seed: int = 11) -> SampleStream:
         float(plant.cfg.get("sample_s", 5.0)),
         f"simulated plant, {hours:g} h, seed {seed}",
     )
+    return stream, list(res.events)
 
 
 def load_stream(

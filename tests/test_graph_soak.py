@@ -1,0 +1,157 @@
+"""The graph soak's harness on a short span: it measures what it claims (``sagtwin graph-soak``).
+
+Two plant hours through the real graph (``sagtwin launch``, simulation source, full speed) in this
+module's ROS domain: the report must hold RSS samples of every node process taken while the graph
+tracked, a latency for every instant that has a closing sample, no lost instant, and bag counts
+that agree with the stream, the bag's summary and the recorder's own count. Over two hours the
+slopes are reported, not judged (the bounds apply from one plant day after the warm-up): the
+full-length soak is ``make soak-graph``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from sagtwin_ros import graph_soak as gs
+from sagtwin_ros.errors import SagtwinError
+
+HOURS = 2.0
+NODES = {"launch", "process", "expert", "regulatory", "narx_plant", "detector", "recorder"}
+
+
+@pytest.fixture(scope="module")
+def model(small_model, small_dataset, tmp_path_factory):
+    """A calibrated copy of the session's small model (the session's stays as it is)."""
+    from sagtwin_ros import scenarios as sc
+
+    m = tmp_path_factory.mktemp("soak_model") / "model"
+    shutil.copytree(small_model, m)
+    sc.run_calibrate(m, small_dataset, progress=False)
+    return m, small_dataset
+
+
+@pytest.fixture(scope="module")
+def report(model, tmp_path_factory):
+    out = tmp_path_factory.mktemp("soak") / "out"
+    rep = gs.run_graph_soak(
+        model[0],
+        model[1],
+        out,
+        days=HOURS / 24.0,
+        seed=3,
+        runs=("graph",),
+        rss_interval_s=0.25,
+        progress=False,
+    )
+    return rep, out
+
+
+def test_the_report_is_written_and_complete(report):
+    rep, out = report
+    saved = json.loads((out / "soak_graph.json").read_text())
+    assert saved["graph"]["checks"] == rep["graph"]["checks"]
+    assert (out / "soak_graph.txt").read_text().startswith("graph soak: ")
+    assert (out / "soak_graph.png").stat().st_size > 10_000
+    g = rep["graph"]
+    assert g["exit_status"] == 0
+    assert abs(g["plant_days"] - HOURS / 24.0) < 1e-6
+    # every check is true, but the slopes, which two hours cannot judge
+    assert {k for k, v in g["checks"].items() if v is None} == set(g["not_judged"])
+    assert all(k.startswith(("RSS slope", "latency")) for k in g["not_judged"])
+    assert all(v is True for k, v in g["checks"].items() if v is not None), g["checks"]
+    assert rep["ok"] is True
+
+
+def test_rss_is_sampled_for_every_node_while_the_graph_tracks(report):
+    g = report[0]["graph"]
+    assert set(g["rss"]) == NODES, g["rss"].keys()
+    for node, v in g["rss"].items():
+        assert len(v["pids"]) == 1, node  # nothing respawned
+        assert v["samples_tracking"] >= 5, (node, v)
+        assert v["samples_after_warmup"] >= 3, (node, v)
+        assert 20.0 < v["mb_max"] < 2000.0, (node, v)  # a Python process with rclpy, in MB
+        assert v["slope_mb_per_day"] is not None and np.isfinite(v["slope_mb_per_day"])
+        assert v["ok"] is None  # reported, not judged, on two hours
+    # the samples are placed on the plant's time axis, within the run
+    days = [
+        d for v in g["rss"].values() for d, on in zip(v["series"]["sim_day"], v["series"]["tracking"]) if on
+    ]
+    assert min(days) >= 0.0 and max(days) <= HOURS / 24.0 + 1e-6
+
+
+def test_every_instant_and_every_message_is_accounted_for(report):
+    g = report[0]["graph"]
+    acc = g["account"]
+    n = int(HOURS * 3600 / g["instant_s"])
+    assert acc["measured"] == n
+    assert all(v["count"] == 0 for v in acc["lost"].values()) and "lost" not in acc["no_forecast"]
+    assert acc["with_forecast"] > 0
+    # the stream of 5-s samples, all published and recorded, and every output owed is there
+    assert g["stream"]["samples"] == g["topics"]["/sag/process/sample"] == g["samples_published"][0]
+    assert g["outputs"]["process/sample"]["expected"] == g["stream"]["samples"]
+    assert g["outputs"]["prediction_error"]["expected"] == n == g["topics"]["/sag/prediction_error"]
+    assert all(v["missing"] == 0 and v["unexpected"] == 0 for v in g["outputs"].values()), g["outputs"]
+    assert g["topics"]["/sag/detector/status"] == 2 * n
+    assert g["topics"]["/sag/forecast"] == acc["with_forecast"]
+    assert g["messages"] == sum(g["topics"].values()) == g["recorder_reported"]
+    assert g["summary_counts_match"] and not g["active_left"] and len(g["bags"]) == 1
+
+
+def test_latency_is_measured_per_instant(report):
+    g = report[0]["graph"]
+    lat = g["latency"]
+    # every instant but the last (no later sample closes it) has a latency, none negative
+    assert lat["instants"] >= g["account"]["measured"] - 1
+    assert lat["negative"] == 0
+    assert lat["bucket_s"] == 3600.0 and len(lat["buckets"]) == int(HOURS)
+    assert sum(b["instants"] for b in lat["buckets"]) == lat["instants"]
+    for b in lat["buckets"]:
+        assert 0.0 < b["p50_ms"] <= b["p99_ms"] <= b["max_ms"] < 60_000.0
+        assert b["instants_per_wall_s"] > 0
+
+
+def test_rss_and_latency_analysis_on_known_series():
+    # a leak of 2 MB per simulated day on one process, flat on the other, latency flat
+    t0_ns = 1_000_000_000_000
+    instants = np.arange(0, 3 * 2880) * 30.0 + 1.7e9  # three plant days of 30-s instants
+    log_ns = t0_ns + np.arange(len(instants)) * 10_000_000.0  # 100 instants per wall s
+    times = {
+        "pe_t": instants,
+        "pe_log_ns": log_ns,
+        "sample_t": instants + 30.0,
+        "sample_pub_ns": log_ns - 5e6,  # each closed 5 ms before its error was recorded
+    }
+    walls = np.linspace(log_ns[0], log_ns[-1], 300)
+    day = (walls - log_ns[0]) / 1e9 * 100 * 30.0 / gs.DAY_S
+    samples = [(int(w), "leaky", 1, int((100.0 + 2.0 * d) * 1024)) for w, d in zip(walls, day)]
+    samples += [(int(w), "flat", 2, 100 * 1024) for w in walls]
+    rss = gs.rss_report(samples, times, warmup_s=0.5 * gs.DAY_S, max_slope_mb_day=0.5)
+    assert rss["leaky"]["slope_mb_per_day"] == pytest.approx(2.0, rel=0.02)
+    assert rss["leaky"]["slope_mb_per_10k_instants"] == pytest.approx(2.0 * 1e4 / 2880, rel=0.02)
+    assert rss["leaky"]["ok"] is False and rss["flat"]["ok"] is True
+    lat = gs.latency_report(times, 30.0, 0.5 * gs.DAY_S, 1.0)
+    assert lat["bucket_s"] == gs.DAY_S and len(lat["buckets"]) == 3
+    assert lat["p50_ms"] == pytest.approx(5.0) and lat["ok"] is True
+    assert lat["buckets"][1]["instants_per_wall_s"] == pytest.approx(100.0, rel=1e-3)
+
+
+def test_a_used_work_directory_is_refused(model, tmp_path):
+    (tmp_path / "graph").mkdir()
+    (tmp_path / "graph" / "launch.log").write_text("x")
+    with pytest.raises(SagtwinError, match="is not empty"):
+        gs.run_graph_soak(model[0], model[1], tmp_path, days=0.1, progress=False)
+    with pytest.raises(SagtwinError, match="days must be > 0"):
+        gs.run_graph_soak(model[0], model[1], tmp_path / "new", days=float("nan"), progress=False)
+
+
+def test_process_tree_names_the_node_processes():
+    import os
+
+    assert os.getpid() in gs.process_tree(os.getppid())
+    assert gs.rss_kb(os.getpid()) > 1000
+    assert gs.process_name(os.getpid())  # this interpreter's program name
+    assert gs.rss_kb(2**22 + 12345) is None and gs.process_name(2**22 + 12345) == ""
