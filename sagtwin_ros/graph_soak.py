@@ -148,10 +148,13 @@ class RssSampler:
         for pid in process_tree(self.root):
             name = self._names.get(pid)
             if name is None:
+                # a child caught between fork and exec still shows its parent's command line: only
+                # a node's name (``__node:=``) is final; the others are read again next time
                 name = self.root_name if pid == self.root else process_name(pid)
                 if not name:
                     continue
-                self._names[pid] = name
+                if pid == self.root or f"__node:={name}" in _cmdline(pid):
+                    self._names[pid] = name
             kb = rss_kb(pid)
             if kb:
                 self.samples.append((now, name, pid, kb))
@@ -169,8 +172,27 @@ class RssSampler:
             self._stop.wait(self.interval_s)
 
     def stop(self) -> None:
+        """Stop sampling; every sample of a pid gets the last name seen for it."""
         self._stop.set()
         self._thread.join(timeout=10.0)
+        self.samples = rename(self.samples, {})
+
+
+def rename(
+    samples: list[tuple[int, str, int, int]], names: dict[int, str]
+) -> list[tuple[int, str, int, int]]:
+    """Every sample of a pid named ``names[pid]`` if given, else the last name seen for the pid."""
+    last = {pid: n for _, n, pid, _ in samples}
+    last.update(names)
+    return [(w, last[pid], pid, kb) for w, _, pid, kb in samples]
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode("utf-8", "replace")
+    except OSError:
+        return ""
 
 
 # ------------------------------------------------------------------------------ the bag's times
@@ -389,6 +411,19 @@ _PUBLISHED = re.compile(r"\((\d+) of (\d+) samples published\)")
 _RESPAWNED = re.compile(r"\[launch\] respawned (\S+)")
 
 
+def _launched_pids(log: Path) -> dict[int, str]:
+    """pid -> node name of every node process the launcher reported starting in ``log``."""
+    from sagtwin_ros.chaos import _PID
+
+    out: dict[int, str] = {}
+    with open(log, encoding="utf-8", errors="replace") as f:
+        for line in f:
+            m = _PID.search(line)
+            if m:
+                out[int(m.group(3))] = m.group(2).rsplit("/", 1)[-1]
+    return out
+
+
 def _log_facts(log: Path) -> dict[str, Any]:
     finished: dict[str, int] = {}
     published: tuple[int, int] | None = None
@@ -514,6 +549,7 @@ def analyse_run(
         for line in f:
             w, n, pid, kb = line.rstrip("\n").split(",")
             samples.append((int(w), n, int(pid), int(kb)))
+    samples = rename(samples, _launched_pids(log))
     active = sorted(str(p) for p in bag_dir.glob("*.mcap.active"))
     parts = sorted(bag_dir.glob("*.mcap"))
     if not parts:

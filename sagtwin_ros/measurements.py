@@ -21,6 +21,7 @@ import math
 import os
 import shutil
 import tempfile
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -107,6 +108,49 @@ def dataset_stream(
         seg = disturb(scenario, seg, onset)
     onset_s = float("nan") if scenario == "nominal" else float(seg.epoch_s[onset])
     return _from_segment(seg, onset_s, f"{seg.source}, scenario {scenario}")
+
+
+class InFlight:
+    """The instants a flow-controlled publisher has sent and not yet had acknowledged.
+
+    A sample may be published when its instant (the window ``[k, k + instant_s)`` it falls in) is
+    already in flight, or when fewer than ``limit`` instants are. Counted in instants, not in plant
+    seconds: after a gap in the samples (a historian outage longer than ``limit`` instants) the
+    next sample is far ahead in plant time, yet it must go out, since the consumer closes the
+    window before the gap only when a sample of a later window arrives.
+    """
+
+    def __init__(self, limit: int, instant_s: float = 30.0) -> None:
+        if limit < 1:
+            raise SagtwinError(f"max_in_flight must be >= 1, got {limit}")
+        self.limit = int(limit)
+        self.instant_s = float(instant_s)
+        self._keys: deque[float] = deque()
+
+    def key(self, t_s: float) -> float:
+        """The start of the instant of a sample stamped ``t_s`` (s)."""
+        return math.floor(t_s / self.instant_s + 1e-9) * self.instant_s
+
+    def may_publish(self, t_s: float) -> bool:
+        """Whether a sample stamped ``t_s`` may go out now."""
+        k = self.key(t_s)
+        if self._keys and k <= self._keys[-1] + 1e-6:
+            return True
+        return len(self._keys) < self.limit
+
+    def published(self, t_s: float) -> None:
+        """A sample stamped ``t_s`` went out."""
+        k = self.key(t_s)
+        if not self._keys or k > self._keys[-1] + 1e-6:
+            self._keys.append(k)
+
+    def acknowledged(self, t_s: float) -> None:
+        """The consumer acknowledged the instant stamped ``t_s`` (and so every earlier one)."""
+        while self._keys and self._keys[0] <= t_s + 1e-6:
+            self._keys.popleft()
+
+    def __len__(self) -> int:
+        return len(self._keys)
 
 
 def simulation_stream(hours: float, seed: int = 11) -> SampleStream:

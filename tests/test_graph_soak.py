@@ -155,3 +155,62 @@ def test_process_tree_names_the_node_processes():
     assert gs.rss_kb(os.getpid()) > 1000
     assert gs.process_name(os.getpid())  # this interpreter's program name
     assert gs.rss_kb(2**22 + 12345) is None and gs.process_name(2**22 + 12345) == ""
+
+
+# ------------------------------------------------------------------------- found by the soak
+def test_in_flight_counts_instants_not_plant_seconds():
+    from sagtwin_ros.measurements import InFlight
+
+    f = InFlight(3, 30.0)
+    for t in (0.0, 5.0, 25.0, 30.0, 65.0):  # three instants: 0, 30, 60
+        assert f.may_publish(t)
+        f.published(t)
+    assert len(f) == 3
+    assert f.may_publish(85.0)  # its instant (60) is in flight already
+    assert not f.may_publish(90.0)  # a fourth instant
+    f.acknowledged(0.0)
+    # after a 30-min outage the next sample is 60 instants ahead in plant time: it must go out
+    assert f.may_publish(90.0 + 1800.0)
+    f.published(1890.0)
+    f.acknowledged(60.0)  # the window before the gap closed by that sample
+    assert len(f) == 1 and f.may_publish(1895.0)
+    with pytest.raises(SagtwinError, match="max_in_flight"):
+        InFlight(0)
+
+
+def test_replay_through_an_outage_longer_than_the_flow_control_window(model, tmp_path):
+    """The 30-day soak stalled at the first historian outage longer than ``max_in_flight`` instants
+    (10 min): the process node held the next sample (far ahead in plant time) for an acknowledgement
+    that narx_plant could give only once that sample closed the window before the gap."""
+    import os
+    import subprocess
+    import sys
+
+    from sagtwin_ros.historian import write_csv
+    from sagtwin_ros.plant import load_plant
+
+    res = load_plant().simulate(days=2.0 / 24.0, seed=5)
+    t = res.epoch_s - res.epoch_s[0]
+    keep = (t < 3000.0) | (t >= 3000.0 + 1500.0)  # a 25-min hole (50 instants) after 50 min
+    write_csv(tmp_path / "h.csv", res.epoch_s[keep], {k: np.asarray(v)[keep] for k, v in res.columns.items()})
+    py = [sys.executable, "-m", "sagtwin_ros"]
+    out = subprocess.run(
+        [*py, "bag", "from-csv", str(tmp_path / "h.csv"), "--out", str(tmp_path / "b.mcap")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    cmd = [
+        *py, "replay", str(tmp_path / "b.mcap"), "--max", "--model", str(model[0]),
+        "--dataset", str(model[1]), "--bag-dir", str(tmp_path / "bags"),
+        "--report", str(tmp_path / "rep"), "--json",
+    ]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=os.environ.copy())
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
+    summary = json.loads(out.stdout[out.stdout.index("\n{") :])  # after the progress lines
+    acc = summary["report"]["account"]
+    assert summary["status"] == 0
+    assert acc["measured"] == 240 - 50  # every instant but the hole's
+    assert acc["lost"]["prediction_error"]["count"] == 0
+    assert acc["resumed_after_every_stretch"]

@@ -46,7 +46,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from sagtwin_msgs.msg import Limits, PredictionError, ProcessSample
-from sagtwin_ros.measurements import load_stream
+from sagtwin_ros.measurements import InFlight, load_stream
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import limits_msg, sample_msg, stamp_s
 
@@ -165,6 +165,7 @@ class ProcessNode(Node):
         self.diag = c.Diagnostics(self)
         self.i = 0
         self.acked_t = -math.inf
+        self.in_flight = InFlight(int(p["max_in_flight"]))
         self._acks: deque[tuple[float, float]] = deque()  # (wall, acked stamp) over the last minute
         self.flow_control = True
         self._unacked_from: tuple[float, float] | None = None  # (wall, stamp) where flow control stopped
@@ -204,6 +205,7 @@ class ProcessNode(Node):
         t = stamp_s(msg)
         if t > self.acked_t:
             self.acked_t = t
+            self.in_flight.acknowledged(t)
             now = time.monotonic()
             self._acks.append((now, t))
             while self._acks and now - self._acks[0][0] > 60.0:
@@ -303,14 +305,10 @@ class ProcessNode(Node):
                 w0, t0 = self._unacked_from
                 if t > t0 + self._pace() * (now - w0):
                     break
-            else:
-                ahead = self.params["max_in_flight"] * 30.0
-                if math.isfinite(self.acked_t):
-                    if t > self.acked_t + ahead:
-                        break
-                elif t > self._flow_t0 + ahead:
-                    break
+            elif not self.in_flight.may_publish(t):
+                break
             self._publish(self.i)
+            self.in_flight.published(t)
             self.i += 1
             budget -= 1
 
