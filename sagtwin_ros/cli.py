@@ -296,6 +296,7 @@ def _cmd_graph_soak(args: argparse.Namespace) -> int:
         max_latency_growth=args.max_latency_growth,
         extra_args=parse_launch_arguments(args.launch_args),
         plots=not args.no_plots,
+        timeout_s=args.wall_limit,
     )
     _print_summary(rep, args.json)
     return 0 if rep["ok"] else 1
@@ -963,6 +964,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=graph_soak.MAX_LATENCY_GROWTH,
         help="bound of the latency p50's fitted growth over the run, x its median (default %(default)s)",
+    )
+    p.add_argument(
+        "--wall-limit",
+        type=_positive_float,
+        default=None,
+        help="wall s after which each run is stopped and reported as interrupted, over what ran "
+        "(default 600 + 600 per plant day; Ctrl-C does the same)",
     )
     p.add_argument("--no-plots", action="store_true", help="no PNG")
     p.add_argument("--json", action="store_true", help="print the report as JSON")

@@ -45,6 +45,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import signal
 import subprocess
 import sys
 import threading
@@ -376,9 +377,12 @@ def latency_report(
     }
 
 
-def outputs_account(stream: Any, tm: Any, instant_s: float, bag: dict[str, Any]) -> dict[str, Any]:
+def outputs_account(
+    stream: Any, tm: Any, instant_s: float, bag: dict[str, Any], until: float | None = None
+) -> dict[str, Any]:
     """Every output the nodes owe for ``stream``, found in the bag (:func:`read_bag`'s ``bag``):
-    per output the number expected, recorded, missing and recorded without being owed."""
+    per output the number expected, recorded, missing and recorded without being owed (stamps up
+    to ``until``, s, if given: a stopped run)."""
     from sagtwin_ros.chaos import _expected_outputs
 
     exp = _expected_outputs(stream, tm, instant_s)
@@ -395,6 +399,9 @@ def outputs_account(stream: Any, tm: Any, instant_s: float, bag: dict[str, Any])
         "setpoints": {round(float(t), 3) for t in bag["stamps"]["setpoints"]},
         "mv": {round(float(t), 3) for t in bag["stamps"]["mv"]},
     }
+    if until is not None:
+        want = {k: {t for t in v if t <= until + 1e-6} for k, v in want.items()}
+        got = {k: {t for t in v if t <= until + 1e-6} for k, v in got.items()}
     return {
         k: {
             "expected": len(w),
@@ -406,9 +413,55 @@ def outputs_account(stream: Any, tm: Any, instant_s: float, bag: dict[str, Any])
     }
 
 
+def _answered_until(d: dict[str, Any]) -> float:
+    """The last instant (s) every per-instant output of a stopped run has: prediction error,
+    both detector statuses, setpoints and MVs (those the nodes publish at all)."""
+    from sagtwin_ros.tracking import CV_NAMES
+
+    last = [float(d["errors"][-1, 0])] if len(d["errors"]) else [-math.inf]
+    for cv in CV_NAMES:
+        if d["status"][cv]:
+            last.append(max(t for t, _, _ in d["status"][cv]))
+    for v in d["stamps"].values():
+        if len(v):
+            last.append(float(v[-1]))
+    return min(last)
+
+
+def _cut_bag(d: dict[str, Any], cut: float, instant_s: float) -> dict[str, Any]:
+    """:func:`read_bag`'s data of the instants up to ``cut`` (s) and their samples."""
+    e = d["errors"]
+    keep = e[:, 0] <= cut + 1e-6
+    return {
+        **d,
+        "errors": e[keep],
+        "notes": [n for n, k in zip(d["notes"], keep, strict=True) if k],
+        "forecasts": [f for f in d["forecasts"] if f[0] <= cut + 1e-6],
+        "status": {cv: [s for s in v if s[0] <= cut + 1e-6] for cv, v in d["status"].items()},
+        "stamps": {k: v[v <= cut + 1e-6] for k, v in d["stamps"].items()},
+        "sample_t": d["sample_t"][d["sample_t"] < cut + instant_s - 1e-6],
+    }
+
+
+def _cut_stream(stream: Any, end_s: float) -> Any:
+    """The samples of ``stream`` before ``end_s`` (s)."""
+    import dataclasses
+
+    k = stream.t_s < end_s - 1e-6
+    return dataclasses.replace(
+        stream,
+        t_s=stream.t_s[k],
+        values=stream.values[k],
+        expert_online=stream.expert_online[k],
+        mill_running=stream.mill_running[k],
+        quality=None if stream.quality is None else stream.quality[k],
+    )
+
+
 _BAG_FINISHED = re.compile(r"bag finished: (\S+) \((\d+) messages on (\d+) topics\)")
 _PUBLISHED = re.compile(r"\((\d+) of (\d+) samples published\)")
 _RESPAWNED = re.compile(r"\[launch\] respawned (\S+)")
+_INTERRUPTED = re.compile(r"\[launch\] launch ended \((SIGINT|SIGTERM) received\)")
 
 
 def _launched_pids(log: Path) -> dict[int, str]:
@@ -428,8 +481,10 @@ def _log_facts(log: Path) -> dict[str, Any]:
     finished: dict[str, int] = {}
     published: tuple[int, int] | None = None
     respawned: list[str] = []
+    interrupted = False
     with open(log, encoding="utf-8", errors="replace") as f:
         for line in f:
+            interrupted = interrupted or bool(_INTERRUPTED.search(line))
             m = _BAG_FINISHED.search(line)
             if m:
                 finished[Path(m.group(1)).name] = int(m.group(2))
@@ -439,7 +494,12 @@ def _log_facts(log: Path) -> dict[str, Any]:
             m = _RESPAWNED.search(line)
             if m:
                 respawned.append(m.group(1))
-    return {"recorder_finished": finished, "published": published, "respawned": respawned}
+    return {
+        "recorder_finished": finished,
+        "published": published,
+        "respawned": respawned,
+        "interrupted": interrupted,
+    }
 
 
 def measure_run(
@@ -472,6 +532,7 @@ def measure_run(
         proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=env or dict(os.environ))
         sampler = RssSampler(proc.pid, rss_interval_s, root_name).start()
         next_say = t0 + 60.0
+        interrupted = False
         try:
             while True:
                 try:
@@ -479,10 +540,20 @@ def measure_run(
                     break
                 except subprocess.TimeoutExpired:
                     pass
+                except KeyboardInterrupt:  # Ctrl-C: the run ends here; the report covers what ran
+                    say(f"graph-soak: interrupted: stopping {root_name}", flush=True)
+                    interrupted = True
+                    try:  # a Ctrl-C in a terminal reached the launch too: a second one would escalate
+                        code = proc.wait(timeout=3.0)
+                    except subprocess.TimeoutExpired:
+                        proc.send_signal(signal.SIGINT)
+                        code = proc.wait(timeout=120)
+                    break
                 now = time.monotonic()
                 if now - t0 > timeout_s:
                     say(f"graph-soak: {root_name} did not end within {timeout_s:.0f} s: SIGINT", flush=True)
-                    proc.send_signal(2)
+                    interrupted = True
+                    proc.send_signal(signal.SIGINT)
                     code = proc.wait(timeout=120)
                     break
                 if now >= next_say:
@@ -505,7 +576,8 @@ def measure_run(
         "wall_ns,name,pid,rss_kb\n" + "".join(f"{w},{n},{pid},{kb}\n" for w, n, pid, kb in sampler.samples),
     )
     write_json_atomic(
-        work / f"{root_name}.run.json", {"command": cmd, "exit_status": int(code), "wall_s": round(wall, 1)}
+        work / f"{root_name}.run.json",
+        {"command": cmd, "exit_status": int(code), "wall_s": round(wall, 1), "interrupted": interrupted},
     )
     say(
         f"graph-soak: {root_name} ended (exit status {code}) after {wall:,.0f} s; reading the bag", flush=True
@@ -562,27 +634,39 @@ def analyse_run(
             if int(t["message_count"]):  # a topic without a message has a channel, no count
                 summary_counts[t["name"]] = summary_counts.get(t["name"], 0) + int(t["message_count"])
     d = read_bag(parts)
-    acc = instant_account(d)
     facts = _log_facts(log)
+    interrupted = bool(run.get("interrupted")) or facts["interrupted"]
+    stream = expected()
+    planned_samples = len(stream)
+    in_flight = 0
+    cut: float | None = None
+    if interrupted:  # the account covers the instants every node had answered when it was stopped
+        cut = _answered_until(d)
+        in_flight = int((d["sample_t"] >= cut + dt - 1e-6).sum())
+        d = _cut_bag(d, cut, dt)
+        stream = _cut_stream(stream, cut + dt)
+    acc = instant_account(d)
     span_s = float(np.ptp(times["pe_t"])) + dt if len(times["pe_t"]) else 0.0
     warm = (min(DAY_S, 0.1 * span_s) if warmup_days is None else warmup_days * DAY_S) if span_s else 0.0
-    stream = expected()
-    outputs = outputs_account(stream, tm, dt, d)
+    outputs = outputs_account(stream, tm, dt, d, cut)
     rss = rss_report(samples, times, warm, max_rss_slope_mb_day)
     lat = latency_report(times, dt, warm, max_latency_growth)
     total = sum(times["counts"].values())
     recorder_total = sum(facts["recorder_finished"].get(p.name, 0) for p in parts)
     sample_topic = next((k for k in times["counts"] if k.endswith("/process/sample")), "")
     checks = {
-        "exit status 0": code == 0,
+        "exit status 0" + (" (interrupted: 130 or 0)" if interrupted else ""): code
+        in ((0, 130) if interrupted else (0,)),
         "no node respawned": not facts["respawned"],
         "every bag finished (no .active left), in one part": not active and len(parts) == 1,
         "bag read to its end: counts per topic = its summary's": times["counts"] == summary_counts,
         "recorder's own count = messages read": recorder_total == total,
         "samples published = recorded = the stream's": (
-            facts["published"] is None or facts["published"][0] == facts["published"][1] == len(stream)
+            facts["published"] is None
+            or facts["published"][0] == times["counts"].get(sample_topic, 0)
+            and facts["published"][1] == planned_samples
         )
-        and times["counts"].get(sample_topic, 0) == len(stream),
+        and times["counts"].get(sample_topic, 0) == len(stream) + in_flight,
         "no lost instant (instant_account)": all(v["count"] == 0 for v in acc["lost"].values())
         and "lost" not in acc["no_forecast"],
         "every output owed is in the bag": all(v["missing"] == 0 for v in outputs.values()),
@@ -598,6 +682,9 @@ def analyse_run(
     return {
         "command": cmd,
         "exit_status": int(code),
+        "interrupted": interrupted,
+        "samples_in_flight_when_stopped": in_flight,
+        "planned_samples": planned_samples,
         "wall_s": round(wall, 1),
         "plant_days": span_s / DAY_S,
         "instant_s": dt,
@@ -814,6 +901,12 @@ def run_text(name: str, r: dict[str, Any]) -> list[str]:
         f"samples, {r['wall_s']:,.0f} s wall, exit status {r['exit_status']} -> "
         + ("PASS" if r["ok"] else "FAIL")
     ]
+    if r.get("interrupted"):
+        lines.append(
+            f"  INTERRUPTED (wall limit or Ctrl-C): {r['stream']['samples']:,} of {r['planned_samples']:,} "
+            f"samples ran; the account covers the instants every node had answered "
+            f"({r['samples_in_flight_when_stopped']} sample(s) in flight when it stopped)"
+        )
     if r.get("plant_events"):
         lines.append(
             "  plant events: "
