@@ -214,3 +214,31 @@ def test_replay_through_an_outage_longer_than_the_flow_control_window(model, tmp
     assert acc["measured"] == 240 - 50  # every instant but the hole's
     assert acc["lost"]["prediction_error"]["count"] == 0
     assert acc["resumed_after_every_stretch"]
+
+
+def test_a_stopped_run_is_accounted_up_to_what_every_node_answered():
+    from sagtwin_ros.measurements import SampleStream
+
+    dt = 30.0
+    inst = np.arange(10) * dt  # instants 0..270 s; samples every 5 s up to 330 s
+    d = {
+        "errors": np.column_stack([inst[:8], np.zeros(8), np.zeros(8), np.ones(8)]),  # up to 210 s
+        "notes": [""] * 8,
+        "forecasts": [(float(t), np.zeros((2, 2))) for t in inst[:8]],
+        "status": {
+            cv: [(float(t), 0, 10) for t in inst[:7]] for cv in ("bearing_pressure_kpa", "motor_power_kw")
+        },
+        "stamps": {"setpoints": inst[:9] + dt, "mv": inst[:8]},
+        "sample_t": np.arange(0, 335, 5.0),
+    }
+    cut = gs._answered_until(d)
+    assert cut == 180.0  # the detector had answered up to 180 s, the others further
+    c = gs._cut_bag(d, cut, dt)
+    assert c["errors"][-1, 0] == 180.0 and len(c["notes"]) == len(c["errors"]) == 7
+    assert c["sample_t"].max() == 205.0  # the samples of the answered windows only
+    assert c["stamps"]["setpoints"].max() == 180.0
+    n = 67
+    s = SampleStream(
+        np.arange(n) * 5.0, np.zeros((n, 10)), np.ones(n, bool), np.ones(n, bool), np.nan, 5.0, "x"
+    )
+    assert len(gs._cut_stream(s, cut + dt)) == 42  # 0 .. 205 s
