@@ -297,6 +297,7 @@ def _cmd_graph_soak(args: argparse.Namespace) -> int:
         extra_args=parse_launch_arguments(args.launch_args),
         plots=not args.no_plots,
         timeout_s=args.wall_limit,
+        analyse_only=args.analyse_only,
     )
     _print_summary(rep, args.json)
     return 0 if rep["ok"] else 1
@@ -971,6 +972,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="wall s after which each run is stopped and reported as interrupted, over what ran "
         "(default 600 + 600 per plant day; Ctrl-C does the same)",
+    )
+    p.add_argument(
+        "--analyse-only",
+        action="store_true",
+        help="run nothing: measure again the runs an earlier soak left in OUT and write the report anew",
     )
     p.add_argument("--no-plots", action="store_true", help="no PNG")
     p.add_argument("--json", action="store_true", help="print the report as JSON")

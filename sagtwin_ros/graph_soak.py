@@ -69,6 +69,10 @@ MAX_LATENCY_GROWTH = 1.0
 MIN_JUDGED_DAYS = 1.0
 #: the soak's runs (see the module docstring)
 RUNS = ("graph", "replay")
+_RUN_TEXT = {
+    "graph": "through the graph (sagtwin launch, full speed)",
+    "replay": "through simulate -> bag from-csv -> replay --max",
+}
 
 
 # ------------------------------------------------------------------------------ process tree, RSS
@@ -739,6 +743,7 @@ def run_graph_soak(
     extra_args: dict[str, str] | None = None,
     plots: bool = True,
     progress: bool = True,
+    analyse_only: bool = False,
 ) -> dict[str, Any]:
     """The soak (see the module docstring); returns the report (``text`` for the console).
 
@@ -764,6 +769,9 @@ def run_graph_soak(
         Wall s after which a run is interrupted (default 600 s + 600 s per plant day).
     extra_args
         More launch arguments for the graph run (``NAME -> VALUE``).
+    analyse_only
+        Run nothing: measure again the runs an earlier soak left in ``out`` (other bounds or
+        warm-up, or a soak whose analysis was cut short) and write the report anew.
     """
     from sagtwin_ros.files import write_json_atomic, write_text_atomic
     from sagtwin_ros.measurements import bag_stream, simulation_run
@@ -777,8 +785,12 @@ def run_graph_soak(
     if bad or not runs:
         raise SagtwinError(f"unknown run(s) {', '.join(bad) or '(none)'}; expected some of {', '.join(RUNS)}")
     out_p = Path(out)
-    for sub in runs:
-        if (out_p / sub).exists() and any((out_p / sub).iterdir()):
+    for sub, root in (("graph", "launch"), ("replay", "replay")):
+        if sub not in runs:
+            continue
+        if analyse_only and not (out_p / sub / f"{root}.run.json").is_file():
+            raise SagtwinError(f"{out_p / sub} holds no {sub} run of a soak (no {root}.run.json) to analyse")
+        if not analyse_only and (out_p / sub).exists() and any((out_p / sub).iterdir()):
             raise SagtwinError(f"{out_p / sub} is not empty: give a new --out directory")
     tm = load_model(model)
     say = print if progress else (lambda *a, **k: None)
@@ -807,7 +819,7 @@ def run_graph_soak(
         **(extra_args or {}),
     }
     say(
-        f"graph-soak: {days:g} plant days (seed {seed}) through the graph (sagtwin launch, full speed)",
+        f"graph-soak: {days:g} plant days (seed {seed}): " + ", then ".join(_RUN_TEXT[r] for r in runs),
         flush=True,
     )
     sim: dict[str, Any] = {}
@@ -818,7 +830,10 @@ def run_graph_soak(
         return stream
 
     rep: dict[str, Any] = {"days": days, "seed": int(seed), "model": str(model)}
-    if "graph" in runs:
+    judge = {k: common[k] for k in ("warmup_days", "max_rss_slope_mb_day", "max_latency_growth")}
+    if "graph" in runs and analyse_only:
+        graph = analyse_run(gdir, gdir / "bags", expected_sim, tm, root_name="launch", **judge)  # type: ignore[arg-type]
+    if "graph" in runs and not analyse_only:
         graph = measure_run(
             _sagtwin("launch", *(f"{k}:={v}" for k, v in args.items())),
             gdir,
@@ -827,12 +842,16 @@ def run_graph_soak(
             tm,
             **{**common, "root_name": "launch"},  # type: ignore[arg-type]
         )
+    if "graph" in runs:
         graph["plant_events"] = sim.get("events", {})
         rep["graph"] = graph
-    if "replay" in runs:
-        rdir = out_p / "replay"
+    rdir = out_p / "replay"
+    csv, bag = rdir / "history.csv", rdir / "from_csv.mcap"
+    if "replay" in runs and analyse_only:
+        r = analyse_run(rdir, rdir / "bags", lambda: bag_stream(bag), tm, root_name="replay", **judge)  # type: ignore[arg-type]
+        rep["replay"] = r
+    if "replay" in runs and not analyse_only:
         rdir.mkdir(parents=True, exist_ok=True)
-        csv, bag = rdir / "history.csv", rdir / "from_csv.mcap"
         steps = {}
         for name, cmd in (
             (
@@ -875,7 +894,11 @@ def run_graph_soak(
         )
         r["steps_wall_s"] = steps
         rep["replay"] = r
-    rep["wall_s"] = round(time.monotonic() - t_start, 1)
+    rep["wall_s"] = (
+        round(sum(rep[r]["wall_s"] for r in runs), 1)
+        if analyse_only
+        else round(time.monotonic() - t_start, 1)
+    )
     rep["ok"] = all(rep[r]["ok"] for r in runs)
     rep["text"] = soak_text(rep)
     out_p.mkdir(parents=True, exist_ok=True)
