@@ -68,7 +68,8 @@ def test_every_node_killed_once_the_run_completes_and_nothing_acknowledged_is_lo
     for k in kills:
         assert k["done"], text
         assert k["respawn_s"] is not None and k["ready_s"] is not None and k["resume_s"] is not None, text
-        assert k["resume_s"] >= k["ready_s"] >= k["respawn_s"] > 0.0, text
+        # (a node may make up an instant from its peers' history before its first status)
+        assert k["resume_s"] >= k["respawn_s"] > 0.0 and k["ready_s"] >= k["respawn_s"], text
         if k["node"] != "process":  # the source was held until the node was back (and released)
             assert k["held_s"] >= k["ready_s"], text
     # the respawned recorder reported "caught up" (every publisher matched, its history in)

@@ -254,3 +254,51 @@ def test_composed_in_process_node_api(graph: Graph, tmp_path: Path):
     assert [m.bearing_pressure_kpa for m in read_bag(tmp_path / "composed.mcap")[CV_TOPIC]] == [
         float(i) for i in range(100)
     ]
+
+
+def test_a_respawned_recorder_is_caught_up_only_with_every_publishers_history(
+    graph: Graph, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    """Issue 11 (chaos, the double fault): a respawned recorder said "recording" before it had the
+    publishers' TRANSIENT_LOCAL history, and a publisher killed then took that history with it.
+    Now it reports ``caught_up`` ``yes`` only once every topic of its dead part has all its
+    publishers matched and their history in."""
+    import json
+
+    from sagtwin_ros.launcher import lifeline
+    from sagtwin_ros.nodes.recorder import CATCH_UP_EMPTY_S, RecorderNode
+
+    gone = f"{NS}/gone"  # a topic of the dead part whose publisher is not (yet) back
+    for i in range(3):  # the latched history the respawned recorder must get
+        graph.lim.publish(Limits(bearing_pressure_limit_kpa=float(i)))
+    checkpoint = {
+        "active": str(tmp_path / "dead.mcap.active"),  # not there: nothing to recover
+        "final": str(tmp_path / "dead.mcap"),
+        "in_file": {LIM_TOPIC: 0, gone: 0},
+    }
+    monkeypatch.setenv(lifeline.ENV_START, "2")
+    monkeypatch.setenv(lifeline.ENV_CHECKPOINT, json.dumps(checkpoint))
+    recorder = RecorderNode(
+        context=graph.context,
+        cli_args=["--ros-args", "-p", f"output_dir:={tmp_path}", "-p", f"include_regex:=^{NS}/"],
+    )
+    graph.executor.add_node(recorder)
+    try:
+        assert recorder.bag_path == tmp_path / "dead_part2.mcap"
+        graph.spin_until(lambda: recorder.recorded_counts().get(LIM_TOPIC) == 1, 20.0, "the latched limits")
+        t_end = time.monotonic() + 2.0  # the limits' history is in, but the other topic has no publisher
+        while time.monotonic() < t_end:
+            graph.executor.spin_once(timeout_sec=0.05)
+        state = recorder.caught_up()
+        assert state.startswith("no: ") and f"{gone} (publishers)" in state and LIM_TOPIC not in state
+        pub = graph.node.create_publisher(Forecast, gone, LATCHED)  # back, with an empty history
+        graph.spin_until(lambda: pub.get_subscription_count() > 0, 20.0, "the recorder to match it")
+        graph.spin_until(lambda: f"{gone} (history)" in recorder.caught_up(), 5.0, "the match")
+        t_match = time.monotonic()
+        graph.spin_until(lambda: recorder.caught_up() == "yes", 20.0, "caught up")
+        assert time.monotonic() - t_match >= CATCH_UP_EMPTY_S - 1.0  # waited for a history to come
+    finally:
+        graph.executor.remove_node(recorder)
+        recorder.destroy_node()
+    bag = read_bag(tmp_path / "dead_part2.mcap")
+    assert [m.bearing_pressure_limit_kpa for m in bag[LIM_TOPIC]] == [2.0]  # the latched one (depth 1)
