@@ -879,9 +879,9 @@ def chaos_text(rep: dict[str, Any]) -> str:
         job = (
             ""
             if o is None
-            else f"; the retrain in flight, asked again, was {'accepted' if o['accepted'] else 'refused'} "
-            f"(job {o['job_id']}) at its swap instant, {o['instants_after_request']} instants after "
-            "the request"
+            else f"; the next retrain outcome: {'accepted' if o['accepted'] else 'refused'} "
+            f"(job {o['job_id']}), {o['instants_after_request']} instants after the request in flight "
+            "(5 when it was asked again; more when the job died with it and was dropped)"
         )
         lines.append(
             f"  narx_plant resumed with model version {v['version_after']} (version {v['version_before']} "
