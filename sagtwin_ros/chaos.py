@@ -881,7 +881,7 @@ def chaos_text(rep: dict[str, Any]) -> str:
             if o is None
             else f"; the next retrain outcome: {'accepted' if o['accepted'] else 'refused'} "
             f"(job {o['job_id']}), {o['instants_after_request']} instants after the request in flight "
-            "(5 when it was asked again; more when the job died with it and was dropped)"
+            "(its swap delay when it was asked again; more when the job died with it and was dropped)"
         )
         lines.append(
             f"  narx_plant resumed with model version {v['version_after']} (version {v['version_before']} "
