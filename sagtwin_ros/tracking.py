@@ -542,7 +542,7 @@ class PlantTracker:
         self._v = np.full((cap, 10), np.nan)
         self._n = 0  # rows in the buffers
         self.base = 0  # absolute index of row 0
-        self.jobs: list[RetrainJob] = []
+        self.jobs: list[RetrainJob] = []  # scheduled, not yet applied (an applied one is dropped)
         self._next_job = max(1, int(next_job))
         self.restarts = 0
         self.qualifier = Qualifier.of_model(tm, self.instant_s)
@@ -662,6 +662,9 @@ class PlantTracker:
             raise SagtwinError(f"retrain job {job.job_id} applied before it was trained")
         job.applied = True
         job.window = None
+        # an applied job is done with: kept, each would hold its candidate model for the life of the
+        # tracker (the graph soak saw narx_plant's RSS step up with every retrain)
+        self.jobs = [j for j in self.jobs if j is not job]
         if res.accepted:
             self.narx = res.model
             self.version += 1

@@ -353,6 +353,7 @@ class NarxPlantNode(Node):
             f"retrain job {job.job_id} ({req.cv}: {req.reason}) applies at {t_apply:.0f} s"
         )
         w = threading.Thread(target=self._train, args=(job,), name=f"retrain-{job.job_id}", daemon=True)
+        self._workers = [t for t in self._workers if t.is_alive()]
         self._workers.append(w)
         w.start()
         return resp
