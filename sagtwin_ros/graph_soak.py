@@ -667,7 +667,12 @@ def analyse_run(
         "recorder's own count = messages read": recorder_total == total,
         "samples published = recorded = the stream's": (
             facts["published"] is None
-            or facts["published"][0] == times["counts"].get(sample_topic, 0)
+            or (
+                # stopped, the launcher's count is the process's last progress report: it may lag
+                facts["published"][0] <= times["counts"].get(sample_topic, 0)
+                if interrupted
+                else facts["published"][0] == times["counts"].get(sample_topic, 0)
+            )
             and facts["published"][1] == planned_samples
         )
         and times["counts"].get(sample_topic, 0) == len(stream) + in_flight,
