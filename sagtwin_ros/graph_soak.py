@@ -831,7 +831,7 @@ def run_graph_soak(
 
     def expected_sim() -> Any:
         stream, events = simulation_run(hours, int(seed))
-        sim["events"] = _events(events)
+        sim["events"], sim["t0"] = events, float(stream.t_s[0]) if len(stream) else 0.0
         return stream
 
     rep: dict[str, Any] = {"days": days, "seed": int(seed), "model": str(model)}
@@ -848,7 +848,8 @@ def run_graph_soak(
             **{**common, "root_name": "launch"},  # type: ignore[arg-type]
         )
     if "graph" in runs:
-        graph["plant_events"] = sim.get("events", {})
+        ran_s = graph["plant_days"] * DAY_S  # a stopped run: the events of what ran
+        graph["plant_events"] = _events([e for e in sim.get("events", []) if e[1] - sim["t0"] < ran_s])
         rep["graph"] = graph
     rdir = out_p / "replay"
     csv, bag = rdir / "history.csv", rdir / "from_csv.mcap"
