@@ -534,13 +534,15 @@ def test_a_stable_run_resets_the_backoff(tmp_path) -> None:
         <launch>
           <node pkg="sagtwin_ros" exec="launch_fixture_node" name="crasher" respawn="true"
                 respawn_delay="0.1">
-            <param name="crash_after_s" value="1.0"/>
+            <param name="crash_after_s" value="3.0"/>
           </node>
         </launch>
         """,
     )
     out = Lines()
-    policy = RespawnPolicy(max_delay_s=5.0, reset_after_s=0.5, max_tries=1)
+    # each run lasts 3 s (> reset_after_s) once it spins, so the stop just after a respawn reaches a
+    # process that is still starting or spinning, not one about to crash, even on a loaded machine
+    policy = RespawnPolicy(max_delay_s=5.0, reset_after_s=2.0, max_tries=1)
     sup = Supervisor(parse_launch_file(path), env=child_env(), registry=REGISTRY, respawn=policy, out=out)
     result: list[int] = []
     thread = threading.Thread(target=lambda: result.append(sup.run()), daemon=True)

@@ -427,7 +427,6 @@ class DcsSimulator:
 
     async def serve(self, stop: asyncio.Event) -> None:
         """Run the server until ``stop`` is set (in the current event loop)."""
-        self._anchor()
         await self._build()
         try:
             await self._server.start()
@@ -437,6 +436,9 @@ class DcsSimulator:
             ) from None
         if self.port == 0:
             self.port = int(self._server.bserver.port)
+        # the schedule starts once the server listens (building it can take seconds on a loaded
+        # machine, which skipped the first rows as if the server had been down)
+        self._anchor()
         self._started.set()
         try:
             await self._replay(stop)
