@@ -80,19 +80,24 @@ def _load_prctl() -> Any:
 _prctl = _load_prctl()  # resolved once, here, never in a forked child
 
 
-def parent_death_preexec(parent_pid: int, sig: int = signal.SIGTERM) -> Callable[[], None] | None:
+def parent_death_preexec(parent_pid: int, sig: int = signal.SIGTERM) -> Callable[[], None]:
     """A ``preexec_fn`` for :class:`subprocess.Popen` that sets ``PR_SET_PDEATHSIG`` to ``sig``.
 
     It runs in the forked child before ``exec`` and only calls the already resolved ``prctl`` and
     ``getppid`` (no import, no lock). If the parent died between the fork and the ``prctl`` (the
-    death signal would then never come) the child exits at once with status 1. ``None`` where
-    ``prctl`` is not available (not Linux): the lifeline pipe alone then stops the children.
+    death signal would then never come) the child exits at once with status 1. Where ``prctl`` is
+    not available (not Linux) the lifeline pipe alone stops the children. It also gives the child
+    the default SIGINT disposition (see the comment inside).
     """
     prctl = _prctl
-    if prctl is None:
-        return None
 
     def preexec() -> None:
+        # A launcher started with SIGINT ignored (``nohup``, ``cmd &`` from a script) would hand that
+        # disposition to its nodes: a SIGINT sent before rclpy installs its handler would then be
+        # lost and the node would run on until SIGTERM. A node always starts with the default.
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        if prctl is None:
+            return
         prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
         if os.getppid() != parent_pid:
             os._exit(1)
