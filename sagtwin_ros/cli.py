@@ -476,6 +476,16 @@ def _print_summary(summary: dict, as_json: bool) -> None:
         print(text)
 
 
+def _add_default_model(p: argparse.ArgumentParser) -> None:
+    """--model and --dataset of the long graph runs (chaos, graph-soak): make run's by default."""
+    p.add_argument(
+        "--model", default="runs/default/model", help="calibrated model (default runs/default/model)"
+    )
+    p.add_argument(
+        "--dataset", default="runs/default/dataset", help="its data set (default runs/default/dataset)"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser with all subcommands."""
     parser = _Parser(
@@ -884,12 +894,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Exit status: 0 the run completed with every kill done and every stream message in "
         "the bag; 1 otherwise (see the report); 2 a bad option.",
     )
-    p.add_argument(
-        "--model", default="runs/default/model", help="calibrated model (default runs/default/model)"
-    )
-    p.add_argument(
-        "--dataset", default="runs/default/dataset", help="its data set (default runs/default/dataset)"
-    )
+    _add_default_model(p)
     p.add_argument(
         "--out", default="runs/chaos", help="work directory, must hold no bag (default runs/chaos)"
     )
@@ -928,12 +933,7 @@ def build_parser() -> argparse.ArgumentParser:
         "latency growth within their bounds, no respawn); 1 a check failed (see the report); 2 a bad "
         "option.",
     )
-    p.add_argument(
-        "--model", default="runs/default/model", help="calibrated model (default runs/default/model)"
-    )
-    p.add_argument(
-        "--dataset", default="runs/default/dataset", help="its data set (default runs/default/dataset)"
-    )
+    _add_default_model(p)
     p.add_argument(
         "--out", default="runs/soak-graph", help="work directory, must be new (default runs/soak-graph)"
     )
