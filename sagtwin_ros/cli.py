@@ -251,6 +251,58 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return int(summary["status"])  # the launch's: 0, 1, 2 (configuration), 3 (no progress), 130
 
 
+def _cmd_chaos(args: argparse.Namespace) -> int:
+    from sagtwin_ros.chaos import run_chaos
+    from sagtwin_ros.launcher.launch_file import parse_launch_arguments
+
+    rep = run_chaos(
+        args.model,
+        args.dataset,
+        args.out,
+        hours=args.hours,
+        source=args.source,
+        scenario=args.scenario,
+        plant_seed=args.plant_seed,
+        seed=args.seed,
+        rounds=args.rounds,
+        rate=args.rate,
+        hold_source=args.hold_source,
+        extra_args=parse_launch_arguments(args.launch_args),
+    )
+    _print_summary(rep, args.json)
+    bad = (
+        rep["launch_status"] != 0
+        or rep["bag_missing"]
+        or rep["orphans"]
+        or not all(k["done"] for k in rep["kills"])
+    )
+    return 1 if bad else 0
+
+
+def _cmd_graph_soak(args: argparse.Namespace) -> int:
+    from sagtwin_ros.graph_soak import run_graph_soak
+    from sagtwin_ros.launcher.launch_file import parse_launch_arguments
+
+    rep = run_graph_soak(
+        args.model,
+        args.dataset,
+        args.out,
+        days=args.days,
+        seed=args.seed,
+        runs=[r.strip() for r in args.runs.split(",") if r.strip()],
+        warmup_days=args.warmup_days,
+        rss_interval_s=args.rss_interval,
+        max_rss_slope_mb_day=args.max_rss_slope,
+        max_latency_growth=args.max_latency_growth,
+        extra_args=parse_launch_arguments(args.launch_args),
+        plots=not args.no_plots,
+        timeout_s=args.wall_limit,
+        analyse_only=args.analyse_only,
+    )
+    _print_summary(rep, args.json)
+    return 0 if rep["ok"] else 1
+
+
 def _cmd_dcs_sim(args: argparse.Namespace) -> int:
     from sagtwin_ros.opcua import server as dcs_server
 
@@ -422,6 +474,16 @@ def _print_summary(summary: dict, as_json: bool) -> None:
     text = summary.get("text")
     if text:
         print(text)
+
+
+def _add_default_model(p: argparse.ArgumentParser) -> None:
+    """--model and --dataset of the long graph runs (chaos, graph-soak): make run's by default."""
+    p.add_argument(
+        "--model", default="runs/default/model", help="calibrated model (default runs/default/model)"
+    )
+    p.add_argument(
+        "--dataset", default="runs/default/dataset", help="its data set (default runs/default/dataset)"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -817,6 +879,109 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments")
     _add_mill(p)
     p.set_defaults(func=_cmd_replay)
+
+    p = sub.add_parser(
+        "chaos",
+        help="kill every node of a tracking run at seeded instants; account for every instant",
+        description="Run the graph in tracking mode at full speed (sagtwin launch, respawn on) and "
+        "kill (SIGKILL) each of expert, regulatory, narx_plant (during a retrain), detector, process "
+        "and recorder once per round, at instants drawn from --seed (one node down at a time: the next "
+        "kill waits for the last killed node to be back and, the recorder, caught up with the "
+        "publishers' history). An observer records what "
+        "the nodes publish; the report (OUT/chaos.json "
+        "and the printed summary) says per kill the instants lost and published twice, the respawn "
+        "and resume times, and whether the bag holds every message published.",
+        epilog="Exit status: 0 the run completed with every kill done and every stream message in "
+        "the bag; 1 otherwise (see the report); 2 a bad option.",
+    )
+    _add_default_model(p)
+    p.add_argument(
+        "--out", default="runs/chaos", help="work directory, must hold no bag (default runs/chaos)"
+    )
+    p.add_argument("--hours", type=_positive_float, default=72.0, help="plant hours to track (default 72)")
+    p.add_argument(
+        "--source", choices=("simulation", "dataset"), default="simulation", help="the process's data"
+    )
+    p.add_argument("--scenario", default="nominal", help="source dataset: scenario (default nominal)")
+    p.add_argument("--plant-seed", type=int, default=11, help="source simulation: the plant's seed (11)")
+    p.add_argument("--seed", type=int, default=0, help="the kills' seed: order and instants (default 0)")
+    p.add_argument("--rounds", type=int, default=2, help="each node is killed once per round (default 2)")
+    p.add_argument(
+        "--rate", type=float, default=0.0, help="x real time of the source (default 0: full speed)"
+    )
+    p.add_argument(
+        "--hold-source",
+        action="store_true",
+        help="pause the source from each kill until the killed node is back (a run whose figures do "
+        "not depend on the machine's load); default: the plant goes on while a node is down",
+    )
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments")
+    p.set_defaults(func=_cmd_chaos)
+
+    from sagtwin_ros import graph_soak
+
+    p = sub.add_parser(
+        "graph-soak",
+        help="days of plant time through the whole graph and through replay: memory, latency, instants",
+        description="Run DAYS of the simulated plant (its events on) through the graph at full speed "
+        "(sagtwin launch, tracking, simulation source), then the same days through 'sagtwin simulate', "
+        "'bag from-csv' and 'replay --max'. Samples the RSS of every process of each run, measures the "
+        "latency of every instant and accounts for every instant and message; the report is "
+        "OUT/soak_graph.json, OUT/soak_graph.txt and OUT/soak_graph.png.",
+        epilog="Exit status: 0 every check passed (no lost instant, bag complete, RSS slopes and "
+        "latency growth within their bounds, no respawn); 1 a check failed (see the report); 2 a bad "
+        "option.",
+    )
+    _add_default_model(p)
+    p.add_argument(
+        "--out", default="runs/soak-graph", help="work directory, must be new (default runs/soak-graph)"
+    )
+    p.add_argument("--days", type=_positive_float, default=30.0, help="plant days (default 30)")
+    p.add_argument("--seed", type=int, default=2, help="the plant's seed, both runs (default 2)")
+    p.add_argument(
+        "--runs",
+        default=",".join(graph_soak.RUNS),
+        help="which runs, comma-separated: graph (the launch), replay (simulate, bag from-csv, replay) "
+        "(default %(default)s)",
+    )
+    p.add_argument(
+        "--warmup-days",
+        type=float,
+        default=None,
+        help="plant days left out of the slopes (default min(1, 10%% of the run))",
+    )
+    p.add_argument(
+        "--rss-interval", type=_positive_float, default=1.0, help="wall s between RSS samples (default 1)"
+    )
+    p.add_argument(
+        "--max-rss-slope",
+        type=float,
+        default=graph_soak.MAX_RSS_SLOPE_MB_DAY,
+        help="bound of every process's RSS slope after the warm-up, MB per plant day (default %(default)s)",
+    )
+    p.add_argument(
+        "--max-latency-growth",
+        type=float,
+        default=graph_soak.MAX_LATENCY_GROWTH,
+        help="bound of the latency p50's fitted growth over the run, x its median (default %(default)s)",
+    )
+    p.add_argument(
+        "--wall-limit",
+        type=_positive_float,
+        default=None,
+        help="wall s after which each run is stopped and reported as interrupted, over what ran "
+        "(default 600 + 600 per plant day; Ctrl-C does the same)",
+    )
+    p.add_argument(
+        "--analyse-only",
+        action="store_true",
+        help="run nothing: measure again the runs an earlier soak left in OUT and write the report anew",
+    )
+    p.add_argument("--no-plots", action="store_true", help="no PNG")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments (graph run)")
+    p.set_defaults(func=_cmd_graph_soak)
 
     p = sub.add_parser(
         "run",

@@ -21,6 +21,7 @@ import math
 import os
 import shutil
 import tempfile
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.errors import SagtwinError, printable
 from sagtwin_ros.historian import CV_COLUMNS, FLAG_COLUMNS, LIMIT_COLUMNS, MV_COLUMNS, SP_COLUMNS
 
 SOURCES = ("dataset", "simulation", "bag")
@@ -109,9 +110,58 @@ def dataset_stream(
     return _from_segment(seg, onset_s, f"{seg.source}, scenario {scenario}")
 
 
+class InFlight:
+    """The instants a flow-controlled publisher has sent and not yet had acknowledged.
+
+    A sample may be published when its instant (the window ``[k, k + instant_s)`` it falls in) is
+    already in flight, or when fewer than ``limit`` instants are. Counted in instants, not in plant
+    seconds: after a gap in the samples (a historian outage longer than ``limit`` instants) the
+    next sample is far ahead in plant time, yet it must go out, since the consumer closes the
+    window before the gap only when a sample of a later window arrives.
+    """
+
+    def __init__(self, limit: int, instant_s: float = 30.0) -> None:
+        if limit < 1:
+            raise SagtwinError(f"max_in_flight must be >= 1, got {limit}")
+        self.limit = int(limit)
+        self.instant_s = float(instant_s)
+        self._keys: deque[float] = deque()
+
+    def key(self, t_s: float) -> float:
+        """The start of the instant of a sample stamped ``t_s`` (s)."""
+        return math.floor(t_s / self.instant_s + 1e-9) * self.instant_s
+
+    def may_publish(self, t_s: float) -> bool:
+        """Whether a sample stamped ``t_s`` may go out now."""
+        k = self.key(t_s)
+        if self._keys and k <= self._keys[-1] + 1e-6:
+            return True
+        return len(self._keys) < self.limit
+
+    def published(self, t_s: float) -> None:
+        """A sample stamped ``t_s`` went out."""
+        k = self.key(t_s)
+        if not self._keys or k > self._keys[-1] + 1e-6:
+            self._keys.append(k)
+
+    def acknowledged(self, t_s: float) -> None:
+        """The consumer acknowledged the instant stamped ``t_s`` (and so every earlier one)."""
+        while self._keys and self._keys[0] <= t_s + 1e-6:
+            self._keys.popleft()
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+
 def simulation_stream(hours: float, seed: int = 11) -> SampleStream:
     """A fresh simulated plant run of ``hours`` with its raw 5-s samples (rows the historian
     logged; the communication outages are gaps)."""
+    return simulation_run(hours, seed)[0]
+
+
+def simulation_run(hours: float, seed: int = 11) -> tuple[SampleStream, list[tuple[str, float, float]]]:
+    """:func:`simulation_stream` and the plant's events of the same run: ``(kind, start, end)``,
+    epoch s (stops, starvation, manual periods, outages, stuck sensors, ...)."""
     from sagtwin_ros.plant import load_plant
 
     if not hours > 0:
@@ -123,7 +173,7 @@ def simulation_stream(hours: float, seed: int = 11) -> SampleStream:
     names = (*CV_COLUMNS, *MV_COLUMNS, *SP_COLUMNS, *LIMIT_COLUMNS)
     values = np.column_stack([np.asarray(cols[c], dtype=float)[keep] for c in names])
     flags = [np.asarray(cols[c])[keep] > 0.5 for c in FLAG_COLUMNS]
-    return SampleStream(
+    stream = SampleStream(
         res.epoch_s[keep],
         values,
         flags[0],
@@ -132,6 +182,7 @@ def simulation_stream(hours: float, seed: int = 11) -> SampleStream:
         float(plant.cfg.get("sample_s", 5.0)),
         f"simulated plant, {hours:g} h, seed {seed}",
     )
+    return stream, list(res.events)
 
 
 def load_stream(
@@ -411,7 +462,8 @@ def _read_bag(
     except SagtwinError:
         raise
     except Exception as exc:  # noqa: BLE001 - rosbags/mcap/zstd raise many types for a bad file
-        detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        text = str(exc).strip()
+        detail = printable(text.splitlines()[0], 200) if text else type(exc).__name__
         raise SagtwinError(f"cannot read {shown} ({type(exc).__name__}: {detail})") from None
 
     if not ts:
