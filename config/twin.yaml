@@ -19,4 +19,4 @@ narx:
   # What the mill model (the NARX and its ARX peer, on the same data) is fitted on:
   data: pool                         # pool: every nominal segment but the test set (dataset/pool.csv); train: train.csv only (the paper)
   max_instants: 25000                # at most this many instants: each segment gives at most a common share, from its middle
-  validation: blocks                 # blocks: 20 % held out in 4 blocks spread over the data; tail: the last 20 %
+  validation: segments               # segments: every 5th segment held out whole (~20 %, other operating points; one segment: its tail); blocks: 20 % in 4 blocks over the data; tail: the last 20 %

@@ -1,6 +1,6 @@
 """What the mill model is fitted on: the training pool (every nominal segment but the test set),
-water-filling within ``narx.max_instants``, blocked validation over other operating points, and
-the ARX peer fitted on exactly the same data.
+water-filling within ``narx.max_instants``, validation on whole held-out segments (other operating
+points; the tail of a single segment), and the ARX peer fitted on exactly the same data.
 
 Real files: the prepared 2.5 simulated days of ``conftest.small_dataset``, whose ``pool.csv`` is
 cut into three segments by two gaps (as a history with more stops would give it), identified
@@ -27,9 +27,10 @@ from sagtwin_ros.twin.dataset import (
     load_segment,
     split_segments,
     training_segments,
+    validation_segments,
     water_fill,
 )
-from sagtwin_ros.twin.identify import run_identify, twin_config
+from sagtwin_ros.twin.identify import mill_model_data, run_identify, twin_config
 from sagtwin_ros.twin.model_dir import load_model
 from sagtwin_ros.twin.narx import split_rows, train_narx
 
@@ -150,6 +151,11 @@ def pooled(small_dataset, tmp_path_factory) -> tuple[Path, Path]:
     return ds, work / "model"
 
 
+def tm_rows(model_dir: Path) -> tuple[int, int]:
+    m = load_model(model_dir).narx.metrics
+    return m["n_train_rows"], m["n_val_rows"]
+
+
 def test_the_mill_model_and_its_peer_are_fitted_on_the_pool(pooled) -> None:
     ds, model_dir = pooled
     segs = load_pool(ds, LIM)
@@ -158,8 +164,10 @@ def test_the_mill_model_and_its_peer_are_fitted_on_the_pool(pooled) -> None:
     mm = meta["training"]["mill_model"]
     assert mm["file"] == "pool.csv" and mm["segments"] == 3 and mm["segments_available"] == 3
     assert mm["instants"] == 2400 and mm["share_instants"] == 800 and mm["segments_trimmed"] == 3
-    assert mm["validation"]["kind"] == "blocks" and mm["validation"]["fraction"] == 0.2
-    assert mm["validation"]["instants"] == pytest.approx(480, abs=3)
+    # three even segments: one held out whole (the earliest phase of the closest share, 1/3)
+    assert mm["validation"] == {"kind": "segments", "fraction": 0.2, "segments": 1, "instants": 800}
+    # its 800 - 4 rows validate, the other two segments' rows train (none spans a separator)
+    assert tm_rows(model_dir) == (2 * (800 - 4), 800 - 4)
     # the ARX peer: least squares on exactly the NARX's training data
     fit = join_segments(training_segments(segs, 2400, 16)[0])
     assert len(fit) == 2402
@@ -198,7 +206,7 @@ def test_paper_mode_and_config_errors(pooled, tmp_path) -> None:
     assert load_pool(old, LIM) is None
     for key, value, msg in (
         ("data", "everything", "narx.data must be one of pool, train"),
-        ("validation", "random", "narx.validation must be one of blocks, tail"),
+        ("validation", "random", "narx.validation must be one of segments, blocks, tail"),
         ("max_instants", 0, "narx.max_instants must be >= 1"),
     ):
         narx = f"narx: {{lags: [4], neurons: [1], restarts: 1, alpha: 0.05, seed: 0, {key}: {value}}}\n"
@@ -219,7 +227,7 @@ def test_split_segments_at_time_gaps(pooled) -> None:
 
 def test_one_segment_is_validated_on_its_tail(small_dataset, tmp_path) -> None:
     """Blocks inside one segment validate on the fitted operating point (a tanh unit that
-    extrapolates passed the gate, and calibrate then refused the M_D): one segment -> the tail."""
+    extrapolated passed the gate there, and calibrate then refused the M_D): one segment -> its tail."""
     ds = tmp_path / "ds"
     ds.mkdir()
     for name in ("train.csv", "test.csv", "test_raw.csv", "summary.json"):
@@ -234,8 +242,35 @@ def test_one_segment_is_validated_on_its_tail(small_dataset, tmp_path) -> None:
     run_identify(dataset=ds, out=tmp_path / "model", config_path=cfg, progress=False)
     mm = json.loads((tmp_path / "model" / "metadata.json").read_text())["training"]["mill_model"]
     assert mm["segments"] == 1
-    assert mm["validation"] == {
-        "kind": "tail",
-        "fraction": 0.2,
-        "note": "one segment: narx.validation blocks falls back on the tail",
-    }
+    assert mm["validation"] == {"kind": "tail", "fraction": 0.2, "note": "one segment: its tail held out"}
+    assert load_model(tmp_path / "model").narx.metrics["val_start_instant"] == 1200
+
+
+def test_validation_segments_hold_out_every_fifth_segment() -> None:
+    # every 5th segment, the phase whose share is closest to 20 %: phases 0 and 1 hold 3/12, 2 2/12
+    n = [100] * 12
+    np.testing.assert_array_equal(np.flatnonzero(validation_segments(n, 0.2)), [2, 7])
+    n = [100, 100, 100, 100, 100, 100, 300, 100, 100, 100]  # phase 1 holds 100 + 300 of 1300
+    np.testing.assert_array_equal(np.flatnonzero(validation_segments(n, 0.2)), [0, 5])  # 200/1300
+    assert validation_segments([500, 500], 0.2) is None  # one of two even ones is 50 % > 40 %
+    np.testing.assert_array_equal(validation_segments([900, 200], 0.2), [False, True])  # 18 %
+    assert validation_segments([1000], 0.2) is None  # one segment: the tail
+    assert validation_segments([], 0.2) is None
+    with pytest.raises(SagtwinError, match="validation fraction"):
+        validation_segments([10, 10], 1.0)
+
+
+def test_mill_model_data_validation_kinds(pooled) -> None:
+    """The validation masks identify builds over the joined segments (no fit)."""
+    ds, _ = pooled
+    train, _ = load_dataset(ds, LIM)
+    nx = {"data": "pool", "max_instants": 2400, "lags": [4]}
+    fit, mask, info = mill_model_data(ds, train, LIM, nx | {"validation": "segments"}, 30.0)
+    assert len(fit) == 2402 and mask is not None and mask.shape == (2402,)
+    np.testing.assert_array_equal(np.flatnonzero(mask), np.arange(800))  # the first segment, whole
+    assert not mask[800] and not mask[1601]  # the separators
+    fit, mask, info = mill_model_data(ds, train, LIM, nx | {"validation": "blocks"}, 30.0)
+    assert info["validation"]["kind"] == "blocks" and mask.sum() == pytest.approx(480, abs=3)
+    assert not mask[800] and not mask[1601]
+    _, mask, info = mill_model_data(ds, train, LIM, nx | {"validation": "tail"}, 30.0)
+    assert mask is None and info["validation"] == {"kind": "tail", "fraction": 0.2}

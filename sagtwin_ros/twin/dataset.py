@@ -193,6 +193,34 @@ def training_segments(
     return out, info
 
 
+def validation_segments(lengths: list[int] | np.ndarray, fraction: float) -> np.ndarray | None:
+    """Which segments (of ``lengths`` instants, in time order) are held out whole for validation.
+
+    Every ``K``-th segment, ``K = round(1 / fraction)``, is held out: those with ``i % K == phase``,
+    for the phase whose held-out share of the instants is closest to ``fraction`` (the earliest
+    phase on a tie). So the validation data are other operating points than the fitted ones,
+    spread over the history. Returns a bool array (True: held out), or None when there are fewer
+    than 2 segments or no phase holds out a share within ``[fraction / 2, 2 fraction]`` (a single
+    segment is validated on its tail instead). Uses the lengths only, never the data's values.
+    """
+    n = np.asarray(lengths, dtype=np.int64)
+    if not 0.0 < float(fraction) < 1.0:
+        raise SagtwinError(f"the validation fraction must be in (0, 1), got {fraction}")
+    total = int(n.sum())
+    if n.size < 2 or total <= 0:
+        return None
+    k = max(2, int(round(1.0 / float(fraction))))
+    best: tuple[float, np.ndarray] | None = None
+    for phase in range(min(k, n.size)):
+        held = np.arange(n.size) % k == phase
+        share = int(n[held].sum()) / total
+        if held.all() or not fraction / 2 <= share <= 2 * fraction:
+            continue
+        if best is None or abs(share - fraction) < best[0]:
+            best = (abs(share - fraction), held)
+    return None if best is None else best[1]
+
+
 def join_segments(segments: list[Segment]) -> Segment:
     """One :class:`Segment` of ``segments`` with an all-NaN instant between two of them (its time is
     one median step after the instant before it); setpoints only when every segment has them."""

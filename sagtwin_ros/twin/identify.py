@@ -61,6 +61,7 @@ from sagtwin_ros.twin.dataset import (
     load_dataset,
     load_pool,
     training_segments,
+    validation_segments,
 )
 from sagtwin_ros.twin.jobs import (
     Note,
@@ -81,8 +82,10 @@ PLANT_ONLY_REASON = "identified with --plant-only: no regulatory model"
 #: ``narx.data``: ``pool`` fits the mill model on every nominal segment but the test set
 #: (``pool.csv``, within ``max_instants``), ``train`` on ``train.csv`` alone (the paper).
 NARX_DATA: tuple[str, ...] = ("pool", "train")
-#: ``narx.validation``: ``blocks`` holds 20 % out in blocks spread over the data, ``tail`` its last 20 %.
-NARX_VALIDATION: tuple[str, ...] = ("blocks", "tail")
+#: ``narx.validation``: ``segments`` holds whole segments out (other operating points, about 20 % of
+#: the instants; the tail of a single segment), ``blocks`` 20 % in blocks spread over the data
+#: (inside segments too), ``tail`` the last 20 %.
+NARX_VALIDATION: tuple[str, ...] = ("segments", "blocks", "tail")
 DEFAULT_MAX_INSTANTS = 25_000
 VAL_FRACTION = 0.2
 VAL_BLOCKS = 4
@@ -135,7 +138,7 @@ def twin_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
             "max_instants": get("max_instants", whole, "narx")
             if "max_instants" in nx
             else DEFAULT_MAX_INSTANTS,
-            "validation": get("validation", str, "narx") if "validation" in nx else "blocks",
+            "validation": get("validation", str, "narx") if "validation" in nx else "segments",
         },
     }
     nxo = out["narx"]
@@ -183,24 +186,43 @@ def mill_model_data(
     fit = join_segments(segs)
     path = os.path.join(os.fspath(dataset), file)
     info = {"file": file, "data_sha256": file_sha256(path) if os.path.isfile(path) else train.sha256, **info}
-    if nx["validation"] == "blocks" and len(segs) >= 2:
+    mask: np.ndarray | None = None
+    if nx["validation"] == "segments":
+        held = validation_segments([len(s) for s in segs], VAL_FRACTION)
+        if held is not None:
+            # the joined series: the segments with one separator instant (never held out) between two
+            parts = [np.full(len(s) + (1 if i else 0), h) for i, (s, h) in enumerate(zip(segs, held))]
+            for i in range(1, len(parts)):
+                parts[i][0] = False
+            mask = np.concatenate(parts)
+            info["validation"] = {
+                "kind": "segments",
+                "fraction": VAL_FRACTION,
+                "segments": int(held.sum()),
+                "instants": int(mask.sum()),
+            }
+    elif nx["validation"] == "blocks":
         present = ~(np.isnan(fit.y).all(axis=1) & np.isnan(fit.u).all(axis=1))
         mask = lagmod.blocked_validation(present, VAL_FRACTION, VAL_BLOCKS)
-        held = mask[present].view(np.int8)  # the blocks are runs over the data instants
-        n_blocks = int(np.count_nonzero(np.diff(np.concatenate(([0], held))) == 1))
+        held_runs = mask[present].view(np.int8)  # the blocks are runs over the data instants
+        n_blocks = int(np.count_nonzero(np.diff(np.concatenate(([0], held_runs))) == 1))
         info["validation"] = {
             "kind": "blocks",
             "fraction": VAL_FRACTION,
             "blocks": n_blocks,
             "instants": int(mask.sum()),
         }
-    else:
-        # Blocks inside a single segment validate on the operating point that is fitted around them
-        # (a tanh unit that extrapolates passes): with one segment the tail split is the honest one.
-        mask = None
+    if mask is None:
         info["validation"] = {"kind": "tail", "fraction": VAL_FRACTION}
-        if nx["validation"] == "blocks":
-            info["validation"]["note"] = "one segment: narx.validation blocks falls back on the tail"
+        if nx["validation"] == "segments":
+            # a single segment (or no even share of whole segments): its last 20 % is held out, the
+            # honest split inside one operating point (interleaved blocks would validate on
+            # instants fitted around them, and let a tanh unit that extrapolates through)
+            info["validation"]["note"] = (
+                "one segment: its tail held out"
+                if len(segs) < 2
+                else "no whole segments make an even share: the tail held out"
+            )
     return fit, mask, info
 
 
@@ -213,11 +235,12 @@ def data_text(info: dict[str, Any], dt: float) -> str:
         else ""
     )
     val = info["validation"]
-    held = (
-        f"{val['fraction']:.0%} held out in {val['blocks']} blocks spread over them"
-        if val["kind"] == "blocks"
-        else f"the last {val['fraction']:.0%} held out"
-    )
+    if val["kind"] == "segments":
+        held = f"{val['segments']} whole segments ({val['instants']:,} instants) held out"
+    elif val["kind"] == "blocks":
+        held = f"{val['fraction']:.0%} held out in {val['blocks']} blocks spread over them"
+    else:
+        held = f"the last {val['fraction']:.0%} held out" + (f" ({val['note']})" if val.get("note") else "")
     return (
         f"{info['instants']:,} instants ({info['instants'] * dt / 3600:.1f} h) from {info['segments']} of "
         f"the {info['segments_available']} segments of {info['file']}{share}; {held}"
