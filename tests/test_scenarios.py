@@ -203,7 +203,7 @@ def test_calibration_copies_its_settings_and_names_constant_explanatory_variable
 
     ds = tmp_path / "ds"
     shutil.copytree(small_dataset, ds)
-    for name in ("train.csv", "test.csv"):
+    for name in ("train.csv", "test.csv", "pool.csv"):  # pool.csv: the mill model's training data
         d = read_csv(ds / name, check_units=False)
         d.columns["speed_rpm"] = np.full(d.n_rows, 9.3)
         write_csv(ds / name, d.epoch_s, d.columns)
