@@ -1,6 +1,6 @@
 """What the NARX's tanh units are worth on a mill: the selected order trained with its units kept
 (``prune=False``) beside the production NARX (pruned where the units did not earn their place,
-i.e. the ARX) and the ARX peer, all on the mill model's own data and blocked validation
+i.e. the ARX) and the ARX peer, all on the mill model's own data and validation (``narx.validation``)
 (``identify.mill_model_data``).
 
 Prints, per CV, the one-step validation MSE (normalised) with and without the units, and the
