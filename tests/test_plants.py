@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import datetime
 import hashlib
 import math
 import re
@@ -420,6 +421,14 @@ def test_minimal_plant_directory_simulates(tmp_path) -> None:
         (lambda c: c["controller"].update(kc=-0.2), "controller.kc: must be > 0"),
         (lambda c: c["controller"].update(gain=1), "controller: unknown key(s) gain"),
         (lambda c: c["controller"].pop("ti_s"), "controller: missing key 'ti_s'"),
+        # a section given as a scalar (was an AttributeError traceback for dcs)
+        (lambda c: c.update(dcs=3), "plant.dcs: expected a mapping, got 3"),
+        (lambda c: c["dcs"].update(feed=[1, 2]), "plant.dcs.feed: expected a mapping, got [1, 2]"),
+        (lambda c: c.update(ore=3), "plant.ore: expected a mapping, got 3"),
+        (lambda c: c.update(liner="new"), "plant.liner: expected a mapping, got 'new'"),
+        (lambda c: c.update(sample_s="x"), "plant.sample_s: expected a number"),
+        (lambda c: c.update(warmup_h=-1), "plant.warmup_h: must be >= 0"),
+        (lambda c: c.update(start_time=3), "plant.start_time: expected an ISO 8601 time (UTC), got 3"),
     ],
 )
 def test_bad_plant_config_is_a_one_line_error(tmp_path, edit, message: str) -> None:
@@ -428,6 +437,19 @@ def test_bad_plant_config_is_a_one_line_error(tmp_path, edit, message: str) -> N
     (tmp_path / "plant.yaml").write_text(yaml.safe_dump(cfg))
     with pytest.raises(SagtwinError, match=re.escape(message)):
         load_plant(tmp_path).simulate(0.01, seed=1)
+
+
+def test_an_unquoted_start_time_reads_as_the_same_instant(tmp_path) -> None:
+    """YAML reads ``start_time: 2026-01-01T00:00:00Z`` unquoted as a datetime: the same instant."""
+    shutil.copytree(config_dir() / "plants" / "pilot", tmp_path / "pilot")
+    cfg_p = tmp_path / "pilot" / "plant.yaml"
+    cfg_p.write_text(
+        cfg_p.read_text().replace('start_time: "2026-01-01T00:00:00Z"', "start_time: 2026-01-01T00:00:00Z")
+    )
+    assert isinstance(yaml.safe_load(cfg_p.read_text())["start_time"], datetime.datetime)
+    quoted = load_plant("pilot").simulate(0.01, seed=1)
+    unquoted = load_plant(tmp_path / "pilot").simulate(0.01, seed=1)
+    assert quoted.epoch_s[0] == unquoted.epoch_s[0] and np.array_equal(quoted.epoch_s, unquoted.epoch_s)
 
 
 def test_unknown_plant_and_misplaced_expert_are_one_line_errors(tmp_path) -> None:

@@ -139,6 +139,8 @@ class LoopConfig:
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], where: str, extra_keys: tuple[str, ...]) -> LoopConfig:
         """Validate one loop's section; ``extra_keys`` are the loop-specific numbers."""
+        if not isinstance(data, Mapping):
+            raise SagtwinError(f"{where}: expected a mapping, got {data!r}")
         vals: dict[str, float] = {}
         for key in ("kc", "ti_s", "out_min", "out_max", "rate_max", *extra_keys):
             if key not in data:

@@ -63,6 +63,10 @@ SOLIDS_MIN_FLOW_FRACTION = 1.0 / 3600.0
 EVENT_KINDS: tuple[str, ...] = ("trip", "manual", "starvation", "valve_fault", "comm_outage", "stuck_sensor")
 
 
+#: the sections of ``plant.yaml`` that are mappings (``controller`` is checked by the plant loader)
+SECTIONS = ("mill", "nominal", "dcs", "ore", "liner", "events", "operator", "limits", "sensors")
+
+
 def complete_config(cfg: Mapping[str, Any], nominal: NominalPoint) -> dict[str, Any]:
     """Return a deep copy of ``cfg`` with every absent key that follows the nominal point filled in.
 
@@ -70,6 +74,10 @@ def complete_config(cfg: Mapping[str, Any], nominal: NominalPoint) -> dict[str, 
     """
     if not isinstance(cfg, Mapping):
         raise SagtwinError(f"plant config: expected a mapping, got {type(cfg).__name__}")
+    for name in SECTIONS:  # a section given as a scalar or a list is one line, never a traceback
+        sec = cfg.get(name)
+        if sec is not None and not isinstance(sec, Mapping):
+            raise SagtwinError(f"plant.{name}: expected a mapping, got {sec!r}")
     out = copy.deepcopy(dict(cfg))
     feed = nominal.feed_tph
 

@@ -23,6 +23,7 @@ plant's ``plant.yaml``; absent keys follow the nominal point (:mod:`sagtwin_ros.
 
 from __future__ import annotations
 
+import datetime
 import math
 import os
 import time
@@ -104,6 +105,12 @@ def _median(buf: list[float], min_count: int) -> float:
 
 
 def _parse_start(text: Any) -> float:
+    if isinstance(text, datetime.datetime):  # YAML reads an unquoted ISO time as a datetime
+        if text.tzinfo is not None:
+            text = text.astimezone(datetime.UTC).replace(tzinfo=None)
+        text = text.isoformat()
+    if not isinstance(text, str):
+        raise SagtwinError(f"plant.start_time: expected an ISO 8601 time (UTC), got {text!r}")
     try:
         t = np.datetime64(str(text).rstrip("Z"), "s")
     except ValueError:
@@ -134,7 +141,7 @@ def simulate(
         raise TypeError(
             f"controller must be an ExpertSystem or a LoadController, got {type(controller).__name__}"
         )
-    dt = float(cfg.get("sample_s", 5.0))
+    dt = number_key(cfg, "sample_s", "plant", 5.0)
     cycle = controller.cycle_s
     per_cycle = int(round(cycle / dt))
     if dt <= 0 or abs(per_cycle * dt - cycle) > 1e-9:
@@ -142,7 +149,8 @@ def simulate(
     start = _parse_start(cfg.get("start_time", "2026-01-01T00:00:00Z"))
     if start % cycle:
         raise SagtwinError(f"plant.start_time must be aligned to {cycle:g} s")
-    n_warm = int(round(float(cfg.get("warmup_h", 6.0)) * 3600.0 / dt / per_cycle)) * per_cycle
+    n_warm = int(round(number_key(cfg, "warmup_h", "plant", 6.0, minimum=0.0) * 3600.0 / dt / per_cycle))
+    n_warm *= per_cycle
     n_rec = int(round(days * 86400.0 / dt))
     if n_rec < per_cycle:
         raise SagtwinError(f"--days {days} is shorter than one expert cycle")
