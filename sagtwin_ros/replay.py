@@ -95,10 +95,18 @@ def launch_recorded(
     earlier = {p.name for p in before if p.name.endswith(".active")}
     finished = {p for p in new if p.suffix == ".mcap" and p.name + ".active" not in earlier}
     notes: list[str] = []
+    last: dict[str, Path] = {}  # the last part of each recording: the one no respawned recorder came after
+    for p in finished:
+        if _part_number(p) >= _part_number(last.get(_part_stem(p), p)):
+            last[_part_stem(p)] = p
     for active in (p for p in new if p.name.endswith(".active")):
         twin = active.with_name(active.name[: -len(".active")])
-        if twin in finished:
-            continue  # a part that a respawned recorder recovered
+        if twin in finished:  # recovered by a respawned recorder (an earlier part) or by the launch
+            if last.get(_part_stem(twin)) == twin:
+                notes.append(
+                    f"the recorder did not finish its bag: {twin.name} was recovered from {active.name}"
+                )
+            continue
         rec = recover(active)
         notes.append(f"the recorder did not finish its bag: {rec['text']}")
         finished.add(Path(rec["output"]))

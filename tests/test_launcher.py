@@ -1072,3 +1072,66 @@ def test_sigkill_of_the_launcher_leaves_no_node_running_and_finishes_the_bag(tmp
     assert "did not end cleanly; no node of it is left" in out.text
     assert "unfinished bag" not in out.text
     assert not (bag_dir / ".sagtwin_launch").exists()  # both records gone
+
+
+DYING_RECORDER_LAUNCH = """
+<launch>
+  <arg name="bag_dir" default="bags"/>
+  <arg name="topic" default="/ticks"/>
+  <arg name="finish_after_s" default="12.0"/>
+  <node pkg="sagtwin_ros" exec="recorder" name="recorder" output="screen">
+    <param name="output_dir" value="$(var bag_dir)"/>
+    <param name="mode" value="test"/>
+    <param name="include_regex" value="^$(var topic)$"/>
+    <param name="chunk_interval_s" value="0.5"/>
+  </node>
+  <node pkg="sagtwin_ros" exec="launch_fixture_node" name="ticker" on_exit="shutdown">
+    <remap from="counter" to="$(var topic)"/>
+    <param name="finish_after_s" value="$(var finish_after_s)"/>
+  </node>
+</launch>
+"""
+
+
+def test_a_recorder_killed_at_the_end_of_a_run_leaves_a_finished_bag(tmp_path) -> None:
+    """Issue 11: a recorder SIGKILLed near the end (respawn off) left its ``.active`` bag unfinished
+    until some later launch in the same directory recovered it; the launch now recovers it when it
+    ends and says so."""
+    path = write(tmp_path, "dying.launch.xml", DYING_RECORDER_LAUNCH)
+    bag_dir = tmp_path / "bags"
+    topic = f"/ticks_{os.getpid()}"
+    out = Lines()
+    killed: list[int] = []
+
+    def kill_recorder() -> None:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            pid = re.search(r"recorder \(exec recorder, pid (\d+)\)", out.text)
+            if f"recording {topic} " in out.text and pid:
+                time.sleep(2.0)  # a few complete chunks of ticks in the file
+                os.kill(int(pid.group(1)), signal.SIGKILL)
+                killed.append(int(pid.group(1)))
+                return
+            time.sleep(0.1)
+
+    killer = threading.Thread(target=kill_recorder, daemon=True)
+    killer.start()
+    status = run_launch(
+        path,
+        {"bag_dir": str(bag_dir), "topic": topic},
+        registry=REGISTRY,
+        env=child_env(),
+        out=out,
+        install_signal_handlers=False,
+    )
+    killer.join(timeout=5)
+    assert killed, out.text
+    assert status == 1, out.text  # a node failed (the recorder), reported as such
+    (bag,) = bag_dir.glob("*.mcap")
+    assert (bag_dir / (bag.name + ".active")).exists()  # the input of a recovery is never deleted
+    assert "[launch] this run's recorder left an unfinished bag: recovered " in out.text, out.text
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts.get(topic, 0) > 5, counts

@@ -157,30 +157,37 @@ def run_launch(
     stream.flush()
     if not specs:
         return 0
+
+    def say(text: str) -> None:
+        stream.write(f"[launch] {text}\n")
+        stream.flush()
+
     if run_dir is not None and clean_previous:
         from sagtwin_ros.launcher.cleanup import clean_previous_launches
-
-        def say(text: str) -> None:
-            stream.write(f"[launch] {text}\n")
-            stream.flush()
 
         clean_previous_launches(run_dir, say, env=env)
     if composed:
         from sagtwin_ros.launcher.composed import ComposedLaunch
 
-        return ComposedLaunch(
+        status = ComposedLaunch(
             specs, registry=registry, out=out, stall_timeout_s=settings["stall_timeout_s"]
         ).run(install_signal_handlers=install_signal_handlers)
-    from sagtwin_ros.launcher.supervisor import Supervisor
+    else:
+        from sagtwin_ros.launcher.supervisor import Supervisor
 
-    supervisor = Supervisor(
-        specs,
-        env=env,
-        log_dir=log_dir,
-        registry=registry,
-        out=out,
-        run_dir=run_dir,
-        launch_file=str(path),
-        **settings,
-    )
-    return supervisor.run(install_signal_handlers=install_signal_handlers)
+        supervisor = Supervisor(
+            specs,
+            env=env,
+            log_dir=log_dir,
+            registry=registry,
+            out=out,
+            run_dir=run_dir,
+            launch_file=str(path),
+            **settings,
+        )
+        status = supervisor.run(install_signal_handlers=install_signal_handlers)
+    if run_dir is not None:  # a recorder that died at the end (not respawned) left its bag unfinished
+        from sagtwin_ros.launcher.cleanup import recover_abandoned_bags
+
+        recover_abandoned_bags(run_dir, say, origin="this run's recorder")
+    return status

@@ -194,10 +194,13 @@ def clean_previous_launches(
 
 
 def recover_abandoned_bags(
-    bag_dir: str | os.PathLike[str], say: Callable[[str], None]
+    bag_dir: str | os.PathLike[str], say: Callable[[str], None], *, origin: str = "an earlier run"
 ) -> tuple[list[str], list[str]]:
     """Recover each ``*.mcap.active`` of ``bag_dir`` that no recorder holds and that has no finished
-    ``*.mcap`` twin; returns (the finished bags written, the files that could not be recovered)."""
+    ``*.mcap`` twin; returns (the finished bags written, the files that could not be recovered).
+
+    ``origin`` names whose bag it is in the lines said (a new launch: an earlier run's; the end of
+    a launch whose recorder died without finishing its bag: this run's)."""
     from sagtwin_ros.bag.recover import recover
     from sagtwin_ros.bag.writer import ACTIVE_SUFFIX, active_in_use
 
@@ -213,16 +216,16 @@ def recover_abandoned_bags(
         try:
             size = active.stat().st_size
             if size > _ANNOUNCE_BYTES:  # progress on long work: a month of recording is large
-                say(f"recovering the unfinished bag {active} ({size / 2**20:,.0f} MiB) of an earlier run")
+                say(f"recovering the unfinished bag {active} ({size / 2**20:,.0f} MiB) of {origin}")
             rec = recover(active)
         except SagtwinError as exc:
             failed.append(str(active))
-            say(f"warning: an unfinished bag of an earlier run cannot be recovered: {exc}")
+            say(f"warning: an unfinished bag of {origin} cannot be recovered: {exc}")
             continue
         except Exception as exc:  # noqa: BLE001 - an old damaged file must never stop a new launch
             failed.append(str(active))
             say(f"warning: recovering {active} failed ({type(exc).__name__}: {exc}); see sagtwin bag recover")
             continue
         done.append(rec["output"])
-        say(f"an earlier run left an unfinished bag: {rec['text']}")
+        say(f"{origin} left an unfinished bag: {rec['text']}")
     return done, failed
