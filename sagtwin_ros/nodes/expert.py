@@ -28,7 +28,7 @@ from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.inputs import SampleInput
 from sagtwin_ros.nodes.messages import cv_array, limits_array, mv_array, sp_msg, stamp_s
-from sagtwin_ros.tracking import ExpertTracker
+from sagtwin_ros.tracking import RANGES, ExpertTracker
 
 
 class ExpertNode(Node):
@@ -55,6 +55,9 @@ class ExpertNode(Node):
     def _check_limits(self, lim: np.ndarray) -> str:
         if lim.shape != (2,) or not np.isfinite(lim).all() or (lim <= 0).any():
             return f"limits must be two positive finite numbers [kPa, kW], got {lim.tolist()}"
+        hi = np.array([RANGES["bp_limit_kpa"][1], RANGES["power_limit_kw"][1]])
+        if (lim > hi).any():  # the plausibility ranges every measured limit is checked against
+            return f"limits {lim.tolist()} [kPa, kW] are above the plausible {hi.tolist()}"
         return ""
 
     def _on_limits(self, msg: Limits) -> None:

@@ -165,6 +165,7 @@ class ProcessNode(Node):
         self.diag = c.Diagnostics(self)
         self.i = 0
         self.acked_t = -math.inf
+        self.acks_ignored = 0  #: acknowledgements not newer than the last, or after the samples published
         self.in_flight = InFlight(int(p["max_in_flight"]))
         self._acks: deque[tuple[float, float]] = deque()  # (wall, acked stamp) over the last minute
         self.flow_control = True
@@ -203,6 +204,24 @@ class ProcessNode(Node):
     # ---- acknowledgements (flow control at rate 0) ------------------------------------------
     def _on_ack(self, msg: PredictionError) -> None:
         t = stamp_s(msg)
+        self.peers.heard("narx_plant")
+        s = self.stream
+        j = min(self.i, len(s) - 1)  # the next sample to publish (a respawn's may be out already)
+        newest = float(s.t_s[j]) + self._pass * self._shift_s
+        if t > newest + 1e-6:
+            # no instant after the samples published can be acknowledged: a bogus stamp would open
+            # the flow control for good
+            self.acks_ignored += 1
+            self.diag.report(
+                "flow_control",
+                c.WARN,
+                f"acknowledgement stamped {t:.1f} s is after the samples published (up to {newest:.1f} s): "
+                "ignored",
+            )
+            return
+        if t <= self.acked_t:
+            self.acks_ignored += 1  # older than (or equal to) the newest: nothing new acknowledged
+            return
         if t > self.acked_t:
             self.acked_t = t
             self.in_flight.acknowledged(t)
@@ -210,7 +229,6 @@ class ProcessNode(Node):
             self._acks.append((now, t))
             while self._acks and now - self._acks[0][0] > 60.0:
                 self._acks.popleft()
-        self.peers.heard("narx_plant")
 
     def _check_peer(self) -> None:
         """Rate 0: stop waiting for a silent narx_plant's acknowledgements; wait again once heard."""
@@ -344,6 +362,7 @@ class ProcessNode(Node):
                 "samples": n,
                 "source": self.stream.description,
                 "acknowledged_s": f"{self.acked_t:.3f}" if math.isfinite(self.acked_t) else "",
+                "acks_ignored": self.acks_ignored,
                 "flow_control": "on" if self.flow_control else "off (narx_plant silent)",
             },
         )
