@@ -13,7 +13,8 @@ own asyncio thread (never in the rclpy executor) and hands over assembled sample
 - ``/diagnostics`` (1 s): ``dcs_bridge: connection`` (OK connected, STALE connected but without a
   value change for ``silence_timeout_s``, WARN reconnecting, ERROR refused; reconnects, server
   restarts, last error), ``dcs_bridge: samples`` (counts, bad/stale values, late values dropped and
-  timeline resets (WARN for 10 s after either grows), latency p50/p99 from the OPC UA source
+  timeline resets (WARN for 10 s after either grows; so do samples whose source timestamp is
+  outside what a ROS stamp holds, 1970..2038, which are dropped), latency p50/p99 from the OPC UA source
   timestamp to the publish, ms), ``dcs_bridge: writes`` (written, rejected, failed, dropped by the
   rate limit) and one ``dcs_bridge: timeline`` status per timeline reset (a restarted server).
 
@@ -45,6 +46,7 @@ from sagtwin_ros.opcua.server import read_password_file
 from sagtwin_ros.opcua.tag_map import load_tag_map, parse_write_field
 
 _LATENCY_WINDOW = 2000
+_MAX_STAMP_S = float(2**31)  # first second a builtin_interfaces/Time (int32 s) cannot hold, epoch s
 _WARN_HOLD_S = 10.0  # a drop counter that grew keeps its status WARN this long, s
 
 
@@ -128,6 +130,8 @@ class DcsBridgeNode(Node):
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
         self.quality_counts = {name: 0 for name in QUALITY_NAMES.values()}
         self.published = 0
+        self.bad_stamps = 0  #: samples not published: source timestamp outside 1970..2038
+        self.last_bad_stamp = ""
         self.writes_skipped_disabled = 0
         self._closed = False
         self._events_reported = 0
@@ -155,6 +159,13 @@ class DcsBridgeNode(Node):
     # ------------------------------------------------------------------ DCS -> ROS (client thread)
     def _on_sample(self, s: Sample) -> None:
         if self._closed:
+            return
+        if not 0.0 <= s.stamp_s < _MAX_STAMP_S:
+            # a ROS stamp holds 1970..2038 only (int32 s): a DCS clock or a glitched source timestamp
+            # far off; not published (it would also hold back every later sample downstream)
+            with self._lock:
+                self.bad_stamps += 1
+                self.last_bad_stamp = f"{s.stamp_s:.0f} s"
             return
         msg = ProcessSample()
         c.ns_to_stamp(c.seconds_to_ns(s.stamp_s), msg.header.stamp)
@@ -286,14 +297,20 @@ class DcsBridgeNode(Node):
         with self._lock:
             qc = dict(self.quality_counts)
             published = self.published
+            bad_stamps, last_bad_stamp = self.bad_stamps, self.last_bad_stamp
         bad = qc["bad"] + qc["stale"]
         late = self._grown("late_values", asm.late_values)
         resets = self._grown("timeline_resets", asm.timeline_resets)
+        stamps = self._grown("bad_stamps", bad_stamps)
         if level == c.STALE:
             s_level = c.STALE
         else:
-            s_level = c.OK if published and bad == 0 and not late and not resets else c.WARN
+            s_level = c.OK if published and bad == 0 and not (late or resets or stamps) else c.WARN
         message = f"{published} samples published, {qc['bad']} bad, {qc['stale']} stale"
+        if bad_stamps:
+            message += (
+                f", {bad_stamps} dropped with a source timestamp outside 1970..2038 (last {last_bad_stamp})"
+            )
         if asm.late_values:
             message += f", {asm.late_values} late values dropped"
         if asm.timeline_resets:
@@ -308,6 +325,7 @@ class DcsBridgeNode(Node):
                 "bad_values": st.bad_values,
                 "stale_values": st.stale_values,
                 "late_values_dropped": asm.late_values,
+                "bad_stamps_dropped": bad_stamps,
                 "timeline_resets": asm.timeline_resets,
                 "last_timeline_reset": st.last_timeline_reset,
                 "latency_p50_ms": f"{p50:.1f}",

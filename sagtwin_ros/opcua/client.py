@@ -30,6 +30,10 @@ contribute their latest value), or when a value of a later period arrives, or ``
 after its first value. Per field:
 
 - a Bad status code -> NaN and ``QUALITY_BAD``; Uncertain -> the value and ``QUALITY_UNCERTAIN``;
+  a value that is no finite number once scaled (a null, a string, an array, a Boolean for a
+  numeric field, NaN, Inf, 1e308 MW) -> NaN and ``QUALITY_BAD`` whatever its status;
+- no source timestamp (null, or OPC UA's DateTime 0, 1601-01-01) -> the server timestamp, else the
+  time of arrival;
 - a source timestamp older than ``max_age_s`` -> NaN and ``QUALITY_STALE``. Age is measured
   against ``max(wall clock, newest source timestamp seen)``, so a frozen tag goes stale both at
   real time and when a simulator replays faster than real time;
@@ -851,14 +855,19 @@ class DcsClient:
         q = status_quality(dv.StatusCode)
         raw = dv.Value.Value if dv.Value is not None else None
         value = _raw_float(raw)
+        if isinstance(raw, bool) and tag.field not in BOOL_FIELDS:
+            value = math.nan  # a Boolean for a measurement: the tag's type is wrong, no value
         if q != QUALITY_BAD and not math.isfinite(value):
-            q = QUALITY_BAD  # a null or non-numeric value with a good status
+            q = QUALITY_BAD  # a null, non-numeric or array value with a good status
+        if q != QUALITY_BAD:
+            value = (1.0 if value != 0 else 0.0) if tag.field in BOOL_FIELDS else tag.to_field(value)
+            if not math.isfinite(value):
+                q = QUALITY_BAD  # finite in DCS units, beyond float range once scaled (1e308 MW)
         if q == QUALITY_BAD:
             value = math.nan
-        else:
-            value = (1.0 if value != 0 else 0.0) if tag.field in BOOL_FIELDS else tag.to_field(value)
-        ts = dv.SourceTimestamp or dv.ServerTimestamp
-        source_ts = ts.timestamp() if ts is not None else time.time()
+        # the source timestamp, else the server's, else now (OPC UA's DateTime 0 is "no timestamp")
+        stamps = (t.timestamp() for t in (dv.SourceTimestamp, dv.ServerTimestamp) if t and t.year > 1601)
+        source_ts = next(stamps, time.time())
         prev = self.assembler.latest.get(tag.name)
         if prev is None or source_ts != prev.source_ts:
             self.last_value_mono = time.monotonic()

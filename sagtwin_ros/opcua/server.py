@@ -495,6 +495,41 @@ class DcsSimulator:
         else:
             raise ValueError(f"unknown fault {fault!r}")
 
+    def inject(self, tag: str, value: Any) -> None:
+        """Write ``value``, an ``asyncua.ua.DataValue``, to a tag as it is: any variant type,
+        status code and timestamps (fault injection, e.g. a NaN, a string, a timestamp stepping
+        back). A variant of another type than the tag's re-types the tag (its DataType attribute),
+        as a reconfigured DCS tag would; inject a Double again before the replay goes on. Freeze
+        the tag first (:meth:`set_fault`) so that the replay does not overwrite it."""
+        from asyncua import ua
+
+        if tag not in TAGS_BY_NAME:
+            raise KeyError(tag)
+        if self._loop is None or self._server is None:
+            raise RuntimeError("the simulator is not running")
+
+        async def put() -> None:
+            node = self._nodes[tag]
+            vtype = value.Value.VariantType if value.Value is not None else ua.VariantType.Null
+            if (await node.read_data_type()) != ua.NodeId(vtype.value, 0):
+                await self._server.write_attribute_value(
+                    node.nodeid,
+                    ua.DataValue(ua.Variant(ua.NodeId(vtype.value, 0), ua.VariantType.NodeId)),
+                    ua.AttributeIds.DataType,
+                )
+                # a Bad status makes the server null the value, which any type may then replace
+                bad = ua.StatusCode(ua.StatusCodes.BadConfigurationError)
+                ts = value.SourceTimestamp
+                null = ua.DataValue(
+                    StatusCode_=bad, SourceTimestamp=ts, ServerTimestamp=value.ServerTimestamp
+                )
+                await self._server.write_attribute_value(node.nodeid, null)
+            status = await self._server.write_attribute_value(node.nodeid, value)
+            if status is not None and not status.is_good():
+                raise ValueError(f"dcs-sim: injecting into {tag} failed: {status.name}")
+
+        asyncio.run_coroutine_threadsafe(put(), self._loop).result(10.0)
+
     def read(self, tag: str) -> Any:
         """The current server-side value of a tag (``DataValue.Value.Value``), thread-safe."""
         if self._loop is None or self._server is None:
