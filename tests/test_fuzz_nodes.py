@@ -245,8 +245,12 @@ def test_trackers_take_hostile_samples_and_limits(graph, data, capfd):
                 (1e308, 2e4),
                 (6e3, 1e300),
             ):
+                seen = sum("limits message ignored" in m for m in g.text("expert"))
                 lim.publish(Limits(bearing_pressure_limit_kpa=bp, motor_power_limit_kw=pw))
-                time.sleep(0.05)  # latched, depth 1: let each arrive
+                # latched, depth 1: let each arrive before the next replaces it
+                assert _wait(
+                    lambda n=seen: sum("limits message ignored" in m for m in g.text("expert")) > n, 10
+                )
         if j % 20 == 0:
             time.sleep(0.1)
     assert _wait(lambda: len(errs) >= len(t) - 10, 60), len(errs)
