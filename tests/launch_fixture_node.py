@@ -9,7 +9,10 @@ Parameters: ``period_s`` (float), ``label`` (string), ``gain`` (float), ``ints``
 traceback), ``finish_after_s`` (float, 0 = never: sets ``finished = True`` and, run as a process,
 exits 0), ``progress_for_s`` (float, 0 = no progress reports: reports a progress count to the
 launcher with :func:`sagtwin_ros.nodes.common.report_progress` that grows for that long, then
-stays the same while the node says it is still running, as a graph waiting for a dead peer).
+stays the same while the node says it is still running, as a graph waiting for a dead peer),
+``last_message_delay_s`` (float, 0 = none: on SIGINT/SIGTERM the process publishes one more counter
+message, with ``"last": true``, that long after the signal, then exits 0: a node still finishing
+its last instant when the launch stops).
 
 Follows the node contract of the project: the class forwards ``**kwargs`` to
 :class:`rclpy.node.Node` (so the launcher can compose it) and ``main(args=None) -> int``.
@@ -19,12 +22,16 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
+import threading
 import time
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import String
 
 
@@ -40,12 +47,23 @@ class FixtureNode(Node):
         self.crash_after_s = float(self.declare_parameter("crash_after_s", 0.0).value)
         self.finish_after_s = float(self.declare_parameter("finish_after_s", 0.0).value)
         self.progress_for_s = float(self.declare_parameter("progress_for_s", 0.0).value)
+        self.last_message_delay_s = float(self.declare_parameter("last_message_delay_s", 0.0).value)
         self.finished = False
         self.count = 0
         self.progressed = 0
         self.t0 = time.monotonic()
         self.pub = self.create_publisher(String, "counter", 10)
         self.timer = self.create_timer(self.period_s, self._tick)
+
+    def payload(self) -> dict:
+        return {
+            "node": self.get_fully_qualified_name(),
+            "pid": os.getpid(),
+            "count": self.count,
+            "label": self.label,
+            "gain": self.gain,
+            "ints": self.ints,
+        }
 
     def _tick(self) -> None:
         if self.finished:
@@ -58,15 +76,7 @@ class FixtureNode(Node):
             self.get_logger().info("finished")
             self.finished = True
             return
-        payload = {
-            "node": self.get_fully_qualified_name(),
-            "pid": os.getpid(),
-            "count": self.count,
-            "label": self.label,
-            "gain": self.gain,
-            "ints": self.ints,
-        }
-        self.pub.publish(String(data=json.dumps(payload)))
+        self.pub.publish(String(data=json.dumps(self.payload())))
         self.count += 1
         if self.progress_for_s > 0:
             from sagtwin_ros.nodes.common import report_progress
@@ -80,14 +90,25 @@ def main(args: list[str] | None = None) -> int:
     """Run one FixtureNode until it finishes or the process gets SIGINT/SIGTERM."""
     from sagtwin_ros.launcher.lifeline import notify
 
-    rclpy.init(args=args)
+    stop = threading.Event()
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     node = FixtureNode()
     notify(ready=True)  # built: as spin_node tells the launcher
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
-        while rclpy.ok() and not node.finished:
+        while rclpy.ok() and not node.finished and not stop.is_set():
             executor.spin_once(timeout_sec=0.1)
+        if stop.is_set() and node.last_message_delay_s > 0:
+            end = time.monotonic() + node.last_message_delay_s
+            while time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.05)
+            node.timer.cancel()
+            node.pub.publish(String(data=json.dumps({**node.payload(), "last": True})))
+            print(f"fixture {node.get_name()}: published its last message", file=sys.stderr, flush=True)
+            node.pub.wait_for_all_acked(Duration(seconds=2.0))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

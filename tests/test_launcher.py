@@ -7,6 +7,7 @@ counter topic from a listener node in this process.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import re
@@ -471,6 +472,57 @@ def test_shutdown_on_exit_node_finishing_ends_the_launch(tmp_path) -> None:
     order = [(e.kind, e.name) for e in sup.events if e.kind in ("exited", "shutdown")]
     assert order == [("exited", "finisher"), ("shutdown", "launch"), ("exited", "runner")]
     assert next(e for e in sup.events if e.kind == "shutdown").detail == "finisher exited"
+
+
+def test_the_recorder_is_stopped_last_and_records_what_a_node_publishes_while_it_stops(tmp_path) -> None:
+    """Issue 11's chaos defect: at the end of a run every node got SIGINT at once, the recorder too,
+    which finished its bag 0.2 s later; a node still finishing its last instant (the detector, one
+    instant behind the source, on a loaded machine) published after that, and its message was not
+    in the bag although a subscriber outliving the launch had it. The talker here publishes its last
+    message 1 s after its SIGINT: the recorder, stopped once the talker has exited, records it."""
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import String
+
+    bags = tmp_path / "bags"
+    path = write(
+        tmp_path,
+        "last.launch.xml",
+        f"""
+        <launch>
+          <node pkg="sagtwin_ros" exec="recorder" name="recorder">
+            <param name="output_dir" value="{bags}"/>
+            <param name="bag_name" value="last.mcap"/>
+            <param name="include_regex" value="counter$"/>
+          </node>
+          <node pkg="sagtwin_ros" exec="launch_fixture_node" name="talker">
+            <param name="period_s" value="0.2"/>
+            <param name="last_message_delay_s" value="1.0"/>
+          </node>
+          <node pkg="sagtwin_ros" exec="launch_fixture_node" name="finisher" on_exit="shutdown">
+            <remap from="counter" to="finisher_ticks"/>
+            <param name="finish_after_s" value="6.0"/>
+          </node>
+        </launch>
+        """,
+    )
+    out = io.StringIO()
+    sup = Supervisor(parse_launch_file(path), env=child_env(), registry=REGISTRY, out=out)
+    assert sup.run() == 0, out.getvalue()
+    text = out.getvalue()
+    with open(bags / "last.mcap", "rb") as f:
+        got = [
+            json.loads(deserialize_message(m.data, String).data)
+            for _, ch, m in make_reader(f).iter_messages()
+            if ch.topic == "/counter"
+        ]
+    assert len(got) >= 5, text  # the recorder had the talker's counter before the end
+    assert got[-1].get("last") is True, (got[-3:], text)
+    assert [g["count"] for g in got] == list(range(got[0]["count"], got[0]["count"] + len(got) - 1)) + [
+        got[-1]["count"]
+    ]
+    assert "stopping 2 node(s), the recorder last" in text, text
+    assert [e.name for e in sup.events if e.kind == "exited"] == ["finisher", "talker", "recorder"], text
 
 
 def test_respawn_backoff_doubles_then_gives_up_and_ends_the_launch(tmp_path) -> None:

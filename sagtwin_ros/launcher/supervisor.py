@@ -51,7 +51,10 @@ Stall watchdog
 Shutdown
     On SIGINT/SIGTERM to the launcher (or :meth:`Supervisor.shutdown`): SIGINT to every child,
     wait up to ``sigint_timeout_s``, then SIGTERM, wait ``sigterm_timeout_s``, then SIGKILL. A
-    second Ctrl-C skips to the next step at once.
+    second Ctrl-C skips to the next step at once. The recorders (exec in
+    :data:`STOP_LAST_EXECUTABLES`) are stopped last, in a second wave once every other child has
+    ended: what the other nodes publish up to their exit (a node a few instants behind the
+    source, finishing its last instant when the launch stops) is in the bag.
 Result
     :meth:`Supervisor.run` prints a summary line (per node: respawns and how it ended; the
     progress reported) and returns the launch's exit status, the first that applies of:
@@ -86,6 +89,8 @@ from sagtwin_ros.launcher.launch_file import NodeSpec
 #: How many stderr lines of a crashed child are quoted in its crash report.
 STDERR_TAIL_LINES = 3
 _POLL_S = 0.05
+STOP_LAST_EXECUTABLES = frozenset({"recorder"})
+"""Executables the shutdown stops after every other node has ended (they record the others)."""
 _CLEAN_SHUTDOWN_CODES = {0, -signal.SIGINT, -signal.SIGTERM, 128 + signal.SIGINT, 128 + signal.SIGTERM}
 
 EXIT_OK = 0  #: the run completed (or was stopped by SIGTERM) and every node ended cleanly
@@ -686,31 +691,39 @@ class Supervisor:
         self._say(f"{child.label} will respawn in {delay:g} s (respawn {child.attempt}{limit} in a row)")
 
     def _stop_all(self) -> None:
-        """SIGINT, then SIGTERM, then SIGKILL to every child still running, by PID."""
+        """SIGINT, then SIGTERM, then SIGKILL to every child still running, by PID: first every
+        node but the recorders, then the recorders (:data:`STOP_LAST_EXECUTABLES`), which record
+        until the others have ended."""
         for child in self._children:
             child.respawn_at = None
         reason = self._stop_reason or "stopping"
         self._emit(SupervisorEvent("shutdown", "launch", detail=reason))
+        last = [c for c in self._children if c.spec.executable in STOP_LAST_EXECUTABLES]
+        first = [c for c in self._children if c not in last]
+        n = sum(1 for c in self._children if c.running)
+        if n:
+            self._say(f"{reason}: stopping {n} node(s)" + (", the recorder last" if last and first else ""))
+        for wave in (first, last):
+            self._stop_wave(wave)
+
+    def _stop_wave(self, children: list[_Child]) -> None:
+        """The SIGINT -> SIGTERM -> SIGKILL escalation for ``children``."""
         stages = (
             (signal.SIGINT, self.sigint_timeout_s),
             (signal.SIGTERM, self.sigterm_timeout_s),
             (signal.SIGKILL, 5.0),
         )
-        announced = False
         for sig, timeout in stages:
-            running = [c for c in self._children if c.running]
+            running = [c for c in children if c.running]
             if not running:
                 break
-            if not announced:
-                self._say(f"{reason}: stopping {len(running)} node(s)")
-                announced = True
             for child in running:
                 if sig != signal.SIGINT:
                     self._say(f"{child.label} still running; sending {sig.name}")
                 self._signal(child, sig)
             deadline = time.monotonic() + timeout
             requests = self._stop_requests
-            while time.monotonic() < deadline and any(c.running for c in self._children):
+            while time.monotonic() < deadline and any(c.running for c in children):
                 for child in self._children:
                     self._reap_stopping(child)
                 if self._stop_requests > requests:

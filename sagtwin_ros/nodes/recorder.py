@@ -79,7 +79,9 @@ from sagtwin_ros.launcher import lifeline
 DEFAULT_EXCLUDE = r"^/(rosout|parameter_events)$"
 DIAGNOSTICS_PERIOD_S = 1.0
 SHUTDOWN_DRAIN_S = 0.2
-"""Time (s) spent taking already delivered messages after SIGINT/SIGTERM, before the bag is closed."""
+"""After SIGINT/SIGTERM the recorder takes what is still coming until none has come for this long, s."""
+SHUTDOWN_DRAIN_MAX_S = 2.0
+"""... but for at most this long after the signal, s; then the bag is closed."""
 DRAIN_MAX = 1000
 """Most messages a callback takes from its queue beyond the one it was called with."""
 STATUS_NAME = "recorder: bag"
@@ -160,6 +162,7 @@ class RecorderNode(Node):
         self._resume = info["checkpoint"] if isinstance(info["checkpoint"].get("in_file"), dict) else {}
         self._skip_until: dict[str, int] = {}
         self._started_ns = time.time_ns()
+        self._started_mono = time.monotonic()
         self._matched_at: dict[str, float] = {}  # topic -> monotonic s when all its publishers matched
         self._taken_at: dict[str, float] = {}  # topic -> monotonic s of its last message taken
         self._newest_ns: dict[str, int] = {}  # topic -> newest publish time taken, ns
@@ -477,6 +480,11 @@ class RecorderNode(Node):
 
         return on_message
 
+    def last_taken(self) -> float:
+        """:func:`time.monotonic` of the last message taken (the node's start if none yet), s."""
+        with self._lock:
+            return max(self._taken_at.values(), default=self._started_mono)
+
     def caught_up(self) -> str:
         """``yes`` once a respawned recorder has the publishers' history (see the module docstring),
         else ``no: <what it waits for>``; ``yes`` for a recorder that did not resume."""
@@ -584,9 +592,11 @@ def main(args: list[str] | None = None) -> int:
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
-        # take what the middleware has already delivered before finishing the bag
-        deadline = time.monotonic() + SHUTDOWN_DRAIN_S
-        while rclpy.ok() and time.monotonic() < deadline:
+        # take what the middleware has delivered or is still delivering before finishing the bag
+        # (the launcher stops the recorder after the other nodes: their last messages are in flight)
+        stopped = time.monotonic()
+        end = stopped + SHUTDOWN_DRAIN_MAX_S
+        while rclpy.ok() and time.monotonic() < min(end, max(stopped, node.last_taken()) + SHUTDOWN_DRAIN_S):
             executor.spin_once(timeout_sec=0.02)
     except SagtwinError as exc:
         print(f"recorder: error: {exc}", file=sys.stderr)
