@@ -179,9 +179,9 @@ CHAOS_SEED ?= 0
 CHAOS_PLANT_SEED ?= 11
 CHAOS_DOMAIN ?= 43
 .PHONY: chaos chaos-short
-# the short chaos test (tests/test_chaos.py), out of 'make test' while its open defect stands
+# the short chaos test alone (tests/test_chaos.py, also part of 'make test')
 chaos-short: venv interfaces
-	SAGTWIN_CHAOS=1 $(PY) -m pytest -q tests/test_chaos.py
+	$(PY) -m pytest -q tests/test_chaos.py
 chaos: venv interfaces
 	@[ -f runs/default/model/metadata.json ] || { echo "make: no runs/default/model; run 'make run' first" >&2; exit 1; }
 	rm -rf runs/chaos

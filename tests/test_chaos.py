@@ -14,7 +14,6 @@ every node killed twice, the plant going on while a node is down).
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
@@ -42,11 +41,6 @@ def model(small_model, small_dataset):
     return small_model, small_dataset
 
 
-@pytest.mark.skipif(
-    os.environ.get("SAGTWIN_CHAOS") != "1",
-    reason="open defect: a clean-clone run lost 1 detector/status message from the bag after the "
-    "detector and recorder kills (issue 11); run with SAGTWIN_CHAOS=1 (make chaos-short) until fixed",
-)
 def test_every_node_killed_once_the_run_completes_and_nothing_acknowledged_is_lost(model, tmp_path):
     model_dir, dataset = model
     out = tmp_path / "chaos"
