@@ -154,6 +154,7 @@
       <param name="seed" value="$(var seed)"/>
       <param name="bag" value="$(var bag)"/>
       <param name="bag_topic" value="$(var bag_topic)"/>
+      <param name="model_dir" value="$(var model_dir)"/>
       <param name="start_s" value="$(var start_s)"/>
       <param name="end_s" value="$(var end_s)"/>
       <param name="loop" value="$(var loop)"/>

@@ -972,11 +972,9 @@ def detector_bank(
 
 def model_instant_s(tm: Any) -> float:
     """The instant period of a model's training data, s (30 s for models that do not record it)."""
-    try:
-        dt = float(tm.metadata["training"]["dt_s"])
-    except (KeyError, TypeError, ValueError):
-        return 30.0
-    return dt if math.isfinite(dt) and dt > 0 else 30.0
+    from sagtwin_ros.twin.model_dir import metadata_instant_s
+
+    return metadata_instant_s(tm.metadata)
 
 
 def instants_from_stream(stream: Any, sample_period_s: float = 0.0, instant_s: float = 30.0) -> list[Instant]:

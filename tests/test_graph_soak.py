@@ -178,6 +178,23 @@ def test_in_flight_counts_instants_not_plant_seconds():
         InFlight(0)
 
 
+def test_the_process_node_counts_the_models_instants(tmp_path):
+    """The flow control and the end of a run follow the model's instant period (its training
+    ``dt_s``), not a fixed 30 s: a 60-s model's last instant starts on a 60-s boundary."""
+    from sagtwin_ros.measurements import InFlight
+    from sagtwin_ros.nodes.process import _instant_s
+
+    model = tmp_path / "model"
+    model.mkdir()
+    (model / "metadata.json").write_text(json.dumps({"training": {"dt_s": 60.0}}))
+    assert _instant_s(str(model)) == 60.0
+    assert InFlight(3, _instant_s(str(model))).key(3630.0) == 3600.0  # 30-s instants: 3630
+    (model / "metadata.json").write_text(json.dumps({"training": {}}))  # an older model
+    assert _instant_s(str(model)) == 30.0
+    (model / "metadata.json").write_text("{not json")  # the nodes that load it report it
+    assert _instant_s(str(model)) == 30.0 and _instant_s("") == 30.0
+
+
 def test_replay_through_an_outage_longer_than_the_flow_control_window(model, tmp_path):
     """The 30-day soak stalled at the first historian outage longer than ``max_in_flight`` instants
     (10 min): the process node held the next sample (far ahead in plant time) for an acknowledgement

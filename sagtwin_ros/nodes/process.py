@@ -36,9 +36,11 @@ no sample is published twice or skipped.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections import deque
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -49,6 +51,18 @@ from sagtwin_msgs.msg import Limits, PredictionError, ProcessSample
 from sagtwin_ros.measurements import InFlight, load_stream
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import limits_msg, sample_msg, stamp_s
+from sagtwin_ros.twin.model_dir import metadata_instant_s
+
+
+def _instant_s(model_dir: str) -> float:
+    """The instant period of the model in ``model_dir``, s (30 s without one; the nodes that load
+    the model report a missing or bad one)."""
+    if not model_dir:
+        return 30.0
+    try:
+        return metadata_instant_s(json.loads((Path(model_dir) / "metadata.json").read_text()))
+    except (OSError, ValueError):
+        return 30.0
 
 
 class ProcessNode(Node):
@@ -127,8 +141,17 @@ class ProcessNode(Node):
                 "samples kept for a late joiner (a respawned node rebuilds its history from them)",
                 read_only=True,
             ),
+            "model_dir": c.declare(
+                self,
+                "model_dir",
+                "",
+                "the twin's model: its instant period (training dt_s) is what the flow control counts "
+                "and the last instant awaited; empty = 30-s instants",
+                read_only=True,
+            ),
         }
         self.params = p
+        self.instant_s = _instant_s(str(p["model_dir"]))
         if p["source"] == "bag":
             start, end = float(p["start_s"]), float(p["end_s"])
             self.stream = load_stream(
@@ -166,7 +189,7 @@ class ProcessNode(Node):
         self.i = 0
         self.acked_t = -math.inf
         self.acks_ignored = 0  #: acknowledgements not newer than the last, or after the samples published
-        self.in_flight = InFlight(int(p["max_in_flight"]))
+        self.in_flight = InFlight(int(p["max_in_flight"]), self.instant_s)
         self._acks: deque[tuple[float, float]] = deque()  # (wall, acked stamp) over the last minute
         self.flow_control = True
         self._unacked_from: tuple[float, float] | None = None  # (wall, stamp) where flow control stopped
@@ -300,7 +323,7 @@ class ProcessNode(Node):
             self.i = 0
             self.get_logger().info(f"loop: pass {self._pass + 1} (times shifted by {self._shift_s:.0f} s)")
         if self.i >= n:
-            last_t = math.floor((float(s.t_s[-1]) + self._pass * self._shift_s) / 30.0) * 30.0
+            last_t = self.in_flight.key(float(s.t_s[-1]) + self._pass * self._shift_s)
             if self._done_at is None:
                 self._done_at = now
             if self.acked_t >= last_t - 1e-6 or now - self._done_at > self.params["drain_timeout_s"]:

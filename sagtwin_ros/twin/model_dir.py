@@ -489,6 +489,16 @@ def _get_or_none(meta: Mapping[str, Any], key: str) -> Any:
         return None
 
 
+def metadata_instant_s(metadata: Any) -> float:
+    """The instant period recorded in a model's ``metadata.json`` (``training.dt_s``), s; 30 s for
+    models that do not record it."""
+    try:
+        dt = float(metadata["training"]["dt_s"])
+    except (KeyError, TypeError, ValueError):
+        return 30.0
+    return dt if math.isfinite(dt) and dt > 0 else 30.0
+
+
 def load_model(path: str | os.PathLike[str]) -> TwinModel:
     """Load and validate a model directory (module docstring: plant-only models, errors)."""
     d = Path(path)
