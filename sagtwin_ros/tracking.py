@@ -39,6 +39,7 @@ from sagtwin_ros.scenarios import (
     references,
     retrain_narx,
 )
+from sagtwin_ros.stamps import CONFIRM, JUMP_PERIODS, JumpGuard, StampVerdict
 from sagtwin_ros.twin.dataset import Segment
 from sagtwin_ros.twin.forecast import ForecastRefused, TwinForecast
 
@@ -129,6 +130,10 @@ class SampleVerdict:
     instants: list[Instant] = field(default_factory=list)
     rejected: str = ""
     bad_fields: tuple[str, ...] = ()
+    stamp_events: list[str] = field(default_factory=list)
+    """Far-ahead stamps held, dropped as bad or confirmed (:class:`sagtwin_ros.stamps.JumpGuard`)."""
+    held: bool = False
+    """The sample is held until later samples confirm its far-ahead stamp."""
 
 
 class InstantBuilder:
@@ -140,16 +145,29 @@ class InstantBuilder:
     the NaN-ignoring medians of the window's samples, as ``sagtwin prepare`` computes them.
 
     Out-of-order and duplicated stamps are rejected (``SampleVerdict.rejected``); NaN, Inf and
-    values outside :data:`RANGES` make that field NaN (``SampleVerdict.bad_fields``).
+    values outside :data:`RANGES` make that field NaN (``SampleVerdict.bad_fields``). A stamp
+    far ahead (more than ``jump_periods`` sample periods) is held until ``confirm`` later samples
+    confirm it (:class:`sagtwin_ros.stamps.JumpGuard`; ``SampleVerdict.stamp_events`` says what
+    was held, dropped or confirmed): one bad stamp in the future cannot make every later sample
+    "older than the last", and a real gap costs ``confirm`` samples of delay, no data.
 
     Args:
         instant_s: instant period, s.
         sample_period_s: the source's sample period, s (0: learned from consecutive stamps).
         min_fraction: fraction of the expected samples of a window that must be valid.
+        jump_periods: the largest forward step believed at once, in sample periods (instants
+            while the period is still unknown).
+        confirm: samples that must continue a far jump before it is taken.
     """
 
     def __init__(
-        self, instant_s: float = 30.0, sample_period_s: float = 0.0, min_fraction: float = 0.5
+        self,
+        instant_s: float = 30.0,
+        sample_period_s: float = 0.0,
+        min_fraction: float = 0.5,
+        *,
+        jump_periods: float = JUMP_PERIODS,
+        confirm: int = CONFIRM,
     ) -> None:
         if not instant_s > 0 or sample_period_s < 0 or sample_period_s > instant_s:
             raise SagtwinError(
@@ -169,6 +187,9 @@ class InstantBuilder:
         self._running_ok = self._online_ok = True
         self._last_t: float | None = None
         self._closed: int | None = None  # the last window closed
+        self.guard: JumpGuard[tuple[np.ndarray, bool, bool]] = JumpGuard(
+            self.period_s or self.instant_s, jump_periods=jump_periods, confirm=confirm
+        )
 
     def _close(self) -> Instant:
         assert self._window is not None
@@ -200,10 +221,28 @@ class InstantBuilder:
 
     def push(self, t_s: float, values: np.ndarray, expert_online: bool, mill_running: bool) -> SampleVerdict:
         """Add one sample (``values`` (10,) in :data:`FIELDS` order, ``t_s`` epoch s)."""
-        v = SampleVerdict()
         if not math.isfinite(t_s):
-            v.rejected = "sample stamp is not finite"
-            return v
+            return SampleVerdict(rejected="sample stamp is not finite")
+        self.guard.period_s = self.period_s or self.instant_s
+        return self._taken(self.guard.push(t_s, (values, bool(expert_online), bool(mill_running))))
+
+    def _taken(self, g: StampVerdict[tuple[np.ndarray, bool, bool]]) -> SampleVerdict:
+        """The samples the guard passed on, in order, into the windows (one verdict for them)."""
+        v = SampleVerdict(stamp_events=list(g.events), held=g.held)
+        rejected: list[str] = []
+        bad: list[str] = []
+        for t_s, (values, online, running) in g.take:
+            one = self._add(t_s, values, online, running)
+            v.instants += one.instants
+            if one.rejected:
+                rejected.append(one.rejected)
+            bad += [f for f in one.bad_fields if f not in bad]
+        v.rejected = "; ".join(rejected)
+        v.bad_fields = tuple(bad)
+        return v
+
+    def _add(self, t_s: float, values: np.ndarray, expert_online: bool, mill_running: bool) -> SampleVerdict:
+        v = SampleVerdict()
         if self._last_t is not None and t_s <= self._last_t:
             v.rejected = (
                 f"sample stamp {t_s:.3f} s {'duplicates' if t_s == self._last_t else 'is older than'} the"
@@ -239,8 +278,10 @@ class InstantBuilder:
         return v
 
     def flush(self) -> list[Instant]:
-        """Close the open window (end of the data)."""
-        return [self._close()] if self._window is not None else []
+        """Close the open window (end of the data), after the samples of a far jump that at least
+        one sample confirmed (:meth:`sagtwin_ros.stamps.JumpGuard.flush`)."""
+        out = self._taken(self.guard.flush()).instants
+        return out + ([self._close()] if self._window is not None else [])
 
 
 class RecentInstants:
