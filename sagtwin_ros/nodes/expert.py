@@ -179,7 +179,11 @@ class ExpertNode(Node):
             self.diag.report("resume", c.WARN, text)
         step = c.guarded(self, self.diag, "expert_model", self._instant)
         self.input = SampleInput(
-            self, self.diag, lambda insts: [step(i) for i in insts], instant_s=self.instant_s
+            self,
+            self.diag,
+            lambda insts: [step(i) for i in insts],
+            counts=self.counts,
+            instant_s=self.instant_s,
         )
         if self.idle_reason:
             self.get_logger().warning(f"no expert model for this mill: {self.idle_reason}; idle")

@@ -11,6 +11,7 @@ from rclpy.node import Node
 from sagtwin_msgs.msg import ProcessSample
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import sample_values, stamp_s
+from sagtwin_ros.stamps import CONFIRM, JUMP_PERIODS
 from sagtwin_ros.tracking import Instant, InstantBuilder
 
 
@@ -20,7 +21,11 @@ class SampleInput:
     instants each sample closes to ``on_instants``. Rejected samples (out of order, duplicated,
     late) are reported on ``/diagnostics``, and so are bad fields when ``report_bad`` (one node of
     the graph reports them, not every one). ``counts["samples"]``/``counts["rejected"]`` count them;
-    ``last_wall`` is the steady-clock time of the last sample (for staleness).
+    ``last_wall`` is the steady-clock time of the last sample (for staleness). A stamp far ahead
+    is held until later samples confirm it (:class:`~sagtwin_ros.stamps.JumpGuard`, parameters
+    ``stamp_jump_periods`` and ``stamp_confirm``): each candidate held, dropped as a bad stamp or
+    confirmed is reported on ``/diagnostics`` and counted in ``counts["stamps_held"]``,
+    ``counts["stamps_dropped"]`` (samples) and ``counts["jumps_confirmed"]``.
 
     The subscription is TRANSIENT_LOCAL with ``sample_history`` samples (:func:`~common.sample_qos`):
     a node that starts late (a respawned one) gets the last samples the source keeps and rebuilds
@@ -56,12 +61,29 @@ class SampleInput:
             "transient_local (resume from the source's history) or volatile",
             read_only=True,
         )
-        self.builder = InstantBuilder(float(instant_s), period)
+        jump = c.declare(
+            node,
+            "stamp_jump_periods",
+            JUMP_PERIODS,
+            "a sample stamped more than this many sample periods after the last one is held until "
+            "stamp_confirm later samples confirm it (a bad stamp far ahead is then dropped)",
+            read_only=True,
+        )
+        confirm = c.declare(
+            node,
+            "stamp_confirm",
+            CONFIRM,
+            "samples that must continue a far forward jump before it is taken (its delay, in samples)",
+            read_only=True,
+        )
+        self.builder = InstantBuilder(float(instant_s), period, jump_periods=jump, confirm=confirm)
         self.diag = diag
         self.on_instants = on_instants
         self.counts = counts if counts is not None else {}
         self.counts.setdefault("samples", 0)
         self.counts.setdefault("rejected", 0)
+        for key in ("stamps_held", "stamps_dropped", "jumps_confirmed"):
+            self.counts.setdefault(key, 0)
         self.report_bad = report_bad
         self.last_wall = time.monotonic()
         self.last_t: float | None = None
@@ -92,6 +114,15 @@ class SampleInput:
         t = stamp_s(msg)
         self.last_t = t
         v = self.builder.push(t, sample_values(msg), msg.expert_online, msg.mill_running)
+        if v.stamp_events:
+            g = self.builder.guard
+            self.counts["stamps_held"] = g.counts["held"]
+            self.counts["stamps_dropped"] = g.counts["dropped"]
+            self.counts["jumps_confirmed"] = g.counts["confirmed"]
+            for text in v.stamp_events:
+                self.diag.report(
+                    "input", c.WARN, text, {"stamp_s": f"{t:.3f}", "samples_held": g.n_held, **g.counts}
+                )
         if v.rejected:
             self.counts["rejected"] += 1
             self.diag.report("input", c.WARN, v.rejected, {"stamp_s": f"{t:.3f}"})

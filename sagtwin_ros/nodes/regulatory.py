@@ -69,7 +69,9 @@ class RegulatoryNode(Node):
                 self.get_logger().warning(text)
                 self.diag.report("resume", c.WARN, text)
             step = c.guarded(self, self.diag, "regulatory_model", self._instant)
-            self.input = SampleInput(self, self.diag, lambda insts: [step(i) for i in insts], instant_s=dt)
+            self.input = SampleInput(
+                self, self.diag, lambda insts: [step(i) for i in insts], counts=self.counts, instant_s=dt
+            )
         else:
             raise SagtwinError(f"mode must be tracking or simulation, got {self.mode!r}")
         c.wall_timer(self, 1.0, self._diag_tick)
