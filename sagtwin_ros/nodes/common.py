@@ -541,7 +541,8 @@ class PeerWatchdog:
 
     ``on_restart(peer, old_pid, new_pid)`` is called when a peer announces another process id than
     before (its ``"<peer>: process"`` status): it was respawned, and what it held in memory (e.g.
-    a retrain job in progress) is gone.
+    a retrain job in progress) is gone. ``on_status(peer, task, values)`` is called for every
+    status of a watched peer (its key/values as a dict), e.g. to read where the peer has got to.
     """
 
     def __init__(
@@ -555,6 +556,7 @@ class PeerWatchdog:
         period_s: float = 1.0,
         task: str = "peers",
         on_restart: Callable[[str, str, str], None] | None = None,
+        on_status: Callable[[str, str, dict[str, str]], None] | None = None,
     ) -> None:
         if not (timeout_s > 0 and math.isfinite(timeout_s)):
             raise ValueError(f"timeout_s must be a positive number of seconds, got {timeout_s}")
@@ -567,6 +569,7 @@ class PeerWatchdog:
         self._last: dict[str, float | None] = {p: None for p in peers if p and p != node.get_name()}
         self._silent: set[str] = set()
         self._on_restart = on_restart
+        self._on_status = on_status
         self.pids: dict[str, str] = {}
         """The process id each peer announced (its ``"<peer>: process"`` status, :func:`announce_start`)."""
         self.transitions: list[tuple[str, bool, float]] = []
@@ -593,6 +596,8 @@ class PeerWatchdog:
                     self.pids[name] = pid
                     if old is not None and self._on_restart is not None:
                         self._on_restart(name, old, pid)
+            if self._on_status is not None:
+                self._on_status(name, task.strip(), {kv.key: kv.value for kv in st.values})
 
     def heard(self, peer: str) -> None:
         """Note that ``peer`` was heard now (a watched peer; others are ignored)."""

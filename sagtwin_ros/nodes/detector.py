@@ -9,6 +9,11 @@ errors, counter M, threshold M_D from the model's calibration) and publishes one
 
 Determinism: errors are handled in stamp order; while a request is unanswered, and from a
 job's swap instant until its outcome (RetrainEvent) has arrived, later errors wait in a queue.
+An error stamped far ahead (more than ``stamp_jump_periods`` instants) is held until
+``stamp_confirm`` later ones confirm it, else dropped as a bad stamp
+(:class:`~sagtwin_ros.stamps.JumpGuard`); narx_plant's periodic status naming that instant (or a
+later one) as its last confirms it at once, since with detector_sync it sends no later error
+before the report.
 NaN errors (dropouts, refused forecasts) are skipped and counted, never a rejection.
 
 Never waits forever: an unanswered request is dropped after ``request_timeout_s``; a job whose
@@ -39,7 +44,8 @@ from sagtwin_msgs.srv import Retrain
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import cv_array, mv_array, set_stamp, stamp_s
-from sagtwin_ros.tracking import CV_NAMES, detector_bank
+from sagtwin_ros.stamps import CONFIRM, JUMP_PERIODS, JumpGuard, StampVerdict
+from sagtwin_ros.tracking import CV_NAMES, detector_bank, model_instant_s
 
 
 class DetectorNode(Node):
@@ -69,9 +75,28 @@ class DetectorNode(Node):
             60.0,
             "wall s to wait, once at a job's swap instant, for its outcome before dropping the job",
         )
+        jump = c.declare(
+            self,
+            "stamp_jump_periods",
+            JUMP_PERIODS,
+            "a prediction error stamped more than this many instants after the last one is held until "
+            "stamp_confirm later ones confirm it (a bad stamp far ahead is then dropped)",
+            read_only=True,
+        )
+        confirm = c.declare(
+            self,
+            "stamp_confirm",
+            CONFIRM,
+            "prediction errors that must continue a far forward jump before it is taken (its delay)",
+            read_only=True,
+        )
         from sagtwin_ros.twin.model_dir import load_model
 
-        self.bank = detector_bank(load_model(model_dir), dataset, cfg)
+        tm = load_model(model_dir)
+        self.bank = detector_bank(tm, dataset, cfg)
+        self.guard: JumpGuard[PredictionError] = JumpGuard(
+            model_instant_s(tm), jump_periods=jump, confirm=confirm, what="prediction error"
+        )
         if int(self.bank.cfg.horizon_step) != 1:
             raise SagtwinError("the detector node takes the one-step errors (config horizon_step must be 1)")
         self.diag = c.Diagnostics(self)
@@ -102,6 +127,9 @@ class DetectorNode(Node):
             "absorbed": 0,
             "dropped_jobs": 0,
             "errors": 0,
+            "stamps_held": 0,
+            "stamps_dropped": 0,
+            "jumps_confirmed": 0,
         }
         resume = c.resume_point()
         self.resume_t: float | None = float(resume["t_s"]) if "t_s" in resume else None
@@ -110,12 +138,45 @@ class DetectorNode(Node):
             text = f"respawned: resuming after instant {self.resume_t:.0f} s (rebuilding from the history)"
             self.get_logger().warning(text)
             self.diag.report("resume", c.WARN, text)
-        self.peers = c.PeerWatchdog(self, ["narx_plant"], 30.0, diag=self.diag, on_restart=self._restarted)
+        self.peers = c.PeerWatchdog(
+            self,
+            ["narx_plant"],
+            30.0,
+            diag=self.diag,
+            on_restart=self._restarted,
+            on_status=c.guarded(self, self.diag, "input", self._peer_status),
+        )
         c.wall_timer(self, 0.01, c.guarded(self, self.diag, "detectors", self._drain))
         c.wall_timer(self, 1.0, self._diag_tick)
 
     def _on_error(self, msg: PredictionError) -> None:
-        t = stamp_s(msg)
+        self._guarded(self.guard.push(stamp_s(msg), msg))
+
+    def _peer_status(self, peer: str, task: str, values: dict[str, str]) -> None:
+        """narx_plant's periodic status says which instant it has published last: a jump of the
+        prediction errors up to there is real (with detector_sync narx_plant waits for the report
+        on it and sends no later error to confirm it)."""
+        if not (peer == "narx_plant" and task == "tracking" and self.guard.candidates):
+            return
+        try:
+            t = float(values.get("last_instant_s", ""))
+        except ValueError:
+            return
+        if math.isfinite(t):
+            self._guarded(self.guard.vouch(t))
+
+    def _guarded(self, g: StampVerdict[PredictionError]) -> None:
+        if g.events:
+            self.counts["stamps_held"] = self.guard.counts["held"]
+            self.counts["stamps_dropped"] = self.guard.counts["dropped"]
+            self.counts["jumps_confirmed"] = self.guard.counts["confirmed"]
+            for text in g.events:
+                self.diag.report("input", c.WARN, text, {"held": self.guard.n_held, **self.guard.counts})
+        for t, m in g.take:
+            self._take(m, t)
+
+    def _take(self, msg: PredictionError, t: float) -> None:
+        """One prediction error the stamp guard passed on: into the queue, in stamp order."""
         if t <= self.last_t or any(abs(stamp_s(q) - t) < 1e-6 for q in self.queue):
             self.counts["out_of_order"] += 1
             self.diag.report(

@@ -38,7 +38,9 @@ instant ``start_index`` of the data set's test set.
 
 Bad input: NaN/Inf/out-of-range fields, out-of-order or duplicated stamps and stale input give a
 diagnostic on ``/diagnostics``; the sample (or field) is skipped, the forecast refused; no NaN
-forecast is ever published.
+forecast is ever published. A sample stamped far ahead is held until later samples confirm it
+(:class:`~sagtwin_ros.stamps.JumpGuard`), else dropped as a bad stamp; a detector status stamped
+after the last instant published is ignored (it would end the detector_sync wait for good).
 """
 
 from __future__ import annotations
@@ -270,6 +272,7 @@ class NarxPlantNode(Node):
             "held": 0,
             "absorbed": 0,
             "errors": 0,
+            "statuses_ignored": 0,
         }
         self.refused_by: dict[str, int] = {}
         self._sync_lost_at: float | None = None  # instant whose detector report never came
@@ -313,6 +316,17 @@ class NarxPlantNode(Node):
 
     def _on_status(self, msg: DetectorStatus) -> None:
         t = stamp_s(msg)
+        if self.last_t is not None and t > self.last_t + 1e-6:
+            # the detector reports on the instants this node published: a status stamped later is
+            # bogus, and as the newest one seen it would end the detector_sync wait for good
+            self.counts["statuses_ignored"] += 1
+            self.diag.report(
+                "detector_sync",
+                c.WARN,
+                f"detector status stamped {t:.1f} s is after the last instant published "
+                f"({self.last_t:.1f} s): ignored",
+            )
+            return
         if msg.cv in self.status_seen:
             self.status_seen[msg.cv] = max(self.status_seen[msg.cv], t)
         if msg.retrain_requested and (self.resume_t is None or t > self.resume_t + 1e-6):
