@@ -370,6 +370,90 @@ def test_detector_takes_hostile_errors_and_events(graph, data, capfd):
     assert "Traceback" not in capfd.readouterr().err
 
 
+def _stream(g: Graph, msg_type, topic: str, qos=c.QOS_STREAM) -> list:
+    """The messages received on ``topic`` (one subscription for the module's graph)."""
+    return g.got[topic] if topic in g.got else g.listen(msg_type, topic, qos)
+
+
+def _stamps(msgs: list, lo: float) -> list[float]:
+    return sorted(
+        c.stamp_to_ns(m.header.stamp) / 1e9 for m in list(msgs) if c.stamp_to_ns(m.header.stamp) >= lo * 1e9
+    )
+
+
+def test_one_far_future_stamp_does_not_block_the_trackers(graph, data, capfd):
+    """Issue 11 item 5: one sample stamped int32 max s was taken as the newest and every later
+    sample rejected as older. Now it is held and dropped as a bad stamp, and the good samples go
+    on; the real 2-day gap before it is confirmed after 3 samples, with no instant lost."""
+    g = graph
+    _, _, t, v = data
+    shift = 2 * 86400.0  # after the earlier tests' stretches (narx_plant's at + 1 day)
+    sps = _stream(g, Setpoints, "/fz_expert/setpoints")
+    mvs = _stream(g, ManipulatedVariables, "/fz_reg/mv")
+    fcs = _stream(g, Forecast, "/fz_narx/forecast")
+    errs = _stream(g, PredictionError, "/fz_narx/prediction_error")
+    pubs = [
+        g.publisher(ProcessSample, f"/fz_{n}/process/sample", c.sample_qos())
+        for n in ("expert", "reg", "narx")
+    ]
+    spike = 30
+    for j in range(len(t)):
+        if j == spike:
+            for p in pubs:
+                p.publish(_stamp(sample_msg(0.0, v[j]), INT32_MAX))
+        for p in pubs:
+            p.publish(sample_msg(float(t[j]) + shift, v[j]))
+        if j % 20 == 0:
+            time.sleep(0.1)
+    lo = float(t[0]) + shift
+    want = [float(x) + shift for x in t]
+    assert _wait(lambda: len(_stamps(errs, lo)) >= len(t), 60), len(_stamps(errs, lo))
+    time.sleep(1.0)
+    assert _stamps(errs, lo) == pytest.approx(want)  # every instant, after the gap and the spike
+    after = float(t[spike]) + shift
+    for got in (sps, mvs, fcs):  # and the trackers' outputs go on from the good samples
+        assert sum(x > after for x in _stamps(got, lo)) > 100, len(_stamps(got, lo))
+        assert not any(x >= INT32_MAX for x in _stamps(got, lo))
+    for name in ("expert", "regulatory", "narx_plant"):
+        text = g.text(name)
+        assert sum("held" in m and f"{INT32_MAX:.3f}" in m for m in text) == 1, (name, text[-5:])
+        assert sum("bad stamp" in m and f"{INT32_MAX:.3f}" in m for m in text) == 1, (name, text[-5:])
+        assert sum(f"jump confirmed: the sample stamped {want[0]:.3f}" in m for m in text) == 1, text[-5:]
+    assert g.narx.counts["stamps_dropped"] >= 1 and g.narx.counts["jumps_confirmed"] >= 1
+    assert "Traceback" not in capfd.readouterr().err
+
+
+def test_one_far_future_prediction_error_does_not_block_the_detector(graph, data, capfd):
+    g = graph
+    _, _, t, v = data
+    shift = 3 * 86400.0
+    sts = _stream(g, DetectorStatus, "/fz_det/detector/status")
+    pub = g.publisher(PredictionError, "/fz_det/prediction_error")
+    spike = 50
+    dropped = g.det.counts["stamps_dropped"]
+    for i in range(len(t)):
+        m = PredictionError(
+            horizon_step=1,
+            bearing_pressure_pct=0.5,
+            motor_power_pct=-0.5,
+            measured=cv_msg(v[i, 0:2]),
+            measured_mv=mv_msg(v[i, 2:5]),
+        )
+        if i == spike:
+            pub.publish(_stamp(PredictionError(horizon_step=1, measured=cv_msg(v[i, 0:2])), INT32_MAX))
+        pub.publish(_stamp(m, int(t[i] + shift)))
+        if i % 25 == 0:
+            time.sleep(0.1)
+    lo = float(int(t[0] + shift))
+    assert _wait(lambda: len(_stamps(sts, lo)) >= 2 * len(t), 60), len(_stamps(sts, lo))
+    time.sleep(0.5)
+    got = _stamps(sts, lo)
+    assert got == sorted(2 * [float(int(x + shift)) for x in t])  # each instant, both CVs, none lost
+    assert g.det.counts["stamps_dropped"] == dropped + 1 and g.det.counts["errors"] == 0
+    assert sum("bad stamp" in m and f"{INT32_MAX:.3f}" in m for m in g.text("detector")) == 1
+    assert "Traceback" not in capfd.readouterr().err
+
+
 def test_process_flow_control_takes_hostile_acknowledgements(graph, capfd):
     g = graph
     samples = g.listen(ProcessSample, "/fz_proc/process/sample", c.sample_qos())
