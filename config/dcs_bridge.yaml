@@ -29,3 +29,5 @@
     reconnect_max_s: 30.0
     assembly_timeout_s: 2.0
     silence_timeout_s: 0.0                    # connected, no value change this long -> STALE; 0 = 6 scans
+    stamp_jump_periods: 20.0                  # a source time this many scans ahead is held until ...
+    stamp_confirm: 3                          # ... this many values continue it (else a bad stamp, dropped)

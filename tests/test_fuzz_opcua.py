@@ -122,16 +122,32 @@ def test_hostile_values_give_nan_bad_and_the_good_tags_keep_flowing(ros, sim, st
         samples_text = lambda: lis.status("dcs_bridge: samples").get("_message", "")  # noqa: E731
         assert _wait(lambda: "late values dropped" in samples_text(), 5)
 
-        # a source timestamp beyond what a ROS stamp holds (2100): dropped, counted, reported
-        sim.inject(BP, _dv(_double(6126.0), datetime(2100, 1, 1, tzinfo=UTC)))
+        # a source timestamp far ahead, a ROS stamp holds it (2037) or not (2100): held, then
+        # dropped as a bad stamp as soon as the other tags go on; no timeline reset, samples go on
+        asm = bridge.client.assembler
+        for year in (2037, 2100):
+            resets0, dropped0, n = asm.timeline_resets, asm.guard.counts["dropped"], len(lis.samples)
+            ahead = datetime(year, 1, 1, tzinfo=UTC)
+            sim.inject(BP, _dv(_double(6126.0), ahead))
+            assert _wait(lambda d=dropped0: asm.guard.counts["dropped"] == d + 1, 10), asm.stamp_events
+            assert any("bad stamp" in e and f"{ahead.timestamp():.3f}" in e for e in asm.stamp_events)
+            assert asm.timeline_resets == resets0
+            assert _wait(lambda n=n: len(lis.samples) > n + 2, 10)
+        assert _wait(lambda: "bad stamp" in lis.all_text() and "values dropped with a source time far ahead"
+                     in samples_text(), 5)  # fmt: skip
+        # before 1970 (a step back: a new timeline, whose sample no ROS stamp holds): dropped,
+        # counted, reported by the node
+        sim.inject(BP, _dv(_double(6127.0), datetime(1969, 12, 31, tzinfo=UTC)))
         assert _wait(lambda: bridge.bad_stamps >= 1, 10)
         assert _wait(lambda: "outside 1970..2038" in samples_text(), 5)
-        assert all(m.header.stamp.sec < 2**31 - 1 for m in lis.samples)
+        assert all(0 < m.header.stamp.sec < 2**31 - 1 for m in lis.samples)
+        y2037 = datetime(2037, 1, 1, tzinfo=UTC).timestamp()
+        assert all(m.header.stamp.sec < y2037 - 1e6 for m in lis.samples)  # no far-ahead sample went out
     finally:
         for tag in (BP, PW):
             sim.set_fault(tag, None)
 
-    # the bridge recovers (the far-ahead value is followed by a timeline reset) ...
+    # the bridge recovers (the value before 1970 is followed by a timeline reset) ...
     n = len(lis.samples)
     assert _wait(lambda: any(m.quality == ProcessSample.QUALITY_GOOD for m in lis.samples[n:]), 15)
     assert lis.status("dcs_bridge: samples")["_level"] == "1"  # WARN: bad values and drops were counted

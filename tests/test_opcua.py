@@ -275,6 +275,17 @@ def test_insecure_settings_need_allow_insecure():
         ClientConfig(password="p").validate()
 
 
+def test_stamp_guard_settings_are_checked():
+    for kw, key in (
+        ({"stamp_jump_periods": 0.0}, "stamp_jump_periods"),
+        ({"stamp_jump_periods": math.inf}, "stamp_jump_periods"),
+        ({"stamp_confirm": 0}, "stamp_confirm"),
+        ({"stamp_confirm": 2.5}, "stamp_confirm"),
+    ):
+        with pytest.raises(SagtwinError, match=key):
+            ClientConfig(username="u", password="p", **kw).validate()
+
+
 def test_login_throttle_delays_grow_and_lock_out():
     now = [0.0]
     th = LoginThrottle(max_failures=3, lockout_s=60.0, delay_s=0.5, clock=lambda: now[0])
@@ -340,6 +351,54 @@ def test_assembler_drops_late_values_and_resets_on_a_step_back():
     assert len(resets) == 1 and "stepped back 610.0 s" in resets[0] and asm.timeline_resets == 1
     assert [s.stamp_s for s in out] == [t1] and out[0].quality == QUALITY_GOOD
     assert out[0].values["cv.bearing_pressure_kpa"] == 6100.0
+
+
+def test_assembler_holds_a_far_ahead_source_time_and_confirms_a_real_jump():
+    """Issue 11 item 5: one value stamped far ahead (before 2038) made every later value of its tag
+    late, the other tags stale, and no sample was emitted until the next value of that tag reset the
+    timeline. Now it is dropped as a bad stamp once the other tags go on; a jump of every tag (a
+    replay across days) is confirmed after 3 values with nothing lost."""
+    tm = parse_tag_map(
+        {
+            "sample_period_s": 5.0,
+            "tags": {
+                "bp": {"node_id": "ns=2;s=A", "field": "cv.bearing_pressure_kpa"},
+                "pw": {"node_id": "ns=2;s=B", "field": "cv.motor_power_kw"},
+            },
+        }
+    )
+    events: list[str] = []
+    resets: list[str] = []
+    asm = SampleAssembler(tm, max_age_s=30.0, on_reset=resets.append, on_stamp=events.append)
+    t0, ahead = 1.8e9, 2.1e9  # 2027, and 2036: a ROS stamp holds it
+    out = []
+    for k in range(6):
+        now = t0 + 5 * k
+        if k == 2:
+            out += asm.add("bp", 1.0, QUALITY_GOOD, ahead, now_s=now)
+            assert asm.newest_ts == t0 + 5  # held: not the newest source time
+        out += asm.add("bp", 6000.0 + k, QUALITY_GOOD, now, now_s=now)
+        out += asm.add("pw", 19000.0 + k, QUALITY_GOOD, now, now_s=now)
+    assert [s.stamp_s for s in out] == [t0 + 5 * k for k in range(6)]
+    assert all(s.quality == QUALITY_GOOD and s.complete for s in out)
+    assert [s.values["cv.bearing_pressure_kpa"] for s in out] == [6000.0 + k for k in range(6)]
+    assert resets == [] and asm.late_values == 0 and asm.guard.counts["dropped"] == 1
+    assert (
+        len(events) == 2 and "held" in events[0] and "bad stamp" in events[1] and f"{ahead:.3f}" in events[1]
+    )
+    # a replay across days: every tag jumps 2 days; held for 3 values, then taken, none lost
+    t1 = t0 + 2 * 86400.0
+    out = []
+    for k in range(4):
+        out += asm.add("bp", 6100.0 + k, QUALITY_GOOD, t1 + 5 * k, now_s=t1 + 5 * k)
+        out += asm.add("pw", 19100.0 + k, QUALITY_GOOD, t1 + 5 * k, now_s=t1 + 5 * k)
+    assert [s.stamp_s for s in out] == [t1 + 5 * k for k in range(4)]
+    assert [s.values["cv.bearing_pressure_kpa"] for s in out] == [6100.0 + k for k in range(4)]
+    # (the first period after a jump goes out as soon as its first tag is in: the others' values
+    # are stale then, as without the guard)
+    assert [s.values["cv.motor_power_kw"] for s in out[1:]] == [19100.0 + k for k in range(1, 4)]
+    assert resets == [] and asm.guard.counts["confirmed"] == 1 and "jump confirmed" in events[-1]
+    assert asm.stamp_events == events and asm.stamp_events_total == 4
 
 
 # ------------------------------------------------------------------------------------ with DDS

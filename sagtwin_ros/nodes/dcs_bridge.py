@@ -16,14 +16,18 @@ own asyncio thread (never in the rclpy executor) and hands over assembled sample
   timeline resets (WARN for 10 s after either grows; so do samples whose source timestamp is
   outside what a ROS stamp holds, 1970..2038, which are dropped), latency p50/p99 from the OPC UA source
   timestamp to the publish, ms), ``dcs_bridge: writes`` (written, rejected, failed, dropped by the
-  rate limit) and one ``dcs_bridge: timeline`` status per timeline reset (a restarted server).
+  rate limit) and one ``dcs_bridge: timeline`` status per timeline reset (a restarted server);
+  one ``dcs_bridge: stamps`` status per source time far ahead held, dropped as a bad stamp, or
+  confirmed as a real jump (:class:`~sagtwin_ros.opcua.client.SampleAssembler`; the values of the
+  other tags go on meanwhile).
 
 Parameters (all read-only, see ``config/dcs_bridge.yaml``): ``endpoint``, ``tag_map``,
 ``security_policy``, ``security_mode``, ``certificate``, ``private_key``, ``pki_dir``,
 ``server_certificate``, ``username``, ``password_file``, ``allow_insecure``, ``write_enabled``,
 ``max_age_s``, ``timeout_s``, ``reconnect_initial_s``, ``reconnect_max_s``,
-``assembly_timeout_s``, ``silence_timeout_s``. The password comes from a file only (a ``password``
-parameter is refused: parameters are readable on the DDS domain); it is never logged nor published.
+``assembly_timeout_s``, ``silence_timeout_s``, ``stamp_jump_periods``, ``stamp_confirm``. The
+password comes from a file only (a ``password`` parameter is refused: parameters are readable on
+the DDS domain); it is never logged nor published.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ from sagtwin_ros.nodes import common as c
 from sagtwin_ros.opcua.client import QUALITY_NAMES, ClientConfig, DcsClient, Sample
 from sagtwin_ros.opcua.server import read_password_file
 from sagtwin_ros.opcua.tag_map import load_tag_map, parse_write_field
+from sagtwin_ros.stamps import CONFIRM, JUMP_PERIODS
 
 _LATENCY_WINDOW = 2000
 _MAX_STAMP_S = float(2**31)  # first second a builtin_interfaces/Time (int32 s) cannot hold, epoch s
@@ -92,6 +97,15 @@ class DcsBridgeNode(Node):
             "connected without a value change this long (wall s) -> STALE; 0 = 6 sample periods",
         )
 
+        jump = p(
+            "stamp_jump_periods",
+            JUMP_PERIODS,
+            "a source time more than this many sample periods after the newest is held until "
+            "stamp_confirm values continue it (a bogus one far ahead is then dropped)",
+        )
+        confirm = p(
+            "stamp_confirm", CONFIRM, "values that must continue a far-ahead source time before it is taken"
+        )
         if not password_file:
             raise SagtwinError("password_file: required (a file whose first line is the OPC UA password)")
         password = read_password_file(password_file)
@@ -113,6 +127,8 @@ class DcsBridgeNode(Node):
             backoff_max_s=float(backoff1),
             assembly_timeout_s=float(assembly),
             silence_timeout_s=float(silence),
+            stamp_jump_periods=float(jump),
+            stamp_confirm=int(confirm),
         )
         history = c.declare(
             self,
@@ -135,6 +151,7 @@ class DcsBridgeNode(Node):
         self.writes_skipped_disabled = 0
         self._closed = False
         self._events_reported = 0
+        self._stamp_events_reported = 0
         # counters whose growth makes a status WARN for _WARN_HOLD_S: name -> (last value, when it grew)
         self._grew: dict[str, tuple[int, float]] = {}
         self.client = DcsClient(cfg, self.tag_map, self._on_sample, log=self._log)
@@ -266,6 +283,12 @@ class DcsBridgeNode(Node):
         for reason in cl.events[len(cl.events) - new :] if new > 0 else []:
             self.diag.report("timeline", c.WARN, reason, {"timeline_resets": total})
         self._events_reported = total
+        # source times far ahead: held, dropped as bad stamps or confirmed (one event status each)
+        total = asm.stamp_events_total
+        new = min(total - self._stamp_events_reported, len(asm.stamp_events))
+        for text in asm.stamp_events[len(asm.stamp_events) - new :] if new > 0 else []:
+            self.diag.report("stamps", c.WARN, text, {"values_held": asm.guard.n_held, **asm.guard.counts})
+        self._stamp_events_reported = total
         silent = cl.silent_for()
         limit = cl.silence_limit_s
         if cl.state == "connected" and silent is not None and silent > limit:
@@ -302,10 +325,11 @@ class DcsBridgeNode(Node):
         late = self._grown("late_values", asm.late_values)
         resets = self._grown("timeline_resets", asm.timeline_resets)
         stamps = self._grown("bad_stamps", bad_stamps)
+        ahead = self._grown("far_ahead_dropped", asm.guard.counts["dropped"])
         if level == c.STALE:
             s_level = c.STALE
         else:
-            s_level = c.OK if published and bad == 0 and not (late or resets or stamps) else c.WARN
+            s_level = c.OK if published and bad == 0 and not (late or resets or stamps or ahead) else c.WARN
         message = f"{published} samples published, {qc['bad']} bad, {qc['stale']} stale"
         if bad_stamps:
             message += (
@@ -313,6 +337,8 @@ class DcsBridgeNode(Node):
             )
         if asm.late_values:
             message += f", {asm.late_values} late values dropped"
+        if asm.guard.counts["dropped"]:
+            message += f", {asm.guard.counts['dropped']} values dropped with a source time far ahead"
         if asm.timeline_resets:
             message += f", {asm.timeline_resets} timeline reset(s)"
         self.diag.set(
@@ -326,6 +352,9 @@ class DcsBridgeNode(Node):
                 "stale_values": st.stale_values,
                 "late_values_dropped": asm.late_values,
                 "bad_stamps_dropped": bad_stamps,
+                "far_ahead_values_held": asm.guard.n_held,
+                "far_ahead_values_dropped": asm.guard.counts["dropped"],
+                "source_time_jumps_confirmed": asm.guard.counts["confirmed"],
                 "timeline_resets": asm.timeline_resets,
                 "last_timeline_reset": st.last_timeline_reset,
                 "latency_p50_ms": f"{p50:.1f}",

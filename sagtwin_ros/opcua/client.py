@@ -42,10 +42,14 @@ after its first value. Per field:
   is no measurement and is skipped.
 
 Timelines: a value older than its tag's previous one is late (dropped, counted in
-``SampleAssembler.late_values``). A restarted server (another ``ServerStatus.StartTime`` on
-reconnect) or a step back of a source time by more than ``max_age_s`` starts a new timeline: the
-assembler resets, :attr:`ClientStats.last_timeline_reset` and :attr:`DcsClient.events` say why,
-and samples resume at once on the new timeline. :meth:`DcsClient.silent_for` is the time since the
+``SampleAssembler.late_values``). A value whose source time jumps more than
+``stamp_jump_periods`` sample periods ahead is held until ``stamp_confirm`` values continue it (a
+real jump), else dropped as a bad stamp when the old timeline goes on
+(``SampleAssembler.stamp_events``; :class:`~sagtwin_ros.stamps.JumpGuard`).
+A restarted server (another ``ServerStatus.StartTime`` on reconnect) or a step back of a source
+time by more than ``max_age_s`` starts a new timeline: the assembler resets,
+:attr:`ClientStats.last_timeline_reset` and :attr:`DcsClient.events` say why, and samples resume
+at once on the new timeline. :meth:`DcsClient.silent_for` is the time since the
 last value change while connected (the node reports STALE past ``silence_timeout_s``).
 
 The sample's quality is the worst field quality (numerically highest ``QUALITY_*``).
@@ -75,6 +79,7 @@ from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.opcua.certs import CLIENT_URI, ensure_client_certificate
 from sagtwin_ros.opcua.security import describe_certificate, load_certificate_der, strip_chain
 from sagtwin_ros.opcua.tag_map import BOOL_FIELDS, READ_FIELDS, Tag, TagMap
+from sagtwin_ros.stamps import CONFIRM, JUMP_PERIODS, JumpGuard, StampVerdict
 
 # ProcessSample.QUALITY_* (kept here so that this module needs no ROS)
 QUALITY_GOOD = 0
@@ -120,6 +125,8 @@ class ClientConfig:
     backoff_max_s: float = 30.0
     assembly_timeout_s: float = 2.0
     silence_timeout_s: float = 0.0  #: no value change this long while connected: silent, s (0: 6 periods)
+    stamp_jump_periods: float = JUMP_PERIODS  #: a source time more sample periods ahead is held
+    stamp_confirm: int = CONFIRM  #: values that must continue a held source time before it is taken
 
     def validate(self) -> None:
         """One-line :class:`SagtwinError` for every bad setting."""
@@ -156,6 +163,13 @@ class ClientConfig:
             raise SagtwinError("backoff_max_s: must be >= backoff_initial_s")
         if not (self.assembly_timeout_s > 0):
             raise SagtwinError("assembly_timeout_s: must be > 0")
+        jp = self.stamp_jump_periods
+        if not (isinstance(jp, (int, float)) and math.isfinite(jp) and jp > 0):
+            raise SagtwinError(f"stamp_jump_periods: must be a number of sample periods > 0, got {jp!r}")
+        if not (isinstance(self.stamp_confirm, int) and self.stamp_confirm >= 1):
+            raise SagtwinError(
+                f"stamp_confirm: must be a whole number of values >= 1, got {self.stamp_confirm!r}"
+            )
         v = self.silence_timeout_s
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
             raise SagtwinError(f"silence_timeout_s: must be a number >= 0 (0: 6 sample periods), got {v!r}")
@@ -204,6 +218,14 @@ class SampleAssembler:
     late value but a new timeline (a restarted server, a DCS clock set back): the assembler
     :meth:`reset` s, counts it in :attr:`timeline_resets` and calls ``on_reset(reason)``, and the
     value starts the new timeline.
+
+    A value whose source time is more than ``jump_periods`` sample periods after the newest one
+    (a DCS clock glitch, a bogus timestamp before 2038) is held (:class:`~sagtwin_ros.stamps.JumpGuard`
+    over the values of all tags): it is taken, with the values held after it, once ``confirm``
+    values (of any tag; the same source time counts) continue it, a real jump such as a replay
+    across days; it is dropped as a bad stamp as soon as a value continues the old timeline. Each
+    held, dropped or confirmed jump is one line in :attr:`stamp_events` (counted in
+    :attr:`stamp_events_total`) and goes to ``on_stamp(text)``; :attr:`guard` ``.counts`` counts them.
     """
 
     def __init__(
@@ -214,6 +236,9 @@ class SampleAssembler:
         *,
         step_back_s: float | None = None,
         on_reset: Callable[[str], None] | None = None,
+        jump_periods: float = JUMP_PERIODS,
+        confirm: int = CONFIRM,
+        on_stamp: Callable[[str], None] | None = None,
     ) -> None:
         self.tag_map = tag_map
         self.period = tag_map.sample_period_s
@@ -232,6 +257,12 @@ class SampleAssembler:
         self.late_values = 0  #: values older than their tag's previous one (dropped)
         self.timeline_resets = 0  #: new timelines started (see the class doc)
         self.excluded: set[str] = set()  #: tags whose subscription failed (not waited for)
+        self.guard: JumpGuard[tuple[str, float, int]] = JumpGuard(
+            self.period, jump_periods=jump_periods, confirm=confirm, same_stamp_confirms=True, what="value"
+        )
+        self.on_stamp = on_stamp
+        self.stamp_events: list[str] = []  #: far-ahead source times held, dropped, confirmed (last 100)
+        self.stamp_events_total = 0  #: ... since the start
 
     def reset(self, reason: str = "") -> None:
         """Forget the timeline (latest values, newest source time, the open period). With a
@@ -239,6 +270,9 @@ class SampleAssembler:
         self.latest.clear()
         self.newest_ts = -math.inf
         self._open, self._received, self._emitted = None, set(), False
+        self._stamp_events(
+            self.guard.reset(f"a new timeline: {reason}" if reason else "the timeline was reset")
+        )
         if reason:
             self.timeline_resets += 1
             if self.on_reset is not None:
@@ -289,10 +323,28 @@ class SampleAssembler:
         self._emitted = True
         return [self._make(now_s)]
 
+    def _stamp_events(self, g: StampVerdict[Any]) -> None:
+        for text in g.events:
+            self.stamp_events.append(text)
+            self.stamp_events_total += 1
+            if self.on_stamp is not None:
+                self.on_stamp(text)
+        del self.stamp_events[:-100]
+
     def add(
         self, tag: str, value: float, status: int, source_ts: float, *, now_s: float | None = None
     ) -> list[Sample]:
         """One value of a read tag: ``value`` in message units, ``status`` QUALITY_GOOD/UNCERTAIN/BAD."""
+        g = self.guard.push(float(source_ts), (tag, float(value), int(status)))
+        self._stamp_events(g)
+        out: list[Sample] = []
+        for ts, (name, val, st) in g.take:
+            out += self._add(name, val, st, ts, now_s)
+        return out
+
+    def _add(
+        self, tag: str, value: float, status: int, source_ts: float, now_s: float | None
+    ) -> list[Sample]:
         out: list[Sample] = []
         prev = self.latest.get(tag)
         if prev is not None and source_ts < prev.source_ts:
@@ -305,6 +357,7 @@ class SampleAssembler:
                 f"the source time of tag {tag} stepped back {step:.1f} s (more than {self.step_back_s:g} s): "
                 f"a new timeline from {_iso(source_ts)}"
             )
+            self.guard.last_t = float(source_ts)  # this value starts the new timeline
         p = math.floor(source_ts / self.period + 1e-9)
         if self._open is not None and p > self._open:
             out += self._emit(now_s)  # a later period started: the open one is as complete as it gets
@@ -440,7 +493,13 @@ class DcsClient:
         self.state = "stopped"  #: stopped | connecting | connected | backoff | refused
         self.warnings: list[str] = []
         self.assembler = SampleAssembler(
-            tag_map, config.max_age_s, config.assembly_timeout_s, on_reset=self._timeline_reset
+            tag_map,
+            config.max_age_s,
+            config.assembly_timeout_s,
+            on_reset=self._timeline_reset,
+            jump_periods=config.stamp_jump_periods,
+            confirm=config.stamp_confirm,
+            on_stamp=lambda text: self._log("warning", f"source time: {text}"),
         )
         self.events: list[str] = []  #: timeline resets and server restarts, oldest first (last 100)
         self.last_value_mono: float | None = None  #: monotonic time of the last value change received
