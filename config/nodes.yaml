@@ -9,6 +9,11 @@
     # samples of process/sample the source keeps for a late joiner (TRANSIENT_LOCAL), and that a
     # respawned node asks for: enough for narx_plant's history and retrain windows (5 h of 5-s samples)
     sample_history: 3600
+    # a stamp more than stamp_jump_periods periods of the input (sample periods; instants for the
+    # detector's prediction errors) after the last one is held until stamp_confirm later ones
+    # continue it: a real gap costs that many samples of delay, a bogus far-future stamp is dropped
+    stamp_jump_periods: 20.0
+    stamp_confirm: 3
 
 /**/process:
   ros__parameters:
