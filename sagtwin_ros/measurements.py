@@ -31,6 +31,7 @@ import numpy as np
 
 from sagtwin_ros.errors import SagtwinError, printable
 from sagtwin_ros.historian import CV_COLUMNS, FLAG_COLUMNS, LIMIT_COLUMNS, MV_COLUMNS, SP_COLUMNS
+from sagtwin_ros.stamps import order_recorded
 
 SOURCES = ("dataset", "simulation", "bag")
 
@@ -327,8 +328,10 @@ def bag_stream(
         file and read; what was dropped is reported in ``notes``.
 
     Time stamps are the messages' header stamps (the log time when a stamp is zero). A sample
-    whose stamp is not after the previous one (time going backwards, or a duplicate) is dropped,
-    counted and reported in ``notes``.
+    stamped far ahead of the stream that later samples do not continue (a bogus stamp, e.g. int32
+    max s) is dropped and reported in ``notes`` (:func:`sagtwin_ros.stamps.order_recorded`: the
+    rule of the nodes); a sample whose stamp is not after the previous one (time going backwards,
+    or a duplicate) is dropped, counted and reported in ``notes``.
 
     Raises
     ------
@@ -469,7 +472,17 @@ def _read_bag(
     if not ts:
         raise SagtwinError(f"{shown}: topic(s) {', '.join(chosen)} hold no messages")
     t = np.asarray(ts, dtype=float)
-    # Keep a sample only if its stamp is after every kept one: time going backwards is dropped.
+    # A stamp far ahead is believed only once later samples continue it (one bogus stamp would
+    # otherwise make every later sample "backwards"); then keep a sample only if its stamp is
+    # after every kept one: time going backwards is dropped.
+    order, bad, events = order_recorded(t)
+    if len(bad):
+        notes.append(
+            f"{len(bad):,} sample(s) of {shown} stamped far ahead of the stream dropped as bad stamps "
+            f"(first at sample {int(bad[0])}, {t[int(bad[0])]:.3f} s); "
+            + "; ".join(e for e in events if e.startswith("bad stamp"))[:500]
+        )
+    t = t[order]
     keep = np.ones(len(t), dtype=bool)
     keep[1:] = t[1:] > np.maximum.accumulate(t)[:-1]
     dropped = int((~keep).sum())
@@ -481,8 +494,8 @@ def _read_bag(
             f"{t[first_bad]:.3f} s after {np.max(t[:first_bad]):.3f} s)"
         )
     t = t[keep]
-    values = np.asarray(rows, dtype=float)[keep]
-    fl = np.asarray(flags, dtype=np.int64).reshape(-1, 3)[keep]
+    values = np.asarray(rows, dtype=float)[order][keep]
+    fl = np.asarray(flags, dtype=np.int64).reshape(-1, 3)[order][keep]
     t0 = float(t[0])
     sel = np.ones(len(t), dtype=bool)
     if start_s is not None:

@@ -31,6 +31,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Generic, TypeVar
 
+import numpy as np
+
 from sagtwin_ros.errors import SagtwinError
 
 T = TypeVar("T")
@@ -218,3 +220,67 @@ class JumpGuard(Generic[T]):
         self.candidates = []
         self.last_t = None
         return v
+
+
+def order_recorded(
+    t_s: np.ndarray,
+    period_s: float = 0.0,
+    *,
+    jump_periods: float = JUMP_PERIODS,
+    confirm: int = CONFIRM,
+    continue_periods: float = CONTINUE_PERIODS,
+    what: str = "sample",
+) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """:class:`JumpGuard` over a whole recorded stream (a bag, a file), then :meth:`~JumpGuard.flush`.
+
+    Args:
+        t_s: the stamps in recorded order, s.
+        period_s: the stream's sample period, s (0: the median of its positive steps).
+
+    Returns:
+        ``(taken, dropped, events)``: the indices passed on, in the order the guard passes them
+        (the owner's rule for steps back still applies to them), the indices dropped as bad
+        stamps, and the event lines. Stretches without a jump are handled with numpy; only the
+        samples around a jump go through :meth:`JumpGuard.push` one by one.
+    """
+    t = np.asarray(t_s, dtype=float)
+    n = len(t)
+    if period_s <= 0 and n > 1:
+        d = np.diff(t)
+        d = d[d > 0]
+        period_s = float(np.median(d)) if len(d) else 0.0
+    g: JumpGuard[int] = JumpGuard(
+        period_s, jump_periods=jump_periods, confirm=confirm, continue_periods=continue_periods, what=what
+    )
+    taken: list[np.ndarray] = []
+    dropped: list[int] = []
+    events: list[str] = []
+
+    def one(v: StampVerdict[int]) -> None:
+        if v.take:
+            taken.append(np.fromiter((k for _, k in v.take), dtype=np.int64))
+        dropped.extend(k for _, k in v.dropped)
+        events.extend(v.events)
+
+    i = 0
+    chunk = 65536
+    while i < n:
+        if g.last_t is None or g.candidates or g.period_s <= 0:
+            one(g.push(float(t[i]), i))
+            i += 1
+            continue
+        # no candidate: every sample up to the next jump over the running newest stamp is taken
+        j = min(n, i + chunk)
+        ref = np.maximum(np.maximum.accumulate(np.concatenate(([g.last_t], t[i : j - 1]))), g.last_t)
+        jumps = np.flatnonzero(t[i:j] - ref > g.bound_s)
+        end = i + int(jumps[0]) if len(jumps) else j
+        if end > i:
+            taken.append(np.arange(i, end, dtype=np.int64))
+            g.last_t = max(g.last_t, float(t[i:end].max()))
+        i = end
+        if len(jumps):
+            one(g.push(float(t[i]), i))
+            i += 1
+    one(g.flush())
+    out = np.concatenate(taken) if taken else np.zeros(0, dtype=np.int64)
+    return out, np.asarray(sorted(dropped), dtype=np.int64), events

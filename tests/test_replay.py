@@ -301,6 +301,33 @@ def test_time_going_backwards(stream, tmp_path):
     assert np.array_equal(r.values, np.delete(stream.values, [50, 51, 100], axis=0), equal_nan=True)
 
 
+def test_a_far_future_stamp_in_a_bag_drops_only_itself(stream, tmp_path):
+    """Issue 11 item 5: one sample stamped int32 max s made every later one "backwards" (all
+    dropped); now it alone is dropped, and a real 3-h gap after it is kept whole."""
+    from rclpy.serialization import serialize_message
+
+    from sagtwin_ros.bag.writer import BagWriter
+    from sagtwin_ros.nodes.messages import sample_msg
+
+    t = stream.t_s.copy()
+    t[150:] += 3 * 3600.0  # a real gap
+    t[60] = float(2**31 - 1)  # one bogus stamp far ahead
+    out = tmp_path / "ahead.mcap"
+    with BagWriter(out) as w:
+        w.add_topic(
+            "/sag/process/sample", "sagtwin_msgs/msg/ProcessSample", [{"reliability": 1, "durability": 2}], ""
+        )
+        for i in range(len(t)):
+            log_ns = int(stream.t_s[i] * 1e9) + 250_000_000
+            w.write(
+                "/sag/process/sample", log_ns, serialize_message(sample_msg(float(t[i]), stream.values[i]))
+            )
+    r = bag_stream(out)
+    assert np.array_equal(r.t_s, np.delete(t, [60]))
+    assert np.array_equal(r.values, np.delete(stream.values, [60], axis=0), equal_nan=True)
+    assert len(r.notes) == 1 and "1 sample(s)" in r.notes[0] and "bad stamp" in r.notes[0]
+
+
 def test_window_and_rosbag2_sqlite3(stream, tmp_path):
     """start/end select relative to the bag start; a rosbag2 sqlite3 bag (rosbags writer) reads alike."""
     from rosbags.rosbag2 import StoragePlugin, Writer

@@ -176,3 +176,24 @@ def test_a_trusted_source_vouches_for_a_jump_at_once():
     taken, dropped, _ = _run(g, second[1:])
     assert taken == second[1:] and dropped == [INT32_MAX]
     assert not g.vouch(T0).take  # nothing held: nothing to do
+
+
+def test_order_recorded_equals_the_guard_sample_by_sample():
+    from sagtwin_ros.stamps import order_recorded
+
+    t = T0 + P * np.arange(3000, dtype=float)
+    t[1000:] += 3 * 3600.0  # a real gap
+    t[2000:] += 86400.0  # another
+    spikes = {300: INT32_MAX, 1500: t[1500] + 365 * 86400.0, 2500: INT32_MAX}
+    for i, x in spikes.items():
+        t[i] = x
+    t[600] -= 300.0  # a step back and a duplicate: passed on (the owner rejects them)
+    t[1700] = t[1699]
+    t[-2] += 7200.0  # a jump at the very end: one sample continues it (flush takes both)
+    t[-1] = t[-2] + P
+    taken, dropped, events = order_recorded(t)
+    ref_taken, ref_dropped, _ = _run(JumpGuard(P), [float(x) for x in t], flush=True)
+    assert [float(t[k]) for k in taken] == ref_taken
+    assert sorted(dropped.tolist()) == sorted(spikes) and sorted(ref_dropped) == sorted(spikes.values())
+    assert sorted(taken.tolist()) == sorted(set(range(3000)) - set(spikes))  # each once
+    assert sum("jump confirmed" in e for e in events) == 3
