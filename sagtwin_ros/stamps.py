@@ -139,14 +139,30 @@ class JumpGuard(Generic[T]):
             f" dropped ({why})"
         )
 
+    def passes(self, t_s: float) -> bool:
+        """The common case, without building a verdict: ``t_s`` is the first stamp, or not after
+        the newest one, or no candidate is held and it continues the timeline. Then the sample is
+        passed on (True: the owner takes it as :meth:`push` would have); else nothing changes
+        (False: call :meth:`push`)."""
+        last = self.last_t
+        if last is None or t_s <= last or self.period_s <= 0:
+            # the first sample, or not after the newest one: the owner's rule (candidates stay)
+            self.last_t = t_s if last is None else max(last, t_s)
+            return True
+        if self.candidates:
+            return False
+        if t_s - last <= self.jump_periods * self.period_s:
+            self.last_t = t_s
+            return True
+        return False
+
     def push(self, t_s: float, item: T) -> StampVerdict[T]:
         """One sample stamped ``t_s`` (finite, s); see the module doc for the rule."""
         v: StampVerdict[T] = StampVerdict()
-        if self.last_t is None or t_s <= self.last_t or self.period_s <= 0:
-            # the first sample, or not after the newest one: the owner's rule
+        if self.passes(t_s):
             v.take.append((t_s, item))
-            self.last_t = t_s if self.last_t is None else max(self.last_t, t_s)
             return v
+        assert self.last_t is not None
         if t_s - self.last_t <= self.bound_s:
             for cand in self.candidates:
                 self._drop(cand, f"the stream went on from {self.last_t:.3f} s to {t_s:.3f} s", v)

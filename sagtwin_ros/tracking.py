@@ -224,6 +224,8 @@ class InstantBuilder:
         if not math.isfinite(t_s):
             return SampleVerdict(rejected="sample stamp is not finite")
         self.guard.period_s = self.period_s or self.instant_s
+        if self.guard.passes(t_s):  # the common case: no jump, nothing held
+            return self._add(t_s, values, bool(expert_online), bool(mill_running))
         return self._taken(self.guard.push(t_s, (values, bool(expert_online), bool(mill_running))))
 
     def _taken(self, g: StampVerdict[tuple[np.ndarray, bool, bool]]) -> SampleVerdict:
