@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -155,8 +156,8 @@ class InstantBuilder:
         instant_s: instant period, s.
         sample_period_s: the source's sample period, s (0: learned from consecutive stamps).
         min_fraction: fraction of the expected samples of a window that must be valid.
-        jump_periods: the largest forward step believed at once, in sample periods (instants
-            while the period is still unknown).
+        jump_periods: the largest forward step believed at once, in sample periods (the median
+            of the last spacings when learned; instants while still unknown).
         confirm: samples that must continue a far jump before it is taken.
     """
 
@@ -187,8 +188,9 @@ class InstantBuilder:
         self._running_ok = self._online_ok = True
         self._last_t: float | None = None
         self._closed: int | None = None  # the last window closed
+        self._steps: deque[float] = deque(maxlen=31)  # the last spacings (capped at instant_s), s
         self.guard: JumpGuard[tuple[np.ndarray, bool, bool]] = JumpGuard(
-            self.period_s or self.instant_s, jump_periods=jump_periods, confirm=confirm
+            self._guard_period(), jump_periods=jump_periods, confirm=confirm
         )
 
     def _close(self) -> Instant:
@@ -223,10 +225,20 @@ class InstantBuilder:
         """Add one sample (``values`` (10,) in :data:`FIELDS` order, ``t_s`` epoch s)."""
         if not math.isfinite(t_s):
             return SampleVerdict(rejected="sample stamp is not finite")
-        self.guard.period_s = self.period_s or self.instant_s
+        self.guard.period_s = self._guard_period()
         if self.guard.passes(t_s):  # the common case: no jump, nothing held
             return self._add(t_s, values, bool(expert_online), bool(mill_running))
         return self._taken(self.guard.push(t_s, (values, bool(expert_online), bool(mill_running))))
+
+    def _guard_period(self) -> float:
+        """The period the stamp guard counts in, s: the configured one, else the median of the
+        last spacings (one odd short spacing, which the window rule's smallest spacing keeps,
+        must not shrink the jump bound), the instant before any."""
+        if not self._learn:
+            return self.period_s
+        if not self._steps:
+            return self.instant_s
+        return float(sorted(self._steps)[len(self._steps) // 2])
 
     def _taken(self, g: StampVerdict[tuple[np.ndarray, bool, bool]]) -> SampleVerdict:
         """The samples the guard passed on, in order, into the windows (one verdict for them)."""
@@ -255,6 +267,7 @@ class InstantBuilder:
             # the smallest spacing seen: a missed sample must not make the period look longer
             d = min(self.instant_s, t_s - self._last_t)
             self.period_s = d if self.period_s <= 0 else min(self.period_s, d)
+            self._steps.append(d)
         self._last_t = t_s
         x = np.array(values, dtype=float)
         bad = ~(np.isfinite(x) & (x >= self._lo) & (x <= self._hi))

@@ -197,3 +197,22 @@ def test_order_recorded_equals_the_guard_sample_by_sample():
     assert sorted(dropped.tolist()) == sorted(spikes) and sorted(ref_dropped) == sorted(spikes.values())
     assert sorted(taken.tolist()) == sorted(set(range(3000)) - set(spikes))  # each once
     assert sum("jump confirmed" in e for e in events) == 3
+
+
+def test_one_odd_short_spacing_does_not_shrink_the_jump_bound():
+    # a source whose samples once came 0.02 s apart (a period boundary straddled): the window
+    # rule keeps that smallest spacing, the guard counts in the median spacing (5 s: 100 s bound)
+    b = InstantBuilder(30.0)
+    stamps = _stream(1800.0 * 1e6, 30)
+    stamps.insert(10, stamps[9] + 0.02)
+    events: list[str] = []
+    got = []
+    for t in stamps + [stamps[-1] + 60.0 + P * k for k in range(1, 30)]:  # then a 1-min dropout
+        v = b.push(t, _values(), True, True)
+        events += v.stamp_events
+        got += v.instants
+        assert not v.rejected
+    assert b.period_s == pytest.approx(0.02) and b.guard.period_s == P
+    # nothing held (a 1-min dropout is no jump): windows 0..4, then 7..10 (11 still open)
+    assert events == []
+    assert [i.t_s - stamps[0] for i in got] == [30.0 * k for k in (0, 1, 2, 3, 4, 7, 8, 9, 10)]
