@@ -193,14 +193,23 @@ class JumpGuard(Generic[T]):
 
     def _confirm(self, cand: list[tuple[float, T]], v: StampVerdict[T], how: str = "") -> None:
         self.candidates.remove(cand)
+        t0, last = cand[0][0], self.last_t or 0.0
+        # candidates wholly between the old timeline and this one are in time order before it (a
+        # sample after the gap that came too late to continue the candidate): taken too, not lost
+        before = sorted((c for c in self.candidates if c[-1][0] < t0), key=lambda c: c[0][0])
+        for c in before:
+            self.candidates.remove(c)
+            v.take += c
         v.take += cand
         v.held = False
         self.counts["confirmed"] += 1
         how = how or f"{len(cand) - 1} {self.what}s continued it"
-        t0, last = cand[0][0], self.last_t or 0.0
+        n_before = sum(len(c) for c in before)
         v.events.append(
             f"jump confirmed: the {self.what} stamped {t0:.3f} s, {t0 - last:.3f} s after {last:.3f} s "
-            f"({how}); {len(cand)} taken, none lost"
+            f"({how}); {len(cand) + n_before} taken"
+            + (f" ({n_before} held before it, between the two timelines)" if n_before else "")
+            + ", none lost"
         )
         self.last_t = cand[-1][0]
         for other in [c for c in self.candidates if c[-1][0] <= self.last_t]:

@@ -216,3 +216,11 @@ def test_one_odd_short_spacing_does_not_shrink_the_jump_bound():
     # nothing held (a 1-min dropout is no jump): windows 0..4, then 7..10 (11 still open)
     assert events == []
     assert [i.t_s - stamps[0] for i in got] == [30.0 * k for k in (0, 1, 2, 3, 4, 7, 8, 9, 10)]
+
+
+def test_a_sample_after_a_gap_too_late_to_continue_it_is_not_lost():
+    first = _stream(T0, 10)
+    second = [T0 + 3 * 3600.0] + _stream(T0 + 3 * 3600.0 + 5 * P, 5)  # then 4 samples missed
+    taken, dropped, vs = _run(JumpGuard(P), first + second)
+    assert taken == first + second and dropped == []
+    assert "1 held before it" in vs[-2].events[0]
