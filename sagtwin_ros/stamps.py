@@ -4,8 +4,8 @@ One bad stamp far in the future (a DCS clock glitch, a corrupt message, int32 ma
 not become the newest time of a stream: every later, correct sample would then look older than it
 and be rejected until the stream passed that time. :class:`JumpGuard` sits in front of every
 ordering rule of the twin (:class:`sagtwin_ros.tracking.InstantBuilder`, the ``detector`` node's
-prediction errors, the OPC UA :class:`sagtwin_ros.opcua.client.SampleAssembler`) and applies one
-rule:
+prediction errors, the OPC UA :class:`sagtwin_ros.opcua.client.SampleAssembler`, and through
+:func:`order_recorded` the samples of a bag read for replay) and applies one rule:
 
 - a sample not after the newest one taken (a duplicate, a step back) is passed on unchanged: the
   owner's own rule for it (rejected, or a timeline reset) stays as it was;
@@ -19,8 +19,13 @@ rule:
   as the stream goes on from where it was.
 
 Several candidates may be held at once (a spike during a real gap): at most ``max_candidates``,
-the oldest dropped beyond that. :meth:`JumpGuard.flush` (end of the data) passes on the longest
-candidate when at least one sample continued it, and drops lone samples.
+the oldest dropped beyond that. When one is confirmed, those wholly between the old timeline and
+it are passed on before it (a sample after a gap that came too late to continue it); those behind
+it are dropped, those ahead stay held. :meth:`JumpGuard.vouch` confirms at once the candidates a
+trusted source says the stream has reached (the detector: narx_plant's last instant, since with
+detector_sync narx_plant sends no later error to confirm one). :meth:`JumpGuard.flush` (end of
+the data) passes on the longest candidate when at least one sample continued it, and drops lone
+samples.
 
 Units: stamps and periods in s (any epoch); ``jump_periods`` and ``continue_periods`` in sample
 periods of the stream, ``confirm`` in samples.
@@ -99,12 +104,13 @@ class JumpGuard(Generic[T]):
     ) -> None:
         if not (period_s >= 0 and jump_periods > 0 and continue_periods > 0):
             raise SagtwinError(
-                f"stamp guard: need period_s >= 0, jump_periods > 0 and continue_periods > 0, got "
-                f"{period_s}, {jump_periods}, {continue_periods}"
+                f"stamp guard: stamp_jump_periods must be > 0 (got {jump_periods}), continue_periods "
+                f"> 0 (got {continue_periods}), the period >= 0 (got {period_s})"
             )
         if int(confirm) < 1 or int(max_candidates) < 1:
             raise SagtwinError(
-                f"stamp guard: need confirm >= 1 and max_candidates >= 1, got {confirm}, {max_candidates}"
+                f"stamp guard: stamp_confirm must be >= 1 (got {confirm}), max_candidates >= 1 (got "
+                f"{max_candidates})"
             )
         self.period_s = float(period_s)
         self.jump_periods = float(jump_periods)
