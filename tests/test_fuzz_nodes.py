@@ -315,6 +315,12 @@ def test_narx_plant_takes_hostile_detector_statuses_and_retrain_requests(graph, 
         pub_s.publish(sample_msg(float(t[i]) + 86400.0, v[i]))
     assert _wait(lambda: len(errs) >= n + len(t) - 10, 60), len(errs) - n
     assert g.narx.counts["errors"] == 0
+    # a status stamped after the last instant published (int32 max) is ignored and reported: as the
+    # newest status seen it would have ended the detector_sync wait for good
+    ignored = g.narx.counts["statuses_ignored"]
+    pub.publish(_stamp(DetectorStatus(cv="bearing_pressure_kpa"), INT32_MAX))
+    assert _wait(lambda: g.narx.counts["statuses_ignored"] == ignored + 1, 10)
+    assert any("after the last instant published" in m for m in g.text("narx_plant"))
     assert "Traceback" not in capfd.readouterr().err
 
 
