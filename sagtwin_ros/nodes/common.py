@@ -167,6 +167,39 @@ _TYPES = {
 }
 
 
+def declare_stamp_guard(node: Node, period: str, item: str) -> tuple[float, int]:
+    """Declare the far-future stamp guard's parameters of a node (:class:`~sagtwin_ros.stamps.JumpGuard`)
+    and return ``(stamp_jump_periods, stamp_confirm)``; ``period`` names the unit of the node's input
+    stream (``sample periods``, ``instants``) and ``item`` what it takes (plural)."""
+    from sagtwin_ros.stamps import CONFIRM, JUMP_PERIODS
+
+    jump = declare(
+        node,
+        "stamp_jump_periods",
+        JUMP_PERIODS,
+        f"{item} stamped more than this many {period} after the last one are held until stamp_confirm "
+        "later ones confirm them (a bad stamp far ahead is then dropped)",
+        read_only=True,
+    )
+    confirm = declare(
+        node,
+        "stamp_confirm",
+        CONFIRM,
+        f"{item} that must continue a far forward jump before it is taken (its delay)",
+        read_only=True,
+    )
+    return float(jump), int(confirm)
+
+
+STAMP_COUNT_KEYS = {"held": "stamps_held", "dropped": "stamps_dropped", "confirmed": "jumps_confirmed"}
+"""A :class:`~sagtwin_ros.stamps.JumpGuard`'s counts -> the names a node's status gives them."""
+
+
+def stamp_counts(guard_counts: dict[str, int]) -> dict[str, int]:
+    """A stamp guard's counts under the names of a node's status (:data:`STAMP_COUNT_KEYS`)."""
+    return {name: int(guard_counts[key]) for key, name in STAMP_COUNT_KEYS.items()}
+
+
 def declare(
     node: Node,
     name: str,

@@ -48,7 +48,6 @@ from sagtwin_ros.nodes import common as c
 from sagtwin_ros.opcua.client import QUALITY_NAMES, ClientConfig, DcsClient, Sample
 from sagtwin_ros.opcua.server import read_password_file
 from sagtwin_ros.opcua.tag_map import load_tag_map, parse_write_field
-from sagtwin_ros.stamps import CONFIRM, JUMP_PERIODS
 
 _LATENCY_WINDOW = 2000
 _MAX_STAMP_S = float(2**31)  # first second a builtin_interfaces/Time (int32 s) cannot hold, epoch s
@@ -97,15 +96,7 @@ class DcsBridgeNode(Node):
             "connected without a value change this long (wall s) -> STALE; 0 = 6 sample periods",
         )
 
-        jump = p(
-            "stamp_jump_periods",
-            JUMP_PERIODS,
-            "a source time more than this many sample periods after the newest is held until "
-            "stamp_confirm values continue it (a bogus one far ahead is then dropped)",
-        )
-        confirm = p(
-            "stamp_confirm", CONFIRM, "values that must continue a far-ahead source time before it is taken"
-        )
+        jump, confirm = c.declare_stamp_guard(self, "sample periods", "values (source time)")
         if not password_file:
             raise SagtwinError("password_file: required (a file whose first line is the OPC UA password)")
         password = read_password_file(password_file)

@@ -44,7 +44,7 @@ from sagtwin_msgs.srv import Retrain
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import cv_array, mv_array, set_stamp, stamp_s
-from sagtwin_ros.stamps import CONFIRM, JUMP_PERIODS, JumpGuard, StampVerdict
+from sagtwin_ros.stamps import JumpGuard, StampVerdict
 from sagtwin_ros.tracking import CV_NAMES, detector_bank, model_instant_s
 
 
@@ -75,21 +75,7 @@ class DetectorNode(Node):
             60.0,
             "wall s to wait, once at a job's swap instant, for its outcome before dropping the job",
         )
-        jump = c.declare(
-            self,
-            "stamp_jump_periods",
-            JUMP_PERIODS,
-            "a prediction error stamped more than this many instants after the last one is held until "
-            "stamp_confirm later ones confirm it (a bad stamp far ahead is then dropped)",
-            read_only=True,
-        )
-        confirm = c.declare(
-            self,
-            "stamp_confirm",
-            CONFIRM,
-            "prediction errors that must continue a far forward jump before it is taken (its delay)",
-            read_only=True,
-        )
+        jump, confirm = c.declare_stamp_guard(self, "instants", "prediction errors")
         from sagtwin_ros.twin.model_dir import load_model
 
         tm = load_model(model_dir)
@@ -127,9 +113,7 @@ class DetectorNode(Node):
             "absorbed": 0,
             "dropped_jobs": 0,
             "errors": 0,
-            "stamps_held": 0,
-            "stamps_dropped": 0,
-            "jumps_confirmed": 0,
+            **dict.fromkeys(c.STAMP_COUNT_KEYS.values(), 0),
         }
         resume = c.resume_point()
         self.resume_t: float | None = float(resume["t_s"]) if "t_s" in resume else None
@@ -167,9 +151,7 @@ class DetectorNode(Node):
 
     def _guarded(self, g: StampVerdict[PredictionError]) -> None:
         if g.events:
-            self.counts["stamps_held"] = self.guard.counts["held"]
-            self.counts["stamps_dropped"] = self.guard.counts["dropped"]
-            self.counts["jumps_confirmed"] = self.guard.counts["confirmed"]
+            self.counts.update(c.stamp_counts(self.guard.counts))
             for text in g.events:
                 self.diag.report("input", c.WARN, text, {"held": self.guard.n_held, **self.guard.counts})
         for t, m in g.take:

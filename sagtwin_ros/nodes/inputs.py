@@ -11,7 +11,6 @@ from rclpy.node import Node
 from sagtwin_msgs.msg import ProcessSample
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import sample_values, stamp_s
-from sagtwin_ros.stamps import CONFIRM, JUMP_PERIODS
 from sagtwin_ros.tracking import Instant, InstantBuilder
 
 
@@ -61,28 +60,14 @@ class SampleInput:
             "transient_local (resume from the source's history) or volatile",
             read_only=True,
         )
-        jump = c.declare(
-            node,
-            "stamp_jump_periods",
-            JUMP_PERIODS,
-            "a sample stamped more than this many sample periods after the last one is held until "
-            "stamp_confirm later samples confirm it (a bad stamp far ahead is then dropped)",
-            read_only=True,
-        )
-        confirm = c.declare(
-            node,
-            "stamp_confirm",
-            CONFIRM,
-            "samples that must continue a far forward jump before it is taken (its delay, in samples)",
-            read_only=True,
-        )
+        jump, confirm = c.declare_stamp_guard(node, "sample periods", "samples")
         self.builder = InstantBuilder(float(instant_s), period, jump_periods=jump, confirm=confirm)
         self.diag = diag
         self.on_instants = on_instants
         self.counts = counts if counts is not None else {}
         self.counts.setdefault("samples", 0)
         self.counts.setdefault("rejected", 0)
-        for key in ("stamps_held", "stamps_dropped", "jumps_confirmed"):
+        for key in c.STAMP_COUNT_KEYS.values():
             self.counts.setdefault(key, 0)
         self.report_bad = report_bad
         self.last_wall = time.monotonic()
@@ -116,9 +101,7 @@ class SampleInput:
         v = self.builder.push(t, sample_values(msg), msg.expert_online, msg.mill_running)
         if v.stamp_events:
             g = self.builder.guard
-            self.counts["stamps_held"] = g.counts["held"]
-            self.counts["stamps_dropped"] = g.counts["dropped"]
-            self.counts["jumps_confirmed"] = g.counts["confirmed"]
+            self.counts.update(c.stamp_counts(g.counts))
             for text in v.stamp_events:
                 self.diag.report(
                     "input", c.WARN, text, {"stamp_s": f"{t:.3f}", "samples_held": g.n_held, **g.counts}
