@@ -323,8 +323,9 @@ def test_trust_list_adds_matches_and_rejects(tmp_path):
     assert tl.thumbprints() == {thumbprint(a.cert.read_bytes())}
 
 
-def test_assembler_drops_late_values_and_resets_on_a_step_back():
-    tm = parse_tag_map(
+def _two_tag_map():
+    """A 5-s tag map of two tags: pressure (ns=2;s=A) and power (ns=2;s=B)."""
+    return parse_tag_map(
         {
             "sample_period_s": 5.0,
             "tags": {
@@ -333,6 +334,10 @@ def test_assembler_drops_late_values_and_resets_on_a_step_back():
             },
         }
     )
+
+
+def test_assembler_drops_late_values_and_resets_on_a_step_back():
+    tm = _two_tag_map()
     resets: list[str] = []
     asm = SampleAssembler(tm, max_age_s=30.0, on_reset=resets.append)
     t0 = 1.8e9
@@ -358,15 +363,7 @@ def test_assembler_holds_a_far_ahead_source_time_and_confirms_a_real_jump():
     late, the other tags stale, and no sample was emitted until the next value of that tag reset the
     timeline. Now it is dropped as a bad stamp once the other tags go on; a jump of every tag (a
     replay across days) is confirmed after 3 values with nothing lost."""
-    tm = parse_tag_map(
-        {
-            "sample_period_s": 5.0,
-            "tags": {
-                "bp": {"node_id": "ns=2;s=A", "field": "cv.bearing_pressure_kpa"},
-                "pw": {"node_id": "ns=2;s=B", "field": "cv.motor_power_kw"},
-            },
-        }
-    )
+    tm = _two_tag_map()
     events: list[str] = []
     resets: list[str] = []
     asm = SampleAssembler(tm, max_age_s=30.0, on_reset=resets.append, on_stamp=events.append)

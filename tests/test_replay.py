@@ -275,25 +275,12 @@ def test_wrong_type_on_the_topic(tmp_path):
 def test_time_going_backwards(stream, tmp_path):
     """Header stamps going backwards while the bag's receive (log) times increase, as a recorder
     behind a bridge with a bad clock would write them."""
-    from rclpy.serialization import serialize_message
-
-    from sagtwin_ros.bag.writer import BagWriter
-    from sagtwin_ros.nodes.messages import sample_msg
-
     t = stream.t_s.copy()
     t[50] = t[10]  # back in time
     t[51] = t[51] - 3600.0  # far back
     t[100] = t[99]  # a repeat
     out = tmp_path / "back.mcap"
-    with BagWriter(out) as w:
-        w.add_topic(
-            "/sag/process/sample", "sagtwin_msgs/msg/ProcessSample", [{"reliability": 1, "durability": 2}], ""
-        )
-        for i in range(len(t)):
-            log_ns = int(stream.t_s[i] * 1e9) + 250_000_000
-            w.write(
-                "/sag/process/sample", log_ns, serialize_message(sample_msg(float(t[i]), stream.values[i]))
-            )
+    _write_sample_bag(out, stream, t)
     r = bag_stream(out)
     assert len(r) == len(t) - 3
     assert np.all(np.diff(r.t_s) > 0)
@@ -301,18 +288,13 @@ def test_time_going_backwards(stream, tmp_path):
     assert np.array_equal(r.values, np.delete(stream.values, [50, 51, 100], axis=0), equal_nan=True)
 
 
-def test_a_far_future_stamp_in_a_bag_drops_only_itself(stream, tmp_path):
-    """Issue 11 item 5: one sample stamped int32 max s made every later one "backwards" (all
-    dropped); now it alone is dropped, and a real 3-h gap after it is kept whole."""
+def _write_sample_bag(out, stream, t) -> None:
+    """A measurement bag of ``stream``'s samples stamped ``t`` (log times: the true ones + 0.25 s)."""
     from rclpy.serialization import serialize_message
 
     from sagtwin_ros.bag.writer import BagWriter
     from sagtwin_ros.nodes.messages import sample_msg
 
-    t = stream.t_s.copy()
-    t[150:] += 3 * 3600.0  # a real gap
-    t[60] = float(2**31 - 1)  # one bogus stamp far ahead
-    out = tmp_path / "ahead.mcap"
     with BagWriter(out) as w:
         w.add_topic(
             "/sag/process/sample", "sagtwin_msgs/msg/ProcessSample", [{"reliability": 1, "durability": 2}], ""
@@ -322,6 +304,16 @@ def test_a_far_future_stamp_in_a_bag_drops_only_itself(stream, tmp_path):
             w.write(
                 "/sag/process/sample", log_ns, serialize_message(sample_msg(float(t[i]), stream.values[i]))
             )
+
+
+def test_a_far_future_stamp_in_a_bag_drops_only_itself(stream, tmp_path):
+    """Issue 11 item 5: one sample stamped int32 max s made every later one "backwards" (all
+    dropped); now it alone is dropped, and a real 3-h gap after it is kept whole."""
+    t = stream.t_s.copy()
+    t[150:] += 3 * 3600.0  # a real gap
+    t[60] = float(2**31 - 1)  # one bogus stamp far ahead
+    out = tmp_path / "ahead.mcap"
+    _write_sample_bag(out, stream, t)
     r = bag_stream(out)
     assert np.array_equal(r.t_s, np.delete(t, [60]))
     assert np.array_equal(r.values, np.delete(stream.values, [60], axis=0), equal_nan=True)
