@@ -43,6 +43,7 @@ from sagtwin_ros.scenarios import (
 from sagtwin_ros.stamps import CONFIRM, JUMP_PERIODS, JumpGuard, StampVerdict
 from sagtwin_ros.twin.dataset import Segment
 from sagtwin_ros.twin.forecast import ForecastRefused, TwinForecast
+from sagtwin_ros.twin.model_dir import metadata_instant_s
 
 CV_NAMES = ("bearing_pressure_kpa", "motor_power_kw")
 #: physical ranges of a plausible measurement (outside: the field is treated as bad, NaN)
@@ -225,7 +226,6 @@ class InstantBuilder:
         """Add one sample (``values`` (10,) in :data:`FIELDS` order, ``t_s`` epoch s)."""
         if not math.isfinite(t_s):
             return SampleVerdict(rejected="sample stamp is not finite")
-        self.guard.period_s = self._guard_period()
         if self.guard.passes(t_s):  # the common case: no jump, nothing held
             return self._add(t_s, values, bool(expert_online), bool(mill_running))
         return self._taken(self.guard.push(t_s, (values, bool(expert_online), bool(mill_running))))
@@ -268,6 +268,7 @@ class InstantBuilder:
             d = min(self.instant_s, t_s - self._last_t)
             self.period_s = d if self.period_s <= 0 else min(self.period_s, d)
             self._steps.append(d)
+            self.guard.period_s = self._guard_period()  # changes only with a new spacing
         self._last_t = t_s
         x = np.array(values, dtype=float)
         bad = ~(np.isfinite(x) & (x >= self._lo) & (x <= self._hi))
@@ -1028,8 +1029,6 @@ def detector_bank(
 
 def model_instant_s(tm: Any) -> float:
     """The instant period of a model's training data, s (30 s for models that do not record it)."""
-    from sagtwin_ros.twin.model_dir import metadata_instant_s
-
     return metadata_instant_s(tm.metadata)
 
 

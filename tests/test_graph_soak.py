@@ -182,7 +182,7 @@ def test_the_process_node_counts_the_models_instants(tmp_path):
     """The flow control and the end of a run follow the model's instant period (its training
     ``dt_s``), not a fixed 30 s: a 60-s model's last instant starts on a 60-s boundary."""
     from sagtwin_ros.measurements import InFlight
-    from sagtwin_ros.nodes.process import _instant_s
+    from sagtwin_ros.twin.model_dir import model_dir_instant_s as _instant_s
 
     model = tmp_path / "model"
     model.mkdir()

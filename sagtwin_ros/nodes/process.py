@@ -36,11 +36,9 @@ no sample is published twice or skipped.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections import deque
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -51,18 +49,7 @@ from sagtwin_msgs.msg import Limits, PredictionError, ProcessSample
 from sagtwin_ros.measurements import InFlight, load_stream
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import limits_msg, sample_msg, stamp_s
-from sagtwin_ros.twin.model_dir import metadata_instant_s
-
-
-def _instant_s(model_dir: str) -> float:
-    """The instant period of the model in ``model_dir``, s (30 s without one; the nodes that load
-    the model report a missing or bad one)."""
-    if not model_dir:
-        return 30.0
-    try:
-        return metadata_instant_s(json.loads((Path(model_dir) / "metadata.json").read_text()))
-    except (OSError, ValueError):
-        return 30.0
+from sagtwin_ros.twin.model_dir import model_dir_instant_s
 
 
 class ProcessNode(Node):
@@ -151,7 +138,7 @@ class ProcessNode(Node):
             ),
         }
         self.params = p
-        self.instant_s = _instant_s(str(p["model_dir"]))
+        self.instant_s = model_dir_instant_s(str(p["model_dir"]))
         if p["source"] == "bag":
             start, end = float(p["start_s"]), float(p["end_s"])
             self.stream = load_stream(
@@ -245,13 +232,12 @@ class ProcessNode(Node):
         if t <= self.acked_t:
             self.acks_ignored += 1  # older than (or equal to) the newest: nothing new acknowledged
             return
-        if t > self.acked_t:
-            self.acked_t = t
-            self.in_flight.acknowledged(t)
-            now = time.monotonic()
-            self._acks.append((now, t))
-            while self._acks and now - self._acks[0][0] > 60.0:
-                self._acks.popleft()
+        self.acked_t = t
+        self.in_flight.acknowledged(t)
+        now = time.monotonic()
+        self._acks.append((now, t))
+        while self._acks and now - self._acks[0][0] > 60.0:
+            self._acks.popleft()
 
     def _check_peer(self) -> None:
         """Rate 0: stop waiting for a silent narx_plant's acknowledgements; wait again once heard."""

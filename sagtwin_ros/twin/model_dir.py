@@ -499,6 +499,18 @@ def metadata_instant_s(metadata: Any) -> float:
     return dt if math.isfinite(dt) and dt > 0 else 30.0
 
 
+def model_dir_instant_s(path: str | os.PathLike[str]) -> float:
+    """The instant period of the model in ``path``, s, read from its ``metadata.json`` without
+    loading the model; 30 s for no path or an unreadable file (the nodes that load the model
+    report a missing or bad one)."""
+    if not os.fspath(path):
+        return 30.0
+    try:
+        return metadata_instant_s(json.loads((Path(path) / "metadata.json").read_text()))
+    except (OSError, ValueError):
+        return 30.0
+
+
 def load_model(path: str | os.PathLike[str]) -> TwinModel:
     """Load and validate a model directory (module docstring: plant-only models, errors)."""
     d = Path(path)
