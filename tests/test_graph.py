@@ -310,3 +310,41 @@ def test_a_dead_peer_ends_the_run_with_status_3_instead_of_hanging(model, tmp_pa
     assert text.rstrip().endswith("exit status 3")
     (bag,) = bag_dir.glob("*.mcap")  # finished, with what ran
     assert read_bag(bag)["counts"]["/sag/process/sample"] < 720
+
+
+def test_a_held_source_is_paused_not_stalled(model, tmp_path):
+    """A source held (``hold`` parameter) longer than stall_timeout is not a stall: the chaos run
+    holds it while a killed node comes back, and a slow comeback ended that launch with status 3."""
+    from sagtwin_ros.chaos import Observer
+
+    model_dir, dataset = model
+    bag_dir = tmp_path / "bags"
+    cmd = [
+        sys.executable, "-m", "sagtwin_ros", "launch", "--model", str(model_dir), "--dataset", str(dataset),
+        "--bag-dir", str(bag_dir), "--hours", "2", "--rate", "400", "stall_timeout:=4.0",
+    ]  # fmt: skip
+    log = tmp_path / "launch.log"
+    obs = Observer("sag")
+    launcher = None
+    try:
+        with open(log, "wb") as sink:
+            launcher = subprocess.Popen(cmd, stdout=sink, stderr=subprocess.STDOUT, env=os.environ.copy())
+        _wait_for(log, "graph is up: publishing", 120)
+        assert obs.hold(True)
+        _wait_for(log, "held at sample", 30)
+        time.sleep(10.0)  # 2.5 stall timeouts
+        assert launcher.poll() is None, log.read_text()[-3000:]
+        assert obs.hold(False)
+        code = launcher.wait(timeout=120)
+    finally:
+        obs.close()
+        if launcher is not None and launcher.poll() is None:
+            launcher.send_signal(signal.SIGINT)
+            launcher.wait(timeout=30)
+    text = log.read_text()
+    assert code == 0, text[-3000:]
+    assert "no progress" not in text
+    released = re.search(r"released after (\d+\.\d) s", text)
+    assert released and float(released.group(1)) >= 10.0, text[-3000:]
+    (bag,) = bag_dir.glob("*.mcap")
+    assert read_bag(bag)["counts"]["/sag/process/sample"] == 240

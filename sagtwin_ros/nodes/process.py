@@ -27,7 +27,8 @@ Hold: the parameter ``hold`` (bool, settable at run time: ``ros2 param set /sag/
 true``) pauses the source, as a pause of ``ros2 bag play``: no sample is published while it is
 true, and at a ``rate`` the pacing resumes where it stopped (the held time is not made up in a
 burst). The chaos run holds the source while a killed node comes back, so that what it measures
-does not depend on the machine's load.
+does not depend on the machine's load. A held source is paused, not stalled: the launcher's stall
+watchdog does not count the held time.
 
 Respawn: the node tells the launcher the stamp of every sample it publishes (its checkpoint); a
 process respawned after a crash loads the same stream and resumes with the next sample, so that
@@ -376,8 +377,13 @@ class ProcessNode(Node):
             },
         )
         self.diag.publish()
-        c.report_progress(
-            self, self.i, n, bool(self._started_wall), self.stream.period_s, self.params["rate"]
+        c.report_progress(  # held: paused on purpose, not a stall
+            self,
+            self.i,
+            n,
+            bool(self._started_wall) and self._held_since is None,
+            self.stream.period_s,
+            self.params["rate"],
         )
 
 
