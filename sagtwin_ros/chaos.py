@@ -102,6 +102,8 @@ class Kill:
     lost: list[float] = field(default_factory=list)
     duplicates: int = 0
     note: str = ""
+    #: a kill the node did not come back from: what its new process (and the launcher about it) logged
+    log_after: list[str] = field(default_factory=list)
 
 
 def plan_kills(
@@ -514,6 +516,9 @@ def run_chaos(
         obs.close()
     wall = time.monotonic() - t0
     orphans = launch.orphans()
+    for k in kills:
+        if k.done and (k.ready_s is None or k.resume_s is None):
+            k.log_after = log_after_respawn(out_p / "launch.log", k.node, k.pid)
     report = analyse(kills, obs, bag_dir, tm, args, code, wall)
     report["orphans"] = orphans
     report["text"] += (
@@ -525,6 +530,21 @@ def run_chaos(
 
     write_json_atomic(out_p / "chaos.json", {k: v for k, v in report.items() if k != "text"})
     return report
+
+
+def log_after_respawn(log: Path, node: str, pid: int, max_lines: int = 25) -> list[str]:
+    """The lines of ``log`` (a chaos run's ``launch.log``) from the kill of ``node``'s process
+    ``pid`` on that are about ``node``: its new process's output and the launcher's words on it."""
+    try:
+        lines = log.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return []
+    start = next((i for i, ln in enumerate(lines) if f"{node} pid {pid} " in ln and "SIGKILL" in ln), None)
+    if start is None:
+        return []
+    own, launcher = f"/{node}]", f"/{node} "
+    about = [ln for ln in lines[start + 1 :] if own in ln or (ln.startswith("[launch]") and launcher in ln)]
+    return [ln[:300] for ln in about[-max_lines:]]
 
 
 def _sigkill(kill: Kill, obs: Observer, launch: _Launch) -> None:
@@ -874,6 +894,9 @@ def chaos_text(rep: dict[str, Any]) -> str:
             f"ready after {ready}, output again after {resume}{held}; {len(k['lost'])} instant(s) lost, "
             f"{k['duplicates']} published twice" + (f" ({k['note']})" if k["note"] else "")
         )
+        if k.get("log_after"):
+            lines.append(f"    what {k['node']} logged after the kill (launch.log):")
+            lines.extend(f"      {ln}" for ln in k["log_after"])
     for v in rep["model_versions_after_narx_plant_kills"]:
         o = v["retrain_outcome"]
         job = (
