@@ -214,6 +214,16 @@ _R_MAX = 1.0 - 1e-15  # |r| is clipped here so that atanh stays finite (z ~ +-10
 # mean of n equal floats is not always exactly their value, and the roundoff left in the centred
 # values (~1e-16 |mean|) would otherwise give a meaningless correlation.
 _FLAT = 1e-12
+#: a value at least this large in magnitude is not a measurement: its square overflows a window's
+#: sum of squares (float64), so it is taken as a dropout (NaN), like NaN and Inf
+_MAX_ABS = 1e150
+
+
+def _usable(a: np.ndarray) -> np.ndarray:
+    """True where ``a`` is finite and small enough to enter the tests' sums of squares."""
+    return np.abs(a) < _MAX_ABS  # NaN compares False
+
+
 _CHUNK = 4096  # windows per vectorised batch in run()
 
 
@@ -398,7 +408,7 @@ class TrainingReference:
         names = tuple(str(s) for s in names)
         if len(names) != n_vars:
             raise SagtwinError(f"training explanatory variables: {len(names)} names for {n_vars} columns")
-        valid = np.isfinite(e) & np.isfinite(x).all(axis=1)
+        valid = _usable(e) & _usable(x).all(axis=1)
         n = int(valid.sum())
         if n < min_samples:
             raise SagtwinError(
@@ -1038,7 +1048,8 @@ class DisturbanceDetector:
         Parameters
         ----------
         error : float
-            Prediction error at this instant, percent (``100 (yhat - y) / y``); NaN/Inf = dropout.
+            Prediction error at this instant, percent (``100 (yhat - y) / y``); NaN, Inf or a
+            magnitude of 1e150 or more (here or in ``explanatory``) = dropout.
         explanatory : array_like, shape (J,)
             Explanatory variables at this instant, in the units of the training reference.
 
@@ -1061,21 +1072,20 @@ class DisturbanceDetector:
             )
         k = self._k
         self._k = k + 1
-        if not math.isfinite(e + float(np.add.reduce(x))):  # NaN/Inf anywhere (a finite sum can't hide one)
-            if not (math.isfinite(e) and np.isfinite(x).all()):
-                self._n_nan += 1
-                return DetectorStatus(
-                    k,
-                    self._m,
-                    self.m_d,
-                    False,
-                    self._pending,
-                    self._count < self.min_valid,
-                    True,
-                    self._count,
-                    self._n_nan,
-                    p_correlation_each=self._nan_each,
-                )
+        if not (abs(e) < _MAX_ABS and all(abs(v) < _MAX_ABS for v in x.tolist())):  # NaN, Inf, huge
+            self._n_nan += 1
+            return DetectorStatus(
+                k,
+                self._m,
+                self.m_d,
+                False,
+                self._pending,
+                self._count < self.min_valid,
+                True,
+                self._count,
+                self._n_nan,
+                p_correlation_each=self._nan_each,
+            )
         n_d = self.n_d
         pos = self._pos
         buf = self._buf
@@ -1157,7 +1167,7 @@ class DisturbanceDetector:
         n = len(e)
         n_d = self.n_d
         n_vars = self._n_vars
-        valid = np.isfinite(e) & np.isfinite(x).all(axis=1)
+        valid = _usable(e) & _usable(x).all(axis=1)
         z = np.ascontiguousarray(np.column_stack([e[valid], x[valid]]))
         nv = len(z)
         count_v = np.minimum(np.arange(1, nv + 1), n_d)

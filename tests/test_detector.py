@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -412,13 +413,19 @@ def test_nan_instants_are_skipped_and_counted(reference):
     rng = np.random.default_rng(31)
     bad = rng.random(400) < 0.15
     e_nan, x_nan = errors.copy(), explanatory.copy()
-    kinds = rng.integers(0, 3, 400)
+    kinds = rng.integers(0, 5, 400)
     e_nan[bad & (kinds == 0)] = np.nan
     e_nan[bad & (kinds == 1)] = np.inf
     x_nan[bad & (kinds == 2), 1] = np.nan
+    e_nan[bad & (kinds == 3)] = -1e200  # finite, but its square overflows a sum of squares
+    x_nan[bad & (kinds == 4), :2] = [1e308, -1e308]  # huge, and their sum a harmless 0
     clean = statuses(DisturbanceDetector(reference, m_d=40), errors[~bad], explanatory[~bad])
     det = DisturbanceDetector(reference, m_d=40)
-    noisy = statuses(det, e_nan, x_nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow in the tests' sums
+        noisy = statuses(det, e_nan, x_nan)
+        run = DisturbanceDetector(reference, m_d=40).run(e_nan, x_nan)
+    assert [st.m for st in noisy] == run.m.tolist()  # the batch path takes the same dropouts
     assert noisy[-1].n_nan == bad.sum() and noisy[-1].k == 399
     assert [st.k for st in noisy if st.skipped] == list(np.flatnonzero(bad))
     good = [st for st in noisy if not st.skipped]
