@@ -7,6 +7,7 @@ counter topic from a listener node in this process.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import re
@@ -471,6 +472,57 @@ def test_shutdown_on_exit_node_finishing_ends_the_launch(tmp_path) -> None:
     order = [(e.kind, e.name) for e in sup.events if e.kind in ("exited", "shutdown")]
     assert order == [("exited", "finisher"), ("shutdown", "launch"), ("exited", "runner")]
     assert next(e for e in sup.events if e.kind == "shutdown").detail == "finisher exited"
+
+
+def test_the_recorder_is_stopped_last_and_records_what_a_node_publishes_while_it_stops(tmp_path) -> None:
+    """Issue 11's chaos defect: at the end of a run every node got SIGINT at once, the recorder too,
+    which finished its bag 0.2 s later; a node still finishing its last instant (the detector, one
+    instant behind the source, on a loaded machine) published after that, and its message was not
+    in the bag although a subscriber outliving the launch had it. The talker here publishes its last
+    message 1 s after its SIGINT: the recorder, stopped once the talker has exited, records it."""
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import String
+
+    bags = tmp_path / "bags"
+    path = write(
+        tmp_path,
+        "last.launch.xml",
+        f"""
+        <launch>
+          <node pkg="sagtwin_ros" exec="recorder" name="recorder">
+            <param name="output_dir" value="{bags}"/>
+            <param name="bag_name" value="last.mcap"/>
+            <param name="include_regex" value="counter$"/>
+          </node>
+          <node pkg="sagtwin_ros" exec="launch_fixture_node" name="talker">
+            <param name="period_s" value="0.2"/>
+            <param name="last_message_delay_s" value="1.0"/>
+          </node>
+          <node pkg="sagtwin_ros" exec="launch_fixture_node" name="finisher" on_exit="shutdown">
+            <remap from="counter" to="finisher_ticks"/>
+            <param name="finish_after_s" value="6.0"/>
+          </node>
+        </launch>
+        """,
+    )
+    out = io.StringIO()
+    sup = Supervisor(parse_launch_file(path), env=child_env(), registry=REGISTRY, out=out)
+    assert sup.run() == 0, out.getvalue()
+    text = out.getvalue()
+    with open(bags / "last.mcap", "rb") as f:
+        got = [
+            json.loads(deserialize_message(m.data, String).data)
+            for _, ch, m in make_reader(f).iter_messages()
+            if ch.topic == "/counter"
+        ]
+    assert len(got) >= 5, text  # the recorder had the talker's counter before the end
+    assert got[-1].get("last") is True, (got[-3:], text)
+    assert [g["count"] for g in got] == list(range(got[0]["count"], got[0]["count"] + len(got) - 1)) + [
+        got[-1]["count"]
+    ]
+    assert "stopping 2 node(s), the recorder last" in text, text
+    assert [e.name for e in sup.events if e.kind == "exited"] == ["finisher", "talker", "recorder"], text
 
 
 def test_respawn_backoff_doubles_then_gives_up_and_ends_the_launch(tmp_path) -> None:
@@ -1072,3 +1124,66 @@ def test_sigkill_of_the_launcher_leaves_no_node_running_and_finishes_the_bag(tmp
     assert "did not end cleanly; no node of it is left" in out.text
     assert "unfinished bag" not in out.text
     assert not (bag_dir / ".sagtwin_launch").exists()  # both records gone
+
+
+DYING_RECORDER_LAUNCH = """
+<launch>
+  <arg name="bag_dir" default="bags"/>
+  <arg name="topic" default="/ticks"/>
+  <arg name="finish_after_s" default="12.0"/>
+  <node pkg="sagtwin_ros" exec="recorder" name="recorder" output="screen">
+    <param name="output_dir" value="$(var bag_dir)"/>
+    <param name="mode" value="test"/>
+    <param name="include_regex" value="^$(var topic)$"/>
+    <param name="chunk_interval_s" value="0.5"/>
+  </node>
+  <node pkg="sagtwin_ros" exec="launch_fixture_node" name="ticker" on_exit="shutdown">
+    <remap from="counter" to="$(var topic)"/>
+    <param name="finish_after_s" value="$(var finish_after_s)"/>
+  </node>
+</launch>
+"""
+
+
+def test_a_recorder_killed_at_the_end_of_a_run_leaves_a_finished_bag(tmp_path) -> None:
+    """Issue 11: a recorder SIGKILLed near the end (respawn off) left its ``.active`` bag unfinished
+    until some later launch in the same directory recovered it; the launch now recovers it when it
+    ends and says so."""
+    path = write(tmp_path, "dying.launch.xml", DYING_RECORDER_LAUNCH)
+    bag_dir = tmp_path / "bags"
+    topic = f"/ticks_{os.getpid()}"
+    out = Lines()
+    killed: list[int] = []
+
+    def kill_recorder() -> None:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            pid = re.search(r"recorder \(exec recorder, pid (\d+)\)", out.text)
+            if f"recording {topic} " in out.text and pid:
+                time.sleep(2.0)  # a few complete chunks of ticks in the file
+                os.kill(int(pid.group(1)), signal.SIGKILL)
+                killed.append(int(pid.group(1)))
+                return
+            time.sleep(0.1)
+
+    killer = threading.Thread(target=kill_recorder, daemon=True)
+    killer.start()
+    status = run_launch(
+        path,
+        {"bag_dir": str(bag_dir), "topic": topic},
+        registry=REGISTRY,
+        env=child_env(),
+        out=out,
+        install_signal_handlers=False,
+    )
+    killer.join(timeout=5)
+    assert killed, out.text
+    assert status == 1, out.text  # a node failed (the recorder), reported as such
+    (bag,) = bag_dir.glob("*.mcap")
+    assert (bag_dir / (bag.name + ".active")).exists()  # the input of a recovery is never deleted
+    assert "[launch] this run's recorder left an unfinished bag: recovered " in out.text, out.text
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts.get(topic, 0) > 5, counts

@@ -167,6 +167,39 @@ _TYPES = {
 }
 
 
+def declare_stamp_guard(node: Node, period: str, item: str) -> tuple[float, int]:
+    """Declare the far-future stamp guard's parameters of a node (:class:`~sagtwin_ros.stamps.JumpGuard`)
+    and return ``(stamp_jump_periods, stamp_confirm)``; ``period`` names the unit of the node's input
+    stream (``sample periods``, ``instants``) and ``item`` what it takes (plural)."""
+    from sagtwin_ros.stamps import CONFIRM, JUMP_PERIODS
+
+    jump = declare(
+        node,
+        "stamp_jump_periods",
+        JUMP_PERIODS,
+        f"{item} stamped more than this many {period} after the last one are held until stamp_confirm "
+        "later ones confirm them (a bad stamp far ahead is then dropped)",
+        read_only=True,
+    )
+    confirm = declare(
+        node,
+        "stamp_confirm",
+        CONFIRM,
+        f"{item} that must continue a far forward jump before it is taken (its delay)",
+        read_only=True,
+    )
+    return float(jump), int(confirm)
+
+
+STAMP_COUNT_KEYS = {"held": "stamps_held", "dropped": "stamps_dropped", "confirmed": "jumps_confirmed"}
+"""A :class:`~sagtwin_ros.stamps.JumpGuard`'s counts -> the names a node's status gives them."""
+
+
+def stamp_counts(guard_counts: dict[str, int]) -> dict[str, int]:
+    """A stamp guard's counts under the names of a node's status (:data:`STAMP_COUNT_KEYS`)."""
+    return {name: int(guard_counts[key]) for key, name in STAMP_COUNT_KEYS.items()}
+
+
 def declare(
     node: Node,
     name: str,
@@ -541,7 +574,8 @@ class PeerWatchdog:
 
     ``on_restart(peer, old_pid, new_pid)`` is called when a peer announces another process id than
     before (its ``"<peer>: process"`` status): it was respawned, and what it held in memory (e.g.
-    a retrain job in progress) is gone.
+    a retrain job in progress) is gone. ``on_status(peer, task, values)`` is called for every
+    status of a watched peer (its key/values as a dict), e.g. to read where the peer has got to.
     """
 
     def __init__(
@@ -555,6 +589,7 @@ class PeerWatchdog:
         period_s: float = 1.0,
         task: str = "peers",
         on_restart: Callable[[str, str, str], None] | None = None,
+        on_status: Callable[[str, str, dict[str, str]], None] | None = None,
     ) -> None:
         if not (timeout_s > 0 and math.isfinite(timeout_s)):
             raise ValueError(f"timeout_s must be a positive number of seconds, got {timeout_s}")
@@ -567,6 +602,7 @@ class PeerWatchdog:
         self._last: dict[str, float | None] = {p: None for p in peers if p and p != node.get_name()}
         self._silent: set[str] = set()
         self._on_restart = on_restart
+        self._on_status = on_status
         self.pids: dict[str, str] = {}
         """The process id each peer announced (its ``"<peer>: process"`` status, :func:`announce_start`)."""
         self.transitions: list[tuple[str, bool, float]] = []
@@ -593,6 +629,8 @@ class PeerWatchdog:
                     self.pids[name] = pid
                     if old is not None and self._on_restart is not None:
                         self._on_restart(name, old, pid)
+            if self._on_status is not None:
+                self._on_status(name, task.strip(), {kv.key: kv.value for kv in st.values})
 
     def heard(self, peer: str) -> None:
         """Note that ``peer`` was heard now (a watched peer; others are ignored)."""

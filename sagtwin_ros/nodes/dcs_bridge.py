@@ -13,16 +13,21 @@ own asyncio thread (never in the rclpy executor) and hands over assembled sample
 - ``/diagnostics`` (1 s): ``dcs_bridge: connection`` (OK connected, STALE connected but without a
   value change for ``silence_timeout_s``, WARN reconnecting, ERROR refused; reconnects, server
   restarts, last error), ``dcs_bridge: samples`` (counts, bad/stale values, late values dropped and
-  timeline resets (WARN for 10 s after either grows), latency p50/p99 from the OPC UA source
+  timeline resets (WARN for 10 s after either grows; so do samples whose source timestamp is
+  outside what a ROS stamp holds, 1970..2038, which are dropped), latency p50/p99 from the OPC UA source
   timestamp to the publish, ms), ``dcs_bridge: writes`` (written, rejected, failed, dropped by the
-  rate limit) and one ``dcs_bridge: timeline`` status per timeline reset (a restarted server).
+  rate limit) and one ``dcs_bridge: timeline`` status per timeline reset (a restarted server);
+  one ``dcs_bridge: stamps`` status per source time far ahead held, dropped as a bad stamp, or
+  confirmed as a real jump (:class:`~sagtwin_ros.opcua.client.SampleAssembler`; the values of the
+  other tags go on meanwhile).
 
 Parameters (all read-only, see ``config/dcs_bridge.yaml``): ``endpoint``, ``tag_map``,
 ``security_policy``, ``security_mode``, ``certificate``, ``private_key``, ``pki_dir``,
 ``server_certificate``, ``username``, ``password_file``, ``allow_insecure``, ``write_enabled``,
 ``max_age_s``, ``timeout_s``, ``reconnect_initial_s``, ``reconnect_max_s``,
-``assembly_timeout_s``, ``silence_timeout_s``. The password comes from a file only (a ``password``
-parameter is refused: parameters are readable on the DDS domain); it is never logged nor published.
+``assembly_timeout_s``, ``silence_timeout_s``, ``stamp_jump_periods``, ``stamp_confirm``. The
+password comes from a file only (a ``password`` parameter is refused: parameters are readable on
+the DDS domain); it is never logged nor published.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ from sagtwin_ros.opcua.server import read_password_file
 from sagtwin_ros.opcua.tag_map import load_tag_map, parse_write_field
 
 _LATENCY_WINDOW = 2000
+_MAX_STAMP_S = float(2**31)  # first second a builtin_interfaces/Time (int32 s) cannot hold, epoch s
 _WARN_HOLD_S = 10.0  # a drop counter that grew keeps its status WARN this long, s
 
 
@@ -90,6 +96,7 @@ class DcsBridgeNode(Node):
             "connected without a value change this long (wall s) -> STALE; 0 = 6 sample periods",
         )
 
+        jump, confirm = c.declare_stamp_guard(self, "sample periods", "values (source time)")
         if not password_file:
             raise SagtwinError("password_file: required (a file whose first line is the OPC UA password)")
         password = read_password_file(password_file)
@@ -111,6 +118,8 @@ class DcsBridgeNode(Node):
             backoff_max_s=float(backoff1),
             assembly_timeout_s=float(assembly),
             silence_timeout_s=float(silence),
+            stamp_jump_periods=float(jump),
+            stamp_confirm=int(confirm),
         )
         history = c.declare(
             self,
@@ -128,9 +137,12 @@ class DcsBridgeNode(Node):
         self.latency_ms: deque[float] = deque(maxlen=_LATENCY_WINDOW)
         self.quality_counts = {name: 0 for name in QUALITY_NAMES.values()}
         self.published = 0
+        self.bad_stamps = 0  #: samples not published: source timestamp outside 1970..2038
+        self.last_bad_stamp = ""
         self.writes_skipped_disabled = 0
         self._closed = False
         self._events_reported = 0
+        self._stamp_events_reported = 0
         # counters whose growth makes a status WARN for _WARN_HOLD_S: name -> (last value, when it grew)
         self._grew: dict[str, tuple[int, float]] = {}
         self.client = DcsClient(cfg, self.tag_map, self._on_sample, log=self._log)
@@ -155,6 +167,13 @@ class DcsBridgeNode(Node):
     # ------------------------------------------------------------------ DCS -> ROS (client thread)
     def _on_sample(self, s: Sample) -> None:
         if self._closed:
+            return
+        if not 0.0 <= s.stamp_s < _MAX_STAMP_S:
+            # a ROS stamp holds 1970..2038 only (int32 s): a DCS clock or a glitched source timestamp
+            # far off; not published (it would also hold back every later sample downstream)
+            with self._lock:
+                self.bad_stamps += 1
+                self.last_bad_stamp = f"{s.stamp_s:.0f} s"
             return
         msg = ProcessSample()
         c.ns_to_stamp(c.seconds_to_ns(s.stamp_s), msg.header.stamp)
@@ -255,6 +274,12 @@ class DcsBridgeNode(Node):
         for reason in cl.events[len(cl.events) - new :] if new > 0 else []:
             self.diag.report("timeline", c.WARN, reason, {"timeline_resets": total})
         self._events_reported = total
+        # source times far ahead: held, dropped as bad stamps or confirmed (one event status each)
+        total = asm.stamp_events_total
+        new = min(total - self._stamp_events_reported, len(asm.stamp_events))
+        for text in asm.stamp_events[len(asm.stamp_events) - new :] if new > 0 else []:
+            self.diag.report("stamps", c.WARN, text, {"values_held": asm.guard.n_held, **asm.guard.counts})
+        self._stamp_events_reported = total
         silent = cl.silent_for()
         limit = cl.silence_limit_s
         if cl.state == "connected" and silent is not None and silent > limit:
@@ -286,16 +311,25 @@ class DcsBridgeNode(Node):
         with self._lock:
             qc = dict(self.quality_counts)
             published = self.published
+            bad_stamps, last_bad_stamp = self.bad_stamps, self.last_bad_stamp
         bad = qc["bad"] + qc["stale"]
         late = self._grown("late_values", asm.late_values)
         resets = self._grown("timeline_resets", asm.timeline_resets)
+        stamps = self._grown("bad_stamps", bad_stamps)
+        ahead = self._grown("far_ahead_dropped", asm.guard.counts["dropped"])
         if level == c.STALE:
             s_level = c.STALE
         else:
-            s_level = c.OK if published and bad == 0 and not late and not resets else c.WARN
+            s_level = c.OK if published and bad == 0 and not (late or resets or stamps or ahead) else c.WARN
         message = f"{published} samples published, {qc['bad']} bad, {qc['stale']} stale"
+        if bad_stamps:
+            message += (
+                f", {bad_stamps} dropped with a source timestamp outside 1970..2038 (last {last_bad_stamp})"
+            )
         if asm.late_values:
             message += f", {asm.late_values} late values dropped"
+        if asm.guard.counts["dropped"]:
+            message += f", {asm.guard.counts['dropped']} values dropped with a source time far ahead"
         if asm.timeline_resets:
             message += f", {asm.timeline_resets} timeline reset(s)"
         self.diag.set(
@@ -308,6 +342,10 @@ class DcsBridgeNode(Node):
                 "bad_values": st.bad_values,
                 "stale_values": st.stale_values,
                 "late_values_dropped": asm.late_values,
+                "bad_stamps_dropped": bad_stamps,
+                "far_ahead_values_held": asm.guard.n_held,
+                "far_ahead_values_dropped": asm.guard.counts["dropped"],
+                "source_time_jumps_confirmed": asm.guard.counts["confirmed"],
                 "timeline_resets": asm.timeline_resets,
                 "last_timeline_reset": st.last_timeline_reset,
                 "latency_p50_ms": f"{p50:.1f}",

@@ -27,7 +27,8 @@ Hold: the parameter ``hold`` (bool, settable at run time: ``ros2 param set /sag/
 true``) pauses the source, as a pause of ``ros2 bag play``: no sample is published while it is
 true, and at a ``rate`` the pacing resumes where it stopped (the held time is not made up in a
 burst). The chaos run holds the source while a killed node comes back, so that what it measures
-does not depend on the machine's load.
+does not depend on the machine's load. A held source is paused, not stalled: the launcher's stall
+watchdog does not count the held time.
 
 Respawn: the node tells the launcher the stamp of every sample it publishes (its checkpoint); a
 process respawned after a crash loads the same stream and resumes with the next sample, so that
@@ -49,6 +50,7 @@ from sagtwin_msgs.msg import Limits, PredictionError, ProcessSample
 from sagtwin_ros.measurements import InFlight, load_stream
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import limits_msg, sample_msg, stamp_s
+from sagtwin_ros.twin.model_dir import model_dir_instant_s
 
 
 class ProcessNode(Node):
@@ -127,8 +129,17 @@ class ProcessNode(Node):
                 "samples kept for a late joiner (a respawned node rebuilds its history from them)",
                 read_only=True,
             ),
+            "model_dir": c.declare(
+                self,
+                "model_dir",
+                "",
+                "the twin's model: its instant period (training dt_s) is what the flow control counts "
+                "and the last instant awaited; empty = 30-s instants",
+                read_only=True,
+            ),
         }
         self.params = p
+        self.instant_s = model_dir_instant_s(str(p["model_dir"]))
         if p["source"] == "bag":
             start, end = float(p["start_s"]), float(p["end_s"])
             self.stream = load_stream(
@@ -165,7 +176,8 @@ class ProcessNode(Node):
         self.diag = c.Diagnostics(self)
         self.i = 0
         self.acked_t = -math.inf
-        self.in_flight = InFlight(int(p["max_in_flight"]))
+        self.acks_ignored = 0  #: acknowledgements not newer than the last, or after the samples published
+        self.in_flight = InFlight(int(p["max_in_flight"]), self.instant_s)
         self._acks: deque[tuple[float, float]] = deque()  # (wall, acked stamp) over the last minute
         self.flow_control = True
         self._unacked_from: tuple[float, float] | None = None  # (wall, stamp) where flow control stopped
@@ -203,14 +215,30 @@ class ProcessNode(Node):
     # ---- acknowledgements (flow control at rate 0) ------------------------------------------
     def _on_ack(self, msg: PredictionError) -> None:
         t = stamp_s(msg)
-        if t > self.acked_t:
-            self.acked_t = t
-            self.in_flight.acknowledged(t)
-            now = time.monotonic()
-            self._acks.append((now, t))
-            while self._acks and now - self._acks[0][0] > 60.0:
-                self._acks.popleft()
         self.peers.heard("narx_plant")
+        s = self.stream
+        j = min(self.i, len(s) - 1)  # the next sample to publish (a respawn's may be out already)
+        newest = float(s.t_s[j]) + self._pass * self._shift_s
+        if t > newest + 1e-6:
+            # no instant after the samples published can be acknowledged: a bogus stamp would open
+            # the flow control for good
+            self.acks_ignored += 1
+            self.diag.report(
+                "flow_control",
+                c.WARN,
+                f"acknowledgement stamped {t:.1f} s is after the samples published (up to {newest:.1f} s): "
+                "ignored",
+            )
+            return
+        if t <= self.acked_t:
+            self.acks_ignored += 1  # older than (or equal to) the newest: nothing new acknowledged
+            return
+        self.acked_t = t
+        self.in_flight.acknowledged(t)
+        now = time.monotonic()
+        self._acks.append((now, t))
+        while self._acks and now - self._acks[0][0] > 60.0:
+            self._acks.popleft()
 
     def _check_peer(self) -> None:
         """Rate 0: stop waiting for a silent narx_plant's acknowledgements; wait again once heard."""
@@ -282,7 +310,7 @@ class ProcessNode(Node):
             self.i = 0
             self.get_logger().info(f"loop: pass {self._pass + 1} (times shifted by {self._shift_s:.0f} s)")
         if self.i >= n:
-            last_t = math.floor((float(s.t_s[-1]) + self._pass * self._shift_s) / 30.0) * 30.0
+            last_t = self.in_flight.key(float(s.t_s[-1]) + self._pass * self._shift_s)
             if self._done_at is None:
                 self._done_at = now
             if self.acked_t >= last_t - 1e-6 or now - self._done_at > self.params["drain_timeout_s"]:
@@ -344,12 +372,18 @@ class ProcessNode(Node):
                 "samples": n,
                 "source": self.stream.description,
                 "acknowledged_s": f"{self.acked_t:.3f}" if math.isfinite(self.acked_t) else "",
+                "acks_ignored": self.acks_ignored,
                 "flow_control": "on" if self.flow_control else "off (narx_plant silent)",
             },
         )
         self.diag.publish()
-        c.report_progress(
-            self, self.i, n, bool(self._started_wall), self.stream.period_s, self.params["rate"]
+        c.report_progress(  # held: paused on purpose, not a stall
+            self,
+            self.i,
+            n,
+            bool(self._started_wall) and self._held_since is None,
+            self.stream.period_s,
+            self.params["rate"],
         )
 
 
