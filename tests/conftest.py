@@ -11,16 +11,17 @@ before any test imports rclpy:
 
 ROS domain per test module
 --------------------------
-Each test module runs in its own ``ROS_DOMAIN_ID``, derived deterministically from the module
-name: ``100 + crc32(module_name) % 101``, i.e. a value in 100..200 (or in the range given by
-``SAGTWIN_TEST_DOMAINS=LO-HI``) that is the same on every run and every machine (``hash()`` is
-salted per process, CRC-32 is not). The autouse, module-scoped
+Each test module runs in its own ``ROS_DOMAIN_ID``: ``100 + i`` for the module that is the
+``i``-th of the sorted ``tests/test_*.py`` files, i.e. a value in 100..200 (or in the range given
+by ``SAGTWIN_TEST_DOMAINS=LO-HI``, wrapping around when the range is shorter than the module list)
+that is the same on every run, in every pytest worker and on every machine; a module outside the
+list gets ``crc32(name)`` modulo the range. The autouse, module-scoped
 fixture :func:`ros_domain_id` writes it to ``os.environ`` before the module's first test runs;
 rclpy reads ``ROS_DOMAIN_ID`` when a :class:`rclpy.context.Context` is initialised, so contexts
 created in the module's tests or in module/function-scoped fixtures land in that domain. (A
-session-scoped fixture that initialises rclpy would run before it: don't write one.) Two modules
-may share a domain by chance; that is harmless since modules run one after the other, and tests
-also use topic names that include the process id.
+session-scoped fixture that initialises rclpy would run before it: don't write one.) With the
+default range no two modules share a domain, so modules may run at the same time (``pytest -n 2
+--dist loadfile``: one module per worker at a time).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from __future__ import annotations
 import os
 import sys
 import zlib
+from pathlib import Path
 
 import pytest
 
@@ -48,10 +50,16 @@ if os.environ.get("SAGTWIN_TEST_DOMAINS"):
         raise SystemExit("SAGTWIN_TEST_DOMAINS: need 0 <= LO <= HI <= 232 (Fast DDS port range)")
 
 
+#: the test modules, sorted: a module's place in this list is its domain's offset
+TEST_MODULES = tuple(sorted(p.stem for p in Path(__file__).resolve().parent.glob("test_*.py")))
+
+
 def domain_id_for(module_name: str) -> int:
     """Deterministic ROS domain id in ``DOMAIN_ID_MIN..DOMAIN_ID_MAX`` for a test module name."""
     span = DOMAIN_ID_MAX - DOMAIN_ID_MIN + 1
-    return DOMAIN_ID_MIN + zlib.crc32(module_name.encode("utf-8")) % span
+    stem = module_name.rsplit(".", 1)[-1]
+    offset = TEST_MODULES.index(stem) if stem in TEST_MODULES else zlib.crc32(stem.encode("utf-8"))
+    return DOMAIN_ID_MIN + offset % span
 
 
 @pytest.fixture(scope="module", autouse=True)
