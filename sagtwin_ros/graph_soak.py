@@ -18,8 +18,9 @@ Each run is measured the same way (:func:`measure_run`):
   instants (robust to the steps of a retrain or of the allocator), the RSS at the start and end
   and the fitted growth over the run. A node fails when its slope exceeds ``max_rss_slope_mb_day``.
 - **latency** per instant: from the recorder's receive time of the instant's prediction error to
-  the publish (source) time of the sample that closed the instant's window (the first sample of a
-  later window: narx_plant closes a window when such a sample arrives), ms. At full speed this is
+  the publish (source) time of the sample that closed the instant's window (its last sample when
+  the source's period allows no other, else the first sample of a later window: see
+  :func:`instant_latency`), ms. At full speed this is
   the pipeline's latency with the process node's flow control (at most ``max_in_flight`` instants
   ahead of the acknowledged one), not the latency of a real-time run; what must hold is that it
   stays flat. p50/p99 per simulated day (per hour for runs shorter than two days), their Theil-Sen
@@ -241,10 +242,20 @@ def read_times(parts: Sequence[Path]) -> dict[str, Any]:
 
 def instant_latency(times: dict[str, Any], instant_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Per instant with a prediction error and a closing sample: (instant stamp s, latency ms)
-    from the publish time of the first sample of a later window to the error's receive time."""
+    from the publish time of the sample that closed the instant's window to the error's receive
+    time. As :class:`~sagtwin_ros.tracking.InstantBuilder` closes it: its last sample when that is
+    the last one the source's period allows (stamp + period >= the window's end), else the first
+    sample of a later window."""
     st, pub = times["sample_t"], times["sample_pub_ns"]
     t, log = times["pe_t"], times["pe_log_ns"]
-    idx = np.searchsorted(st, t + instant_s - 1e-6, side="left")
+    end = t + instant_s - 1e-6
+    nxt = np.searchsorted(st, end, side="left")  # the first sample of a later window
+    last = nxt - 1  # the window's last sample, if it has one
+    period = float(np.median(np.diff(st))) if len(st) > 1 else instant_s
+    has_last = last >= 0
+    own = np.where(has_last, st[np.maximum(last, 0)], -np.inf)
+    early = has_last & (own >= t - 1e-6) & (own + period >= end)
+    idx = np.where(early, last, nxt)
     ok = idx < len(st)
     return t[ok], (log[ok] - pub[idx[ok]]) / 1e6
 

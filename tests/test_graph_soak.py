@@ -122,8 +122,8 @@ def test_rss_and_latency_analysis_on_known_series():
     times = {
         "pe_t": instants,
         "pe_log_ns": log_ns,
-        "sample_t": instants + 30.0,
-        "sample_pub_ns": log_ns - 5e6,  # each closed 5 ms before its error was recorded
+        "sample_t": instants,  # a 30-s source: each instant's own sample closes it
+        "sample_pub_ns": log_ns - 5e6,  # published 5 ms before its error was recorded
     }
     walls = np.linspace(log_ns[0], log_ns[-1], 300)
     day = (walls - log_ns[0]) / 1e9 * 100 * 30.0 / gs.DAY_S
@@ -259,3 +259,22 @@ def test_a_stopped_run_is_accounted_up_to_what_every_node_answered():
         np.arange(n) * 5.0, np.zeros((n, 10)), np.ones(n, bool), np.ones(n, bool), np.nan, 5.0, "x"
     )
     assert len(gs._cut_stream(s, cut + dt)) == 42  # 0 .. 205 s
+
+
+def test_latency_counts_from_the_sample_that_closed_the_instant():
+    """The instant builder closes a window on its last sample (stamp + period reaches the end), so
+    an error may come before the next window's first sample is published: measured from that one,
+    the clean-clone run saw a negative latency. A window missing its last sample closes on the
+    next window's first."""
+    st = np.arange(0.0, 95.0, 5.0)  # 5-s samples, 30-s instants at 0, 30, 60
+    st = st[st != 55.0]  # the second window lacks its last sample
+    pub = 1e9 * (1000.0 + st / 10.0)  # published at 10 x real time, ns
+    pe_t = np.array([0.0, 30.0, 60.0])
+    # each error 0.2 s after the sample that closes its window: 25 s, 60 s (the next window's
+    # first, 55 s missing), 85 s; the first error comes before the 30-s sample is published
+    closing = np.array([25.0, 60.0, 85.0])
+    pe_log = 1e9 * (1000.0 + closing / 10.0 + 0.2)
+    times = {"sample_t": st, "sample_pub_ns": pub, "pe_t": pe_t, "pe_log_ns": pe_log}
+    t, lat = gs.instant_latency(times, 30.0)
+    assert t.tolist() == [0.0, 30.0, 60.0]
+    assert lat == pytest.approx([200.0, 200.0, 200.0])
