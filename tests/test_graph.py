@@ -321,7 +321,7 @@ def test_a_held_source_is_paused_not_stalled(model, tmp_path):
     bag_dir = tmp_path / "bags"
     cmd = [
         sys.executable, "-m", "sagtwin_ros", "launch", "--model", str(model_dir), "--dataset", str(dataset),
-        "--bag-dir", str(bag_dir), "--hours", "2", "--rate", "400", "stall_timeout:=4.0",
+        "--bag-dir", str(bag_dir), "--hours", "2", "--rate", "400", "stall_timeout:=5.0",
     ]  # fmt: skip
     log = tmp_path / "launch.log"
     obs = Observer("sag")
@@ -332,7 +332,7 @@ def test_a_held_source_is_paused_not_stalled(model, tmp_path):
         _wait_for(log, "graph is up: publishing", 120)
         assert obs.hold(True)
         _wait_for(log, "held at sample", 30)
-        time.sleep(10.0)  # 2.5 stall timeouts
+        time.sleep(12.0)  # 2.4 stall timeouts
         assert launcher.poll() is None, log.read_text()[-3000:]
         assert obs.hold(False)
         code = launcher.wait(timeout=120)
@@ -345,6 +345,6 @@ def test_a_held_source_is_paused_not_stalled(model, tmp_path):
     assert code == 0, text[-3000:]
     assert "no progress" not in text
     released = re.search(r"released after (\d+\.\d) s", text)
-    assert released and float(released.group(1)) >= 10.0, text[-3000:]
+    assert released and float(released.group(1)) >= 12.0, text[-3000:]
     (bag,) = bag_dir.glob("*.mcap")
     assert read_bag(bag)["counts"]["/sag/process/sample"] == 240
