@@ -135,10 +135,13 @@ run: venv interfaces
 	$(VENV)/bin/sagtwin run $(RUN_ARGS)
 
 # pytest exit status 5 means "no tests collected": a broken test tree, so it fails too.
+# The modules run on TEST_JOBS workers (pytest-xdist), one module per worker at a time: each module
+# has its own ROS domain (tests/conftest.py), so two graphs never meet. TEST_JOBS=0: one process.
+TEST_JOBS ?= 2
 test: venv interfaces
 	$(RUFF) check .
 	$(RUFF) format --check .
-	@rc=0; $(PY) -m pytest -q tests || rc=$$?; \
+	@rc=0; $(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile tests || rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make: error: pytest collected no tests" >&2; exit 1; fi; \
 	exit $$rc
 
