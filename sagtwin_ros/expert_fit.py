@@ -2,7 +2,7 @@
 
 The twin's expert model is a replica of the plant's expert system (paper section 2.1.1), run by the
 one engine :class:`~sagtwin_ros.expert.ExpertSystem`. For a plant whose rule base is known, the user
-writes its YAML (``docs_drafts/expert.md``). Otherwise this module adapts a template
+writes its YAML (``docs/expert-rules.md``). Otherwise this module adapts a template
 (``config/expert.yaml``) to the plant from its prepared data (:func:`rule_base_for_mill` runs the
 whole path):
 

@@ -26,7 +26,7 @@ CHAOS_HOURS = 6.0  # 720 instants: the hardness step at 25 % asks for a retrain 
 CHAOS_RATE = 180.0
 CHAOS_SEED = 1  # kills: process, expert, narx_plant (waits for the retrain request), regulatory, ...
 #: a killed node that makes up what it missed from its peers' history loses none; the bound allows
-#: for the instants of a restart under load (the figures of a run are in docs_drafts/reliability.md)
+#: for the instants of a restart under load (the figures of a run are in docs/reliability.md)
 MAX_LOST_PER_KILL = 3
 PINNED_M_D = {"bearing_pressure_kpa": 45, "motor_power_kw": 90}  # as tests/test_graph.py: a retrain
 
