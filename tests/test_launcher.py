@@ -767,7 +767,9 @@ def test_crashed_node_respawns_and_sigint_to_launcher_group_stops_all(tmp_path, 
             return {m["pid"] for m in listener.on("/crasher_counter")}
 
         assert listener.wait_for(lambda: len(crasher_pids()) >= 2, 40), "the crashed node did not come back"
-        assert listener.on("/counter"), "the steady node never published"
+        # the steady node started with the first crasher, but its discovery by this listener may
+        # come later on a loaded machine (one announcement lost: the next comes 3 s later)
+        assert listener.wait_for(lambda: listener.on("/counter"), 20), "the steady node never published"
         heard_from = crasher_pids()
     finally:
         # Ctrl-C, as a terminal sends it to the foreground group: also the clean-up on a failure,
