@@ -39,10 +39,8 @@ QUIET = ("trip", "manual", "starvation", "valve_fault", "comm_outage", "stuck_se
 
 def build_dataset(work: Path, train_days: float, test_days: float, seed: int) -> Path:
     """Simulate, stop the mill for an hour after ``train_days``, prepare; returns the data set dir."""
-    from sagtwin_ros.config import load_config
-    from sagtwin_ros.expert import ExpertSystem
     from sagtwin_ros.historian import write_csv
-    from sagtwin_ros.plant.simulate import simulate
+    from sagtwin_ros.plant import load_plant
     from sagtwin_ros.prepare import run_prepare
 
     ds = work / "dataset"
@@ -51,11 +49,11 @@ def build_dataset(work: Path, train_days: float, test_days: float, seed: int) ->
     if (ds / "train.csv").is_file() and key_file.is_file() and json.loads(key_file.read_text()) == key:
         return ds
     work.mkdir(parents=True, exist_ok=True)
-    cfg = load_config("plant.yaml")
+    plant = load_plant()  # the reference mill (config/plants/reference)
     for ev in QUIET:
-        cfg["events"][ev]["per_day"] = 0.0
+        plant.cfg["events"][ev]["per_day"] = 0.0
     t0 = time.perf_counter()
-    res = simulate(cfg, ExpertSystem.from_yaml(), days=train_days + test_days + 1.0 / 24.0, seed=seed)
+    res = plant.simulate(days=train_days + test_days + 1.0 / 24.0, seed=seed)
     cols = dict(res.columns)
     rel = res.epoch_s - res.epoch_s[0]
     stop = (rel >= train_days * 86400.0) & (rel < train_days * 86400.0 + 3600.0)
