@@ -44,6 +44,20 @@ stop_min_s: 600.0           # s, shorter runs of stopped / low-feed rows are not
 stop_margin_before_s: 1800.0  # s, rows this long before a stop begins are dropped (0 = none)
 stop_margin_after_s: 3600.0   # s, rows this long after a stop ends are dropped (0 = none)
 
+# ---- feed deficits (a feeder that cannot follow its setpoint) ------------------------------------
+# With a feed_sp_tph column: a run of rows with feed_tph < (1 - feed_deficit_fraction) x feed_sp_tph
+# lasting at least feed_deficit_min_s is a feed deficit (ore starvation, a blocked chute, a feeder at
+# its limit: the expert asks for ore the plant cannot deliver). The mill then runs on less ore than
+# its operating point, grinds its charge down and refills afterwards: not nominal operation. The
+# deficit's rows and those up to feed_deficit_margin_after_s after it fail as feed_starved (a model
+# trained there, or a detector fed those errors, would learn or flag the event, not the mill). A
+# feed loop in control follows its setpoint within a few % except for seconds after a step (on the
+# simulated mills no run of a 10 % deficit outside starvation lasts 150 s). summary.json:
+# feed_deficits. Skipped (skipped_criteria: feed_follows_setpoint) without feed_sp_tph.
+feed_deficit_fraction: 0.1  # fraction of feed_sp_tph; null = do not check
+feed_deficit_min_s: 300.0   # s, shorter deficits are a loop catching up with a setpoint step
+feed_deficit_margin_after_s: 1800.0  # s, rows this long after a deficit are dropped (refilling)
+
 # ---- constant columns ----------------------------------------------------------------------------
 # A CV/MV whose running values are almost always one value (the speed of a fixed-speed mill) is
 # "constant": listed under constant_columns in summary.json, never checked for stuck runs, written

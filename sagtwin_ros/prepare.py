@@ -21,6 +21,10 @@ mill of any scale (no threshold assumes the reference mill's numbers):
    ``stop_margin_after_s`` after it ends fail as ``stop_transient`` (the ramp into a shutdown, the
    restart). Rows whose running state and feed are both unknown (blank) continue the state before
    them.
+   **Feed deficits.** With a ``feed_sp_tph`` column, a run of rows with ``feed_tph < (1 -
+   feed_deficit_fraction) x feed_sp_tph`` lasting at least ``feed_deficit_min_s`` (the feeder
+   cannot deliver: ore starvation) is a feed deficit (``feed_deficits``); its rows and those up to
+   ``feed_deficit_margin_after_s`` after it fail as ``feed_starved`` (:func:`starved_mask`).
 5. **Constant columns.** A CV/MV with at least ``constant_min_fraction`` of its finite running
    samples within ``constant_tolerance_fraction x |median|`` of its running median (the speed of a
    fixed-speed mill) is constant (``constant_columns``): not checked for stuck runs, written
@@ -109,6 +113,7 @@ DROP_REASONS: tuple[str, ...] = (
     "solids_below_min",
     "expert_offline",
     "stop_transient",
+    "feed_starved",
     "out_of_range",
     "nan",
     "stuck",
@@ -135,6 +140,9 @@ _CONFIG_KEYS = (
     "stop_min_s",
     "stop_margin_before_s",
     "stop_margin_after_s",
+    "feed_deficit_fraction",
+    "feed_deficit_min_s",
+    "feed_deficit_margin_after_s",
     "constant_min_fraction",
     "constant_tolerance_fraction",
     "instant_s",
@@ -169,7 +177,9 @@ def load_prepare_config(path: str | os.PathLike[str] | None = None) -> dict[str,
     minimums). Returns a plain dict (JSON-serialisable) with every key, units as in the file:
     ``running_power_fraction`` (0, 1]; ``feed_min_fraction``, ``solids_min_fraction`` [0, 1];
     ``feed_min_tph`` t/h or None; ``solids_min_pct`` % or None; ``stop_min_s``,
-    ``stop_margin_before_s``, ``stop_margin_after_s`` s (>= 0); ``constant_min_fraction`` (0, 1];
+    ``stop_margin_before_s``, ``stop_margin_after_s`` s (>= 0); ``feed_deficit_fraction`` [0, 1] or
+    None (off); ``feed_deficit_min_s``, ``feed_deficit_margin_after_s`` s (>= 0);
+    ``constant_min_fraction`` (0, 1];
     ``constant_tolerance_fraction`` [0, 1); ``instant_s`` s; ``min_samples_fraction`` (0, 1];
     ``max_bridged_gap_s`` s; ``stuck_min_s`` s; ``stuck_min_samples`` (>= 2); ``stuck_columns``
     (list); ``hampel`` {enabled, window (odd, instants), n_sigmas}; ``plausible_ranges`` {column or
@@ -219,6 +229,9 @@ def load_prepare_config(path: str | os.PathLike[str] | None = None) -> dict[str,
     cfg["stop_min_s"] = bounded("stop_min_s", 0.0)
     cfg["stop_margin_before_s"] = bounded("stop_margin_before_s", 0.0)
     cfg["stop_margin_after_s"] = bounded("stop_margin_after_s", 0.0)
+    cfg["feed_deficit_fraction"] = optional("feed_deficit_fraction", 0.0, 1.0)
+    cfg["feed_deficit_min_s"] = bounded("feed_deficit_min_s", 0.0)
+    cfg["feed_deficit_margin_after_s"] = bounded("feed_deficit_margin_after_s", 0.0)
     cfg["constant_min_fraction"] = bounded("constant_min_fraction", 0.0, 1.0, low_open=True)
     cfg["constant_tolerance_fraction"] = bounded("constant_tolerance_fraction", 0.0, 0.999999)
     cfg["instant_s"] = bounded("instant_s", 0.0, 86400.0, low_open=True)
@@ -618,6 +631,51 @@ def transient_mask(
     return np.cumsum(marks[:n]) > 0
 
 
+def starved_mask(
+    epoch_s: np.ndarray,
+    cols: Mapping[str, np.ndarray],
+    cfg: Mapping[str, Any],
+    period_s: float,
+    stop_row: np.ndarray,
+) -> tuple[np.ndarray, dict[str, Any] | None]:
+    """Rows of a mill its feeder cannot feed: ``(mask, summary)``; summary None when not checked.
+
+    A row is short of feed when ``feed_tph < (1 - feed_deficit_fraction) x feed_sp_tph`` (the
+    feed loop cannot deliver its setpoint: ore starvation, a blocked chute, a feeder at its
+    limit). A run of such rows lasting at least ``feed_deficit_min_s`` (bridged as stops are) is a
+    feed deficit; its rows and those up to ``feed_deficit_margin_after_s`` after it (the mill
+    refilling to its operating load) fail as ``feed_starved``. ``stop_row`` rows (stopped, feed
+    below its minimum) are stops, not deficits: their margins are the stops'. A mill running on little ore is
+    not at its nominal operating point: a model trained or tested there, or a detector fed its
+    errors, would learn or flag the event instead of the mill. Not checked (summary None) without a
+    ``feed_sp_tph`` column or with ``feed_deficit_fraction: null``.
+    """
+    n = len(epoch_s)
+    fraction = cfg["feed_deficit_fraction"]
+    if fraction is None or "feed_sp_tph" not in cols:
+        return np.zeros(n, dtype=bool), None
+    feed, sp = cols["feed_tph"], cols["feed_sp_tph"]
+    known = np.isfinite(feed) & np.isfinite(sp)
+    with np.errstate(invalid="ignore"):
+        short = known & ~stop_row & (feed < (1.0 - float(fraction)) * sp)
+    starts, ends = find_stops(epoch_s, short, known, cfg["feed_deficit_min_s"], period_s)
+    mask = transient_mask(epoch_s, starts, ends, 0.0, cfg["feed_deficit_margin_after_s"])
+    summary = {
+        "count": int(len(starts)),
+        "hours": round(float(np.sum(ends - starts)) / 3600.0, 3),
+        "rule": (
+            f"runs of feed_tph < (1 - feed_deficit_fraction {float(fraction):g}) x feed_sp_tph lasting >= "
+            f"{cfg['feed_deficit_min_s']:g} s; they and {cfg['feed_deficit_margin_after_s']:g} s after each "
+            "are feed_starved"
+        ),
+        "list": [
+            {"start": _iso(a), "end": _iso(b), "minutes": round((b - a) / 60.0, 1)}
+            for a, b in zip(starts[:MAX_LISTED_STOPS], ends[:MAX_LISTED_STOPS], strict=True)
+        ],
+    }
+    return mask, summary
+
+
 def constant_columns(
     columns: Mapping[str, np.ndarray],
     running: np.ndarray,
@@ -708,6 +766,9 @@ def prepare_data(
     fail["stop_transient"] = transient_mask(
         t, starts, ends, cfg["stop_margin_before_s"], cfg["stop_margin_after_s"]
     )
+    fail["feed_starved"], feed_deficits = starved_mask(t, cols, cfg, period, stop_row)
+    if feed_deficits is None:
+        skipped.append("feed_follows_setpoint")
     row_fail = np.zeros(n, dtype=bool)
     for mask in fail.values():
         row_fail |= mask
@@ -800,6 +861,7 @@ def prepare_data(
         "operating_point": operating_point,
         "thresholds": thresholds,
         "stops": stops,
+        "feed_deficits": feed_deficits,
         "constant_columns": constant,
         "dropped_rows": dropped,
         "out_of_range_values": out_of_range,
@@ -980,6 +1042,15 @@ def _diagnosis(summary: Mapping[str, Any], cfg: Mapping[str, Any]) -> str:
             f"{cfg['stop_margin_before_s']:g} s and stop_margin_after_s {cfg['stop_margin_after_s']:g} s; "
             "shorten the margins or raise stop_min_s in prepare.yaml"
         )
+    elif reason == "feed_starved":
+        d = summary["feed_deficits"] or {}
+        tail = (
+            f"{d.get('count', 0):,} feed deficits (feed_tph below (1 - feed_deficit_fraction "
+            f"{cfg['feed_deficit_fraction']}) x feed_sp_tph for >= feed_deficit_min_s "
+            f"{cfg['feed_deficit_min_s']:g} s) with feed_deficit_margin_after_s "
+            f"{cfg['feed_deficit_margin_after_s']:g} s; check the tag map of feed_sp_tph (same unit as "
+            "feed_tph), raise feed_deficit_fraction, or set it to null in prepare.yaml"
+        )
     elif reason == "out_of_range":
         col = per_column(summary["out_of_range_values"])
         rng = (cfg.get("valid_ranges") or {}).get(col)
@@ -1075,6 +1146,14 @@ def summary_text(summary: Mapping[str, Any]) -> str:
         f"stops: {summary['stops']['count']:,} ({summary['stops']['hours']:,.1f} h), "
         f"rows within {summary['config']['stop_margin_before_s']:g} s before / "
         f"{summary['config']['stop_margin_after_s']:g} s after dropped as stop_transient",
+        (
+            f"feed deficits: {summary['feed_deficits']['count']:,} "
+            f"({summary['feed_deficits']['hours']:,.1f} h), "
+            f"rows from each to {summary['config']['feed_deficit_margin_after_s']:g} s after dropped as "
+            "feed_starved"
+            if summary.get("feed_deficits")
+            else "feed deficits: not checked (no feed_sp_tph column or feed_deficit_fraction null)"
+        ),
         "dropped rows: " + ", ".join(f"{k} {v:,}" for k, v in summary["dropped_rows"].items()),
     ]
     if summary["skipped_criteria"]:

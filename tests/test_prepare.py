@@ -159,7 +159,7 @@ def test_segments_gaps_bridging_and_medians(tmp_path: Path) -> None:
     assert summary["segment_count"] == 3
     assert summary["segment_lengths"] == [170, 160, 120]
     assert summary["bridged_instants"] == 2
-    assert summary["dropped_rows"] == dict(zip(DROP_REASONS, [0, 0, 0, 60, 0, 0, 1, 0], strict=True))
+    assert summary["dropped_rows"] == dict(zip(DROP_REASONS, [0, 0, 0, 60, 0, 0, 0, 1, 0], strict=True))
     assert summary["windows"] == {
         "spanned": 480,
         "valid": 448,
@@ -237,6 +237,7 @@ def test_drop_counts_and_stuck(tmp_path: Path) -> None:
         "solids_below_min": 7,
         "expert_offline": 11,
         "stop_transient": 0,
+        "feed_starved": 0,
         "out_of_range": 0,
         "nan": 2,
         "stuck": 54,
@@ -307,7 +308,8 @@ def test_missing_optional_columns(tmp_path: Path) -> None:
     cols = {c: cols[c] for c in (*CV_COLUMNS, *MV_COLUMNS)}
     t, cols = _drop(t, cols, 600, 720)  # 10-min gap -> 2 segments
     summary = _run(tmp_path, t, cols)
-    assert summary["skipped_criteria"] == ["expert_online"]  # running follows the motor power
+    # running follows the motor power; no setpoint column, so feed deficits are not checked
+    assert summary["skipped_criteria"] == ["expert_online", "feed_follows_setpoint"]
     assert summary["running_rule"]["source"] == "motor_power_kw"
     assert summary["running_rule"]["running_rows"] == 1320
     assert "skipped criteria (column absent): expert_online" in summary["text"]
@@ -414,3 +416,26 @@ def test_nothing_left(tmp_path: Path) -> None:
     )
     with pytest.raises(SagtwinError, match="'sagtwin prepare' failed: .*nothing left after filtering"):
         require_dataset(tmp_path / "out")
+
+
+def test_a_feeder_that_cannot_follow_its_setpoint_is_not_nominal(tmp_path: Path) -> None:
+    t, cols = _history(6.0)  # 4320 rows at 5 s
+    cols["feed_tph"][1200:1440] *= 0.7  # 20 min of ore starvation: 30 % short of the setpoint
+    cols["feed_tph"][3000:3024] *= 0.7  # 2 min: a loop catching up, not a deficit
+    summary = _run(tmp_path, t, cols, hampel_enabled=False)
+    d = summary["feed_deficits"]
+    assert d["count"] == 1 and d["hours"] == pytest.approx(20 / 60, abs=1e-3)
+    assert d["list"][0]["start"] == "2026-03-02T01:40:00Z" and d["list"][0]["minutes"] == 20.0
+    # the deficit and the 1,800-s refill after it, nothing else
+    assert summary["dropped_rows"]["feed_starved"] == 240 + 1800 // 5
+    # before: rows 0..1199 (6,000 s); after: from row 1800 (9,000 s) to the end (21,600 s)
+    assert summary["segment_lengths"] == [(21600 - 9000) // 30, 6000 // 30]
+    assert "feed deficits: 1 (0.3 h)" in summary["text"]
+    # off with null, skipped without the setpoint column (a 10-min gap gives the test set)
+    t, cols = _drop(t, cols, 4000, 4120)
+    off = _run(tmp_path, t, cols, hampel_enabled=False, feed_deficit_fraction=None)
+    assert off["feed_deficits"] is None and off["dropped_rows"]["feed_starved"] == 0
+    no_sp = {k: v for k, v in cols.items() if k != "feed_sp_tph"}
+    skipped = _run(tmp_path, t, no_sp, hampel_enabled=False)
+    assert "feed_follows_setpoint" in skipped["skipped_criteria"]
+    assert skipped["dropped_rows"]["feed_starved"] == 0

@@ -143,7 +143,7 @@ def test_thresholds_follow_the_data(prepared: tuple[Path, dict]) -> None:
     assert th["feed_min_tph"]["value"] == pytest.approx(0.5 * op["feed_tph"])
     assert th["solids_min_pct"]["value"] == pytest.approx(0.88 * op["solids_pct"])
     assert th["running_power_min_kw"]["value"] == rule["threshold_kw"]
-    assert summary["skipped_criteria"] == ["expert_online"]
+    assert summary["skipped_criteria"] == ["expert_online", "feed_follows_setpoint"]
     assert summary["input_warnings"] == []
     assert set(summary["constant_columns"]) == {"speed_rpm"}
     assert "14.2 rpm on 100.0% of the running samples" in summary["constant_columns"]["speed_rpm"]
