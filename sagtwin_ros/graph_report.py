@@ -23,8 +23,8 @@ import numpy as np
 
 from sagtwin_ros.errors import SagtwinError, printable
 from sagtwin_ros.files import write_json_atomic
+from sagtwin_ros.statistics import error_summary
 from sagtwin_ros.tracking import CV_NAMES, NO_FORECAST, note_forecast_reason
-from sagtwin_ros.twin.evaluate import error_stats
 
 _CV_FIELDS = ("bearing_pressure_kpa", "motor_power_kw")
 
@@ -288,10 +288,10 @@ def graph_report(
         "start_s": t0,
         "onset_s": None if onset_s is None else float(onset_s) - t0,
         "forecast_errors": {
-            cv: {str(h + 1): error_stats(fe[:, h, j]) for h in range(fe.shape[1])}
+            cv: {str(h + 1): error_summary(fe[:, h, j]) for h in range(fe.shape[1])}
             for j, cv in enumerate(CV_NAMES)
         },
-        "one_step_errors": {cv: error_stats(e[:, 1 + j]) for j, cv in enumerate(CV_NAMES)},
+        "one_step_errors": {cv: error_summary(e[:, 1 + j]) for j, cv in enumerate(CV_NAMES)},
         "retrain_events": [{**ev, "t_s": ev["t_s"] - t0} for ev in d["events"]],
         "max_m": {cv: max((s[1] for s in d["status"][cv]), default=0) for cv in CV_NAMES},
         "m_d": {cv: (d["status"][cv][-1][2] if d["status"][cv] else None) for cv in CV_NAMES},
@@ -304,7 +304,7 @@ def graph_report(
         before = e[(e[:, 0] < ta) & ((onset_s is None) | (e[:, 0] >= (onset_s or 0)))]
         after = e[e[:, 0] >= ta]
         rep["errors_before_after_first_retrain"] = {
-            cv: {"before": error_stats(before[:, 1 + j]), "after": error_stats(after[:, 1 + j])}
+            cv: {"before": error_summary(before[:, 1 + j]), "after": error_summary(after[:, 1 + j])}
             for j, cv in enumerate(CV_NAMES)
         }
     if json_out is not None:

@@ -3,18 +3,18 @@
 The twin runs in tracking mode over a test segment: at every instant ``k`` it forecasts from the
 measured history (closed loop: expert -> regulatory -> NARX), the error of the configured horizon
 step ``h`` feeds one :class:`~sagtwin_ros.detector.DisturbanceDetector` per CV, and when ``M``
-exceeds ``M_D`` the NARX is retrained (Eq. 5) on the most recent ``N_E = M_D + N_E^+`` instants.
-A candidate replaces the live model only if it is finite and predicts a held-out recent tail
-(at least ``retrain_min_holdout`` = 30 instants) *significantly* better: a one-sided
-Diebold-Mariano test with HAC variance at ``retrain_alpha`` (:func:`retrain_narx`,
-:func:`dm_test`); otherwise the refusal is logged with numbers. A refused request is not a
-retrain. The detectors keep the original training errors T as their reference, as in the paper:
-with ``M_D`` extrapolated to the deployment horizon (:func:`run_calibrate`, ``false_alarm_target``)
-and the significance gate, no nominal request was raised in the test set or in 30 simulated days,
-so refreshing T after a retrain was not needed (requests after an accepted retrain in the
-disturbance scenarios are themselves accepted at the gate's significance, i.e. real residual
-mismatch, not drift of the reference). Forecasting never stops: in this offline runner the forecasts after a
-swap are simply recomputed with the new model.
+exceeds ``M_D`` the NARX is retrained (Eq. 5) on the most recent ``N_E = M_D + N_E^+`` instants. A
+candidate replaces the live model only if it is finite and predicts a held-out recent tail (at least
+``retrain_min_holdout`` = 30 instants) *significantly* better: a one-sided Diebold-Mariano test with
+HAC variance at ``retrain_alpha`` (:func:`retrain_narx`, :func:`~.statistics.diebold_mariano`);
+otherwise the refusal is logged with numbers. A refused request is not a retrain. The detectors keep
+the original training errors T as their reference, as in the paper: with ``M_D`` extrapolated to the
+deployment horizon (:func:`run_calibrate`, ``false_alarm_target``) and the significance gate, no
+nominal request was raised in the test set or in 30 simulated days, so refreshing T after a retrain
+was not needed (requests after an accepted retrain in the disturbance scenarios are themselves
+accepted at the gate's significance, i.e. real residual mismatch, not drift of the reference).
+Forecasting never stops: in this offline runner the forecasts after a swap are simply recomputed
+with the new model.
 
 Scenarios (onset at ``onset_fraction`` of the test segment, 0.25 by default):
 
@@ -60,6 +60,7 @@ from sagtwin_ros.detector import (
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import CV_NAMES
 from sagtwin_ros.files import write_json_atomic, write_text_atomic
+from sagtwin_ros.statistics import diebold_mariano, error_summary
 from sagtwin_ros.twin.dataset import Segment, load_dataset, segment_from_historian
 from sagtwin_ros.twin.evaluate import Forecasts, run_forecasts
 from sagtwin_ros.twin.forecast import DigitalTwin
@@ -199,49 +200,6 @@ class RetrainResult:
     p_value: float = math.nan  # one-sided p-value of the gate's paired test (NaN: not reached)
 
 
-@dataclass(frozen=True)
-class PairedLossTest:
-    """One-sided Diebold-Mariano test of ``E[d] > 0`` for a loss differential ``d`` (:func:`dm_test`)."""
-
-    n: int
-    mean: float
-    hac_var: float
-    lags: int
-    statistic: float
-    p_value: float
-
-
-def dm_test(d: np.ndarray) -> PairedLossTest:
-    """One-sided Diebold-Mariano test (Diebold & Mariano 1995) that the loss differential
-    ``d_t = loss_live_t - loss_candidate_t`` has a positive mean (the candidate is better).
-
-    The variance of the mean is the Newey-West (Bartlett-kernel) HAC long-run variance with the
-    automatic bandwidth ``floor(4 (n / 100)^(2/9))`` (Newey & West 1994): the per-instant losses of
-    a model are serially correlated (a local bias persists over many instants), and the iid
-    variance would overstate the evidence. The statistic gets the small-sample correction of
-    Harvey, Leybourne & Newbold (1997) for one-step forecasts, ``sqrt((n - 1) / n)``, and is
-    referred to Student's t with ``n - 1`` degrees of freedom. NaN/Inf values of ``d`` are dropped.
-    """
-    from scipy import stats
-
-    d = np.asarray(d, dtype=float)
-    d = d[np.isfinite(d)]
-    n = len(d)
-    if n < 3:
-        return PairedLossTest(n, math.nan, math.nan, 0, math.nan, math.nan)
-    lags = min(n - 1, int(math.floor(4.0 * (n / 100.0) ** (2.0 / 9.0))))
-    mean = float(d.mean())
-    c = d - mean
-    var = float(c @ c) / n
-    for k in range(1, lags + 1):
-        var += 2.0 * (1.0 - k / (lags + 1.0)) * float(c[k:] @ c[:-k]) / n
-    if not var > 0.0:
-        stat = math.inf if mean > 0 else (-math.inf if mean < 0 else 0.0)
-    else:
-        stat = mean / math.sqrt(var / n) * math.sqrt((n - 1.0) / n)
-    return PairedLossTest(n, mean, var, lags, stat, float(stats.t.sf(stat, n - 1)))
-
-
 def retrain_narx(
     live: Any,
     seg: Segment,
@@ -267,14 +225,14 @@ def retrain_narx(
     * the per-instant loss is the sum over both CVs of the squared percent error divided by the
       live model's mean squared error of that CV on the fitting part (weights known before the
       tail is seen, common to both models, so each CV counts equally whatever its error level);
-    * the candidate is accepted only if the one-sided Diebold-Mariano test (:func:`dm_test`, HAC
-      variance) finds the mean loss differential live - candidate positive at significance
-      ``alpha`` (default 0.05). Why: on nominal data the detector still fires now and then (the
-      calibrated false-alarm rate is not zero), and a candidate adapted to a window always fits
-      that window's local bias and "wins" the raw comparison about half the time or more; the
-      raw gate accepted 72 of 78 such nominal requests over a 30-day soak, each one making the
-      nominal errors worse. A real disturbance (a level change that persists) gives a large,
-      consistent improvement, which the test accepts.
+    * the candidate is accepted only if the one-sided Diebold-Mariano test
+      (:func:`~.statistics.diebold_mariano`, HAC variance) finds the mean loss differential live -
+      candidate positive at significance ``alpha`` (default 0.05). Why: on nominal data the detector
+      still fires now and then (the calibrated false-alarm rate is not zero), and a candidate
+      adapted to a window always fits that window's local bias and "wins" the raw comparison about
+      half the time or more; the raw gate accepted 72 of 78 such nominal requests over a 30-day
+      soak, each one making the nominal errors worse. A real disturbance (a level change that
+      persists) gives a large, consistent improvement, which the test accepts.
 
     ``cv`` (a CV column name): the retrain asked for by that CV's detector re-estimates only that
     CV's model (the NARX has separate weights per CV) and the gate judges only that CV's loss: a
@@ -321,7 +279,7 @@ def retrain_narx(
         scale = np.nanmean(tail_live**2, axis=0)
     scale = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0)
     judged = list(range(2)) if outputs is None else list(outputs)
-    test = dm_test(((tail_live**2 - tail_cand**2) / scale)[:, judged].sum(axis=1))
+    test = diebold_mariano(((tail_live**2 - tail_cand**2) / scale)[:, judged].sum(axis=1))
     numbers = (
         f"RMSE {r_cand[0]:.3f}/{r_cand[1]:.3f} % vs live {r_live[0]:.3f}/{r_live[1]:.3f} %, "
         f"Diebold-Mariano t={test.statistic:.2f}, p={test.p_value:.3g}"
@@ -651,20 +609,6 @@ def run_calibrate(
     return out
 
 
-def _stats(err: np.ndarray) -> dict[str, float | None]:
-    v = err[np.isfinite(err)]
-    if v.size < 2:
-        return {"mean": None, "std": None, "p005": None, "p995": None, "n": int(v.size)}
-    p005, p995 = np.percentile(v, [0.5, 99.5])
-    return {
-        "mean": float(v.mean()),
-        "std": float(v.std(ddof=1)),
-        "p005": float(p005),
-        "p995": float(p995),
-        "n": int(v.size),
-    }
-
-
 def run_scenario(
     name: str,
     model: str | os.PathLike[str],
@@ -719,10 +663,10 @@ def run_scenario(
         before_after[cv] = {
             "first_retrain_t_s": t_first,
             "last_retrain_t_s": t_last,
-            "nominal_before_onset": _stats(run.err[run.t_s < onset_s, j]),
-            "before": _stats(run.err[(run.t_s >= onset_s) & (run.t_s <= t_first), j]),
-            "after": _stats(run.err[run.t_s > t_first, j]),
-            "after_last_retrain": _stats(run.err[run.t_s > t_last, j]),
+            "nominal_before_onset": error_summary(run.err[run.t_s < onset_s, j]),
+            "before": error_summary(run.err[(run.t_s >= onset_s) & (run.t_s <= t_first), j]),
+            "after": error_summary(run.err[run.t_s > t_first, j]),
+            "after_last_retrain": error_summary(run.err[run.t_s > t_last, j]),
         }
     report: dict[str, Any] = {
         "scenario": name,

@@ -41,6 +41,7 @@ import numpy as np
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import CV_NAMES
 from sagtwin_ros.files import write_json_atomic
+from sagtwin_ros.statistics import error_summary
 
 if TYPE_CHECKING:
     from sagtwin_ros.historian import HistorianData
@@ -184,20 +185,6 @@ def track_segments(
     return runs, live
 
 
-def _stats(err: np.ndarray) -> dict[str, float | int | None]:
-    v = err[np.isfinite(err)]
-    if v.size < 2:
-        return {"n": int(v.size), "mean": None, "std": None, "p005": None, "p995": None}
-    p005, p995 = np.percentile(v, [0.5, 99.5])
-    return {
-        "n": int(v.size),
-        "mean": float(v.mean()),
-        "std": float(v.std(ddof=1)),
-        "p005": float(p005),
-        "p995": float(p995),
-    }
-
-
 def _max_m(runs: list[TrackingRun]) -> dict[str, int]:
     return {
         cv: int(max((int(run.m[:, j].max()) for run in runs if len(run.m)), default=0))
@@ -335,7 +322,7 @@ def run_soak(
         "first_accepted_retrain_day": first_accepted,
         "retrain_events": events_all,
         "without_retraining": base,
-        "error_stats_pct": {cv: _stats(err[:, j]) for j, cv in enumerate(CV_NAMES)},
+        "error_stats_pct": {cv: error_summary(err[:, j]) for j, cv in enumerate(CV_NAMES)},
         "headline": headline(instants, accepted, len(events_all)),
         "timing_s": {
             "references": round(t_ref - t0, 1),

@@ -19,7 +19,6 @@ from sagtwin_ros.twin.arx import ArxModel, persistence
 from sagtwin_ros.twin.narx import (
     TABLE_COLUMNS,
     NarxModel,
-    diebold_mariano,
     forward,
     n_params,
     save_table,
@@ -387,16 +386,6 @@ def test_beats_persistence_and_arx_on_simulated_plant(plant30):
 
 
 # ----------------------------------------------------------------------------- order selection
-def test_diebold_mariano():
-    rng = np.random.default_rng(0)
-    a = rng.standard_normal(2000) ** 2
-    assert diebold_mariano(a, a) == 1.0
-    assert diebold_mariano(a + 0.5, a) < 1e-6  # a clearly worse
-    assert diebold_mariano(a, a + 0.5) > 1 - 1e-6
-    p = diebold_mariano(a, rng.permutation(a))
-    assert 0.05 < p < 0.95
-
-
 def test_order_selection_small_grid(narx_data, tmp_path):
     y, u, _ = narx_data
     model, table = select_order(

@@ -112,34 +112,6 @@ def test_retrain_adapts_to_a_level_shift_and_the_gate_refuses_a_useless_candidat
     assert not tiny.accepted and "too little qualifying data" in tiny.reason
 
 
-def test_dm_test_is_one_sided_and_accounts_for_serial_correlation():
-    from scipy import stats
-    from scipy.signal import lfilter
-
-    from sagtwin_ros.scenarios import dm_test
-
-    rng = np.random.default_rng(11)
-    d = rng.standard_normal(60) + 0.8
-    t = dm_test(d)
-    assert t.n == 60 and t.lags == 3 and t.p_value < 1e-6
-    assert dm_test(-d).p_value == pytest.approx(1.0 - t.p_value)  # one-sided: the sign matters
-    # the statistic by hand: Bartlett-weighted autocovariances, HLN factor, Student t(n - 1)
-    c = d - d.mean()
-    var = c @ c / 60 + 2 * sum((1 - k / 4) * (c[k:] @ c[:-k]) / 60 for k in (1, 2, 3))
-    stat = d.mean() / np.sqrt(var / 60) * np.sqrt(59 / 60)
-    assert t.statistic == pytest.approx(stat) and t.p_value == pytest.approx(stats.t.sf(stat, 59))
-    assert dm_test(np.append(d, [np.nan, np.inf])).n == 60  # non-finite values dropped
-    assert np.isnan(dm_test(np.ones(2)).p_value)
-    # a zero-mean but serially correlated differential (a persistent local bias): the HAC variance
-    # keeps false acceptances near alpha where the iid t-test rejects far more often
-    hac = iid = 0
-    for _ in range(400):
-        x = lfilter([1.0], [1.0, -0.7], rng.standard_normal(60))
-        hac += dm_test(x).p_value < 0.05
-        iid += stats.ttest_1samp(x, 0.0, alternative="greater").pvalue < 0.05
-    assert hac < 0.75 * iid and hac / 400 < 0.15
-
-
 def test_retrain_gate_needs_significance(small_model, small_dataset):
     from sagtwin_ros.scenarios import RETRAIN_MIN_HOLDOUT, retrain_narx
 

@@ -28,7 +28,6 @@ Honesty beyond the paper:
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from collections.abc import Callable
@@ -40,6 +39,7 @@ import numpy as np
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import CV_NAMES, MV_NAMES
 from sagtwin_ros.files import write_json_atomic
+from sagtwin_ros.statistics import error_summary
 from sagtwin_ros.twin.dataset import Segment
 from sagtwin_ros.twin.forecast import DigitalTwin, ForecastRefused, TwinStart
 
@@ -61,28 +61,11 @@ class Forecasts:
             return 100.0 * (self.pred - self.truth) / self.truth
 
 
-def error_stats(err: np.ndarray) -> dict[str, float | int | None]:
-    """Summary of a 1-D array of percentage errors (NaN ignored)."""
-    v = err[np.isfinite(err)]
-    if v.size == 0:
-        return {"mean": None, "std": None, "p005": None, "p995": None, "max_abs": None, "rmse": None, "n": 0}
-    p005, p995 = np.percentile(v, [0.5, 99.5])
-    return {
-        "mean": float(v.mean()),
-        "std": float(v.std(ddof=1)) if v.size > 1 else 0.0,
-        "p005": float(p005),
-        "p995": float(p995),
-        "max_abs": float(np.abs(v).max()),
-        "rmse": float(math.sqrt(float(np.mean(v * v)))),
-        "n": int(v.size),
-    }
-
-
 def stats_table(fc: Forecasts, names: tuple[str, ...]) -> dict[str, dict[str, dict[str, Any]]]:
     """``{name: {"1": stats, ..., "N": stats}}`` from a set of forecasts."""
     err = fc.errors_pct()
     return {
-        name: {str(h + 1): error_stats(err[:, h, j]) for h in range(err.shape[1])}
+        name: {str(h + 1): error_summary(err[:, h, j]) for h in range(err.shape[1])}
         for j, name in enumerate(names)
     }
 

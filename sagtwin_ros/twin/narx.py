@@ -188,6 +188,7 @@ import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS
+from sagtwin_ros.statistics import diebold_mariano
 from sagtwin_ros.twin import lags as lagmod
 from sagtwin_ros.twin.jobs import JobResult, Note, completed, job_pool, run_job, summarise_notes
 
@@ -1039,7 +1040,7 @@ def _prune(
     e_lin = (prep.x_val @ coef + intercept - prep.y_val[:, j]) ** 2
     e_net = (forward(prep.x_val, *net, np.tanh)[:, 0] - prep.y_val[:, j]) ** 2
     mse_lin, mse_net = float(e_lin.mean()), float(e_net.mean())
-    p = diebold_mariano(e_lin, e_net)
+    p = diebold_mariano(e_lin - e_net).p_value
     keep = mse_net < (1.0 - tolerance) * mse_lin and p < alpha
     info = {"kept": bool(keep), "val_mse_net": mse_net, "val_mse_arx": mse_lin, "p_value": p}
     if keep:
@@ -1211,36 +1212,6 @@ def train_narx(
 
 
 # ------------------------------------------------------------------------------- order selection
-def newey_west_bandwidth(n: int) -> int:
-    """Newey-West (1994) rule of thumb ``floor(4 (n / 100)^(2/9))``."""
-    return int(math.floor(4.0 * (n / 100.0) ** (2.0 / 9.0)))
-
-
-def diebold_mariano(loss_a: np.ndarray, loss_b: np.ndarray, bandwidth: int | None = None) -> float:
-    """One-sided DM p-value of ``H1: E[loss_a - loss_b] > 0`` (b is better), HAC variance, HLN-corrected.
-
-    ``loss_a`` and ``loss_b`` are per-instant losses on the same instants. Returns 1.0 when the
-    differential is identically zero.
-    """
-    from scipy import stats
-
-    d = np.asarray(loss_a, dtype=float) - np.asarray(loss_b, dtype=float)
-    n = d.size
-    if n < 2:
-        return 1.0
-    dbar = float(d.mean())
-    dc = d - dbar
-    lag = newey_west_bandwidth(n) if bandwidth is None else int(bandwidth)
-    lrv = float(dc @ dc) / n
-    for ell in range(1, min(lag, n - 1) + 1):
-        lrv += 2.0 * (1.0 - ell / (lag + 1.0)) * float(dc[ell:] @ dc[:-ell]) / n
-    if not lrv > 0.0:
-        return 1.0 if dbar <= 0.0 else 0.0
-    dm = dbar / math.sqrt(lrv / n)
-    dm *= math.sqrt((n - 1.0) / n)  # Harvey, Leybourne & Newbold (1997) for one-step forecasts
-    return float(stats.t.sf(dm, df=n - 1))
-
-
 def _progress_bar(total: int, enabled: bool) -> Any:
     if not enabled:
         return None
@@ -1426,7 +1397,7 @@ def select_order(
     best_loss = float(losses[best].mean())
     chosen = None
     for row, c in zip(rows, combos):
-        p = 1.0 if c == best else diebold_mariano(losses[c], losses[best])
+        p = 1.0 if c == best else diebold_mariano(losses[c] - losses[best]).p_value
         within = float(row["val_loss"]) <= (1.0 + tolerance) * best_loss
         row["p_value"] = p
         row["within_tolerance"] = bool(within)

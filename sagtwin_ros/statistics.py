@@ -1,0 +1,109 @@
+"""Statistics shared by the twin, the retrain gate and the reports: paired loss tests, error summaries.
+
+One home for the tests that compare two forecasters on the same instants, so that order selection,
+unit pruning (:mod:`sagtwin_ros.twin.narx`) and the retrain gate
+(:func:`sagtwin_ros.scenarios.retrain_narx`) apply the same edge rules:
+
+- :func:`diebold_mariano`: the one-sided Diebold-Mariano test (Diebold & Mariano 1995) that a loss
+  differential ``d_t = loss_a_t - loss_b_t`` has a positive mean (forecaster ``b`` is better). The
+  variance of the mean is the Newey-West (Bartlett-kernel) HAC long-run variance
+  (:func:`hac_variance`) with the automatic bandwidth of :func:`newey_west_bandwidth`: the
+  per-instant losses of a model are serially correlated (a local bias persists over many instants)
+  and the iid variance would overstate the evidence. The statistic gets the small-sample correction
+  of Harvey, Leybourne & Newbold (1997) for one-step forecasts, ``sqrt((n - 1) / n)``, and is
+  referred to Student's t with ``n - 1`` degrees of freedom.
+- :func:`error_summary`: count, mean, standard deviation, the 0.5 / 99.5 percentiles (the band
+  the README and the paper report), largest magnitude and RMS of an error series, NaN/Inf ignored:
+  the one summary of the evaluation, the scenarios, the soak and the graph reports.
+
+Edge rules of :func:`diebold_mariano`: non-finite values of ``d`` are dropped (a dropout is no
+evidence); fewer than 3 left gives ``p_value`` NaN (no test: ``p < alpha`` is then false); a
+differential with no variance gives p 0 when its mean is positive, else 1 (an identically zero
+differential is no evidence that ``b`` is better).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Fewest finite loss differentials :func:`diebold_mariano` tests.
+MIN_PAIRED = 3
+
+
+@dataclass(frozen=True)
+class PairedLossTest:
+    """A one-sided Diebold-Mariano test of ``E[d] > 0`` (:func:`diebold_mariano`).
+
+    ``n`` finite differentials, their ``mean`` (loss units), ``hac_var`` the HAC long-run variance
+    (loss units squared), ``lags`` the Bartlett bandwidth, ``statistic`` the HLN-corrected t value,
+    ``p_value`` its one-sided p-value (NaN when ``n < MIN_PAIRED``).
+    """
+
+    n: int
+    mean: float
+    hac_var: float
+    lags: int
+    statistic: float
+    p_value: float
+
+
+def newey_west_bandwidth(n: int) -> int:
+    """Newey & West (1994) automatic bandwidth ``floor(4 (n / 100)^(2/9))`` for ``n`` samples."""
+    return int(math.floor(4.0 * (n / 100.0) ** (2.0 / 9.0)))
+
+
+def hac_variance(x: np.ndarray, lags: int) -> float:
+    """Newey-West long-run variance of the series ``x`` (its units squared): the Bartlett-weighted
+    sum ``gamma_0 + 2 sum_{k=1..lags} (1 - k / (lags + 1)) gamma_k`` of its autocovariances (each
+    over ``n``, about the sample mean)."""
+    x = np.asarray(x, dtype=float)
+    n = x.size
+    c = x - x.mean()
+    var = float(c @ c) / n
+    for k in range(1, min(int(lags), n - 1) + 1):
+        var += 2.0 * (1.0 - k / (lags + 1.0)) * float(c[k:] @ c[:-k]) / n
+    return var
+
+
+def diebold_mariano(d: np.ndarray, bandwidth: int | None = None) -> PairedLossTest:
+    """One-sided Diebold-Mariano test that the loss differential ``d`` (``loss_a - loss_b`` per
+    instant, any loss unit) has a positive mean: ``b`` forecasts better. ``bandwidth`` overrides the
+    Newey-West lags (default :func:`newey_west_bandwidth`). Edge rules: module docstring."""
+    from scipy import stats
+
+    d = np.asarray(d, dtype=float).ravel()
+    d = d[np.isfinite(d)]
+    n = int(d.size)
+    if n < MIN_PAIRED:
+        return PairedLossTest(n, math.nan, math.nan, 0, math.nan, math.nan)
+    lags = min(n - 1, newey_west_bandwidth(n) if bandwidth is None else int(bandwidth))
+    mean = float(d.mean())
+    var = hac_variance(d, lags)
+    if not var > 0.0:
+        stat = math.inf if mean > 0 else (-math.inf if mean < 0 else 0.0)
+        return PairedLossTest(n, mean, var, lags, stat, 0.0 if mean > 0 else 1.0)
+    stat = mean / math.sqrt(var / n) * math.sqrt((n - 1.0) / n)
+    return PairedLossTest(n, mean, var, lags, stat, float(stats.t.sf(stat, n - 1)))
+
+
+def error_summary(err: np.ndarray) -> dict[str, float | int | None]:
+    """Summary of the finite values of an error series ``err`` (its unit, e.g. % for the twin's
+    prediction errors): ``n``, ``mean``, ``std`` (ddof 1; None below 2 values), ``p005``, ``p995``
+    (the 0.5 / 99.5 percentiles), ``max_abs`` and ``rmse``; all but ``n`` None without a value."""
+    v = np.asarray(err, dtype=float).ravel()
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"n": 0, "mean": None, "std": None, "p005": None, "p995": None, "max_abs": None, "rmse": None}
+    p005, p995 = np.percentile(v, [0.5, 99.5])
+    return {
+        "n": int(v.size),
+        "mean": float(v.mean()),
+        "std": float(v.std(ddof=1)) if v.size > 1 else None,
+        "p005": float(p005),
+        "p995": float(p995),
+        "max_abs": float(np.abs(v).max()),
+        "rmse": float(math.sqrt(float(np.mean(v * v)))),
+    }
