@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from sagtwin_ros.historian import CV_COLUMNS  # noqa: E402
+from sagtwin_ros.signals import CV_NAMES  # noqa: E402
 from sagtwin_ros.twin import narx as narx_mod  # noqa: E402
 from sagtwin_ros.twin.arx import ArxModel  # noqa: E402
 from sagtwin_ros.twin.dataset import load_dataset  # noqa: E402
@@ -82,7 +82,7 @@ def main() -> None:
         rm, n = test_rmse(model, test.y, test.u, lags, steps)
         out["models"][name] = {"test_rmse_pct": rm.T.tolist(), "windows": n, "prune": prune}
         print(f"{name}: test windows {n}")
-        for j, cv in enumerate(CV_COLUMNS):
+        for j, cv in enumerate(CV_NAMES):
             pv = ""
             if prune:
                 p = prune[j]

@@ -59,7 +59,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from sagtwin_ros.expert import CV_NAMES  # noqa: E402
+from sagtwin_ros.signals import CV_NAMES  # noqa: E402
 
 KSWIN_SEED = 0
 #: detector: (parameter, grid from the most to the least sensitive); the rest at river's defaults

@@ -598,7 +598,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace an existing mill directory")
     p.set_defaults(func=_cmd_onboard)
 
-    from sagtwin_ros.expert import MV_NAMES
+    from sagtwin_ros.signals import MV_NAMES
 
     p = sub.add_parser(
         "expert",

@@ -189,7 +189,7 @@ from scipy import special, stats
 
 from sagtwin_ros.config import default_config_path, load_config, require
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS
+from sagtwin_ros.signals import CV_NAMES, MV_NAMES
 
 #: The four tests, in the order of the paper and of every ``reject`` array column.
 TESTS: tuple[str, ...] = ("correlation", "pdf", "variance", "mean")
@@ -1693,8 +1693,8 @@ class DetectorConfig:
     variance_test: str = "f"
     correlation_reference: str = "windows"
     serial_correction: bool = True
-    explanatory: tuple[str, ...] = (CV_PLACEHOLDER, *MV_COLUMNS)
-    m_d: dict[str, int | None] = field(default_factory=lambda: dict.fromkeys(CV_COLUMNS))
+    explanatory: tuple[str, ...] = (CV_PLACEHOLDER, *MV_NAMES)
+    m_d: dict[str, int | None] = field(default_factory=lambda: dict.fromkeys(CV_NAMES))
     false_alarm_target: float | None = 0.1
     false_alarm_horizon: int = 86_400
     tail_fraction: float = 0.1
@@ -1706,8 +1706,8 @@ class DetectorConfig:
 
     def explanatory_columns(self, cv: str) -> list[str]:
         """Historian columns of the explanatory variables for the detector of CV column ``cv``."""
-        if cv not in CV_COLUMNS:
-            raise SagtwinError(f"detector: unknown CV {cv!r}; expected one of {', '.join(CV_COLUMNS)}")
+        if cv not in CV_NAMES:
+            raise SagtwinError(f"detector: unknown CV {cv!r}; expected one of {', '.join(CV_NAMES)}")
         return [cv if name == CV_PLACEHOLDER else name for name in self.explanatory]
 
 
@@ -1753,7 +1753,7 @@ def load_detector_config(path: str | os.PathLike[str] | None = None) -> Detector
         )
     serial_correction = require(raw, "serial_correction", bool, where)
     names = require(raw, "explanatory", list, where)
-    known = (CV_PLACEHOLDER, *CV_COLUMNS, *MV_COLUMNS)
+    known = (CV_PLACEHOLDER, *CV_NAMES, *MV_NAMES)
     if not names:
         raise SagtwinError(f"{where}.explanatory: needs at least one variable")
     for name in names:
@@ -1763,10 +1763,10 @@ def load_detector_config(path: str | os.PathLike[str] | None = None) -> Detector
         raise SagtwinError(f"{where}.explanatory: a variable is listed twice")
     m_d_raw = require(raw, "m_d", dict, where)
     m_d: dict[str, int | None] = {}
-    for cv in CV_COLUMNS:
+    for cv in CV_NAMES:
         value = m_d_raw.get(cv)
         m_d[cv] = None if value is None else _check_int(value, f"{where}.m_d.{cv}", 0)
-    extra = sorted(set(m_d_raw) - set(CV_COLUMNS))
+    extra = sorted(set(m_d_raw) - set(CV_NAMES))
     if extra:
         raise SagtwinError(f"{where}.m_d: unknown CV(s) {', '.join(map(str, extra))}")
     raw = {**_OPTIONAL_KEYS, **raw}

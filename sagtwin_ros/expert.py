@@ -49,18 +49,12 @@ import numpy as np
 
 from sagtwin_ros.config import load_config, whole
 from sagtwin_ros.errors import SagtwinError, printable
+from sagtwin_ros.signals import CV_NAMES, MV_NAMES, SP_NAMES
 
-#: Manipulated variables, in the order of every MV array (units: t/h, %, rpm).
-MV_NAMES: tuple[str, ...] = ("feed_tph", "solids_pct", "speed_rpm")
-#: Setpoints of the MVs, in the same order (units: t/h, %, rpm).
-SP_NAMES: tuple[str, ...] = ("feed_sp_tph", "solids_sp_pct", "speed_sp_rpm")
 #: Longest slope window of a rule base, instants (a window is a few minutes; a bound keeps a typo
 #: such as 1e9 from allocating gigabytes).
 MAX_SLOPE_INSTANTS = 10_000
 
-
-#: Controlled variables, in the order of every CV array (units: kPa, kW).
-CV_NAMES: tuple[str, ...] = ("bearing_pressure_kpa", "motor_power_kw")
 
 #: Inputs the feature function can compute (name -> description with unit).
 FEATURES: dict[str, str] = {

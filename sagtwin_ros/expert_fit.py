@@ -93,8 +93,9 @@ import yaml
 
 from sagtwin_ros.config import load_config
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.expert import CV_NAMES, MV_NAMES, SCALE_NAMES, SP_NAMES, ExpertSystem
+from sagtwin_ros.expert import SCALE_NAMES, ExpertSystem
 from sagtwin_ros.files import write_json_atomic, write_text_atomic
+from sagtwin_ros.signals import CV_NAMES, MV_NAMES, SP_NAMES
 from sagtwin_ros.twin.dataset import Segment
 from sagtwin_ros.twin.regulatory import _blas_single_thread
 

@@ -23,6 +23,7 @@ import numpy as np
 
 from sagtwin_ros.errors import SagtwinError, printable
 from sagtwin_ros.files import write_json_atomic
+from sagtwin_ros.signals import percent_error
 from sagtwin_ros.statistics import error_summary
 from sagtwin_ros.tracking import CV_NAMES, NO_FORECAST, note_forecast_reason
 
@@ -163,7 +164,7 @@ def forecast_errors(
         for h in range(len(y)):
             m = measured.get(round(t + instant_s * (h + 1), 3))
             if m is not None and all(np.isfinite(m)):
-                out[i, h] = 100.0 * (y[h] - np.array(m)) / np.array(m)
+                out[i, h] = percent_error(y[h], m)
     return out
 
 

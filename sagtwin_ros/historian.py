@@ -75,33 +75,12 @@ import numpy as np
 
 from sagtwin_ros.config import keys_text, number
 from sagtwin_ros.errors import SagtwinError, printable
+from sagtwin_ros.signals import CV_NAMES, FLAG_NAMES, LIMIT_NAMES, MV_NAMES, SP_NAMES, UNITS
 
 TIME = "time"
-CV_COLUMNS: tuple[str, ...] = ("bearing_pressure_kpa", "motor_power_kw")
-MV_COLUMNS: tuple[str, ...] = ("feed_tph", "solids_pct", "speed_rpm")
-SP_COLUMNS: tuple[str, ...] = ("feed_sp_tph", "solids_sp_pct", "speed_sp_rpm")
-FLAG_COLUMNS: tuple[str, ...] = ("expert_online", "mill_running")
-LIMIT_COLUMNS: tuple[str, ...] = ("bp_limit_kpa", "power_limit_kw")
-
-REQUIRED_COLUMNS: tuple[str, ...] = (TIME, *CV_COLUMNS, *MV_COLUMNS)
-OPTIONAL_COLUMNS: tuple[str, ...] = (*SP_COLUMNS, *FLAG_COLUMNS, *LIMIT_COLUMNS)
+REQUIRED_COLUMNS: tuple[str, ...] = (TIME, *CV_NAMES, *MV_NAMES)
+OPTIONAL_COLUMNS: tuple[str, ...] = (*SP_NAMES, *FLAG_NAMES, *LIMIT_NAMES)
 ALL_COLUMNS: tuple[str, ...] = (*REQUIRED_COLUMNS, *OPTIONAL_COLUMNS)
-
-#: Units of every data column, for reports and plots.
-UNITS: dict[str, str] = {
-    "bearing_pressure_kpa": "kPa",
-    "motor_power_kw": "kW",
-    "feed_tph": "t/h",
-    "solids_pct": "%",
-    "speed_rpm": "rpm",
-    "feed_sp_tph": "t/h",
-    "solids_sp_pct": "%",
-    "speed_sp_rpm": "rpm",
-    "expert_online": "0/1",
-    "mill_running": "0/1",
-    "bp_limit_kpa": "kPa",
-    "power_limit_kw": "kW",
-}
 
 #: printf formats used when writing (resolution well below the sensors' noise).
 WRITE_FORMATS: dict[str, str] = {
@@ -543,7 +522,7 @@ def check_unit_scale(data: HistorianData, ranges: Mapping[str, tuple[float, floa
     notes: list[str] = []
     med: dict[str, float] = {}
     for name, x in data.columns.items():
-        if name in FLAG_COLUMNS:
+        if name in FLAG_NAMES:
             continue
         if len(x) > 400_000:  # a systematic subsample is plenty for a unit check
             x = x[:: len(x) // 200_000]

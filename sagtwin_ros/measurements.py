@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError, printable
-from sagtwin_ros.historian import CV_COLUMNS, FLAG_COLUMNS, LIMIT_COLUMNS, MV_COLUMNS, SP_COLUMNS
+from sagtwin_ros.signals import CV_NAMES, FLAG_NAMES, LIMIT_NAMES, MV_NAMES, SP_NAMES
 from sagtwin_ros.stamps import order_recorded
 
 SOURCES = ("dataset", "simulation", "bag")
@@ -171,9 +171,9 @@ def simulation_run(hours: float, seed: int = 11) -> tuple[SampleStream, list[tup
     res = plant.simulate(days=hours / 24.0, seed=seed)
     keep = res.logged
     cols = res.columns
-    names = (*CV_COLUMNS, *MV_COLUMNS, *SP_COLUMNS, *LIMIT_COLUMNS)
+    names = (*CV_NAMES, *MV_NAMES, *SP_NAMES, *LIMIT_NAMES)
     values = np.column_stack([np.asarray(cols[c], dtype=float)[keep] for c in names])
-    flags = [np.asarray(cols[c])[keep] > 0.5 for c in FLAG_COLUMNS]
+    flags = [np.asarray(cols[c])[keep] > 0.5 for c in FLAG_NAMES]
     stream = SampleStream(
         res.epoch_s[keep],
         values,

@@ -52,16 +52,9 @@ from sagtwin_ros import __version__
 from sagtwin_ros.config import default_config_path, load_yaml
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.files import atomic_dir
-from sagtwin_ros.historian import (
-    CV_COLUMNS,
-    LIMIT_COLUMNS,
-    MV_COLUMNS,
-    SP_COLUMNS,
-    UNITS,
-    HistorianData,
-    read_csv,
-)
+from sagtwin_ros.historian import HistorianData, read_csv
 from sagtwin_ros.mill_dir import CONFIG_FILES, FORMAT, FORMAT_VERSION, INDEX
+from sagtwin_ros.signals import CV_NAMES, LIMIT_NAMES, MV_NAMES, SP_NAMES, UNITS
 
 #: Durations the twin and the detector are specified in, s (converted to the data's instants).
 HORIZON_S = 150.0  # the paper's 2.5-min forecast horizon
@@ -98,7 +91,7 @@ class Derivation:
 def valid_ranges(data: HistorianData) -> dict[str, list[float]]:
     """Valid ranges of the CV, MV and setpoint columns (module docstring, step 3), schema units."""
     out: dict[str, list[float]] = {}
-    for name in (*CV_COLUMNS, *MV_COLUMNS, *SP_COLUMNS):
+    for name in (*CV_NAMES, *MV_NAMES, *SP_NAMES):
         x = data.columns.get(name)
         if x is None:
             continue
@@ -118,9 +111,9 @@ def valid_ranges(data: HistorianData) -> dict[str, list[float]]:
 def limits_from_data(data: HistorianData, running: np.ndarray) -> tuple[list[float], str, bool]:
     """``(y^LIM [kPa, kW], rule, confirm)`` from the limit columns or the CVs (module docstring, 4)."""
     cols = data.columns
-    if all(c in cols for c in LIMIT_COLUMNS):
+    if all(c in cols for c in LIMIT_NAMES):
         vals = []
-        for c in LIMIT_COLUMNS:
+        for c in LIMIT_NAMES:
             v = cols[c][running & np.isfinite(cols[c])]
             if v.size == 0:
                 break
@@ -128,11 +121,11 @@ def limits_from_data(data: HistorianData, running: np.ndarray) -> tuple[list[flo
         else:
             spread = ", ".join(
                 f"{c} {np.nanmin(cols[c][running]):.6g}..{np.nanmax(cols[c][running]):.6g}"
-                for c in LIMIT_COLUMNS
+                for c in LIMIT_NAMES
             )
             return vals, f"median of the export's limit columns over the running rows ({spread})", False
     vals = []
-    for c in CV_COLUMNS:
+    for c in CV_NAMES:
         v = cols[c][running & np.isfinite(cols[c])]
         if v.size == 0:
             raise SagtwinError(f"onboard: no finite {c} while the mill runs; check the tag map of {c}")
@@ -229,8 +222,8 @@ def run_onboard(
         rec.note(f"reading: {w}")
     present = [c for c in data.columns]
     logged = {
-        "setpoints": all(c in data.columns for c in SP_COLUMNS),
-        "limits": all(c in data.columns for c in LIMIT_COLUMNS),
+        "setpoints": all(c in data.columns for c in SP_NAMES),
+        "limits": all(c in data.columns for c in LIMIT_NAMES),
         "expert_online": "expert_online" in data.columns,
         "mill_running": "mill_running" in data.columns,
     }

@@ -89,22 +89,19 @@ from sagtwin_ros.config import default_config_path, keys_text, load_yaml, number
 from sagtwin_ros.errors import SagtwinError, printable
 from sagtwin_ros.historian import (
     ALL_COLUMNS,
-    CV_COLUMNS,
-    FLAG_COLUMNS,
-    MV_COLUMNS,
     SPECIFIC_ENERGY,
     TIME,
-    UNITS,
     HistorianData,
     iso_times,
     read_csv,
     write_csv,
 )
+from sagtwin_ros.signals import CV_NAMES, FLAG_NAMES, MV_NAMES, UNITS
 
 CONFIG_NAME = "prepare.yaml"
 
 #: CV and MV columns: each valid instant needs enough samples of each.
-VALUE_COLUMNS: tuple[str, ...] = (*CV_COLUMNS, *MV_COLUMNS)
+VALUE_COLUMNS: tuple[str, ...] = (*CV_NAMES, *MV_NAMES)
 
 #: Drop reasons, in the order used to attribute a row to one reason.
 DROP_REASONS: tuple[str, ...] = (
@@ -160,7 +157,7 @@ _CONFIG_KEYS = (
 _MERGED_GROUPS = ("hampel", "plausible_ranges")
 
 #: Columns that ``valid_ranges`` may name (values, not the time or the 0/1 flags).
-_RANGE_COLUMNS = tuple(c for c in ALL_COLUMNS if c != TIME and c not in FLAG_COLUMNS)
+_RANGE_COLUMNS = tuple(c for c in ALL_COLUMNS if c != TIME and c not in FLAG_NAMES)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -825,7 +822,7 @@ def prepare_data(
     sparse = np.zeros(win.n, dtype=bool)
     medians: dict[str, np.ndarray] = {}
     for c in present:
-        if c in FLAG_COLUMNS:
+        if c in FLAG_NAMES:
             continue
         med, count = win.median(values.get(c, cols[c]))
         medians[c] = med
@@ -1093,7 +1090,7 @@ def _materialise(
     raw_columns: dict[str, np.ndarray] = {}
     replaced: dict[str, int] = {}
     for c in present:
-        if c in FLAG_COLUMNS:
+        if c in FLAG_NAMES:
             columns[c] = np.ones(size)
             raw_columns[c] = np.ones(size)
             continue

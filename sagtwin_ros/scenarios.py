@@ -58,8 +58,8 @@ from sagtwin_ros.detector import (
     load_detector_config,
 )
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.expert import CV_NAMES
 from sagtwin_ros.files import write_json_atomic, write_text_atomic
+from sagtwin_ros.signals import CV_NAMES, percent_error
 from sagtwin_ros.statistics import diebold_mariano, error_summary
 from sagtwin_ros.twin.dataset import Segment, load_dataset, segment_from_historian
 from sagtwin_ros.twin.evaluate import Forecasts, run_forecasts
@@ -265,7 +265,7 @@ def retrain_narx(
 
     def errors(model: Any) -> np.ndarray:
         pred = model.simulate_one_step(y, u)
-        return 100.0 * (pred - y) / y
+        return percent_error(pred, y)
 
     e_live, e_cand = errors(live), errors(cand)
     tail_live, tail_cand = e_live[-n_hold:], e_cand[-n_hold:]

@@ -39,8 +39,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.expert import CV_NAMES
 from sagtwin_ros.files import write_json_atomic
+from sagtwin_ros.signals import CV_NAMES
 from sagtwin_ros.statistics import error_summary
 
 if TYPE_CHECKING:

@@ -40,6 +40,7 @@ from sagtwin_ros.scenarios import (
     references,
     retrain_narx,
 )
+from sagtwin_ros.signals import percent_error
 from sagtwin_ros.stamps import CONFIRM, JUMP_PERIODS, JumpGuard, StampVerdict
 from sagtwin_ros.twin.dataset import Segment
 from sagtwin_ros.twin.forecast import ForecastRefused, TwinForecast
@@ -812,8 +813,7 @@ class PlantTracker:
                     out = self.twin.rollout(st, lim, 1)
                 else:
                     out = self.twin.rollout(st, lim, 1, measured_u=seg.u[k_loc : k_loc + 1][None])
-                with np.errstate(all="ignore"):
-                    err = 100.0 * (out.y[0, 0] - y_k) / y_k
+                err = percent_error(out.y[0, 0], y_k)
                 if not np.isfinite(err).all():  # a measured CV of (nearly) zero: no percent error
                     err = np.full(2, np.nan)
                     note = f"no percent error: measured CV {y_k.tolist()} is (nearly) zero"

@@ -18,7 +18,7 @@ import yaml
 
 from sagtwin_ros.config import load_config
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.expert import SP_NAMES, ExpertSystem
+from sagtwin_ros.expert import ExpertSystem
 from sagtwin_ros.expert_fit import (
     AGREEMENT_THRESHOLDS,
     Scale,
@@ -39,6 +39,7 @@ from sagtwin_ros.historian import HistorianData, write_csv
 from sagtwin_ros.plant import load_plant
 from sagtwin_ros.plant.simulate import simulate
 from sagtwin_ros.prepare import load_prepare_config, prepare_data
+from sagtwin_ros.signals import SP_NAMES
 from sagtwin_ros.twin.dataset import Segment, segment_from_historian
 
 PLANT_LIM = (6450.0, 20500.0)  # the perturbed plant's y^LIM (its export has no limit columns)

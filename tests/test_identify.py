@@ -20,7 +20,8 @@ import torch
 
 from sagtwin_ros.config import default_config_path
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.historian import FLAG_COLUMNS, LIMIT_COLUMNS, MV_COLUMNS, SP_COLUMNS, read_csv, write_csv
+from sagtwin_ros.historian import read_csv, write_csv
+from sagtwin_ros.signals import FLAG_NAMES, LIMIT_NAMES, MV_NAMES, SP_NAMES
 from sagtwin_ros.twin import lags as lagmod
 from sagtwin_ros.twin.dataset import is_constant, load_dataset, load_segment
 from sagtwin_ros.twin.forecast import DigitalTwin, ForecastRefused
@@ -28,7 +29,7 @@ from sagtwin_ros.twin.identify import NO_SETPOINTS_REASON, PLANT_ONLY_REASON, ru
 from sagtwin_ros.twin.jobs import WarningRecorder, job_pool, run_job, summarise_notes
 from sagtwin_ros.twin.model_dir import Envelope, load_model
 
-SPEED = MV_COLUMNS.index("speed_rpm")
+SPEED = MV_NAMES.index("speed_rpm")
 
 
 def _export(src: Path, out: Path, *, setpoints: bool, fixed_speed: bool, every: int = 1) -> Path:
@@ -38,7 +39,7 @@ def _export(src: Path, out: Path, *, setpoints: bool, fixed_speed: bool, every: 
         d = read_csv(src / name, check_units=False)
         cols = {k: v[::every] for k, v in d.columns.items()}
         if not setpoints:
-            for c in (*SP_COLUMNS, *FLAG_COLUMNS, *LIMIT_COLUMNS):
+            for c in (*SP_NAMES, *FLAG_NAMES, *LIMIT_NAMES):
                 cols.pop(c, None)
         if fixed_speed:
             cols["speed_rpm"] = np.full(len(cols["speed_rpm"]), 9.3)
@@ -258,7 +259,7 @@ def test_envelope(pilot):
     # the model's envelope: CVs and MVs of the training data (no setpoints in this plant)
     tm = load_model(model_dir)
     train, _ = load_dataset(ds, tm.default_limits)
-    assert set(tm.envelope.names) == {"bearing_pressure_kpa", "motor_power_kw", *MV_COLUMNS}
+    assert set(tm.envelope.names) == {"bearing_pressure_kpa", "motor_power_kw", *MV_NAMES}
     lo, hi = tm.envelope.limits(["feed_tph"])
     np.testing.assert_allclose([lo[0], hi[0]], np.percentile(train.u[:, 0], [0.5, 99.5]))
     assert tm.envelope.outside([[10.0]], ["speed_rpm"])[0, 0]  # the constant speed: any other value
@@ -453,7 +454,7 @@ def test_a_failed_regulatory_selection_ends_the_parallel_run(small_dataset, work
     ds = _export(small_dataset, work / "sparse_sp_ds", setpoints=True, fixed_speed=False)
     d = read_csv(ds / "train.csv", check_units=False)
     cols = dict(d.columns)
-    for c in SP_COLUMNS:  # setpoints logged on 40 instants only: no loop can be identified
+    for c in SP_NAMES:  # setpoints logged on 40 instants only: no loop can be identified
         cols[c] = np.where(np.arange(len(d.epoch_s)) % 100 == 0, cols[c], np.nan)
     write_csv(ds / "train.csv", d.epoch_s, cols)
     config = work / "two_workers.yaml"

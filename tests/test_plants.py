@@ -20,21 +20,13 @@ import yaml
 
 from sagtwin_ros.config import config_dir
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.historian import (
-    CV_COLUMNS,
-    FLAG_COLUMNS,
-    LIMIT_COLUMNS,
-    MV_COLUMNS,
-    SP_COLUMNS,
-    WRITE_FORMATS,
-    read_csv,
-    write_csv,
-)
+from sagtwin_ros.historian import WRITE_FORMATS, read_csv, write_csv
 from sagtwin_ros.plant import load_plant, plant_names
 from sagtwin_ros.plant.dcs import LoadController
 from sagtwin_ros.plant.defaults import EVENT_KINDS, complete_config
 from sagtwin_ros.plant.mill import MillModel, nominal_state, params_from_config, water_for_solids
 from sagtwin_ros.plant.simulate import simulate
+from sagtwin_ros.signals import CV_NAMES, FLAG_NAMES, LIMIT_NAMES, MV_NAMES, SP_NAMES
 
 PLANTS = ("reference", "pilot", "large")
 ALL_EVENTS = (*EVENT_KINDS, "planned_stop")
@@ -248,7 +240,7 @@ def test_large_mill_expert_keeps_the_pressure_under_its_own_limit() -> None:
     assert np.mean(margin < 0.0) < 0.02  # 30-s instants above the limit
     assert margin.min() > -120.0
     assert np.median(margin) < 300.0  # it runs against its limit, not far below it
-    for j, col in enumerate(SP_COLUMNS):  # within its own setpoint bounds
+    for j, col in enumerate(SP_NAMES):  # within its own setpoint bounds
         v = c[col][on]
         assert plant.expert.sp_min[j] <= v.min() and v.max() <= plant.expert.sp_max[j]
 
@@ -260,10 +252,10 @@ def test_pilot_export_has_only_its_own_columns_and_units(runs, tmp_path) -> None
     write_csv(out, res.epoch_s, res.columns, tags=plant.export_tags)
     header = out.read_text().splitlines()[0].split(",")
     tags = plant.export_tag_map()
-    assert header == [tags.time_column, *(tags.columns[c].column for c in (*CV_COLUMNS, *MV_COLUMNS))]
-    schema = {*CV_COLUMNS, *MV_COLUMNS, *SP_COLUMNS, *FLAG_COLUMNS, *LIMIT_COLUMNS, "time"}
+    assert header == [tags.time_column, *(tags.columns[c].column for c in (*CV_NAMES, *MV_NAMES))]
+    schema = {*CV_NAMES, *MV_NAMES, *SP_NAMES, *FLAG_NAMES, *LIMIT_NAMES, "time"}
     assert not schema & set(header)
-    assert set(tags.columns) == {*CV_COLUMNS, *MV_COLUMNS}  # no setpoint, flag or limit column
+    assert set(tags.columns) == {*CV_NAMES, *MV_NAMES}  # no setpoint, flag or limit column
     first = out.read_text().splitlines()[1].split(",")
     bar = float(first[1])
     assert bar == pytest.approx(res.columns["bearing_pressure_kpa"][0] / 100.0, abs=5e-5)  # kPa -> bar

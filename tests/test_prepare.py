@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS, read_csv, write_csv
+from sagtwin_ros.historian import read_csv, write_csv
 from sagtwin_ros.prepare import (
     DROP_REASONS,
     dataset_status,
@@ -23,6 +23,7 @@ from sagtwin_ros.prepare import (
     run_prepare,
     stuck_mask,
 )
+from sagtwin_ros.signals import CV_NAMES, MV_NAMES
 
 T0 = 1772409600.0  # 2026-03-02T00:00:00Z, a multiple of 30 s
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "prepare.yaml"
@@ -270,7 +271,7 @@ def test_hampel_on_instants(tmp_path: Path) -> None:
     counts = summary["hampel_replacements"]
     # window 7 / 5 MADs also replaces ~1.4 % of pure-noise instants by their local median
     assert 1 <= counts["bearing_pressure_kpa"] <= 6
-    assert counts["total"] == sum(counts[c] for c in (*CV_COLUMNS, *MV_COLUMNS)) <= 0.03 * 229 * 5
+    assert counts["total"] == sum(counts[c] for c in (*CV_NAMES, *MV_NAMES)) <= 0.03 * 229 * 5
     data = read_csv(tmp_path / "out" / "train.csv")
     k = int(np.flatnonzero(data.epoch_s == T0 + 50 * 30.0)[0])
     assert abs(data.columns["bearing_pressure_kpa"][k] - data.columns["bearing_pressure_kpa"][k - 1]) < 50
@@ -305,7 +306,7 @@ def test_input_periods(tmp_path: Path, period: float, instant: int, train: int, 
 
 def test_missing_optional_columns(tmp_path: Path) -> None:
     t, cols = _history(2.0)
-    cols = {c: cols[c] for c in (*CV_COLUMNS, *MV_COLUMNS)}
+    cols = {c: cols[c] for c in (*CV_NAMES, *MV_NAMES)}
     t, cols = _drop(t, cols, 600, 720)  # 10-min gap -> 2 segments
     summary = _run(tmp_path, t, cols)
     # running follows the motor power; no setpoint column, so feed deficits are not checked

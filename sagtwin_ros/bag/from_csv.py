@@ -127,15 +127,9 @@ def historian_stream(
     default_limits: np.ndarray | None = None,
 ) -> Any:
     """The rows of a historian CSV as a :class:`~sagtwin_ros.measurements.SampleStream`."""
-    from sagtwin_ros.historian import (
-        CV_COLUMNS,
-        FLAG_COLUMNS,
-        LIMIT_COLUMNS,
-        MV_COLUMNS,
-        SP_COLUMNS,
-        read_csv,
-    )
+    from sagtwin_ros.historian import read_csv
     from sagtwin_ros.measurements import SampleStream
+    from sagtwin_ros.signals import CV_NAMES, FLAG_NAMES, LIMIT_NAMES, MV_NAMES, SP_NAMES
 
     data = read_csv(history, tags)
     n = data.n_rows
@@ -143,14 +137,14 @@ def historian_stream(
     if default_limits is None:
         default_limits = np.full(2, np.nan)  # unknown: no mill's y^LIM assumed
     parts = []
-    for name in (*CV_COLUMNS, *MV_COLUMNS, *SP_COLUMNS):
+    for name in (*CV_NAMES, *MV_NAMES, *SP_NAMES):
         parts.append(np.asarray(cols[name], dtype=float) if name in cols else np.full(n, np.nan))
-    for j, name in enumerate(LIMIT_COLUMNS):
+    for j, name in enumerate(LIMIT_NAMES):
         col = np.asarray(cols[name], dtype=float) if name in cols else np.full(n, np.nan)
         parts.append(np.where(np.isfinite(col), col, float(default_limits[j])))
     values = np.column_stack(parts)
     flags = [
-        (np.asarray(cols[name]) > 0.5) if name in cols else np.ones(n, dtype=bool) for name in FLAG_COLUMNS
+        (np.asarray(cols[name]) > 0.5) if name in cols else np.ones(n, dtype=bool) for name in FLAG_NAMES
     ]
     bad = ~np.isfinite(values[:, :5]).all(axis=1)
     quality = np.where(bad, 2, 0).astype(np.uint8)  # QUALITY_BAD when a CV or an MV is missing

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS
+from sagtwin_ros.signals import CV_NAMES, MV_NAMES
 from sagtwin_ros.twin import lags as lagmod
 
 FORMAT = "sagtwin-arx"
@@ -66,7 +66,7 @@ class ArxModel:
             setattr(self, name, arr)
         cols = lagmod.mv_columns(self.lags, self.constant_inputs)
         if cols.size and np.any(self.coef[:, cols]):
-            names = ", ".join(MV_COLUMNS[j] for j in self.constant_inputs)
+            names = ", ".join(MV_NAMES[j] for j in self.constant_inputs)
             raise SagtwinError(f"ARX coefficients of the dropped constant input(s) {names} are not zero")
         self._coef_t = np.ascontiguousarray(self.coef.T)
 
@@ -175,9 +175,9 @@ class ArxModel:
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
             "lags": self.lags,
-            "cv_names": list(CV_COLUMNS),
-            "mv_names": list(MV_COLUMNS),
-            "constant_inputs": [MV_COLUMNS[j] for j in self.constant_inputs],
+            "cv_names": list(CV_NAMES),
+            "mv_names": list(MV_NAMES),
+            "constant_inputs": [MV_NAMES[j] for j in self.constant_inputs],
             "coef": self.coef.tolist(),
             "intercept": self.intercept.tolist(),
             "metrics": self.metrics,
@@ -218,9 +218,9 @@ class ArxModel:
                 f"(this version reads {FORMAT_VERSION}); refit the model"
             )
         constant = meta.get("constant_inputs", [])
-        if not isinstance(constant, list) or not all(c in MV_COLUMNS for c in constant):
+        if not isinstance(constant, list) or not all(c in MV_NAMES for c in constant):
             raise SagtwinError(
-                f"{path}: 'constant_inputs' must be a list of {list(MV_COLUMNS)}, got {constant!r}"
+                f"{path}: 'constant_inputs' must be a list of {list(MV_NAMES)}, got {constant!r}"
             )
         try:
             return cls(
@@ -228,7 +228,7 @@ class ArxModel:
                 coef=np.array(meta.get("coef"), dtype=float),
                 intercept=np.array(meta.get("intercept"), dtype=float),
                 metrics=dict(meta.get("metrics") or {}),
-                constant_inputs=tuple(MV_COLUMNS.index(c) for c in constant),
+                constant_inputs=tuple(MV_NAMES.index(c) for c in constant),
             )
         except SagtwinError as exc:
             raise SagtwinError(f"{path}: incompatible ARX model: {exc}") from None

@@ -34,7 +34,8 @@ from typing import Any
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.historian import CV_COLUMNS, LIMIT_COLUMNS, MV_COLUMNS, SP_COLUMNS, HistorianData, read_csv
+from sagtwin_ros.historian import HistorianData, read_csv
+from sagtwin_ros.signals import CV_NAMES, LIMIT_NAMES, MV_NAMES, SP_NAMES
 
 CONSTANT_RTOL = 1e-4
 """Largest p0.5..p99.5 span of a constant column, relative to its magnitude (see the module docstring)."""
@@ -267,11 +268,11 @@ def file_sha256(path: str | os.PathLike[str]) -> str:
 def segment_from_historian(data: HistorianData, default_limits: np.ndarray, sha256: str = "") -> Segment:
     """A :class:`Segment` from prepared historian data (its instants)."""
     cols = data.columns
-    y = np.column_stack([cols[c] for c in CV_COLUMNS])
-    u = np.column_stack([cols[c] for c in MV_COLUMNS])
-    usp = np.column_stack([cols[c] for c in SP_COLUMNS]) if all(c in cols for c in SP_COLUMNS) else None
-    if all(c in cols for c in LIMIT_COLUMNS):
-        lim = np.column_stack([cols[c] for c in LIMIT_COLUMNS])
+    y = np.column_stack([cols[c] for c in CV_NAMES])
+    u = np.column_stack([cols[c] for c in MV_NAMES])
+    usp = np.column_stack([cols[c] for c in SP_NAMES]) if all(c in cols for c in SP_NAMES) else None
+    if all(c in cols for c in LIMIT_NAMES):
+        lim = np.column_stack([cols[c] for c in LIMIT_NAMES])
         bad = ~np.isfinite(lim)
         if bad.any():
             lim = np.where(bad, np.asarray(default_limits)[None, :], lim)

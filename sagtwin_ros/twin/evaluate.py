@@ -37,8 +37,8 @@ from typing import Any
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.expert import CV_NAMES, MV_NAMES
 from sagtwin_ros.files import write_json_atomic
+from sagtwin_ros.signals import CV_NAMES, MV_NAMES, percent_error
 from sagtwin_ros.statistics import error_summary
 from sagtwin_ros.twin.dataset import Segment
 from sagtwin_ros.twin.forecast import DigitalTwin, ForecastRefused, TwinStart
@@ -56,9 +56,8 @@ class Forecasts:
     refused: dict[str, int]
 
     def errors_pct(self) -> np.ndarray:
-        """``100 (pred - truth) / truth`` (K, N, n_var), percent."""
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return 100.0 * (self.pred - self.truth) / self.truth
+        """The percent errors (:func:`~sagtwin_ros.signals.percent_error`), (K, N, n_var)."""
+        return percent_error(self.pred, self.truth)
 
 
 def stats_table(fc: Forecasts, names: tuple[str, ...]) -> dict[str, dict[str, dict[str, Any]]]:
@@ -209,11 +208,11 @@ ENVELOPE_MARGIN = 1.0
 def envelope_flags(fc: Forecasts, seg: Segment, envelope: Any, history: int) -> np.ndarray:
     """Bool ``(K,)``: the forecast from ``fc.ks`` leaves the training ``envelope`` in its start
     history (the last ``history`` CVs and MVs), its MVs or its predicted CVs."""
-    from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS
+    from sagtwin_ros.signals import CV_NAMES, MV_NAMES
 
     if envelope is None or len(fc.ks) == 0:
         return np.zeros(len(fc.ks), dtype=bool)
-    cvs, mvs = list(CV_COLUMNS), list(MV_COLUMNS)
+    cvs, mvs = list(CV_NAMES), list(MV_NAMES)
     idx_h = fc.ks[:, None] + np.arange(-history, 0)[None, :]
     idx_f = fc.ks[:, None] + np.arange(fc.pred.shape[1])[None, :]
     out = envelope.outside(seg.y[idx_h], cvs, ENVELOPE_MARGIN).any(axis=(1, 2))

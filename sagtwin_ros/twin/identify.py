@@ -46,9 +46,10 @@ import numpy as np
 from sagtwin_ros.config import default_config_path, finite, load_config, whole
 from sagtwin_ros.errors import SagtwinError, printable
 from sagtwin_ros.expert import ExpertSystem
-from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS, SP_COLUMNS, UNITS, iso_times
+from sagtwin_ros.historian import iso_times
 from sagtwin_ros.prepare import POOL_FILE
 from sagtwin_ros.prepare import qualification as prepare_qualification
+from sagtwin_ros.signals import CV_NAMES, MV_NAMES, SP_NAMES, UNITS
 from sagtwin_ros.twin import arx as arx_mod
 from sagtwin_ros.twin import lags as lagmod
 from sagtwin_ros.twin import narx as narx_mod
@@ -74,7 +75,7 @@ from sagtwin_ros.twin.jobs import (
 from sagtwin_ros.twin.model_dir import Envelope, check_model_out, save_model
 
 NO_SETPOINTS_REASON = (
-    f"the training data have no setpoint columns ({', '.join(SP_COLUMNS)}): "
+    f"the training data have no setpoint columns ({', '.join(SP_NAMES)}): "
     "the regulatory model cannot be identified"
 )
 PLANT_ONLY_REASON = "identified with --plant-only: no regulatory model"
@@ -249,7 +250,7 @@ def data_text(info: dict[str, Any], dt: float) -> str:
 
 def _kept_text(narx: Any) -> str:
     prune = narx.metrics.get("prune") or []
-    kept = [k for k, p in zip(CV_COLUMNS, prune) if p.get("kept")]
+    kept = [k for k, p in zip(CV_NAMES, prune) if p.get("kept")]
     return ", ".join(kept) if kept else "no CV (pruned: the NARX is the ARX)"
 
 
@@ -265,7 +266,7 @@ def _check_cycle(expert: ExpertSystem, expert_path: Any, dt: float) -> None:
 
 def _check_setpoints(usp: np.ndarray, constant_mvs: tuple[int, ...], source: str) -> None:
     """Refuse (before any fit) setpoints from which no loop can be identified."""
-    for j, name in enumerate(SP_COLUMNS):
+    for j, name in enumerate(SP_NAMES):
         if not np.isfinite(usp[:, j]).any():
             raise SagtwinError(
                 f"{source}: setpoint column {name} has no value; the regulatory model needs every setpoint "
@@ -314,21 +315,21 @@ def run_identify(
     if len(train) < need:
         raise SagtwinError(f"{train.source}: {len(train)} instants is too short for lags up to {max_lag}")
     fit, validation, data_info = mill_model_data(dataset, train, limits, nx, dt)
-    for j, name in enumerate(MV_COLUMNS):
+    for j, name in enumerate(MV_NAMES):
         if not np.isfinite(fit.u[:, j]).any():
             raise SagtwinError(f"{fit.source}: MV column {name} has no value; the mill model needs all three")
-    const_cv = constant_columns(fit.y, CV_COLUMNS)
+    const_cv = constant_columns(fit.y, CV_NAMES)
     if const_cv:
         name, value = next(iter(const_cv.items()))
         raise SagtwinError(
             f"{fit.source}: the CV {name} is constant ({value:g} {UNITS[name]}) over the training data: "
             "a dead or stuck sensor? the mill model cannot be identified"
         )
-    constant = constant_columns(fit.u, MV_COLUMNS)
-    constant_mvs = tuple(MV_COLUMNS.index(c) for c in constant)
+    constant = constant_columns(fit.u, MV_NAMES)
+    constant_mvs = tuple(MV_NAMES.index(c) for c in constant)
     # the regulatory model is identified on train.csv: an MV constant there is dropped from it too
     reg_constant = tuple(
-        sorted(set(constant_mvs) | {MV_COLUMNS.index(c) for c in constant_columns(train.u, MV_COLUMNS)})
+        sorted(set(constant_mvs) | {MV_NAMES.index(c) for c in constant_columns(train.u, MV_NAMES)})
     )
     closed_loop = not plant_only and train.usp is not None
     reason = None if closed_loop else (NO_SETPOINTS_REASON if train.usp is None else PLANT_ONLY_REASON)

@@ -45,7 +45,7 @@ import numpy as np
 from sagtwin_ros import __version__
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import ExpertSystem
-from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS, SP_COLUMNS, UNITS
+from sagtwin_ros.signals import CV_NAMES, MV_NAMES, SP_NAMES, UNITS
 from sagtwin_ros.twin.arx import ArxModel
 from sagtwin_ros.twin.dataset import Segment, file_sha256
 from sagtwin_ros.twin.forecast import DigitalTwin, PlantModel
@@ -102,12 +102,12 @@ class Envelope:
     def from_segment(cls, seg: Segment) -> Envelope:
         """The envelope of a training segment: its CVs, MVs and (when present) setpoints."""
         cols: dict[str, np.ndarray] = {}
-        for j, name in enumerate(CV_COLUMNS):
+        for j, name in enumerate(CV_NAMES):
             cols[name] = seg.y[:, j]
-        for j, name in enumerate(MV_COLUMNS):
+        for j, name in enumerate(MV_NAMES):
             cols[name] = seg.u[:, j]
         if seg.usp is not None:
-            for j, name in enumerate(SP_COLUMNS):
+            for j, name in enumerate(SP_NAMES):
                 cols[name] = seg.usp[:, j]
         return cls.from_columns(cols)
 
@@ -460,8 +460,8 @@ def _check_metadata(meta: dict[str, Any], meta_p: Path) -> None:
                 number(f"qualification.{key}", -1e-300)
     const = meta.get("constant_inputs")
     if const is not None:
-        if not isinstance(const, Mapping) or not all(k in MV_COLUMNS for k in const):
-            raise SagtwinError(f"{meta_p}: 'constant_inputs' must map MV names {list(MV_COLUMNS)} to values")
+        if not isinstance(const, Mapping) or not all(k in MV_NAMES for k in const):
+            raise SagtwinError(f"{meta_p}: 'constant_inputs' must map MV names {list(MV_NAMES)} to values")
         for k, v in const.items():
             if isinstance(v, bool) or not isinstance(v, int | float):
                 raise SagtwinError(f"{meta_p}: 'constant_inputs.{k}' must be a number, got {v!r}")
@@ -564,10 +564,10 @@ def load_model(path: str | os.PathLike[str]) -> TwinModel:
                 f"{meta_p}: 'narx.{key}' is {meta['narx'][key]} but narx/narx.json has {getattr(narx, key)}"
             )
     const = meta.get("constant_inputs")
-    if const is not None and sorted(MV_COLUMNS.index(k) for k in const) != list(narx.constant_inputs):
+    if const is not None and sorted(MV_NAMES.index(k) for k in const) != list(narx.constant_inputs):
         raise SagtwinError(
             f"{meta_p}: 'constant_inputs' {sorted(const)} disagree with narx/narx.json "
-            f"{[MV_COLUMNS[j] for j in narx.constant_inputs]}"
+            f"{[MV_NAMES[j] for j in narx.constant_inputs]}"
         )
     arx = ArxModel.load(d / "arx.json") if (d / "arx.json").exists() else None
     envelope = Envelope.from_dict(meta["envelope"], f"{meta_p}: envelope") if "envelope" in meta else None

@@ -187,7 +187,7 @@ from typing import Any
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.historian import CV_COLUMNS, MV_COLUMNS
+from sagtwin_ros.signals import CV_NAMES, MV_NAMES
 from sagtwin_ros.statistics import diebold_mariano
 from sagtwin_ros.twin import lags as lagmod
 from sagtwin_ros.twin.jobs import JobResult, Note, completed, job_pool, run_job, summarise_notes
@@ -202,7 +202,7 @@ DEFAULT_NEURONS: tuple[int, ...] = (1, 2, 4, 8)
 DEFAULT_THREADS = 1
 DEFAULT_WEIGHT_DECAY = 1e-5
 
-#: Short CV names used in metric keys and table columns (same order as ``CV_COLUMNS``).
+#: Short CV names used in metric keys and table columns (same order as ``CV_NAMES``).
 CV_KEYS: tuple[str, ...] = ("bp", "power")
 
 #: Columns of the order-selection table (one dict per (lags, neurons)).
@@ -332,7 +332,7 @@ class NarxModel:
             raise SagtwinError("NARX scaling has a non-positive standard deviation")
         cols = lagmod.mv_columns(self.lags, self.constant_inputs)
         if cols.size and (np.any(self.L[:, cols]) or np.any(self.W1[:, cols, :])):
-            names = ", ".join(MV_COLUMNS[j] for j in self.constant_inputs)
+            names = ", ".join(MV_NAMES[j] for j in self.constant_inputs)
             raise SagtwinError(f"NARX weights of the dropped constant input(s) {names} are not zero")
         self._build_inference()
 
@@ -475,9 +475,9 @@ class NarxModel:
             "structure": "y = x L + tanh(x W1 + b1) W2 + b2 per CV, normalised units",
             "lags": self.lags,
             "neurons": self.neurons,
-            "cv_names": list(CV_COLUMNS),
-            "mv_names": list(MV_COLUMNS),
-            "constant_inputs": [MV_COLUMNS[j] for j in self.constant_inputs],
+            "cv_names": list(CV_NAMES),
+            "mv_names": list(MV_NAMES),
+            "constant_inputs": [MV_NAMES[j] for j in self.constant_inputs],
             "scaling": {name: getattr(self, name).tolist() for name in _SCALING},
             "metrics": self.metrics,
             "torch_version": torch.__version__,
@@ -543,9 +543,9 @@ class NarxModel:
         if not isinstance(scaling, dict) or set(scaling) != set(_SCALING):
             raise SagtwinError(f"{meta_path}: scaling must have {list(_SCALING)}")
         constant = meta.get("constant_inputs", [])
-        if not isinstance(constant, list) or not all(c in MV_COLUMNS for c in constant):
+        if not isinstance(constant, list) or not all(c in MV_NAMES for c in constant):
             raise SagtwinError(
-                f"{meta_path}: 'constant_inputs' must be a list of {list(MV_COLUMNS)}, got {constant!r}"
+                f"{meta_path}: 'constant_inputs' must be a list of {list(MV_NAMES)}, got {constant!r}"
             )
         try:
             for name in _SCALING:
@@ -554,7 +554,7 @@ class NarxModel:
                 lags=meta.get("lags"),
                 neurons=meta.get("neurons"),
                 metrics=dict(meta.get("metrics") or {}),
-                constant_inputs=tuple(MV_COLUMNS.index(c) for c in constant),
+                constant_inputs=tuple(MV_NAMES.index(c) for c in constant),
                 **arrays,
             )
         except SagtwinError as exc:

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from sagtwin_ros.expert import CV_NAMES
+from sagtwin_ros.signals import CV_NAMES
 
 _LABEL = {"bearing_pressure_kpa": "bearing pressure [kPa]", "motor_power_kw": "motor power [kW]"}
 _TITLE = {"bearing_pressure_kpa": "bearing pressure", "motor_power_kw": "motor power"}

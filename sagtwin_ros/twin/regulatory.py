@@ -115,6 +115,7 @@ from scipy import linalg, stats
 from scipy.fft import irfft, next_fast_len, rfft
 
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.signals import MV_NAMES, MV_UNITS
 from sagtwin_ros.twin.jobs import InlineExecutor, Note, run_job, summarise_notes
 
 try:  # optional: keeps BLAS single-threaded during identification (see _blas_single_thread)
@@ -125,9 +126,6 @@ except ImportError:  # pragma: no cover - the fallback only loses speed on a loa
 DT_S = 30.0
 """Default sampling period of a model, s; :func:`select_order` and ``identify`` take the data's own."""
 N_MV = 3
-MV_NAMES = ("feed_tph", "solids_pct", "speed_rpm")
-"""The MVs ``u`` (and, with ``_sp``, their setpoints), in this order."""
-MV_UNITS = ("t/h", "%", "rpm")
 FORMAT = "sagtwin.regulatory"
 FORMAT_VERSION = 1
 

@@ -1,0 +1,60 @@
+"""The signal vocabulary of the twin: which variables it knows, their units, and its error.
+
+One home for the names every other module uses (the historian schema, the expert, the models, the
+detector, the messages' field order):
+
+- the controlled variables y (CVs) :data:`CV_NAMES`: bearing pressure (kPa) and motor power (kW);
+- the manipulated variables u (MVs) :data:`MV_NAMES`: fresh feed (tonnage, t/h), feed solids (%)
+  and mill speed (rpm), and their setpoints :data:`SP_NAMES` in the same order;
+- the expert's adjustable limits y^LIM :data:`LIMIT_NAMES` (kPa, kW), one per CV in CV order;
+- the state flags :data:`FLAG_NAMES` (0/1);
+- :data:`UNITS` of each; and
+- the twin's prediction error, :func:`percent_error`: ``100 (yhat - y) / y`` in percent of the
+  measured value (the paper's error, scale-free, so one detector configuration serves any mill).
+
+Every array of CVs, MVs, setpoints or limits in the package is ordered as these tuples.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: Controlled variables, in the order of every CV array (units: kPa, kW).
+CV_NAMES: tuple[str, ...] = ("bearing_pressure_kpa", "motor_power_kw")
+#: Manipulated variables, in the order of every MV array (units: t/h, %, rpm).
+MV_NAMES: tuple[str, ...] = ("feed_tph", "solids_pct", "speed_rpm")
+#: Setpoints of the MVs, in MV order (units: t/h, %, rpm).
+SP_NAMES: tuple[str, ...] = ("feed_sp_tph", "solids_sp_pct", "speed_sp_rpm")
+#: The expert's adjustable limits y^LIM, in CV order (units: kPa, kW).
+LIMIT_NAMES: tuple[str, ...] = ("bp_limit_kpa", "power_limit_kw")
+#: State flags (0/1): the expert system is in control; the mill is running.
+FLAG_NAMES: tuple[str, ...] = ("expert_online", "mill_running")
+
+#: Unit of every signal, for reports, plots and messages.
+UNITS: dict[str, str] = {
+    "bearing_pressure_kpa": "kPa",
+    "motor_power_kw": "kW",
+    "feed_tph": "t/h",
+    "solids_pct": "%",
+    "speed_rpm": "rpm",
+    "feed_sp_tph": "t/h",
+    "solids_sp_pct": "%",
+    "speed_sp_rpm": "rpm",
+    "expert_online": "0/1",
+    "mill_running": "0/1",
+    "bp_limit_kpa": "kPa",
+    "power_limit_kw": "kW",
+}
+#: Units of the MVs, in MV order.
+MV_UNITS: tuple[str, ...] = tuple(UNITS[n] for n in MV_NAMES)
+#: Units of the CVs, in CV order.
+CV_UNITS: tuple[str, ...] = tuple(UNITS[n] for n in CV_NAMES)
+
+
+def percent_error(predicted: np.ndarray | float, measured: np.ndarray | float) -> np.ndarray:
+    """The twin's prediction error ``100 (predicted - measured) / measured``, percent of the measured
+    value (arrays broadcast; a zero or non-finite measurement gives NaN or Inf, no warning)."""
+    p = np.asarray(predicted, dtype=float)
+    m = np.asarray(measured, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return 100.0 * (p - m) / m
