@@ -21,6 +21,7 @@ from sagtwin_ros.historian import read_csv, write_csv
 from sagtwin_ros.twin import lags as lagmod
 from sagtwin_ros.twin.arx import ArxModel
 from sagtwin_ros.twin.dataset import (
+    Segment,
     join_segments,
     load_dataset,
     load_pool,
@@ -40,11 +41,25 @@ LIM = np.array([6500.0, 19500.0])
 # ------------------------------------------------------------------------------ joining and blocks
 def test_join_keeps_every_row_inside_one_segment() -> None:
     rng = np.random.default_rng(0)
-    parts = [(rng.normal(size=(n, 2)), rng.normal(size=(n, 3))) for n in (30, 5, 40)]
-    y, u = lagmod.join(parts)
+    segs, t0 = [], 0.0
+    for n in (30, 5, 40):
+        segs.append(
+            Segment(
+                epoch_s=t0 + 30.0 * np.arange(n),
+                y=rng.normal(size=(n, 2)),
+                u=rng.normal(size=(n, 3)),
+                usp=None,
+                lim=np.tile(LIM, (n, 1)),
+                source="parts",
+                sha256="",
+            )
+        )
+        t0 += 30.0 * (n + 10)
+    joined = join_segments(segs)
+    y, u = joined.y, joined.u
     assert y.shape == (77, 2) and u.shape == (77, 3)
     assert np.isnan(y[[30, 36]]).all() and np.isnan(u[[30, 36]]).all()
-    np.testing.assert_array_equal(y[37:], parts[2][0])
+    np.testing.assert_array_equal(y[37:], segs[2].y)
     reg = lagmod.regression_matrix(y, u, 4)
     seg_of = np.cumsum(np.isnan(y[:, 0]))  # segment index of each instant (separators count up)
     for row in np.flatnonzero(reg.valid):
@@ -52,7 +67,7 @@ def test_join_keeps_every_row_inside_one_segment() -> None:
         assert np.unique(seg_of[k - 4 : k + 1]).size == 1  # a valid row never spans a separator
     assert reg.valid.sum() == (30 - 4) + (5 - 4) + (40 - 4)
     with pytest.raises(SagtwinError, match="no segment"):
-        lagmod.join([])
+        join_segments([])
 
 
 def test_blocked_validation_spreads_the_held_out_blocks() -> None:

@@ -26,7 +26,7 @@ helpers for tests and benchmarks on any ``predict_next(y_hist, u_hist)``.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -234,27 +234,11 @@ def multi_step(
     return out[0] if np.ndim(k) == 0 else out
 
 
-def join(parts: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    """Several segments ``[(y (T_i, 2), u (T_i, 3)), ...]`` as one series, one all-NaN instant between
-    two segments (module docstring): no regression row and no free-run window spans two segments."""
-    if not parts:
-        raise SagtwinError("no segment to join")
-    ys: list[np.ndarray] = []
-    us: list[np.ndarray] = []
-    for i, (y, u) in enumerate(parts):
-        y, u = check_series(y, u)
-        if i:
-            ys.append(np.full((1, N_CV), np.nan))
-            us.append(np.full((1, N_MV), np.nan))
-        ys.append(y)
-        us.append(u)
-    return np.concatenate(ys), np.concatenate(us)
-
-
 def blocked_validation(present: np.ndarray, fraction: float = 0.2, blocks: int = 4) -> np.ndarray:
     """Blocked hold-out: bool ``(T,)``, True at the validation instants of a series of ``T`` instants.
 
-    The instants where ``present`` (bool ``(T,)``, e.g. not a separator of :func:`join`) are cut, in
+    The instants where ``present`` (bool ``(T,)``, e.g. not a separator of
+    :func:`~sagtwin_ros.twin.dataset.join_segments`) are cut, in
     order, into ``blocks x K`` runs of (nearly) equal counts, ``K = round(1 / fraction)``; the middle
     run of every group of ``K`` is held out. So ``fraction`` of the data is held out in ``blocks``
     contiguous blocks spread over the whole series (the operating points of every part of the

@@ -1109,8 +1109,8 @@ def train_narx(
         constant_inputs: MVs (0 feed, 1 solids, 2 speed) dropped from the regressors: held at
             their median over the segment for the fit, their weights exactly 0 in the model.
         validation: bool per instant, True where held out (e.g. :func:`lags.blocked_validation`
-            over segments joined by :func:`lags.join`); replaces the tail split of ``val_fraction``
-            for early stopping, restarts and pruning (:func:`split_rows`).
+            over segments joined by :func:`~sagtwin_ros.twin.dataset.join_segments`); replaces the
+            tail split of ``val_fraction`` for early stopping, restarts and pruning (:func:`split_rows`).
 
     Raises SagtwinError for malformed data or a segment too short for ``lags`` (message names both).
     """
