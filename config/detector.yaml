@@ -80,3 +80,12 @@ retrain_alpha: 0.05     # probability, significance of the gate's one-sided test
 retrain_holdout: 0.25   # fraction of the retraining window N_E held out for the gate
 retrain_min_holdout: 30 # instants, at least this many held out (one detector window N_D: 25
                         # instants, 25 % of N_E = 100, cannot tell a persistent change from a drift)
+
+# Nominal data of calibration (sagtwin calibrate). "held_out": the test set and every run of the
+# prepared history (pool.csv) the mill model was not fitted on and that is not train.csv (the parts
+# narx.max_instants left out), each a segment on which the detector starts afresh; their errors are
+# out of sample like the test set's. A test set of a few days under-covers a deployment of months
+# (one test set of 2.4 days gave M_D 39 / 64; a 30-day soak then reached M 40 / 65). "test": the
+# test set alone (the paper).
+calibration_data: held_out
+calibration_max_instants: 100000  # instants, at most this many nominal instants (test set first)

@@ -48,15 +48,26 @@ stop_margin_after_s: 3600.0   # s, rows this long after a stop ends are dropped 
 # With a feed_sp_tph column: a run of rows with feed_tph < (1 - feed_deficit_fraction) x feed_sp_tph
 # lasting at least feed_deficit_min_s is a feed deficit (ore starvation, a blocked chute, a feeder at
 # its limit: the expert asks for ore the plant cannot deliver). The mill then runs on less ore than
-# its operating point, grinds its charge down and refills afterwards: not nominal operation. The
-# deficit's rows and those up to feed_deficit_margin_after_s after it fail as feed_starved (a model
-# trained there, or a detector fed those errors, would learn or flag the event, not the mill). A
-# feed loop in control follows its setpoint within a few % except for seconds after a step (on the
-# simulated mills no run of a 10 % deficit outside starvation lasts 150 s). summary.json:
-# feed_deficits. Skipped (skipped_criteria: feed_follows_setpoint) without feed_sp_tph.
-feed_deficit_fraction: 0.1  # fraction of feed_sp_tph; null = do not check
+# its operating point and grinds its charge down: not nominal operation, and a model trained there,
+# or a detector fed those errors, would learn or flag the event instead of the mill. The deficit's
+# rows fail as feed_starved. A feed loop in control (a PI loop has no steady-state error) follows
+# its setpoint within its noise except for a minute or two after a step: on the simulated mills no
+# run of a 5 % deficit outside starvation lasts 150 s, while a feeder limited by the ore on hand
+# runs 3-9 % short for hours. summary.json: feed_deficits. Skipped (skipped_criteria:
+# feed_follows_setpoint) without feed_sp_tph.
+feed_deficit_fraction: 0.05 # fraction of feed_sp_tph; null = do not check
 feed_deficit_min_s: 300.0   # s, shorter deficits are a loop catching up with a setpoint step
-feed_deficit_margin_after_s: 1800.0  # s, rows this long after a deficit are dropped (refilling)
+
+# ---- upsets and the recovery after them ----------------------------------------------------------
+# An upset is a run of running rows that fail a process criterion (solids below their minimum: a
+# water valve failed open; a feed deficit; the expert offline: an operator in manual) lasting at
+# least upset_min_s. The mill then recovers for a while (the charge refills after starvation, the
+# slurry thickens after a dilution, the expert takes the mill back from where the operator left it):
+# the rows up to upset_margin_after_s after an upset fail as upset_recovery. In 30 simulated days
+# of the reference mill, the detector's longest runs of rejections on data kept by the criteria
+# alone sat in the hour after a valve fault and after a starvation. summary.json: upsets.
+upset_min_s: 600.0          # s, shorter failures (a few minutes in manual) are dropped row by row only
+upset_margin_after_s: 3600.0  # s, rows this long after an upset are dropped (0 = none), as after a stop
 
 # ---- constant columns ----------------------------------------------------------------------------
 # A CV/MV whose running values are almost always one value (the speed of a fixed-speed mill) is

@@ -179,7 +179,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from functools import lru_cache
 from typing import Any
 
@@ -691,6 +691,12 @@ class DetectorRun:
     ks_statistic: np.ndarray
     ks_n: np.ndarray
     reject: np.ndarray
+
+    @classmethod
+    def concat(cls, runs: list[DetectorRun]) -> DetectorRun:
+        """The runs of several streams (same ``m_d``) one after the other, as one run."""
+        names = [f.name for f in fields(cls) if f.name != "m_d"]
+        return cls(m_d=runs[0].m_d, **{n: np.concatenate([getattr(r, n) for r in runs]) for n in names})
 
     @property
     def evaluated(self) -> np.ndarray:
@@ -1483,9 +1489,11 @@ def calibrate(
 
     Parameters
     ----------
-    errors_nominal : array_like, shape (n,)
-        Prediction errors of the twin on the nominal test set, percent (NaN/Inf skipped).
-    explanatory_nominal : array_like, shape (n, J)
+    errors_nominal : array_like, shape (n,), or a list of them
+        Prediction errors of the twin on the nominal test set, percent (NaN/Inf skipped). A list
+        holds several nominal segments: the detector starts afresh on each (as online after a
+        stop), and Algorithm 1 and the tail see the runs of all of them.
+    explanatory_nominal : array_like, shape (n, J), or a list of them (one per segment)
         Their explanatory variables.
     n_d : int
         Window size ``N_D``, instants.
@@ -1508,18 +1516,28 @@ def calibrate(
     if method not in ("efficient", "literal"):
         raise SagtwinError(f"calibrate: method must be 'efficient' or 'literal', got {method!r}")
 
+    if isinstance(errors_nominal, (list, tuple)):
+        parts = list(zip(errors_nominal, explanatory_nominal, strict=True))
+        if not parts:
+            raise SagtwinError("calibrate: no nominal segment")
+    else:
+        parts = [(errors_nominal, explanatory_nominal)]
+
     def simulate(threshold: int) -> DetectorRun:
-        detector = DisturbanceDetector(
-            reference,
-            n_d=n_d,
-            alpha=alpha,
-            min_valid=min_valid,
-            m_d=threshold,
-            variance_test=variance_test,
-            correlation_reference=correlation_reference,
-            serial_correction=serial_correction,
-        )
-        return detector.run(errors_nominal, explanatory_nominal, ks_pvalues=False)
+        runs = []
+        for err, expl in parts:  # a fresh detector per segment: its instants are not one run
+            detector = DisturbanceDetector(
+                reference,
+                n_d=n_d,
+                alpha=alpha,
+                min_valid=min_valid,
+                m_d=threshold,
+                variance_test=variance_test,
+                correlation_reference=correlation_reference,
+                serial_correction=serial_correction,
+            )
+            runs.append(detector.run(err, expl, ks_pvalues=False))
+        return runs[0] if len(runs) == 1 else DetectorRun.concat(runs)
 
     n_d = _check_int(n_d, "n_d", MIN_WINDOW)
     m_d = n_d + 1
@@ -1619,6 +1637,8 @@ _CONFIG_KEYS = (
     "retrain_min_holdout",
     "max_m_d_windows",
     "reset_after_invalid",
+    "calibration_data",
+    "calibration_max_instants",
 )
 #: Keys that may be left out of a configuration file (added after the first release): their defaults.
 _OPTIONAL_KEYS: dict[str, Any] = {
@@ -1630,7 +1650,14 @@ _OPTIONAL_KEYS: dict[str, Any] = {
     "retrain_alpha": 0.05,
     "retrain_holdout": 0.25,
     "retrain_min_holdout": 30,
+    "calibration_data": "held_out",
+    "calibration_max_instants": 100_000,
 }
+
+#: Which nominal data ``sagtwin calibrate`` runs Algorithm 1 on: the test set alone (the paper), or
+#: the test set and every instant the mill model was not fitted on (:func:`~sagtwin_ros.scenarios.
+#: nominal_segments`).
+CALIBRATION_DATA: tuple[str, ...] = ("test", "held_out")
 
 
 @dataclass(frozen=True)
@@ -1682,6 +1709,13 @@ class DetectorConfig:
         Calibration refuses an M_D above ``max_m_d_windows * n_d`` instants (a retrain that could
         only come after hours of consecutive rejections): the nominal test data were not nominal
         (a stop transient, a disturbance) or the model does not fit them.
+    calibration_data : str
+        ``"held_out"``: Algorithm 1 on the test set and on the nominal segments the mill model was
+        not fitted on (held out for validation, or left out of the fit by ``narx.max_instants``);
+        ``"test"``: the test set alone (the paper).
+    calibration_max_instants : int
+        With ``"held_out"``: at most this many nominal instants (the test set first, then the
+        held-out segments in time order), 30-s instants.
     """
 
     n_d: int = 30
@@ -1703,12 +1737,21 @@ class DetectorConfig:
     retrain_min_holdout: int = 30
     max_m_d_windows: int = 20
     reset_after_invalid: int = 20
+    calibration_data: str = "held_out"
+    calibration_max_instants: int = 100_000
 
     def explanatory_columns(self, cv: str) -> list[str]:
         """Historian columns of the explanatory variables for the detector of CV column ``cv``."""
         if cv not in CV_NAMES:
             raise SagtwinError(f"detector: unknown CV {cv!r}; expected one of {', '.join(CV_NAMES)}")
         return [cv if name == CV_PLACEHOLDER else name for name in self.explanatory]
+
+
+def _choice(raw: Mapping[str, Any], key: str, choices: tuple[str, ...], where: str) -> str:
+    value = require(raw, key, str, where)
+    if value not in choices:
+        raise SagtwinError(f"{where}.{key}: expected one of {', '.join(choices)}, got {value!r}")
+    return str(value)
 
 
 def load_detector_config(path: str | os.PathLike[str] | None = None) -> DetectorConfig:
@@ -1791,6 +1834,8 @@ def load_detector_config(path: str | os.PathLike[str] | None = None) -> Detector
         retrain_min_holdout=integer("retrain_min_holdout", 1),
         max_m_d_windows=integer("max_m_d_windows", 2),
         reset_after_invalid=integer("reset_after_invalid", 0),
+        calibration_data=_choice(raw, "calibration_data", CALIBRATION_DATA, where),
+        calibration_max_instants=integer("calibration_max_instants", 1),
         n_d=n_d,
         alpha=float(alpha),
         min_valid=min_valid,

@@ -23,8 +23,11 @@ mill of any scale (no threshold assumes the reference mill's numbers):
    them.
    **Feed deficits.** With a ``feed_sp_tph`` column, a run of rows with ``feed_tph < (1 -
    feed_deficit_fraction) x feed_sp_tph`` lasting at least ``feed_deficit_min_s`` (the feeder
-   cannot deliver: ore starvation) is a feed deficit (``feed_deficits``); its rows and those up to
-   ``feed_deficit_margin_after_s`` after it fail as ``feed_starved`` (:func:`starved_mask`).
+   cannot deliver: ore starvation) is a feed deficit (``feed_deficits``); its rows fail as
+   ``feed_starved`` (:func:`starved_mask`).
+   **Upsets.** A run of running rows failing solids, feed-deficit or expert criteria lasting at
+   least ``upset_min_s`` is an upset (``upsets``); the rows up to ``upset_margin_after_s`` after
+   it fail as ``upset_recovery`` (:func:`upset_mask`): the mill recovering is not nominal.
 5. **Constant columns.** A CV/MV with at least ``constant_min_fraction`` of its finite running
    samples within ``constant_tolerance_fraction x |median|`` of its running median (the speed of a
    fixed-speed mill) is constant (``constant_columns``): not checked for stuck runs, written
@@ -111,6 +114,7 @@ DROP_REASONS: tuple[str, ...] = (
     "expert_offline",
     "stop_transient",
     "feed_starved",
+    "upset_recovery",
     "out_of_range",
     "nan",
     "stuck",
@@ -139,7 +143,8 @@ _CONFIG_KEYS = (
     "stop_margin_after_s",
     "feed_deficit_fraction",
     "feed_deficit_min_s",
-    "feed_deficit_margin_after_s",
+    "upset_min_s",
+    "upset_margin_after_s",
     "constant_min_fraction",
     "constant_tolerance_fraction",
     "instant_s",
@@ -175,7 +180,7 @@ def load_prepare_config(path: str | os.PathLike[str] | None = None) -> dict[str,
     ``running_power_fraction`` (0, 1]; ``feed_min_fraction``, ``solids_min_fraction`` [0, 1];
     ``feed_min_tph`` t/h or None; ``solids_min_pct`` % or None; ``stop_min_s``,
     ``stop_margin_before_s``, ``stop_margin_after_s`` s (>= 0); ``feed_deficit_fraction`` [0, 1] or
-    None (off); ``feed_deficit_min_s``, ``feed_deficit_margin_after_s`` s (>= 0);
+    None (off); ``feed_deficit_min_s``, ``upset_min_s``, ``upset_margin_after_s`` s (>= 0);
     ``constant_min_fraction`` (0, 1];
     ``constant_tolerance_fraction`` [0, 1); ``instant_s`` s; ``min_samples_fraction`` (0, 1];
     ``max_bridged_gap_s`` s; ``stuck_min_s`` s; ``stuck_min_samples`` (>= 2); ``stuck_columns``
@@ -228,7 +233,8 @@ def load_prepare_config(path: str | os.PathLike[str] | None = None) -> dict[str,
     cfg["stop_margin_after_s"] = bounded("stop_margin_after_s", 0.0)
     cfg["feed_deficit_fraction"] = optional("feed_deficit_fraction", 0.0, 1.0)
     cfg["feed_deficit_min_s"] = bounded("feed_deficit_min_s", 0.0)
-    cfg["feed_deficit_margin_after_s"] = bounded("feed_deficit_margin_after_s", 0.0)
+    cfg["upset_min_s"] = bounded("upset_min_s", 0.0)
+    cfg["upset_margin_after_s"] = bounded("upset_margin_after_s", 0.0)
     cfg["constant_min_fraction"] = bounded("constant_min_fraction", 0.0, 1.0, low_open=True)
     cfg["constant_tolerance_fraction"] = bounded("constant_tolerance_fraction", 0.0, 0.999999)
     cfg["instant_s"] = bounded("instant_s", 0.0, 86400.0, low_open=True)
@@ -640,10 +646,9 @@ def starved_mask(
     A row is short of feed when ``feed_tph < (1 - feed_deficit_fraction) x feed_sp_tph`` (the
     feed loop cannot deliver its setpoint: ore starvation, a blocked chute, a feeder at its
     limit). A run of such rows lasting at least ``feed_deficit_min_s`` (bridged as stops are) is a
-    feed deficit; its rows and those up to ``feed_deficit_margin_after_s`` after it (the mill
-    refilling to its operating load) fail as ``feed_starved``. ``stop_row`` rows (stopped, feed
-    below its minimum) are stops, not deficits: their margins are the stops'. A mill running on little ore is
-    not at its nominal operating point: a model trained or tested there, or a detector fed its
+    feed deficit; its rows fail as ``feed_starved`` (the refill after it: :func:`upset_mask`).
+    ``stop_row`` rows (stopped, feed below its minimum) are stops, not deficits. A mill running on
+    little ore is not at its nominal operating point: a model trained or tested there, or a detector fed its
     errors, would learn or flag the event instead of the mill. Not checked (summary None) without a
     ``feed_sp_tph`` column or with ``feed_deficit_fraction: null``.
     """
@@ -656,14 +661,13 @@ def starved_mask(
     with np.errstate(invalid="ignore"):
         short = known & ~stop_row & (feed < (1.0 - float(fraction)) * sp)
     starts, ends = find_stops(epoch_s, short, known, cfg["feed_deficit_min_s"], period_s)
-    mask = transient_mask(epoch_s, starts, ends, 0.0, cfg["feed_deficit_margin_after_s"])
+    mask = transient_mask(epoch_s, starts, ends, 0.0, 0.0)
     summary = {
         "count": int(len(starts)),
         "hours": round(float(np.sum(ends - starts)) / 3600.0, 3),
         "rule": (
             f"runs of feed_tph < (1 - feed_deficit_fraction {float(fraction):g}) x feed_sp_tph lasting >= "
-            f"{cfg['feed_deficit_min_s']:g} s; they and {cfg['feed_deficit_margin_after_s']:g} s after each "
-            "are feed_starved"
+            f"{cfg['feed_deficit_min_s']:g} s are feed_starved"
         ),
         "list": [
             {"start": _iso(a), "end": _iso(b), "minutes": round((b - a) / 60.0, 1)}
@@ -671,6 +675,31 @@ def starved_mask(
         ],
     }
     return mask, summary
+
+
+def upset_mask(
+    epoch_s: np.ndarray, upset_row: np.ndarray, cfg: Mapping[str, Any], period_s: float
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The recovery after process upsets: ``(mask, summary)``.
+
+    An upset is a run of ``upset_row`` rows (running, but failing a process criterion: solids
+    below their minimum, a feed deficit, the expert offline) lasting at least ``upset_min_s``: a
+    water valve failed open, ore starvation, an operator in manual. The mill then recovers (the
+    charge refills, the slurry thickens again, the expert takes the mill back from where the
+    operator left it) and the rows up to ``upset_margin_after_s`` after the upset ends are not
+    nominal either: they fail as ``upset_recovery`` (the upset's own rows fail their criterion).
+    """
+    starts, ends = find_stops(epoch_s, upset_row, np.ones(len(epoch_s), bool), cfg["upset_min_s"], period_s)
+    after = transient_mask(epoch_s, ends, ends, 0.0, cfg["upset_margin_after_s"]) & ~upset_row
+    summary = {
+        "count": int(len(starts)),
+        "hours": round(float(np.sum(ends - starts)) / 3600.0, 3),
+        "rule": (
+            f"runs of running rows failing solids_below_min, feed_starved or expert_offline lasting >= "
+            f"{cfg['upset_min_s']:g} s; the {cfg['upset_margin_after_s']:g} s after each are upset_recovery"
+        ),
+    }
+    return after, summary
 
 
 def constant_columns(
@@ -766,6 +795,8 @@ def prepare_data(
     fail["feed_starved"], feed_deficits = starved_mask(t, cols, cfg, period, stop_row)
     if feed_deficits is None:
         skipped.append("feed_follows_setpoint")
+    upset_row = ~stop_row & (fail["solids_below_min"] | fail["feed_starved"] | fail["expert_offline"])
+    fail["upset_recovery"], upsets = upset_mask(t, upset_row, cfg, period)
     row_fail = np.zeros(n, dtype=bool)
     for mask in fail.values():
         row_fail |= mask
@@ -859,6 +890,7 @@ def prepare_data(
         "thresholds": thresholds,
         "stops": stops,
         "feed_deficits": feed_deficits,
+        "upsets": upsets,
         "constant_columns": constant,
         "dropped_rows": dropped,
         "out_of_range_values": out_of_range,
@@ -1044,9 +1076,15 @@ def _diagnosis(summary: Mapping[str, Any], cfg: Mapping[str, Any]) -> str:
         tail = (
             f"{d.get('count', 0):,} feed deficits (feed_tph below (1 - feed_deficit_fraction "
             f"{cfg['feed_deficit_fraction']}) x feed_sp_tph for >= feed_deficit_min_s "
-            f"{cfg['feed_deficit_min_s']:g} s) with feed_deficit_margin_after_s "
-            f"{cfg['feed_deficit_margin_after_s']:g} s; check the tag map of feed_sp_tph (same unit as "
-            "feed_tph), raise feed_deficit_fraction, or set it to null in prepare.yaml"
+            f"{cfg['feed_deficit_min_s']:g} s); check the tag map of feed_sp_tph (same unit as feed_tph), "
+            "raise feed_deficit_fraction, or set it to null in prepare.yaml"
+        )
+    elif reason == "upset_recovery":
+        tail = (
+            f"{summary['upsets']['count']:,} upsets (solids below their minimum, feed deficits or the expert "
+            f"offline for >= upset_min_s {cfg['upset_min_s']:g} s) with upset_margin_after_s "
+            f"{cfg['upset_margin_after_s']:g} s; shorten upset_margin_after_s or raise upset_min_s in "
+            "prepare.yaml"
         )
     elif reason == "out_of_range":
         col = per_column(summary["out_of_range_values"])
@@ -1145,12 +1183,12 @@ def summary_text(summary: Mapping[str, Any]) -> str:
         f"{summary['config']['stop_margin_after_s']:g} s after dropped as stop_transient",
         (
             f"feed deficits: {summary['feed_deficits']['count']:,} "
-            f"({summary['feed_deficits']['hours']:,.1f} h), "
-            f"rows from each to {summary['config']['feed_deficit_margin_after_s']:g} s after dropped as "
-            "feed_starved"
+            f"({summary['feed_deficits']['hours']:,.1f} h) dropped as feed_starved"
             if summary.get("feed_deficits")
             else "feed deficits: not checked (no feed_sp_tph column or feed_deficit_fraction null)"
         ),
+        f"upsets: {summary['upsets']['count']:,} ({summary['upsets']['hours']:,.1f} h), rows within "
+        f"{summary['config']['upset_margin_after_s']:g} s after each dropped as upset_recovery",
         "dropped rows: " + ", ".join(f"{k} {v:,}" for k, v in summary["dropped_rows"].items()),
     ]
     if summary["skipped_criteria"]:

@@ -502,21 +502,89 @@ def _detector_setup(
     return det_cfg, m_d, n_e
 
 
+def nominal_segments(
+    tm: Any, dataset: str | os.PathLike[str], train: Segment, test: Segment, det_cfg: Any, min_instants: int
+) -> tuple[list[Segment], dict[str, Any]]:
+    """The nominal data ``sagtwin calibrate`` runs Algorithm 1 on, and a summary of them.
+
+    Always the test set. With ``calibration_data: held_out`` also every run of at least
+    ``min_instants`` consecutive instants of ``pool.csv`` that are not in the mill model's fitting
+    series (:func:`~sagtwin_ros.twin.identify.mill_model_data`: its validation segments count as
+    fitted, since the refit of the linear part uses them) nor in ``train.csv`` (the detectors'
+    reference T): the parts of the history ``narx.max_instants`` left out, in time order, until
+    ``calibration_max_instants`` instants. Their errors are out of sample, as the test set's are:
+    in-sample errors would make the runs of rejections short and M_D low. A model without
+    the mill-model settings in its metadata, or a data set without ``pool.csv``, gives the test
+    set alone (the summary's ``note`` says why).
+    """
+    from sagtwin_ros.twin.dataset import load_pool
+    from sagtwin_ros.twin.identify import mill_model_data
+
+    segs = [test]
+    info: dict[str, Any] = {
+        "data": det_cfg.calibration_data,
+        "test_instants": len(test),
+        "held_out_segments": 0,
+        "held_out_instants": 0,
+    }
+    if det_cfg.calibration_data == "test":
+        return segs, info
+    pool = load_pool(dataset, tm.default_limits)
+    nx = (tm.metadata.get("config") or {}).get("narx") or {}
+    if not pool:
+        info["note"] = "no pool.csv in the data set: the test set alone"
+        return segs, info
+    if not {"data", "max_instants", "validation", "lags"} <= set(nx):
+        info["note"] = "the model's metadata has no mill-model data settings: the test set alone"
+        return segs, info
+    dt = train.dt_s if len(train) > 1 else float(tm.metadata.get("training", {}).get("dt_s", 30.0))
+    fit, _, _ = mill_model_data(dataset, train, tm.default_limits, nx, dt)
+    fitted = fit.epoch_s[~(np.isnan(fit.y).all(axis=1) & np.isnan(fit.u).all(axis=1))]
+    budget = int(det_cfg.calibration_max_instants) - len(test)
+    for seg in pool:
+        out = ~np.isin(seg.epoch_s, fitted) & ~np.isin(seg.epoch_s, train.epoch_s)
+        edges = np.diff(np.concatenate(([0], out.view(np.int8), [0])))
+        for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True):
+            if b - a < min_instants or budget < min_instants:
+                continue
+            b = min(int(b), int(a) + budget)
+            part = seg.slice(int(a), b)
+            segs.append(part)
+            budget -= len(part)
+            info["held_out_segments"] += 1
+            info["held_out_instants"] += len(part)
+    return segs, info
+
+
+def held_text(info: dict[str, Any]) -> str:
+    """`` and K held-out segments (N instants)`` for a :func:`nominal_segments` summary, or its note."""
+    if info.get("held_out_segments"):
+        return (
+            f" and {info['held_out_segments']} segments of pool.csv the mill model was not fitted on "
+            f"({info['held_out_instants']:,} instants)"
+        )
+    if info.get("data") == "held_out":
+        return f" alone ({info.get('note', 'every other nominal instant is in the fit')})"
+    return ""
+
+
 def run_calibrate(
     model: str | os.PathLike[str],
     dataset: str | os.PathLike[str],
     config: str | os.PathLike[str] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """``sagtwin calibrate``: Algorithm 1 on the nominal test errors; M_D stored in the model.
+    """``sagtwin calibrate``: Algorithm 1 on the nominal errors; M_D stored in the model.
+
+    The nominal data are the test set and, with ``calibration_data: held_out`` (default), the
+    parts of the history the mill model was not fitted on (:func:`nominal_segments`); the
+    detector starts afresh on each segment.
 
     With ``false_alarm_target`` in the detector config (default 0.1 expected false requests per
     86,400 instants = 30 days), ``M_D = max(Algorithm 1's M_D, the geometric run-length tail's)``
     (:func:`~sagtwin_ros.detector.calibrate`); both are printed and stored (``m_d_algorithm1``).
-    The nominal data are the test errors only: the training errors are the reference T itself, and
-    the detector rejects far less on them (measured on the default data: 3.5 % / 6.8 % of the
-    instants for pressure / power, against 11.4 % / 17.3 % on the test set), so adding them would
-    bias the run lengths low.
+    The training errors are never nominal data here: they are the reference T itself, and the
+    detector rejects far less on in-sample errors, so adding them would bias the run lengths low.
     """
     from sagtwin_ros.twin.model_dir import load_model
 
@@ -528,7 +596,11 @@ def run_calibrate(
     names = explanatory_names(refs)
     notes = dropped_explanatory(refs, list(det_cfg.explanatory))
     twin = tm.twin(steps=horizon)
-    es = error_stream(twin, test, horizon, names, mode=det_cfg.error_mode)
+    nominal, nominal_info = nominal_segments(
+        tm, dataset, train, test, det_cfg, min_instants=twin.history + horizon + det_cfg.n_d
+    )
+    streams = [error_stream(twin, seg, horizon, names, mode=det_cfg.error_mode) for seg in nominal]
+    n_nominal = sum(len(es.ks) for es in streams)
     out: dict[str, Any] = {
         "n_d": det_cfg.n_d,
         "alpha": det_cfg.alpha,
@@ -546,8 +618,8 @@ def run_calibrate(
     }
     for j, cv in enumerate(CV_NAMES):
         res = calibrate(
-            es.err[:, j],
-            es.expl[:, j, :],
+            [es.err[:, j] for es in streams],
+            [es.expl[:, j, :] for es in streams],
             det_cfg.n_d,
             reference=refs[cv],
             alpha=det_cfg.alpha,
@@ -568,6 +640,7 @@ def run_calibrate(
         out["rejection_rate"][cv] = float(res.rejection_rates.get("any", float("nan")))
         out["trace"][cv] = res.trace
     out["notes"] = notes
+    out["nominal"] = nominal_info
     limit = int(det_cfg.max_m_d_windows) * int(det_cfg.n_d)
     over = {cv: out["m_d"][cv] for cv in CV_NAMES if out["m_d"][cv] > limit}
     if over:
@@ -577,10 +650,10 @@ def run_calibrate(
             for cv, m in over.items()
         )
         raise SagtwinError(
-            f"calibrate: {rates} exceeds max_m_d_windows x n_d = {limit} instants: the test set "
-            f"{test.source} is not nominal for this model (a stop transient, a disturbance, or a poor "
-            "fit: see 'sagtwin evaluate'); nothing stored. Prepare with stop margins, or set m_d in "
-            "detector.yaml"
+            f"calibrate: {rates} exceeds max_m_d_windows x n_d = {limit} instants: the nominal data "
+            f"({test.source}{held_text(nominal_info)}) are not nominal for this model (a stop transient, "
+            "a disturbance, or a poor fit: see 'sagtwin evaluate'); nothing stored. Prepare with stop "
+            "margins, set calibration_data: test, or set m_d in detector.yaml"
         )
     meta_p = Path(tm.path) / "metadata.json"
     meta = json.loads(meta_p.read_text())
@@ -588,13 +661,14 @@ def run_calibrate(
     meta["detector"] = {k: out[k] for k in keys} | {
         "calibrated_on": test.source,
         "test_instants": len(test),
+        "nominal": nominal_info,
     }
     # the settings the thresholds were calibrated with travel with the model (nodes, replay, soak)
     cfg_src = Path(config) if config is not None else default_config_path("detector.yaml")
     write_text_atomic(Path(tm.path) / DETECTOR_FILE, cfg_src.read_text(encoding="utf-8"))
     write_json_atomic(meta_p, meta, sort_keys=True)
     lines = [
-        f"calibrated M_D on {test.source} ({len(es.ks):,} nominal instants, "
+        f"calibrated M_D on {test.source}{held_text(nominal_info)} ({n_nominal:,} nominal instants, "
         f"N_D={det_cfg.n_d}, alpha={det_cfg.alpha})"
     ]
     for cv in CV_NAMES:

@@ -83,7 +83,12 @@ def ros_domain_id(request: pytest.FixtureRequest):
 
 @pytest.fixture(scope="session")
 def small_dataset(tmp_path_factory: pytest.TempPathFactory):
-    """2.5 quiet simulated days prepared into train/test sets (a few trips split them)."""
+    """2.5 quiet simulated days prepared into train/test sets (a few trips split them).
+
+    Prepared without the recovery margin after upsets (``upset_margin_after_s: 0``): the hour
+    after the restart's manual period is most of what excites this small model's training set
+    (tests/test_prepare.py covers the margin); with it the power model fits the test set so poorly
+    that calibration refuses its M_D."""
     from sagtwin_ros.historian import write_csv
     from sagtwin_ros.plant import load_plant
     from sagtwin_ros.prepare import run_prepare
@@ -96,7 +101,8 @@ def small_dataset(tmp_path_factory: pytest.TempPathFactory):
     cfg["events"]["trip"] = {"per_day": 0.6, "median_min": 30, "p90_min": 40}
     res = plant.simulate(days=2.5, seed=4)
     write_csv(d / "h.csv", res.epoch_s, res.columns)
-    run_prepare(history=d / "h.csv", out=d / "ds", progress=False)
+    (d / "prepare.yaml").write_text("upset_margin_after_s: 0.0\n")
+    run_prepare(history=d / "h.csv", out=d / "ds", config_path=d / "prepare.yaml", progress=False)
     return d / "ds"
 
 

@@ -551,6 +551,27 @@ def test_calibration_efficient_equals_literal(reference):
     assert not run.retrain.any() and run.m.max() < fast.m_d
 
 
+def test_calibration_on_several_segments_restarts_the_detector_on_each(reference):
+    errors, explanatory = make_data(np.random.default_rng(51), 1200, ar=0.9)
+    kw = dict(reference=reference, alpha=0.01, min_valid=8, n_e_plus=5)
+    cut = 500
+    parts = [errors[:cut], errors[cut:]], [explanatory[:cut], explanatory[cut:]]
+    both = calibrate(*parts, 10, **kw)
+    slow = calibrate(*parts, 10, method="literal", **kw)
+    assert (both.m_d, both.iterations, both.max_m) == (slow.m_d, slow.iterations, slow.max_m)
+    # each segment alone, with its own fresh detector: the joint M_D covers the longer of them
+    alone = [calibrate(e, x, 10, **kw) for e, x in zip(*parts, strict=True)]
+    assert both.max_m == max(a.max_m for a in alone) and both.m_d == max(a.m_d for a in alone)
+    assert both.n_instants == 1200 and both.n_evaluated == sum(a.n_evaluated for a in alone)
+    # the second segment starts afresh: M is 0 at its start whatever the first ended with
+    det = dict(n_d=10, min_valid=8, m_d=both.m_d)
+    m0 = DisturbanceDetector(reference, **det).run(errors[cut:], explanatory[cut:]).m
+    one = DisturbanceDetector(reference, **det).run(errors, explanatory).m
+    assert m0[0] == 0 and not np.array_equal(m0[:50], one[cut : cut + 50])
+    with pytest.raises(SagtwinError, match="no nominal segment"):
+        calibrate([], [], 10, **kw)
+
+
 def test_calibration_when_nothing_rejects(reference):
     errors, explanatory = make_data(np.random.default_rng(53), 3000)
     for method in ("efficient", "literal"):

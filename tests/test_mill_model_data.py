@@ -289,3 +289,45 @@ def test_mill_model_data_validation_kinds(pooled) -> None:
     assert not mask[800] and not mask[1601]
     _, mask, info = mill_model_data(ds, train, LIM, nx | {"validation": "tail"}, 30.0)
     assert mask is None and info["validation"] == {"kind": "tail", "fraction": 0.2}
+
+
+def test_calibration_adds_the_pool_instants_the_mill_model_was_not_fitted_on(pooled, tmp_path) -> None:
+    from sagtwin_ros.detector import load_detector_config
+    from sagtwin_ros.scenarios import nominal_segments, run_calibrate
+
+    ds, model_dir = pooled
+    tm = load_model(model_dir)
+    # the pool of this data set is train.csv cut in three; a shorter train.csv (the detectors'
+    # reference) leaves the other two thirds' untrimmed ends as nominal data out of every fit
+    short = tmp_path / "ds"
+    shutil.copytree(ds, short)
+    data = read_csv(ds / "train.csv", check_units=False)
+    write_csv(short / "train.csv", data.epoch_s[:1000], {k: v[:1000] for k, v in data.columns.items()})
+    train, test = load_dataset(short, tm.default_limits)
+    det_cfg = load_detector_config()
+    segs, info = nominal_segments(tm, short, train, test, det_cfg, min_instants=40)
+    assert segs[0] is test and info["data"] == "held_out" and info["test_instants"] == len(test)
+    held = segs[1:]
+    pool = load_pool(short, LIM)
+    fit = join_segments(training_segments(pool, 2400, 16)[0])
+    pool_t = np.concatenate([s.epoch_s for s in pool])
+    fitted = fit.epoch_s[~np.isnan(fit.y).all(axis=1)]  # a separator's time is not a fitted instant
+    out_of_fit = pool_t[~np.isin(pool_t, fitted) & ~np.isin(pool_t, train.epoch_s)]
+    got = np.concatenate([s.epoch_s for s in held]) if held else np.zeros(0)
+    # the trimmed ends of the 2nd and 3rd pool segments (345 + 345 and 168 + 168 instants)
+    assert len(held) == 4 and got.size == out_of_fit.size == 345 + 345 + 168 + 168
+    assert np.isin(got, out_of_fit).all()
+    assert info["held_out_segments"] == 4 and info["held_out_instants"] == got.size
+    assert all(np.allclose(np.diff(s.epoch_s), 30.0) for s in held)
+    # the budget, then the paper's test set alone
+    capped = det_cfg.__class__(**{**det_cfg.__dict__, "calibration_max_instants": len(test) + 400})
+    assert sum(len(s) for s in nominal_segments(tm, short, train, test, capped, 40)[0]) <= len(test) + 400
+    paper = det_cfg.__class__(**{**det_cfg.__dict__, "calibration_data": "test"})
+    assert nominal_segments(tm, short, train, test, paper, 40)[0] == [test]
+    # calibrate runs on them and stores what it ran on
+    work = tmp_path / "model"
+    shutil.copytree(model_dir, work)
+    out = run_calibrate(work, short, progress=False)
+    meta = json.loads((work / "metadata.json").read_text())
+    assert meta["detector"]["nominal"] == info
+    assert "and 4 segments of pool.csv the mill model was not fitted on (1,026 instants)" in out["text"]

@@ -153,14 +153,15 @@ def test_segments_gaps_bridging_and_medians(tmp_path: Path) -> None:
     t, cols = _drop(t, cols, 1500, 1501)  # one missing row: window 250 keeps 5 rows
     t, cols = _drop(t, cols, 1800, 1920)  # rows 1800..1919: 10-min gap, windows 300..319
     t, cols = _drop(t, cols, 2160, 2172)  # rows 2160..2171: 60-s gap, windows 360..361
-    summary = _run(tmp_path, t, cols, hampel_enabled=False)
+    # no recovery margin after the offline period (its own test below)
+    summary = _run(tmp_path, t, cols, hampel_enabled=False, upset_margin_after_s=0.0)
 
     assert summary["input_rows"] == 2880 - 1 - 120 - 12
     assert summary["period_s"] == 5.0 and summary["instant_s"] == 30.0
     assert summary["segment_count"] == 3
     assert summary["segment_lengths"] == [170, 160, 120]
     assert summary["bridged_instants"] == 2
-    assert summary["dropped_rows"] == dict(zip(DROP_REASONS, [0, 0, 0, 60, 0, 0, 0, 1, 0], strict=True))
+    assert summary["dropped_rows"] == dict(zip(DROP_REASONS, [0, 0, 0, 60, 0, 0, 0, 0, 1, 0], strict=True))
     assert summary["windows"] == {
         "spanned": 480,
         "valid": 448,
@@ -229,7 +230,12 @@ def test_drop_counts_and_stuck(tmp_path: Path) -> None:
     (tmp_path / "history.csv").write_text("\n".join(lines) + "\n")
     # the absolute minimums of old configs, and no stop margins (their own test)
     config = _config(
-        tmp_path, feed_min_tph=1500.0, solids_min_pct=65.0, stop_margin_before_s=0.0, stop_margin_after_s=0.0
+        tmp_path,
+        feed_min_tph=1500.0,
+        solids_min_pct=65.0,
+        stop_margin_before_s=0.0,
+        stop_margin_after_s=0.0,
+        upset_margin_after_s=0.0,
     )
     summary = run_prepare(tmp_path / "history.csv", tmp_path / "out", config_path=config, progress=False)
     assert summary["dropped_rows"] == {
@@ -239,6 +245,7 @@ def test_drop_counts_and_stuck(tmp_path: Path) -> None:
         "expert_offline": 11,
         "stop_transient": 0,
         "feed_starved": 0,
+        "upset_recovery": 0,
         "out_of_range": 0,
         "nan": 2,
         "stuck": 54,
@@ -287,7 +294,7 @@ def test_input_periods(tmp_path: Path, period: float, instant: int, train: int, 
     cols["expert_online"][off] = 0
     if period == 1.0:
         cols["bearing_pressure_kpa"][300:330] = 6000 + 0.1 * np.arange(30)[::-1]  # window 10
-    summary = _run(tmp_path, t, cols, hampel_enabled=False)
+    summary = _run(tmp_path, t, cols, hampel_enabled=False, upset_margin_after_s=0.0)
     assert summary["period_s"] == period
     assert summary["instant_s"] == instant
     assert summary["segment_lengths"] == [train, test]
@@ -427,16 +434,31 @@ def test_a_feeder_that_cannot_follow_its_setpoint_is_not_nominal(tmp_path: Path)
     d = summary["feed_deficits"]
     assert d["count"] == 1 and d["hours"] == pytest.approx(20 / 60, abs=1e-3)
     assert d["list"][0]["start"] == "2026-03-02T01:40:00Z" and d["list"][0]["minutes"] == 20.0
-    # the deficit and the 1,800-s refill after it, nothing else
-    assert summary["dropped_rows"]["feed_starved"] == 240 + 1800 // 5
-    # before: rows 0..1199 (6,000 s); after: from row 1800 (9,000 s) to the end (21,600 s)
-    assert summary["segment_lengths"] == [(21600 - 9000) // 30, 6000 // 30]
-    assert "feed deficits: 1 (0.3 h)" in summary["text"]
+    # the deficit, then the 3,600-s recovery after the upset, nothing else
+    assert summary["dropped_rows"]["feed_starved"] == 240
+    assert summary["dropped_rows"]["upset_recovery"] == 3600 // 5
+    assert summary["upsets"]["count"] == 1 and summary["upsets"]["hours"] == pytest.approx(20 / 60, abs=1e-3)
+    # before: rows 0..1199 (6,000 s); after: from row 2160 (10,800 s) to the end (21,600 s)
+    assert summary["segment_lengths"] == [(21600 - 10800) // 30, 6000 // 30]
+    assert "feed deficits: 1 (0.3 h) dropped as feed_starved" in summary["text"]
     # off with null, skipped without the setpoint column (a 10-min gap gives the test set)
     t, cols = _drop(t, cols, 4000, 4120)
     off = _run(tmp_path, t, cols, hampel_enabled=False, feed_deficit_fraction=None)
     assert off["feed_deficits"] is None and off["dropped_rows"]["feed_starved"] == 0
+    assert off["upsets"]["count"] == 0 and off["dropped_rows"]["upset_recovery"] == 0
     no_sp = {k: v for k, v in cols.items() if k != "feed_sp_tph"}
     skipped = _run(tmp_path, t, no_sp, hampel_enabled=False)
     assert "feed_follows_setpoint" in skipped["skipped_criteria"]
     assert skipped["dropped_rows"]["feed_starved"] == 0
+
+
+def test_the_hour_after_an_upset_is_not_nominal(tmp_path: Path) -> None:
+    t, cols = _history(6.0)
+    cols["solids_pct"][1200:1560] = 60.0  # 30 min of diluted slurry (a water valve failed open)
+    cols["solids_pct"][3000:3012] = 60.0  # 1 min: dropped row by row only
+    summary = _run(tmp_path, t, cols, hampel_enabled=False, solids_min_pct=65.0)
+    assert summary["upsets"]["count"] == 1
+    assert summary["dropped_rows"]["solids_below_min"] == 360 + 12
+    assert summary["dropped_rows"]["upset_recovery"] == 3600 // 5
+    off = _run(tmp_path, t, cols, hampel_enabled=False, solids_min_pct=65.0, upset_margin_after_s=0.0)
+    assert off["dropped_rows"]["upset_recovery"] == 0
