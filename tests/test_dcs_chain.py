@@ -22,7 +22,8 @@ from sagtwin_ros.plant import load_plant
 
 USER = "operator"
 PASSWORD = "chain-test-password"
-RATE = 150.0  # plant s per wall s: a 5-s row every 33 ms
+RATE = 100.0  # plant s per wall s: a 5-s row every 50 ms (at 150 x, beside the chaos test on a
+# 2-core machine, the graph once kept 47 one-step errors of the 201 instants)
 DAYS = 0.07  # 1.7 h of plant time: 201 instants, > the 120-instant warm-up of the forecasts
 
 
@@ -128,7 +129,7 @@ def test_dcs_simulator_bridge_and_twin_graph(model, tmp_path):
     n_samples = c.get("/sag/process/sample", 0)
     assert n_samples >= 600, (n_samples, n_rows, out[-3000:])
     # the rows the server wrote after the bridge's first sample reached the measurement topic; at
-    # 150 x real time a row lasts 33 ms, under the 100-ms OPC UA publishing interval, so a loaded
+    # 100 x real time a row lasts 50 ms, under the 100-ms OPC UA publishing interval, so a loaded
     # machine may coalesce a few (at real time every 5-s row is its own notification)
     first = min(d["measured"]) if d["measured"] else 0.0
     after = sum(1 for t in sim.written_times if t >= first - 30.0)
@@ -148,7 +149,7 @@ def test_dcs_simulator_bridge_and_twin_graph(model, tmp_path):
     # the twin follows the real process: one-step errors small once it has history
     e = d["errors"][:, 1:3]
     e = e[np.isfinite(e).all(axis=1)]
-    assert len(e) >= 60
+    assert len(e) >= 60, (len(e), n_inst, dict(c))
     assert np.percentile(np.abs(e[:, 0]), 99) < 1.0 and np.percentile(np.abs(e[:, 1]), 99) < 3.0
     st = d["status"]["bearing_pressure_kpa"]
     assert st and st[-1][2] >= 31  # M_D from the calibrated model
