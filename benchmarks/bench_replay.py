@@ -5,7 +5,7 @@
 
 1. A long measurement bag: the whole prepared test set of the default data (``--hours 0``:
    16,869 30-s instants, 140.6 h = 5.9 days), nominal, written with ``sagtwin bag from-csv``'s
-   writer (:func:`sagtwin_ros.bag.from_csv.write_stream_bag`).
+   writer (:func:`sagtwin_ros.nodes.measurement_bag.write_stream_bag`).
 2. The replay: the real graph (launch/sagtwin.launch.xml, one process per node, N = 5 steps,
    detectors, retrain service, recorder) in tracking mode with ``source:=bag`` at ``--max``
    (flow-controlled: ``max_in_flight`` instants ahead of the last prediction error). Speed-up =
@@ -149,8 +149,8 @@ def in_process(model: str, dataset: str, hours: float) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sagtwin_ros.bag.from_csv import write_stream_bag
     from sagtwin_ros.measurements import dataset_stream
+    from sagtwin_ros.nodes.measurement_bag import write_stream_bag
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="runs/default/model")

@@ -24,8 +24,8 @@ from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sagtwin_ros.bag.from_csv import write_stream_bag
     from sagtwin_ros.measurements import dataset_stream
+    from sagtwin_ros.nodes.measurement_bag import write_stream_bag
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", default="runs/default/dataset")

@@ -202,7 +202,7 @@ def _cmd_bag_recover(args: argparse.Namespace) -> int:
 
 
 def _cmd_bag_from_csv(args: argparse.Namespace) -> int:
-    from sagtwin_ros.bag.from_csv import csv_to_bag
+    from sagtwin_ros.nodes.measurement_bag import csv_to_bag
 
     _print_summary(
         csv_to_bag(
@@ -252,7 +252,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _cmd_chaos(args: argparse.Namespace) -> int:
-    from sagtwin_ros.chaos import run_chaos
+    from sagtwin_ros.launcher.chaos import run_chaos
     from sagtwin_ros.launcher.launch_file import parse_launch_arguments
 
     rep = run_chaos(
@@ -280,7 +280,7 @@ def _cmd_chaos(args: argparse.Namespace) -> int:
 
 
 def _cmd_graph_soak(args: argparse.Namespace) -> int:
-    from sagtwin_ros.graph_soak import run_graph_soak
+    from sagtwin_ros.launcher.graph_soak import run_graph_soak
     from sagtwin_ros.launcher.launch_file import parse_launch_arguments
 
     rep = run_graph_soak(
@@ -919,7 +919,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments")
     p.set_defaults(func=_cmd_chaos)
 
-    from sagtwin_ros import graph_soak
+    from sagtwin_ros.launcher import graph_soak
 
     p = sub.add_parser(
         "graph-soak",

@@ -532,3 +532,44 @@ def _read_bag(
         quality=fl[:, 2].astype(np.uint8),
         notes=notes,
     )
+
+
+def historian_stream(
+    history: str | os.PathLike[str],
+    tags: str | os.PathLike[str] | None = None,
+    default_limits: np.ndarray | None = None,
+) -> Any:
+    """The rows of a historian CSV as a :class:`~sagtwin_ros.measurements.SampleStream`."""
+    from sagtwin_ros.historian import read_csv
+    from sagtwin_ros.signals import CV_NAMES, FLAG_NAMES, LIMIT_NAMES, MV_NAMES, SP_NAMES
+
+    data = read_csv(history, tags)
+    n = data.n_rows
+    cols = data.columns
+    if default_limits is None:
+        default_limits = np.full(2, np.nan)  # unknown: no mill's y^LIM assumed
+    parts = []
+    for name in (*CV_NAMES, *MV_NAMES, *SP_NAMES):
+        parts.append(np.asarray(cols[name], dtype=float) if name in cols else np.full(n, np.nan))
+    for j, name in enumerate(LIMIT_NAMES):
+        col = np.asarray(cols[name], dtype=float) if name in cols else np.full(n, np.nan)
+        parts.append(np.where(np.isfinite(col), col, float(default_limits[j])))
+    values = np.column_stack(parts)
+    flags = [
+        (np.asarray(cols[name]) > 0.5) if name in cols else np.ones(n, dtype=bool) for name in FLAG_NAMES
+    ]
+    bad = ~np.isfinite(values[:, :5]).all(axis=1)
+    quality = np.where(bad, 2, 0).astype(np.uint8)  # QUALITY_BAD when a CV or an MV is missing
+    period = float(np.median(np.diff(data.epoch_s))) if n > 1 else 5.0
+    stream = SampleStream(
+        np.asarray(data.epoch_s, dtype=float),
+        values,
+        flags[0],
+        flags[1],
+        float("nan"),
+        period,
+        f"historian {history}",
+        quality=quality,
+        notes=list(data.warnings),
+    )
+    return stream

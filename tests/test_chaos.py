@@ -1,7 +1,8 @@
 """The short chaos run (issue 11 item 3): every node of a tracking run SIGKILLed once, the run goes on.
 
 One ``sagtwin launch`` of the graph in tracking mode (respawn on, full speed) on the small data set's
-hardness scenario (:data:`CHAOS_HOURS` of plant time), during which :func:`sagtwin_ros.chaos.run_chaos`
+hardness scenario (:data:`CHAOS_HOURS` of plant time), during which
+:func:`sagtwin_ros.launcher.chaos.run_chaos`
 kills each of expert, regulatory, narx_plant (during the retrain the hardness step asks for),
 detector, process and recorder once, at seeded instants planned by instant, one node down at a
 time. The source is held (``hold_source``) from each kill until the killed node is back and ready
@@ -19,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from sagtwin_ros import scenarios as sc
-from sagtwin_ros.chaos import NODE_OUTPUT, run_chaos
+from sagtwin_ros.launcher.chaos import NODE_OUTPUT, run_chaos
 
 CHAOS_HOURS = 6.0  # 720 instants: the hardness step at 25 % asks for a retrain in narx_plant's slot
 #: x real time: 6 h in 2 min of publishing (plus the held time of the kills)

@@ -17,12 +17,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sagtwin_ros.bag.from_csv import write_stream_bag
 from sagtwin_ros.bag.info import bag_info
 from sagtwin_ros.bag.recover import recover
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.graph_report import read_bag
 from sagtwin_ros.measurements import SampleStream, bag_stream
+from sagtwin_ros.nodes.measurement_bag import write_stream_bag
 
 ROOT = Path(__file__).resolve().parent.parent
 FUZZ = settings(

@@ -315,7 +315,7 @@ def test_a_dead_peer_ends_the_run_with_status_3_instead_of_hanging(model, tmp_pa
 def test_a_held_source_is_paused_not_stalled(model, tmp_path):
     """A source held (``hold`` parameter) longer than stall_timeout is not a stall: the chaos run
     holds it while a killed node comes back, and a slow comeback ended that launch with status 3."""
-    from sagtwin_ros.chaos import Observer
+    from sagtwin_ros.launcher.chaos import Observer
 
     model_dir, dataset = model
     bag_dir = tmp_path / "bags"

@@ -16,8 +16,8 @@ import shutil
 import numpy as np
 import pytest
 
-from sagtwin_ros import graph_soak as gs
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.launcher import graph_soak as gs
 
 HOURS = 2.0
 NODES = {"launch", "process", "expert", "regulatory", "narx_plant", "detector", "recorder"}

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from mcap.opcode import Opcode
 
-from sagtwin_ros.bag.from_csv import write_stream_bag
 from sagtwin_ros.bag.info import bag_info
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.measurements import SampleStream, bag_stream, dataset_stream
+from sagtwin_ros.nodes.measurement_bag import write_stream_bag
 
 HOURS = 2.0
 

@@ -84,7 +84,7 @@ class ExpertNode(Node):
     # ---- simulation ------------------------------------------------------------------------------
     def _init_simulation(self, model_dir: str) -> None:
         from sagtwin_ros.closed_loop import ExpertHop
-        from sagtwin_ros.nodes.narx_plant import sim_setup
+        from sagtwin_ros.nodes.simulation import sim_setup
 
         self.tm, self.twin, self.start, self.n_steps = sim_setup(self, model_dir)
         lim = c.declare(self, "limits", [0.0, 0.0], "y^LIM [kPa, kW]; [0, 0] = the data set's at the start")

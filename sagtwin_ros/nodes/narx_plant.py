@@ -76,53 +76,10 @@ from sagtwin_ros.nodes.messages import (
     set_stamp,
     stamp_s,
 )
+from sagtwin_ros.nodes.simulation import sim_setup
 from sagtwin_ros.tracking import CV_NAMES, Instant, PlantTracker, step_note
+from sagtwin_ros.twin.model_dir import load_model
 from sagtwin_ros.twin.versions import VersionStore, crash_point
-
-
-def load_twin(model_dir: str, steps: int = 0) -> tuple[Any, Any]:
-    """``(TwinModel, DigitalTwin)`` of a model directory (steps 0 = the model's default)."""
-    from sagtwin_ros.twin.model_dir import load_model
-
-    tm = load_model(model_dir)
-    n = int(steps) or int(tm.metadata["twin"].get("steps", 5))
-    return tm, tm.twin(steps=n)
-
-
-def declare_sim(node: Node) -> dict[str, Any]:
-    """Parameters of simulation mode shared by the three twin nodes."""
-    return {
-        "dataset": c.declare(
-            node, "dataset", "runs/default/dataset", "data set giving the initial history", read_only=True
-        ),
-        "start_index": c.declare(
-            node,
-            "start_index",
-            -1,
-            "instant of the test set to start from (-1: first possible)",
-            read_only=True,
-        ),
-        "hours": c.declare(node, "hours", 24.0, "simulated hours (30-s steps)", read_only=True),
-    }
-
-
-def sim_setup(node: Node, model_dir: str, steps: int = 0) -> tuple[Any, Any, Any, int]:
-    """``(tm, twin, SimStart, n_steps)`` of simulation mode from the node's parameters."""
-    from sagtwin_ros.closed_loop import sim_start
-    from sagtwin_ros.twin.dataset import load_dataset
-
-    p = declare_sim(node)
-    tm, twin = load_twin(model_dir, steps)
-    if not twin.closed_loop:
-        raise SagtwinError(
-            f"simulation mode runs the twin's closed loop, and this model has none: {tm.closed_loop_reason}"
-        )
-    _, test = load_dataset(p["dataset"], tm.default_limits)
-    st = sim_start(twin, test, int(p["start_index"]))
-    n = int(round(float(p["hours"]) * 3600.0 / st.dt_s))
-    if n < 1:
-        raise SagtwinError(f"hours {p['hours']} is shorter than one instant")
-    return tm, twin, st, n
 
 
 class NarxPlantNode(Node):
@@ -225,7 +182,8 @@ class NarxPlantNode(Node):
         )
         if resume_model not in ("respawn", "always"):
             raise SagtwinError(f"resume_model must be respawn or always, got {resume_model!r}")
-        self.tm, twin = load_twin(self.model_dir, steps)
+        self.tm = load_model(self.model_dir)
+        twin = self.tm.twin(steps=int(steps) or None)
         det_cfg = model_detector_config(self.tm, det_path or None)
         self.n_e = {
             cv: int(self.tm.metadata.get("detector", {}).get("n_e", {}).get(cv, 0) or 0) for cv in CV_NAMES

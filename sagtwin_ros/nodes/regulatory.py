@@ -38,7 +38,7 @@ class RegulatoryNode(Node):
         self.pub = self.create_publisher(ManipulatedVariables, c.MV, c.QOS_STREAM)
         if self.mode == "simulation":
             from sagtwin_ros.closed_loop import RegulatoryHop
-            from sagtwin_ros.nodes.narx_plant import sim_setup
+            from sagtwin_ros.nodes.simulation import sim_setup
 
             _, twin, self.start, self.n_steps = sim_setup(self, model_dir)
             self.hop = RegulatoryHop(twin, self.start.start)

@@ -1,4 +1,7 @@
-"""``sagtwin bag from-csv``: turn a historian export into a measurement bag (a replay source).
+"""``sagtwin bag from-csv``: a sample stream written as a measurement bag (a replay source).
+
+The messages are the ``process`` node's, serialized by rclpy, so this module is on the ROS side;
+the CSV reading it starts from is ROS-free (:func:`sagtwin_ros.measurements.historian_stream`).
 
 The CSV is read with :func:`sagtwin_ros.historian.read_csv` (schema names, or the plant's names
 through a tag map as for ``sagtwin prepare --tags``). Every row becomes, as the ``process`` node
@@ -121,48 +124,6 @@ def write_stream_bag(
     }
 
 
-def historian_stream(
-    history: str | os.PathLike[str],
-    tags: str | os.PathLike[str] | None = None,
-    default_limits: np.ndarray | None = None,
-) -> Any:
-    """The rows of a historian CSV as a :class:`~sagtwin_ros.measurements.SampleStream`."""
-    from sagtwin_ros.historian import read_csv
-    from sagtwin_ros.measurements import SampleStream
-    from sagtwin_ros.signals import CV_NAMES, FLAG_NAMES, LIMIT_NAMES, MV_NAMES, SP_NAMES
-
-    data = read_csv(history, tags)
-    n = data.n_rows
-    cols = data.columns
-    if default_limits is None:
-        default_limits = np.full(2, np.nan)  # unknown: no mill's y^LIM assumed
-    parts = []
-    for name in (*CV_NAMES, *MV_NAMES, *SP_NAMES):
-        parts.append(np.asarray(cols[name], dtype=float) if name in cols else np.full(n, np.nan))
-    for j, name in enumerate(LIMIT_NAMES):
-        col = np.asarray(cols[name], dtype=float) if name in cols else np.full(n, np.nan)
-        parts.append(np.where(np.isfinite(col), col, float(default_limits[j])))
-    values = np.column_stack(parts)
-    flags = [
-        (np.asarray(cols[name]) > 0.5) if name in cols else np.ones(n, dtype=bool) for name in FLAG_NAMES
-    ]
-    bad = ~np.isfinite(values[:, :5]).all(axis=1)
-    quality = np.where(bad, 2, 0).astype(np.uint8)  # QUALITY_BAD when a CV or an MV is missing
-    period = float(np.median(np.diff(data.epoch_s))) if n > 1 else 5.0
-    stream = SampleStream(
-        np.asarray(data.epoch_s, dtype=float),
-        values,
-        flags[0],
-        flags[1],
-        float("nan"),
-        period,
-        f"historian {history}",
-        quality=quality,
-        notes=list(data.warnings),
-    )
-    return stream
-
-
 def csv_to_bag(
     history: str | os.PathLike[str],
     out: str | os.PathLike[str],
@@ -185,6 +146,8 @@ def csv_to_bag(
     if out_p.exists() and not overwrite:
         raise SagtwinError(f"{out_p} exists already; not overwriting (use --force)")
     lim = None if default_limits is None else np.asarray(default_limits, dtype=float)
+    from sagtwin_ros.measurements import historian_stream
+
     stream = historian_stream(history, tags, lim)
     res = write_stream_bag(
         stream,

@@ -30,7 +30,7 @@ Each run is measured the same way (:func:`measure_run`):
 - **instants**: :func:`sagtwin_ros.graph_report.instant_account` (no ``lost`` instant, every
   stretch without a forecast followed by a forecast, no output published twice), and every output
   the nodes owe (the source's samples, a prediction error per measured instant, the setpoints and
-  MVs the in-process trackers make of the same stream: :func:`sagtwin_ros.chaos._expected_outputs`)
+  MVs the in-process trackers make of the same stream: :func:`sagtwin_ros.launcher.chaos.expected_outputs`)
   found in the bag.
 - **the bag**: every part finished (no ``.active`` left) and read to its end; the message count
   per topic read equals the one of its summary (what ``sagtwin bag info`` shows), the recorder's
@@ -203,9 +203,9 @@ def _cmdline(pid: int) -> str:
 
 # ------------------------------------------------------------------------------ the bag's times
 def _stamp_s(data: bytes) -> float:
-    from sagtwin_ros.chaos import _stamp_ns
+    from sagtwin_ros.launcher.chaos import stamp_ns
 
-    return _stamp_ns(data) / 1e9
+    return stamp_ns(data) / 1e9
 
 
 def read_times(parts: Sequence[Path]) -> dict[str, Any]:
@@ -398,9 +398,9 @@ def outputs_account(
     """Every output the nodes owe for ``stream``, found in the bag (:func:`read_bag`'s ``bag``):
     per output the number expected, recorded, missing and recorded without being owed (stamps up
     to ``until``, s, if given: a stopped run)."""
-    from sagtwin_ros.chaos import _expected_outputs
+    from sagtwin_ros.launcher.chaos import expected_outputs
 
-    exp = _expected_outputs(stream, tm, instant_s)
+    exp = expected_outputs(stream, tm, instant_s)
     measured = {round(float(t), 3) for t in np.floor(stream.t_s / instant_s + 1e-9) * instant_s}
     want = {
         "process/sample": {round(float(t), 3) for t in stream.t_s},
@@ -481,12 +481,12 @@ _INTERRUPTED = re.compile(r"\[launch\] launch ended \((SIGINT|SIGTERM) received\
 
 def _launched_pids(log: Path) -> dict[int, str]:
     """pid -> node name of every node process the launcher reported starting in ``log``."""
-    from sagtwin_ros.chaos import _PID
+    from sagtwin_ros.launcher.chaos import LAUNCH_PID_LINE
 
     out: dict[int, str] = {}
     with open(log, encoding="utf-8", errors="replace") as f:
         for line in f:
-            m = _PID.search(line)
+            m = LAUNCH_PID_LINE.search(line)
             if m:
                 out[int(m.group(3))] = m.group(2).rsplit("/", 1)[-1]
     return out

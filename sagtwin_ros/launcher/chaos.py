@@ -131,7 +131,7 @@ def plan_kills(
 
 
 # ------------------------------------------------------------------------------------ observer
-def _stamp_ns(data: bytes) -> int:
+def stamp_ns(data: bytes) -> int:
     """The header stamp of a serialized message starting with std_msgs/Header or Time (CDR)."""
     if len(data) < 12:
         return 0
@@ -211,7 +211,7 @@ class Observer:
 
         def record(data: bytes, info: Any) -> None:
             now = self._published_at(info)
-            st = _stamp_ns(data)
+            st = stamp_ns(data)
             with self.lock:
                 self.seen.setdefault(topic, []).append((now, st, hashlib.sha1(data).digest()))
                 if acks and st not in self._acked_set:
@@ -237,7 +237,7 @@ class Observer:
         now = self._published_at(info)
         with self.lock:
             self.seen.setdefault("/diagnostics", []).append(
-                (now, _stamp_ns(data), hashlib.sha1(data).digest())
+                (now, stamp_ns(data), hashlib.sha1(data).digest())
             )
         for st in deserialize_message(data, DiagnosticArray).status:
             with self.lock:
@@ -297,7 +297,7 @@ class Observer:
 
 
 # ------------------------------------------------------------------------------------ the run
-_PID = re.compile(r"\[launch\] (started|respawned) (\S+) \(exec \w+, pid (\d+)\)")
+LAUNCH_PID_LINE = re.compile(r"\[launch\] (started|respawned) (\S+) \(exec \w+, pid (\d+)\)")
 _REQUEST = re.compile(r"\bdetector\]: retrain requested for \S+ at (\d+(?:\.\d+)?) s")
 _OBSERVER_DEPTH = 100_000  #: the observer's queue per topic, messages
 
@@ -325,7 +325,7 @@ class _Launch:
         assert self.proc.stdout is not None
         for line in self.proc.stdout:
             self._log.write(line)
-            m = _PID.search(line)
+            m = LAUNCH_PID_LINE.search(line)
             if m:
                 node = m.group(2).rsplit("/", 1)[-1]
                 self.pids[node] = int(m.group(3))
@@ -695,7 +695,7 @@ def _bag_digests(parts: list[Path]) -> tuple[dict[str, Counter[bytes]], dict[str
     return out, per_file
 
 
-def _expected_outputs(stream: Any, tm: Any, instant_s: float) -> dict[str, set[float]]:
+def expected_outputs(stream: Any, tm: Any, instant_s: float) -> dict[str, set[float]]:
     """The stamps of the setpoints and MVs the expert and regulatory nodes make of ``stream``."""
     from sagtwin_ros.tracking import ExpertTracker, RegulatoryTracker, instants_from_stream
 
@@ -738,7 +738,7 @@ def analyse(
     def stamps(rel: str) -> list[float]:
         return [round(st / 1e9, 3) for _, st, _ in seen.get(f"{ns}/{rel}", [])]
 
-    expected = _expected_outputs(stream, tm, dt)
+    expected = expected_outputs(stream, tm, dt)
     measured = {round(float(t), 3) for t in np.floor(stream.t_s / dt + 1e-9) * dt}
     want: dict[str, set[float]] = {
         "narx_plant": measured,
