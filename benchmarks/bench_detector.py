@@ -57,8 +57,8 @@ from sagtwin_ros.detector import (  # noqa: E402
     DisturbanceDetector,
     TrainingReference,
     calibrate,
-    ks_pvalue,
 )
+from sagtwin_ros.statistics import ks_pvalue  # noqa: E402
 
 MV_MEANS = np.array([2500.0, 72.0, 9.5])  # t/h, %, rpm
 MV_STDS = np.array([120.0, 1.5, 0.2])

@@ -33,10 +33,22 @@ def _digest(parts: Iterable[bytes]) -> str:
     return h.hexdigest()
 
 
-def _sources(*names: str) -> list[bytes]:
+#: The package's files (or folders) whose code each cached stage depends on: a change to any of them
+#: makes the stage run again.
+STAGE_SOURCES: dict[str, tuple[str, ...]] = {
+    "simulate": ("plant", "expert.py", "historian.py"),
+    "prepare": ("prepare.py", "historian.py", "signals.py"),
+    "identify": ("twin", "expert.py", "signals.py", "statistics.py"),
+    "calibrate": ("detector", "scenarios.py", "statistics.py"),
+}
+
+
+def _sources(stage: str) -> list[bytes]:
     out: list[bytes] = []
-    for name in names:
+    for name in STAGE_SOURCES[stage]:
         path = _PKG / name
+        if not path.exists():  # a renamed module: the key must not silently ignore it
+            raise FileNotFoundError(f"pipeline: {path} (STAGE_SOURCES[{stage!r}]) does not exist")
         files = sorted(path.rglob("*.py")) if path.is_dir() else [path]
         out.extend(f.read_bytes() for f in files)
     return out
@@ -136,7 +148,7 @@ def run_main_job(
             f"{days!r}|{seed!r}|{__version__}".encode(),
             plant_cfg,
             expert_cfg,
-            *_sources("plant", "expert.py", "historian.py"),
+            *_sources("simulate"),
         ]
     )
     say(f"[1/7] simulate {days:g} days (seed {seed}) -> {history}")
@@ -154,7 +166,7 @@ def run_main_job(
     )
 
     prep_cfg = default_config_path("prepare.yaml").read_bytes()
-    prep_key = _digest([sim_key.encode(), prep_cfg, *_sources("prepare.py", "historian.py")])
+    prep_key = _digest([sim_key.encode(), prep_cfg, *_sources("prepare")])
     say(f"[2/7] prepare -> {dataset}")
     prep, prep_cached = _cached(
         "prepare",
@@ -167,7 +179,7 @@ def run_main_job(
 
     model = work / "model"
     twin_cfg = default_config_path("twin.yaml").read_bytes()
-    id_key = _digest([prep_key.encode(), twin_cfg, expert_cfg, *_sources("twin", "expert.py")])
+    id_key = _digest([prep_key.encode(), twin_cfg, expert_cfg, *_sources("identify")])
     say(f"[3/7] identify the twin -> {model}")
     ident, id_cached = _cached(
         "identify",
@@ -183,7 +195,7 @@ def run_main_job(
     ev = run_evaluate(model=model, dataset=dataset, json_out=report_json, plots=plots, progress=progress)
 
     det_cfg = default_config_path("detector.yaml").read_bytes()
-    cal_key = _digest([id_key.encode(), det_cfg, *_sources("detector.py", "scenarios.py")])
+    cal_key = _digest([id_key.encode(), det_cfg, *_sources("calibrate")])
     say("[5/7] calibrate the detectors (Algorithm 1)")
     cal, cal_cached = _cached(
         "calibrate",

@@ -12,6 +12,10 @@ unit pruning (:mod:`sagtwin_ros.twin.narx`) and the retrain gate
   and the iid variance would overstate the evidence. The statistic gets the small-sample correction
   of Harvey, Leybourne & Newbold (1997) for one-step forecasts, ``sqrt((n - 1) / n)``, and is
   referred to Student's t with ``n - 1`` degrees of freedom.
+- :func:`ks_pvalue`, :func:`ks_effective_n`, :func:`ks_q_critical`: the two-sample
+  Kolmogorov-Smirnov law of the detector's pdf test, as ``scipy.stats.ks_2samp(method="asymp")``
+  computes it (``scipy.stats.kstwo`` of the effective size), memoised, and the integer critical
+  value that takes the same decision without a p-value per instant.
 - :func:`error_summary`: count, mean, standard deviation, the 0.5 / 99.5 percentiles (the band
   the README and the paper report), largest magnitude and RMS of an error series, NaN/Inf ignored:
   the one summary of the evaluation, the scenarios, the soak and the graph reports.
@@ -26,8 +30,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
+from scipy import stats
 
 #: Fewest finite loss differentials :func:`diebold_mariano` tests.
 MIN_PAIRED = 3
@@ -107,3 +113,53 @@ def error_summary(err: np.ndarray) -> dict[str, float | int | None]:
         "max_abs": float(np.abs(v).max()),
         "rmse": float(math.sqrt(float(np.mean(v * v)))),
     }
+
+
+def ks_effective_n(n_p: float, n_t: int) -> int:
+    """Sample size of the KS law used by ``ks_2samp(method="asymp")``: ``round(n_P n_T / (n_P + n_T))``.
+
+    Computed exactly as scipy does (floats, larger size first, ``np.round``: half to even). ``n_p``
+    may be the (non-integer) effective size of a serially correlated window.
+    """
+    m, n = sorted([float(n_p), float(n_t)], reverse=True)
+    return int(np.round(m * n / (m + n)))
+
+
+@lru_cache(maxsize=1 << 15)
+def ks_pvalue(d: float, n_en: int) -> float:
+    """Two-sided KS p-value ``scipy.stats.kstwo.sf(d, n_en)`` clipped to [0, 1] (memoised).
+
+    Parameters
+    ----------
+    d : float
+        KS statistic, sup |F_P - F_T| (dimensionless, 0..1).
+    n_en : int
+        Effective sample size, :func:`ks_effective_n`.
+
+    Returns
+    -------
+    float
+        The p-value; NaN if ``d`` is NaN or ``n_en`` < 1.
+    """
+    if not (n_en >= 1 and math.isfinite(d)):
+        return math.nan
+    return float(np.clip(stats.kstwo.sf(d, n_en), 0.0, 1.0))
+
+
+@lru_cache(maxsize=4096)
+def ks_q_critical(n_p: int, n_t: int, alpha: float, n_en: int | None = None) -> int:
+    """Smallest integer ``q`` with ``ks_pvalue(q / (n_P n_T), n_en) < alpha``: reject iff ``D n_P n_T >= q``.
+
+    ``n_en`` is the size of the KS law (default :func:`ks_effective_n` of the window size ``n_P``).
+    """
+    if n_en is None:
+        n_en = ks_effective_n(n_p, n_t)
+    scale = float(n_p * n_t)
+    lo, hi = 0, n_p * n_t  # p(lo) = 1 >= alpha, p(hi) = p(D = 1) = 0 < alpha
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if ks_pvalue(mid / scale, n_en) < alpha:
+            hi = mid
+        else:
+            lo = mid
+    return hi

@@ -18,15 +18,13 @@ from sagtwin_ros.detector import (
     DetectorConfig,
     DisturbanceDetector,
     TrainingReference,
-    _ks_q_critical,
     calibrate,
-    ks_effective_n,
-    ks_pvalue,
     load_detector_config,
     run_length_tail,
     run_lengths,
 )
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.statistics import ks_effective_n, ks_pvalue, ks_q_critical
 
 MEANS = np.array([6000.0, 2500.0, 72.0, 9.5])  # kPa, t/h, %, rpm
 STDS = np.array([60.0, 120.0, 1.5, 0.2])
@@ -150,7 +148,7 @@ def test_ks_ties_with_training_values():
 def test_ks_critical_value_is_the_pvalue_decision(alpha):
     n_t = 3000
     for n in (20, 25, 30):
-        q = _ks_q_critical(n, n_t, alpha)
+        q = ks_q_critical(n, n_t, alpha)
         n_en = ks_effective_n(n, n_t)
         assert n_en == round(n * n_t / (n + n_t))
         assert ks_pvalue(q / (n * n_t), n_en) < alpha <= ks_pvalue((q - 1) / (n * n_t), n_en)
