@@ -31,8 +31,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from sagtwin_ros.twin import regulatory as reg  # noqa: E402
+from sagtwin_ros.signals import MV_NAMES  # noqa: E402
 from sagtwin_ros.twin.regulatory import RegulatoryModel, RegulatoryState, select_order  # noqa: E402
+from sagtwin_ros.twin.regulatory import identification as reg  # noqa: E402
+from sagtwin_ros.twin.regulatory.base import _blas_single_thread  # noqa: E402
 
 N_E = 120
 STEPS = 5
@@ -160,7 +162,7 @@ def main() -> None:
             continue
         pv = "-" if r["p_value"] is None else f"{r['p_value']:.3g}"
         mg = "-" if r["max_gain"] is None else f"{r['max_gain']:.4f}"
-        nr = " | ".join(f"{r[f'nrmse_{k}']:.4f}" for k in (*reg.MV_NAMES, "total"))
+        nr = " | ".join(f"{r[f'nrmse_{k}']:.4f}" for k in (*MV_NAMES, "total"))
         sel = "x" if r["selected"] else ""
         print(f"| {r['order']} | {nr} | {r['n_params']} | {pv} | {mg} | {r['fit_s']:.2f} | {sel} |")
     print(f"\nselected order {model.order}\n")
@@ -174,7 +176,7 @@ def main() -> None:
     data = reg._Data.from_arrays(usp, u, "bench")
     n = model.order
     theta = reg._pack(model.A, model.B, model.C, model.D, model.x0, np.zeros(3))
-    with reg._blas_single_thread():
+    with _blas_single_thread():
         t_ours = best_time(lambda: reg._Sim(theta, n, data.usp).jacobian(), max(1, args.repeat // 2))
         t_naive_one = best_time(lambda: naive_simulate(*reg._unpack(theta, n), data.usp), 2)
     t_naive = t_naive_one * (theta.size + 1)  # forward differences: P + 1 simulations

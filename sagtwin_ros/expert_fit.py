@@ -97,7 +97,7 @@ from sagtwin_ros.expert import SCALE_NAMES, ExpertSystem
 from sagtwin_ros.files import write_json_atomic, write_text_atomic
 from sagtwin_ros.signals import CV_NAMES, MV_NAMES, SP_NAMES
 from sagtwin_ros.twin.dataset import Segment
-from sagtwin_ros.twin.regulatory import _blas_single_thread
+from sagtwin_ros.twin.regulatory.base import _blas_single_thread
 
 #: The robust spread: IQR / 1.349 (the standard deviation of normal data).
 IQR_TO_STD = 1.349

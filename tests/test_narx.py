@@ -13,8 +13,9 @@ import torch
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.plant import load_plant
+from sagtwin_ros.signals import percent_error
+from sagtwin_ros.statistics import diebold_mariano
 from sagtwin_ros.twin import lags as lagmod
-from sagtwin_ros.twin import narx as narx_mod
 from sagtwin_ros.twin.arx import ArxModel, persistence
 from sagtwin_ros.twin.narx import (
     TABLE_COLUMNS,
@@ -25,6 +26,7 @@ from sagtwin_ros.twin.narx import (
     select_order,
     train_narx,
 )
+from sagtwin_ros.twin.narx import training as narx_training
 
 
 # ----------------------------------------------------------------------------------- fixtures
@@ -280,7 +282,7 @@ def test_weight_decay_spares_the_bypass():
         torch.full((2, 1), 2.0),
         torch.ones(1),
     ]
-    assert float(narx_mod._penalty(params)) == 6 * 1.0 + 2 * 4.0  # |W1|^2 + |W2|^2 only
+    assert float(narx_training._penalty(params)) == 6 * 1.0 + 2 * 4.0  # |W1|^2 + |W2|^2 only
 
 
 def test_pruning_on_linear_data_gives_the_arx(linear_data):
@@ -332,15 +334,15 @@ def test_parallel_mode_refinement(narx_data):
     assert info["train_windows"] > 1000 and info["val_windows"] > 250
     assert info["val_msm_after"] < 0.95 * info["val_msm_before"]  # measured 0.85
     # the unrolled torch free run is the model's multi_step (same windows, same arithmetic)
-    prep = narx_mod._prepare(y, u, 2, 0.2)
-    starts = narx_mod._windows(prep, 5, "val")
+    prep = narx_training._prepare(y, u, 2, 0.2)
+    starts = narx_training._windows(prep, 5, "val")
     m = model
     nets = [
         [torch.from_numpy(a) for a in (m.L[j][:, None], m.W1[j], m.b1[j], m.W2[j][:, None], m.b2[j : j + 1])]
         for j in range(2)
     ]
     xw = torch.from_numpy(np.nan_to_num(prep.x))[starts[:, None] + np.arange(5)]
-    free = narx_mod._free_run(nets, xw, 2).numpy() * model.y_std + model.y_mean
+    free = narx_training._free_run(nets, xw, 2).numpy() * model.y_std + model.y_mean
     np.testing.assert_allclose(free, model.multi_step(y, u, prep.k[starts], 5), rtol=1e-12)
     # the validation free-run error reported is that of the model's multi_step
     err = (
@@ -370,18 +372,20 @@ def test_beats_persistence_and_arx_on_simulated_plant(plant30):
     arx = ArxModel.fit(y[:split], u[:split], 12)
     ok = slice(split, None)
 
-    def rmse_pct(pred: np.ndarray) -> np.ndarray:
-        e = (100.0 * (pred - y) / y)[ok]
-        e = e[~np.isnan(e).any(axis=1)]
-        return np.sqrt((e**2).mean(axis=0))
-
     # one-step predictions over the whole series: the held-out rows only use held-out-era data
-    r_narx = rmse_pct(model.simulate_one_step(y, u))
-    r_arx = rmse_pct(arx.simulate_one_step(y, u))
-    r_pers = rmse_pct(persistence(y))
+    e_narx, e_arx, e_pers = (
+        percent_error(pred, y)[ok]
+        for pred in (model.simulate_one_step(y, u), arx.simulate_one_step(y, u), persistence(y))
+    )
+    both = np.isfinite(e_narx).all(axis=1) & np.isfinite(e_arx).all(axis=1) & np.isfinite(e_pers).all(axis=1)
+    r_narx, r_arx, r_pers = (np.sqrt((e[both] ** 2).mean(axis=0)) for e in (e_narx, e_arx, e_pers))
     print(f"one-step RMSE % [bp, power]: NARX {r_narx}, ARX {r_arx}, persistence {r_pers}")
     assert (r_narx < 0.9 * r_pers).all()
-    assert r_narx[1] < 0.95 * r_arx[1]  # power: the nonlinear model is better (measured 0.926)
+    # power: the nonlinear model is better, significantly (Diebold-Mariano on the squared errors at
+    # 1 %, HAC variance); its RMSE ratio to the ARX's depends on the BLAS kernels of the host
+    # (0.94-0.96 measured on two machines), so the test asks for the significance, not a margin
+    power = diebold_mariano(e_arx[both, 1] ** 2 - e_narx[both, 1] ** 2)
+    assert r_narx[1] < r_arx[1] and power.p_value < 0.01, power
     assert r_narx[0] < 1.04 * r_arx[0]  # bearing pressure: both at the sensor-noise floor (1.009)
 
 

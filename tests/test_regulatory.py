@@ -12,8 +12,10 @@ from scipy import optimize
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.plant import load_plant
-from sagtwin_ros.twin import regulatory as reg
+from sagtwin_ros.signals import MV_NAMES
 from sagtwin_ros.twin.regulatory import RegulatoryModel, RegulatoryState, nrmse, select_order
+from sagtwin_ros.twin.regulatory import identification as reg
+from sagtwin_ros.twin.regulatory.base import _blas_single_thread
 
 CENTER = np.array([3000.0, 72.0, 9.3])  # t/h, %, rpm
 SCALE = np.array([200.0, 1.0, 0.1])
@@ -215,7 +217,7 @@ def test_levenberg_marquardt_reaches_scipy_least_squares_optimum():
     theta0 = theta0 + 0.02 * np.random.default_rng(6).standard_normal(theta0.size)  # give both work
     free = reg._free_mask(n, data.active, True)
     l2 = reg._Loss("l2")
-    with reg._blas_single_thread():
+    with _blas_single_thread():
         ours, _, _ = reg._refine(
             theta0, free, n, data.usp, data.u, data.valid, 200, l2, np.ones(3), ftol=1e-12
         )
@@ -255,7 +257,7 @@ def test_fit_on_the_simulated_plant():
     assert usp.shape == (4320, 3)
     model, table = select_order(usp, u, orders=range(1, 7))
     row = next(r for r in table if r["selected"])
-    held = np.array([row[f"nrmse_{k}"] for k in reg.MV_NAMES])
+    held = np.array([row[f"nrmse_{k}"] for k in MV_NAMES])
     print(
         f"\nsimulated plant: order {model.order}, held-out free-run NRMSE feed/solids/speed {held.round(4)}"
     )
