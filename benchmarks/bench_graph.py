@@ -66,9 +66,15 @@ def main() -> int:
     env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
     common = ["--model", str(Path(a.model).resolve()), "--dataset", str(Path(a.dataset).resolve())]
 
-    from sagtwin_ros.closed_loop import run_hops, sim_start
     from sagtwin_ros.measurements import dataset_stream
-    from sagtwin_ros.tracking import PlantTracker, detector_bank, instants_from_stream, run_tracking
+    from sagtwin_ros.online import (
+        MillModelTracker,
+        detector_bank,
+        instants_from_stream,
+        run_hops,
+        run_tracking,
+        sim_start,
+    )
     from sagtwin_ros.twin.dataset import load_dataset
     from sagtwin_ros.twin.forecast import DigitalTwin
     from sagtwin_ros.twin.model_dir import load_model
@@ -98,7 +104,7 @@ def main() -> int:
     bank = detector_bank(tm, a.dataset)
     insts = instants_from_stream(dataset_stream(a.dataset, "nominal", 0.25, a.track_hours))
     t0 = time.perf_counter()
-    run_tracking(PlantTracker(tm, 5, bank.cfg.error_mode, 4), bank, insts)
+    run_tracking(MillModelTracker(tm, 5, bank.cfg.error_mode, 4), bank, insts)
     base_track = len(insts) / (time.perf_counter() - t0)
     bag = _launch(["--mode", "tracking", "--hours", str(a.track_hours), *common], env)
     lt = _log_times(bag, ("/sag/process/sample", "/sag/prediction_error"))

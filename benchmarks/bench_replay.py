@@ -13,7 +13,7 @@
    up" to its "done"); the start-up (model loading, discovery) is reported separately. The
    6-month figure is extrapolated from the rate (26,280 h / speed-up), target >= 1,000x (6
    months in < 5 h).
-3. Baseline: the same instants through :func:`sagtwin_ros.tracking.run_tracking` in one process
+3. Baseline: the same instants through :func:`sagtwin_ros.online.run_tracking` in one process
    (the same tracker, detectors and swap delay as the graph, no DDS): its speed-up and the ratio.
 4. What bounds it: CPU time of every node process during the publishing phase (from
    /proc/<pid>/stat), as a share of the wall time; the busiest node is the bottleneck when the
@@ -131,7 +131,7 @@ def graph_replay(bag: Path, model: str, dataset: str, work: Path, echo: bool) ->
 def in_process(model: str, dataset: str, hours: float) -> dict[str, Any]:
     from sagtwin_ros.detector import load_detector_config
     from sagtwin_ros.nodes.detector import detector_bank
-    from sagtwin_ros.tracking import PlantTracker, instants_from_segment, run_tracking
+    from sagtwin_ros.online import MillModelTracker, instants_from_segment, run_tracking
     from sagtwin_ros.twin.dataset import load_dataset
     from sagtwin_ros.twin.model_dir import load_model
 
@@ -143,7 +143,7 @@ def in_process(model: str, dataset: str, hours: float) -> dict[str, Any]:
     insts = instants_from_segment(test)
     bank = detector_bank(model, dataset)
     t0 = time.perf_counter()
-    res = run_tracking(PlantTracker(tm, 5, det_cfg.error_mode, swap_delay=4), bank, insts)
+    res = run_tracking(MillModelTracker(tm, 5, det_cfg.error_mode, swap_delay=4), bank, insts)
     wall = time.perf_counter() - t0
     return {"instants": len(insts), "wall_s": wall, "events": len(res.events)}
 

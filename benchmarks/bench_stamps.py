@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_stamps.py [--days 180] [--json FILE]
 
-1. Live: :class:`sagtwin_ros.tracking.InstantBuilder` on 5-s samples (one day, with outages, no
+1. Live: :class:`sagtwin_ros.online.InstantBuilder` on 5-s samples (one day, with outages, no
    bogus stamp: without the guard one would make it reject every later sample, less work), every
    sample through :class:`sagtwin_ros.stamps.JumpGuard` (``push``) against the same builder
    without it (``_add``: the code before the guard), in this process.
@@ -22,8 +22,8 @@ import time
 
 import numpy as np
 
+from sagtwin_ros.online import InstantBuilder
 from sagtwin_ros.stamps import order_recorded
-from sagtwin_ros.tracking import InstantBuilder
 
 P = 5.0
 INT32_MAX = float(2**31 - 1)

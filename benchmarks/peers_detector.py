@@ -103,12 +103,13 @@ def _from_runs(name: str, runs: list[Any], onset_s: float | None) -> Stream:
 
 def scenario_streams(model: str, dataset: str, log) -> tuple[list[Stream], dict[str, Any]]:
     """The six scenarios' tracking error streams (retraining off), built as ``run_scenario`` does."""
-    from sagtwin_ros.scenarios import SCENARIOS, _detector_setup, disturb, physics_segment, references, track
+    from sagtwin_ros.online import DetectorBank, detector_setup, references, track
+    from sagtwin_ros.scenarios import SCENARIOS, disturb, physics_segment
     from sagtwin_ros.twin.dataset import load_dataset
     from sagtwin_ros.twin.model_dir import load_model
 
     tm = load_model(model)
-    det_cfg, m_d, n_e = _detector_setup(tm, None)
+    det_cfg, m_d, n_e = detector_setup(tm, None)
     train, test = load_dataset(dataset, tm.default_limits)
     refs = references(tm, train, int(det_cfg.horizon_step), list(det_cfg.explanatory), det_cfg.error_mode)
     streams = []
@@ -123,7 +124,7 @@ def scenario_streams(model: str, dataset: str, log) -> tuple[list[Stream], dict[
             onset = int(len(test) * 0.25)
             seg = disturb(name, test, onset)
         onset_s = float(seg.epoch_s[onset] - seg.epoch_s[0])
-        run = track(tm, seg, refs, det_cfg, m_d, n_e, retrain=False)
+        run = track(tm, seg, DetectorBank(refs, det_cfg, m_d, n_e), retrain=False)
         streams.append(_from_runs(name, [run], None if name == "nominal" else onset_s))
         log(
             f"  {name}: {len(run.t_s):,} instants, ours {len(run.events)} alarm(s)"

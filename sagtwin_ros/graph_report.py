@@ -5,7 +5,7 @@ per horizon step (forecast of instant ``k`` for ``k + i`` against the instant la
 one-step prediction errors, the detector's counters against M_D, the retrain events, the nodes the
 launcher respawned (from their start status on ``/diagnostics``), the message count of every topic
 and the account of every measured instant (:func:`instant_account`): the instants without a
-forecast and why (the categories of :data:`sagtwin_ros.tracking.NO_FORECAST`, from the note of
+forecast and why (the categories of :data:`sagtwin_ros.online.NO_FORECAST`, from the note of
 each instant's prediction error; ``lost`` when an instant has no output at all), whether the
 forecasts resumed after each stretch without one, and per node the instants it has no output for
 and the ones it published twice. Plots: errors and detector indicator over time (like the paper's
@@ -23,9 +23,9 @@ import numpy as np
 
 from sagtwin_ros.errors import SagtwinError, printable
 from sagtwin_ros.files import write_json_atomic
-from sagtwin_ros.signals import percent_error
+from sagtwin_ros.online import NO_FORECAST, note_forecast_reason
+from sagtwin_ros.signals import CV_NAMES, percent_error
 from sagtwin_ros.statistics import error_summary
-from sagtwin_ros.tracking import CV_NAMES, NO_FORECAST, note_forecast_reason
 
 _CV_FIELDS = ("bearing_pressure_kpa", "motor_power_kw")
 
@@ -188,7 +188,7 @@ def instant_account(d: dict[str, Any]) -> dict[str, Any]:
 
     The measured instants are the windows of the ``process/sample`` stamps (``instant_s``). Returns
     ``measured`` (their number); ``no_forecast`` (instants without a Forecast per
-    :data:`~sagtwin_ros.tracking.NO_FORECAST` category: the category narx_plant gave in the
+    :data:`~sagtwin_ros.online.NO_FORECAST` category: the category narx_plant gave in the
     instant's PredictionError note, ``lost`` for an instant without a PredictionError at all);
     ``stretches`` (each run of instants without a forecast: ``start_s``/``end_s`` relative to the
     first instant, ``instants``, ``causes`` (category -> instants) and ``resumed``: a forecast came

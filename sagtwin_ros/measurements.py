@@ -45,7 +45,7 @@ BAG_METADATA_NAME = "sagtwin_replay"
 @dataclass
 class SampleStream:
     """Samples in time order: ``t_s`` (K,) epoch s, ``values`` (K, 10) in
-    :data:`sagtwin_ros.tracking.FIELDS` order, ``expert_online``/``mill_running`` (K,) flags;
+    :data:`sagtwin_ros.online.FIELDS` order, ``expert_online``/``mill_running`` (K,) flags;
     ``onset_s`` the scenario onset (epoch s, NaN for none); ``period_s`` the sample period."""
 
     t_s: np.ndarray

@@ -39,7 +39,7 @@ STAGE_SOURCES: dict[str, tuple[str, ...]] = {
     "simulate": ("plant", "expert.py", "historian.py"),
     "prepare": ("prepare.py", "historian.py", "signals.py"),
     "identify": ("twin", "expert.py", "signals.py", "statistics.py"),
-    "calibrate": ("detector", "scenarios.py", "statistics.py"),
+    "calibrate": ("detector", "online", "scenarios.py", "statistics.py"),
 }
 
 

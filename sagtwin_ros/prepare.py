@@ -1381,7 +1381,7 @@ def dataset_status(directory: str | os.PathLike[str]) -> tuple[bool, str]:
 
 def qualification(directory: str | os.PathLike[str]) -> dict[str, Any] | None:
     """The data criteria a prepared data set was made with, absolute, for the online tracker
-    (:class:`sagtwin_ros.tracking.Qualifier`): ``feed_min_tph``, ``solids_min_pct``,
+    (:class:`sagtwin_ros.online.Qualifier`): ``feed_min_tph``, ``solids_min_pct``,
     ``running_power_min_kw`` (only when the running rule was derived from the power), ``stop_min_s``
     and ``stop_margin_after_s``. None when the directory holds no such summary (older outputs)."""
     path = Path(directory) / "summary.json"

@@ -1,20 +1,15 @@
-"""Disturbance scenarios, calibration of M_D, and detection-triggered retraining (paper section 3.2).
+"""Disturbance scenarios and the calibration of M_D (paper section 3.2), over the online loop.
 
-The twin runs in tracking mode over a test segment: at every instant ``k`` it forecasts from the
-measured history (closed loop: expert -> regulatory -> NARX), the error of the configured horizon
-step ``h`` feeds one :class:`~sagtwin_ros.detector.DisturbanceDetector` per CV, and when ``M``
-exceeds ``M_D`` the NARX is retrained (Eq. 5) on the most recent ``N_E = M_D + N_E^+`` instants. A
-candidate replaces the live model only if it is finite and predicts a held-out recent tail (at least
-``retrain_min_holdout`` = 30 instants) *significantly* better: a one-sided Diebold-Mariano test with
-HAC variance at ``retrain_alpha`` (:func:`retrain_narx`, :func:`~.statistics.diebold_mariano`);
-otherwise the refusal is logged with numbers. A refused request is not a retrain. The detectors keep
-the original training errors T as their reference, as in the paper: with ``M_D`` extrapolated to the
-deployment horizon (:func:`run_calibrate`, ``false_alarm_target``) and the significance gate, no
-nominal request was raised in the test set or in 30 simulated days, so refreshing T after a retrain
-was not needed (requests after an accepted retrain in the disturbance scenarios are themselves
-accepted at the gate's significance, i.e. real residual mismatch, not drift of the reference).
-Forecasting never stops: in this offline runner the forecasts after a swap are simply recomputed
-with the new model.
+A scenario disturbs the test segment (or simulates the mill changing) and runs the batched
+tracking loop over it (:func:`sagtwin_ros.online.run.track`: the errors of the configured horizon
+step feed one detector per CV; when ``M`` exceeds ``M_D`` the NARX is retrained on the most recent
+``N_E = M_D + N_E^+`` instants and gated, :func:`sagtwin_ros.online.retrain.retrain_narx`).
+:func:`run_calibrate` runs Algorithm 1 on nominal data (:func:`nominal_segments`) and stores M_D in
+the model. The detectors keep the original training errors T as their reference, as in the paper:
+with ``M_D`` extrapolated to the deployment horizon (``false_alarm_target``) and the significance
+gate, refreshing T after a retrain was not needed (requests after an accepted retrain in the
+disturbance scenarios are themselves accepted at the gate's significance, i.e. real residual
+mismatch, not drift of the reference).
 
 Scenarios (onset at ``onset_fraction`` of the test segment, 0.25 by default):
 
@@ -39,34 +34,34 @@ Scenarios (onset at ``onset_fraction`` of the test segment, 0.25 by default):
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from sagtwin_ros.config import default_config_path
-from sagtwin_ros.detector import (
-    DisturbanceDetector,
-    TrainingReference,
-    calibrate,
-    constant_columns,
-    load_detector_config,
-)
+from sagtwin_ros.detector import calibrate, load_detector_config
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.files import write_json_atomic, write_text_atomic
-from sagtwin_ros.signals import CV_NAMES, percent_error
-from sagtwin_ros.statistics import diebold_mariano, error_summary
+from sagtwin_ros.online.detection import (
+    DETECTOR_FILE,
+    DetectorBank,
+    detector_setup,
+    dropped_explanatory,
+    explanatory_names,
+    references,
+)
+from sagtwin_ros.online.prediction_errors import error_stream
+from sagtwin_ros.online.run import track
+from sagtwin_ros.signals import CV_NAMES
+from sagtwin_ros.statistics import error_summary
 from sagtwin_ros.twin.dataset import Segment, load_dataset, segment_from_historian
-from sagtwin_ros.twin.evaluate import Forecasts, run_forecasts
-from sagtwin_ros.twin.forecast import DigitalTwin
 
 if TYPE_CHECKING:
-    from sagtwin_ros.twin.model_dir import TwinModel
+    pass
 
 SCENARIOS: tuple[str, ...] = (
     "nominal",
@@ -78,51 +73,6 @@ SCENARIOS: tuple[str, ...] = (
 )
 
 
-# ---------------------------------------------------------------------------------- error streams
-@dataclass
-class ErrorStream:
-    """Horizon-``h`` errors of forecasts made at ``ks - h + 1`` for instants ``ks``.
-
-    ``err`` (K, 2) percent; ``expl`` (K, 2, J) explanatory variables at the target instants, per CV
-    (in the order of the detector config); ``t_s`` (K,) seconds since the segment's start.
-    """
-
-    ks: np.ndarray
-    err: np.ndarray
-    expl: np.ndarray
-    t_s: np.ndarray
-
-
-def explanatory_values(y: np.ndarray, u: np.ndarray, names: list[str]) -> np.ndarray:
-    """The detectors' explanatory variables ``(K, 2, J)`` of instants with CVs ``y (K, 2)`` and MVs
-    ``u (K, 3)``: for CV j, ``"cv"`` is the CV itself, the others are MV columns."""
-    cols = {"feed_tph": u[:, 0], "solids_pct": u[:, 1], "speed_rpm": u[:, 2]}
-    out = np.empty((len(y), 2, len(names)))
-    for j in range(len(CV_NAMES)):
-        for i, name in enumerate(names):
-            out[:, j, i] = y[:, j] if name == "cv" else cols[name]
-    return out
-
-
-def error_stream(
-    twin: DigitalTwin, seg: Segment, horizon: int, names: list[str], start: int = 0, mode: str = "closed_loop"
-) -> ErrorStream:
-    """The twin's errors at ``horizon`` over ``seg`` (targets from ``start`` on); ``mode`` is
-    ``closed_loop`` or ``plant_only`` (see ``config/detector.yaml: error_mode``)."""
-    fc, _ = run_forecasts(twin, seg, horizon, mode)
-    keep = fc.ks + horizon - 1 >= start
-    fc = Forecasts(fc.ks[keep], fc.pred[keep], fc.truth[keep], fc.refused)
-    target = fc.ks + horizon - 1
-    err = fc.errors_pct()[:, horizon - 1, :]
-    return ErrorStream(
-        ks=target,
-        err=err,
-        expl=explanatory_values(seg.y[target], seg.u[target], names),
-        t_s=seg.epoch_s[target] - seg.epoch_s[0],
-    )
-
-
-# ---------------------------------------------------------------------------------- disturbances
 def disturb(name: str, seg: Segment, onset: int) -> Segment:
     """A copy of ``seg`` with the paper's multiplicative disturbance of ``name`` from ``onset``."""
     y = seg.y.copy()
@@ -177,329 +127,6 @@ def physics_segment(
     if not segs:
         raise SagtwinError(f"{name}: the simulation left no valid segment")
     return segment_from_historian(segs[0], default_limits), float(res.epoch_s[0] + onset_day * 86400.0)
-
-
-# ---------------------------------------------------------------------------------- retraining
-#: Defaults of the retrain gate (``config/detector.yaml``: ``retrain_*``); the ROS tracking node calls
-#: :func:`retrain_narx` without them, so they must equal the shipped configuration's values.
-RETRAIN_HOLDOUT = 0.25
-RETRAIN_MIN_HOLDOUT = 30
-RETRAIN_ALPHA = 0.05
-
-
-@dataclass
-class RetrainResult:
-    """Outcome of one retrain: ``accepted`` with the held-out RMSE (%) of live and candidate."""
-
-    accepted: bool
-    reason: str
-    live_rmse_pct: list[float]
-    candidate_rmse_pct: list[float]
-    model: Any = None
-    train_s: float = 0.0
-    p_value: float = math.nan  # one-sided p-value of the gate's paired test (NaN: not reached)
-
-
-def retrain_narx(
-    live: Any,
-    seg: Segment,
-    end: int,
-    n_e: int,
-    holdout: float = RETRAIN_HOLDOUT,
-    *,
-    alpha: float = RETRAIN_ALPHA,
-    min_holdout: int = RETRAIN_MIN_HOLDOUT,
-    cv: str | None = None,
-) -> RetrainResult:
-    """Retrain the NARX on the ``n_e`` instants before ``end`` (Eq. 5 with a prior at the live
-    model, :meth:`~sagtwin_ros.twin.narx.NarxModel.adapted`) and gate it on a held-out tail.
-
-    The gate (issue 4: a candidate replaces the live model only if it is finite and does better on
-    held-out recent data) is a **significance test**, not a comparison of two sample RMSEs:
-
-    * the candidate is fitted on the first part of the window and both models predict one step
-      ahead over the held-out tail, the last ``max(min_holdout, holdout * n)`` instants of the
-      ``n`` in the window (``min_holdout`` = 30 by default = one detector window N_D: a tail of
-      25 instants, as with ``N_E = 100`` and 25 %, cannot tell a persistent change from the
-      slow nominal drifts the errors carry);
-    * the per-instant loss is the sum over both CVs of the squared percent error divided by the
-      live model's mean squared error of that CV on the fitting part (weights known before the
-      tail is seen, common to both models, so each CV counts equally whatever its error level);
-    * the candidate is accepted only if the one-sided Diebold-Mariano test
-      (:func:`~.statistics.diebold_mariano`, HAC variance) finds the mean loss differential live -
-      candidate positive at significance ``alpha`` (default 0.05). Why: on nominal data the detector
-      still fires now and then (the calibrated false-alarm rate is not zero), and a candidate
-      adapted to a window always fits that window's local bias and "wins" the raw comparison about
-      half the time or more; the raw gate accepted 72 of 78 such nominal requests over a 30-day
-      soak, each one making the nominal errors worse. A real disturbance (a level change that
-      persists) gives a large, consistent improvement, which the test accepts.
-
-    ``cv`` (a CV column name): the retrain asked for by that CV's detector re-estimates only that
-    CV's model (the NARX has separate weights per CV) and the gate judges only that CV's loss: a
-    change detected on the pressure model does not put the power model, which passed its own
-    tests, at stake. ``None``: both CVs (a manual request).
-
-    The accepted model is then refitted on the whole window. ``live_rmse_pct`` /
-    ``candidate_rmse_pct`` are the held-out one-step RMSE (%) per CV; ``p_value`` the test's.
-    """
-    t0 = time.perf_counter()
-    a = max(0, end - n_e)
-    y, u = seg.y[a:end], seg.u[a:end]
-    lags = live.lags
-    n_hold = max(int(min_holdout), int(round(holdout * len(y))))
-    if len(y) - n_hold < lags + 10:
-        return RetrainResult(
-            False,
-            f"too little qualifying data: {len(y)} instants for {lags} lags and a held-out tail of {n_hold}",
-            [],
-            [],
-        )
-    prior = float(len(y))  # the live model weighs as much as the recent window
-    if cv is not None and cv not in CV_NAMES:
-        raise SagtwinError(f"retrain: unknown CV {cv!r}; expected one of {', '.join(CV_NAMES)}")
-    outputs = None if cv is None else (CV_NAMES.index(cv),)
-    try:
-        cand = live.adapted(y[:-n_hold], u[:-n_hold], prior, outputs)
-    except SagtwinError as exc:
-        return RetrainResult(False, f"training failed: {exc}", [], [])
-
-    def errors(model: Any) -> np.ndarray:
-        pred = model.simulate_one_step(y, u)
-        return percent_error(pred, y)
-
-    e_live, e_cand = errors(live), errors(cand)
-    tail_live, tail_cand = e_live[-n_hold:], e_cand[-n_hold:]
-    r_live = [float(np.sqrt(np.nanmean(tail_live[:, j] ** 2))) for j in range(2)]
-    r_cand = [float(np.sqrt(np.nanmean(tail_cand[:, j] ** 2))) for j in range(2)]
-    dt = time.perf_counter() - t0
-    if not (all(math.isfinite(v) for v in r_cand) and np.isfinite(tail_cand).all()):
-        return RetrainResult(False, "candidate predictions are not finite", r_live, r_cand, None, dt)
-    scale = np.nanmean(e_live[:-n_hold] ** 2, axis=0)
-    if not (np.isfinite(scale).all() and (scale > 0).all()):
-        scale = np.nanmean(tail_live**2, axis=0)
-    scale = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0)
-    judged = list(range(2)) if outputs is None else list(outputs)
-    test = diebold_mariano(((tail_live**2 - tail_cand**2) / scale)[:, judged].sum(axis=1))
-    numbers = (
-        f"RMSE {r_cand[0]:.3f}/{r_cand[1]:.3f} % vs live {r_live[0]:.3f}/{r_live[1]:.3f} %, "
-        f"Diebold-Mariano t={test.statistic:.2f}, p={test.p_value:.3g}"
-    )
-    if not test.p_value < alpha:
-        return RetrainResult(
-            False,
-            f"candidate not better on the held-out {n_hold} instants at alpha={alpha:g} ({numbers})",
-            r_live,
-            r_cand,
-            None,
-            dt,
-            test.p_value,
-        )
-    final = live.adapted(y, u, prior, outputs)
-    return RetrainResult(
-        True,
-        f"candidate significantly better on the held-out {n_hold} instants ({numbers})",
-        r_live,
-        r_cand,
-        final,
-        time.perf_counter() - t0,
-        test.p_value,
-    )
-
-
-def retrain_kwargs(det_cfg: Any) -> dict[str, Any]:
-    """The retrain gate's keyword arguments of :func:`retrain_narx` from a detector config
-    (``retrain_holdout``, ``retrain_min_holdout``, ``retrain_alpha``; the defaults if absent)."""
-    return {
-        "holdout": float(getattr(det_cfg, "retrain_holdout", RETRAIN_HOLDOUT)),
-        "min_holdout": int(getattr(det_cfg, "retrain_min_holdout", RETRAIN_MIN_HOLDOUT)),
-        "alpha": float(getattr(det_cfg, "retrain_alpha", RETRAIN_ALPHA)),
-    }
-
-
-# ---------------------------------------------------------------------------------- the runner
-@dataclass
-class TrackingRun:
-    """What happened over a tracking run: errors, detector indicators, retrain events."""
-
-    t_s: np.ndarray
-    err: np.ndarray
-    m: np.ndarray
-    m_d: np.ndarray
-    events: list[dict[str, Any]] = field(default_factory=list)
-    model_versions: int = 1
-    narx: Any = None  # the live NARX at the end of the run (the last accepted retrain's)
-
-
-def references(
-    tm: TwinModel, train: Segment, horizon: int, names: list[str], mode: str = "closed_loop"
-) -> dict[str, TrainingReference]:
-    """The training errors T of the twin at ``horizon`` and their explanatory variables, per CV."""
-    twin = tm.twin(steps=horizon)
-    es = error_stream(twin, train, horizon, names, mode=mode)
-    # An explanatory variable constant over the training errors (the speed of a fixed-speed mill)
-    # has no correlation with them: it is dropped for both CVs (see explanatory_names).
-    flat = np.zeros(len(names), dtype=bool)
-    for j in range(len(CV_NAMES)):
-        ok = np.isfinite(es.err[:, j]) & np.isfinite(es.expl[:, j, :]).all(axis=1)
-        flat |= constant_columns(es.expl[ok, j, :])
-    keep = np.flatnonzero(~flat)
-    if keep.size == 0:
-        raise SagtwinError(
-            f"{train.source}: every explanatory variable of the detector ({', '.join(names)}) is constant "
-            "over the training data; set 'explanatory' in detector.yaml"
-        )
-    kept = [names[i] for i in keep]
-    return {cv: TrainingReference(es.err[:, j], es.expl[:, j, keep], kept) for j, cv in enumerate(CV_NAMES)}
-
-
-def explanatory_names(refs: dict[str, TrainingReference]) -> list[str]:
-    """The explanatory variables the detectors of ``refs`` use (those of the config that are not
-    constant over the training data; :func:`references` drops the constant ones)."""
-    return list(refs[CV_NAMES[0]].names)
-
-
-def dropped_explanatory(refs: dict[str, TrainingReference], configured: list[str]) -> list[str]:
-    """One-line notes for the configured explanatory variables that :func:`references` dropped."""
-    used = set(explanatory_names(refs))
-    return [
-        f"explanatory variable {n} is constant over the training data (e.g. a fixed-speed mill): "
-        "dropped from the detectors' correlation test"
-        for n in configured
-        if n not in used
-    ]
-
-
-def track(
-    tm: TwinModel,
-    seg: Segment,
-    refs: dict[str, TrainingReference],
-    det_cfg: Any,
-    m_d: dict[str, int],
-    n_e: dict[str, int],
-    retrain: bool = True,
-    log: Callable[[str], None] | None = None,
-) -> TrackingRun:
-    """Tracking mode over ``seg``: forecast, detect, retrain on demand, continue."""
-    horizon = int(det_cfg.horizon_step)
-    names = explanatory_names(refs)
-    detectors = {
-        cv: DisturbanceDetector.from_config(refs[cv], det_cfg, cv=cv, m_d=m_d[cv]) for cv in CV_NAMES
-    }
-    narx = tm.narx
-    twin = tm.twin(plant=narx, steps=horizon)
-    start = 0
-    t_all, e_all, m_all = [], [], []
-    events: list[dict[str, Any]] = []
-    versions = 1
-    while True:
-        es = error_stream(twin, seg, horizon, names, start=start, mode=det_cfg.error_mode)
-        if len(es.ks) == 0:
-            break
-        m = np.zeros((len(es.ks), 2), dtype=np.int64)
-        fired: tuple[int, str, Any] | None = None
-        for i in range(len(es.ks)):
-            for j, cv in enumerate(CV_NAMES):
-                st = detectors[cv].update(float(es.err[i, j]), es.expl[i, j])
-                m[i, j] = st.m
-                if st.retrain and fired is None:
-                    fired = (i, cv, st)
-            if fired is not None:
-                break
-        last = len(es.ks) if fired is None else fired[0] + 1
-        t_all.append(es.t_s[:last])
-        e_all.append(es.err[:last])
-        m_all.append(m[:last])
-        if fired is None:
-            break
-        i, cv, st = fired
-        k = int(es.ks[i])
-        ev: dict[str, Any] = {
-            "cv": cv,
-            "t_s": float(es.t_s[i]),
-            "M": int(st.m),
-            "tests_rejected": list(st.rejected),
-            "p_values": {key: float(v) for key, v in st.p_values.items()},
-        }
-        if retrain:
-            res = retrain_narx(narx, seg, k + 1, n_e[cv], **retrain_kwargs(det_cfg), cv=cv)
-            ev.update(
-                {
-                    "accepted": res.accepted,
-                    "reason": res.reason,
-                    "live_rmse_pct": res.live_rmse_pct,
-                    "candidate_rmse_pct": res.candidate_rmse_pct,
-                    "gate_p_value": res.p_value if math.isfinite(res.p_value) else None,
-                    "train_s": round(res.train_s, 2),
-                }
-            )
-            if res.accepted:
-                narx = res.model
-                versions += 1
-                ev["model_version"] = versions
-                twin = tm.twin(plant=narx, steps=horizon)
-        if log is not None:
-            log(
-                f"  retrain request: {cv} at t={ev['t_s']:.0f} s, M={ev['M']}, "
-                f"rejected {ev['tests_rejected']}"
-                + (
-                    f" -> {'accepted' if ev.get('accepted') else 'refused'}: {ev.get('reason', '')}"
-                    if retrain
-                    else ""
-                )
-            )
-        events.append(ev)
-        for d in detectors.values():
-            if d.retrain_pending or ev.get("accepted"):
-                d.reset(clear_window=bool(ev.get("accepted")))
-        start = k + 1
-    t = np.concatenate(t_all) if t_all else np.empty(0)
-    return TrackingRun(
-        t_s=t,
-        err=np.concatenate(e_all) if e_all else np.empty((0, 2)),
-        m=np.concatenate(m_all) if m_all else np.empty((0, 2), dtype=np.int64),
-        m_d=np.array([m_d[cv] for cv in CV_NAMES]),
-        events=events,
-        model_versions=versions,
-        narx=narx,
-    )
-
-
-#: The detector settings a model was calibrated with, copied into its directory by calibrate.
-DETECTOR_FILE = "detector.yaml"
-
-
-def model_detector_config(tm: TwinModel, config: str | os.PathLike[str] | None = None) -> Any:
-    """The detector settings of a model: ``config`` if given, else the file calibrate stored in the
-    model directory, else the shipped default."""
-    if config is None and (Path(tm.path) / DETECTOR_FILE).is_file():
-        config = Path(tm.path) / DETECTOR_FILE
-    return load_detector_config(config)
-
-
-def _detector_setup(
-    tm: TwinModel, config: str | os.PathLike[str] | None
-) -> tuple[Any, dict[str, int], dict[str, int]]:
-    det_cfg = model_detector_config(tm, config)
-    stored = tm.metadata.get("detector", {}).get("m_d", {})
-    if not isinstance(stored, dict):
-        raise SagtwinError(f"{tm.path}/metadata.json: detector.m_d must be a mapping CV -> instants")
-    m_d: dict[str, int] = {}
-    for cv in CV_NAMES:
-        value = stored.get(cv)
-        if value is None:
-            value = det_cfg.m_d.get(cv) or 0
-        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-            raise SagtwinError(
-                f"{tm.path}/metadata.json: detector.m_d.{cv} must be a non-negative integer, got {value!r}"
-                " (re-run 'sagtwin calibrate')"
-            )
-        m_d[cv] = int(value)
-    if not all(m_d.values()):
-        raise SagtwinError(
-            f"{tm.path}: no M_D stored; run 'sagtwin calibrate --model {tm.path} --dataset DIR' first"
-        )
-    n_e = {cv: m_d[cv] + int(det_cfg.n_e_plus) for cv in CV_NAMES}
-    return det_cfg, m_d, n_e
 
 
 def nominal_segments(
@@ -702,7 +329,7 @@ def run_scenario(
 
     t0 = time.perf_counter()
     tm = load_model(model)
-    det_cfg, m_d, n_e = _detector_setup(tm, config)
+    det_cfg, m_d, n_e = detector_setup(tm, config)
     train, test = load_dataset(dataset, tm.default_limits)
     refs = references(tm, train, int(det_cfg.horizon_step), list(det_cfg.explanatory), det_cfg.error_mode)
     if name.startswith("physics_"):
@@ -720,7 +347,7 @@ def run_scenario(
             print(msg, flush=True)
 
     log(f"scenario {name}: {len(seg):,} instants, onset at {onset_s:.0f} s; M_D {m_d}")
-    run = track(tm, seg, refs, det_cfg, m_d, n_e, retrain=True, log=log)
+    run = track(tm, seg, DetectorBank(refs, det_cfg, m_d, n_e), retrain=True, log=log)
     events = run.events
     first: dict[str, float | None] = {}
     for cv in CV_NAMES:

@@ -8,6 +8,8 @@ detector, the messages' field order):
   and mill speed (rpm), and their setpoints :data:`SP_NAMES` in the same order;
 - the expert's adjustable limits y^LIM :data:`LIMIT_NAMES` (kPa, kW), one per CV in CV order;
 - the state flags :data:`FLAG_NAMES` (0/1);
+- :data:`FIELDS`, the order of the 10 values of a sample or an instant, and :data:`RANGES`,
+  the physically plausible range of each;
 - :data:`UNITS` of each; and
 - the twin's prediction error, :func:`percent_error`: ``100 (yhat - y) / y`` in percent of the
   measured value (the paper's error, scale-free, so one detector configuration serves any mill).
@@ -29,6 +31,27 @@ SP_NAMES: tuple[str, ...] = ("feed_sp_tph", "solids_sp_pct", "speed_sp_rpm")
 LIMIT_NAMES: tuple[str, ...] = ("bp_limit_kpa", "power_limit_kw")
 #: State flags (0/1): the expert system is in control; the mill is running.
 FLAG_NAMES: tuple[str, ...] = ("expert_online", "mill_running")
+
+#: Physical ranges of a plausible measurement of any mill, from a pilot mill to a 40-ft one, in the
+#: signal's unit (outside: the field is treated as bad, NaN). Generous on purpose: they catch
+#: broken values (a negative power, a speed of 1,000 rpm), not a mill's own operating range.
+RANGES: dict[str, tuple[float, float]] = {
+    "bearing_pressure_kpa": (0.0, 50_000.0),
+    "motor_power_kw": (0.0, 100_000.0),
+    "feed_tph": (0.0, 20_000.0),
+    "solids_pct": (0.0, 100.0),
+    "speed_rpm": (0.0, 30.0),
+    "feed_sp_tph": (0.0, 20_000.0),
+    "solids_sp_pct": (0.0, 100.0),
+    "speed_sp_rpm": (0.0, 30.0),
+    "bp_limit_kpa": (0.0, 50_000.0),
+    "power_limit_kw": (0.0, 100_000.0),
+}
+#: Order of the 10 values of a sample and of an instant (CVs, MVs, setpoints, limits): every
+#: such row in the package, and the ProcessSample message's fields, use it.
+FIELDS: tuple[str, ...] = (*CV_NAMES, *MV_NAMES, *SP_NAMES, *LIMIT_NAMES)
+#: Where each group sits in a row of :data:`FIELDS`: ``row[CV_COLS]`` are the CVs, and so on.
+CV_COLS, MV_COLS, SP_COLS, LIMIT_COLS = slice(0, 2), slice(2, 5), slice(5, 8), slice(8, 10)
 
 #: Unit of every signal, for reports, plots and messages.
 UNITS: dict[str, str] = {

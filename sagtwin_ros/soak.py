@@ -45,7 +45,7 @@ from sagtwin_ros.statistics import error_summary
 
 if TYPE_CHECKING:
     from sagtwin_ros.historian import HistorianData
-    from sagtwin_ros.scenarios import TrackingRun
+    from sagtwin_ros.online import TrackingRun
     from sagtwin_ros.twin.dataset import Segment
     from sagtwin_ros.twin.model_dir import TwinModel
 
@@ -139,7 +139,7 @@ def track_segments(
 ) -> tuple[list[TrackingRun], TwinModel]:
     """:func:`~sagtwin_ros.scenarios.track` over each segment in turn; an accepted retrain's model
     stays live for the next segments. Returns the runs (one per segment) and the final model."""
-    from sagtwin_ros.scenarios import track
+    from sagtwin_ros.online import DetectorBank, track
 
     bar = None
     if progress:
@@ -162,10 +162,7 @@ def track_segments(
             run = track(
                 live,
                 seg,
-                refs,
-                det_cfg,
-                m_d,
-                n_e,
+                DetectorBank(refs, det_cfg, m_d, n_e),  # a fresh bank per segment, as after a stop
                 retrain=retrain,
                 log=say if (bar is not None or log is not None) else None,
             )
@@ -226,7 +223,7 @@ def run_soak(
     """
     import math
 
-    from sagtwin_ros.scenarios import _detector_setup, references
+    from sagtwin_ros.online import detector_setup, references
     from sagtwin_ros.twin.model_dir import load_model
 
     if not math.isfinite(days) or days <= 0:
@@ -238,7 +235,7 @@ def run_soak(
             print(msg, file=sys.stderr, flush=True)
 
     tm = load_model(model)
-    det_cfg, m_d, n_e = _detector_setup(tm, config)
+    det_cfg, m_d, n_e = detector_setup(tm, config)
     horizon = int(det_cfg.horizon_step)
     train = training_segment(tm, dataset)
     say(f"soak: references T from {train.source} ({len(train):,} instants); M_D {m_d}")

@@ -1,7 +1,7 @@
 """Hostile message inputs, fuzzed (issue 11), on the ROS-free layer every tracking node is a shell
 over: the samples of ``process/sample`` -> :class:`InstantBuilder` -> instants ->
 :class:`ExpertTracker` (``expert``), :class:`RegulatoryTracker` (``regulatory``),
-:class:`PlantTracker` (``narx_plant``) -> :class:`DetectorBank` (``detector``).
+:class:`MillModelTracker` (``narx_plant``) -> :class:`DetectorBank` (``detector``).
 
 The samples are a real measured stretch (the small test data set) with hostile edits: NaN, Inf,
 huge, tiny and out-of-range values, stamps that jump forward and back, duplicated and non-finite
@@ -20,18 +20,18 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from sagtwin_ros import online as ol
 from sagtwin_ros import scenarios as sc
-from sagtwin_ros.tracking import (
-    FIELDS,
+from sagtwin_ros.online import (
     NO_FORECAST,
-    RANGES,
     DetectorBank,
     ExpertTracker,
     InstantBuilder,
-    PlantTracker,
+    MillModelTracker,
     RegulatoryTracker,
     instants_from_segment,
 )
+from sagtwin_ros.signals import FIELDS, RANGES
 from sagtwin_ros.twin.dataset import load_dataset
 from sagtwin_ros.twin.model_dir import load_model
 
@@ -54,9 +54,9 @@ hostile_value = st.sampled_from(
 def setup(small_model, small_dataset):
     sc.run_calibrate(small_model, small_dataset, progress=False)
     tm = load_model(small_model)
-    det_cfg, m_d, n_e = sc._detector_setup(tm, None)
+    det_cfg, m_d, n_e = ol.detector_setup(tm, None)
     train, test = load_dataset(small_dataset, tm.default_limits)
-    refs = sc.references(tm, train, 1, list(det_cfg.explanatory), det_cfg.error_mode)
+    refs = ol.references(tm, train, 1, list(det_cfg.explanatory), det_cfg.error_mode)
     d = np.diff(test.epoch_s)
     edges = np.concatenate([[0], np.flatnonzero(np.abs(d - 30.0) > 1e-6) + 1, [len(test)]])
     i = int(np.argmax(np.diff(edges)))
@@ -197,7 +197,7 @@ def test_plant_tracker_and_detectors_never_output_nan(setup) -> None:
     @settings(FUZZ, max_examples=25)
     @given(samples=hostile_samples(base))
     def run(samples: list) -> None:
-        tr = PlantTracker(tm, 5, det_cfg.error_mode, swap_delay=0, max_gap=20)
+        tr = MillModelTracker(tm, 5, det_cfg.error_mode, swap_delay=0, max_gap=20)
         bank = DetectorBank(refs, det_cfg, m_d, n_e)
         for inst in _instants(samples):
             step = tr.push(inst)

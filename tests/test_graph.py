@@ -20,10 +20,16 @@ import numpy as np
 import pytest
 
 from sagtwin_ros import scenarios as sc
-from sagtwin_ros.closed_loop import free_run, sim_start
 from sagtwin_ros.graph_report import read_bag
 from sagtwin_ros.measurements import dataset_stream
-from sagtwin_ros.tracking import PlantTracker, detector_bank, instants_from_stream, run_tracking
+from sagtwin_ros.online import (
+    MillModelTracker,
+    detector_bank,
+    free_run,
+    instants_from_stream,
+    run_tracking,
+    sim_start,
+)
 from sagtwin_ros.twin.dataset import load_dataset
 from sagtwin_ros.twin.forecast import DigitalTwin
 from sagtwin_ros.twin.model_dir import load_model
@@ -70,7 +76,7 @@ def _reference(model, hours: float, scenario: str):
     tm = load_model(model_dir)
     bank = detector_bank(tm, dataset)
     stream = dataset_stream(dataset, scenario, 0.25, hours)
-    tracker = PlantTracker(tm, int(tm.metadata["twin"]["steps"]), bank.cfg.error_mode, swap_delay=4)
+    tracker = MillModelTracker(tm, int(tm.metadata["twin"]["steps"]), bank.cfg.error_mode, swap_delay=4)
     return stream, run_tracking(tracker, bank, instants_from_stream(stream))
 
 

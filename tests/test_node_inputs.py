@@ -19,7 +19,7 @@ from sagtwin_msgs.msg import Forecast, PredictionError, ProcessSample
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import sample_msg
 from sagtwin_ros.nodes.narx_plant import NarxPlantNode
-from sagtwin_ros.tracking import note_forecast_reason
+from sagtwin_ros.online import note_forecast_reason
 from sagtwin_ros.twin.dataset import load_dataset
 from sagtwin_ros.twin.model_dir import load_model
 

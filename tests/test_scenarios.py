@@ -92,7 +92,7 @@ def test_scenario_needs_calibration(calibrated, small_dataset, tmp_path):
 
 
 def test_retrain_adapts_to_a_level_shift_and_the_gate_refuses_a_useless_candidate(small_model, small_dataset):
-    from sagtwin_ros.scenarios import retrain_narx
+    from sagtwin_ros.online import retrain_narx
 
     tm = load_model(small_model)
     _, test = load_dataset(small_dataset, tm.default_limits)
@@ -113,7 +113,7 @@ def test_retrain_adapts_to_a_level_shift_and_the_gate_refuses_a_useless_candidat
 
 
 def test_retrain_gate_needs_significance(small_model, small_dataset):
-    from sagtwin_ros.scenarios import RETRAIN_MIN_HOLDOUT, retrain_narx
+    from sagtwin_ros.online import RETRAIN_MIN_HOLDOUT, retrain_narx
 
     tm = load_model(small_model)
     _, test = load_dataset(small_dataset, tm.default_limits)
@@ -171,7 +171,7 @@ def test_calibration_copies_its_settings_and_names_constant_explanatory_variable
     from sagtwin_ros.config import default_config_path
     from sagtwin_ros.detector import load_detector_config
     from sagtwin_ros.historian import read_csv, write_csv
-    from sagtwin_ros.scenarios import explanatory_names, references
+    from sagtwin_ros.online import explanatory_names, references
 
     ds = tmp_path / "ds"
     shutil.copytree(small_dataset, ds)

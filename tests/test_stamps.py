@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.online import InstantBuilder
 from sagtwin_ros.stamps import JumpGuard
-from sagtwin_ros.tracking import InstantBuilder
 
 INT32_MAX = float(2**31 - 1)
 P = 5.0  # a 5-s historian

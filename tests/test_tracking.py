@@ -5,18 +5,21 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from sagtwin_ros import online as ol
 from sagtwin_ros import scenarios as sc
-from sagtwin_ros.closed_loop import free_run, run_hops, sim_start
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.tracking import (
-    FIELDS,
+from sagtwin_ros.online import (
     DetectorBank,
     Instant,
     InstantBuilder,
-    PlantTracker,
+    MillModelTracker,
+    free_run,
     instants_from_segment,
+    run_hops,
     run_tracking,
+    sim_start,
 )
+from sagtwin_ros.signals import FIELDS
 from sagtwin_ros.twin.dataset import load_dataset
 from sagtwin_ros.twin.forecast import DigitalTwin
 from sagtwin_ros.twin.model_dir import load_model
@@ -87,9 +90,9 @@ def test_builder_bad_arguments():
 def setup(small_model, small_dataset):
     sc.run_calibrate(small_model, small_dataset, progress=False)
     tm = load_model(small_model)
-    det_cfg, m_d, n_e = sc._detector_setup(tm, None)
+    det_cfg, m_d, n_e = ol.detector_setup(tm, None)
     train, test = load_dataset(small_dataset, tm.default_limits)
-    refs = sc.references(tm, train, 1, list(det_cfg.explanatory), det_cfg.error_mode)
+    refs = ol.references(tm, train, 1, list(det_cfg.explanatory), det_cfg.error_mode)
     return tm, det_cfg, m_d, n_e, refs, test
 
 
@@ -106,9 +109,9 @@ def test_online_tracking_reproduces_the_batch_scenario_run(setup):
     seg = _contiguous(test)
     assert len(seg) > 600
     seg = sc.disturb("ore_hardness_10", seg, len(seg) // 4)
-    batch = sc.track(tm, seg, refs, det_cfg, m_d, n_e, retrain=True)
+    batch = ol.track(tm, seg, DetectorBank(refs, det_cfg, m_d, n_e), retrain=True)
     online = run_tracking(
-        PlantTracker(tm, 5, det_cfg.error_mode, swap_delay=0),
+        MillModelTracker(tm, 5, det_cfg.error_mode, swap_delay=0),
         DetectorBank(refs, det_cfg, m_d, n_e),
         instants_from_segment(seg),
     )
@@ -132,7 +135,9 @@ def test_swap_delay_keeps_forecasting_with_the_live_model(setup):
     insts = instants_from_segment(seg)
     d = 6
     res = run_tracking(
-        PlantTracker(tm, 5, det_cfg.error_mode, swap_delay=d), DetectorBank(refs, det_cfg, m_d, n_e), insts
+        MillModelTracker(tm, 5, det_cfg.error_mode, swap_delay=d),
+        DetectorBank(refs, det_cfg, m_d, n_e),
+        insts,
     )
     acc = [e for e in res.events if e["accepted"]]
     assert acc, "the hardness step must be retrained"
@@ -147,7 +152,7 @@ def test_swap_delay_keeps_forecasting_with_the_live_model(setup):
 def test_nan_history_refuses_the_forecast_and_gaps_restart(setup):
     tm, det_cfg, *_ = setup
     test = setup[-1]
-    tr = PlantTracker(tm, 5, det_cfg.error_mode, swap_delay=0, max_gap=3)
+    tr = MillModelTracker(tm, 5, det_cfg.error_mode, swap_delay=0, max_gap=3)
     insts = instants_from_segment(_contiguous(test))[:200]
     steps = [tr.push(i) for i in insts[:150]]
     assert steps[-1].forecast is not None and np.isfinite(steps[-1].forecast.y).all()

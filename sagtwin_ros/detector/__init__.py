@@ -37,12 +37,7 @@ from sagtwin_ros.detector.calibration import (
     run_length_tail,
     run_lengths,
 )
-from sagtwin_ros.detector.config import (
-    CALIBRATION_DATA,
-    ERROR_MODES,
-    DetectorConfig,
-    load_detector_config,
-)
+from sagtwin_ros.detector.config import CALIBRATION_DATA, ERROR_MODES, DetectorConfig, load_detector_config
 from sagtwin_ros.detector.disturbance import DetectorRun, DetectorStatus, DisturbanceDetector
 from sagtwin_ros.detector.reference import CorrelationWindows, TrainingReference
 

@@ -14,17 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from sagtwin_ros.detector.base import (
-    MIN_WINDOW,
-    check_int,
-)
-from sagtwin_ros.detector.disturbance import (
-    DetectorRun,
-    DisturbanceDetector,
-)
-from sagtwin_ros.detector.reference import (
-    TrainingReference,
-)
+from sagtwin_ros.detector.base import MIN_WINDOW, check_int
+from sagtwin_ros.detector.disturbance import DetectorRun, DisturbanceDetector
+from sagtwin_ros.detector.reference import TrainingReference
 from sagtwin_ros.errors import SagtwinError
 
 

@@ -35,10 +35,7 @@ from sagtwin_ros.detector.base import (
     check_int,
     usable,
 )
-from sagtwin_ros.detector.reference import (
-    CorrelationWindows,
-    TrainingReference,
-)
+from sagtwin_ros.detector.reference import CorrelationWindows, TrainingReference
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.statistics import ks_effective_n, ks_pvalue, ks_q_critical
 

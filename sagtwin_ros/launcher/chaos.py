@@ -26,7 +26,7 @@ The account, at the end (:func:`analyse`), from the recorded bag(s) and the obse
 
 What counts as an expected output: a prediction error and two detector statuses per measured
 instant, the setpoints and MVs the in-process expert and regulatory trackers make of the same
-stream (:class:`~sagtwin_ros.tracking.ExpertTracker`, :class:`~sagtwin_ros.tracking.RegulatoryTracker`).
+stream (:class:`~sagtwin_ros.online.ExpertTracker`, :class:`~sagtwin_ros.online.RegulatoryTracker`).
 
 The report is ``<out>/chaos.json`` (written atomically) with a text summary.
 """
@@ -449,7 +449,7 @@ def run_chaos(
     Whatever ``hold_source``, one node is down at a time: each kill waits for the node killed
     before it to be back (ready, publishing again; the recorder caught up).
     """
-    from sagtwin_ros.tracking import model_instant_s
+    from sagtwin_ros.online import model_instant_s
     from sagtwin_ros.twin.model_dir import load_model
 
     if not (math.isfinite(rate) and rate >= 0.0):
@@ -697,7 +697,7 @@ def _bag_digests(parts: list[Path]) -> tuple[dict[str, Counter[bytes]], dict[str
 
 def expected_outputs(stream: Any, tm: Any, instant_s: float) -> dict[str, set[float]]:
     """The stamps of the setpoints and MVs the expert and regulatory nodes make of ``stream``."""
-    from sagtwin_ros.tracking import ExpertTracker, RegulatoryTracker, instants_from_stream
+    from sagtwin_ros.online import ExpertTracker, RegulatoryTracker, instants_from_stream
 
     out: dict[str, set[float]] = {"setpoints": set(), "mv": set()}
     if tm.closed_loop_reason:
@@ -719,7 +719,7 @@ def analyse(
     """The account of a chaos run (see the module docstring)."""
     from sagtwin_ros.graph_report import instant_account, read_bag
     from sagtwin_ros.measurements import load_stream
-    from sagtwin_ros.tracking import model_instant_s
+    from sagtwin_ros.online import model_instant_s
 
     ns = obs.ns
     parts = sorted(bag_dir.glob("*.mcap"), key=_part_number)

@@ -243,7 +243,7 @@ def read_times(parts: Sequence[Path]) -> dict[str, Any]:
 def instant_latency(times: dict[str, Any], instant_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Per instant with a prediction error and a closing sample: (instant stamp s, latency ms)
     from the publish time of the sample that closed the instant's window to the error's receive
-    time. As :class:`~sagtwin_ros.tracking.InstantBuilder` closes it: its last sample when that is
+    time. As :class:`~sagtwin_ros.online.InstantBuilder` closes it: its last sample when that is
     the last one the source's period allows (stamp + period >= the window's end), else the first
     sample of a later window."""
     st, pub = times["sample_t"], times["sample_pub_ns"]
@@ -431,7 +431,7 @@ def outputs_account(
 def _answered_until(d: dict[str, Any]) -> float:
     """The last instant (s) every per-instant output of a stopped run has: prediction error,
     both detector statuses, setpoints and MVs (those the nodes publish at all)."""
-    from sagtwin_ros.tracking import CV_NAMES
+    from sagtwin_ros.signals import CV_NAMES
 
     last = [float(d["errors"][-1, 0])] if len(d["errors"]) else [-math.inf]
     for cv in CV_NAMES:
@@ -625,7 +625,7 @@ def analyse_run(
 
     from sagtwin_ros.bag.info import bag_info
     from sagtwin_ros.graph_report import instant_account, read_bag
-    from sagtwin_ros.tracking import model_instant_s
+    from sagtwin_ros.online import model_instant_s
 
     log = work / f"{root_name}.log"
     run = json.loads((work / f"{root_name}.run.json").read_text(encoding="utf-8"))

@@ -2,7 +2,7 @@
 
 Subscribes ``prediction_error`` (PredictionError: the errors of an instant and its measured CVs
 and MVs, the explanatory variables) and ``retrain/events``. Runs
-:class:`~sagtwin_ros.tracking.DetectorBank` (four hypothesis tests per CV against the training
+:class:`~sagtwin_ros.online.DetectorBank` (four hypothesis tests per CV against the training
 errors, counter M, threshold M_D from the model's calibration) and publishes one
 ``detector/status`` (DetectorStatus) per CV per instant. When M > M_D it calls narx_plant's
 ``retrain`` service (asynchronously; the executor never blocks).
@@ -44,8 +44,9 @@ from sagtwin_msgs.srv import Retrain
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import cv_array, mv_array, set_stamp, stamp_s
+from sagtwin_ros.online import detector_bank, model_instant_s
+from sagtwin_ros.signals import CV_NAMES
 from sagtwin_ros.stamps import JumpGuard, StampVerdict
-from sagtwin_ros.tracking import CV_NAMES, detector_bank, model_instant_s
 
 
 class DetectorNode(Node):

@@ -1,12 +1,12 @@
 """``expert`` node: the fuzzy (Sugeno) model of the plant's expert control system.
 
-Simulation mode (:class:`~sagtwin_ros.closed_loop.ExpertHop`): it drives the twin's closed loop.
+Simulation mode (:class:`~sagtwin_ros.online.simulation.ExpertHop`): it drives the twin's closed loop.
 Once the graph is up it publishes the setpoints of the first instant; then, each time it has
 both the CVs (``cv``) and the MVs (``mv``) of instant ``t_i``, it publishes the setpoints of
 ``t_{i+1}`` on ``setpoints``. y^LIM comes from the ``limits`` parameter ([kPa, kW], changeable
 live with ``ros2 param set``) and from the latched ``limits`` topic (the latest of the two wins).
 
-Tracking mode (:class:`~sagtwin_ros.tracking.ExpertTracker`): from the measured instants
+Tracking mode (:class:`~sagtwin_ros.online.ExpertTracker`): from the measured instants
 (``process/sample``) it proposes the setpoints of the next instant, as the real expert would, and
 publishes them on ``setpoints``; the agreement with the setpoints the plant then applied is
 reported on ``/diagnostics``. A respawned process rebuilds its window from the samples the source
@@ -28,7 +28,8 @@ from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.inputs import SampleInput
 from sagtwin_ros.nodes.messages import cv_array, limits_array, mv_array, sp_msg, stamp_s
-from sagtwin_ros.tracking import RANGES, ExpertTracker
+from sagtwin_ros.online import ExpertTracker
+from sagtwin_ros.signals import RANGES
 
 
 class ExpertNode(Node):
@@ -83,8 +84,8 @@ class ExpertNode(Node):
 
     # ---- simulation ------------------------------------------------------------------------------
     def _init_simulation(self, model_dir: str) -> None:
-        from sagtwin_ros.closed_loop import ExpertHop
         from sagtwin_ros.nodes.simulation import sim_setup
+        from sagtwin_ros.online import ExpertHop
 
         self.tm, self.twin, self.start, self.n_steps = sim_setup(self, model_dir)
         lim = c.declare(self, "limits", [0.0, 0.0], "y^LIM [kPa, kW]; [0, 0] = the data set's at the start")
@@ -160,7 +161,7 @@ class ExpertNode(Node):
 
     # ---- tracking --------------------------------------------------------------------------------
     def _init_tracking(self, model_dir: str) -> None:
-        from sagtwin_ros.tracking import model_instant_s
+        from sagtwin_ros.online import model_instant_s
         from sagtwin_ros.twin.model_dir import load_model
 
         tm = load_model(model_dir)

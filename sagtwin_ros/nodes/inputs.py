@@ -11,12 +11,12 @@ from rclpy.node import Node
 from sagtwin_msgs.msg import ProcessSample
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import sample_values, stamp_s
-from sagtwin_ros.tracking import Instant, InstantBuilder
+from sagtwin_ros.online import Instant, InstantBuilder
 
 
 class SampleInput:
     """Subscribes ``process/sample``, groups the samples into instants
-    (:class:`~sagtwin_ros.tracking.InstantBuilder`, parameter ``sample_period_s``) and hands the
+    (:class:`~sagtwin_ros.online.InstantBuilder`, parameter ``sample_period_s``) and hands the
     instants each sample closes to ``on_instants``. Rejected samples (out of order, duplicated,
     late) are reported on ``/diagnostics``, and so are bad fields when ``report_bad`` (one node of
     the graph reports them, not every one). ``counts["samples"]``/``counts["rejected"]`` count them;

@@ -71,7 +71,7 @@ def limits_array(m: Limits) -> np.ndarray:
 
 
 def sample_values(m: ProcessSample) -> np.ndarray:
-    """The 10 values of a ProcessSample in :data:`sagtwin_ros.tracking.FIELDS` order."""
+    """The 10 values of a ProcessSample in :data:`sagtwin_ros.online.FIELDS` order."""
     return np.concatenate([cv_array(m.cv), mv_array(m.mv), sp_array(m.sp), limits_array(m.limits)])
 
 

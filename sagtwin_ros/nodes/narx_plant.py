@@ -1,8 +1,8 @@
 """``narx_plant`` node: the mill model (NARX), its forecasts, the retrain service and model swaps.
 
 Tracking mode (beside a measured process): subscribes ``process/sample``, groups samples into
-30-s instants (:class:`~sagtwin_ros.tracking.InstantBuilder`) and at every instant runs
-:class:`~sagtwin_ros.tracking.PlantTracker`: publishes the instant's one-step prediction error
+30-s instants (:class:`~sagtwin_ros.online.InstantBuilder`) and at every instant runs
+:class:`~sagtwin_ros.online.MillModelTracker`: publishes the instant's one-step prediction error
 (``prediction_error``) and the N-step closed-loop forecast (``forecast``). Serves ``retrain``
 (Retrain): it returns at once; a worker thread trains the candidate while forecasting goes on, and
 the outcome applies at the job's swap instant (``swap_delay`` instants after the detection). If
@@ -19,7 +19,7 @@ until the detector reports (a dead or respawning detector).
 Degrade, never die: every instant gets its ``prediction_error`` message (the acknowledgement the
 process node's flow control waits for). When there is no forecast its note says why
 (``forecast [warming_up]: no forecast yet, warming up after a mill stop (12 of 60 instants)``;
-categories in :data:`sagtwin_ros.tracking.NO_FORECAST`), and the forecasts resume by themselves
+categories in :data:`sagtwin_ros.online.NO_FORECAST`), and the forecasts resume by themselves
 when enough valid instants have arrived. An error on an input is reported on ``/diagnostics`` and
 the instant is acknowledged with the reason; the node goes on.
 
@@ -32,7 +32,7 @@ samples the source keeps (``process/sample`` is TRANSIENT_LOCAL), absorbs the in
 published without publishing them again, and publishes the instants after them, so a crash costs
 no instant as long as the source's history reaches back to the checkpoint.
 
-Simulation mode (the twin alone, what-if runs): :class:`~sagtwin_ros.closed_loop.PlantHop`:
+Simulation mode (the twin alone, what-if runs): :class:`~sagtwin_ros.online.simulation.MillModelHop`:
 subscribes ``mv``, publishes ``cv`` and ``/clock`` (it owns sim time), ``steps`` instants from
 instant ``start_index`` of the data set's test set.
 
@@ -77,7 +77,8 @@ from sagtwin_ros.nodes.messages import (
     stamp_s,
 )
 from sagtwin_ros.nodes.simulation import sim_setup
-from sagtwin_ros.tracking import CV_NAMES, Instant, PlantTracker, step_note
+from sagtwin_ros.online import Instant, MillModelTracker, step_note
+from sagtwin_ros.signals import CV_NAMES
 from sagtwin_ros.twin.model_dir import load_model
 from sagtwin_ros.twin.versions import VersionStore, crash_point
 
@@ -104,11 +105,11 @@ class NarxPlantNode(Node):
 
     # ================================================================== simulation
     def _init_simulation(self, steps: int) -> None:
-        from sagtwin_ros.closed_loop import PlantHop
+        from sagtwin_ros.online import MillModelHop
 
         self.rate = c.declare(self, "rate", 0.0, "x real time; 0 = as fast as possible")
         self.tm, self.twin, self.start, self.n_steps = sim_setup(self, self.model_dir, steps)
-        self.hop = PlantHop(self.twin, self.start.start, self.n_steps)
+        self.hop = MillModelHop(self.twin, self.start.start, self.n_steps)
         self.i = 0
         self._t0_wall: float | None = None
         self.pub_cv = self.create_publisher(ControlledVariables, c.CV, c.QOS_STREAM)
@@ -146,7 +147,7 @@ class NarxPlantNode(Node):
 
     # ================================================================== tracking
     def _init_tracking(self, steps: int) -> None:
-        from sagtwin_ros.scenarios import model_detector_config
+        from sagtwin_ros.online import model_detector_config
 
         det_path = c.declare(
             self,
@@ -204,7 +205,7 @@ class NarxPlantNode(Node):
             self.store.prune_temporaries()
         elif resume:
             self.resume_note = "no versions_dir: a respawned process starts again from the initial model"
-        self.tracker = PlantTracker(
+        self.tracker = MillModelTracker(
             self.tm,
             twin.steps,
             det_cfg.error_mode,
@@ -331,7 +332,7 @@ class NarxPlantNode(Node):
         return resp
 
     def _train(self, job: Any) -> None:
-        from sagtwin_ros.scenarios import RetrainResult
+        from sagtwin_ros.online import RetrainResult
 
         t0 = time.perf_counter()
         try:

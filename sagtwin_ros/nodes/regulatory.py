@@ -1,9 +1,9 @@
 """``regulatory`` node: the state-space model of the MV loops (setpoints -> MVs, Eqs. 2, 4, 6).
 
-Simulation mode (:class:`~sagtwin_ros.closed_loop.RegulatoryHop`): subscribes ``setpoints`` and
+Simulation mode (:class:`~sagtwin_ros.online.simulation.RegulatoryHop`): subscribes ``setpoints`` and
 publishes the MVs of the same instant on ``mv``; state and bias from Eq. 6 at the start instant.
 
-Tracking mode (:class:`~sagtwin_ros.tracking.RegulatoryTracker`): at every measured instant
+Tracking mode (:class:`~sagtwin_ros.online.RegulatoryTracker`): at every measured instant
 (``process/sample``) it re-estimates the state and the bias over the last N_E instants (Eq. 6)
 and publishes the MVs it predicts for the instant from the measured setpoints on ``mv``; the error
 against the measured MVs is on ``/diagnostics``. A thin window (after a stop, an outage) means
@@ -23,7 +23,7 @@ from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.inputs import SampleInput
 from sagtwin_ros.nodes.messages import mv_msg, sp_array, stamp_s
-from sagtwin_ros.tracking import RegulatoryTracker
+from sagtwin_ros.online import RegulatoryTracker
 
 
 class RegulatoryNode(Node):
@@ -37,15 +37,15 @@ class RegulatoryNode(Node):
         self.finished = False
         self.pub = self.create_publisher(ManipulatedVariables, c.MV, c.QOS_STREAM)
         if self.mode == "simulation":
-            from sagtwin_ros.closed_loop import RegulatoryHop
             from sagtwin_ros.nodes.simulation import sim_setup
+            from sagtwin_ros.online import RegulatoryHop
 
             _, twin, self.start, self.n_steps = sim_setup(self, model_dir)
             self.hop = RegulatoryHop(twin, self.start.start)
             self.i = 0
             self.create_subscription(Setpoints, c.SETPOINTS, self._on_setpoints, c.QOS_STREAM)
         elif self.mode == "tracking":
-            from sagtwin_ros.tracking import model_instant_s
+            from sagtwin_ros.online import model_instant_s
             from sagtwin_ros.twin.model_dir import load_model
 
             tm = load_model(model_dir)

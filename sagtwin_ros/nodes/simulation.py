@@ -2,7 +2,7 @@
 
 In simulation mode the twin runs alone (what-if runs): each of the three nodes loads the same
 model directory and starts from the same instant of the data set's test set, so that their hops
-(:mod:`sagtwin_ros.closed_loop`) stay in step. The parameters that fix that start are declared here
+(:mod:`sagtwin_ros.online.simulation`) stay in step. The parameters that fix that start are declared here
 once, for all three.
 """
 
@@ -38,7 +38,7 @@ def sim_setup(node: Node, model_dir: str, steps: int = 0) -> tuple[Any, Any, Any
 
     ``steps``: forecast horizon N, instants (0: the model's).
     """
-    from sagtwin_ros.closed_loop import sim_start
+    from sagtwin_ros.online import sim_start
     from sagtwin_ros.twin.dataset import load_dataset
     from sagtwin_ros.twin.model_dir import load_model
 

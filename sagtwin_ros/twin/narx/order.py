@@ -33,16 +33,8 @@ from sagtwin_ros.twin.narx.base import (
     _one_line,
     check_refine_steps,
 )
-from sagtwin_ros.twin.narx.model import (
-    NarxModel,
-)
-from sagtwin_ros.twin.narx.training import (
-    _prepare,
-    _safe_std,
-    check_validation,
-    split_index,
-    train_narx,
-)
+from sagtwin_ros.twin.narx.model import NarxModel
+from sagtwin_ros.twin.narx.training import _prepare, _safe_std, check_validation, split_index, train_narx
 
 
 def _progress_bar(total: int, enabled: bool) -> Any:

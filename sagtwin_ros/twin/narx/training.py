@@ -28,11 +28,7 @@ from sagtwin_ros.twin.narx.base import (
     check_refine_steps,
     forward,
 )
-from sagtwin_ros.twin.narx.model import (
-    _WEIGHTS,
-    NarxModel,
-    _x_scaling,
-)
+from sagtwin_ros.twin.narx.model import _WEIGHTS, NarxModel, _x_scaling
 
 
 @contextmanager

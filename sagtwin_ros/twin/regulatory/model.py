@@ -35,14 +35,7 @@ from sagtwin_ros.twin.regulatory.base import (
     _n_params,
     _rows,
 )
-from sagtwin_ros.twin.regulatory.identification import (
-    _affine,
-    _Data,
-    _identify,
-    _Loss,
-    _powers,
-    _unpack,
-)
+from sagtwin_ros.twin.regulatory.identification import _affine, _Data, _identify, _Loss, _powers, _unpack
 
 
 @dataclass(frozen=True)

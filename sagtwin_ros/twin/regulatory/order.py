@@ -20,18 +20,9 @@ from scipy.fft import irfft, next_fast_len, rfft
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.signals import MV_NAMES
 from sagtwin_ros.twin.jobs import InlineExecutor, Note, run_job, summarise_notes
-from sagtwin_ros.twin.regulatory.base import (
-    DT_S,
-    _mad_sigma,
-    _n_params,
-)
-from sagtwin_ros.twin.regulatory.identification import (
-    _Data,
-    _Loss,
-)
-from sagtwin_ros.twin.regulatory.model import (
-    RegulatoryModel,
-)
+from sagtwin_ros.twin.regulatory.base import DT_S, _mad_sigma, _n_params
+from sagtwin_ros.twin.regulatory.identification import _Data, _Loss
+from sagtwin_ros.twin.regulatory.model import RegulatoryModel
 
 
 def nrmse(u: Any, u_hat: Any) -> np.ndarray:

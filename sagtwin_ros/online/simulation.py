@@ -1,10 +1,10 @@
-"""Simulation mode: the twin's closed loop (Eq. 1) split into its three hops (ROS-free).
+"""Simulation mode: the twin's closed loop (Eq. 1) split into its three hops.
 
 The graph's simulation mode runs these hops in three nodes that exchange topics::
 
-    ExpertHop (expert node)      CVs, MVs of t_{i-1} --> setpoints of t_i
-    RegulatoryHop (regulatory)   setpoints of t_i    --> MVs of t_i
-    PlantHop (narx_plant)        MVs of t_i          --> CVs of t_i  (and /clock = t_i)
+    ExpertHop (expert node)        CVs, MVs of t_{i-1} --> setpoints of t_i
+    RegulatoryHop (regulatory)     setpoints of t_i    --> MVs of t_i
+    MillModelHop (narx_plant)      MVs of t_i          --> CVs of t_i  (and /clock = t_i)
 
 Each hop keeps its state in arrays laid out exactly as :meth:`DigitalTwin.rollout` lays them out
 for a batch of one and does the same operations, so a graph run gives the numbers of the
@@ -16,12 +16,16 @@ Units: t in s since 1970; CVs kPa / kW; MVs and setpoints t/h / % / rpm; limits 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.twin.dataset import Segment
 from sagtwin_ros.twin.forecast import DigitalTwin, TwinForecast, TwinStart
+
+if TYPE_CHECKING:
+    pass
 
 
 @dataclass
@@ -121,7 +125,7 @@ class RegulatoryHop:
         return np.asarray(u)[0].copy()
 
 
-class PlantHop:
+class MillModelHop:
     """The mill model (NARX): CVs of instant ``i`` from the CVs before it and the MVs up to it."""
 
     def __init__(self, twin: DigitalTwin, start: TwinStart, steps: int) -> None:
@@ -149,7 +153,7 @@ def run_hops(twin: DigitalTwin, start: SimStart, steps: int, lim: np.ndarray | N
     """The three hops in sequence in one process: CVs (steps, 2) (checks the hop split)."""
     ex = ExpertHop(twin, start.start, steps)
     reg = RegulatoryHop(twin, start.start)
-    pl = PlantHop(twin, start.start, steps)
+    pl = MillModelHop(twin, start.start, steps)
     lim_v = start.lim if lim is None else np.asarray(lim, dtype=float)
     out = np.empty((steps, 2))
     for i in range(steps):

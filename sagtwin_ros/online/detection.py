@@ -1,0 +1,209 @@
+"""The detectors of a calibrated model online: the training reference, M_D, N_E and the retrain hand-shake.
+
+:func:`references` computes the training errors T per CV (:mod:`sagtwin_ros.detector`), dropping
+explanatory variables constant over them; :func:`detector_setup` reads the model's M_D and N_E;
+:class:`DetectorBank` runs one detector per CV and raises a :class:`RetrainRequest` when a counter
+exceeds M_D, and resets the detectors when the outcome applies. One hand-shake for every loop.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from sagtwin_ros.detector import (
+    DetectorStatus,
+    DisturbanceDetector,
+    TrainingReference,
+    constant_columns,
+    load_detector_config,
+)
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.online.prediction_errors import error_stream, explanatory_values
+from sagtwin_ros.signals import CV_NAMES
+from sagtwin_ros.twin.dataset import Segment, load_dataset
+
+if TYPE_CHECKING:
+    from sagtwin_ros.twin.model_dir import TwinModel
+
+
+def references(
+    tm: TwinModel, train: Segment, horizon: int, names: list[str], mode: str = "closed_loop"
+) -> dict[str, TrainingReference]:
+    """The training errors T of the twin at ``horizon`` and their explanatory variables, per CV."""
+    twin = tm.twin(steps=horizon)
+    es = error_stream(twin, train, horizon, names, mode=mode)
+    # An explanatory variable constant over the training errors (the speed of a fixed-speed mill)
+    # has no correlation with them: it is dropped for both CVs (see explanatory_names).
+    flat = np.zeros(len(names), dtype=bool)
+    for j in range(len(CV_NAMES)):
+        ok = np.isfinite(es.err[:, j]) & np.isfinite(es.expl[:, j, :]).all(axis=1)
+        flat |= constant_columns(es.expl[ok, j, :])
+    keep = np.flatnonzero(~flat)
+    if keep.size == 0:
+        raise SagtwinError(
+            f"{train.source}: every explanatory variable of the detector ({', '.join(names)}) is constant "
+            "over the training data; set 'explanatory' in detector.yaml"
+        )
+    kept = [names[i] for i in keep]
+    return {cv: TrainingReference(es.err[:, j], es.expl[:, j, keep], kept) for j, cv in enumerate(CV_NAMES)}
+
+
+def explanatory_names(refs: dict[str, TrainingReference]) -> list[str]:
+    """The explanatory variables the detectors of ``refs`` use (those of the config that are not
+    constant over the training data; :func:`references` drops the constant ones)."""
+    return list(refs[CV_NAMES[0]].names)
+
+
+def dropped_explanatory(refs: dict[str, TrainingReference], configured: list[str]) -> list[str]:
+    """One-line notes for the configured explanatory variables that :func:`references` dropped."""
+    used = set(explanatory_names(refs))
+    return [
+        f"explanatory variable {n} is constant over the training data (e.g. a fixed-speed mill): "
+        "dropped from the detectors' correlation test"
+        for n in configured
+        if n not in used
+    ]
+
+
+#: The detector settings a model was calibrated with, copied into its directory by calibrate.
+DETECTOR_FILE = "detector.yaml"
+
+
+def model_detector_config(tm: TwinModel, config: str | os.PathLike[str] | None = None) -> Any:
+    """The detector settings of a model: ``config`` if given, else the file calibrate stored in the
+    model directory, else the shipped default."""
+    if config is None and (Path(tm.path) / DETECTOR_FILE).is_file():
+        config = Path(tm.path) / DETECTOR_FILE
+    return load_detector_config(config)
+
+
+def detector_setup(
+    tm: TwinModel, config: str | os.PathLike[str] | None
+) -> tuple[Any, dict[str, int], dict[str, int]]:
+    det_cfg = model_detector_config(tm, config)
+    stored = tm.metadata.get("detector", {}).get("m_d", {})
+    if not isinstance(stored, dict):
+        raise SagtwinError(f"{tm.path}/metadata.json: detector.m_d must be a mapping CV -> instants")
+    m_d: dict[str, int] = {}
+    for cv in CV_NAMES:
+        value = stored.get(cv)
+        if value is None:
+            value = det_cfg.m_d.get(cv) or 0
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise SagtwinError(
+                f"{tm.path}/metadata.json: detector.m_d.{cv} must be a non-negative integer, got {value!r}"
+                " (re-run 'sagtwin calibrate')"
+            )
+        m_d[cv] = int(value)
+    if not all(m_d.values()):
+        raise SagtwinError(
+            f"{tm.path}: no M_D stored; run 'sagtwin calibrate --model {tm.path} --dataset DIR' first"
+        )
+    n_e = {cv: m_d[cv] + int(det_cfg.n_e_plus) for cv in CV_NAMES}
+    return det_cfg, m_d, n_e
+
+
+@dataclass
+class RetrainRequest:
+    """A detector's retrain request for the error of instant ``k`` (absolute)."""
+
+    cv: str
+    k: int
+    reason: str
+    n_e: int
+    status: DetectorStatus
+
+
+class DetectorBank:
+    """One :class:`~sagtwin_ros.detector.DisturbanceDetector` per CV and the retrain hand-shake.
+
+    ``update`` feeds the errors of one instant to both detectors (NaN = skipped). The first CV
+    whose counter exceeds M_D asks for a retrain. ``refused_now`` / ``outcome`` reset the
+    detectors as :func:`sagtwin_ros.scenarios.track` does.
+    """
+
+    def __init__(
+        self,
+        refs: dict[str, TrainingReference],
+        det_cfg: Any,
+        m_d: dict[str, int],
+        n_e: dict[str, int],
+    ) -> None:
+        self.cfg = det_cfg
+        self.m_d = dict(m_d)
+        self.n_e = dict(n_e)
+        self.names = explanatory_names(refs)
+        self.detectors = {
+            cv: DisturbanceDetector.from_config(refs[cv], det_cfg, cv=cv, m_d=m_d[cv]) for cv in CV_NAMES
+        }
+        self.reset_after = int(getattr(det_cfg, "reset_after_invalid", 20))
+        self._invalid = 0
+        self.resets = 0
+
+    def explanatory(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """(2, J) explanatory variables of an instant (``cv`` = the CV's own value)."""
+        return explanatory_values(
+            np.asarray(y, dtype=float)[None], np.asarray(u, dtype=float)[None], self.names
+        )[0]
+
+    def update(
+        self, k: int, err: np.ndarray, y: np.ndarray, u: np.ndarray
+    ) -> tuple[list[DetectorStatus], RetrainRequest | None]:
+        """Both detectors' status for instant ``k`` and the retrain request it raises, if any."""
+        return self.update_values(k, err, self.explanatory(y, u))
+
+    def update_values(
+        self, k: int, err: np.ndarray, expl: np.ndarray
+    ) -> tuple[list[DetectorStatus], RetrainRequest | None]:
+        """:meth:`update` with the instant's explanatory variables ``expl`` (2, J) already laid out
+        (:func:`~sagtwin_ros.online.prediction_errors.explanatory_values`, the batched path)."""
+        if np.isfinite(np.asarray(err, dtype=float)).any():
+            if self.reset_after and self._invalid >= self.reset_after:
+                # a stop, an outage, a manual period: the errors before and after it are not one
+                # run, and the window must fill again with the mill's current behaviour
+                for d in self.detectors.values():
+                    if not d.retrain_pending:
+                        d.reset(clear_window=True)
+                self.resets += 1
+            self._invalid = 0
+        else:
+            self._invalid += 1
+        out: list[DetectorStatus] = []
+        req: RetrainRequest | None = None
+        for j, cv in enumerate(CV_NAMES):
+            e = float(err[j])
+            x = expl[j] if np.isfinite(expl[j]).all() else np.full(len(self.names), np.nan)
+            st = self.detectors[cv].update(e, x)
+            out.append(st)
+            if st.retrain and req is None:
+                reason = f"M {st.m} > M_D {st.m_d}: {', '.join(st.rejected) or 'tests'} rejected"
+                req = RetrainRequest(cv, k, reason, self.n_e[cv], st)
+        return out, req
+
+    def refused_now(self, cv: str) -> None:
+        """The request of ``cv`` was refused at once (e.g. a job already scheduled): M = 0."""
+        self.detectors[cv].reset()
+
+    def outcome(self, accepted: bool) -> None:
+        """A job's outcome applies: reset pending detectors (all of them, window cleared, if the
+        model was swapped)."""
+        for d in self.detectors.values():
+            if d.retrain_pending or accepted:
+                d.reset(clear_window=bool(accepted))
+
+
+def detector_bank(
+    tm: Any, dataset: str | os.PathLike[str], detector_config: str | None = None
+) -> DetectorBank:
+    """The detectors of a calibrated model: the references from its training data set, M_D and
+    N_E from its metadata (``sagtwin calibrate``), the settings of ``config/detector.yaml``."""
+
+    det_cfg, m_d, n_e = detector_setup(tm, detector_config or None)
+    train, _ = load_dataset(dataset, tm.default_limits)
+    refs = references(tm, train, int(det_cfg.horizon_step), list(det_cfg.explanatory), det_cfg.error_mode)
+    return DetectorBank(refs, det_cfg, m_d, n_e)
