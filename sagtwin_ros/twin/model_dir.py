@@ -45,6 +45,7 @@ import numpy as np
 from sagtwin_ros import __version__
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import ExpertSystem
+from sagtwin_ros.files import json_safe
 from sagtwin_ros.signals import CV_NAMES, MV_NAMES, SP_NAMES, UNITS
 from sagtwin_ros.twin.arx import ArxModel
 from sagtwin_ros.twin.dataset import Segment, file_sha256
@@ -336,7 +337,7 @@ def save_model(
             **metadata,
         }
         (tmp / "metadata.json").write_text(
-            json.dumps(_json_safe(meta), indent=2, sort_keys=True, default=float, allow_nan=False)
+            json.dumps(json_safe(meta), indent=2, sort_keys=True, default=float, allow_nan=False)
         )
         _fsync_tree(tmp)
         if dest.exists():
@@ -356,23 +357,6 @@ def save_model(
             shutil.rmtree(tmp, ignore_errors=True)
         raise
     return dest
-
-
-def _json_safe(v: Any) -> Any:
-    """``v`` with non-finite floats as None and numpy scalars as Python numbers (for strict JSON)."""
-    if isinstance(v, Mapping):
-        return {str(k): _json_safe(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_json_safe(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _json_safe(v.tolist())
-    if isinstance(v, bool | np.bool_):
-        return bool(v)
-    if isinstance(v, int | np.integer):
-        return int(v)
-    if isinstance(v, float | np.floating):
-        return float(v) if math.isfinite(v) else None
-    return v
 
 
 # ---------------------------------------------------------------------------------- reading

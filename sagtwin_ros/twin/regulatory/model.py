@@ -19,6 +19,7 @@ import numpy as np
 from scipy import linalg
 
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.files import json_safe
 from sagtwin_ros.signals import MV_NAMES, MV_UNITS
 from sagtwin_ros.twin.regulatory.base import (
     _LIFT_MAX,
@@ -31,7 +32,6 @@ from sagtwin_ros.twin.regulatory.base import (
     _float_matrix,
     _frozen,
     _hold,
-    _json_safe,
     _n_params,
     _rows,
 )
@@ -581,7 +581,7 @@ class RegulatoryModel:
             "D": self.D.tolist(),
             "K": self.K.tolist(),
             "x0": self.x0.tolist(),
-            "info": _json_safe(self.info),
+            "info": json_safe(self.info),
         }
 
     @classmethod
