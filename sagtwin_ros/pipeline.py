@@ -37,7 +37,7 @@ def _digest(parts: Iterable[bytes]) -> str:
 #: makes the stage run again.
 STAGE_SOURCES: dict[str, tuple[str, ...]] = {
     "simulate": ("plant", "expert.py", "historian.py"),
-    "prepare": ("prepare.py", "historian.py", "signals.py"),
+    "prepare": ("prepare", "historian.py", "signals.py"),
     "identify": ("twin", "expert.py", "signals.py", "statistics.py"),
     "calibrate": ("detector", "online", "scenarios.py", "statistics.py"),
 }

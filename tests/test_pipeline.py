@@ -16,14 +16,12 @@ def test_every_stage_source_exists_and_is_read():
 def test_a_stage_key_changes_with_its_code(tmp_path, monkeypatch):
     before = pipeline._digest([b"cfg", *pipeline._sources("calibrate")])
     fake = tmp_path / "pkg"
-    (fake / "detector").mkdir(parents=True)
     for name in pipeline.STAGE_SOURCES["calibrate"]:
         src = pipeline._PKG / name
-        if src.is_dir():
-            for f in src.rglob("*.py"):
-                (fake / name / f.relative_to(src)).write_bytes(f.read_bytes())
-        else:
-            (fake / name).write_bytes(src.read_bytes())
+        for f in sorted(src.rglob("*.py")) if src.is_dir() else [src]:
+            dest = fake / f.relative_to(pipeline._PKG)
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            dest.write_bytes(f.read_bytes())
     monkeypatch.setattr(pipeline, "_PKG", fake)
     assert pipeline._digest([b"cfg", *pipeline._sources("calibrate")]) == before
     (fake / "detector" / "base.py").write_bytes(b"# changed\n")
