@@ -80,9 +80,9 @@ def baseline(endpoint: str, server_cert: Path, pki: Path, tag_map: Path, seconds
     from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
 
     from sagtwin_ros.opcua.certs import CLIENT_URI, ensure_client_certificate
-    from sagtwin_ros.opcua.tag_map import load_tag_map
+    from sagtwin_ros.opcua.tag_map import load_dcs_tag_map
 
-    tm = load_tag_map(tag_map)
+    tm = load_dcs_tag_map(tag_map)
     subs = [t for t in tm.reads if t.mode == "subscription"]
     pair = ensure_client_certificate(pki)
     last: dict[float, float] = {}
@@ -212,12 +212,12 @@ def main() -> int:
             except subprocess.TimeoutExpired:
                 proc.kill()
     from sagtwin_ros.config import default_config_path
-    from sagtwin_ros.opcua.tag_map import load_tag_map
+    from sagtwin_ros.opcua.tag_map import load_dcs_tag_map
 
     period = (
         a.period
         if a.period is not None
-        else load_tag_map(default_config_path("dcs_tags.yaml")).reads[0].period_s
+        else load_dcs_tag_map(default_config_path("dcs_tags.yaml")).reads[0].period_s
     )
     print(
         f"bridge latency, OPC UA source timestamp -> consumer (ms); rows every {5.0 / a.rate:.2f} s, ", end=""

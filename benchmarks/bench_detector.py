@@ -14,7 +14,7 @@ method for |T| > 10,000), the F-test through ``scipy.stats.f``, ``levene(center=
 the medians is the speed-up. The baseline's p-values are checked against those of the classical
 detector (the same tests). Also timed: the one-off set-up of a default detector on a fresh
 reference (the training windows' ``atanh r`` for every window size, the autocorrelation), the lazy
-KS p-value (``DetectorStatus.p_pdf``, cold and memoised) and the vectorised offline
+KS p-value (``DetectorVerdict.p_pdf``, cold and memoised) and the vectorised offline
 ``DisturbanceDetector.run``.
 
 Part 2, detection (needs ``river``, a benchmark-only dependency: ``pip install river==0.26.1``).

@@ -69,8 +69,8 @@ def main() -> int:
     from sagtwin_ros.measurements import dataset_stream
     from sagtwin_ros.online import (
         MillModelTracker,
-        detector_bank,
         instants_from_stream,
+        load_detector_bank,
         run_hops,
         run_tracking,
         sim_start,
@@ -101,7 +101,7 @@ def main() -> int:
     ]
 
     # ---- tracking mode
-    bank = detector_bank(tm, a.dataset)
+    bank = load_detector_bank(tm, a.dataset)
     insts = instants_from_stream(dataset_stream(a.dataset, "nominal", 0.25, a.track_hours))
     t0 = time.perf_counter()
     run_tracking(MillModelTracker(tm, 5, bank.cfg.error_mode, 4), bank, insts)

@@ -130,7 +130,7 @@ def graph_replay(bag: Path, model: str, dataset: str, work: Path, echo: bool) ->
 
 def in_process(model: str, dataset: str, hours: float) -> dict[str, Any]:
     from sagtwin_ros.detector import load_detector_config
-    from sagtwin_ros.nodes.detector import detector_bank
+    from sagtwin_ros.nodes.detector import load_detector_bank
     from sagtwin_ros.online import MillModelTracker, instants_from_segment, run_tracking
     from sagtwin_ros.twin.dataset import load_dataset
     from sagtwin_ros.twin.model_dir import load_model
@@ -141,7 +141,7 @@ def in_process(model: str, dataset: str, hours: float) -> dict[str, Any]:
     if hours:
         test = test.slice(0, min(len(test), int(round(hours * 120))))
     insts = instants_from_segment(test)
-    bank = detector_bank(model, dataset)
+    bank = load_detector_bank(model, dataset)
     t0 = time.perf_counter()
     res = run_tracking(MillModelTracker(tm, 5, det_cfg.error_mode, swap_delay=4), bank, insts)
     wall = time.perf_counter() - t0

@@ -34,7 +34,7 @@ commas (double quotes are removed). CRLF line ends and a UTF-8 byte-order mark a
 trailing blank lines are ignored, a blank line inside the data is an error. Text from the file
 shown in an error is escaped and shortened, so every message is one printable line.
 
-A *tag map* (:func:`load_tag_map`, ``--tags FILE``) maps a plant's own column names and units onto
+A *tag map* (:func:`load_export_tag_map`, ``--tags FILE``) maps a plant's own column names and units onto
 the schema: ``value = raw * scale + offset`` (see ``config/tags_example.yaml``). Unmapped schema
 columns are looked up under their own names. :func:`write_csv` with ``tags=`` writes the inverse
 (``raw = (value - offset) / scale``, the plant's names, only the mapped columns): a simulated
@@ -128,7 +128,7 @@ def write_csv(
     columns: Mapping[str, np.ndarray],
     chunk_rows: int = 100_000,
     progress: object | None = None,
-    tags: str | os.PathLike[str] | Mapping[str, Any] | TagMap | None = None,
+    tags: str | os.PathLike[str] | Mapping[str, Any] | ExportTagMap | None = None,
 ) -> None:
     """Write a historian CSV atomically (a ``.part`` file renamed when complete).
 
@@ -151,7 +151,7 @@ def write_csv(
         header = [TIME, *names]
         formats = [WRITE_FORMATS[c] for c in names]
     else:
-        tagmap = load_tag_map(tags)
+        tagmap = load_export_tag_map(tags)
         names = [c for c in ALL_COLUMNS if tagmap.is_explicit(c)]
         missing = [c for c in names if c not in columns]
         if missing:
@@ -251,7 +251,7 @@ class ColumnMap:
 
 
 @dataclass(frozen=True)
-class TagMap:
+class ExportTagMap:
     """Mapping from the schema onto a plant's CSV columns (see ``config/tags_example.yaml``).
 
     ``columns`` holds only the explicitly mapped schema columns; :meth:`lookup` falls back to the
@@ -303,8 +303,8 @@ class HistorianData:
         return {c: int(np.count_nonzero(np.isnan(self.columns[c]))) for c in ALL_COLUMNS if c in self.columns}
 
 
-def tag_map_from_mapping(data: Mapping[str, Any], source: str = "<tag map>") -> TagMap:
-    """Validate a tag-map mapping (the parsed YAML) and return a :class:`TagMap`.
+def export_tag_map_from_mapping(data: Mapping[str, Any], source: str = "<tag map>") -> ExportTagMap:
+    """Validate a tag-map mapping (the parsed YAML) and return a :class:`ExportTagMap`.
 
     Raises :class:`SagtwinError` naming ``source`` and the offending key on unknown keys, unknown
     schema columns, a missing or empty ``column``, or a non-numeric / zero ``scale`` or ``offset``.
@@ -352,7 +352,7 @@ def tag_map_from_mapping(data: Mapping[str, Any], source: str = "<tag map>") -> 
             raise SagtwinError(f"{where}.scale: must not be zero")
         offset = number(entry.get("offset", 0.0), f"{where}.offset")
         columns[name] = ColumnMap(_column_name(entry, where), scale, offset)
-    return TagMap(time_column=time_column, columns=columns, source=source)
+    return ExportTagMap(time_column=time_column, columns=columns, source=source)
 
 
 def _column_name(entry: Mapping[str, Any], where: str) -> str:
@@ -364,20 +364,22 @@ def _column_name(entry: Mapping[str, Any], where: str) -> str:
     return str(name).strip()
 
 
-def load_tag_map(tags: str | os.PathLike[str] | Mapping[str, Any] | TagMap | None) -> TagMap:
-    """Return the tag map from a YAML file, an already parsed mapping, a :class:`TagMap` or ``None``.
+def load_export_tag_map(
+    tags: str | os.PathLike[str] | Mapping[str, Any] | ExportTagMap | None,
+) -> ExportTagMap:
+    """Return the tag map from a YAML file, an already parsed mapping, a :class:`ExportTagMap` or ``None``.
 
     ``None`` is the identity map (schema names, schema units).
     """
     if tags is None:
-        return TagMap()
-    if isinstance(tags, TagMap):
+        return ExportTagMap()
+    if isinstance(tags, ExportTagMap):
         return tags
     if isinstance(tags, Mapping):
-        return tag_map_from_mapping(tags)
+        return export_tag_map_from_mapping(tags)
     from sagtwin_ros.config import load_yaml
 
-    return tag_map_from_mapping(load_yaml(tags), str(tags))
+    return export_tag_map_from_mapping(load_yaml(tags), str(tags))
 
 
 def default_ranges() -> dict[str, tuple[float, float]]:
@@ -390,14 +392,14 @@ def default_ranges() -> dict[str, tuple[float, float]]:
 
 def read_csv(
     path: str | os.PathLike[str],
-    tags: str | os.PathLike[str] | Mapping[str, Any] | TagMap | None = None,
+    tags: str | os.PathLike[str] | Mapping[str, Any] | ExportTagMap | None = None,
     *,
     ranges: Mapping[str, tuple[float, float]] | None = None,
     check_units: bool = True,
 ) -> HistorianData:
     """Read and validate a historian CSV (schema in the module docstring).
 
-    ``tags`` is a tag map (YAML path, mapping or :class:`TagMap`) from the plant's column names and
+    ``tags`` is a tag map (YAML path, mapping or :class:`ExportTagMap`) from the plant's column names and
     units; ``None`` reads schema names. ``ranges`` maps columns to the plausible ``(low, high)``
     range of their median in schema units, used to catch values off by a factor 1000; ``None``
     takes ``plausible_ranges`` from the default ``config/prepare.yaml``. ``check_units=False``
@@ -407,7 +409,7 @@ def read_csv(
     Speed: about 0.55-0.75 M rows/s (a 3.1 M-row, 270 MB file in 4-6 s) with numpy's C parser.
     """
     src = str(path)
-    tagmap = load_tag_map(tags)
+    tagmap = load_export_tag_map(tags)
     raw = _read_bytes(Path(path))
     raw = _normalise_bytes(raw, src)
     hdr_end = raw.find(b"\n")
@@ -670,7 +672,7 @@ def _isnumber(text: bytes) -> bool:
     return True
 
 
-def _header_index(names: list[str], tagmap: TagMap, src: str) -> dict[str, int]:
+def _header_index(names: list[str], tagmap: ExportTagMap, src: str) -> dict[str, int]:
     """Return ``{schema name: field index}`` of the columns found in the header."""
     if names and (_isnumber(names[0].encode()) or re.match(r"^\d{4}-\d{2}-\d{2}", names[0])):
         raise SagtwinError(

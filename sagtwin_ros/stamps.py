@@ -52,7 +52,7 @@ MAX_CANDIDATES = 4
 
 @dataclass
 class StampVerdict(Generic[T]):
-    """What :meth:`JumpGuard.push` made of a sample.
+    """What :meth:`JumpGuard.update` made of a sample.
 
     Attributes:
         take: ``(stamp_s, item)`` to process now, in stamp order: the sample itself, or the
@@ -148,8 +148,8 @@ class JumpGuard(Generic[T]):
     def passes(self, t_s: float) -> bool:
         """The common case, without building a verdict: ``t_s`` is the first stamp, or not after
         the newest one, or no candidate is held and it continues the timeline. Then the sample is
-        passed on (True: the owner takes it as :meth:`push` would have); else nothing changes
-        (False: call :meth:`push`)."""
+        passed on (True: the owner takes it as :meth:`update` would have); else nothing changes
+        (False: call :meth:`update`)."""
         last = self.last_t
         if last is None or t_s <= last or self.period_s <= 0:
             # the first sample, or not after the newest one: the owner's rule (candidates stay)
@@ -162,7 +162,7 @@ class JumpGuard(Generic[T]):
             return True
         return False
 
-    def push(self, t_s: float, item: T) -> StampVerdict[T]:
+    def update(self, t_s: float, item: T) -> StampVerdict[T]:
         """One sample stamped ``t_s`` (finite, s); see the module doc for the rule."""
         v: StampVerdict[T] = StampVerdict()
         if self.passes(t_s):
@@ -272,7 +272,7 @@ def order_recorded(
         ``(taken, dropped, events)``: the indices passed on, in the order the guard passes them
         (the owner's rule for steps back still applies to them), the indices dropped as bad
         stamps, and the event lines. Stretches without a jump are handled with numpy; only the
-        samples around a jump go through :meth:`JumpGuard.push` one by one.
+        samples around a jump go through :meth:`JumpGuard.update` one by one.
     """
     t = np.asarray(t_s, dtype=float)
     n = len(t)
@@ -297,7 +297,7 @@ def order_recorded(
     chunk = 65536
     while i < n:
         if g.last_t is None or g.candidates or g.period_s <= 0:
-            one(g.push(float(t[i]), i))
+            one(g.update(float(t[i]), i))
             i += 1
             continue
         # no candidate: every sample up to the next jump over the running newest stamp is taken
@@ -310,7 +310,7 @@ def order_recorded(
             g.last_t = max(g.last_t, float(t[i:end].max()))
         i = end
         if len(jumps):
-            one(g.push(float(t[i]), i))
+            one(g.update(float(t[i]), i))
             i += 1
     one(g.flush())
     out = np.concatenate(taken) if taken else np.zeros(0, dtype=np.int64)

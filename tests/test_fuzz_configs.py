@@ -20,7 +20,7 @@ from sagtwin_ros.detector import load_detector_config
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import ExpertSystem
 from sagtwin_ros.mill_dir import load_mill
-from sagtwin_ros.opcua.tag_map import load_tag_map as load_opcua_tag_map
+from sagtwin_ros.opcua.tag_map import load_dcs_tag_map as load_opcua_tag_map
 from sagtwin_ros.twin.identify import twin_config
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -27,9 +27,9 @@ from sagtwin_ros.historian import (
     REQUIRED_COLUMNS,
     TIME,
     HistorianData,
-    load_tag_map,
+    export_tag_map_from_mapping,
+    load_export_tag_map,
     read_csv,
-    tag_map_from_mapping,
 )
 from sagtwin_ros.prepare import load_prepare_config
 
@@ -260,7 +260,7 @@ def tag_maps(draw: st.DrawFn) -> object:
 @given(data=tag_maps())
 def test_tag_map_loader(tmp_path: Path, data: object) -> None:
     try:
-        tm = tag_map_from_mapping(data, "tags.yaml")  # type: ignore[arg-type]
+        tm = export_tag_map_from_mapping(data, "tags.yaml")  # type: ignore[arg-type]
     except SagtwinError as exc:
         _one_line(exc)
     else:
@@ -273,7 +273,7 @@ def test_tag_map_loader(tmp_path: Path, data: object) -> None:
     except (yaml.YAMLError, UnicodeEncodeError):
         return
     try:
-        load_tag_map(path)
+        load_export_tag_map(path)
     except SagtwinError as exc:
         assert str(path) in _one_line(exc)
 
@@ -324,7 +324,7 @@ def test_prepare_config_loader(tmp_path: Path, cfg: dict) -> None:
 @settings(FUZZ, max_examples=60)
 @given(text=st.text(max_size=200))
 def test_yaml_text_loaders(tmp_path: Path, text: str) -> None:
-    for name, load in (("tags.yaml", load_tag_map), ("prepare.yaml", load_prepare_config)):
+    for name, load in (("tags.yaml", load_export_tag_map), ("prepare.yaml", load_prepare_config)):
         path = tmp_path / name
         path.write_text(text, encoding="utf-8")
         try:
@@ -337,7 +337,7 @@ def test_yaml_deeply_nested(tmp_path: Path) -> None:
     path = tmp_path / "tags.yaml"
     path.write_text("columns: " + "[" * 5000 + "]" * 5000 + "\n")
     with pytest.raises(SagtwinError) as info:
-        load_tag_map(path)
+        load_export_tag_map(path)
     assert str(path) in _one_line(info.value)
 
 

@@ -110,7 +110,7 @@ def _instants(samples: list) -> list:
     b = InstantBuilder(30.0, PERIOD)
     out = []
     for t, v, online, running in samples:
-        verdict = b.push(t, v, online, running)
+        verdict = b.update(t, v, online, running)
         if verdict.rejected:
             assert verdict.rejected.isprintable() and not verdict.instants
         for f in verdict.bad_fields:
@@ -148,7 +148,7 @@ def test_builder_alone_on_random_values() -> None:
         b = InstantBuilder(30.0, period)
         insts = []
         for t, v, on, ok in rows:
-            insts += b.push(t, np.array(v), on, ok).instants
+            insts += b.update(t, np.array(v), on, ok).instants
         insts += b.flush()
         ts = [i.t_s for i in insts]
         assert ts == sorted(set(ts))
@@ -170,12 +170,12 @@ def test_expert_and_regulatory_trackers_never_output_nan(setup) -> None:
         reg = RegulatoryTracker(tm.regulatory, int(tm.metadata["twin"]["n_e"]))
         proposals = mvs = 0
         for inst in _instants(samples):
-            out = ex.step(inst)
+            out = ex.update(inst)
             if out is not None:
                 t_next, sp = out
                 assert t_next == inst.t_s + 30.0 and sp.shape == (3,) and np.isfinite(sp).all()
                 proposals += 1
-            u = reg.step(inst)
+            u = reg.update(inst)
             if u is None:
                 assert reg.note and reg.note.isprintable()
             else:
@@ -200,7 +200,7 @@ def test_plant_tracker_and_detectors_never_output_nan(setup) -> None:
         tr = MillModelTracker(tm, 5, det_cfg.error_mode, swap_delay=0, max_gap=20)
         bank = DetectorBank(refs, det_cfg, m_d, n_e)
         for inst in _instants(samples):
-            step = tr.push(inst)
+            step = tr.update(inst)
             err = step.error_pct
             assert err.shape == (2,)
             assert np.isfinite(err).all() or (np.isnan(err).all() and step.note), (err, step.note)

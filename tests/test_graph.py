@@ -24,9 +24,9 @@ from sagtwin_ros.graph_report import read_bag
 from sagtwin_ros.measurements import dataset_stream
 from sagtwin_ros.online import (
     MillModelTracker,
-    detector_bank,
     free_run,
     instants_from_stream,
+    load_detector_bank,
     run_tracking,
     sim_start,
 )
@@ -74,7 +74,7 @@ def _reference(model, hours: float, scenario: str):
     """The in-process run of the same stream, with the nodes' settings (swap delay 4)."""
     model_dir, dataset = model
     tm = load_model(model_dir)
-    bank = detector_bank(tm, dataset)
+    bank = load_detector_bank(tm, dataset)
     stream = dataset_stream(dataset, scenario, 0.25, hours)
     tracker = MillModelTracker(tm, int(tm.metadata["twin"]["steps"]), bank.cfg.error_mode, swap_delay=4)
     return stream, run_tracking(tracker, bank, instants_from_stream(stream))

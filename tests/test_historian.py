@@ -13,7 +13,7 @@ from sagtwin_ros.historian import (
     REQUIRED_COLUMNS,
     ColumnMap,
     HistorianData,
-    load_tag_map,
+    load_export_tag_map,
     read_csv,
     write_csv,
 )
@@ -198,7 +198,7 @@ def test_tag_map_scale_offset_and_renames(tmp_path: Path) -> None:
 
 def test_shipped_example_tag_map_loads() -> None:
     example = Path(__file__).resolve().parent.parent / "config" / "tags_example.yaml"
-    tagmap = load_tag_map(example)
+    tagmap = load_export_tag_map(example)
     assert tagmap.time_column == "Timestamp"
     assert tagmap.lookup("bearing_pressure_kpa") == ColumnMap("SAG1_BRG_PRESS_PSI", 6.894757, 0.0)
     assert tagmap.lookup("motor_power_kw").scale == 1000.0
@@ -229,7 +229,7 @@ def test_bad_tag_maps(tmp_path: Path, yaml_text: str, expected: str) -> None:
     tags = tmp_path / "bad_tags.yaml"
     tags.write_text(yaml_text, encoding="utf-8")
     with pytest.raises(SagtwinError) as info:
-        load_tag_map(tags)
+        load_export_tag_map(tags)
     assert expected in str(info.value)
     assert str(tags) in str(info.value)
     assert "\n" not in str(info.value)

@@ -45,7 +45,7 @@ from sagtwin_ros.opcua.certs import ensure_client_certificate, ensure_server_cer
 from sagtwin_ros.opcua.client import QUALITY_GOOD, ClientConfig, DcsClient, SampleAssembler
 from sagtwin_ros.opcua.security import LoginThrottle, TrustList, thumbprint
 from sagtwin_ros.opcua.server import SERVER_TAGS, DcsSimulator
-from sagtwin_ros.opcua.tag_map import load_tag_map, parse_tag_map
+from sagtwin_ros.opcua.tag_map import load_dcs_tag_map, parse_dcs_tag_map
 from sagtwin_ros.plant import load_plant
 
 RATE = 10.0
@@ -199,7 +199,7 @@ def _eq(a: float, b: float, rel: float = 1e-9) -> bool:
 
 # ------------------------------------------------------------------------------------ unit level
 def test_tag_map_config_matches_the_simulator_and_errors_name_the_key():
-    tm = load_tag_map(TAGS)
+    tm = load_dcs_tag_map(TAGS)
     assert {t.node_id for t in tm.tags.values()} == {t.node_id for t in SERVER_TAGS}
     assert tm.tags["motor_power"].to_field(19.5) == pytest.approx(19500.0)
     base = {"node_id": "ns=2;s=X", "field": "cv.motor_power_kw"}
@@ -231,10 +231,10 @@ def test_tag_map_config_matches_the_simulator_and_errors_name_the_key():
     }
     for expected, tags in cases.items():
         with pytest.raises(SagtwinError, match=expected.replace(".", r"\.").replace("(", r"\(")):
-            parse_tag_map({"tags": tags}, "m.yaml")
+            parse_dcs_tag_map({"tags": tags}, "m.yaml")
     # a write tag's minimum period defaults to the sample period; the defaults' period is for reads
     w = {"node_id": "ns=2;s=W", "field": "advisory_limits.motor_power_limit_kw", "direction": "write"}
-    tm = parse_tag_map(
+    tm = parse_dcs_tag_map(
         {
             "sample_period_s": 5.0,
             "defaults": {"period_s": 0.1},
@@ -242,7 +242,7 @@ def test_tag_map_config_matches_the_simulator_and_errors_name_the_key():
         }
     )
     assert tm.tags["w"].period_s == 5.0 and tm.tags["a"].period_s == 0.1
-    assert load_tag_map(TAGS).tags["bp_limit_advice"].period_s > 0
+    assert load_dcs_tag_map(TAGS).tags["bp_limit_advice"].period_s > 0
 
 
 def test_dcs_sim_cli_errors_are_one_line(tmp_path, capsys):
@@ -325,7 +325,7 @@ def test_trust_list_adds_matches_and_rejects(tmp_path):
 
 def _two_tag_map():
     """A 5-s tag map of two tags: pressure (ns=2;s=A) and power (ns=2;s=B)."""
-    return parse_tag_map(
+    return parse_dcs_tag_map(
         {
             "sample_period_s": 5.0,
             "tags": {
@@ -537,7 +537,7 @@ def test_wrong_credentials_are_refused(sim, state):
         backoff_initial_s=0.5,
         backoff_max_s=1.0,
     )
-    client = DcsClient(cfg, load_tag_map(TAGS), got.append)
+    client = DcsClient(cfg, load_dcs_tag_map(TAGS), got.append)
     client.start()
     try:
         assert _wait(lambda: client.state == "refused", 15), (client.state, client.stats.last_error)
@@ -788,7 +788,7 @@ def test_an_untrusted_client_certificate_is_refused_until_trusted(sim, state):
         backoff_initial_s=0.3,
         backoff_max_s=0.6,
     )
-    client = DcsClient(cfg, load_tag_map(TAGS), got.append)
+    client = DcsClient(cfg, load_dcs_tag_map(TAGS), got.append)
     client.start()
     try:
         assert _wait(lambda: client.state == "refused", 15), (client.state, client.stats.last_error)
@@ -838,9 +838,11 @@ def test_the_bridge_pins_the_server_certificate_on_every_reconnect(rows, state):
     got_pinned: list = []
     got_tofu: list = []
     pinned = DcsClient(
-        ClientConfig(**base, server_certificate=str(real.server_cert)), load_tag_map(TAGS), got_pinned.append
+        ClientConfig(**base, server_certificate=str(real.server_cert)),
+        load_dcs_tag_map(TAGS),
+        got_pinned.append,
     )
-    tofu = DcsClient(ClientConfig(**base), load_tag_map(TAGS), got_tofu.append)
+    tofu = DcsClient(ClientConfig(**base), load_dcs_tag_map(TAGS), got_tofu.append)
     impostor = None
     pinned.start()
     tofu.start()
@@ -880,9 +882,9 @@ def test_an_insecure_endpoint_is_refused_unless_allowed(rows, state):
         base = dict(
             endpoint=insecure.endpoint, username=USER, password=PASSWORD, pki_dir=str(state / "client_pki")
         )
-        refused = DcsClient(ClientConfig(**base), load_tag_map(TAGS), lambda s: None)
+        refused = DcsClient(ClientConfig(**base), load_dcs_tag_map(TAGS), lambda s: None)
         got = []
-        allowed = DcsClient(ClientConfig(**base, allow_insecure=True), load_tag_map(TAGS), got.append)
+        allowed = DcsClient(ClientConfig(**base, allow_insecure=True), load_dcs_tag_map(TAGS), got.append)
         refused.start()
         allowed.start()
         try:

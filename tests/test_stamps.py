@@ -20,7 +20,7 @@ def _run(guard: JumpGuard, stamps: list[float], flush: bool = False) -> tuple[li
     dropped: list[float] = []
     verdicts = []
     for t in stamps:
-        v = guard.push(t, t)
+        v = guard.update(t, t)
         verdicts.append(v)
         assert all(item == ts for ts, item in v.take)
         taken += [item for _, item in v.take]
@@ -142,10 +142,10 @@ def test_instant_builder_takes_good_samples_after_an_int32_max_stamp():
     rejected = []
     for i, t in enumerate(stamps):
         if i == 13:
-            v = b.push(INT32_MAX, _values(), True, True)
+            v = b.update(INT32_MAX, _values(), True, True)
             events += v.stamp_events
             assert v.held and not v.instants and not v.rejected
-        v = b.push(t, _values(), True, True)
+        v = b.update(t, _values(), True, True)
         instants += v.instants
         events += v.stamp_events
         rejected += [v.rejected] if v.rejected else []
@@ -160,7 +160,7 @@ def test_instant_builder_real_gap_costs_k_samples_of_delay_no_data():
     first, second = _stream(1800.0 * 1e6, 12), _stream(1800.0 * 1e6 + 86400.0, 12)
     got = []
     for t in first + second:
-        got += [i.t_s for i in b.push(t, _values(), True, True).instants]
+        got += [i.t_s for i in b.update(t, _values(), True, True).instants]
     got += [i.t_s for i in b.flush()]
     assert got == [first[0], first[6], second[0], second[6]]
 
@@ -208,7 +208,7 @@ def test_one_odd_short_spacing_does_not_shrink_the_jump_bound():
     events: list[str] = []
     got = []
     for t in stamps + [stamps[-1] + 60.0 + P * k for k in range(1, 30)]:  # then a 1-min dropout
-        v = b.push(t, _values(), True, True)
+        v = b.update(t, _values(), True, True)
         events += v.stamp_events
         got += v.instants
         assert not v.rejected

@@ -35,7 +35,7 @@ def test_builder_medians_5s_samples_into_30s_instants():
     b = InstantBuilder(30.0, 5.0)
     out = []
     for i in range(12):  # two windows of six samples
-        out += b.push(T0 + 5 * i, _values(i), True, True).instants
+        out += b.update(T0 + 5 * i, _values(i), True, True).instants
     assert [o.t_s for o in out] == [T0, T0 + 30]
     np.testing.assert_allclose(out[0].values[0], 6000 + np.median(np.arange(6)))
     np.testing.assert_allclose(out[1].values[1], 19000 + np.median(np.arange(6, 12)))
@@ -44,38 +44,38 @@ def test_builder_medians_5s_samples_into_30s_instants():
 
 def test_builder_30s_source_gives_each_instant_at_once():
     b = InstantBuilder(30.0, 30.0)
-    v = b.push(T0, _values(0), True, True)
+    v = b.update(T0, _values(0), True, True)
     assert len(v.instants) == 1 and v.instants[0].t_s == T0
 
 
 def test_builder_rejects_out_of_order_duplicates_and_bad_values():
     b = InstantBuilder(30.0, 5.0)
-    assert b.push(T0 + 10, _values(0), True, True).rejected == ""
-    assert "duplicates" in b.push(T0 + 10, _values(0), True, True).rejected
-    assert "older" in b.push(T0 + 5, _values(0), True, True).rejected
+    assert b.update(T0 + 10, _values(0), True, True).rejected == ""
+    assert "duplicates" in b.update(T0 + 10, _values(0), True, True).rejected
+    assert "older" in b.update(T0 + 5, _values(0), True, True).rejected
     bad = _values(0)
     bad[0] = np.nan
     bad[1] = -5.0  # out of range
     bad[2] = np.inf
-    v = b.push(T0 + 15, bad, True, True)
+    v = b.update(T0 + 15, bad, True, True)
     assert v.bad_fields == (FIELDS[0], FIELDS[1], FIELDS[2])
-    b.push(T0 + 20, _values(0), True, True)
-    inst = b.push(T0 + 25, _values(0), True, True).instants[0]
+    b.update(T0 + 20, _values(0), True, True)
+    inst = b.update(T0 + 25, _values(0), True, True).instants[0]
     assert np.isfinite(inst.values[:3]).all()  # 3 of 6 expected samples valid: the medians stand
     b2 = InstantBuilder(30.0, 5.0)
-    b2.push(T0, bad, True, True)
-    assert np.isnan(b2.push(T0 + 25, _values(0), True, True).instants[0].values[0])  # 1 of 6: too few
+    b2.update(T0, bad, True, True)
+    assert np.isnan(b2.update(T0 + 25, _values(0), True, True).instants[0].values[0])  # 1 of 6: too few
     # a window where the mill stopped does not qualify
-    b.push(T0 + 30, _values(0), True, False)
-    inst = b.push(T0 + 55, _values(0), True, True).instants[0]
+    b.update(T0 + 30, _values(0), True, False)
+    inst = b.update(T0 + 55, _values(0), True, True).instants[0]
     assert not inst.qualifies and "stopped" in inst.note
 
 
 def test_builder_never_emits_an_instant_twice():
     b = InstantBuilder(30.0, 5.01)  # a slightly long period closes the window at 24.99 s
-    out = b.push(T0 + 24.99, _values(0), True, True).instants
+    out = b.update(T0 + 24.99, _values(0), True, True).instants
     assert [o.t_s for o in out] == [T0]
-    v = b.push(T0 + 29.98, _values(0), True, True)  # jittered stamp of the same window
+    v = b.update(T0 + 29.98, _values(0), True, True)  # jittered stamp of the same window
     assert v.instants == [] and "already closed" in v.rejected
 
 
@@ -154,15 +154,15 @@ def test_nan_history_refuses_the_forecast_and_gaps_restart(setup):
     test = setup[-1]
     tr = MillModelTracker(tm, 5, det_cfg.error_mode, swap_delay=0, max_gap=3)
     insts = instants_from_segment(_contiguous(test))[:200]
-    steps = [tr.push(i) for i in insts[:150]]
+    steps = [tr.update(i) for i in insts[:150]]
     assert steps[-1].forecast is not None and np.isfinite(steps[-1].forecast.y).all()
     bad = Instant(insts[150].t_s, insts[150].values.copy(), 1, True)
     bad.values[0] = np.nan
-    st = tr.push(bad)
+    st = tr.update(bad)
     assert st.forecast is None and "NaN" in st.forecast_note and np.isnan(st.error_pct).all()
     # a gap longer than max_gap restarts the history: forecasts refused until it is rebuilt
     late = insts[160]
-    st = tr.push(late)
+    st = tr.update(late)
     assert tr.restarts == 1 and st.forecast is None
     assert tr.segment().y.shape[0] == 1
 

@@ -38,7 +38,7 @@ from sagtwin_ros.detector.calibration import (
     run_lengths,
 )
 from sagtwin_ros.detector.config import CALIBRATION_DATA, ERROR_MODES, DetectorConfig, load_detector_config
-from sagtwin_ros.detector.disturbance import DetectorRun, DetectorStatus, DisturbanceDetector
+from sagtwin_ros.detector.disturbance import DetectorRun, DetectorVerdict, DisturbanceDetector
 from sagtwin_ros.detector.reference import CorrelationWindows, TrainingReference
 
 __all__ = [
@@ -56,7 +56,7 @@ __all__ = [
     "CorrelationWindows",
     "DetectorConfig",
     "DetectorRun",
-    "DetectorStatus",
+    "DetectorVerdict",
     "DisturbanceDetector",
     "RunLengthTail",
     "TrainingReference",

@@ -5,7 +5,7 @@ the prediction error in percent and the explanatory variables) or a whole stream
 (:meth:`~DisturbanceDetector.run`, vectorised, the same numbers), tests the window P of the last
 ``n_d`` valid instants against the training reference T (correlation, pdf, variance, mean) and
 counts consecutive rejections in ``M``; ``M > M_D`` asks for a retrain once. Each instant gives a
-:class:`DetectorStatus`; a run gives a :class:`DetectorRun`. The tests, their corrections and why:
+:class:`DetectorVerdict`; a run gives a :class:`DetectorRun`. The tests, their corrections and why:
 ``docs/detector.md``.
 """
 
@@ -44,7 +44,7 @@ if TYPE_CHECKING:
 
 
 @dataclass(frozen=True, slots=True)
-class DetectorStatus:
+class DetectorVerdict:
     """The detector's state after one instant (the result of :meth:`DisturbanceDetector.update`).
 
     Attributes
@@ -145,7 +145,7 @@ class DetectorStatus:
 class DetectorRun:
     """Per-instant results of :meth:`DisturbanceDetector.run` over a whole stream (length ``n``).
 
-    Each array holds, at index ``k``, the field of the same name of the :class:`DetectorStatus`
+    Each array holds, at index ``k``, the field of the same name of the :class:`DetectorVerdict`
     that ``update`` would have returned at instant ``k``; ``reject`` has one column per test of
     :data:`TESTS`, ``p_correlation_each`` one per explanatory variable. ``p_pdf`` is NaN everywhere
     when the run was made with ``ks_pvalues=False``.
@@ -524,7 +524,7 @@ class DisturbanceDetector:
         reject = (p_corr < alpha, q >= self._ks_q_crit[n], p_var < alpha, p_mean < alpha)
         return p_corr, tuple(p_each), p_var, p_mean, q / float(n * n_t), reject
 
-    def update(self, error: float, explanatory: Any) -> DetectorStatus:
+    def update(self, error: float, explanatory: Any) -> DetectorVerdict:
         """Process one instant.
 
         Parameters
@@ -537,7 +537,7 @@ class DisturbanceDetector:
 
         Returns
         -------
-        DetectorStatus
+        DetectorVerdict
             Counter, threshold, retrain flags, p-values and rejections of this instant.
         """
         try:
@@ -556,7 +556,7 @@ class DisturbanceDetector:
         self._k = k + 1
         if not (abs(e) < MAX_ABS and all(abs(v) < MAX_ABS for v in x.tolist())):  # NaN, Inf, huge
             self._n_nan += 1
-            return DetectorStatus(
+            return DetectorVerdict(
                 k,
                 self._m,
                 self.m_d,
@@ -577,7 +577,7 @@ class DisturbanceDetector:
         self._pos = pos = (pos + 1) % n_d
         count = self._count = min(self._count + 1, n_d)
         if count < self.min_valid:
-            return DetectorStatus(
+            return DetectorVerdict(
                 k,
                 self._m,
                 self.m_d,
@@ -594,7 +594,7 @@ class DisturbanceDetector:
         retrain = m > self.m_d and not self._pending
         if retrain:
             self._pending = True
-        return DetectorStatus(
+        return DetectorVerdict(
             k,
             m,
             self.m_d,

@@ -705,10 +705,10 @@ def expected_outputs(stream: Any, tm: Any, instant_s: float) -> dict[str, set[fl
     ex = ExpertTracker(tm.expert, instant_s)
     reg = RegulatoryTracker(tm.regulatory, int(tm.metadata["twin"]["n_e"]), instant_s)
     for inst in instants_from_stream(stream, 0.0, instant_s):
-        sp = ex.step(inst)
+        sp = ex.update(inst)
         if sp is not None:
             out["setpoints"].add(round(sp[0], 3))
-        if reg.step(inst) is not None:
+        if reg.update(inst) is not None:
             out["mv"].add(round(inst.t_s, 3))
     return out
 

@@ -47,7 +47,7 @@ from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.opcua.client import QUALITY_NAMES, ClientConfig, DcsClient, Sample
 from sagtwin_ros.opcua.server import read_password_file
-from sagtwin_ros.opcua.tag_map import load_tag_map, parse_write_field
+from sagtwin_ros.opcua.tag_map import load_dcs_tag_map, parse_write_field
 
 _LATENCY_WINDOW = 2000
 _MAX_STAMP_S = float(2**31)  # first second a builtin_interfaces/Time (int32 s) cannot hold, epoch s
@@ -100,7 +100,7 @@ class DcsBridgeNode(Node):
         if not password_file:
             raise SagtwinError("password_file: required (a file whose first line is the OPC UA password)")
         password = read_password_file(password_file)
-        self.tag_map = load_tag_map(tag_map or default_config_path("dcs_tags.yaml"))
+        self.tag_map = load_dcs_tag_map(tag_map or default_config_path("dcs_tags.yaml"))
         cfg = ClientConfig(
             endpoint=endpoint,
             security_policy=policy,

@@ -44,7 +44,7 @@ from sagtwin_msgs.srv import Retrain
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import cv_array, mv_array, set_stamp, stamp_s
-from sagtwin_ros.online import detector_bank, model_instant_s
+from sagtwin_ros.online import load_detector_bank, model_instant_s
 from sagtwin_ros.signals import CV_NAMES
 from sagtwin_ros.stamps import JumpGuard, StampVerdict
 
@@ -80,7 +80,7 @@ class DetectorNode(Node):
         from sagtwin_ros.twin.model_dir import load_model
 
         tm = load_model(model_dir)
-        self.bank = detector_bank(tm, dataset, cfg)
+        self.bank = load_detector_bank(tm, dataset, cfg)
         self.guard: JumpGuard[PredictionError] = JumpGuard(
             model_instant_s(tm), jump_periods=jump, confirm=confirm, what="prediction error"
         )
@@ -135,7 +135,7 @@ class DetectorNode(Node):
         c.wall_timer(self, 1.0, self._diag_tick)
 
     def _on_error(self, msg: PredictionError) -> None:
-        self._guarded(self.guard.push(stamp_s(msg), msg))
+        self._guarded(self.guard.update(stamp_s(msg), msg))
 
     def _peer_status(self, peer: str, task: str, values: dict[str, str]) -> None:
         """narx_plant's periodic status says which instant it has published last: a jump of the

@@ -192,7 +192,7 @@ class ExpertNode(Node):
     def _instant(self, inst: Any) -> None:
         if self.idle_reason:
             return
-        out = self.tracker.step(inst, self.lim)
+        out = self.tracker.update(inst, self.lim)
         if out is None:
             return
         t_next, sp = out

@@ -98,7 +98,7 @@ class SampleInput:
         self.last_wall = time.monotonic()
         t = stamp_s(msg)
         self.last_t = t
-        v = self.builder.push(t, sample_values(msg), msg.expert_online, msg.mill_running)
+        v = self.builder.update(t, sample_values(msg), msg.expert_online, msg.mill_running)
         if v.stamp_events:
             g = self.builder.guard
             self.counts.update(c.stamp_counts(g.counts))

@@ -426,7 +426,7 @@ class NarxPlantNode(Node):
                     self.diag.report("versions", c.ERROR, f"cannot make the new version live: {exc}")
             try:
                 with self._lock:
-                    step = self.tracker.push(inst)
+                    step = self.tracker.update(inst)
             except Exception as exc:  # noqa: BLE001 - degrade, never die: the instant is acknowledged
                 self._publish_failed(inst, exc)
                 continue

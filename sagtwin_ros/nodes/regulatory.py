@@ -101,7 +101,7 @@ class RegulatoryNode(Node):
     def _instant(self, inst: Any) -> None:
         if self.tracker is None:
             return
-        u = self.tracker.step(inst)
+        u = self.tracker.update(inst)
         if u is None:
             if self.tracker.note.startswith("warming up"):
                 self.counts["warming_up"] += 1

@@ -51,11 +51,11 @@ class ExpertTracker:
         """Percent differences ``|proposed - applied| / |applied|`` [feed, solids, speed]."""
         self._lim: np.ndarray | None = None
 
-    def step(self, inst: Instant, lim: np.ndarray | None = None) -> tuple[float, np.ndarray] | None:
+    def update(self, inst: Instant, lim: np.ndarray | None = None) -> tuple[float, np.ndarray] | None:
         """``(t_next, setpoints (3,))`` proposed after ``inst``, or None (an incomplete window, no
         limits yet, a non-finite result). ``lim`` [kPa, kW] overrides the instant's y^LIM; a missing
         y^LIM keeps the last one in force."""
-        w = self.recent.push(inst)
+        w = self.recent.update(inst)
         t = round(inst.t_s, 3)
         prev = self.proposed.pop(t, None)
         for old in [key for key in self.proposed if key < t]:  # a gap: never answered
@@ -99,11 +99,11 @@ class RegulatoryTracker:
         self.err: deque[np.ndarray] = deque(maxlen=int(keep))
         """Percent errors of the predicted MVs against the measured ones [feed, solids, speed]."""
         self.note = ""
-        """Why the last :meth:`step` gave no MVs ("" when it did)."""
+        """Why the last :meth:`update` gave no MVs ("" when it did)."""
 
-    def step(self, inst: Instant) -> np.ndarray | None:
+    def update(self, inst: Instant) -> np.ndarray | None:
         """The MVs (3,) [t/h, %, rpm] predicted for ``inst``, or None (see :attr:`note`)."""
-        w = self.recent.push(inst)
+        w = self.recent.update(inst)
         past_sp, past_u = w[:-1, 5:8], w[:-1, 2:5]
         self.note = ""
         if not np.isfinite(inst.sp).all():

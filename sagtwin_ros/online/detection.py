@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sagtwin_ros.detector import (
-    DetectorStatus,
+    DetectorVerdict,
     DisturbanceDetector,
     TrainingReference,
     constant_columns,
@@ -116,7 +116,7 @@ class RetrainRequest:
     k: int
     reason: str
     n_e: int
-    status: DetectorStatus
+    status: DetectorVerdict
 
 
 class DetectorBank:
@@ -153,13 +153,13 @@ class DetectorBank:
 
     def update(
         self, k: int, err: np.ndarray, y: np.ndarray, u: np.ndarray
-    ) -> tuple[list[DetectorStatus], RetrainRequest | None]:
+    ) -> tuple[list[DetectorVerdict], RetrainRequest | None]:
         """Both detectors' status for instant ``k`` and the retrain request it raises, if any."""
         return self.update_values(k, err, self.explanatory(y, u))
 
     def update_values(
         self, k: int, err: np.ndarray, expl: np.ndarray
-    ) -> tuple[list[DetectorStatus], RetrainRequest | None]:
+    ) -> tuple[list[DetectorVerdict], RetrainRequest | None]:
         """:meth:`update` with the instant's explanatory variables ``expl`` (2, J) already laid out
         (:func:`~sagtwin_ros.online.prediction_errors.explanatory_values`, the batched path)."""
         if np.isfinite(np.asarray(err, dtype=float)).any():
@@ -173,7 +173,7 @@ class DetectorBank:
             self._invalid = 0
         else:
             self._invalid += 1
-        out: list[DetectorStatus] = []
+        out: list[DetectorVerdict] = []
         req: RetrainRequest | None = None
         for j, cv in enumerate(CV_NAMES):
             e = float(err[j])
@@ -197,7 +197,7 @@ class DetectorBank:
                 d.reset(clear_window=bool(accepted))
 
 
-def detector_bank(
+def load_detector_bank(
     tm: Any, dataset: str | os.PathLike[str], detector_config: str | None = None
 ) -> DetectorBank:
     """The detectors of a calibrated model: the references from its training data set, M_D and

@@ -83,7 +83,7 @@ class Instant:
 
 @dataclass
 class SampleVerdict:
-    """What :meth:`InstantBuilder.push` made of a sample: closed instants and any problem found."""
+    """What :meth:`InstantBuilder.update` made of a sample: closed instants and any problem found."""
 
     instants: list[Instant] = field(default_factory=list)
     rejected: str = ""
@@ -178,13 +178,15 @@ class InstantBuilder:
         self._running_ok = self._online_ok = True
         return inst
 
-    def push(self, t_s: float, values: np.ndarray, expert_online: bool, mill_running: bool) -> SampleVerdict:
+    def update(
+        self, t_s: float, values: np.ndarray, expert_online: bool, mill_running: bool
+    ) -> SampleVerdict:
         """Add one sample (``values`` (10,) in :data:`FIELDS` order, ``t_s`` epoch s)."""
         if not math.isfinite(t_s):
             return SampleVerdict(rejected="sample stamp is not finite")
         if self.guard.passes(t_s):  # the common case: no jump, nothing held
             return self._add(t_s, values, bool(expert_online), bool(mill_running))
-        return self._taken(self.guard.push(t_s, (values, bool(expert_online), bool(mill_running))))
+        return self._taken(self.guard.update(t_s, (values, bool(expert_online), bool(mill_running))))
 
     def _guard_period(self) -> float:
         """The period the stamp guard counts in, s: the configured one, else the median of the
@@ -265,7 +267,7 @@ class RecentInstants:
         self.instant_s = float(instant_s)
         self.last_t: float | None = None
 
-    def push(self, inst: Instant) -> np.ndarray:
+    def update(self, inst: Instant) -> np.ndarray:
         """Add ``inst``; returns :attr:`values`."""
         if self.last_t is not None and abs(inst.t_s - self.last_t - self.instant_s) > 1e-3:
             self.values[:] = np.nan  # a gap: the window must hold contiguous instants
@@ -354,7 +356,7 @@ def instants_from_stream(stream: Any, sample_period_s: float = 0.0, instant_s: f
     builder = InstantBuilder(instant_s, sample_period_s)
     out: list[Instant] = []
     for i in range(len(stream)):
-        v = builder.push(
+        v = builder.update(
             float(stream.t_s[i]),
             stream.values[i],
             bool(stream.expert_online[i]),

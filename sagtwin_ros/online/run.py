@@ -185,7 +185,7 @@ def run_tracking(
         due = tracker.due(inst.t_s)
         if due is not None and due.result is None:
             tracker.train(due)
-        step = tracker.push(inst)
+        step = tracker.update(inst)
         if step.swapped is not None:
             events.append(event_dict(step.swapped, tracker.version))
             if bank is not None:

@@ -227,7 +227,7 @@ class MillModelTracker:
         """Run the job's training (Eq. 5 on its window, gated on held-out data) and return its
         result (also set as ``job.result`` unless ``assign`` is False: the caller then sets it when
         it is done with it, e.g. after keeping an accepted candidate durably). Safe to call from a
-        worker thread while :meth:`push` runs: it reads only the job's own window copy and the live
+        worker thread while :meth:`update` runs: it reads only the job's own window copy and the live
         model, which is replaced (not modified) by a swap."""
         assert job.window is not None
         result = retrain_narx(
@@ -245,7 +245,7 @@ class MillModelTracker:
 
     def due(self, t_s: float) -> RetrainJob | None:
         """The job whose outcome applies at the next instant (time ``t_s``), trained or not: the
-        caller must wait until ``job.result`` is set before calling :meth:`push`."""
+        caller must wait until ``job.result`` is set before calling :meth:`update`."""
         k = self._k_after_gap(t_s)
         for j in self.jobs:
             if not j.applied and j.k_apply <= k:
@@ -331,7 +331,7 @@ class MillModelTracker:
             f"({have} of {need} instants): {exc}"
         )
 
-    def push(self, inst: Instant) -> TrackStep:
+    def update(self, inst: Instant) -> TrackStep:
         """Process one measured instant (in time order). Apply a due job first (it must be trained:
         the caller waits for it, see :meth:`due`)."""
         swapped, inst = self._ingest(inst)

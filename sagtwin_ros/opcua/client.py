@@ -1,6 +1,6 @@
 """The DCS bridge's OPC UA client (ROS-free): asyncua on its own asyncio thread.
 
-:class:`DcsClient` connects to the DCS, reads the tags of a :class:`~sagtwin_ros.opcua.tag_map.TagMap`
+:class:`DcsClient` connects to the DCS, reads the tags of a :class:`~sagtwin_ros.opcua.tag_map.DcsTagMap`
 (subscriptions and/or polling), assembles them into :class:`Sample` objects and hands each one to a
 callback (called on the client's thread). It writes advisory values to whitelisted tags on request.
 
@@ -78,7 +78,7 @@ from typing import Any
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.opcua.certs import CLIENT_URI, ensure_client_certificate
 from sagtwin_ros.opcua.security import describe_certificate, load_certificate_der, strip_chain
-from sagtwin_ros.opcua.tag_map import BOOL_FIELDS, READ_FIELDS, Tag, TagMap
+from sagtwin_ros.opcua.tag_map import BOOL_FIELDS, READ_FIELDS, DcsTagMap, Tag
 from sagtwin_ros.stamps import CONFIRM, JUMP_PERIODS, JumpGuard, StampVerdict
 
 # ProcessSample.QUALITY_* (kept here so that this module needs no ROS)
@@ -230,7 +230,7 @@ class SampleAssembler:
 
     def __init__(
         self,
-        tag_map: TagMap,
+        tag_map: DcsTagMap,
         max_age_s: float,
         assembly_timeout_s: float = 2.0,
         *,
@@ -335,7 +335,7 @@ class SampleAssembler:
         self, tag: str, value: float, status: int, source_ts: float, *, now_s: float | None = None
     ) -> list[Sample]:
         """One value of a read tag: ``value`` in message units, ``status`` QUALITY_GOOD/UNCERTAIN/BAD."""
-        g = self.guard.push(float(source_ts), (tag, float(value), int(status)))
+        g = self.guard.update(float(source_ts), (tag, float(value), int(status)))
         self._stamp_events(g)
         out: list[Sample] = []
         for ts, (name, val, st) in g.take:
@@ -479,7 +479,7 @@ class DcsClient:
     def __init__(
         self,
         config: ClientConfig,
-        tag_map: TagMap,
+        tag_map: DcsTagMap,
         on_sample: Callable[[Sample], None],
         *,
         log: Callable[[str, str], None] | None = None,

@@ -131,7 +131,7 @@ class Tag:
 
 
 @dataclass(frozen=True)
-class TagMap:
+class DcsTagMap:
     """The parsed tag map. ``tags`` keeps the file's order."""
 
     tags: dict[str, Tag]
@@ -174,8 +174,8 @@ def _check_node_id(text: Any, where: str) -> str:
     return text.strip()
 
 
-def parse_tag_map(data: Any, source: str = "<tag map>") -> TagMap:
-    """Validate a loaded YAML mapping and return the :class:`TagMap`."""
+def parse_dcs_tag_map(data: Any, source: str = "<tag map>") -> DcsTagMap:
+    """Validate a loaded YAML mapping and return the :class:`DcsTagMap`."""
     if not isinstance(data, Mapping):
         raise SagtwinError(f"{source}: expected a mapping with a 'tags' key")
     unknown = set(data) - _TOP_KEYS
@@ -284,10 +284,10 @@ def parse_tag_map(data: Any, source: str = "<tag map>") -> TagMap:
         )
     if not read_fields:
         raise SagtwinError(f"{source}: tags: no read tag (direction: read) is mapped")
-    return TagMap(tags=tags, sample_period_s=period, source=source)
+    return DcsTagMap(tags=tags, sample_period_s=period, source=source)
 
 
-def load_tag_map(path: str | os.PathLike[str]) -> TagMap:
+def load_dcs_tag_map(path: str | os.PathLike[str]) -> DcsTagMap:
     """Load and validate a tag map YAML file."""
     p = Path(path)
     try:
@@ -300,4 +300,4 @@ def load_tag_map(path: str | os.PathLike[str]) -> TagMap:
         mark = getattr(exc, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark is not None else ""
         raise SagtwinError(f"{p}: malformed YAML{where}") from None
-    return parse_tag_map(data, p.name)
+    return parse_dcs_tag_map(data, p.name)

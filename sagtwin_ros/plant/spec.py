@@ -4,7 +4,7 @@ A plant directory (``config/plants/<name>/`` for the shipped ones, or any direct
 
     plant.yaml     the simulation: mill, nominal point, DCS loops, operator, events, sensors, and
                    ``controller``, the plant's supervisory control (see below)
-    export.yaml    a tag map (historian.load_tag_map format): the plant historian's own column
+    export.yaml    a tag map (historian.load_export_tag_map format): the plant historian's own column
                    names and units; the schema columns it maps are exactly those it logs
     expert.yaml    (optional) the plant's own expert rule base, when ``controller`` names it
 
@@ -36,7 +36,7 @@ from sagtwin_ros.expert import ExpertSystem
 from sagtwin_ros.plant.dcs import LoadController
 
 if TYPE_CHECKING:
-    from sagtwin_ros.historian import TagMap
+    from sagtwin_ros.historian import ExportTagMap
     from sagtwin_ros.plant.disturbances import Disturbances
     from sagtwin_ros.plant.simulate import SimulationResult
 
@@ -79,13 +79,13 @@ class PlantSpec:
         """The plant's expert system, or None when its control is not an expert."""
         return self.controller if isinstance(self.controller, ExpertSystem) else None
 
-    def export_tag_map(self) -> TagMap:
+    def export_tag_map(self) -> ExportTagMap:
         """The tag map of the plant's historian export (a one-line error when there is none)."""
-        from sagtwin_ros.historian import load_tag_map
+        from sagtwin_ros.historian import load_export_tag_map
 
         if self.export_tags is None:
             raise SagtwinError(f"{self.directory}: no {EXPORT_FILE} (the plant historian's tag map)")
-        return load_tag_map(self.export_tags)
+        return load_export_tag_map(self.export_tags)
 
     def simulate(
         self,
