@@ -36,8 +36,8 @@ def _digest(parts: Iterable[bytes]) -> str:
 #: The package's files (or folders) whose code each cached stage depends on: a change to any of them
 #: makes the stage run again.
 STAGE_SOURCES: dict[str, tuple[str, ...]] = {
-    "simulate": ("plant", "expert.py", "historian.py"),
-    "prepare": ("prepare", "historian.py", "signals.py"),
+    "simulate": ("plant", "expert.py", "historian"),
+    "prepare": ("prepare", "historian", "signals.py"),
     "identify": ("twin", "expert.py", "signals.py", "statistics.py"),
     "calibrate": ("detector", "online", "scenarios.py", "statistics.py"),
 }
