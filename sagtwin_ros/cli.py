@@ -3,6 +3,10 @@
 Every subcommand is a thin wrapper over a ROS-free module. User mistakes raise
 :class:`~sagtwin_ros.errors.SagtwinError`; they are printed as one line ``sagtwin: error: ...``
 and the command exits with status 2, without a traceback.
+
+Why one module of this size: it is the whole command-line surface, one parser and one short
+handler per subcommand, and nothing else (every handler imports its module lazily and calls it);
+kept together, ``--help`` texts, defaults and exit codes read and change in one place.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ One bad stamp far in the future (a DCS clock glitch, a corrupt message, int32 ma
 not become the newest time of a stream: every later, correct sample would then look older than it
 and be rejected until the stream passed that time. :class:`JumpGuard` sits in front of every
 ordering rule of the twin (:class:`sagtwin_ros.online.InstantBuilder`, the ``detector`` node's
-prediction errors, the OPC UA :class:`sagtwin_ros.opcua.client.SampleAssembler`, and through
+prediction errors, the OPC UA :class:`sagtwin_ros.opcua.samples.SampleAssembler`, and through
 :func:`order_recorded` the samples of a bag read for replay) and applies one rule:
 
 - a sample not after the newest one taken (a duplicate, a step back) is passed on unchanged: the

@@ -20,7 +20,7 @@ from asyncua import ua
 from test_opcua import _bridge, _Listener, _wait, ros, rows, sim, state  # noqa: F401 - fixtures
 
 from sagtwin_msgs.msg import ControlledVariables, Forecast, Limits, ProcessSample
-from sagtwin_ros.opcua.client import QUALITY_BAD, QUALITY_UNCERTAIN
+from sagtwin_ros.opcua.samples import QUALITY_BAD, QUALITY_UNCERTAIN
 
 BP, PW = "BearingPressure.PV", "MotorPower.PV"  # kPa (scale 1) and MW (x 1000 -> kW)
 GOOD_FIELDS = ("feed_tph", "solids_pct", "speed_rpm")

@@ -88,3 +88,18 @@ def test_the_scan_sees_lazy_imports():
     lazy = [mod for _, mod in _imports(PACKAGE / "nodes" / "simulation.py")]
     assert "sagtwin_ros.twin.model_dir" in lazy  # imported inside sim_setup
     assert _is_ros("rclpy.node") and _is_ros("sagtwin_msgs.msg") and not _is_ros("numpy")
+
+
+#: A module longer than this holds several concepts unless its docstring says why it does not.
+MAX_LINES = 850
+
+
+def test_a_long_module_says_why_it_is_one_module():
+    long = []
+    for p in sorted(PACKAGE.rglob("*.py")):
+        text = p.read_text()
+        if text.count("\n") > MAX_LINES and "Why one module of this size" not in (
+            ast.get_docstring(ast.parse(text)) or ""
+        ):
+            long.append(f"{p.relative_to(PACKAGE)}: {text.count(chr(10))} lines")
+    assert not long, "split these or say at their top why not:\n" + "\n".join(long)

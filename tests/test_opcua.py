@@ -42,7 +42,8 @@ from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.dcs_bridge import DcsBridgeNode
 from sagtwin_ros.opcua.certs import ensure_client_certificate, ensure_server_certificate
-from sagtwin_ros.opcua.client import QUALITY_GOOD, ClientConfig, DcsClient, SampleAssembler
+from sagtwin_ros.opcua.client import ClientConfig, DcsClient
+from sagtwin_ros.opcua.samples import QUALITY_GOOD, SampleAssembler
 from sagtwin_ros.opcua.security import LoginThrottle, TrustList, thumbprint
 from sagtwin_ros.opcua.server import SERVER_TAGS, DcsSimulator
 from sagtwin_ros.opcua.tag_map import load_dcs_tag_map, parse_dcs_tag_map

@@ -29,6 +29,10 @@ instant, the setpoints and MVs the in-process expert and regulatory trackers mak
 stream (:class:`~sagtwin_ros.online.ExpertTracker`, :class:`~sagtwin_ros.online.RegulatoryTracker`).
 
 The report is ``<out>/chaos.json`` (written atomically) with a text summary.
+
+Why one module of this size: a chaos run is one experiment (the kill plan, the observer of the
+graph's topics, the run, the analysis of what was lost and the report); its parts are used only by
+the graph soak (:func:`expected_outputs`, :func:`stamp_ns`).
 """
 
 from __future__ import annotations

@@ -39,6 +39,9 @@ Each run is measured the same way (:func:`measure_run`):
 
 The report: ``<out>/soak_graph.json`` (atomic), ``<out>/soak_graph.txt`` and
 ``<out>/soak_graph.png`` (RSS and latency against the simulated day).
+
+Why one module of this size: a soak is one experiment (two runs of the same plant days, the
+accounting of every instant and message, the report); its parts are not used elsewhere.
 """
 
 from __future__ import annotations

@@ -44,6 +44,9 @@ and ``launch/`` take effect without reinstalling; otherwise, like every other pa
 Parameter values are typed as ROS 2 launch types them (YAML rules on the substituted text:
 ``1`` int, ``1.0`` float, ``true`` bool, ``'1'`` string, ``[1, 2]`` list) and rendered by
 :meth:`NodeSpec.ros_args` so that rcl parses them back to the same type.
+
+Why one module of this size: the launch format's parser, its substitutions and its checks are one
+grammar; split, each part would need the others' node types.
 """
 
 from __future__ import annotations

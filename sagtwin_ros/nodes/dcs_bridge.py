@@ -18,7 +18,7 @@ own asyncio thread (never in the rclpy executor) and hands over assembled sample
   timestamp to the publish, ms), ``dcs_bridge: writes`` (written, rejected, failed, dropped by the
   rate limit) and one ``dcs_bridge: timeline`` status per timeline reset (a restarted server);
   one ``dcs_bridge: stamps`` status per source time far ahead held, dropped as a bad stamp, or
-  confirmed as a real jump (:class:`~sagtwin_ros.opcua.client.SampleAssembler`; the values of the
+  confirmed as a real jump (:class:`~sagtwin_ros.opcua.samples.SampleAssembler`; the values of the
   other tags go on meanwhile).
 
 Parameters (all read-only, see ``config/dcs_bridge.yaml``): ``endpoint``, ``tag_map``,
@@ -45,7 +45,8 @@ from sagtwin_msgs.msg import Forecast, Limits, ProcessSample
 from sagtwin_ros.config import default_config_path
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
-from sagtwin_ros.opcua.client import QUALITY_NAMES, ClientConfig, DcsClient, Sample
+from sagtwin_ros.opcua.client import ClientConfig, DcsClient
+from sagtwin_ros.opcua.samples import QUALITY_NAMES, Sample
 from sagtwin_ros.opcua.server import read_password_file
 from sagtwin_ros.opcua.tag_map import load_dcs_tag_map, parse_write_field
 
