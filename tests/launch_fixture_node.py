@@ -6,7 +6,9 @@ It publishes a JSON counter on ``counter`` (a relative topic, so namespaces and 
 
 Parameters: ``period_s`` (float), ``label`` (string), ``gain`` (float), ``ints`` (integer array),
 ``crash_after_s`` (float, 0 = never: a callback then raises, so the process exits 1 with a
-traceback), ``finish_after_s`` (float, 0 = never: sets ``finished = True`` and, run as a process,
+traceback), ``crash_marker`` (string, "" = none: crash only when this file does not exist yet,
+and create it first, so that only the first process crashes and its respawn runs on),
+``finish_after_s`` (float, 0 = never: sets ``finished = True`` and, run as a process,
 exits 0), ``progress_for_s`` (float, 0 = no progress reports: reports a progress count to the
 launcher with :func:`sagtwin_ros.nodes.common.report_progress` that grows for that long, then
 stays the same while the node says it is still running, as a graph waiting for a dead peer),
@@ -45,6 +47,7 @@ class FixtureNode(Node):
         self.gain = float(self.declare_parameter("gain", 1.0).value)
         self.ints = list(self.declare_parameter("ints", [0]).value)
         self.crash_after_s = float(self.declare_parameter("crash_after_s", 0.0).value)
+        self.crash_marker = str(self.declare_parameter("crash_marker", "").value)
         self.finish_after_s = float(self.declare_parameter("finish_after_s", 0.0).value)
         self.progress_for_s = float(self.declare_parameter("progress_for_s", 0.0).value)
         self.last_message_delay_s = float(self.declare_parameter("last_message_delay_s", 0.0).value)
@@ -70,6 +73,11 @@ class FixtureNode(Node):
             return
         elapsed = time.monotonic() - self.t0
         if self.crash_after_s > 0 and elapsed >= self.crash_after_s:
+            if self.crash_marker:
+                if os.path.exists(self.crash_marker):
+                    self.crash_after_s = 0.0  # crashed once already: this respawn runs on
+                    return
+                open(self.crash_marker, "w").close()
             print(f"fixture {self.get_name()}: about to crash", file=sys.stderr, flush=True)
             raise RuntimeError("fixture crash on purpose")
         if self.finish_after_s > 0 and elapsed >= self.finish_after_s:

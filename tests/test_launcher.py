@@ -740,6 +740,7 @@ RESPAWN_LAUNCH = """
   <node pkg="sagtwin_ros" exec="launch_fixture_node" name="steady" output="screen"/>
   <node pkg="sagtwin_ros" exec="launch_fixture_node" name="crasher" respawn="true" respawn_delay="0.3">
     <param name="crash_after_s" value="1.5"/>
+    <param name="crash_marker" value="CRASH_MARKER"/>
     <remap from="counter" to="crasher_counter"/>
   </node>
 </launch>
@@ -747,8 +748,13 @@ RESPAWN_LAUNCH = """
 
 
 def test_crashed_node_respawns_and_sigint_to_launcher_group_stops_all(tmp_path, listener_factory) -> None:
-    """``sagtwin launch`` as its own process group, as a terminal runs it; Ctrl-C = SIGINT to the group."""
-    path = write(tmp_path, "respawn.launch.xml", RESPAWN_LAUNCH)
+    """``sagtwin launch`` as its own process group, as a terminal runs it; Ctrl-C = SIGINT to the group.
+
+    The crasher crashes once (its marker file): a respawn that crashed again while the SIGINT
+    arrives would end the launch with status 1, a race on a loaded machine, not what is tested.
+    """
+    launch_xml = RESPAWN_LAUNCH.replace("CRASH_MARKER", str(tmp_path / "crashed_once"))
+    path = write(tmp_path, "respawn.launch.xml", launch_xml)
     listener = listener_factory(["/counter", "/crasher_counter"])
     code = (
         "import sys; from sagtwin_ros.launcher import run_launch; "
