@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError, printable
-from sagtwin_ros.signals import CV_NAMES, FLAG_NAMES, LIMIT_NAMES, MV_NAMES, SP_NAMES
+from sagtwin_ros.signals import CV_NAMES, FLAG_NAMES, LIMIT_NAMES, MEASURED_COLS, MV_NAMES, SP_NAMES
 from sagtwin_ros.stamps import order_recorded
 
 SOURCES = ("dataset", "simulation", "bag")
@@ -558,7 +558,7 @@ def historian_stream(
     flags = [
         (np.asarray(cols[name]) > 0.5) if name in cols else np.ones(n, dtype=bool) for name in FLAG_NAMES
     ]
-    bad = ~np.isfinite(values[:, :5]).all(axis=1)
+    bad = ~np.isfinite(values[:, MEASURED_COLS]).all(axis=1)
     quality = np.where(bad, 2, 0).astype(np.uint8)  # QUALITY_BAD when a CV or an MV is missing
     period = float(np.median(np.diff(data.epoch_s))) if n > 1 else 5.0
     stream = SampleStream(

@@ -52,6 +52,8 @@ RANGES: dict[str, tuple[float, float]] = {
 FIELDS: tuple[str, ...] = (*CV_NAMES, *MV_NAMES, *SP_NAMES, *LIMIT_NAMES)
 #: Where each group sits in a row of :data:`FIELDS`: ``row[CV_COLS]`` are the CVs, and so on.
 CV_COLS, MV_COLS, SP_COLS, LIMIT_COLS = slice(0, 2), slice(2, 5), slice(5, 8), slice(8, 10)
+#: The CVs and MVs of a row: what an instant needs to be a valid measurement.
+MEASURED_COLS = slice(0, 5)
 
 #: Unit of every signal, for reports, plots and messages.
 UNITS: dict[str, str] = {

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.signals import LIMIT_COLS
 
 SAMPLE_TYPE = "sagtwin_msgs/msg/ProcessSample"
 LIMITS_TYPE = "sagtwin_msgs/msg/Limits"
@@ -97,7 +98,7 @@ def write_stream_bag(
             t = float(stream.t_s[i])
             ns_t = c.seconds_to_ns(t)
             v = stream.values[i]
-            lim = v[8:10]
+            lim = v[LIMIT_COLS]
             if np.isfinite(lim).all() and (last_lim is None or not np.array_equal(lim, last_lim)):
                 writer.write(t_limits, ns_t, serialize_message(limits_msg(lim, t)))
                 last_lim = lim.copy()

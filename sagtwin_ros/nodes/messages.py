@@ -15,6 +15,7 @@ from sagtwin_msgs.msg import (
     Setpoints,
 )
 from sagtwin_ros.nodes.common import ns_to_stamp, seconds_to_ns, stamp_to_ns
+from sagtwin_ros.signals import CV_COLS, LIMIT_COLS, MV_COLS, SP_COLS
 
 QUALITY_NAMES = {0: "good", 1: "uncertain", 2: "bad", 3: "stale"}
 
@@ -80,10 +81,10 @@ def sample_msg(
 ) -> ProcessSample:
     """A ProcessSample stamped ``t_s`` from 10 values in FIELDS order."""
     m = ProcessSample(
-        cv=cv_msg(values[0:2]),
-        mv=mv_msg(values[2:5]),
-        sp=sp_msg(values[5:8]),
-        limits=limits_msg(values[8:10]),
+        cv=cv_msg(values[CV_COLS]),
+        mv=mv_msg(values[MV_COLS]),
+        sp=sp_msg(values[SP_COLS]),
+        limits=limits_msg(values[LIMIT_COLS]),
         expert_online=bool(expert_online),
         mill_running=bool(mill_running),
         quality=int(quality),

@@ -50,6 +50,7 @@ from sagtwin_msgs.msg import Limits, PredictionError, ProcessSample
 from sagtwin_ros.measurements import InFlight, load_stream
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.messages import limits_msg, sample_msg, stamp_s
+from sagtwin_ros.signals import LIMIT_COLS
 from sagtwin_ros.twin.model_dir import model_dir_instant_s
 
 
@@ -277,7 +278,7 @@ class ProcessNode(Node):
         s = self.stream
         t = float(s.t_s[i]) + self._pass * self._shift_s
         v = s.values[i]
-        lim = v[8:10]
+        lim = v[LIMIT_COLS]
         if np.isfinite(lim).all() and (self._last_lim is None or not np.array_equal(lim, self._last_lim)):
             self.pub_lim.publish(limits_msg(lim, t))
             self._last_lim = lim.copy()

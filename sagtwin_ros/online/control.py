@@ -15,6 +15,7 @@ import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.online.instants import Instant, RecentInstants
+from sagtwin_ros.signals import CV_COLS, MEASURED_COLS, MV_COLS, SP_COLS
 
 if TYPE_CHECKING:
     pass
@@ -65,10 +66,10 @@ class ExpertTracker:
         cand = np.asarray(inst.lim if lim is None else lim, dtype=float)
         if np.isfinite(cand).all():
             self._lim = cand
-        if self._lim is None or not (np.isfinite(w[:, 0:5]).all() and np.isfinite(inst.sp).all()):
+        if self._lim is None or not (np.isfinite(w[:, MEASURED_COLS]).all() and np.isfinite(inst.sp).all()):
             return None
         ex = self.expert
-        Y, U = w[None, :, 0:2], w[None, :, 2:5]
+        Y, U = w[None, :, CV_COLS], w[None, :, MV_COLS]
         z = ex.raw_vector(Y[:, -1], ex.slopes(Y), U[:, -1], ex.slopes(U), inst.sp[None], self._lim[None])
         sp = np.asarray(ex.decide_raw(z).setpoints[0], dtype=float)
         if not np.isfinite(sp).all():
@@ -104,7 +105,7 @@ class RegulatoryTracker:
     def update(self, inst: Instant) -> np.ndarray | None:
         """The MVs (3,) [t/h, %, rpm] predicted for ``inst``, or None (see :attr:`note`)."""
         w = self.recent.update(inst)
-        past_sp, past_u = w[:-1, 5:8], w[:-1, 2:5]
+        past_sp, past_u = w[:-1, SP_COLS], w[:-1, MV_COLS]
         self.note = ""
         if not np.isfinite(inst.sp).all():
             self.note = "no measured setpoints at this instant"

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.signals import FIELDS, RANGES
+from sagtwin_ros.signals import CV_COLS, FIELDS, LIMIT_COLS, MEASURED_COLS, MV_COLS, RANGES, SP_COLS
 from sagtwin_ros.stamps import CONFIRM, JUMP_PERIODS, JumpGuard, StampVerdict
 from sagtwin_ros.twin.dataset import Segment
 from sagtwin_ros.twin.model_dir import metadata_instant_s
@@ -66,19 +66,19 @@ class Instant:
 
     @property
     def y(self) -> np.ndarray:
-        return self.values[0:2]
+        return self.values[CV_COLS]
 
     @property
     def u(self) -> np.ndarray:
-        return self.values[2:5]
+        return self.values[MV_COLS]
 
     @property
     def sp(self) -> np.ndarray:
-        return self.values[5:8]
+        return self.values[SP_COLS]
 
     @property
     def lim(self) -> np.ndarray:
-        return self.values[8:10]
+        return self.values[LIMIT_COLS]
 
 
 @dataclass
@@ -164,7 +164,7 @@ class InstantBuilder:
         counts = np.isfinite(m).sum(axis=0)
         med = np.where(counts >= min(need, len(self._rows)), med, np.nan)
         note = cause = ""
-        ok = self._running_ok and self._online_ok and bool(np.isfinite(med[:5]).all())
+        ok = self._running_ok and self._online_ok and bool(np.isfinite(med[MEASURED_COLS]).all())
         if not self._running_ok:
             note, cause = "mill stopped in the window", "mill_stopped"
         elif not self._online_ok:
@@ -275,7 +275,7 @@ class RecentInstants:
         self.values[:-1] = self.values[1:]
         self.values[-1] = inst.values
         if not inst.qualifies:
-            self.values[-1, :5] = np.nan
+            self.values[-1, MEASURED_COLS] = np.nan
         return self.values
 
 
@@ -372,6 +372,6 @@ def instants_from_segment(seg: Segment) -> list[Instant]:
         [seg.y, seg.u, seg.usp if seg.usp is not None else np.full((len(seg), 3), np.nan), seg.lim]
     )
     return [
-        Instant(float(t), v[i].copy(), 1, bool(np.isfinite(v[i, :5]).all()))
+        Instant(float(t), v[i].copy(), 1, bool(np.isfinite(v[i, MEASURED_COLS]).all()))
         for i, t in enumerate(seg.epoch_s)
     ]

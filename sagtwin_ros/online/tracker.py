@@ -17,7 +17,7 @@ import numpy as np
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.online.instants import Instant, Qualifier, model_instant_s
 from sagtwin_ros.online.retrain import retrain_narx
-from sagtwin_ros.signals import CV_NAMES, percent_error
+from sagtwin_ros.signals import CV_COLS, CV_NAMES, LIMIT_COLS, MEASURED_COLS, MV_COLS, SP_COLS, percent_error
 from sagtwin_ros.twin.dataset import Segment
 from sagtwin_ros.twin.forecast import ForecastRefused, TwinForecast
 
@@ -168,7 +168,9 @@ class MillModelTracker:
         """The kept history as a :class:`Segment` (rows up to absolute index ``stop`` excluded)."""
         n = self._n if stop is None else stop - self.base
         v = self._v[:n]
-        return Segment(self._t[:n], v[:, 0:2], v[:, 2:5], v[:, 5:8], v[:, 8:10], "tracking", "")
+        return Segment(
+            self._t[:n], v[:, CV_COLS], v[:, MV_COLS], v[:, SP_COLS], v[:, LIMIT_COLS], "tracking", ""
+        )
 
     # ---- retraining ------------------------------------------------------------------------------
     def index_of(self, t_s: float) -> int | None:
@@ -291,15 +293,15 @@ class MillModelTracker:
         if swapped is not None:
             self._apply(swapped)
         values = inst.values.copy()
-        if not np.isfinite(values[8:10]).all():
+        if not np.isfinite(values[LIMIT_COLS]).all():
             # y^LIM are operator settings: a missing reading keeps the limits in force, and before any
             # reading the model's (the mill's own, from onboarding)
-            held = self._v[self._n - 1, 8:10] if self._n > 0 else np.full(2, np.nan)
+            held = self._v[self._n - 1, LIMIT_COLS] if self._n > 0 else np.full(2, np.nan)
             held = np.where(np.isfinite(held), held, self.tm.default_limits)
-            values[8:10] = np.where(np.isfinite(values[8:10]), values[8:10], held)
+            values[LIMIT_COLS] = np.where(np.isfinite(values[LIMIT_COLS]), values[LIMIT_COLS], held)
         qualifies, why, cause = self.qualifier.check(inst)
         if not qualifies:
-            values[:5] = np.nan  # a non-qualifying instant is not used as history nor as a target
+            values[MEASURED_COLS] = np.nan  # a non-qualifying instant is not used as history nor as a target
             inst = Instant(inst.t_s, inst.values, inst.n_samples, False, why, inst.running, cause)
             self._valid_run = 0
             self._after = cause
