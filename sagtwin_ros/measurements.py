@@ -30,7 +30,15 @@ from typing import Any
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError, printable
-from sagtwin_ros.signals import CV_NAMES, FLAG_NAMES, LIMIT_NAMES, MEASURED_COLS, MV_NAMES, SP_NAMES
+from sagtwin_ros.signals import (
+    CV_NAMES,
+    FLAG_NAMES,
+    LIMIT_NAMES,
+    MEASURED_COLS,
+    MV_NAMES,
+    SP_NAMES,
+    fill_limits,
+)
 from sagtwin_ros.stamps import order_recorded
 
 SOURCES = ("dataset", "simulation", "bag")
@@ -541,7 +549,6 @@ def historian_stream(
 ) -> Any:
     """The rows of a historian CSV as a :class:`~sagtwin_ros.measurements.SampleStream`."""
     from sagtwin_ros.historian import read_csv
-    from sagtwin_ros.signals import CV_NAMES, FLAG_NAMES, LIMIT_NAMES, MV_NAMES, SP_NAMES
 
     data = read_csv(history, tags)
     n = data.n_rows
@@ -551,9 +558,10 @@ def historian_stream(
     parts = []
     for name in (*CV_NAMES, *MV_NAMES, *SP_NAMES):
         parts.append(np.asarray(cols[name], dtype=float) if name in cols else np.full(n, np.nan))
-    for j, name in enumerate(LIMIT_NAMES):
-        col = np.asarray(cols[name], dtype=float) if name in cols else np.full(n, np.nan)
-        parts.append(np.where(np.isfinite(col), col, float(default_limits[j])))
+    logged = np.column_stack(
+        [np.asarray(cols[name], dtype=float) if name in cols else np.full(n, np.nan) for name in LIMIT_NAMES]
+    )
+    parts.append(fill_limits(logged, default_limits))
     values = np.column_stack(parts)
     flags = [
         (np.asarray(cols[name]) > 0.5) if name in cols else np.ones(n, dtype=bool) for name in FLAG_NAMES

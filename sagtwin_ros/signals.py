@@ -11,6 +11,7 @@ detector, the messages' field order):
 - :data:`FIELDS`, the order of the 10 values of a sample or an instant, and :data:`RANGES`,
   the physically plausible range of each;
 - :data:`UNITS` of each; and
+- :func:`fill_limits`, the one rule for a missing y^LIM (the mill's default in force); and
 - the twin's prediction error, :func:`percent_error`: ``100 (yhat - y) / y`` in percent of the
   measured value (the paper's error, scale-free, so one detector configuration serves any mill).
 
@@ -83,3 +84,14 @@ def percent_error(predicted: np.ndarray | float, measured: np.ndarray | float) -
     m = np.asarray(measured, dtype=float)
     with np.errstate(divide="ignore", invalid="ignore"):
         return 100.0 * (p - m) / m
+
+
+def fill_limits(limits: np.ndarray | None, default: np.ndarray, rows: int | None = None) -> np.ndarray:
+    """y^LIM rows ``(..., 2)`` [kPa, kW] with every missing (non-finite) value replaced by the
+    mill's ``default`` (2,): y^LIM are operator settings, so a missing reading means the limits in
+    force, not a fault. ``limits`` None (no limit columns at all): ``rows`` rows of ``default``."""
+    d = np.asarray(default, dtype=float)
+    if limits is None:
+        return np.broadcast_to(d, (int(rows or 0), 2)).copy()
+    lim = np.asarray(limits, dtype=float)
+    return np.where(np.isfinite(lim), lim, d)

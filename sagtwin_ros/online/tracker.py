@@ -17,7 +17,16 @@ import numpy as np
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.online.instants import Instant, Qualifier, model_instant_s
 from sagtwin_ros.online.retrain import retrain_narx
-from sagtwin_ros.signals import CV_COLS, CV_NAMES, LIMIT_COLS, MEASURED_COLS, MV_COLS, SP_COLS, percent_error
+from sagtwin_ros.signals import (
+    CV_COLS,
+    CV_NAMES,
+    LIMIT_COLS,
+    MEASURED_COLS,
+    MV_COLS,
+    SP_COLS,
+    fill_limits,
+    percent_error,
+)
 from sagtwin_ros.twin.dataset import Segment
 from sagtwin_ros.twin.forecast import ForecastRefused, TwinForecast
 
@@ -297,7 +306,7 @@ class MillModelTracker:
             # y^LIM are operator settings: a missing reading keeps the limits in force, and before any
             # reading the model's (the mill's own, from onboarding)
             held = self._v[self._n - 1, LIMIT_COLS] if self._n > 0 else np.full(2, np.nan)
-            held = np.where(np.isfinite(held), held, self.tm.default_limits)
+            held = fill_limits(held, self.tm.default_limits)
             values[LIMIT_COLS] = np.where(np.isfinite(values[LIMIT_COLS]), values[LIMIT_COLS], held)
         qualifies, why, cause = self.qualifier.check(inst)
         if not qualifies:

@@ -35,7 +35,7 @@ import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.historian import HistorianData, read_csv
-from sagtwin_ros.signals import CV_NAMES, LIMIT_NAMES, MV_NAMES, SP_NAMES
+from sagtwin_ros.signals import CV_NAMES, LIMIT_NAMES, MV_NAMES, SP_NAMES, fill_limits
 
 CONSTANT_RTOL = 1e-4
 """Largest p0.5..p99.5 span of a constant column, relative to its magnitude (see the module docstring)."""
@@ -271,13 +271,8 @@ def segment_from_historian(data: HistorianData, default_limits: np.ndarray, sha2
     y = np.column_stack([cols[c] for c in CV_NAMES])
     u = np.column_stack([cols[c] for c in MV_NAMES])
     usp = np.column_stack([cols[c] for c in SP_NAMES]) if all(c in cols for c in SP_NAMES) else None
-    if all(c in cols for c in LIMIT_NAMES):
-        lim = np.column_stack([cols[c] for c in LIMIT_NAMES])
-        bad = ~np.isfinite(lim)
-        if bad.any():
-            lim = np.where(bad, np.asarray(default_limits)[None, :], lim)
-    else:
-        lim = np.broadcast_to(np.asarray(default_limits, dtype=float), (len(y), 2)).copy()
+    logged = np.column_stack([cols[c] for c in LIMIT_NAMES]) if all(c in cols for c in LIMIT_NAMES) else None
+    lim = fill_limits(logged, default_limits, len(y))
     return Segment(
         epoch_s=np.asarray(data.epoch_s, dtype=float),
         y=y,
