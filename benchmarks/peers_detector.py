@@ -1,6 +1,6 @@
 """River's drift detectors beside sagtwin's detector on the twin's real tracking error streams.
 
-Issue 4, item 7. The error streams are those of the tracking loop (``sagtwin_ros.scenarios.track``,
+Issue 4, item 7. The error streams are those of the tracking loop (``sagtwin_ros.online.run.track``,
 the configured horizon step and error mode, default one-step plant-only errors in percent) of the
 calibrated model (``runs/default/model``) over
 

@@ -5,7 +5,7 @@ default plant (``config/plants/reference/plant.yaml``; its events stay on: trips
 feed starvation, valve faults, historian outages, stuck sensors and limit changes are nominal
 operation), prepares the historian with the default prepare configuration (``config/prepare.yaml``;
 it cuts the events out and splits the rest into contiguous segments of qualifying 30-s instants),
-and runs the tracking loop (:func:`sagtwin_ros.scenarios.track`, with retraining) over **every**
+and runs the tracking loop (:func:`sagtwin_ros.online.run.track`, with retraining) over **every**
 prepared segment, in time order, with the model's calibrated ``M_D`` (``sagtwin calibrate``).
 
 Semantics:
@@ -13,7 +13,7 @@ Semantics:
 - The detectors' references T are the model's own training errors, so the model's training data
   set is needed: ``--dataset`` or the model metadata's ``training.dataset`` (its ``train.csv`` must
   have the sha256 recorded at identification).
-- Each segment is tracked as :func:`~sagtwin_ros.scenarios.track` tracks a test set: the detectors
+- Each segment is tracked as :func:`~sagtwin_ros.online.run.track` tracks a test set: the detectors
   (window P, counter M) start afresh at the beginning of the segment, since the instants between
   two segments do not meet the training criteria. A model accepted by a retrain stays live for the
   following segments. Segments too short for one forecast (``history + horizon_step`` instants)
@@ -137,7 +137,7 @@ def track_segments(
     progress: bool = False,
     log: Callable[[str], None] | None = None,
 ) -> tuple[list[TrackingRun], TwinModel]:
-    """:func:`~sagtwin_ros.scenarios.track` over each segment in turn; an accepted retrain's model
+    """:func:`~sagtwin_ros.online.run.track` over each segment in turn; an accepted retrain's model
     stays live for the next segments. Returns the runs (one per segment) and the final model."""
     from sagtwin_ros.online import DetectorBank, track
 
@@ -214,7 +214,7 @@ def run_soak(
     """``sagtwin soak``: ``days`` simulated days of nominal operation through the tracking loop.
 
     Returns the report (``text`` is printable); with ``keep_runs`` also ``runs`` (the
-    :class:`~sagtwin_ros.scenarios.TrackingRun` of each tracked segment) and ``segments_data``
+    :class:`~sagtwin_ros.online.run.TrackingRun` of each tracked segment) and ``segments_data``
     (their :class:`~sagtwin_ros.twin.dataset.Segment`), which are not written to ``json_out``.
     With ``without_retraining`` the segments are tracked a second time with the live model kept
     (``track(retrain=False)``: the detector alone, as calibrated), reported under

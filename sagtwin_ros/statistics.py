@@ -2,7 +2,7 @@
 
 One home for the tests that compare two forecasters on the same instants, so that order selection,
 unit pruning (:mod:`sagtwin_ros.twin.narx`) and the retrain gate
-(:func:`sagtwin_ros.scenarios.retrain_narx`) apply the same edge rules:
+(:func:`sagtwin_ros.online.retrain.retrain_narx`) apply the same edge rules:
 
 - :func:`diebold_mariano`: the one-sided Diebold-Mariano test (Diebold & Mariano 1995) that a loss
   differential ``d_t = loss_a_t - loss_b_t`` has a positive mean (forecaster ``b`` is better). The

@@ -124,7 +124,7 @@ class DetectorBank:
 
     ``update`` feeds the errors of one instant to both detectors (NaN = skipped). The first CV
     whose counter exceeds M_D asks for a retrain. ``refused_now`` / ``outcome`` reset the
-    detectors as :func:`sagtwin_ros.scenarios.track` does.
+    detectors; the batched :func:`sagtwin_ros.online.run.track` and :func:`run_tracking` use it alike.
     """
 
     def __init__(

@@ -7,17 +7,15 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import sys
-import tempfile
-from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError, printable
+from sagtwin_ros.files import atomic_dir
 from sagtwin_ros.historian import (
     HistorianData,
     read_csv,
@@ -105,7 +103,7 @@ def run_prepare(
             summary["tags"] = None if tags is None else str(tags)
             summary["out"] = str(out_dir)
             summary["text"] = summary_text(summary)
-            with _atomic_dir(out_dir) as tmp:
+            with atomic_dir(out_dir) as tmp:
                 (tmp / "summary.json").write_text(_json_text(summary), encoding="utf-8")
             raise SagtwinError(f"{exc}; see {out_dir / 'summary.json'}") from None
         stages.done()
@@ -121,7 +119,7 @@ def run_prepare(
         summary["tags"] = None if tags is None else str(tags)
         summary["out"] = str(out_dir)
         summary["text"] = summary_text(summary)
-        with _atomic_dir(out_dir) as tmp:
+        with atomic_dir(out_dir) as tmp:
             for name in ("train", "test"):
                 for suffix, d in (("", getattr(result, name)), ("_raw", getattr(result, f"{name}_raw"))):
                     write_csv(tmp / f"{name}{suffix}.csv", d.epoch_s, d.columns)
@@ -259,32 +257,3 @@ def _check_out(out: Path, inputs: list[str | os.PathLike[str]]) -> None:
             f"{out}: exists and is not a previous prepare output (no summary.json); "
             "remove it or choose another --out"
         )
-
-
-@contextmanager
-def _atomic_dir(out: Path) -> Iterator[Path]:
-    """Yield a fresh temporary directory beside ``out``; on success it replaces ``out``.
-
-    On any error the temporary directory is removed and an existing ``out`` is left untouched.
-    """
-    parent = out.absolute().parent
-    parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
-    old: Path | None = None
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o777 & ~umask)
-        yield tmp
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=parent))
-            os.rmdir(old)
-            os.rename(out, old)
-        os.rename(tmp, out)
-    except BaseException:
-        if old is not None and old.exists() and not out.exists():
-            os.rename(old, out)
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
