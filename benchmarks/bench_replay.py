@@ -130,8 +130,7 @@ def graph_replay(bag: Path, model: str, dataset: str, work: Path, echo: bool) ->
 
 def in_process(model: str, dataset: str, hours: float) -> dict[str, Any]:
     from sagtwin_ros.detector import load_detector_config
-    from sagtwin_ros.nodes.detector import load_detector_bank
-    from sagtwin_ros.online import MillModelTracker, instants_from_segment, run_tracking
+    from sagtwin_ros.online import MillModelTracker, instants_from_segment, load_detector_bank, run_tracking
     from sagtwin_ros.twin.dataset import load_dataset
     from sagtwin_ros.twin.model_dir import load_model
 

@@ -103,3 +103,33 @@ def test_a_long_module_says_why_it_is_one_module():
         ):
             long.append(f"{p.relative_to(PACKAGE)}: {text.count(chr(10))} lines")
     assert not long, "split these or say at their top why not:\n" + "\n".join(long)
+
+
+def test_every_import_of_the_package_resolves():
+    """Lazy imports (inside functions) run only when their code does: a renamed module or name must
+    still fail here, in the package, the tests and the benchmarks."""
+    import importlib
+
+    root = PACKAGE.parent
+    files = [*PACKAGE.rglob("*.py"), *(root / "tests").glob("*.py"), *(root / "benchmarks").glob("*.py")]
+    bad = []
+    for p in sorted(files):
+        for node in ast.walk(ast.parse(p.read_text(), str(p))):
+            if not (isinstance(node, ast.ImportFrom) and node.level == 0 and node.module):
+                continue
+            if node.module.split(".")[0] != "sagtwin_ros":
+                continue
+            where = f"{p.relative_to(root)}:{node.lineno}"
+            try:
+                mod = importlib.import_module(node.module)
+            except ImportError as exc:
+                bad.append(f"{where}: {node.module}: {exc}")
+                continue
+            for alias in node.names:
+                if hasattr(mod, alias.name):
+                    continue
+                try:
+                    importlib.import_module(f"{node.module}.{alias.name}")
+                except ImportError:
+                    bad.append(f"{where}: {node.module} has no {alias.name}")
+    assert not bad, "\n".join(bad)
