@@ -140,7 +140,7 @@ def in_process(model: str, dataset: str, hours: float) -> dict[str, Any]:
     if hours:
         test = test.slice(0, min(len(test), int(round(hours * 120))))
     insts = instants_from_segment(test)
-    bank = load_detector_bank(model, dataset)
+    bank = load_detector_bank(tm, dataset)
     t0 = time.perf_counter()
     res = run_tracking(MillModelTracker(tm, 5, det_cfg.error_mode, swap_delay=4), bank, insts)
     wall = time.perf_counter() - t0
