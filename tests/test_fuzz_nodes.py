@@ -470,8 +470,11 @@ def test_process_flow_control_takes_hostile_acknowledgements(graph, capfd):
     assert n <= 6, n  # flow control: at most max_in_flight instants ahead of the (no) acknowledgement
     first = c.stamp_to_ns(samples[0].header.stamp) / 1e9
     for sec in (INT32_MAX, 0, -9, int(first) + 86400 * 365):
+        # one at a time, each taken before the next: the topic is latched with a depth of 1, so a
+        # message published before the node took the previous one would replace it
+        before = (g.proc.acks_ignored, g.proc.acked_t)
         pub.publish(_stamp(PredictionError(bearing_pressure_pct=math.nan, note="x" * 100_000), sec))
-        time.sleep(0.2)
+        assert _wait(lambda b=before: (g.proc.acks_ignored, g.proc.acked_t) != b, 10), sec
     time.sleep(0.5)
     assert len(samples) <= 6, len(samples)  # no bogus acknowledgement opened the flow control
     assert sum("is after the samples published" in m for m in g.text("process")) >= 2, g.text("process")
