@@ -66,6 +66,22 @@ def _fmt(value: float | None, unit: str = "") -> str:
     return text + (f" {unit}" if unit else "")
 
 
+def run_summary(starts: np.ndarray, ends: np.ndarray, rule: str, listed: bool = True) -> dict[str, Any]:
+    """The summary of runs of rows (stops, feed deficits, upsets): count, hours, the rule that made
+    them and, with ``listed``, the first ``MAX_LISTED_STOPS`` runs with their start, end and minutes."""
+    out: dict[str, Any] = {
+        "count": int(len(starts)),
+        "hours": round(float(np.sum(ends - starts)) / 3600.0, 3),
+        "rule": rule,
+    }
+    if listed:
+        out["list"] = [
+            {"start": _iso(a), "end": _iso(b), "minutes": round((b - a) / 60.0, 1)}
+            for a, b in zip(starts[:MAX_LISTED_STOPS], ends[:MAX_LISTED_STOPS], strict=True)
+        ]
+    return out
+
+
 def apply_valid_ranges(
     columns: Mapping[str, np.ndarray], ranges: Mapping[str, list[float | None]] | None
 ) -> tuple[dict[str, np.ndarray], dict[str, int]]:
@@ -209,18 +225,12 @@ def starved_mask(
         short = known & ~stop_row & (feed < (1.0 - float(fraction)) * sp)
     starts, ends = find_stops(epoch_s, short, known, cfg["feed_deficit_min_s"], period_s)
     mask = transient_mask(epoch_s, starts, ends, 0.0, 0.0)
-    summary = {
-        "count": int(len(starts)),
-        "hours": round(float(np.sum(ends - starts)) / 3600.0, 3),
-        "rule": (
-            f"runs of feed_tph < (1 - feed_deficit_fraction {float(fraction):g}) x feed_sp_tph lasting >= "
-            f"{cfg['feed_deficit_min_s']:g} s are feed_starved"
-        ),
-        "list": [
-            {"start": _iso(a), "end": _iso(b), "minutes": round((b - a) / 60.0, 1)}
-            for a, b in zip(starts[:MAX_LISTED_STOPS], ends[:MAX_LISTED_STOPS], strict=True)
-        ],
-    }
+    summary = run_summary(
+        starts,
+        ends,
+        f"runs of feed_tph < (1 - feed_deficit_fraction {float(fraction):g}) x feed_sp_tph lasting >= "
+        f"{cfg['feed_deficit_min_s']:g} s are feed_starved",
+    )
     return mask, summary
 
 
@@ -238,14 +248,13 @@ def upset_mask(
     """
     starts, ends = find_stops(epoch_s, upset_row, np.ones(len(epoch_s), bool), cfg["upset_min_s"], period_s)
     after = transient_mask(epoch_s, ends, ends, 0.0, cfg["upset_margin_after_s"]) & ~upset_row
-    summary = {
-        "count": int(len(starts)),
-        "hours": round(float(np.sum(ends - starts)) / 3600.0, 3),
-        "rule": (
-            f"runs of running rows failing solids_below_min, feed_starved or expert_offline lasting >= "
-            f"{cfg['upset_min_s']:g} s; the {cfg['upset_margin_after_s']:g} s after each are upset_recovery"
-        ),
-    }
+    summary = run_summary(
+        starts,
+        ends,
+        f"runs of running rows failing solids_below_min, feed_starved or expert_offline lasting >= "
+        f"{cfg['upset_min_s']:g} s; the {cfg['upset_margin_after_s']:g} s after each are upset_recovery",
+        listed=False,
+    )
     return after, summary
 
 

@@ -15,7 +15,6 @@ from sagtwin_ros.historian import (
     HistorianData,
 )
 from sagtwin_ros.prepare.base import (
-    MAX_LISTED_STOPS,
     VALUE_COLUMNS,
     _iso,
 )
@@ -34,6 +33,7 @@ from sagtwin_ros.prepare.criteria import (
     apply_valid_ranges,
     constant_columns,
     find_stops,
+    run_summary,
     running_state,
     starved_mask,
     transient_mask,
@@ -113,19 +113,13 @@ def prepare_data(
     for mask in fail.values():
         row_fail |= mask
     ok_rows = ~row_fail
-    stops = {
-        "count": int(len(starts)),
-        "hours": round(float(np.sum(ends - starts)) / 3600.0, 3),
-        "rule": (
-            f"runs of not-running or feed < {_fmt(feed_min, 't/h')} rows lasting >= {cfg['stop_min_s']:g} s; "
-            f"rows {cfg['stop_margin_before_s']:g} s before to {cfg['stop_margin_after_s']:g} s after each "
-            "are stop_transient"
-        ),
-        "list": [
-            {"start": _iso(a), "end": _iso(b), "minutes": round((b - a) / 60.0, 1)}
-            for a, b in zip(starts[:MAX_LISTED_STOPS], ends[:MAX_LISTED_STOPS], strict=True)
-        ],
-    }
+    stops = run_summary(
+        starts,
+        ends,
+        f"runs of not-running or feed < {_fmt(feed_min, 't/h')} rows lasting >= {cfg['stop_min_s']:g} s; "
+        f"rows {cfg['stop_margin_before_s']:g} s before to {cfg['stop_margin_after_s']:g} s after each "
+        "are stop_transient",
+    )
 
     # ---- constant columns, stuck sensors and missing values (CV/MV)
     constant = constant_columns(
