@@ -32,9 +32,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from sagtwin_ros.signals import MV_NAMES  # noqa: E402
+from sagtwin_ros.twin.jobs import blas_single_thread  # noqa: E402
 from sagtwin_ros.twin.regulatory import RegulatoryModel, RegulatoryState, select_order  # noqa: E402
 from sagtwin_ros.twin.regulatory import identification as reg  # noqa: E402
-from sagtwin_ros.twin.regulatory.base import _blas_single_thread  # noqa: E402
 
 N_E = 120
 STEPS = 5
@@ -176,7 +176,7 @@ def main() -> None:
     data = reg._Data.from_arrays(usp, u, "bench")
     n = model.order
     theta = reg._pack(model.A, model.B, model.C, model.D, model.x0, np.zeros(3))
-    with _blas_single_thread():
+    with blas_single_thread():
         t_ours = best_time(lambda: reg._Sim(theta, n, data.usp).jacobian(), max(1, args.repeat // 2))
         t_naive_one = best_time(lambda: naive_simulate(*reg._unpack(theta, n), data.usp), 2)
     t_naive = t_naive_one * (theta.size + 1)  # forward differences: P + 1 simulations

@@ -13,9 +13,9 @@ from scipy import optimize
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.plant import load_plant
 from sagtwin_ros.signals import MV_NAMES
+from sagtwin_ros.twin.jobs import blas_single_thread
 from sagtwin_ros.twin.regulatory import RegulatoryModel, RegulatoryState, nrmse, select_order
 from sagtwin_ros.twin.regulatory import identification as reg
-from sagtwin_ros.twin.regulatory.base import _blas_single_thread
 
 CENTER = np.array([3000.0, 72.0, 9.3])  # t/h, %, rpm
 SCALE = np.array([200.0, 1.0, 0.1])
@@ -217,7 +217,7 @@ def test_levenberg_marquardt_reaches_scipy_least_squares_optimum():
     theta0 = theta0 + 0.02 * np.random.default_rng(6).standard_normal(theta0.size)  # give both work
     free = reg._free_mask(n, data.active, True)
     l2 = reg._Loss("l2")
-    with _blas_single_thread():
+    with blas_single_thread():
         ours, _, _ = reg._refine(
             theta0, free, n, data.usp, data.u, data.valid, 200, l2, np.ones(3), ftol=1e-12
         )

@@ -28,7 +28,7 @@ from sagtwin_ros.expert_fit.scaling import (
 )
 from sagtwin_ros.signals import CV_NAMES, SP_NAMES
 from sagtwin_ros.twin.dataset import Segment
-from sagtwin_ros.twin.regulatory.base import _blas_single_thread
+from sagtwin_ros.twin.jobs import blas_single_thread
 
 #: Variables whose maps :func:`calibrate_maps` tunes by default (CV margins and slopes; MV levels).
 CALIBRATED = (*CV_NAMES, "solids_pct", "speed_rpm")
@@ -99,7 +99,7 @@ def calibrate_maps(
     bad = [v for v in variables if v not in SCALE_NAMES]
     if bad:
         raise SagtwinError(f"calibrate: unknown variable {', '.join(bad)}")
-    with _blas_single_thread():
+    with blas_single_thread():
         return _calibrate(scaled, segs, online, variables, sweeps)
 
 

@@ -25,7 +25,7 @@ from sagtwin_ros.expert_fit.replay import (
 )
 from sagtwin_ros.signals import SP_NAMES
 from sagtwin_ros.twin.dataset import Segment
-from sagtwin_ros.twin.regulatory.base import _blas_single_thread
+from sagtwin_ros.twin.jobs import blas_single_thread
 
 
 @dataclass
@@ -87,7 +87,7 @@ def fit_consequents(
         unknown = [i for i in extra_inputs if i not in base.input_names]
         if unknown:
             raise SagtwinError(f"first_order: {', '.join(unknown)} not an input of the rule base")
-    with _blas_single_thread():
+    with blas_single_thread():
         rep = replay_instants(base, segs, online)
         return _fit(rule_base, base, rep, extra_inputs, ridge, robust, min_support, metrics=True)
 

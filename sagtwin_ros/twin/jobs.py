@@ -1,4 +1,5 @@
-"""Worker processes for the identification's order grids, and numerical warnings as counted notes.
+"""Worker processes for the identification's order grids, numerical warnings as counted notes, and
+BLAS held to one thread while the fits run (:func:`blas_single_thread`).
 
 :func:`job_pool` gives the executor the order selections submit their fits to: ``workers``
 spawned processes (spawn, not fork: a forked child of a process whose OpenMP pool is running can
@@ -18,6 +19,7 @@ that warnings raised while it imports its modules are recorded too and reported 
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import time
@@ -28,6 +30,11 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+try:  # optional: keeps BLAS single-threaded during identification (see blas_single_thread)
+    from threadpoolctl import ThreadpoolController
+except ImportError:  # pragma: no cover - the fallback only loses speed on a loaded machine
+    ThreadpoolController = None
 
 _ACTIVE: WarningRecorder | None = None  # the recorder installed in this process, if any
 
@@ -223,3 +230,22 @@ def job_pool(workers: int | None = None) -> Iterator[Executor]:
 def is_parallel(executor: Executor) -> bool:
     """True when ``executor`` runs jobs in other processes (not :class:`InlineExecutor`)."""
     return not isinstance(executor, InlineExecutor)
+
+
+_THREADPOOLS: Any = None
+
+
+def blas_single_thread() -> contextlib.AbstractContextManager[Any]:
+    """Limit BLAS to one thread for the identification's many mid-sized products.
+
+    On a small machine that is busy with other work, multi-threaded OpenBLAS products of the
+    size used here (e.g. ``J^T J`` of 50,000 x 100) were measured 10 to 100 times slower than
+    single-threaded ones (threads waiting on each other); single-threaded they are consistent.
+    Needs ``threadpoolctl``; without it this does nothing.
+    """
+    global _THREADPOOLS
+    if ThreadpoolController is None:
+        return contextlib.nullcontext()
+    if _THREADPOOLS is None:
+        _THREADPOOLS = ThreadpoolController()
+    return _THREADPOOLS.limit(limits=1, user_api="blas")

@@ -7,17 +7,11 @@ that turn malformed arrays into one-line :class:`~sagtwin_ros.errors.SagtwinErro
 
 from __future__ import annotations
 
-import contextlib
 from typing import Any
 
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
-
-try:  # optional: keeps BLAS single-threaded during identification (see _blas_single_thread)
-    from threadpoolctl import ThreadpoolController
-except ImportError:  # pragma: no cover - the fallback only loses speed on a loaded machine
-    ThreadpoolController = None
 
 DT_S = 30.0
 """Default sampling period of a model, s; :func:`select_order` and ``identify`` take the data's own."""
@@ -29,25 +23,6 @@ _POWER_TOL = 1e-13  # impulse responses are truncated where A^k is below this (n
 _GROWTH_LIMIT = 1e8  # A^k beyond this: the model is unstable, the trial point is rejected
 _MIN_FIT_ROWS = 50  # fewest valid rows identify() accepts (besides twice the parameter count)
 _LIFT_MAX = 64  # predict() horizons up to this use the stacked (lifted) map, longer ones step
-
-
-_THREADPOOLS: Any = None
-
-
-def _blas_single_thread() -> contextlib.AbstractContextManager[Any]:
-    """Limit BLAS to one thread for the identification's many mid-sized products.
-
-    On a small machine that is busy with other work, multi-threaded OpenBLAS products of the
-    size used here (e.g. ``J^T J`` of 50,000 x 100) were measured 10 to 100 times slower than
-    single-threaded ones (threads waiting on each other); single-threaded they are consistent.
-    Needs ``threadpoolctl``; without it this does nothing.
-    """
-    global _THREADPOOLS
-    if ThreadpoolController is None:
-        return contextlib.nullcontext()
-    if _THREADPOOLS is None:
-        _THREADPOOLS = ThreadpoolController()
-    return _THREADPOOLS.limit(limits=1, user_api="blas")
 
 
 class _Unstable(Exception):

@@ -21,6 +21,7 @@ from scipy import linalg
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.files import json_safe
 from sagtwin_ros.signals import MV_NAMES, MV_UNITS
+from sagtwin_ros.twin.jobs import blas_single_thread
 from sagtwin_ros.twin.regulatory.base import (
     _LIFT_MAX,
     _MIN_FIT_ROWS,
@@ -28,7 +29,6 @@ from sagtwin_ros.twin.regulatory.base import (
     FORMAT,
     FORMAT_VERSION,
     N_MV,
-    _blas_single_thread,
     _float_matrix,
     _frozen,
     _hold,
@@ -253,7 +253,7 @@ class RegulatoryModel:
                 f"regulatory identification: {data.n_valid} valid instants; order {order} needs {need}"
             )
         t0 = time.perf_counter()
-        with _blas_single_thread():
+        with blas_single_thread():
             fit = _identify(data, order, feedthrough, horizon, max_iter, init, loss)
         fit.info["fit_s"] = round(time.perf_counter() - t0, 3)
         A, B, C, D, x0, d0 = _unpack(fit.theta, order)
