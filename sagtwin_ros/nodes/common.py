@@ -112,8 +112,11 @@ QOS_DIAGNOSTICS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
     history=HistoryPolicy.KEEP_LAST,
-    depth=10,
+    depth=100,
 )
+"""``/diagnostics``: reliable, volatile, 100 statuses deep. Events (a rejected sample, an ignored
+limit) come in bursts: a node that rejects five samples in a row publishes five statuses at once,
+and several nodes share one listener. Ten deep, a listener busy for a moment lost some of them."""
 
 #: topic -> (message type name, QoS name) of the graph, for the README and the tests
 CONTRACT: dict[str, tuple[str, str]] = {
