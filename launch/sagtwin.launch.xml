@@ -86,9 +86,15 @@
     </node>
 
     <node pkg="sagtwin_ros" exec="expert" name="expert" output="screen"
-          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)">
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(equals $(var mode) tracking)">
       <param from="$(var params_file)"/>
-      <param name="mode" value="$(var mode)"/>
+      <param name="model_dir" value="$(var model_dir)"/>
+      <param name="use_sim_time" value="true"/>
+    </node>
+
+    <node pkg="sagtwin_ros" exec="expert_simulation" name="expert" output="screen"
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(equals $(var mode) simulation)">
+      <param from="$(var params_file)"/>
       <param name="model_dir" value="$(var model_dir)"/>
       <param name="dataset" value="$(var dataset)"/>
       <param name="hours" value="$(var hours)"/>
@@ -97,9 +103,15 @@
     </node>
 
     <node pkg="sagtwin_ros" exec="regulatory" name="regulatory" output="screen"
-          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)">
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(equals $(var mode) tracking)">
       <param from="$(var params_file)"/>
-      <param name="mode" value="$(var mode)"/>
+      <param name="model_dir" value="$(var model_dir)"/>
+      <param name="use_sim_time" value="true"/>
+    </node>
+
+    <node pkg="sagtwin_ros" exec="regulatory_simulation" name="regulatory" output="screen"
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(equals $(var mode) simulation)">
+      <param from="$(var params_file)"/>
       <param name="model_dir" value="$(var model_dir)"/>
       <param name="dataset" value="$(var dataset)"/>
       <param name="hours" value="$(var hours)"/>
@@ -109,17 +121,15 @@
     <node pkg="sagtwin_ros" exec="narx_plant" name="narx_plant" output="screen"
           respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(equals $(var mode) tracking)">
       <param from="$(var params_file)"/>
-      <param name="mode" value="tracking"/>
       <param name="model_dir" value="$(var model_dir)"/>
       <param name="versions_dir" value="$(var model_versions)"/>
       <param name="resume_model" value="$(var resume_model)"/>
       <param name="use_sim_time" value="true"/>
     </node>
 
-    <node pkg="sagtwin_ros" exec="narx_plant" name="narx_plant" output="screen" on_exit="shutdown"
+    <node pkg="sagtwin_ros" exec="narx_plant_simulation" name="narx_plant" output="screen" on_exit="shutdown"
           if="$(equals $(var mode) simulation)">
       <param from="$(var params_file)"/>
-      <param name="mode" value="simulation"/>
       <param name="model_dir" value="$(var model_dir)"/>
       <param name="dataset" value="$(var dataset)"/>
       <param name="hours" value="$(var hours)"/>

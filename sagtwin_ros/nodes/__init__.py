@@ -2,7 +2,10 @@
 
 Each node is a module ``sagtwin_ros.nodes.<exec>`` with one node class (its ``__init__`` takes the
 keyword arguments of :class:`rclpy.node.Node`, so the launcher can compose nodes in one process)
-and a ``main(args=None) -> int`` console entry point of the same name as the executable.
+and a ``main(args=None) -> int`` console entry point of the same name as the executable. The twin's
+three models have two node classes each, over the same core: beside a measured process (``expert``,
+``regulatory``, ``narx_plant``) and in a simulation run of the twin alone (``*_simulation``, under
+the same node names, so the topics are the same).
 """
 
 from __future__ import annotations
@@ -12,6 +15,9 @@ NODES: dict[str, str] = {
     "expert": "sagtwin_ros.nodes.expert:ExpertNode",
     "regulatory": "sagtwin_ros.nodes.regulatory:RegulatoryNode",
     "narx_plant": "sagtwin_ros.nodes.narx_plant:NarxPlantNode",
+    "expert_simulation": "sagtwin_ros.nodes.expert_simulation:ExpertSimulationNode",
+    "regulatory_simulation": "sagtwin_ros.nodes.regulatory_simulation:RegulatorySimulationNode",
+    "narx_plant_simulation": "sagtwin_ros.nodes.narx_plant_simulation:NarxPlantSimulationNode",
     "detector": "sagtwin_ros.nodes.detector:DetectorNode",
     "process": "sagtwin_ros.nodes.process:ProcessNode",
     "recorder": "sagtwin_ros.nodes.recorder:RecorderNode",

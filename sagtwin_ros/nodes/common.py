@@ -380,6 +380,19 @@ def resume_point() -> dict[str, Any]:
     return dict(lifeline.start_info()["checkpoint"])
 
 
+def resumed_after(node: Node, diag: Diagnostics, outputs: str) -> float | None:
+    """The stamp (s since 1970) after which a respawned node resumes publishing its ``outputs``
+    (e.g. "MVs"), said in the log and on ``/diagnostics``; ``None`` for a first start."""
+    resume = resume_point()
+    if "t_s" not in resume:
+        return None
+    t_s = float(resume["t_s"])
+    text = f"respawned: resuming after the {outputs} of {t_s:.0f} s"
+    node.get_logger().warning(text)
+    diag.report("resume", WARN, text)
+    return t_s
+
+
 def checkpoint(**fields: Any) -> None:
     """Tell the launcher where this node's work stands (e.g. ``t_s``: the stamp of the last instant
     whose outputs it published); a respawned process gets it from :func:`resume_point`. Call it

@@ -1,17 +1,22 @@
-"""The measurement input every tracking node shares: ``process/sample`` -> instants (30 s, or the
-model's own instant period)."""
+"""The inputs the nodes share: the measurements (``process/sample`` -> instants of 30 s, or the
+model's own instant period) and y^LIM (the latched ``limits`` topic, and a ``limits`` parameter)."""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from typing import Any
 
+import numpy as np
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 
-from sagtwin_msgs.msg import ProcessSample
+from sagtwin_msgs.msg import Limits, ProcessSample
+from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
-from sagtwin_ros.nodes.messages import sample_values, stamp_s
+from sagtwin_ros.nodes.messages import limits_array, sample_values, stamp_s
 from sagtwin_ros.online import Instant, InstantBuilder
+from sagtwin_ros.signals import RANGES
 
 
 class SampleInput:
@@ -114,3 +119,61 @@ class SampleInput:
                 "input", c.WARN, f"bad value(s) in {', '.join(v.bad_fields)} at {t:.1f} s: treated as missing"
             )
         self.on_instants(v.instants)
+
+
+class LimitsInput:
+    """y^LIM [kPa, kW] for a node that runs the expert model: the latched ``limits`` topic and,
+    with :meth:`declare_parameter`, a ``limits`` parameter changeable live (``ros2 param set``);
+    the latest of the two wins. ``lim`` is ``None`` until one has given limits (the expert then
+    uses each instant's measured ones). A bad value (not two positive finite numbers, or above the
+    plausible ranges of :data:`~sagtwin_ros.signals.RANGES`) is ignored: a message with a
+    diagnostic, a parameter with a refused ``set``."""
+
+    def __init__(self, node: Node, diag: c.Diagnostics) -> None:
+        self._node = node
+        self.diag = diag
+        self.lim: np.ndarray | None = None
+        node.create_subscription(Limits, c.LIMITS, self._on_limits, c.QOS_LATCHED)
+
+    @staticmethod
+    def check(lim: np.ndarray) -> str:
+        """Why ``lim`` is no y^LIM ('' when it is one)."""
+        if lim.shape != (2,) or not np.isfinite(lim).all() or (lim <= 0).any():
+            return f"limits must be two positive finite numbers [kPa, kW], got {lim.tolist()}"
+        hi = np.array([RANGES["bp_limit_kpa"][1], RANGES["power_limit_kw"][1]])
+        if (lim > hi).any():  # the plausibility ranges every measured limit is checked against
+            return f"limits {lim.tolist()} [kPa, kW] are above the plausible {hi.tolist()}"
+        return ""
+
+    def declare_parameter(self, default: np.ndarray) -> None:
+        """Declare the ``limits`` parameter; ``[0, 0]`` (its default) means ``default``."""
+        value = c.declare(
+            self._node, "limits", [0.0, 0.0], "y^LIM [kPa, kW]; [0, 0] = the data set's at the start"
+        )
+        lim = np.asarray(default, dtype=float).copy() if not any(value) else np.asarray(value, dtype=float)
+        bad = self.check(lim)
+        if bad:
+            raise SagtwinError(f"parameter limits: {bad}")
+        self.lim = lim
+        self._node.add_on_set_parameters_callback(self._on_params)
+
+    def _on_limits(self, msg: Limits) -> None:
+        lim = limits_array(msg)
+        bad = self.check(lim)
+        if bad:
+            self.diag.report("limits", c.WARN, f"limits message ignored: {bad}")
+            return
+        self.lim = lim
+        self._node.get_logger().info(f"y^LIM from topic: {lim[0]:.0f} kPa, {lim[1]:.0f} kW")
+
+    def _on_params(self, params: list[Any]) -> SetParametersResult:
+        for prm in params:
+            if prm.name == "limits":
+                lim = np.asarray(prm.value, dtype=float)
+                bad = self.check(lim) if lim.size else ""
+                if bad:
+                    return SetParametersResult(successful=False, reason=bad)
+                if lim.size:
+                    self.lim = lim
+                    self._node.get_logger().info(f"y^LIM from parameter: {lim[0]:.0f} kPa, {lim[1]:.0f} kW")
+        return SetParametersResult(successful=True)

@@ -11,6 +11,7 @@ from sagtwin_msgs.msg import (
     Forecast,
     Limits,
     ManipulatedVariables,
+    ModelInfo,
     ProcessSample,
     Setpoints,
 )
@@ -115,3 +116,17 @@ def forecast_msg(
     m.sp = [sp_msg(sp0, t_s)] + [sp_msg(sp[i], t_s + (i + 1) * step_s) for i in range(n)]
     m.limits = limits_msg(lim, t_s)
     return set_stamp(m, t_s)
+
+
+def model_info_msg(tm: Any, narx: Any, version: int, reason: str) -> ModelInfo:
+    """ModelInfo of the NARX ``narx`` (version ``version``) of the model directory ``tm``
+    (:class:`~sagtwin_ros.twin.model_dir.TwinModel`); the caller stamps it."""
+    return ModelInfo(
+        version=int(version),
+        model_dir=str(tm.path),
+        data_hash=str(tm.metadata.get("training", {}).get("data_sha256", "")),
+        lags=int(narx.lags),
+        neurons=int(getattr(narx, "neurons", 0)),
+        trained_at=str(tm.metadata.get("created_utc", "")),
+        reason=reason,
+    )

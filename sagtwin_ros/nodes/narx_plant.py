@@ -1,6 +1,7 @@
-"""``narx_plant`` node: the mill model (NARX), its forecasts, the retrain service and model swaps.
+"""``narx_plant`` node: the mill model (NARX), its forecasts, the retrain service and model swaps,
+beside a measured process.
 
-Tracking mode (beside a measured process): subscribes ``process/sample``, groups samples into
+It subscribes ``process/sample``, groups samples into
 30-s instants (:class:`~sagtwin_ros.online.InstantBuilder`) and at every instant runs
 :class:`~sagtwin_ros.online.MillModelTracker`: publishes the instant's one-step prediction error
 (``prediction_error``) and the N-step closed-loop forecast (``forecast``). Serves ``retrain``
@@ -32,15 +33,13 @@ samples the source keeps (``process/sample`` is TRANSIENT_LOCAL), absorbs the in
 published without publishing them again, and publishes the instants after them, so a crash costs
 no instant as long as the source's history reaches back to the checkpoint.
 
-Simulation mode (the twin alone, what-if runs): :class:`~sagtwin_ros.online.simulation.MillModelHop`:
-subscribes ``mv``, publishes ``cv`` and ``/clock`` (it owns sim time), ``steps`` instants from
-instant ``start_index`` of the data set's test set.
-
 Bad input: NaN/Inf/out-of-range fields, out-of-order or duplicated stamps and stale input give a
 diagnostic on ``/diagnostics``; the sample (or field) is skipped, the forecast refused; no NaN
 forecast is ever published. A sample stamped far ahead is held until later samples confirm it
 (:class:`~sagtwin_ros.stamps.JumpGuard`), else dropped as a bad stamp; a detector status stamped
 after the last instant published is ignored (it would end the detector_sync wait for good).
+
+The twin's closed loop alone (what-if runs) is :mod:`sagtwin_ros.nodes.narx_plant_simulation`.
 """
 
 from __future__ import annotations
@@ -51,15 +50,11 @@ import time
 from collections import deque
 from typing import Any
 
-import numpy as np
 from rclpy.node import Node
-from rosgraph_msgs.msg import Clock
 
 from sagtwin_msgs.msg import (
-    ControlledVariables,
     DetectorStatus,
     Forecast,
-    ManipulatedVariables,
     ModelInfo,
     PredictionError,
     RetrainEvent,
@@ -71,12 +66,11 @@ from sagtwin_ros.nodes.inputs import SampleInput
 from sagtwin_ros.nodes.messages import (
     cv_msg,
     forecast_msg,
-    mv_array,
+    model_info_msg,
     mv_msg,
     set_stamp,
     stamp_s,
 )
-from sagtwin_ros.nodes.simulation import sim_setup
 from sagtwin_ros.online import Instant, MillModelTracker, step_note
 from sagtwin_ros.signals import CV_NAMES
 from sagtwin_ros.twin.model_dir import load_model
@@ -88,65 +82,16 @@ class NarxPlantNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("narx_plant", **kwargs)
-        self.mode = c.declare(self, "mode", "tracking", "tracking or simulation", read_only=True)
         self.model_dir = c.declare(self, "model_dir", "runs/default/model", "model directory", read_only=True)
         steps = c.declare(self, "steps", 0, "forecast horizon N, instants (0: the model's)", read_only=True)
         self.diag = c.Diagnostics(self)
-        self.finished = False
         self.pub_info = self.create_publisher(ModelInfo, c.MODEL_INFO, c.QOS_LATCHED)
-        if self.mode == "simulation":
-            self._init_simulation(steps)
-        elif self.mode == "tracking":
-            self._init_tracking(steps)
-        else:
-            raise SagtwinError(f"mode must be tracking or simulation, got {self.mode!r}")
+        self._load(steps)
         self._publish_info("loaded")
         c.wall_timer(self, 1.0, self._diag_tick)
 
-    # ================================================================== simulation
-    def _init_simulation(self, steps: int) -> None:
-        from sagtwin_ros.online import MillModelHop
-
-        self.rate = c.declare(self, "rate", 0.0, "x real time; 0 = as fast as possible")
-        self.tm, self.twin, self.start, self.n_steps = sim_setup(self, self.model_dir, steps)
-        self.hop = MillModelHop(self.twin, self.start.start, self.n_steps)
-        self.i = 0
-        self._t0_wall: float | None = None
-        self.pub_cv = self.create_publisher(ControlledVariables, c.CV, c.QOS_STREAM)
-        self.pub_clock = self.create_publisher(Clock, c.CLOCK, c.QOS_CLOCK)
-        self.create_subscription(ManipulatedVariables, c.MV, self._on_mv, c.QOS_STREAM)
-
-    def _on_mv(self, msg: ManipulatedVariables) -> None:
-        if self.finished:
-            return
-        t = self.start.t0_s + self.i * self.start.dt_s
-        ts = stamp_s(msg)
-        if abs(ts - t) > 1e-3:
-            self.diag.report("input", c.WARN, f"MV stamped {ts:.1f} s while expecting {t:.1f} s: dropped")
-            return
-        u = mv_array(msg)
-        if not np.isfinite(u).all():
-            self.diag.report("input", c.ERROR, f"non-finite MV at {ts:.1f} s: simulation holds")
-            return
-        if self._t0_wall is None:
-            self._t0_wall = time.monotonic()
-        if self.rate > 0:
-            due = self._t0_wall + (self.i + 1) * self.start.dt_s / self.rate
-            delay = due - time.monotonic()
-            if delay > 0:
-                time.sleep(min(delay, 5.0))
-        y = self.hop.step(u)
-        self.i += 1
-        clk = Clock()
-        c.ns_to_stamp(c.seconds_to_ns(t), clk.clock)
-        self.pub_clock.publish(clk)
-        self.pub_cv.publish(cv_msg(y, t))
-        if self.i >= self.n_steps:
-            self.get_logger().info(f"simulation done: {self.n_steps} steps")
-            self.finished = True
-
-    # ================================================================== tracking
-    def _init_tracking(self, steps: int) -> None:
+    def _load(self, steps: int) -> None:
+        """The model (the live version of the store on a respawn), the tracker and the topics."""
         from sagtwin_ros.online import model_detector_config
 
         det_path = c.declare(
@@ -264,10 +209,6 @@ class NarxPlantNode(Node):
             self.diag.report("resume", c.WARN, text, {"note": self.resume_note})
         elif self.resume_note:
             self.get_logger().info(self.resume_note)
-
-    @property
-    def version(self) -> int:
-        return self.tracker.version if self.mode == "tracking" else 1
 
     def _on_instants(self, instants: list[Instant]) -> None:
         self.queue.extend(instants)
@@ -550,37 +491,24 @@ class NarxPlantNode(Node):
             self._publish_info(f"retrained ({job.cv}: {job.reason})")
 
     def _publish_info(self, reason: str) -> None:
-        tm = self.tm
-        narx = self.tracker.narx if self.mode == "tracking" else tm.narx
-        m = ModelInfo(
-            version=self.version,
-            model_dir=str(tm.path),
-            data_hash=str(tm.metadata.get("training", {}).get("data_sha256", "")),
-            lags=int(narx.lags),
-            neurons=int(getattr(narx, "neurons", 0)),
-            trained_at=str(tm.metadata.get("created_utc", "")),
-            reason=reason,
-        )
+        m = model_info_msg(self.tm, self.tracker.narx, self.tracker.version, reason)
         m.header.stamp = self.get_clock().now().to_msg()
         self.pub_info.publish(m)
 
     def _diag_tick(self) -> None:
-        if self.mode == "tracking":
-            stale = time.monotonic() - self.input.last_wall > self.stale_s
-            self.diag.set(
-                "tracking",
-                c.STALE if stale else c.OK,
-                f"no sample for more than {self.stale_s:g} s" if stale else "tracking",
-                {
-                    **self.counts,
-                    **{f"no forecast: {k}": v for k, v in sorted(self.refused_by.items())},
-                    "model_version": self.version,
-                    "queue": len(self.queue),
-                    "last_instant_s": "" if self.last_t is None else f"{self.last_t:.3f}",
-                },
-            )
-        else:
-            self.diag.set("simulation", c.OK, "done" if self.finished else "running", {"steps": self.i})
+        stale = time.monotonic() - self.input.last_wall > self.stale_s
+        self.diag.set(
+            "tracking",
+            c.STALE if stale else c.OK,
+            f"no sample for more than {self.stale_s:g} s" if stale else "tracking",
+            {
+                **self.counts,
+                **{f"no forecast: {k}": v for k, v in sorted(self.refused_by.items())},
+                "model_version": self.tracker.version,
+                "queue": len(self.queue),
+                "last_instant_s": "" if self.last_t is None else f"{self.last_t:.3f}",
+            },
+        )
         self.diag.publish()
 
     def close(self) -> None:

@@ -1,23 +1,27 @@
-"""Simulation mode's shared set-up of the three twin nodes (expert, regulatory, narx_plant).
+"""What the three simulation node classes share (``expert_simulation``, ``regulatory_simulation``,
+``narx_plant_simulation``): the twin alone, for what-if runs.
 
-In simulation mode the twin runs alone (what-if runs): each of the three nodes loads the same
-model directory and starts from the same instant of the data set's test set, so that their hops
-(:mod:`sagtwin_ros.online.simulation`) stay in step. The parameters that fix that start are declared here
-once, for all three.
+In a simulation run each of the three loads the same model directory and starts from the same
+instant of the data set's test set, so that their hops (:mod:`sagtwin_ros.online.simulation`) stay
+in step: expert -> ``setpoints`` -> regulatory -> ``mv`` -> narx_plant -> ``cv`` (and ``/clock``)
+-> expert. The parameters that fix that start are declared here once, for all three, and so is the
+1-s ``simulation`` status on ``/diagnostics``.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 from rclpy.node import Node
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
+from sagtwin_ros.nodes.messages import stamp_s
 
 
 def declare_sim(node: Node) -> dict[str, Any]:
-    """Parameters of simulation mode shared by the three twin nodes."""
+    """Parameters of a simulation run shared by the three twin nodes."""
     return {
         "dataset": c.declare(
             node, "dataset", "runs/default/dataset", "data set giving the initial history", read_only=True
@@ -34,7 +38,7 @@ def declare_sim(node: Node) -> dict[str, Any]:
 
 
 def sim_setup(node: Node, model_dir: str, steps: int = 0) -> tuple[Any, Any, Any, int]:
-    """``(tm, twin, SimStart, n_steps)`` of simulation mode from the node's parameters.
+    """``(tm, twin, SimStart, n_steps)`` of a simulation run from the node's parameters.
 
     ``steps``: forecast horizon N, instants (0: the model's).
     """
@@ -47,7 +51,7 @@ def sim_setup(node: Node, model_dir: str, steps: int = 0) -> tuple[Any, Any, Any
     twin = tm.twin(steps=int(steps) or None)
     if not twin.closed_loop:
         raise SagtwinError(
-            f"simulation mode runs the twin's closed loop, and this model has none: {tm.closed_loop_reason}"
+            f"a simulation runs the twin's closed loop, and this model has none: {tm.closed_loop_reason}"
         )
     _, test = load_dataset(p["dataset"], tm.default_limits)
     st = sim_start(twin, test, int(p["start_index"]))
@@ -55,3 +59,44 @@ def sim_setup(node: Node, model_dir: str, steps: int = 0) -> tuple[Any, Any, Any
     if n < 1:
         raise SagtwinError(f"hours {p['hours']} is shorter than one instant")
     return tm, twin, st, n
+
+
+class SimulationNode(Node):
+    """Base of the three simulation node classes: parameters ``model_dir``, ``dataset``,
+    ``start_index``, ``hours`` (and ``steps`` with ``horizon_param``), the loaded twin and
+    its start (:func:`sim_setup`), the step counter ``i`` and the ``simulation`` status."""
+
+    def __init__(self, name: str, *, horizon_param: bool = False, **kwargs: Any) -> None:
+        super().__init__(name, **kwargs)
+        self.model_dir = c.declare(self, "model_dir", "runs/default/model", "model directory", read_only=True)
+        steps = (
+            c.declare(self, "steps", 0, "forecast horizon N, instants (0: the model's)", read_only=True)
+            if horizon_param
+            else 0
+        )
+        self.diag = c.Diagnostics(self)
+        self.finished = False
+        self.i = 0
+        self.tm, self.twin, self.start, self.n_steps = sim_setup(self, self.model_dir, steps)
+        c.wall_timer(self, 1.0, self._diag_tick)
+
+    def t_of(self, i: int) -> float:
+        """Stamp of simulation step ``i``, s since 1970."""
+        return self.start.t0_s + i * self.start.dt_s
+
+    def take(self, msg: Any, values: np.ndarray, what: str) -> bool:
+        """Whether the message ``msg`` of ``values`` (its ``what``, e.g. "MVs") is the one of the
+        current step: stamped with it and finite. Else it says why on ``/diagnostics``: a wrong
+        stamp drops the message, a non-finite value holds the simulation."""
+        t, ts = self.t_of(self.i), stamp_s(msg)
+        if abs(ts - t) > 1e-3:
+            self.diag.report("input", c.WARN, f"{what} stamped {ts:.1f} s while expecting {t:.1f} s: dropped")
+            return False
+        if not np.isfinite(values).all():
+            self.diag.report("input", c.ERROR, f"non-finite {what} at {ts:.1f} s: simulation holds")
+            return False
+        return True
+
+    def _diag_tick(self) -> None:
+        self.diag.set("simulation", c.OK, "done" if self.finished else "running", {"steps": self.i})
+        self.diag.publish()

@@ -35,7 +35,7 @@ import math
 import os
 import shutil
 import tempfile
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -398,27 +398,23 @@ def _check_metadata(meta: dict[str, Any], meta_p: Path) -> None:
     if bad:
         raise SagtwinError(f"{meta_p}: '{bad}' is NaN or infinite")
 
-    def integer(key: str, low: int, required: bool = True) -> int | None:
+    def checked(key: str, required: bool, ok: Callable[[Any], bool], want: str) -> Any:
         try:
             v = _get(meta, key)
         except KeyError:
             if required:
                 raise SagtwinError(f"{meta_p}: missing key '{key}'") from None
             return None
-        if isinstance(v, bool) or not isinstance(v, int) or v < low:
-            raise SagtwinError(f"{meta_p}: '{key}' must be an integer >= {low}, got {v!r}")
+        if isinstance(v, bool) or not ok(v):
+            raise SagtwinError(f"{meta_p}: '{key}' must be {want}, got {v!r}")
         return v
 
+    def integer(key: str, low: int, required: bool = True) -> int | None:
+        return checked(key, required, lambda v: isinstance(v, int) and v >= low, f"an integer >= {low}")
+
     def number(key: str, low: float, required: bool = True) -> float | None:
-        try:
-            v = _get(meta, key)
-        except KeyError:
-            if required:
-                raise SagtwinError(f"{meta_p}: missing key '{key}'") from None
-            return None
-        if isinstance(v, bool) or not isinstance(v, int | float) or not v > low:
-            raise SagtwinError(f"{meta_p}: '{key}' must be a number > {low:g}, got {v!r}")
-        return float(v)
+        v = checked(key, required, lambda v: isinstance(v, int | float) and v > low, f"a number > {low:g}")
+        return None if v is None else float(v)
 
     integer("twin.steps", 1)
     integer("twin.n_e", 1)
