@@ -42,6 +42,7 @@ from sagtwin_msgs.msg import (
 from sagtwin_msgs.srv import Retrain
 from sagtwin_ros import scenarios as sc
 from sagtwin_ros.nodes import common as c
+from sagtwin_ros.nodes.managed import ManagedNode, bring_up
 from sagtwin_ros.nodes.messages import cv_msg, mv_msg, sample_msg
 from sagtwin_ros.twin.dataset import load_dataset
 from sagtwin_ros.twin.model_dir import load_model
@@ -80,6 +81,8 @@ class Graph:
         )
 
     def add(self, node):
+        if isinstance(node, ManagedNode):
+            bring_up(node)  # configure, activate: what autostart does in the node's own process
         self.nodes.append(node)
         self.ex.add_node(node)
         return node

@@ -4,7 +4,7 @@
   package (rclpy, the message and service packages): it runs and is tested without a ROS install.
 - The core reaches the ROS side only from the entry points that start the graph (the CLI, the
   ``make run`` pipeline and replay), never from an algorithm module.
-- Node modules share helpers through the helper modules of ``nodes/`` (common, inputs, messages,
+- Node modules share helpers through the helper modules of ``nodes/`` (common, inputs, managed, messages,
   simulation, measurement_bag), never through another node's module.
 """
 

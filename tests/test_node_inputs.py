@@ -17,6 +17,7 @@ from rclpy.parameter import Parameter
 
 from sagtwin_msgs.msg import Forecast, PredictionError, ProcessSample
 from sagtwin_ros.nodes import common as c
+from sagtwin_ros.nodes.managed import bring_up
 from sagtwin_ros.nodes.messages import sample_msg
 from sagtwin_ros.nodes.narx_plant import NarxPlantNode
 from sagtwin_ros.online import note_forecast_reason
@@ -40,6 +41,7 @@ def graph(small_model):
             Parameter("stale_timeout_s", value=1.5),
         ],
     )
+    bring_up(node)
     peer = rclpy.create_node("inputs_test_peer", context=ctx, namespace=NS)
     ex.add_node(node)
     ex.add_node(peer)

@@ -146,8 +146,11 @@ def run_launch(
     SagtwinError
         For a bad launch file, unknown, missing or bad arguments, or a node that cannot be found.
     """
+    from sagtwin_ros.launcher.bringup import managed_specs
+
     path = Path(launch_path) if launch_path is not None else default_launch_file()
     specs, values = parse_launch(path, launch_args, env=env)
+    specs = managed_specs(specs)  # the launcher brings them up through their transitions
     settings = supervision_settings(values)
     if run_dir is None and values.get("bag_dir"):
         run_dir = Path(values["bag_dir"]).expanduser().resolve()
@@ -173,8 +176,10 @@ def run_launch(
             specs, registry=registry, out=out, stall_timeout_s=settings["stall_timeout_s"]
         ).run(install_signal_handlers=install_signal_handlers)
     else:
-        from sagtwin_ros.launcher.supervisor import Supervisor
+        from sagtwin_ros.launcher.bringup import LifecycleManager
+        from sagtwin_ros.launcher.supervisor import Supervisor, unique_labels
 
+        manager = LifecycleManager(specs, unique_labels(specs), env if env is not None else os.environ, say)
         supervisor = Supervisor(
             specs,
             env=env,
@@ -183,9 +188,15 @@ def run_launch(
             out=out,
             run_dir=run_dir,
             launch_file=str(path),
+            on_event=manager.on_event,
+            on_status=manager.on_status,
             **settings,
         )
-        status = supervisor.run(install_signal_handlers=install_signal_handlers)
+        manager.start()
+        try:
+            status = supervisor.run(install_signal_handlers=install_signal_handlers)
+        finally:
+            manager.stop()
     if run_dir is not None:  # a recorder that died at the end (not respawned) left its bag unfinished
         from sagtwin_ros.launcher.cleanup import recover_abandoned_bags
 

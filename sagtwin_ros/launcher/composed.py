@@ -25,8 +25,10 @@ Stall watchdog: as with separate processes, a node that reports progress
 (:func:`sagtwin_ros.nodes.common.report_progress`, delivered in this process through
 :func:`sagtwin_ros.launcher.lifeline.set_local_sink`) and stops making any for
 ``stall_timeout_s`` while running ends the launch with status 3. Stopped by SIGINT: status 130.
-A node that fails while it is built raises :class:`~sagtwin_ros.errors.SagtwinError` (one line,
-``sagtwin`` exits 2). A SIGKILL of the process kills every node with it; the recorder's unfinished
+The managed nodes (:mod:`sagtwin_ros.nodes.managed`) are configured once all are built, then
+activated in the order of their ``wait_for`` (the source last). A node that fails while it is
+built or configured raises :class:`~sagtwin_ros.errors.SagtwinError` (one line, ``sagtwin``
+exits 2). A SIGKILL of the process kills every node with it; the recorder's unfinished
 bag is recovered by the next launch (:mod:`sagtwin_ros.launcher.cleanup`).
 """
 
@@ -213,6 +215,7 @@ class ComposedLaunch:
                     ) from None
                 self._say(f"started {self._labels[i]} (exec {spec.executable}, composed in pid {pid})")
                 self._emit(SupervisorEvent("started", self._labels[i], pid=pid))
+            self._bring_up(nodes)
             executor = MultiThreadedExecutor(num_threads=max(2, len(nodes)), context=ctx)
             for node in nodes.values():
                 executor.add_node(node)
@@ -249,6 +252,28 @@ class ComposedLaunch:
             status = 130
         self._say(f"launch ended ({self._stop_reason or 'stopped'}); exit status {status}")
         return status
+
+    def _bring_up(self, nodes: dict[int, Any]) -> None:
+        """Configure every managed node (file order), then activate them in the order of their
+        ``wait_for`` (:func:`~sagtwin_ros.launcher.bringup.activation_order`): the source last."""
+        from rclpy.lifecycle import TransitionCallbackReturn
+
+        from sagtwin_ros.launcher.bringup import activation_order
+        from sagtwin_ros.nodes.managed import ManagedNode
+
+        managed = {i: n for i, n in nodes.items() if isinstance(n, ManagedNode)}
+        for step, order in (("configure", sorted(managed)), ("activate", activation_order(self.specs))):
+            for i in order:
+                node = managed.get(i)
+                if node is None:
+                    continue
+                ret = node.trigger_configure() if step == "configure" else node.trigger_activate()
+                if node.crash is not None:
+                    raise SagtwinError(
+                        f"node {self._labels[i]}: {step} failed: {type(node.crash).__name__}: {node.crash}"
+                    )
+                if ret != TransitionCallbackReturn.SUCCESS:
+                    raise SagtwinError(f"node {self._labels[i]}: {node.config_error or step + ' failed'}")
 
     def _spin(self, executor: Any, nodes: dict[int, Any], pid: int) -> int:
         while not (self._stop.is_set() or self._signalled):

@@ -303,6 +303,10 @@ class Supervisor:
     on_event:
         Called (from the :meth:`run` thread) with every :class:`SupervisorEvent`; they are also
         appended to :attr:`events`.
+    on_status:
+        Called (from a reader thread) with ``(label, message)`` for every lifeline message of a
+        child (:mod:`~sagtwin_ros.launcher.lifeline`): the lifecycle manager's input
+        (:mod:`~sagtwin_ros.launcher.bringup`).
     out:
         Where ``[name]`` and ``[launch]`` lines go (default ``sys.stdout``).
     """
@@ -323,6 +327,7 @@ class Supervisor:
         run_dir: str | os.PathLike[str] | None = None,
         launch_file: str = "",
         on_event: Callable[[SupervisorEvent], None] | None = None,
+        on_status: Callable[[str, dict], None] | None = None,
         out: TextIO | None = None,
     ) -> None:
         if not (stall_timeout_s >= 0 and math.isfinite(stall_timeout_s)):
@@ -340,6 +345,7 @@ class Supervisor:
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.launch_file = launch_file
         self.on_event = on_event
+        self.on_status = on_status
         self.out = out
         self.events: list[SupervisorEvent] = []
         self.status: int | None = None
@@ -540,6 +546,8 @@ class Supervisor:
                 msg = lifeline.parse_status_line(raw)
                 if msg is None or child.proc is not proc:
                     continue
+                if self.on_status is not None:
+                    self.on_status(child.label, msg)
                 if msg.get("ready"):
                     child.ready = True
                 if isinstance(msg.get("checkpoint"), dict):

@@ -23,3 +23,18 @@ NODES: dict[str, str] = {
     "recorder": "sagtwin_ros.nodes.recorder:RecorderNode",
     "dcs_bridge": "sagtwin_ros.nodes.dcs_bridge:DcsBridgeNode",
 }
+
+#: executables whose nodes are managed (lifecycle) nodes (:mod:`sagtwin_ros.nodes.managed`): the
+#: launcher sets their ``autostart`` to false and brings them up through their transitions
+MANAGED: frozenset[str] = frozenset(
+    {
+        "expert",
+        "regulatory",
+        "narx_plant",
+        "detector",
+        "process",
+        "expert_simulation",
+        "regulatory_simulation",
+        "narx_plant_simulation",
+    }
+)

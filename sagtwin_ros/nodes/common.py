@@ -20,7 +20,7 @@ QoS (see the README's topic contract):
 - limits y^LIM and model info: RELIABLE, TRANSIENT_LOCAL, KEEP_LAST 1 (latched: a late joiner
   gets the value in force);
 - ``/clock``: BEST_EFFORT, KEEP_LAST 1 (what rclpy's time source subscribes with);
-- ``/diagnostics``: RELIABLE, VOLATILE, KEEP_LAST 10.
+- ``/diagnostics``: RELIABLE, VOLATILE, KEEP_LAST 100.
 """
 
 from __future__ import annotations
@@ -214,8 +214,11 @@ def declare(
 ) -> Any:
     """Declare a parameter with a descriptor (description, type, read-only) and return its value.
 
-    Lists of floats/strings are declared with ``dynamic_typing`` off and their array type.
+    Lists of floats/strings are declared with ``dynamic_typing`` off and their array type. A
+    parameter declared already (a managed node configured again) keeps its value.
     """
+    if node.has_parameter(name):  # declared by an earlier configure of a managed node
+        return node.get_parameter(name).value
     desc = ParameterDescriptor(description=description, read_only=read_only, dynamic_typing=dynamic_typing)
     if type(default) in _TYPES:
         desc.type = _TYPES[type(default)]
@@ -387,9 +390,7 @@ def resumed_after(node: Node, diag: Diagnostics, outputs: str) -> float | None:
     if "t_s" not in resume:
         return None
     t_s = float(resume["t_s"])
-    text = f"respawned: resuming after the {outputs} of {t_s:.0f} s"
-    node.get_logger().warning(text)
-    diag.report("resume", WARN, text)
+    diag.report("resume", WARN, f"respawned: resuming after the {outputs} of {t_s:.0f} s")  # (logged)
     return t_s
 
 
@@ -451,19 +452,24 @@ def spin_node(
     """Run one node in its own process until Ctrl-C/SIGTERM or until ``finished(node)`` (default:
     the node's ``finished`` attribute, for nodes that end their job).
 
+    A :class:`~sagtwin_ros.nodes.managed.ManagedNode` is configured and activated here when its
+    ``autostart`` parameter is true; else it waits for a lifecycle manager (``sagtwin launch``).
+
     Exit status: 0 for a clean end (finished, SIGINT, SIGTERM, or the launcher gone); 2 for a
-    :class:`~sagtwin_ros.errors.SagtwinError` raised while the node is built (a configuration
-    error: a user mistake that would happen again, so ``sagtwin launch`` does not respawn it and
-    ends the launch with status 2); 1 for one raised later, while the node runs (a run-time
-    failure on data: the launcher may respawn the node). Both are printed as one line
+    :class:`~sagtwin_ros.errors.SagtwinError` raised while the node is built or configured (a
+    configuration error: a user mistake that would happen again, so ``sagtwin launch`` does not
+    respawn it and ends the launch with status 2); 1 for one raised later, while the node runs (a
+    run-time failure on data: the launcher may respawn the node). Both are printed as one line
     ``<node>: error: ...``. SIGTERM is handled like SIGINT.
 
     Under ``sagtwin launch`` the process also stops when the launcher dies
-    (:func:`sagtwin_ros.launcher.lifeline.watch_launcher`), tells the launcher once it is built,
-    and records its start (:func:`announce_start`).
+    (:func:`sagtwin_ros.launcher.lifeline.watch_launcher`), tells the launcher once it is built
+    (a managed node: that it waits unconfigured, then once it is configured), and records its
+    start (:func:`announce_start`).
     """
     from sagtwin_ros.errors import SagtwinError
     from sagtwin_ros.launcher import lifeline
+    from sagtwin_ros.nodes.managed import ManagedNode, bring_up
 
     lifeline.watch_launcher()
     rclpy.init(args=list(args) if args is not None else None)
@@ -473,13 +479,27 @@ def spin_node(
     code = 0
     try:
         node = factory()
-        built = True
+        managed = isinstance(node, ManagedNode)
+        if managed and node.autostart:
+            bring_up(node)
+        built = not managed or node.autostart
         announce_start(node)
-        lifeline.notify(ready=True, node=node.get_name())
+        if built:
+            lifeline.notify(ready=True, node=node.get_name())
+        else:  # a lifecycle manager (sagtwin launch) configures and activates it
+            lifeline.notify(lifecycle="unconfigured", node=node.get_name(), namespace=node.get_namespace())
         ex = SingleThreadedExecutor()
         ex.add_node(node)
         while rclpy.ok():
             ex.spin_once(timeout_sec=0.1)
+            if managed and not built:
+                if node.crash is not None:
+                    raise node.crash
+                if node.config_error:
+                    raise SagtwinError(node.config_error)
+                if node.state in ("inactive", "active"):
+                    built = True  # configured: as a plain node once it is built
+                    lifeline.notify(ready=True, node=node.get_name())
             if finished(node) if finished is not None else getattr(node, "finished", False):
                 # linger so that reliable subscribers (the recorder) get the last messages
                 end = time.monotonic() + linger_s
@@ -513,10 +533,15 @@ def as_list(values: Iterable[float]) -> list[float]:
 
 
 class GraphReady:
-    """Waits for other nodes to be configured: a node counts as ready once it has published a
-    status on ``/diagnostics`` (every node of the graph does so, at 1 Hz, once it has loaded its
-    models and created its topics). Seeing the node's name in the graph is not enough: names appear
-    before the constructor has created the subscriptions, and early messages would be lost."""
+    """Waits for the nodes ``names`` to be up before this node starts, and (:meth:`subscribed`)
+    for DDS to have matched their subscriptions to this node's publisher.
+
+    Under a lifecycle manager (``sagtwin launch``: the node's ``autostart`` is false) the manager
+    activates this node only once those nodes are active, so they count as up at once. Without one
+    (``ros2 launch``, ``ros2 run``) a node counts as up once it has published a status on
+    ``/diagnostics`` (every node of the graph does so, at 1 Hz, once it is active). Seeing the
+    node's name in the graph is not enough: names appear before the subscriptions exist, and early
+    messages would be lost."""
 
     def __init__(self, node: Node, names: Iterable[str], timeout_s: float = 120.0) -> None:
         self.want = {n for n in names if n}
@@ -524,7 +549,10 @@ class GraphReady:
         self.timeout_s = float(timeout_s)
         self._t0 = time.monotonic()
         self._node = node
-        self._sub = node.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diag, QOS_DIAGNOSTICS)
+        if getattr(node, "autostart", True) is False:
+            self.seen = set(self.want)  # the manager activated this node after them
+        else:
+            node.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diag, QOS_DIAGNOSTICS)
 
     def _on_diag(self, msg: DiagnosticArray) -> None:
         for st in msg.status:

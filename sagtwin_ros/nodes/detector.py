@@ -37,30 +37,31 @@ from collections import deque
 from typing import Any
 
 import numpy as np
-from rclpy.node import Node
 
 from sagtwin_msgs.msg import DetectorStatus, PredictionError, RetrainEvent
 from sagtwin_msgs.srv import Retrain
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
+from sagtwin_ros.nodes.managed import ManagedNode
 from sagtwin_ros.nodes.messages import cv_array, mv_array, set_stamp, stamp_s
 from sagtwin_ros.online import load_detector_bank, model_instant_s
 from sagtwin_ros.signals import CV_NAMES
 from sagtwin_ros.stamps import JumpGuard, StampVerdict
 
 
-class DetectorNode(Node):
-    """The detector node (see the module docstring)."""
+class DetectorNode(ManagedNode):
+    """The detector node (see the module docstring): configure loads the model and the detectors'
+    references (the training errors) and M_D, activate subscribes the errors and the outcomes."""
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("detector", **kwargs)
-        model_dir = c.declare(
+        self.model_dir = c.declare(
             self, "model_dir", "runs/default/model", "calibrated model directory", read_only=True
         )
-        dataset = c.declare(
+        self.dataset = c.declare(
             self, "dataset", "runs/default/dataset", "the model's training data set", read_only=True
         )
-        cfg = c.declare(
+        self.detector_config = c.declare(
             self,
             "detector_config",
             "",
@@ -76,28 +77,21 @@ class DetectorNode(Node):
             60.0,
             "wall s to wait, once at a job's swap instant, for its outcome before dropping the job",
         )
-        jump, confirm = c.declare_stamp_guard(self, "instants", "prediction errors")
+        self.jump = c.declare_stamp_guard(self, "instants", "prediction errors")
+
+    def configure(self) -> None:
+        """The detector bank (references, M_D), the stamp guard, the resume point, the publisher."""
         from sagtwin_ros.twin.model_dir import load_model
 
-        tm = load_model(model_dir)
-        self.bank = load_detector_bank(tm, dataset, cfg)
+        jump, confirm = self.jump
+        tm = load_model(self.model_dir)
+        self.bank = load_detector_bank(tm, self.dataset, self.detector_config)
         self.guard: JumpGuard[PredictionError] = JumpGuard(
             model_instant_s(tm), jump_periods=jump, confirm=confirm, what="prediction error"
         )
         if int(self.bank.cfg.horizon_step) != 1:
             raise SagtwinError("the detector node takes the one-step errors (config horizon_step must be 1)")
-        self.diag = c.Diagnostics(self)
-        self.pub = self.create_publisher(DetectorStatus, c.DETECTOR_STATUS, c.QOS_STREAM)
-        self.create_subscription(
-            PredictionError,
-            c.PREDICTION_ERROR,
-            c.guarded(self, self.diag, "input", self._on_error),
-            c.QOS_STREAM,
-        )
-        self.create_subscription(
-            RetrainEvent, c.RETRAIN_EVENTS, c.guarded(self, self.diag, "input", self._on_event), c.QOS_STREAM
-        )
-        self.client = self.create_client(Retrain, c.RETRAIN_SERVICE)
+        self.pub = self.create_lifecycle_publisher(DetectorStatus, c.DETECTOR_STATUS, c.QOS_STREAM)
         self.queue: deque[PredictionError] = deque()
         self.last_t = -math.inf
         # a request in flight: [future (None until sent), wall time, cv, request]
@@ -123,6 +117,18 @@ class DetectorNode(Node):
             text = f"respawned: resuming after instant {self.resume_t:.0f} s (rebuilding from the history)"
             self.get_logger().warning(text)
             self.diag.report("resume", c.WARN, text)
+
+    def activate(self) -> None:
+        self.create_subscription(
+            PredictionError,
+            c.PREDICTION_ERROR,
+            c.guarded(self, self.diag, "input", self._on_error),
+            c.QOS_STREAM,
+        )
+        self.create_subscription(
+            RetrainEvent, c.RETRAIN_EVENTS, c.guarded(self, self.diag, "input", self._on_event), c.QOS_STREAM
+        )
+        self.client = self.create_client(Retrain, c.RETRAIN_SERVICE)
         self.peers = c.PeerWatchdog(
             self,
             ["narx_plant"],

@@ -16,33 +16,29 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from rclpy.node import Node
 
 from sagtwin_msgs.msg import Setpoints
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.inputs import LimitsInput, SampleInput
+from sagtwin_ros.nodes.managed import ManagedNode
 from sagtwin_ros.nodes.messages import sp_msg
 from sagtwin_ros.online import ExpertTracker
 
 
-class ExpertNode(Node):
-    """The expert model node (see the module docstring)."""
+class ExpertNode(ManagedNode):
+    """The expert model node (see the module docstring): configure loads the model, activate
+    subscribes the samples and y^LIM."""
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("expert", **kwargs)
-        model_dir = c.declare(self, "model_dir", "runs/default/model", "model directory", read_only=True)
-        self.diag = c.Diagnostics(self)
-        self.pub = self.create_publisher(Setpoints, c.SETPOINTS, c.QOS_STREAM)
-        self.limits = LimitsInput(self, self.diag)
-        self._load(model_dir)
-        c.wall_timer(self, 1.0, self._diag_tick)
+        self.model_dir = c.declare(self, "model_dir", "runs/default/model", "model directory", read_only=True)
 
-    def _load(self, model_dir: str) -> None:
+    def configure(self) -> None:
         """The expert model, the resume point and the sample input."""
         from sagtwin_ros.online import model_instant_s
         from sagtwin_ros.twin.model_dir import load_model
 
-        tm = load_model(model_dir)
+        tm = load_model(self.model_dir)
         self.expert = tm.expert
         self.instant_s = model_instant_s(tm)
         # a plant-only model (a mill without setpoints) has no expert model to run: the node idles,
@@ -51,6 +47,8 @@ class ExpertNode(Node):
         self.tracker = ExpertTracker(self.expert, self.instant_s)
         self.counts = {"published": 0, "absorbed": 0}
         self.resume_t = c.resumed_after(self, self.diag, "setpoints")
+        self.pub = self.create_lifecycle_publisher(Setpoints, c.SETPOINTS, c.QOS_STREAM)
+        self.limits = LimitsInput(self, self.diag)
         step = c.guarded(self, self.diag, "expert_model", self._instant)
         self.input = SampleInput(
             self,
@@ -61,6 +59,11 @@ class ExpertNode(Node):
         )
         if self.idle_reason:
             self.get_logger().warning(f"no expert model for this mill: {self.idle_reason}; idle")
+
+    def activate(self) -> None:
+        self.limits.subscribe()
+        self.input.subscribe()
+        c.wall_timer(self, 1.0, self._diag_tick)
 
     def _instant(self, inst: Any) -> None:
         if self.idle_reason:

@@ -30,18 +30,25 @@ class ExpertSimulationNode(SimulationNode):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("expert", **kwargs)
-        self.pub = self.create_publisher(Setpoints, c.SETPOINTS, c.QOS_STREAM)
-        self.limits = LimitsInput(self, self.diag)
-        self.limits.declare_parameter(self.start.lim)
         self.wait_for = [
             n for n in c.declare(self, "wait_for", [""], "nodes to wait for before starting") if n
         ]
         self.settle_s = c.declare(self, "settle_s", 1.0, "extra wait after the graph is up, s (wall)")
+
+    def configure(self) -> None:
+        super().configure()
+        self.pub = self.create_lifecycle_publisher(Setpoints, c.SETPOINTS, c.QOS_STREAM)
+        self.limits = LimitsInput(self, self.diag)
+        self.limits.declare_parameter(self.start.lim)
         self.hop = ExpertHop(self.twin, self.start.start, self.n_steps)
         self.cv: dict[float, np.ndarray] = {}
         self.mv: dict[float, np.ndarray] = {}
         self._up_at: float | None = None
         self.started = False
+
+    def activate(self) -> None:
+        super().activate()
+        self.limits.subscribe()
         self.create_subscription(ControlledVariables, c.CV, self._on_cv, c.QOS_STREAM)
         self.create_subscription(ManipulatedVariables, c.MV, self._on_mv, c.QOS_STREAM)
         self.ready = c.GraphReady(self, self.wait_for)

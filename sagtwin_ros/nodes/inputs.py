@@ -20,7 +20,7 @@ from sagtwin_ros.signals import RANGES
 
 
 class SampleInput:
-    """Subscribes ``process/sample``, groups the samples into instants
+    """Subscribes ``process/sample`` (:meth:`subscribe`), groups the samples into instants
     (:class:`~sagtwin_ros.online.InstantBuilder`, parameter ``sample_period_s``) and hands the
     instants each sample closes to ``on_instants``. Rejected samples (out of order, duplicated,
     late) are reported on ``/diagnostics``, and so are bad fields when ``report_bad`` (one node of
@@ -78,14 +78,18 @@ class SampleInput:
         self.last_wall = time.monotonic()
         self.last_t: float | None = None
         """Stamp of the last sample taken, s since 1970."""
+        self._node = node
+        self._durability = str(durability)
+
+    def subscribe(self) -> None:
+        """Subscribe ``process/sample`` (a managed node: when it is activated)."""
         from rclpy.event_handler import SubscriptionEventCallbacks
 
-        self._node = node
-        node.create_subscription(
+        self._node.create_subscription(
             ProcessSample,
             c.SAMPLE,
-            c.guarded(node, diag, "input", self._on_sample),
-            c.sample_qos(int(self.history), str(durability)),
+            c.guarded(self._node, self.diag, "input", self._on_sample),
+            c.sample_qos(int(self.history), self._durability),
             event_callbacks=SubscriptionEventCallbacks(incompatible_qos=self._incompatible),
         )
 
@@ -122,7 +126,8 @@ class SampleInput:
 
 
 class LimitsInput:
-    """y^LIM [kPa, kW] for a node that runs the expert model: the latched ``limits`` topic and,
+    """y^LIM [kPa, kW] for a node that runs the expert model: the latched ``limits`` topic
+    (:meth:`subscribe`) and,
     with :meth:`declare_parameter`, a ``limits`` parameter changeable live (``ros2 param set``);
     the latest of the two wins. ``lim`` is ``None`` until one has given limits (the expert then
     uses each instant's measured ones). A bad value (not two positive finite numbers, or above the
@@ -133,7 +138,10 @@ class LimitsInput:
         self._node = node
         self.diag = diag
         self.lim: np.ndarray | None = None
-        node.create_subscription(Limits, c.LIMITS, self._on_limits, c.QOS_LATCHED)
+
+    def subscribe(self) -> None:
+        """Subscribe the ``limits`` topic (a managed node: when it is activated)."""
+        self._node.create_subscription(Limits, c.LIMITS, self._on_limits, c.QOS_LATCHED)
 
     @staticmethod
     def check(lim: np.ndarray) -> str:

@@ -50,8 +50,6 @@ import time
 from collections import deque
 from typing import Any
 
-from rclpy.node import Node
-
 from sagtwin_msgs.msg import (
     DetectorStatus,
     Forecast,
@@ -63,6 +61,7 @@ from sagtwin_msgs.srv import Retrain
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.inputs import SampleInput
+from sagtwin_ros.nodes.managed import ManagedNode
 from sagtwin_ros.nodes.messages import (
     cv_msg,
     forecast_msg,
@@ -77,24 +76,18 @@ from sagtwin_ros.twin.model_dir import load_model
 from sagtwin_ros.twin.versions import VersionStore, crash_point
 
 
-class NarxPlantNode(Node):
-    """The mill model node (see the module docstring)."""
+class NarxPlantNode(ManagedNode):
+    """The mill model node (see the module docstring): configure loads the model (the live
+    version of the store on a respawn) and the detector's settings, activate subscribes the
+    samples and the detector, serves ``retrain`` and publishes ``model_info``."""
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("narx_plant", **kwargs)
         self.model_dir = c.declare(self, "model_dir", "runs/default/model", "model directory", read_only=True)
-        steps = c.declare(self, "steps", 0, "forecast horizon N, instants (0: the model's)", read_only=True)
-        self.diag = c.Diagnostics(self)
-        self.pub_info = self.create_publisher(ModelInfo, c.MODEL_INFO, c.QOS_LATCHED)
-        self._load(steps)
-        self._publish_info("loaded")
-        c.wall_timer(self, 1.0, self._diag_tick)
-
-    def _load(self, steps: int) -> None:
-        """The model (the live version of the store on a respawn), the tracker and the topics."""
-        from sagtwin_ros.online import model_detector_config
-
-        det_path = c.declare(
+        self.steps = c.declare(
+            self, "steps", 0, "forecast horizon N, instants (0: the model's)", read_only=True
+        )
+        self.det_path = c.declare(
             self,
             "detector_config",
             "",
@@ -118,7 +111,7 @@ class NarxPlantNode(Node):
             "model version store: every accepted retrain kept, and the live one ('' = none)",
             read_only=True,
         )
-        resume_model = c.declare(
+        self.resume_model = c.declare(
             self,
             "resume_model",
             "respawn",
@@ -126,6 +119,12 @@ class NarxPlantNode(Node):
             "always: the first process of a launch too",
             read_only=True,
         )
+
+    def configure(self) -> None:
+        """The model (the live version of the store on a respawn), the tracker and the publishers."""
+        from sagtwin_ros.online import model_detector_config
+
+        resume_model, det_path, steps = self.resume_model, self.det_path, self.steps
         if resume_model not in ("respawn", "always"):
             raise SagtwinError(f"resume_model must be respawn or always, got {resume_model!r}")
         self.tm = load_model(self.model_dir)
@@ -181,9 +180,10 @@ class NarxPlantNode(Node):
         self.refused_by: dict[str, int] = {}
         self._sync_lost_at: float | None = None  # instant whose detector report never came
         self._resumed_logged = False
-        self.pub_err = self.create_publisher(PredictionError, c.PREDICTION_ERROR, c.QOS_STREAM)
-        self.pub_fc = self.create_publisher(Forecast, c.FORECAST, c.QOS_STREAM)
-        self.pub_ev = self.create_publisher(RetrainEvent, c.RETRAIN_EVENTS, c.QOS_STREAM)
+        self.pub_info = self.create_lifecycle_publisher(ModelInfo, c.MODEL_INFO, c.QOS_LATCHED)
+        self.pub_err = self.create_lifecycle_publisher(PredictionError, c.PREDICTION_ERROR, c.QOS_STREAM)
+        self.pub_fc = self.create_lifecycle_publisher(Forecast, c.FORECAST, c.QOS_STREAM)
+        self.pub_ev = self.create_lifecycle_publisher(RetrainEvent, c.RETRAIN_EVENTS, c.QOS_STREAM)
         self.input = SampleInput(
             self,
             self.diag,
@@ -192,6 +192,16 @@ class NarxPlantNode(Node):
             report_bad=True,
             instant_s=self.tracker.instant_s,
         )
+        if resume:
+            where = f"after instant {self.resume_t:.0f} s" if self.resume_t is not None else "from the start"
+            text = f"respawned: resuming {where} with model version {version}"
+            self.get_logger().warning(text + (f" ({self.resume_note})" if self.resume_note else ""))
+            self.diag.report("resume", c.WARN, text, {"note": self.resume_note})
+        elif self.resume_note:
+            self.get_logger().info(self.resume_note)
+
+    def activate(self) -> None:
+        self.input.subscribe()
         self.create_subscription(
             DetectorStatus,
             c.DETECTOR_STATUS,
@@ -202,13 +212,8 @@ class NarxPlantNode(Node):
         # with detector_sync, instants wait (queued, up to 60 s) until the detector is configured
         self.det_ready = c.GraphReady(self, ["detector"] if self.detector_sync else [], 60.0)
         c.wall_timer(self, 0.005, c.guarded(self, self.diag, "tracking", self._drain))
-        if resume:
-            where = f"after instant {self.resume_t:.0f} s" if self.resume_t is not None else "from the start"
-            text = f"respawned: resuming {where} with model version {version}"
-            self.get_logger().warning(text + (f" ({self.resume_note})" if self.resume_note else ""))
-            self.diag.report("resume", c.WARN, text, {"note": self.resume_note})
-        elif self.resume_note:
-            self.get_logger().info(self.resume_note)
+        self._publish_info("loaded")
+        c.wall_timer(self, 1.0, self._diag_tick)
 
     def _on_instants(self, instants: list[Instant]) -> None:
         self.queue.extend(instants)

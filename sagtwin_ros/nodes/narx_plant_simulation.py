@@ -29,11 +29,17 @@ class NarxPlantSimulationNode(SimulationNode):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("narx_plant", horizon_param=True, **kwargs)
         self.rate = c.declare(self, "rate", 0.0, "x real time; 0 = as fast as possible")
+
+    def configure(self) -> None:
+        super().configure()
         self.hop = MillModelHop(self.twin, self.start.start, self.n_steps)
         self._t0_wall: float | None = None
-        self.pub_info = self.create_publisher(ModelInfo, c.MODEL_INFO, c.QOS_LATCHED)
-        self.pub_cv = self.create_publisher(ControlledVariables, c.CV, c.QOS_STREAM)
-        self.pub_clock = self.create_publisher(Clock, c.CLOCK, c.QOS_CLOCK)
+        self.pub_info = self.create_lifecycle_publisher(ModelInfo, c.MODEL_INFO, c.QOS_LATCHED)
+        self.pub_cv = self.create_lifecycle_publisher(ControlledVariables, c.CV, c.QOS_STREAM)
+        self.pub_clock = self.create_lifecycle_publisher(Clock, c.CLOCK, c.QOS_CLOCK)
+
+    def activate(self) -> None:
+        super().activate()
         self.create_subscription(ManipulatedVariables, c.MV, self._on_mv, c.QOS_STREAM)
         info = model_info_msg(self.tm, self.tm.narx, 1, "loaded")
         info.header.stamp = self.get_clock().now().to_msg()

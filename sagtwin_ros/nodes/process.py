@@ -19,9 +19,11 @@ then makes up the instants the source's history still holds).
 The samples are published TRANSIENT_LOCAL with ``sample_history`` samples kept
 (:func:`~sagtwin_ros.nodes.common.sample_qos`): a respawned node rebuilds its history from them.
 
-The node starts publishing once the nodes named in ``wait_for`` are ready (they publish on
-``/diagnostics`` once configured; plus ``settle_s``), and finishes (``finished``; exit status 0)
-after the last sample has been acknowledged or ``drain_timeout_s`` has passed.
+A managed node (:mod:`sagtwin_ros.nodes.managed`): configure loads the stream, activate starts the
+run. ``sagtwin launch`` activates it last, once the nodes named in ``wait_for`` are active; started
+alone it waits for them itself (:class:`~sagtwin_ros.nodes.common.GraphReady`). It publishes
+``settle_s`` after that and finishes (``finished``; exit status 0) after the last sample has been
+acknowledged or ``drain_timeout_s`` has passed.
 
 Hold: the parameter ``hold`` (bool, settable at run time: ``ros2 param set /sag/process hold
 true``) pauses the source, as a pause of ``ros2 bag play``: no sample is published while it is
@@ -43,18 +45,18 @@ from collections import deque
 from typing import Any
 
 import numpy as np
-from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from sagtwin_msgs.msg import Limits, PredictionError, ProcessSample
 from sagtwin_ros.measurements import InFlight, load_stream
 from sagtwin_ros.nodes import common as c
+from sagtwin_ros.nodes.managed import ManagedNode
 from sagtwin_ros.nodes.messages import limits_msg, sample_msg, stamp_s
 from sagtwin_ros.signals import LIMIT_COLS
 from sagtwin_ros.twin.model_dir import model_dir_instant_s
 
 
-class ProcessNode(Node):
+class ProcessNode(ManagedNode):
     """The simulated mill as a measurement source (see the module docstring)."""
 
     def __init__(self, **kwargs: Any) -> None:
@@ -140,6 +142,10 @@ class ProcessNode(Node):
             ),
         }
         self.params = p
+
+    def configure(self) -> None:
+        """The measurement stream (data set, simulation or bag), the resume point, the publishers."""
+        p = self.params
         self.instant_s = model_dir_instant_s(str(p["model_dir"]))
         if p["source"] == "bag":
             start, end = float(p["start_s"]), float(p["end_s"])
@@ -169,12 +175,11 @@ class ProcessNode(Node):
         self._pass = 0
         st = self.stream
         self._shift_s = float(st.t_s[-1] - st.t_s[0]) + st.period_s if len(st) else 0.0
-        self.pub = self.create_publisher(ProcessSample, c.SAMPLE, c.sample_qos(int(p["sample_history"])))
-        self.pub_lim = self.create_publisher(Limits, c.LIMITS, c.QOS_LATCHED)
-        self.pub_clock = self.create_publisher(Clock, c.CLOCK, c.QOS_CLOCK)
-        # the acknowledgements: only the newest counts; latched, so a respawned process gets it
-        self.create_subscription(PredictionError, c.PREDICTION_ERROR, self._on_ack, c.QOS_LATCHED)
-        self.diag = c.Diagnostics(self)
+        self.pub = self.create_lifecycle_publisher(
+            ProcessSample, c.SAMPLE, c.sample_qos(int(p["sample_history"]))
+        )
+        self.pub_lim = self.create_lifecycle_publisher(Limits, c.LIMITS, c.QOS_LATCHED)
+        self.pub_clock = self.create_lifecycle_publisher(Clock, c.CLOCK, c.QOS_CLOCK)
         self.i = 0
         self.acked_t = -math.inf
         self.acks_ignored = 0  #: acknowledgements not newer than the last, or after the samples published
@@ -182,19 +187,24 @@ class ProcessNode(Node):
         self._acks: deque[tuple[float, float]] = deque()  # (wall, acked stamp) over the last minute
         self.flow_control = True
         self._unacked_from: tuple[float, float] | None = None  # (wall, stamp) where flow control stopped
-        self.peers = c.PeerWatchdog(self, ["narx_plant"], float(p["peer_timeout_s"]), diag=self.diag)
         self.resumed_at: float | None = None
         resume = c.resume_point()
         if "t_s" in resume:
             self._resume(resume)
-        self.finished = False
         self._started_wall: float | None = None
-        self._created = time.monotonic()
         self._graph_ok_at: float | None = None
         self._done_at: float | None = None
         self._last_lim: np.ndarray | None = None
         self._flow_t0: float | None = None  # stamp of the first sample this process publishes
         self._held_since: float | None = None  # wall s when a hold began
+
+    def activate(self) -> None:
+        """Start the run: the acknowledgements, the peer watch, the graph wait, the publishing."""
+        p = self.params
+        # the acknowledgements: only the newest counts; latched, so a respawned process gets it
+        self.create_subscription(PredictionError, c.PREDICTION_ERROR, self._on_ack, c.QOS_LATCHED)
+        self.peers = c.PeerWatchdog(self, ["narx_plant"], float(p["peer_timeout_s"]), diag=self.diag)
+        self._created = time.monotonic()
         self.ready = c.GraphReady(self, p["wait_for"], p["start_timeout_s"])
         c.wall_timer(self, 0.002, self._tick)
         c.wall_timer(self, 1.0, self._diag_tick)

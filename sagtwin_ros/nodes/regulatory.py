@@ -16,32 +16,29 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from rclpy.node import Node
 
 from sagtwin_msgs.msg import ManipulatedVariables
 from sagtwin_ros.nodes import common as c
 from sagtwin_ros.nodes.inputs import SampleInput
+from sagtwin_ros.nodes.managed import ManagedNode
 from sagtwin_ros.nodes.messages import mv_msg
 from sagtwin_ros.online import RegulatoryTracker
 
 
-class RegulatoryNode(Node):
-    """The regulatory model node (see the module docstring)."""
+class RegulatoryNode(ManagedNode):
+    """The regulatory model node (see the module docstring): configure loads the model, activate
+    subscribes the samples."""
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("regulatory", **kwargs)
-        model_dir = c.declare(self, "model_dir", "runs/default/model", "model directory", read_only=True)
-        self.diag = c.Diagnostics(self)
-        self.pub = self.create_publisher(ManipulatedVariables, c.MV, c.QOS_STREAM)
-        self._load(model_dir)
-        c.wall_timer(self, 1.0, self._diag_tick)
+        self.model_dir = c.declare(self, "model_dir", "runs/default/model", "model directory", read_only=True)
 
-    def _load(self, model_dir: str) -> None:
+    def configure(self) -> None:
         """The regulatory model, the resume point and the sample input."""
         from sagtwin_ros.online import model_instant_s
         from sagtwin_ros.twin.model_dir import load_model
 
-        tm = load_model(model_dir)
+        tm = load_model(self.model_dir)
         self.model = tm.regulatory
         # a plant-only model has no regulatory model: the node idles and says why
         self.idle_reason = tm.closed_loop_reason
@@ -49,17 +46,19 @@ class RegulatoryNode(Node):
             self.get_logger().warning(f"no regulatory model for this mill: {self.idle_reason}; idle")
         # Eq. 6 window: the N_E instants before the current one, plus the current one
         dt = model_instant_s(tm)
-        self.tracker = (
-            RegulatoryTracker(self.model, int(tm.metadata["twin"]["n_e"]), dt)
-            if self.model is not None
-            else None
-        )
+        n_e = int(tm.metadata["twin"]["n_e"])
+        self.tracker = RegulatoryTracker(self.model, n_e, dt) if self.model is not None else None
         self.counts = {"published": 0, "absorbed": 0, "warming_up": 0}
         self.resume_t = c.resumed_after(self, self.diag, "MVs")
+        self.pub = self.create_lifecycle_publisher(ManipulatedVariables, c.MV, c.QOS_STREAM)
         step = c.guarded(self, self.diag, "regulatory_model", self._instant)
         self.input = SampleInput(
             self, self.diag, lambda insts: [step(i) for i in insts], counts=self.counts, instant_s=dt
         )
+
+    def activate(self) -> None:
+        self.input.subscribe()
+        c.wall_timer(self, 1.0, self._diag_tick)
 
     def _instant(self, inst: Any) -> None:
         if self.tracker is None:

@@ -24,8 +24,14 @@ class RegulatorySimulationNode(SimulationNode):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("regulatory", **kwargs)
-        self.pub = self.create_publisher(ManipulatedVariables, c.MV, c.QOS_STREAM)
+
+    def configure(self) -> None:
+        super().configure()
+        self.pub = self.create_lifecycle_publisher(ManipulatedVariables, c.MV, c.QOS_STREAM)
         self.hop = RegulatoryHop(self.twin, self.start.start)
+
+    def activate(self) -> None:
+        super().activate()
         self.create_subscription(Setpoints, c.SETPOINTS, self._on_setpoints, c.QOS_STREAM)
 
     def _on_setpoints(self, msg: Setpoints) -> None:

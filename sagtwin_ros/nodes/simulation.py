@@ -17,6 +17,7 @@ from rclpy.node import Node
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.nodes import common as c
+from sagtwin_ros.nodes.managed import ManagedNode
 from sagtwin_ros.nodes.messages import stamp_s
 
 
@@ -61,23 +62,28 @@ def sim_setup(node: Node, model_dir: str, steps: int = 0) -> tuple[Any, Any, Any
     return tm, twin, st, n
 
 
-class SimulationNode(Node):
+class SimulationNode(ManagedNode):
     """Base of the three simulation node classes: parameters ``model_dir``, ``dataset``,
-    ``start_index``, ``hours`` (and ``steps`` with ``horizon_param``), the loaded twin and
-    its start (:func:`sim_setup`), the step counter ``i`` and the ``simulation`` status."""
+    ``start_index``, ``hours`` (and ``steps`` with ``horizon_param``); configure loads the twin
+    and its start (:func:`sim_setup`), activate starts the 1-s ``simulation`` status. Subclasses
+    extend both (``super()`` first) and count the steps in ``i``."""
 
     def __init__(self, name: str, *, horizon_param: bool = False, **kwargs: Any) -> None:
         super().__init__(name, **kwargs)
         self.model_dir = c.declare(self, "model_dir", "runs/default/model", "model directory", read_only=True)
-        steps = (
+        self.steps = (
             c.declare(self, "steps", 0, "forecast horizon N, instants (0: the model's)", read_only=True)
             if horizon_param
             else 0
         )
-        self.diag = c.Diagnostics(self)
-        self.finished = False
+        declare_sim(self)
         self.i = 0
-        self.tm, self.twin, self.start, self.n_steps = sim_setup(self, self.model_dir, steps)
+
+    def configure(self) -> None:
+        self.tm, self.twin, self.start, self.n_steps = sim_setup(self, self.model_dir, self.steps)
+        self.i = 0
+
+    def activate(self) -> None:
         c.wall_timer(self, 1.0, self._diag_tick)
 
     def t_of(self, i: int) -> float:
