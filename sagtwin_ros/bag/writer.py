@@ -52,6 +52,7 @@ from mcap.writer import CompressionType, Writer
 from sagtwin_ros import __version__
 from sagtwin_ros.bag.schema import message_definition, normalize_type_name
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.files import fsync_dir
 
 ACTIVE_SUFFIX = ".active"
 """Suffix appended to the bag file name while it is being written (``x.mcap.active``)."""
@@ -652,7 +653,7 @@ class BagWriter:
                 f"bag {self.path} appeared while recording; the data stay in {self.active_path}"
             )
         os.replace(self.active_path, self.path)
-        _fsync_dir(self.path.parent)
+        fsync_dir(self.path.parent)
         return self.path
 
     def abort(self) -> Path:
@@ -680,20 +681,6 @@ class BagWriter:
     ) -> None:
         # The data written so far are valid whatever went wrong in the with-block: finish the file.
         self.close()
-
-
-def _fsync_dir(directory: Path) -> None:
-    """fsync a directory so that a rename in it is durable (best effort)."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def utc_now() -> datetime:
