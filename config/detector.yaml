@@ -64,6 +64,10 @@ tail_fraction: 0.1      # fraction, upper part of the nominal runs the tail is f
 reset_after_invalid: 20 # instants: online, after this many consecutive instants without a valid
                         # error (a stop, an outage, a manual period: 10 min) the counters M and the
                         # windows restart (the errors before and after are not one run); 0 = never
+sensor_faults: true     # check the measured signals for sensor faults (a frozen value, a spike train,
+                        # a noise-level change; thresholds from the training data): while one is
+                        # suspected its instants stay out of the tests and of retraining, and the
+                        # detector's status names it (sensor_faults); false = off
 max_m_d_windows: 20     # windows N_D: calibrate refuses (stores nothing) an M_D above 20 x n_d = 600
                         # instants (5 h of consecutive rejections before a retrain): such a "nominal"
                         # test set holds a transient or a disturbance, or the model does not fit it

@@ -15,6 +15,7 @@ measured value, times in s.
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -64,6 +65,8 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
     starts: dict[str, int] = {}
     stamps: dict[str, list[float]] = {"mv": [], "setpoints": []}
     step_s: list[float] = []
+    faults: dict[str, float] = {}  # "<signal> <kind>" -> the first instant it was suspected, s
+    faulted: set[float] = set()  # instants with a suspected sensor fault
     try:
         with _reader(ps) as reader:
             for conn in reader.connections:
@@ -82,6 +85,10 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
                     m = reader.deserialize(raw, conn.msgtype)
                     if m.cv in status:
                         status[m.cv].append((_t(m), int(m.m), int(m.m_d)))
+                    for f in getattr(m, "sensor_faults", []):  # (bags of older versions: none)
+                        key = str(f).split(":", 1)[0]
+                        faults[key] = min(faults.get(key, math.inf), _t(m))
+                        faulted.add(round(_t(m), 3))
                 elif topic.endswith("/retrain/events"):
                     m = reader.deserialize(raw, conn.msgtype)
                     events.append(
@@ -136,6 +143,7 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
         "node_starts": starts,
         "stamps": {k: np.sort(np.array(v)) for k, v in stamps.items()},
         "instant_s": _instant_period(step_s, e[order, 0]),
+        "sensor_faults": {"instants": len(faulted), "first_s": dict(sorted(faults.items()))},
         "bags": [str(q) for q in ps],
     }
 
@@ -297,6 +305,10 @@ def graph_report(
         "max_m": {cv: max((s[1] for s in d["status"][cv]), default=0) for cv in CV_NAMES},
         "m_d": {cv: (d["status"][cv][-1][2] if d["status"][cv] else None) for cv in CV_NAMES},
         "respawns": {node: n - 1 for node, n in sorted(d["node_starts"].items()) if n > 1},
+        "sensor_faults": {
+            "instants": d["sensor_faults"]["instants"],
+            "first_s": {k: v - t0 for k, v in d["sensor_faults"]["first_s"].items()},
+        },
         "account": instant_account(d),
     }
     acc = [ev for ev in rep["retrain_events"] if ev["accepted"]]
@@ -349,6 +361,12 @@ def report_text(rep: dict[str, Any]) -> str:
     lines += account_text(rep.get("account"))
     if rep.get("respawns"):
         lines.append("  respawned: " + ", ".join(f"{k} {v}x" for k, v in rep["respawns"].items()))
+    sf = rep.get("sensor_faults") or {}
+    if sf.get("instants"):
+        lines.append(
+            f"  suspected sensor faults on {sf['instants']:,} instants (kept out of the tests and of "
+            "retraining): " + ", ".join(f"{k} from {v / 3600:.2f} h" for k, v in sf["first_s"].items())
+        )
     lines.append("  topics: " + ", ".join(f"{k} {v}" for k, v in rep["topics"].items()))
     return "\n".join(lines)
 

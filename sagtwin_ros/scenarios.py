@@ -53,6 +53,7 @@ from sagtwin_ros.online.detection import (
     dropped_explanatory,
     explanatory_names,
     references,
+    sensor_reference,
 )
 from sagtwin_ros.online.prediction_errors import error_stream
 from sagtwin_ros.online.run import track
@@ -347,7 +348,8 @@ def run_scenario(
             print(msg, flush=True)
 
     log(f"scenario {name}: {len(seg):,} instants, onset at {onset_s:.0f} s; M_D {m_d}")
-    run = track(tm, seg, DetectorBank(refs, det_cfg, m_d, n_e), retrain=True, log=log)
+    bank = DetectorBank(refs, det_cfg, m_d, n_e, sensor_reference(det_cfg, train))
+    run = track(tm, seg, bank, retrain=True, log=log)
     events = run.events
     first: dict[str, float | None] = {}
     for cv in CV_NAMES:
@@ -379,6 +381,7 @@ def run_scenario(
         "instants": int(len(run.t_s)),
         "m_d": m_d,
         "model_versions": run.model_versions,
+        "sensor_fault_instants": int(bank.sensor_blocked),
         "elapsed_s": round(time.perf_counter() - t0, 1),
     }
     if json_out is not None:

@@ -136,6 +136,7 @@ def track_segments(
     retrain: bool = True,
     progress: bool = False,
     log: Callable[[str], None] | None = None,
+    sensors: Any = None,
 ) -> tuple[list[TrackingRun], TwinModel]:
     """:func:`~sagtwin_ros.online.run.track` over each segment in turn; an accepted retrain's model
     stays live for the next segments. Returns the runs (one per segment) and the final model."""
@@ -162,7 +163,7 @@ def track_segments(
             run = track(
                 live,
                 seg,
-                DetectorBank(refs, det_cfg, m_d, n_e),  # a fresh bank per segment, as after a stop
+                DetectorBank(refs, det_cfg, m_d, n_e, sensors),  # a fresh bank per segment, as after a stop
                 retrain=retrain,
                 log=say if (bar is not None or log is not None) else None,
             )
@@ -224,6 +225,7 @@ def run_soak(
     import math
 
     from sagtwin_ros.online import detector_setup, references
+    from sagtwin_ros.online.detection import sensor_reference
     from sagtwin_ros.twin.model_dir import load_model
 
     if not math.isfinite(days) or days <= 0:
@@ -256,14 +258,19 @@ def run_soak(
         f"soak: {len(lengths)} segments, {sum(lengths):,} instants; tracking {len(segments)} "
         f"({sum(len(s) for s in segments):,} instants), {len(short)} shorter than {min_len} skipped"
     )
-    runs, live = track_segments(tm, segments, refs, det_cfg, m_d, n_e, retrain=True, progress=progress)
+    sensors = sensor_reference(det_cfg, train)
+    runs, live = track_segments(
+        tm, segments, refs, det_cfg, m_d, n_e, retrain=True, progress=progress, sensors=sensors
+    )
     t_track = time.perf_counter()
     day0 = float(data.epoch_s[0])
     base_runs: list[TrackingRun] = []
     base: dict[str, Any] | None = None
     if without_retraining:
         say("soak: tracking again with the live model kept (no retraining: the detector alone)")
-        base_runs, _ = track_segments(tm, segments, refs, det_cfg, m_d, n_e, retrain=False, progress=progress)
+        base_runs, _ = track_segments(
+            tm, segments, refs, det_cfg, m_d, n_e, retrain=False, progress=progress, sensors=sensors
+        )
         base_events = [ev for run in base_runs for ev in run.events]
         base = {
             "retrain_requests": len(base_events),

@@ -521,6 +521,7 @@ def test_recorder_keeps_hostile_messages_byte_exact(graph):
         g.rec.recorded_counts()
     )
     g.ex.remove_node(g.rec)
+    time.sleep(0.5)  # a timer callback already handed to a worker thread finishes before the destroy
     path = g.rec.close()
     g.nodes.remove(g.rec)
     g.rec.destroy_node()

@@ -402,3 +402,49 @@ def test_replay_through_a_stop_and_a_manual_period_resumes_and_counts_every_inst
     assert f"instants measured {n:,}: {acc['with_forecast']:,} with a forecast" in out.stdout
     assert "mill stopped" in out.stdout and "expert offline" in out.stdout
     assert f"forecasts resumed after {len(st)} of them" in out.stdout
+
+
+def test_a_frozen_transmitter_in_a_historian_csv_is_flagged_not_retrained_on(model, small_dataset, tmp_path):
+    """Issue 13 item 2: a historian export whose bearing-pressure transmitter freezes, through
+    `bag from-csv` and `replay`: the detector names the fault on its status within 30 min, says so
+    on /diagnostics, and no retrain is started on it."""
+    from sagtwin_ros.graph_report import read_bag
+    from sagtwin_ros.historian import write_csv
+    from sagtwin_ros.plant import load_plant
+
+    plant = load_plant()
+    cfg = plant.cfg
+    for ev in ("trip", "manual", "starvation", "valve_fault", "comm_outage", "stuck_sensor"):
+        cfg["events"][ev]["per_day"] = 0.0
+    res = plant.simulate(days=4.0 / 24.0, seed=9)
+    cols = {k: np.array(v, copy=True) for k, v in res.columns.items()}
+    k0 = len(res.epoch_s) // 2  # 2 h in, the transmitter holds its last reading
+    cols["bearing_pressure_kpa"][k0:] = cols["bearing_pressure_kpa"][k0]
+    write_csv(tmp_path / "h.csv", res.epoch_s, cols)
+    conv = _sagtwin("bag", "from-csv", str(tmp_path / "h.csv"), "--out", str(tmp_path / "b.mcap"))
+    assert conv.returncode == 0, conv.stdout[-2000:] + conv.stderr[-2000:]
+    out = _replay(tmp_path / "b.mcap", model, small_dataset, tmp_path)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    d = read_bag(_recorded(tmp_path))
+    t_freeze = float(res.epoch_s[k0])
+    first = d["sensor_faults"]["first_s"]
+    assert "bearing_pressure_kpa frozen" in first, d["sensor_faults"]
+    assert t_freeze <= first["bearing_pressure_kpa frozen"] <= t_freeze + 1800.0, (first, t_freeze)
+    assert all(k.startswith("bearing_pressure_kpa") for k in first), first  # no other signal blamed
+    assert d["sensor_faults"]["instants"] >= 120  # every instant of the frozen hours after it
+    # no retrain on it (a job applies swap_delay = 4 instants after its request; the small model may
+    # ask for one on the fresh simulation's first, good hours)
+    assert not [ev for ev in d["events"] if ev["t_s"] > t_freeze + 300.0], d["events"]
+    assert d["status"]["bearing_pressure_kpa"][-1][1] == 0  # M held at 0 while the fault holds
+    assert "suspected sensor faults on" in out.stdout
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([_recorded(tmp_path)]) as reader:
+        conns = [c for c in reader.connections if c.topic == "/diagnostics"]
+        texts = [
+            st.message
+            for c, _, raw in reader.messages(connections=conns)
+            for st in reader.deserialize(raw, c.msgtype).status
+            if st.name.endswith(": sensor_faults")
+        ]
+    assert any("bearing_pressure_kpa frozen" in t for t in texts), texts

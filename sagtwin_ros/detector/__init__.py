@@ -10,7 +10,9 @@ against the training errors T (correlation, pdf, variance, mean), counts consecu
 - :mod:`~sagtwin_ros.detector.reference`: the training reference T (:class:`TrainingReference`);
 - :mod:`~sagtwin_ros.detector.disturbance`: the detector, its per-instant status and its runs;
 - :mod:`~sagtwin_ros.detector.calibration`: ``M_D`` from nominal errors (:func:`calibrate`);
-- :mod:`~sagtwin_ros.detector.config`: ``config/detector.yaml`` (:func:`load_detector_config`).
+- :mod:`~sagtwin_ros.detector.config`: ``config/detector.yaml`` (:func:`load_detector_config`);
+- :mod:`~sagtwin_ros.detector.sensor_faults`: sensor faults told from process changes (frozen,
+  spike trains, noise level), which keep their instants out of the tests.
 
 The KS law of the pdf test is in :mod:`sagtwin_ros.statistics`. How each test is computed, the
 corrections for serially correlated errors, the significance and what was measured:
@@ -40,6 +42,13 @@ from sagtwin_ros.detector.calibration import (
 from sagtwin_ros.detector.config import CALIBRATION_DATA, ERROR_MODES, DetectorConfig, load_detector_config
 from sagtwin_ros.detector.disturbance import DetectorRun, DetectorVerdict, DisturbanceDetector
 from sagtwin_ros.detector.reference import CorrelationWindows, TrainingReference
+from sagtwin_ros.detector.sensor_faults import (
+    FAULT_KINDS,
+    SensorFault,
+    SensorFaultCheck,
+    SensorFaultConfig,
+    SensorFaultReference,
+)
 
 __all__ = [
     "CALIBRATION_DATA",
@@ -47,6 +56,7 @@ __all__ = [
     "CORRELATION_REFERENCES",
     "CV_PLACEHOLDER",
     "ERROR_MODES",
+    "FAULT_KINDS",
     "MIN_REFERENCE_WINDOWS",
     "MIN_TRAINING_SAMPLES",
     "MIN_WINDOW",
@@ -59,6 +69,10 @@ __all__ = [
     "DetectorVerdict",
     "DisturbanceDetector",
     "RunLengthTail",
+    "SensorFault",
+    "SensorFaultCheck",
+    "SensorFaultConfig",
+    "SensorFaultReference",
     "TrainingReference",
     "calibrate",
     "constant_columns",

@@ -48,11 +48,13 @@ _CONFIG_KEYS = (
     "reset_after_invalid",
     "calibration_data",
     "calibration_max_instants",
+    "sensor_faults",
 )
 #: Keys that may be left out of a configuration file (added after the first release): their defaults.
 _OPTIONAL_KEYS: dict[str, Any] = {
     "max_m_d_windows": 20,
     "reset_after_invalid": 20,
+    "sensor_faults": True,
     "false_alarm_target": 0.1,
     "false_alarm_horizon": 86_400,
     "tail_fraction": 0.1,
@@ -114,6 +116,9 @@ class DetectorConfig:
     reset_after_invalid : int
         Online (tracking, the graph): after this many consecutive instants without a valid error
         (a stop, an outage, a manual period) the counters M and the windows are reset; 0 = never.
+    sensor_faults : bool
+        Check the measured signals for sensor faults (:mod:`sagtwin_ros.detector.sensor_faults`):
+        the instants of a suspected fault are kept out of the detectors and of retraining.
     max_m_d_windows : int
         Calibration refuses an M_D above ``max_m_d_windows * n_d`` instants (a retrain that could
         only come after hours of consecutive rejections): the nominal test data were not nominal
@@ -146,6 +151,7 @@ class DetectorConfig:
     retrain_min_holdout: int = 30
     max_m_d_windows: int = 20
     reset_after_invalid: int = 20
+    sensor_faults: bool = True
     calibration_data: str = "held_out"
     calibration_max_instants: int = 100_000
 
@@ -243,6 +249,7 @@ def load_detector_config(path: str | os.PathLike[str] | None = None) -> Detector
         retrain_min_holdout=integer("retrain_min_holdout", 1),
         max_m_d_windows=integer("max_m_d_windows", 2),
         reset_after_invalid=integer("reset_after_invalid", 0),
+        sensor_faults=bool(require(raw, "sensor_faults", bool, where)),
         calibration_data=_choice(raw, "calibration_data", CALIBRATION_DATA, where),
         calibration_max_instants=integer("calibration_max_instants", 1),
         n_d=n_d,

@@ -16,6 +16,12 @@ later one) as its last confirms it at once, since with detector_sync it sends no
 before the report.
 NaN errors (dropouts, refused forecasts) are skipped and counted, never a rejection.
 
+Sensor faults: the measured CVs and MVs of every error are checked first
+(:mod:`sagtwin_ros.detector.sensor_faults`, key ``sensor_faults`` of the detector config). While a
+fault is suspected the instant is skipped (no test, no retrain), every status names the fault
+(``sensor_faults``) and each change of the suspicions is said on ``/diagnostics``
+(``detector: sensor_faults``).
+
 Never waits forever: an unanswered request is dropped after ``request_timeout_s``; a job whose
 outcome does not come within ``outcome_timeout_s`` of its swap instant, or whose ``narx_plant``
 was respawned meanwhile (the job died with it: a new process id on its ``process`` status), is
@@ -108,6 +114,7 @@ class DetectorNode(ManagedNode):
             "absorbed": 0,
             "dropped_jobs": 0,
             "errors": 0,
+            "sensor_blocked": 0,
             **dict.fromkeys(c.STAMP_COUNT_KEYS.values(), 0),
         }
         resume = c.resume_point()
@@ -271,7 +278,7 @@ class DetectorNode(ManagedNode):
         self.last_t = t
         self._apply_outcomes(t)
         err = np.array([msg.bearing_pressure_pct, msg.motor_power_pct], dtype=float)
-        _, req = self.bank.update(0, err, cv_array(msg.measured), mv_array(msg.measured_mv))
+        _, req = self.bank.update(0, err, cv_array(msg.measured), mv_array(msg.measured_mv), t)
         if req is not None and not any(stamp_s(ev) > t for ev in self.events.values()):
             self.bank.refused_now(req.cv)  # asked by the previous process; no outcome in the history
         self.counts["absorbed"] += 1
@@ -293,13 +300,33 @@ class DetectorNode(ManagedNode):
             )
             self.pub.publish(set_stamp(out, t))
 
+    def _report_sensor_faults(self, t: float, faults: list[str]) -> None:
+        """Say on ``/diagnostics`` when the suspected sensor faults change (each is also in every
+        status while it holds)."""
+        self.counts["sensor_blocked"] = int(self.bank.sensor_blocked)
+        keys = sorted(f.split(":", 1)[0] for f in faults)
+        if keys == getattr(self, "_faults_said", []):
+            return
+        self._faults_said = keys
+        if faults:
+            self.diag.report(
+                "sensor_faults",
+                c.WARN,
+                f"suspected sensor fault(s) at {t:.0f} s, kept out of the tests and of retraining: "
+                + "; ".join(faults),
+            )
+        else:
+            self.diag.report("sensor_faults", c.OK, f"no sensor fault suspected any more at {t:.0f} s")
+
     def _process(self, msg: PredictionError, t: float) -> None:
         self.last_t = t
         err = np.array([msg.bearing_pressure_pct, msg.motor_power_pct], dtype=float)
-        statuses, req = self.bank.update(0, err, cv_array(msg.measured), mv_array(msg.measured_mv))
+        statuses, req = self.bank.update(0, err, cv_array(msg.measured), mv_array(msg.measured_mv), t)
         self.counts["instants"] += 1
         if not np.isfinite(err).all():
             self.counts["skipped"] += 1
+        faults = [f"{f.signal} {f.kind}: {f.detail}" for f in self.bank.sensor_faults]
+        self._report_sensor_faults(t, faults)
         if req is not None:
             self.counts["requests"] += 1
             r = Retrain.Request(cv=req.cv, reason=req.reason, m=int(req.n_e))
@@ -325,6 +352,7 @@ class DetectorNode(ManagedNode):
                 skipped=bool(st.skipped),
                 valid_samples=int(st.n_valid),
                 nan_count=int(st.n_nan),
+                sensor_faults=faults,
             )
             self.pub.publish(set_stamp(out, t))
 

@@ -22,6 +22,7 @@ from sagtwin_ros.detector import (
     constant_columns,
     load_detector_config,
 )
+from sagtwin_ros.detector.sensor_faults import SensorFault, SensorFaultCheck, SensorFaultReference
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.online.prediction_errors import error_stream, explanatory_values
 from sagtwin_ros.signals import CV_NAMES
@@ -125,6 +126,12 @@ class DetectorBank:
     ``update`` feeds the errors of one instant to both detectors (NaN = skipped). The first CV
     whose counter exceeds M_D asks for a retrain. ``refused_now`` / ``outcome`` reset the
     detectors; the batched :func:`sagtwin_ros.online.run.track` and :func:`run_tracking` use it alike.
+
+    With ``sensors`` (the reference of :mod:`sagtwin_ros.detector.sensor_faults`) the measured
+    signals of every instant are checked for sensor faults first. While one is suspected
+    (``sensor_faults``) the instant's errors are kept out of the detectors (skipped, as a dropout):
+    a broken instrument is reported, never counted as a process change nor retrained on; when a
+    fault is first suspected the windows are cleared of the errors since it began.
     """
 
     def __init__(
@@ -133,6 +140,7 @@ class DetectorBank:
         det_cfg: Any,
         m_d: dict[str, int],
         n_e: dict[str, int],
+        sensors: SensorFaultReference | None = None,
     ) -> None:
         self.cfg = det_cfg
         self.m_d = dict(m_d)
@@ -144,6 +152,9 @@ class DetectorBank:
         self.reset_after = int(getattr(det_cfg, "reset_after_invalid", 20))
         self._invalid = 0
         self.resets = 0
+        self.sensor_check = SensorFaultCheck(sensors) if sensors is not None else None
+        self.sensor_faults: list[SensorFault] = []  #: suspected at the last instant
+        self.sensor_blocked = 0  #: instants kept out of the detectors for a suspected sensor fault
 
     def explanatory(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
         """(2, J) explanatory variables of an instant (``cv`` = the CV's own value)."""
@@ -152,16 +163,33 @@ class DetectorBank:
         )[0]
 
     def update(
-        self, k: int, err: np.ndarray, y: np.ndarray, u: np.ndarray
+        self, k: int, err: np.ndarray, y: np.ndarray, u: np.ndarray, t_s: float | None = None
     ) -> tuple[list[DetectorVerdict], RetrainRequest | None]:
-        """Both detectors' status for instant ``k`` and the retrain request it raises, if any."""
-        return self.update_values(k, err, self.explanatory(y, u))
+        """Both detectors' status for instant ``k`` (stamped ``t_s``, s) and the retrain request it
+        raises, if any; ``y`` and ``u`` are the instant's measured CVs and MVs."""
+        measured = np.concatenate([np.asarray(y, dtype=float), np.asarray(u, dtype=float)])
+        return self.update_values(k, err, self.explanatory(y, u), measured, t_s)
 
     def update_values(
-        self, k: int, err: np.ndarray, expl: np.ndarray
+        self,
+        k: int,
+        err: np.ndarray,
+        expl: np.ndarray,
+        measured: np.ndarray | None = None,
+        t_s: float | None = None,
     ) -> tuple[list[DetectorVerdict], RetrainRequest | None]:
         """:meth:`update` with the instant's explanatory variables ``expl`` (2, J) already laid out
         (:func:`~sagtwin_ros.online.prediction_errors.explanatory_values`, the batched path)."""
+        if self.sensor_check is not None and measured is not None and t_s is not None:
+            before = bool(self.sensor_faults)
+            self.sensor_faults = self.sensor_check.update(float(t_s), measured)
+            if self.sensor_faults:
+                if not before:  # the errors since the fault began leave the windows
+                    for d in self.detectors.values():
+                        if not d.retrain_pending:
+                            d.reset(clear_window=True)
+                err = np.full(len(CV_NAMES), np.nan)
+                self.sensor_blocked += 1
         if np.isfinite(np.asarray(err, dtype=float)).any():
             if self.reset_after and self._invalid >= self.reset_after:
                 # a stop, an outage, a manual period: the errors before and after it are not one
@@ -206,4 +234,11 @@ def load_detector_bank(
     det_cfg, m_d, n_e = detector_setup(tm, detector_config or None)
     train, _ = load_dataset(dataset, tm.default_limits)
     refs = references(tm, train, int(det_cfg.horizon_step), list(det_cfg.explanatory), det_cfg.error_mode)
-    return DetectorBank(refs, det_cfg, m_d, n_e)
+    return DetectorBank(refs, det_cfg, m_d, n_e, sensor_reference(det_cfg, train))
+
+
+def sensor_reference(det_cfg: Any, train: Segment) -> SensorFaultReference | None:
+    """The sensor-fault reference of the training data (``None`` with ``sensor_faults: false``)."""
+    if not getattr(det_cfg, "sensor_faults", True):
+        return None
+    return SensorFaultReference.fit(np.column_stack([train.y, train.u]), train.epoch_s)

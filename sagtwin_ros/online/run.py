@@ -77,7 +77,9 @@ def track(
         m = np.zeros((len(es.ks), 2), dtype=np.int64)
         fired: tuple[int, RetrainRequest] | None = None
         for i in range(len(es.ks)):
-            statuses, req = bank.update_values(int(es.ks[i]), es.err[i], es.expl[i])
+            k_i = int(es.ks[i])
+            measured = np.concatenate([seg.y[k_i], seg.u[k_i]])
+            statuses, req = bank.update_values(k_i, es.err[i], es.expl[i], measured, float(seg.epoch_s[k_i]))
             m[i] = [s.m for s in statuses]
             if req is not None:
                 fired = (i, req)
@@ -192,7 +194,7 @@ def run_tracking(
                 bank.outcome(bool(step.swapped.result.accepted))
         m = np.zeros(2, dtype=np.int64)
         if bank is not None:
-            statuses, req = bank.update(step.k, step.error_pct, step.instant.y, step.instant.u)
+            statuses, req = bank.update(step.k, step.error_pct, step.instant.y, step.instant.u, step.t_s)
             m = np.array([s.m for s in statuses])
             if req is not None:
                 job, _ = tracker.schedule(req.cv, req.reason, req.k, req.n_e)

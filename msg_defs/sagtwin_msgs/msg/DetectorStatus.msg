@@ -17,3 +17,5 @@ bool insufficient_data     # too few valid samples in the window: no test was ru
 bool skipped               # the error was NaN/Inf (sensor dropout): skipped and counted
 uint32 valid_samples       # valid samples in the window N_D, instants
 uint32 nan_count           # NaN errors skipped since start, instants
+string[] sensor_faults      # suspected sensor faults ("<signal> <kind>: <why>", kind frozen, spikes or
+                           # noise): while any is, the instant is skipped and no retrain is requested
