@@ -71,11 +71,26 @@ SCENARIOS: tuple[str, ...] = (
     "ore_hardness_10",
     "physics_liner_wear",
     "physics_ore_hardness",
+    "sensor_frozen_pressure",
+    "sensor_spikes_power",
+    "sensor_noise_pressure",
 )
+"""The scenarios: nominal, the paper's multiplicative disturbances of the CVs, the mill itself
+changing (``physics_*``, a fresh simulation) and a fault of one transmitter from the onset
+(``sensor_*``: a reading that freezes, a spike train of 12 step scales every 10 instants, white
+noise of twice the signal's high-frequency scale; none of them is a process change)."""
+
+#: sensor scenario -> (the CV column whose transmitter fails, the fault)
+SENSOR_SCENARIOS: dict[str, tuple[int, str]] = {
+    "sensor_frozen_pressure": (0, "frozen"),
+    "sensor_spikes_power": (1, "spikes"),
+    "sensor_noise_pressure": (0, "noise"),
+}
 
 
 def disturb(name: str, seg: Segment, onset: int) -> Segment:
-    """A copy of ``seg`` with the paper's multiplicative disturbance of ``name`` from ``onset``."""
+    """A copy of ``seg`` with the disturbance of ``name`` from ``onset``: the paper's multiplicative
+    ones, or a sensor fault (:data:`SENSOR_SCENARIOS`)."""
     y = seg.y.copy()
     t = seg.epoch_s - seg.epoch_s[onset]
     if name == "nominal":
@@ -89,6 +104,19 @@ def disturb(name: str, seg: Segment, onset: int) -> Segment:
     elif name == "ore_hardness_10":
         r = np.clip(t / 3600.0, 0.0, 1.0)
         y *= (1.0 + 0.10 * r)[:, None]
+    elif name in SENSOR_SCENARIOS:
+        j, kind = SENSOR_SCENARIOS[name]
+        before = y[: max(onset, 3), j]
+        d1, d2 = np.diff(before), np.diff(before, 2)
+        step = 1.4826 * float(np.nanmedian(np.abs(d1 - np.nanmedian(d1))))
+        noise = 1.4826 * float(np.nanmedian(np.abs(d2 - np.nanmedian(d2))))
+        if kind == "frozen":
+            y[onset:, j] = y[onset, j]
+        elif kind == "spikes":
+            for i in range(onset, len(y), 10):
+                y[i, j] += 12.0 * step * (1.0 if (i - onset) // 10 % 2 else -1.0)
+        else:
+            y[onset:, j] += np.random.default_rng(0).normal(0.0, 2.0 * noise, len(y) - onset)
     else:
         raise SagtwinError(f"unknown data scenario '{name}'")
     return Segment(seg.epoch_s, y, seg.u, seg.usp, seg.lim, seg.source + f" [{name}]", seg.sha256)
@@ -351,11 +379,13 @@ def run_scenario(
     bank = DetectorBank(refs, det_cfg, m_d, n_e, sensor_reference(det_cfg, train))
     run = track(tm, seg, bank, retrain=True, log=log)
     events = run.events
+    sensor = name in SENSOR_SCENARIOS
     first: dict[str, float | None] = {}
     for cv in CV_NAMES:
         after = [e["t_s"] for e in events if e["cv"] == cv and e["t_s"] >= onset_s]
-        first[cv] = (after[0] - onset_s) if after and name != "nominal" else None
-    false_retrains = sum(1 for e in events if e["t_s"] < onset_s or name == "nominal")
+        first[cv] = (after[0] - onset_s) if after and name != "nominal" and not sensor else None
+    # a sensor fault is no process change: a retrain after its onset is a false one too
+    false_retrains = sum(1 for e in events if e["t_s"] < onset_s or name == "nominal" or sensor)
     before_after: dict[str, Any] = {}
     accepted = [e for e in events if e.get("accepted")]
     for j, cv in enumerate(CV_NAMES):
@@ -382,6 +412,7 @@ def run_scenario(
         "m_d": m_d,
         "model_versions": run.model_versions,
         "sensor_fault_instants": int(bank.sensor_blocked),
+        "sensor_fault_first_s": {k: t - float(seg.epoch_s[onset]) for k, t in bank.sensor_first.items()},
         "elapsed_s": round(time.perf_counter() - t0, 1),
     }
     if json_out is not None:
@@ -399,6 +430,12 @@ def run_scenario(
     lines.append(
         f"  retrain requests {len(events)} (accepted {len(accepted)}), false retrains {false_retrains}"
     )
+    if report["sensor_fault_first_s"]:
+        lines.append(
+            f"  suspected sensor faults on {report['sensor_fault_instants']:,} instants (kept out of the "
+            "tests): "
+            + ", ".join(f"{k} {v:+.0f} s after the onset" for k, v in report["sensor_fault_first_s"].items())
+        )
     for cv, ba in before_after.items():
         lines.append(
             f"  {cv} error after onset, before -> after the retrain: mean {ba['before']['mean']:+.3f} -> "

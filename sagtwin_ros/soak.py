@@ -322,6 +322,10 @@ def run_soak(
         "retrains_refused": int(len(events_all) - accepted),
         "false_retrains": int(accepted),
         "max_m": max_m,
+        "sensor_fault_instants": int(sum(r.sensor_fault_instants for r in runs)),
+        "sensor_faults": sorted(
+            {f"{k} (day {(t - day0) / 86400.0:.2f})" for r in runs for k, t in r.sensor_fault_first_s.items()}
+        ),
         "model_versions": 1 + int(accepted),
         "first_accepted_retrain_day": first_accepted,
         "retrain_events": events_all,
@@ -370,6 +374,11 @@ def run_soak(
             + ", ".join(f"{cv} {by[cv]}, max M {base['max_m'][cv]}" for cv in CV_NAMES)
             + ")"
             + ("" if not base["request_days"] else f" on days {base['request_days']}")
+        )
+    if report["sensor_fault_instants"]:
+        lines.append(
+            f"  suspected sensor faults on {report['sensor_fault_instants']:,} instants (kept out of the "
+            "tests): " + ", ".join(report["sensor_faults"])
         )
     lines.append(f"  => {report['headline']}")
     lines.append(f"  [{report['elapsed_s']:.0f} s]")

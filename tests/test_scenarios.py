@@ -56,6 +56,29 @@ def test_nominal_has_no_false_retrain(calibrated, small_dataset):
     assert rep["first_detection_delay_s"] == {"bearing_pressure_kpa": None, "motor_power_kw": None}
 
 
+@pytest.mark.parametrize(
+    ("name", "fault"),
+    [
+        ("sensor_frozen_pressure", "bearing_pressure_kpa frozen"),
+        ("sensor_spikes_power", "motor_power_kw spikes"),
+        ("sensor_noise_pressure", "bearing_pressure_kpa noise"),
+    ],
+)
+def test_a_sensor_fault_scenario_is_flagged_and_never_retrained_on(calibrated, small_dataset, name, fault):
+    """Issue 13 item 2: `sagtwin scenario sensor_*` flags the fault within 30 min of its onset, keeps
+    its instants out of the tests and starts no retrain after it."""
+    model, _ = calibrated
+    rep = run_scenario(name, model, small_dataset, progress=False)
+    first = rep["sensor_fault_first_s"]
+    assert fault in first and 0.0 <= first[fault] <= 1800.0, first
+    assert all(k.split()[0] == fault.split()[0] for k in first), first  # only the failed transmitter
+    assert rep["sensor_fault_instants"] > 0
+    onset = rep["onset_s"]
+    assert not [e for e in rep["retrain_events"] if e["t_s"] >= onset], rep["retrain_events"]
+    assert rep["first_detection_delay_s"] == {"bearing_pressure_kpa": None, "motor_power_kw": None}
+    assert "suspected sensor faults on" in rep["text"]
+
+
 def test_ore_hardness_is_detected_and_retrained(calibrated, small_dataset, tmp_path):
     model, _ = calibrated
     out = tmp_path / "oh.json"

@@ -52,7 +52,7 @@ class SensorFaultConfig:
     frozen_instants: int = 10  #: equal values in a row that make a moving signal "frozen"
     spike_z: float = 8.0  #: a spike is a step of more robust step scales than this, reversed
     spike_count: int = 3  #: spikes within ``window`` that make a train
-    noise_margin: float = 1.5  #: the reference's window range of the noise level, widened so
+    noise_margin: float = 1.25  #: the reference's window range of the noise level, widened so
     clear_instants: int = 60  #: instants without evidence before a suspicion is cleared
 
     def __post_init__(self) -> None:

@@ -155,6 +155,7 @@ class DetectorBank:
         self.sensor_check = SensorFaultCheck(sensors) if sensors is not None else None
         self.sensor_faults: list[SensorFault] = []  #: suspected at the last instant
         self.sensor_blocked = 0  #: instants kept out of the detectors for a suspected sensor fault
+        self.sensor_first: dict[str, float] = {}  #: "<signal> <kind>" -> first instant suspected, s
 
     def explanatory(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
         """(2, J) explanatory variables of an instant (``cv`` = the CV's own value)."""
@@ -183,6 +184,8 @@ class DetectorBank:
         if self.sensor_check is not None and measured is not None and t_s is not None:
             before = bool(self.sensor_faults)
             self.sensor_faults = self.sensor_check.update(float(t_s), measured)
+            for f in self.sensor_faults:
+                self.sensor_first.setdefault(f"{f.signal} {f.kind}", f.since_s)
             if self.sensor_faults:
                 if not before:  # the errors since the fault began leave the windows
                     for d in self.detectors.values():

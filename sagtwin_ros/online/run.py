@@ -43,6 +43,8 @@ class TrackingRun:
     events: list[dict[str, Any]] = field(default_factory=list)
     model_versions: int = 1
     narx: Any = None  # the live NARX at the end of the run (the last accepted retrain's)
+    sensor_fault_instants: int = 0  # instants kept out of the detectors for a suspected sensor fault
+    sensor_fault_first_s: dict[str, float] = field(default_factory=dict)  # "<signal> <kind>" -> s
 
 
 def track(
@@ -139,6 +141,8 @@ def track(
         events=events,
         model_versions=versions,
         narx=narx,
+        sensor_fault_instants=int(bank.sensor_blocked),
+        sensor_fault_first_s=dict(bank.sensor_first),
     )
 
 
