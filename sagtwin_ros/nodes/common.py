@@ -522,8 +522,10 @@ def spin_node(
             if close is not None:
                 close()
             node.destroy_node()
-        if rclpy.ok():
+        try:
             rclpy.try_shutdown()
+        except RuntimeError:  # (RCLError) the SIGINT handler shut the context down meanwhile
+            pass
     return code
 
 
