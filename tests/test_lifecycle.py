@@ -181,6 +181,8 @@ def test_a_managed_node_through_its_lifecycle_services(ros, small_model):
         assert not _subscribed(node, "/lc/" + c.SAMPLE)  # ... and nothing is taken yet
         assert peer.set(Transition.TRANSITION_ACTIVATE) and peer.state() == "active"
         assert _subscribed(node, "/lc/" + c.SAMPLE) and node.timers
+        # a transition not possible from here (configure an active node) is refused, never a crash
+        assert not peer.set(Transition.TRANSITION_CONFIGURE) and peer.state() == "active"
         assert peer.set(Transition.TRANSITION_DEACTIVATE) and peer.state() == "inactive"
         assert not _subscribed(node, "/lc/" + c.SAMPLE)
         assert peer.set(Transition.TRANSITION_CLEANUP) and peer.state() == "unconfigured"

@@ -283,7 +283,8 @@ class _Request:
     reach nobody. So every ``check_s`` without an answer the node's state is asked
     (``get_state``): the goal state is success; the start state means the request was lost and it
     is sent again; a question without an answer is asked again (a node busy configuring answers
-    neither until it is done).
+    neither until it is done). A request sent again may reach a node the first one reached too: its
+    refusal then only counts once the node's state is known not to be the goal.
     """
 
     label: str
@@ -293,6 +294,7 @@ class _Request:
     fut: Any = None
     state_fut: Any = None
     sent_at: float = 0.0
+    resent: bool = False  #: sent again: a refusal may be the answer to a duplicate (ask the state)
 
     def step(
         self, change: Any, get: Any, req: Any, state_req: Any, say: Callable[[str], None]
@@ -307,15 +309,20 @@ class _Request:
             self.fut, self.sent_at = change.call_async(req), now
             say(f"lifecycle: {self.transition} {self.name}")
             return None
-        if self.fut.done():
+        if self.fut.done() and not self.resent:
             return self.fut.exception() is None and bool(self.fut.result().success)
+        if self.fut.done() and self.fut.exception() is None and self.fut.result().success:
+            return True
         if self.state_fut is not None and self.state_fut.done():
             label = self.state_fut.result().current_state.label if self.state_fut.exception() is None else ""
             self.state_fut = None
             if label == _GOAL[self.transition]:
                 return True
+            if self.fut.done():  # a request sent again was refused, the first one still unanswered
+                return False
             if label == _FROM[self.transition] and get.service_is_ready():
                 self.fut, self.sent_at = change.call_async(req), now  # the request was lost: again
+                self.resent = True
             return None
         if now - self.sent_at > self.check_s and get.service_is_ready():
             self.state_fut, self.sent_at = get.call_async(state_req), now  # (a lost question: again)

@@ -60,6 +60,22 @@ class ManagedNode(LifecycleNode):
         self.config_error = ""
         self.crash: BaseException | None = None
         self._made: dict[str, dict[str, list[Any]]] = {}
+        srv = getattr(self, "_service_change_state", None)
+        if srv is not None:  # a transition not possible from this state is refused, never a crash
+            srv.callback = self._refuse_invalid(srv.callback)
+
+    def _refuse_invalid(self, handle: Any) -> Any:
+        def change_state(req: Any, resp: Any) -> Any:
+            try:
+                return handle(req, resp)
+            except RuntimeError as exc:  # rclpy's RCLError: "Transition is not registered"
+                what = f"transition {req.transition.id} {req.transition.label!r}"
+                text = f"{what} refused in state {self.state}"
+                self.diag.report("lifecycle", c.WARN, f"{text}: {c.one_line(exc)}")
+                resp.success = False
+                return resp
+
+        return change_state
 
     # ---- what a subclass implements ------------------------------------------------------------
     def configure(self) -> None:
