@@ -58,7 +58,7 @@ from sagtwin_ros.online.detection import (
 from sagtwin_ros.online.prediction_errors import error_stream
 from sagtwin_ros.online.run import track
 from sagtwin_ros.signals import CV_NAMES
-from sagtwin_ros.statistics import error_summary
+from sagtwin_ros.statistics import error_summary, robust_scale
 from sagtwin_ros.twin.dataset import Segment, load_dataset, segment_from_historian
 
 if TYPE_CHECKING:
@@ -107,9 +107,7 @@ def disturb(name: str, seg: Segment, onset: int) -> Segment:
     elif name in SENSOR_SCENARIOS:
         j, kind = SENSOR_SCENARIOS[name]
         before = y[: max(onset, 3), j]
-        d1, d2 = np.diff(before), np.diff(before, 2)
-        step = 1.4826 * float(np.nanmedian(np.abs(d1 - np.nanmedian(d1))))
-        noise = 1.4826 * float(np.nanmedian(np.abs(d2 - np.nanmedian(d2))))
+        step, noise = robust_scale(np.diff(before)), robust_scale(np.diff(before, 2))
         if kind == "frozen":
             y[onset:, j] = y[onset, j]
         elif kind == "spikes":

@@ -38,6 +38,19 @@ from scipy import stats
 #: Fewest finite loss differentials :func:`diebold_mariano` tests.
 MIN_PAIRED = 3
 
+#: 1.4826 x MAD estimates the standard deviation of normal data.
+MAD_SCALE = 1.4826
+
+
+def robust_scale(x: np.ndarray) -> float:
+    """``MAD_SCALE`` x the median absolute deviation of the finite values of ``x`` (its unit; 0 for
+    none): a standard deviation that a few outliers do not move."""
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return 0.0
+    return float(MAD_SCALE * np.median(np.abs(x - np.median(x))))
+
 
 @dataclass(frozen=True)
 class PairedLossTest:

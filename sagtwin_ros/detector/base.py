@@ -73,21 +73,22 @@ def constant_columns(x: Any) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------
 
 
-def as_1d(values: Any, what: str) -> np.ndarray:
+def _floats(values: Any, what: str) -> np.ndarray:
     try:
-        arr = np.asarray(values, dtype=np.float64)
+        return np.asarray(values, dtype=np.float64)
     except (TypeError, ValueError):
         raise SagtwinError(f"{what}: expected numbers, got {type(values).__name__}") from None
+
+
+def as_1d(values: Any, what: str) -> np.ndarray:
+    arr = _floats(values, what)
     if arr.ndim != 1:
         raise SagtwinError(f"{what}: expected a 1-D array, got shape {arr.shape}")
     return arr
 
 
 def as_2d(values: Any, what: str, rows: int, cols: int | None = None) -> np.ndarray:
-    try:
-        arr = np.asarray(values, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise SagtwinError(f"{what}: expected numbers, got {type(values).__name__}") from None
+    arr = _floats(values, what)
     if arr.ndim != 2:
         raise SagtwinError(f"{what}: expected a 2-D array (instants x variables), got shape {arr.shape}")
     if arr.shape[0] != rows:

@@ -37,11 +37,11 @@ import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.signals import CV_NAMES, MV_NAMES
+from sagtwin_ros.statistics import MAD_SCALE, robust_scale
 
 MEASURED: tuple[str, ...] = (*CV_NAMES, *MV_NAMES)
 """The signals checked, in the order of a row: the CVs then the MVs (kPa, kW, t/h, %, rpm)."""
 FAULT_KINDS: tuple[str, ...] = ("frozen", "spikes", "noise")
-_MAD = 1.4826  # MAD -> standard deviation of a normal law
 
 
 @dataclass(frozen=True)
@@ -84,13 +84,6 @@ def _runs(values: np.ndarray, breaks: np.ndarray) -> list[np.ndarray]:
     """The stretches of ``values`` between the breaks (indices where a new stretch starts)."""
     edges = np.concatenate([[0], breaks, [len(values)]]).astype(int)
     return [values[a:b] for a, b in zip(edges[:-1], edges[1:], strict=True) if b - a > 0]
-
-
-def _robust_scale(x: np.ndarray) -> float:
-    x = x[np.isfinite(x)]
-    if x.size == 0:
-        return 0.0
-    return float(_MAD * np.median(np.abs(x - np.median(x))))
 
 
 def _spike_flags(x: np.ndarray, step_scale: float, z: float) -> np.ndarray:
@@ -144,8 +137,8 @@ class SensorFaultReference:
         runs = _runs(col, breaks)
         d1 = np.concatenate([np.diff(r) for r in runs if len(r) > 1] or [np.empty(0)])
         d2 = np.concatenate([np.diff(r, 2) for r in runs if len(r) > 2] or [np.empty(0)])
-        step = _robust_scale(d1)
-        noise = _robust_scale(d2)
+        step = robust_scale(d1)
+        noise = robust_scale(d2)
         finite = d1[np.isfinite(d1)]
         equal = np.abs(finite) <= 1e-9 * max(
             float(np.nanmax(np.abs(col))) if np.isfinite(col).any() else 1.0, 1.0
@@ -165,7 +158,8 @@ class SensorFaultReference:
                 spikes_max = max(spikes_max, int(wins.sum(axis=1).max()))
             if noise > 0 and len(r) > cfg.window + 2:
                 e = _windows(np.diff(r, 2), cfg.window)
-                s = _MAD * np.nanmedian(np.abs(e - np.nanmedian(e, axis=1, keepdims=True)), axis=1) / noise
+                dev = np.abs(e - np.nanmedian(e, axis=1, keepdims=True))
+                s = MAD_SCALE * np.nanmedian(dev, axis=1) / noise
                 s = s[np.isfinite(s)]
                 if s.size:
                     lo, hi = min(lo, float(s.min())), max(hi, float(s.max()))
@@ -260,20 +254,15 @@ class SensorFaultCheck:
                 f"{self._equal[j] + 1} equal values in a row ({v:g}); the reference moves"
             )
         if s.name in CV_NAMES and len(hist) >= 3 and s.step_scale > 0:
-            a, b, c = hist[-3], hist[-2], hist[-1]
-            d1, d2 = (b - a) / s.step_scale, (c - b) / s.step_scale
-            spike = bool(
-                np.isfinite(d1) and np.isfinite(d2) and abs(d1) > cfg.spike_z and abs(d2) > cfg.spike_z / 2
-            ) and np.sign(d1) != np.sign(d2)
-            self._spikes[j].append(spike)
+            last3 = np.array([hist[-3], hist[-2], hist[-1]], dtype=float)
+            self._spikes[j].append(bool(_spike_flags(last3, s.step_scale, cfg.spike_z)[1]))
             count = sum(self._spikes[j])
             if count >= max(cfg.spike_count, s.spikes_max + 1):
                 out[(s.name, "spikes")] = f"{count} spikes in {len(self._spikes[j])} instants"
         if s.name in CV_NAMES and s.moving and s.noise_scale > 0 and len(hist) >= cfg.window + 2:
             e = np.diff(np.asarray(hist, dtype=float), 2)
-            e = e[np.isfinite(e)]
-            if e.size >= cfg.window // 2:
-                ratio = _MAD * float(np.median(np.abs(e - np.median(e)))) / s.noise_scale
+            if np.isfinite(e).sum() >= cfg.window // 2:
+                ratio = robust_scale(e) / s.noise_scale
                 lo, hi = s.noise_range
                 if ratio > hi * cfg.noise_margin or ratio < lo / cfg.noise_margin:
                     out[(s.name, "noise")] = (

@@ -25,6 +25,7 @@ the launcher) that calls the nodes' ``change_state`` services. The composed laun
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -300,8 +301,6 @@ class _Request:
         self, change: Any, get: Any, req: Any, state_req: Any, say: Callable[[str], None]
     ) -> bool | None:
         """Advance; the outcome (True/False) once known, else None."""
-        import time
-
         now = time.monotonic()
         if self.fut is None:
             if not change.service_is_ready():

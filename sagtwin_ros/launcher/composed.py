@@ -256,24 +256,22 @@ class ComposedLaunch:
     def _bring_up(self, nodes: dict[int, Any]) -> None:
         """Configure every managed node (file order), then activate them in the order of their
         ``wait_for`` (:func:`~sagtwin_ros.launcher.bringup.activation_order`): the source last."""
-        from rclpy.lifecycle import TransitionCallbackReturn
-
         from sagtwin_ros.launcher.bringup import activation_order
-        from sagtwin_ros.nodes.managed import ManagedNode
+        from sagtwin_ros.nodes.managed import ManagedNode, transition
 
         managed = {i: n for i, n in nodes.items() if isinstance(n, ManagedNode)}
         for step, order in (("configure", sorted(managed)), ("activate", activation_order(self.specs))):
             for i in order:
-                node = managed.get(i)
-                if node is None:
+                if i not in managed:
                     continue
-                ret = node.trigger_configure() if step == "configure" else node.trigger_activate()
-                if node.crash is not None:
+                try:
+                    transition(managed[i], step)
+                except SagtwinError as exc:
+                    raise SagtwinError(f"node {self._labels[i]}: {exc}") from None
+                except Exception as exc:  # noqa: BLE001 - a bug in a transition: one line, which node
                     raise SagtwinError(
-                        f"node {self._labels[i]}: {step} failed: {type(node.crash).__name__}: {node.crash}"
-                    )
-                if ret != TransitionCallbackReturn.SUCCESS:
-                    raise SagtwinError(f"node {self._labels[i]}: {node.config_error or step + ' failed'}")
+                        f"node {self._labels[i]}: {step} failed: {type(exc).__name__}: {exc}"
+                    ) from None
 
     def _spin(self, executor: Any, nodes: dict[int, Any], pid: int) -> int:
         while not (self._stop.is_set() or self._signalled):

@@ -120,6 +120,7 @@ class DetectorNode(ManagedNode):
         resume = c.resume_point()
         self.resume_t: float | None = float(resume["t_s"]) if "t_s" in resume else None
         self._hold_until: float | None = None  # a respawned process: let the history arrive first
+        self._faults_said: list[str] = []  # the suspected sensor faults last said on /diagnostics
         if self.resume_t is not None:
             text = f"respawned: resuming after instant {self.resume_t:.0f} s (rebuilding from the history)"
             self.get_logger().warning(text)
@@ -305,7 +306,7 @@ class DetectorNode(ManagedNode):
         status while it holds)."""
         self.counts["sensor_blocked"] = int(self.bank.sensor_blocked)
         keys = sorted(f.split(":", 1)[0] for f in faults)
-        if keys == getattr(self, "_faults_said", []):
+        if keys == self._faults_said:
             return
         self._faults_said = keys
         if faults:

@@ -92,18 +92,22 @@ class ManagedNode(LifecycleNode):
     def _created_by(self, step: str, fn: Any) -> TransitionCallbackReturn:
         """Run ``fn`` and remember the entities it created (destroyed again by the reverse step)."""
         before = self._entities()
+
+        def made() -> dict[str, list[Any]]:
+            return {k: [e for e in v if e not in before[k]] for k, v in self._entities().items()}
+
         try:
             fn()
         except SagtwinError as exc:
             self.config_error = " ".join(str(exc).split())
             self.get_logger().error(f"{step} failed: {self.config_error}")
-            self._destroy({k: [e for e in v if e not in before[k]] for k, v in self._entities().items()})
+            self._destroy(made())
             return TransitionCallbackReturn.FAILURE
         except Exception as exc:  # noqa: BLE001 - a bug: the process ends with the traceback
             self.crash = exc
             self.get_logger().error(f"{step} failed: {traceback.format_exc()}")
             return TransitionCallbackReturn.ERROR
-        self._made[step] = {k: [e for e in v if e not in before[k]] for k, v in self._entities().items()}
+        self._made[step] = made()
         return TransitionCallbackReturn.SUCCESS
 
     def _destroy(self, made: dict[str, list[Any]]) -> None:
@@ -148,12 +152,17 @@ class ManagedNode(LifecycleNode):
         return str(self._state_machine.current_state[1])
 
 
+def transition(node: ManagedNode, step: str) -> None:
+    """Run ``step`` (``configure`` or ``activate``) of ``node`` in this process. Raises the bug of a
+    crashed transition, or SagtwinError with the node's error if it failed."""
+    ret = node.trigger_configure() if step == "configure" else node.trigger_activate()
+    if node.crash is not None:
+        raise node.crash
+    if ret != TransitionCallbackReturn.SUCCESS:
+        raise SagtwinError(node.config_error or f"{node.get_name()}: {step} failed")
+
+
 def bring_up(node: ManagedNode) -> None:
-    """Configure and activate ``node`` in this process (what ``autostart`` does; the composed
-    launch and the tests call it). Raises SagtwinError with the node's error if configure fails."""
-    for step, trigger in (("configure", node.trigger_configure), ("activate", node.trigger_activate)):
-        ret = trigger()
-        if node.crash is not None:
-            raise node.crash
-        if ret != TransitionCallbackReturn.SUCCESS:
-            raise SagtwinError(node.config_error or f"{node.get_name()}: {step} failed")
+    """Configure and activate ``node`` in this process (what ``autostart`` does; the tests call it)."""
+    transition(node, "configure")
+    transition(node, "activate")

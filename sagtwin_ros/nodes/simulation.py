@@ -38,8 +38,9 @@ def declare_sim(node: Node) -> dict[str, Any]:
     }
 
 
-def sim_setup(node: Node, model_dir: str, steps: int = 0) -> tuple[Any, Any, Any, int]:
-    """``(tm, twin, SimStart, n_steps)`` of a simulation run from the node's parameters.
+def sim_setup(p: dict[str, Any], model_dir: str, steps: int = 0) -> tuple[Any, Any, Any, int]:
+    """``(tm, twin, SimStart, n_steps)`` of a simulation run from the parameters ``p`` of
+    :func:`declare_sim`.
 
     ``steps``: forecast horizon N, instants (0: the model's).
     """
@@ -47,7 +48,6 @@ def sim_setup(node: Node, model_dir: str, steps: int = 0) -> tuple[Any, Any, Any
     from sagtwin_ros.twin.dataset import load_dataset
     from sagtwin_ros.twin.model_dir import load_model
 
-    p = declare_sim(node)
     tm = load_model(model_dir)
     twin = tm.twin(steps=int(steps) or None)
     if not twin.closed_loop:
@@ -76,11 +76,11 @@ class SimulationNode(ManagedNode):
             if horizon_param
             else 0
         )
-        declare_sim(self)
+        self.sim_params = declare_sim(self)
         self.i = 0
 
     def configure(self) -> None:
-        self.tm, self.twin, self.start, self.n_steps = sim_setup(self, self.model_dir, self.steps)
+        self.tm, self.twin, self.start, self.n_steps = sim_setup(self.sim_params, self.model_dir, self.steps)
         self.i = 0
 
     def activate(self) -> None:

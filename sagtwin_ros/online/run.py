@@ -69,6 +69,7 @@ def track(
     narx = tm.narx
     twin = tm.twin(plant=narx, steps=horizon)
     start = 0
+    measured = np.column_stack([seg.y, seg.u])  # the sensor-fault check's rows, once per segment
     t_all, e_all, m_all = [], [], []
     events: list[dict[str, Any]] = []
     versions = 1
@@ -80,8 +81,9 @@ def track(
         fired: tuple[int, RetrainRequest] | None = None
         for i in range(len(es.ks)):
             k_i = int(es.ks[i])
-            measured = np.concatenate([seg.y[k_i], seg.u[k_i]])
-            statuses, req = bank.update_values(k_i, es.err[i], es.expl[i], measured, float(seg.epoch_s[k_i]))
+            statuses, req = bank.update_values(
+                k_i, es.err[i], es.expl[i], measured[k_i], float(seg.epoch_s[k_i])
+            )
             m[i] = [s.m for s in statuses]
             if req is not None:
                 fired = (i, req)

@@ -81,7 +81,6 @@ from __future__ import annotations
 from sagtwin_ros.prepare.base import (
     CONFIG_NAME,
     DROP_REASONS,
-    MAD_SCALE,
     MAX_LISTED_STOPS,
     ON_LEVEL_QUANTILE,
     PROGRESS_MIN_BYTES,
@@ -123,6 +122,7 @@ from sagtwin_ros.prepare.filter import (
     prepare_data,
     summary_text,
 )
+from sagtwin_ros.statistics import MAD_SCALE
 
 __all__ = [
     "CONFIG_NAME",

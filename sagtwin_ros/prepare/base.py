@@ -36,8 +36,6 @@ ON_LEVEL_QUANTILE = 0.9
 #: Show progress when the history file is at least this large, bytes.
 PROGRESS_MIN_BYTES = 16 * 1024 * 1024
 
-#: 1.4826 x MAD estimates the standard deviation of normal data.
-MAD_SCALE = 1.4826
 
 #: Stops listed one by one in summary.json (all are counted).
 MAX_LISTED_STOPS = 1000

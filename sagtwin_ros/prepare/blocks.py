@@ -7,9 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
-from sagtwin_ros.prepare.base import (
-    MAD_SCALE,
-)
+from sagtwin_ros.statistics import MAD_SCALE
 
 # building blocks (vectorised)
 
