@@ -99,12 +99,18 @@ def _children() -> dict[int, list[int]]:
 
 def process_tree(root: int) -> list[int]:
     """``root`` and its descendants' pids."""
+    return list(process_parents(root))
+
+
+def process_parents(root: int) -> dict[int, int | None]:
+    """``root`` and its descendants: pid -> parent pid (``None`` for ``root``)."""
     kids = _children()
-    out, todo = [], [root]
+    out: dict[int, int | None] = {}
+    todo: list[tuple[int, int | None]] = [(root, None)]
     while todo:
-        pid = todo.pop()
-        out.append(pid)
-        todo.extend(kids.get(pid, []))
+        pid, parent = todo.pop()
+        out[pid] = parent
+        todo.extend((kid, pid) for kid in kids.get(pid, []))
     return out
 
 
@@ -154,7 +160,7 @@ class RssSampler:
 
     def sample(self) -> None:
         now = time.time_ns()
-        for pid in process_tree(self.root):
+        for pid, parent in process_parents(self.root).items():
             name = self._names.get(pid)
             if name is None:
                 # a child caught between fork and exec still shows its parent's command line: only
@@ -162,6 +168,8 @@ class RssSampler:
                 name = self.root_name if pid == self.root else process_name(pid)
                 if not name:
                     continue
+                if parent is not None and parent != self.root and self._names.get(parent) == name:
+                    continue  # a node's own helper between fork and exec (ctypes' ldconfig): not a node
                 if pid == self.root or f"__node:={name}" in _cmdline(pid):
                     self._names[pid] = name
             kb = rss_kb(pid)
