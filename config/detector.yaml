@@ -68,6 +68,21 @@ sensor_faults: true     # check the measured signals for sensor faults (a frozen
                         # a noise-level change; thresholds from the training data): while one is
                         # suspected its instants stay out of the tests and of retraining, and the
                         # detector's status names it (sensor_faults); false = off
+cusum: true             # beside Algorithm 1 (beyond the paper): Page's two-sided CUSUM of the errors
+                        # standardised by the training errors T (z = (e - median) / robust sigma):
+                        # S+ = max(0, S+ + z - k), S- = max(0, S- - z - k). S > h locates a lasting bias
+                        # and its change point (where the excursion began); any retrain request
+                        # (Algorithm 1's or the CUSUM's) then waits until N_E instants have passed
+                        # since the change point and retrains on them only, never across the onset;
+                        # a bias that goes away first asks for nothing. false = the paper alone
+cusum_k: 0.75           # sigmas of T, the allowance k (half the smallest shift worth finding)
+cusum_clip: 4.0         # sigmas, z is clipped to +-cusum_clip (one spike adds at most clip - k)
+cusum_h:                # sigmas, threshold h per CV; null = calibrated with M_D (sagtwin calibrate):
+                        # the larger of the largest nominal excursion and the level whose expected
+                        # false alarms per false_alarm_horizon meet false_alarm_target (exponential
+                        # tail of the nominal excursion maxima)
+  bearing_pressure_kpa: null
+  motor_power_kw: null
 max_m_d_windows: 20     # windows N_D: calibrate refuses (stores nothing) an M_D above 20 x n_d = 600
                         # instants (5 h of consecutive rejections before a retrain): such a "nominal"
                         # test set holds a transient or a disturbance, or the model does not fit it

@@ -44,6 +44,7 @@ import numpy as np
 
 from sagtwin_ros.config import default_config_path
 from sagtwin_ros.detector import calibrate, load_detector_config
+from sagtwin_ros.detector.cusum import CusumReference, calibrate_cusum
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.files import write_json_atomic, write_text_atomic
 from sagtwin_ros.online.detection import (
@@ -295,6 +296,22 @@ def run_calibrate(
         out["trace"][cv] = res.trace
     out["notes"] = notes
     out["nominal"] = nominal_info
+    if det_cfg.cusum:
+        out["cusum_h"], out["cusum"] = {}, {}
+        for j, cv in enumerate(CV_NAMES):
+            fixed = det_cfg.cusum_h.get(cv)
+            cal = calibrate_cusum(
+                [es.err[:, j] for es in streams],
+                CusumReference.fit(refs[cv].sorted_errors),
+                k=det_cfg.cusum_k,
+                clip=det_cfg.cusum_clip,
+                target=det_cfg.false_alarm_target or 0.1,
+                horizon=det_cfg.false_alarm_horizon,
+                fraction=det_cfg.tail_fraction,
+            )
+            out["cusum"][cv] = cal.as_dict()
+            # not rounded: h equals the largest nominal excursion when that decides it
+            out["cusum_h"][cv] = float(fixed if fixed is not None else cal.h)
     limit = int(det_cfg.max_m_d_windows) * int(det_cfg.n_d)
     over = {cv: out["m_d"][cv] for cv in CV_NAMES if out["m_d"][cv] > limit}
     if over:
@@ -312,6 +329,7 @@ def run_calibrate(
     meta_p = Path(tm.path) / "metadata.json"
     meta = json.loads(meta_p.read_text())
     keys = ("n_d", "alpha", "horizon_step", "m_d", "n_e", "m_d_algorithm1", "false_alarm_target")
+    keys += ("cusum_h",) if det_cfg.cusum else ()
     meta["detector"] = {k: out[k] for k in keys} | {
         "calibrated_on": test.source,
         "test_instants": len(test),
@@ -331,6 +349,15 @@ def run_calibrate(
             f"{out['paper_m_d'][cv]}), N_E = {out['n_e'][cv]}"
         )
         lines.extend("    " + line for line in str(out["trace"][cv]).splitlines())
+        if det_cfg.cusum:
+            cal = out["cusum"][cv]
+            lines.append(
+                f"    CUSUM (k {cal['k']:g}, clip {cal['clip']:g} sigmas): h = {out['cusum_h'][cv]:.2f} "
+                f"sigmas (largest nominal excursion {cal['max_nominal']:.2f}; exponential tail above "
+                f"{cal['u']:.2f}, "
+                f"mean excess {cal['beta']:.2f}: {cal['expected']:.3f} expected false alarms per "
+                f"{cal['horizon']:,} instants)"
+            )
     lines.extend(f"  note: {n}" for n in notes)
     lines.append(f"  stored in {meta_p} (the detector settings used: {Path(tm.path) / DETECTOR_FILE})")
     out["text"] = "\n".join(lines)
@@ -382,6 +409,13 @@ def run_scenario(
     for cv in CV_NAMES:
         after = [e["t_s"] for e in events if e["cv"] == cv and e["t_s"] >= onset_s]
         first[cv] = (after[0] - onset_s) if after and name != "nominal" and not sensor else None
+    # the changes the CUSUM located (its first alarm of each excursion), relative to the onset
+    t0_epoch = float(seg.epoch_s[0])
+    changes = [c | {"t_s": c["t_s"] - t0_epoch} for c in bank.changes if c["t_s"] is not None]
+    first_change: dict[str, float | None] = {}
+    for cv in CV_NAMES:
+        after = [c["t_s"] for c in changes if c["cv"] == cv and c["t_s"] >= onset_s]
+        first_change[cv] = (after[0] - onset_s) if after and name != "nominal" and not sensor else None
     # a sensor fault is no process change: a retrain after its onset is a false one too
     false_retrains = sum(1 for e in events if e["t_s"] < onset_s or name == "nominal" or sensor)
     before_after: dict[str, Any] = {}
@@ -404,6 +438,9 @@ def run_scenario(
         "onset_s": onset_s,
         "retrain_events": events,
         "first_detection_delay_s": first,
+        "changes_located": changes,
+        "first_change_delay_s": first_change,
+        "false_changes": sum(1 for c in changes if c["t_s"] < onset_s or name == "nominal" or sensor),
         "false_retrains": int(false_retrains),
         "errors_before_after_retrain": before_after,
         "instants": int(len(run.t_s)),
@@ -422,8 +459,17 @@ def run_scenario(
     lines = [f"scenario {name}: {report['instants']:,} instants tracked, onset at {onset_s / 3600:.2f} h"]
     for cv in CV_NAMES:
         d = first[cv]
+        dc = first_change[cv]
         lines.append(
-            f"  {cv}: M_D {m_d[cv]}, first detection delay " + ("none" if d is None else f"{d:.0f} s")
+            f"  {cv}: M_D {m_d[cv]}, first retrain request "
+            + ("none" if d is None else f"{d:.0f} s")
+            + " after the onset"
+            + (
+                f"; change located by the CUSUM (h {det_cfg.cusum_h[cv]:.2f}) "
+                + ("never" if dc is None else f"{dc:.0f} s after the onset")
+                if det_cfg.cusum
+                else ""
+            )
         )
     lines.append(
         f"  retrain requests {len(events)} (accepted {len(accepted)}), false retrains {false_retrains}"

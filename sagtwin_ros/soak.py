@@ -326,6 +326,12 @@ def run_soak(
         "sensor_faults": sorted(
             {f"{k} (day {(t - day0) / 86400.0:.2f})" for r in runs for k, t in r.sensor_fault_first_s.items()}
         ),
+        "changes_located": [
+            c | {"day": round((c["t_s"] - day0) / 86400.0, 3)}
+            for r in runs
+            for c in r.changes
+            if c["t_s"] is not None
+        ],
         "model_versions": 1 + int(accepted),
         "first_accepted_retrain_day": first_accepted,
         "retrain_events": events_all,
@@ -374,6 +380,12 @@ def run_soak(
             + ", ".join(f"{cv} {by[cv]}, max M {base['max_m'][cv]}" for cv in CV_NAMES)
             + ")"
             + ("" if not base["request_days"] else f" on days {base['request_days']}")
+        )
+    if det_cfg.cusum:
+        located = report["changes_located"]
+        lines.append(
+            f"  changes located by the CUSUM: {len(located)}"
+            + "".join(f"; {c['cv']} day {c['day']:.2f}" for c in located[:8])
         )
     if report["sensor_fault_instants"]:
         lines.append(

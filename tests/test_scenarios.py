@@ -30,6 +30,8 @@ def test_calibration_follows_algorithm_1(calibrated):
         assert m_d > out["max_m"][cv]  # the nominal run never reaches it
         assert meta["detector"]["m_d"][cv] == m_d
         assert meta["detector"]["n_e"][cv] == m_d + 60
+        # the CUSUM's threshold: above every nominal excursion, stored beside M_D
+        assert meta["detector"]["cusum_h"][cv] == out["cusum_h"][cv] >= out["cusum"][cv]["max_nominal"]
     assert load_model(model).metadata["detector"]["m_d"] == out["m_d"]  # the directory still loads
 
 
@@ -54,6 +56,7 @@ def test_nominal_has_no_false_retrain(calibrated, small_dataset):
     assert rep["false_retrains"] == 0
     assert rep["retrain_events"] == []
     assert rep["first_detection_delay_s"] == {"bearing_pressure_kpa": None, "motor_power_kw": None}
+    assert rep["changes_located"] == []  # h is above every excursion of the nominal data it was calibrated on
 
 
 @pytest.mark.parametrize(
@@ -91,13 +94,20 @@ def test_ore_hardness_is_detected_and_retrained(calibrated, small_dataset, tmp_p
     rep = json.loads(out.read_text())
     assert set(rep) >= {"scenario", "onset_s", "retrain_events", "first_detection_delay_s", "false_retrains",
                         "errors_before_after_retrain"}  # fmt: skip
-    assert rep["false_retrains"] == 0
-    delay = rep["first_detection_delay_s"]["bearing_pressure_kpa"]
-    # detected after the onset, no sooner than M_D instants of rejections allow
-    assert delay is not None and delay >= 30.0 * rep["m_d"]["bearing_pressure_kpa"] - 30.0
-    ev = rep["retrain_events"][0]
-    assert ev["cv"] == "bearing_pressure_kpa" and ev["M"] > rep["m_d"]["bearing_pressure_kpa"]
-    assert ev["tests_rejected"]
+    assert rep["false_retrains"] == 0 and rep["false_changes"] == 0
+    cv = "bearing_pressure_kpa"
+    # the CUSUM locates the change within minutes of the onset (the 10 % ramp takes an hour)
+    located = rep["first_change_delay_s"][cv]
+    assert located is not None and 0.0 <= located <= 1800.0, rep["changes_located"]
+    change = next(c for c in rep["changes_located"] if c["cv"] == cv and c["t_s"] >= rep["onset_s"])
+    change_point = change["t_s"] - 30.0 * (change["instants_since_change"] - 1)
+    # the first request waits until N_E instants have passed since the change point: its retraining
+    # window never straddles the onset
+    ev = next(e for e in rep["retrain_events"] if e["cv"] == cv)
+    n_e = rep["m_d"][cv] + 60
+    assert ev["t_s"] >= change_point + 30.0 * (n_e - 1) - 1e-6, (ev, change)
+    assert change_point >= rep["onset_s"] - 30.0 * 10  # the change point is the onset, within minutes
+    assert "CUSUM" in ev["request_reason"] or "after the change" in ev["request_reason"]
     assert (tmp_path / "fig3_ore_hardness_10.png").stat().st_size > 10_000
 
 

@@ -4,6 +4,8 @@ nominal data is not, and the detector bank keeps a suspected fault out of its te
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -125,7 +127,8 @@ def test_a_fixed_speed_is_constant_never_frozen(data):
 
 def test_the_bank_keeps_a_suspected_fault_out_of_the_tests_and_of_retraining(data):
     tm, train, test, _ = data
-    det_cfg = load_detector_config(None)
+    # Algorithm 1 and the CUSUM (its threshold given, as calibrate would store it)
+    det_cfg = dataclasses.replace(load_detector_config(None), cusum_h=dict.fromkeys(CV_NAMES, 8.0))
     m_d, n_e = dict.fromkeys(CV_NAMES, 40), dict.fromkeys(CV_NAMES, 100)
     refs = references(tm, train, 1, list(det_cfg.explanatory), det_cfg.error_mode)
     seg = _stretch(test)

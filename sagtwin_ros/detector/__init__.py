@@ -11,6 +11,8 @@ against the training errors T (correlation, pdf, variance, mean), counts consecu
 - :mod:`~sagtwin_ros.detector.disturbance`: the detector, its per-instant status and its runs;
 - :mod:`~sagtwin_ros.detector.calibration`: ``M_D`` from nominal errors (:func:`calibrate`);
 - :mod:`~sagtwin_ros.detector.config`: ``config/detector.yaml`` (:func:`load_detector_config`);
+- :mod:`~sagtwin_ros.detector.cusum`: a CUSUM of the standardised errors beside Algorithm 1, which
+  locates a lasting bias and its change point (the retraining window starts after it);
 - :mod:`~sagtwin_ros.detector.sensor_faults`: sensor faults told from process changes (frozen,
   spike trains, noise level), which keep their instants out of the tests.
 

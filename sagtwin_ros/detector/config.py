@@ -11,7 +11,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from sagtwin_ros.config import default_config_path, load_config, require
+from sagtwin_ros.config import default_config_path, load_config, number, require
 from sagtwin_ros.detector.base import (
     CONFIG_NAME,
     CORRELATION_REFERENCES,
@@ -49,12 +49,20 @@ _CONFIG_KEYS = (
     "calibration_data",
     "calibration_max_instants",
     "sensor_faults",
+    "cusum",
+    "cusum_k",
+    "cusum_clip",
+    "cusum_h",
 )
 #: Keys that may be left out of a configuration file (added after the first release): their defaults.
 _OPTIONAL_KEYS: dict[str, Any] = {
     "max_m_d_windows": 20,
     "reset_after_invalid": 20,
     "sensor_faults": True,
+    "cusum": True,
+    "cusum_k": 0.75,
+    "cusum_clip": 4.0,
+    "cusum_h": None,
     "false_alarm_target": 0.1,
     "false_alarm_horizon": 86_400,
     "tail_fraction": 0.1,
@@ -119,6 +127,18 @@ class DetectorConfig:
     sensor_faults : bool
         Check the measured signals for sensor faults (:mod:`sagtwin_ros.detector.sensor_faults`):
         the instants of a suspected fault are kept out of the detectors and of retraining.
+    cusum : bool
+        Run a two-sided CUSUM of the standardised errors beside Algorithm 1
+        (:mod:`sagtwin_ros.detector.cusum`): it locates a lasting bias and its change point, and
+        every retraining window then starts after that change point.
+    cusum_k : float
+        Allowance ``k`` of the CUSUM, robust sigmas of the training errors (half the smallest
+        shift worth detecting).
+    cusum_clip : float
+        Standardised errors are clipped to +-``cusum_clip`` sigmas (one spike adds at most
+        ``cusum_clip - cusum_k``).
+    cusum_h : dict of str to float or None
+        Fixed CUSUM threshold per CV column, sigmas; None: calibrated with ``M_D``.
     max_m_d_windows : int
         Calibration refuses an M_D above ``max_m_d_windows * n_d`` instants (a retrain that could
         only come after hours of consecutive rejections): the nominal test data were not nominal
@@ -152,6 +172,10 @@ class DetectorConfig:
     max_m_d_windows: int = 20
     reset_after_invalid: int = 20
     sensor_faults: bool = True
+    cusum: bool = True
+    cusum_k: float = 0.75
+    cusum_clip: float = 4.0
+    cusum_h: dict[str, float | None] = field(default_factory=lambda: dict.fromkeys(CV_NAMES))
     calibration_data: str = "held_out"
     calibration_max_instants: int = 100_000
 
@@ -235,6 +259,26 @@ def load_detector_config(path: str | os.PathLike[str] | None = None) -> Detector
             raise SagtwinError(f"{where}.{key}: must be in (0, {'1]' if closed else '1)'}, got {value}")
         return float(value)
 
+    cusum_k = number(raw["cusum_k"], f"{where}.cusum_k")
+    cusum_clip = number(raw["cusum_clip"], f"{where}.cusum_clip")
+    if not (cusum_k >= 0.0 and cusum_clip > cusum_k):
+        raise SagtwinError(
+            f"{where}: need cusum_k >= 0 and cusum_clip > cusum_k (sigmas), got {cusum_k} and {cusum_clip}"
+        )
+    h_raw = raw["cusum_h"]
+    cusum_h: dict[str, float | None] = dict.fromkeys(CV_NAMES)
+    if h_raw is not None:
+        if not isinstance(h_raw, Mapping):
+            raise SagtwinError(f"{where}.cusum_h: expected null or a mapping CV -> sigmas, got {h_raw!r}")
+        extra_h = sorted(set(h_raw) - set(CV_NAMES))
+        if extra_h:
+            raise SagtwinError(f"{where}.cusum_h: unknown CV(s) {', '.join(map(str, extra_h))}")
+        for cv in CV_NAMES:
+            v = h_raw.get(cv)
+            if v is not None:
+                cusum_h[cv] = number(v, f"{where}.cusum_h.{cv}")
+                if not cusum_h[cv] > 0:
+                    raise SagtwinError(f"{where}.cusum_h.{cv}: must be > 0 (sigmas) or null, got {v!r}")
     target = raw["false_alarm_target"]
     if target is not None:
         target = require(raw, "false_alarm_target", float, where)
@@ -250,6 +294,10 @@ def load_detector_config(path: str | os.PathLike[str] | None = None) -> Detector
         max_m_d_windows=integer("max_m_d_windows", 2),
         reset_after_invalid=integer("reset_after_invalid", 0),
         sensor_faults=bool(require(raw, "sensor_faults", bool, where)),
+        cusum=bool(require(raw, "cusum", bool, where)),
+        cusum_k=float(cusum_k),
+        cusum_clip=float(cusum_clip),
+        cusum_h=cusum_h,
         calibration_data=_choice(raw, "calibration_data", CALIBRATION_DATA, where),
         calibration_max_instants=integer("calibration_max_instants", 1),
         n_d=n_d,

@@ -298,6 +298,7 @@ class DetectorNode(ManagedNode):
                 p_mean=math.nan,
                 retrain_pending=bool(getattr(d, "retrain_pending", False)),
                 skipped=True,
+                **self._cusum_fields(cv),
             )
             self.pub.publish(set_stamp(out, t))
 
@@ -354,8 +355,22 @@ class DetectorNode(ManagedNode):
                 valid_samples=int(st.n_valid),
                 nan_count=int(st.n_nan),
                 sensor_faults=faults,
+                **self._cusum_fields(cv),
             )
             self.pub.publish(set_stamp(out, t))
+
+    def _cusum_fields(self, cv: str) -> dict[str, Any]:
+        """The CUSUM's fields of a DetectorStatus (NaN and False when it is off)."""
+        cu = self.bank.cusum_status.get(cv)
+        if cu is None:
+            return {"cusum": math.nan, "cusum_h": math.nan}
+        located = bool(self.bank.located(cv))
+        return {
+            "cusum": float(cu.statistic),
+            "cusum_h": float(cu.h),
+            "change_located": located,
+            "instants_since_change": int(cu.since) if located else 0,
+        }
 
     def _diag_tick(self) -> None:
         self.diag.set(
@@ -365,6 +380,8 @@ class DetectorNode(ManagedNode):
             {
                 **self.counts,
                 **{f"M_D {cv}": self.bank.m_d[cv] for cv in CV_NAMES},
+                **{f"CUSUM h {cv}": f"{d.h:.3f}" for cv, d in self.bank.cusums.items()},
+                "changes_located": len(self.bank.changes),
                 "last_instant_s": f"{self.last_t:.3f}" if math.isfinite(self.last_t) else "",
             },
         )

@@ -9,7 +9,7 @@ exceeds M_D, and resets the detectors when the outcome applies. One hand-shake f
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,6 +22,7 @@ from sagtwin_ros.detector import (
     constant_columns,
     load_detector_config,
 )
+from sagtwin_ros.detector.cusum import CusumDetector, CusumReference, CusumVerdict
 from sagtwin_ros.detector.sensor_faults import SensorFault, SensorFaultCheck, SensorFaultReference
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.online.prediction_errors import error_stream, explanatory_values
@@ -106,6 +107,22 @@ def detector_setup(
             f"{tm.path}: no M_D stored; run 'sagtwin calibrate --model {tm.path} --dataset DIR' first"
         )
     n_e = {cv: m_d[cv] + int(det_cfg.n_e_plus) for cv in CV_NAMES}
+    if det_cfg.cusum:
+        stored_h = tm.metadata.get("detector", {}).get("cusum_h", {})
+        if not isinstance(stored_h, dict):
+            raise SagtwinError(f"{tm.path}/metadata.json: detector.cusum_h must be a mapping CV -> sigmas")
+        h: dict[str, float | None] = {}
+        for cv in CV_NAMES:
+            value = det_cfg.cusum_h.get(cv)
+            if value is None:
+                value = stored_h.get(cv)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise SagtwinError(
+                    f"{tm.path}: no CUSUM threshold for {cv} (detector.cusum_h); re-run 'sagtwin calibrate "
+                    f"--model {tm.path} --dataset DIR', or set cusum_h or cusum: false in detector.yaml"
+                )
+            h[cv] = float(value)
+        det_cfg = replace(det_cfg, cusum_h=h)
     return det_cfg, m_d, n_e
 
 
@@ -156,6 +173,28 @@ class DetectorBank:
         self.sensor_faults: list[SensorFault] = []  #: suspected at the last instant
         self.sensor_blocked = 0  #: instants kept out of the detectors for a suspected sensor fault
         self.sensor_first: dict[str, float] = {}  #: "<signal> <kind>" -> first instant suspected, s
+        self.cusums: dict[str, CusumDetector] = {}
+        if getattr(det_cfg, "cusum", False):
+            h = det_cfg.cusum_h
+            if any(h.get(cv) is None for cv in CV_NAMES):
+                raise SagtwinError(
+                    "detector: cusum is on but no threshold cusum_h is known (calibrate the model, or set "
+                    "cusum_h or cusum: false in detector.yaml)"
+                )
+            self.cusums = {
+                cv: CusumDetector(
+                    CusumReference.fit(refs[cv].sorted_errors),
+                    k=det_cfg.cusum_k,
+                    clip=det_cfg.cusum_clip,
+                    h=float(h[cv]),
+                )
+                for cv in CV_NAMES
+            }
+        self.cusum_status: dict[str, CusumVerdict | None] = dict.fromkeys(CV_NAMES)  #: the last instant's
+        self.changes: list[dict[str, Any]] = []  #: each change the CUSUM located (at its first alarm)
+        self._located: dict[str, bool] = dict.fromkeys(CV_NAMES, False)  # the open excursion alarmed
+        self._cusum_pending: dict[str, bool] = dict.fromkeys(CV_NAMES, False)
+        self._held: dict[str, str] = {}  # cv -> Algorithm 1's reason, waiting for a window after the change
 
     def explanatory(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
         """(2, J) explanatory variables of an instant (``cv`` = the CV's own value)."""
@@ -188,18 +227,20 @@ class DetectorBank:
                 self.sensor_first.setdefault(f"{f.signal} {f.kind}", f.since_s)
             if self.sensor_faults:
                 if not before:  # the errors since the fault began leave the windows
-                    for d in self.detectors.values():
+                    for cv, d in self.detectors.items():
                         if not d.retrain_pending:
                             d.reset(clear_window=True)
+                        self._reset_cusum(cv)
                 err = np.full(len(CV_NAMES), np.nan)
                 self.sensor_blocked += 1
         if np.isfinite(np.asarray(err, dtype=float)).any():
             if self.reset_after and self._invalid >= self.reset_after:
                 # a stop, an outage, a manual period: the errors before and after it are not one
                 # run, and the window must fill again with the mill's current behaviour
-                for d in self.detectors.values():
+                for cv, d in self.detectors.items():
                     if not d.retrain_pending:
                         d.reset(clear_window=True)
+                    self._reset_cusum(cv)
                 self.resets += 1
             self._invalid = 0
         else:
@@ -211,21 +252,95 @@ class DetectorBank:
             x = expl[j] if np.isfinite(expl[j]).all() else np.full(len(self.names), np.nan)
             st = self.detectors[cv].update(e, x)
             out.append(st)
-            if st.retrain and req is None:
-                reason = f"M {st.m} > M_D {st.m_d}: {', '.join(st.rejected) or 'tests'} rejected"
-                req = RetrainRequest(cv, k, reason, self.n_e[cv], st)
+            if st.retrain:
+                self._held[cv] = f"M {st.m} > M_D {st.m_d}: {', '.join(st.rejected) or 'tests'} rejected"
+            cu = self._update_cusum(cv, e, t_s)
+            if req is None:
+                req = self._request(cv, k, st, cu)
         return out, req
 
+    # ---- the CUSUM and the window after the change ----------------------------------------------
+    def located(self, cv: str) -> bool:
+        """The CUSUM of ``cv`` has located a change whose excursion is still open."""
+        return bool(self._located.get(cv, False))
+
+    def _reset_cusum(self, cv: str) -> None:
+        if cv in self.cusums and not self._cusum_pending[cv]:
+            self.cusums[cv].reset()
+            self._located[cv] = False
+
+    def _update_cusum(self, cv: str, e: float, t_s: float | None) -> CusumVerdict | None:
+        if cv not in self.cusums:
+            return None
+        cu = self.cusums[cv].update(e)
+        self.cusum_status[cv] = cu
+        if cu.since == 0:
+            self._located[cv] = False  # the excursion closed: no change located any more
+        elif cu.alarm and not self._located[cv]:
+            self._located[cv] = True
+            self.changes.append(
+                {
+                    "cv": cv,
+                    "t_s": None if t_s is None else float(t_s),
+                    "instants_since_change": int(cu.since),
+                    "direction": int(cu.direction),
+                    "statistic": round(float(cu.statistic), 3),
+                    "h": round(float(cu.h), 3),
+                }
+            )
+        return cu
+
+    def _request(
+        self, cv: str, k: int, st: DetectorVerdict, cu: CusumVerdict | None
+    ) -> RetrainRequest | None:
+        """The retrain request of ``cv`` at this instant, if one is due.
+
+        Without a located change, Algorithm 1's request goes out at once on the last ``N_E``
+        instants (the paper). While the CUSUM locates a change (its excursion that crossed ``h`` is
+        still open), a request, the CUSUM's own or Algorithm 1's, waits until ``N_E`` instants have
+        passed since the change point, so that the retraining window holds only the changed
+        mill; a change that goes away before (the excursion closes) asks for nothing more.
+        """
+        located = cu is not None and self._located[cv] and not self._cusum_pending[cv]
+        if located:
+            assert cu is not None
+            need = self.n_e[cv]
+            if cu.since < need:
+                return None
+            sign = "+" if cu.direction > 0 else "-"
+            where = f"the {need} instants after the change the CUSUM located {cu.since} instants ago"
+            why = self._held.pop(cv, None)
+            reason = (
+                f"{why}; retraining on {where}"
+                if why
+                else f"CUSUM S{sign} {cu.statistic:.1f} > h {cu.h:.1f}: a lasting bias; retraining on {where}"
+            )
+            self._cusum_pending[cv] = True
+            return RetrainRequest(cv, k, reason, need, st)
+        if cv in self._held and not (cu is not None and self._located[cv]):
+            if cu is not None:
+                self._cusum_pending[cv] = True
+            return RetrainRequest(cv, k, self._held.pop(cv), self.n_e[cv], st)
+        return None
+
     def refused_now(self, cv: str) -> None:
-        """The request of ``cv`` was refused at once (e.g. a job already scheduled): M = 0."""
+        """The request of ``cv`` was refused at once (e.g. a job already scheduled): M = 0, the
+        CUSUM restarts."""
         self.detectors[cv].reset()
+        self._held.pop(cv, None)
+        self._cusum_pending[cv] = False
+        self._reset_cusum(cv)
 
     def outcome(self, accepted: bool) -> None:
-        """A job's outcome applies: reset pending detectors (all of them, window cleared, if the
-        model was swapped)."""
-        for d in self.detectors.values():
-            if d.retrain_pending or accepted:
+        """A job's outcome applies: reset pending detectors and CUSUMs (all of them, window
+        cleared, if the model was swapped)."""
+        for cv, d in self.detectors.items():
+            pending = d.retrain_pending or self._cusum_pending[cv]
+            if pending or accepted:
                 d.reset(clear_window=bool(accepted))
+                self._held.pop(cv, None)
+                self._cusum_pending[cv] = False
+                self._reset_cusum(cv)
 
 
 def load_detector_bank(

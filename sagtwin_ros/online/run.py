@@ -45,6 +45,7 @@ class TrackingRun:
     narx: Any = None  # the live NARX at the end of the run (the last accepted retrain's)
     sensor_fault_instants: int = 0  # instants kept out of the detectors for a suspected sensor fault
     sensor_fault_first_s: dict[str, float] = field(default_factory=dict)  # "<signal> <kind>" -> s
+    changes: list[dict[str, Any]] = field(default_factory=list)  # the CUSUM's located changes (epoch s)
 
 
 def track(
@@ -101,6 +102,8 @@ def track(
             "cv": cv,
             "t_s": float(es.t_s[i]),
             "M": int(st.m),
+            "request_reason": req.reason,
+            "n_e": int(req.n_e),
             "tests_rejected": list(st.rejected),
             "p_values": {key: float(v) for key, v in st.p_values.items()},
         }
@@ -145,6 +148,7 @@ def track(
         narx=narx,
         sensor_fault_instants=int(bank.sensor_blocked),
         sensor_fault_first_s=dict(bank.sensor_first),
+        changes=list(bank.changes),
     )
 
 

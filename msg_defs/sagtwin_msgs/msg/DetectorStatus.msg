@@ -19,3 +19,9 @@ uint32 valid_samples       # valid samples in the window N_D, instants
 uint32 nan_count           # NaN errors skipped since start, instants
 string[] sensor_faults      # suspected sensor faults ("<signal> <kind>: <why>", kind frozen, spikes or
                            # noise): while any is, the instant is skipped and no retrain is requested
+float64 cusum              # CUSUM statistic max(S+, S-) of the errors standardised by the training
+                           # errors T, sigmas (NaN = the CUSUM is off)
+float64 cusum_h            # its threshold h, sigmas (NaN = off): S > h locates a lasting bias
+bool change_located        # the CUSUM excursion that crossed h is still open (a change located)
+uint32 instants_since_change  # instants since the located change point (0 = none); a retrain waits
+                           # until N_E instants have passed since it and trains on them only
