@@ -153,3 +153,37 @@ def test_config_checks_name_the_key(tmp_path):
     off = tmp_path / "off.yaml"
     off.write_text(text.replace("cusum: true", "cusum: false"))
     assert load_detector_config(off).cusum is False
+
+
+def test_a_respawned_bank_goes_on_exactly_from_its_checkpoint():
+    """The detector node checkpoints DetectorBank.state() after every instant; a respawned process
+    rebuilds its windows from the topic's history (here only the last N_D instants) and restores the
+    rest, so its statuses and requests are those of the process that was killed."""
+    import json
+
+    rng = np.random.default_rng(7)
+    e = rng.normal(0.0, 0.05, 700)
+    e[150:] += 0.06  # a change at 150: the excursion and the run of rejections begin long before 400
+    x = rng.normal(0.0, 1.0, (700, 2, 1))
+    p = rng.normal(0.0, 0.05, 700)
+
+    def step(bank: DetectorBank, i: int):
+        st, req = bank.update_values(i, np.array([e[i], p[i]]), x[i], None, 30.0 * i)
+        if req is not None:
+            bank.outcome(False)
+        cu = bank.cusum_status[CV_NAMES[0]]
+        return [(s.m, s.retrain, s.retrain_pending) for s in st], None if req is None else req.reason, cu
+
+    a = _bank(m_d=70)
+    for i in range(400):
+        step(a, i)
+    state = json.loads(json.dumps(a.state()))  # through JSON, as the lifeline carries it
+    assert state[CV_NAMES[0]]["located"] and state[CV_NAMES[0]]["m"] > 30
+    b = _bank(m_d=70)
+    for i in range(370, 400):  # the history the respawned process gets
+        step(b, i)
+    b.restore(state)
+    for i in range(400, 700):
+        assert step(a, i) == step(b, i), i
+    with pytest.raises(SagtwinError, match="counter m"):
+        b.restore({CV_NAMES[0]: {"m": -1}})

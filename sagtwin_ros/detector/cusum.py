@@ -213,6 +213,21 @@ class CusumDetector:
         self._open_p = 0  # instants since the excursion of S+ began (0: none open)
         self._open_m = 0
 
+    def state(self) -> list[float]:
+        """``[S+, S-, open+, open-]``: what :meth:`restore` needs to go on exactly (JSON-able)."""
+        return [self._sp, self._sm, float(self._open_p), float(self._open_m)]
+
+    def restore(self, state: Any) -> None:
+        """Go on from a :meth:`state` (a respawned detector whose history is shorter than the
+        excursion); a malformed state raises :class:`SagtwinError`."""
+        try:
+            sp, sm, op, om = (float(v) for v in state)
+        except (TypeError, ValueError):
+            raise SagtwinError(f"CUSUM state: expected [S+, S-, open+, open-], got {state!r}") from None
+        if not all(math.isfinite(v) and v >= 0.0 for v in (sp, sm, op, om)):
+            raise SagtwinError(f"CUSUM state: values must be finite and >= 0, got {state!r}")
+        self._sp, self._sm, self._open_p, self._open_m = sp, sm, int(op), int(om)
+
     def update(self, error: float) -> CusumVerdict:
         """Feed one error (percent; NaN = skipped) and return the state after it."""
         z = (float(error) - self.reference.center) / self.reference.scale

@@ -387,6 +387,12 @@ class DisturbanceDetector:
         if clear_window:
             self.clear_window()
 
+    def restore_counter(self, m: int, pending: bool) -> None:
+        """Set ``M`` and the pending flag (a respawned detector going on from its predecessor's
+        checkpoint: its rebuilt window may be shorter than the run of rejections)."""
+        self._m = check_int(m, "m", 0)
+        self._pending = bool(pending)
+
     def clear_window(self) -> None:
         """Empty the window, keeping ``M`` and the pending flag (e.g. after a long outage)."""
         self._pos = 0

@@ -119,6 +119,8 @@ class DetectorNode(ManagedNode):
         }
         resume = c.resume_point()
         self.resume_t: float | None = float(resume["t_s"]) if "t_s" in resume else None
+        # the counters beyond the windows as the previous process left them (see DetectorBank.state)
+        self._resume_state: Any = resume.get("bank") if self.resume_t is not None else None
         self._hold_until: float | None = None  # a respawned process: let the history arrive first
         self._faults_said: list[str] = []  # the suspected sensor faults last said on /diagnostics
         if self.resume_t is not None:
@@ -266,13 +268,24 @@ class DetectorNode(ManagedNode):
             if self._blocked(t):
                 return
             self.queue.popleft()
+            if self._resume_state is not None:
+                self._restore_state()
             try:
                 self._process(msg, t)
             except Exception as exc:  # noqa: BLE001 - degrade: the instant is reported as skipped
                 self.counts["errors"] += 1
                 self.diag.report("detectors", c.ERROR, f"instant {t:.0f} s skipped: {c.one_line(exc)}")
                 self._publish_skipped(t, msg)
-            c.checkpoint(t_s=t)
+            c.checkpoint(t_s=t, bank=self.bank.state())
+
+    def _restore_state(self) -> None:
+        """After the history is absorbed: M, the CUSUMs and the held requests as the previous
+        process left them (its window-independent state), before the first new instant."""
+        state, self._resume_state = self._resume_state, None
+        try:
+            self.bank.restore(state)
+        except SagtwinError as exc:
+            self.diag.report("resume", c.WARN, f"the previous process's counters not restored: {exc}")
 
     def _absorb(self, msg: PredictionError, t: float) -> None:
         """An instant the previous process reported on: into the windows, nothing published."""

@@ -259,6 +259,52 @@ class DetectorBank:
                 req = self._request(cv, k, st, cu)
         return out, req
 
+    # ---- checkpoint ------------------------------------------------------------------------------
+    def state(self) -> dict[str, Any]:
+        """The counters beyond the windows (JSON-able): M and the pending flags per CV, the CUSUMs,
+        the located changes, the held requests and the run of invalid instants. A respawned detector
+        rebuilds its windows from the topic's history and :meth:`restore` s the rest, so it goes on
+        exactly even when a run of rejections or an excursion began before that history."""
+        out: dict[str, Any] = {"invalid": int(self._invalid)}
+        for cv, d in self.detectors.items():
+            out[cv] = {
+                "m": int(d.m),
+                "pending": bool(d.retrain_pending),
+                "cusum": self.cusums[cv].state() if cv in self.cusums else None,
+                "located": bool(self._located[cv]),
+                "cusum_pending": bool(self._cusum_pending[cv]),
+                "held": self._held.get(cv),
+            }
+        return out
+
+    def restore(self, state: Any) -> None:
+        """Go on from a :meth:`state`; a malformed one raises :class:`SagtwinError` (nothing set)."""
+        if not isinstance(state, dict):
+            raise SagtwinError(f"detector state: expected a mapping, got {type(state).__name__}")
+        parts = {}
+        for cv in CV_NAMES:
+            st = state.get(cv)
+            if not isinstance(st, dict) or not isinstance(st.get("m"), int) or st["m"] < 0:
+                raise SagtwinError(f"detector state: {cv}: expected a mapping with a counter m >= 0")
+            if (st.get("cusum") is None) != (cv not in self.cusums):
+                raise SagtwinError(f"detector state: {cv}: the CUSUM is {'on' if cv in self.cusums else 'off'}")
+            held = st.get("held")
+            if held is not None and not isinstance(held, str):
+                raise SagtwinError(f"detector state: {cv}: held must be a reason or null")
+            parts[cv] = st
+        for cv, st in parts.items():
+            self.detectors[cv].restore_counter(st["m"], bool(st.get("pending")))
+            if cv in self.cusums:
+                self.cusums[cv].restore(st["cusum"])
+            self._located[cv] = bool(st.get("located"))
+            self._cusum_pending[cv] = bool(st.get("cusum_pending"))
+            if st.get("held"):
+                self._held[cv] = st["held"]
+            else:
+                self._held.pop(cv, None)
+        invalid = state.get("invalid", 0)
+        self._invalid = int(invalid) if isinstance(invalid, int) and invalid >= 0 else 0
+
     # ---- the CUSUM and the window after the change ----------------------------------------------
     def located(self, cv: str) -> bool:
         """The CUSUM of ``cv`` has located a change whose excursion is still open."""
