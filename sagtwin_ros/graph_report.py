@@ -60,6 +60,7 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
     status: dict[str, list[tuple[float, int, int]]] = {cv: [] for cv in CV_NAMES}
     events: list[dict[str, Any]] = []
     forecasts: list[tuple[float, np.ndarray]] = []
+    validity: list[str] = []  # per forecast: "" or why it is outside the model's validity
     counts: dict[str, int] = {}
     samples: list[float] = []
     starts: dict[str, int] = {}
@@ -121,6 +122,7 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
                     m = reader.deserialize(raw, conn.msgtype)
                     y = np.array([[c.bearing_pressure_kpa, c.motor_power_kw] for c in m.cv[1:]], dtype=float)
                     forecasts.append((_t(m), y))
+                    validity.append(str(getattr(m, "validity", "") or ""))
                     if len(step_s) < 10:
                         step_s.append(float(m.step_s))
     except SagtwinError:
@@ -130,6 +132,7 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
         detail = printable(text.splitlines()[0], 200) if text else type(exc).__name__
         raise SagtwinError(f"{p}: cannot read the bag ({detail}); try 'sagtwin bag recover {p}'") from None
     e = np.array(errs, dtype=float).reshape(-1, 4)
+    fc_order = sorted(range(len(forecasts)), key=lambda i: forecasts[i][0])
     order = np.argsort(e[:, 0], kind="stable")  # the parts of a respawned recorder interleave
     return {
         "errors": e[order],
@@ -137,7 +140,8 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
         "measured": meas,
         "status": status,
         "events": events,
-        "forecasts": sorted(forecasts, key=lambda f: f[0]),
+        "forecasts": [forecasts[i] for i in fc_order],
+        "forecast_validity": [validity[i] for i in fc_order],
         "counts": counts,
         "sample_t": np.sort(np.array(samples)),
         "node_starts": starts,
@@ -173,6 +177,27 @@ def forecast_errors(
             m = measured.get(round(t + instant_s * (h + 1), 3))
             if m is not None and all(np.isfinite(m)):
                 out[i, h] = percent_error(y[h], m)
+    return out
+
+
+def forecast_errors_by_state(fe: np.ndarray, validity: list[str]) -> dict[str, Any]:
+    """Forecast quality per operating state (:data:`sagtwin_ros.online.VALIDITY`: ``valid``, a feed
+    deficit, an upset recovery): the forecasts, and per CV the error summary of the first and the
+    last horizon step (percent)."""
+    out: dict[str, Any] = {}
+    if fe.size == 0:
+        return out
+    v = np.array(validity, dtype=object)
+    n = fe.shape[1]
+    for state in sorted(set(validity), key=lambda x: (x != "", x)):
+        m = v == state
+        out[state or "valid"] = {
+            "forecasts": int(m.sum()),
+            **{
+                cv: {str(h): error_summary(fe[m, h - 1, j]) for h in sorted({1, n})}
+                for j, cv in enumerate(CV_NAMES)
+            },
+        }
     return out
 
 
@@ -310,6 +335,7 @@ def graph_report(
             "first_s": {k: v - t0 for k, v in d["sensor_faults"]["first_s"].items()},
         },
         "account": instant_account(d),
+        "forecast_errors_by_state": forecast_errors_by_state(fe, d["forecast_validity"]),
     }
     acc = [ev for ev in rep["retrain_events"] if ev["accepted"]]
     if acc and len(e):
@@ -344,6 +370,17 @@ def report_text(rep: dict[str, Any]) -> str:
                     f" {30 * len(fe)} s [{last['p005']:+.2f}, {last['p995']:+.2f}] %;"
                     f" max M {rep['max_m'][cv]} (M_D {rep['m_d'][cv]})"
                 )
+    by_state = rep.get("forecast_errors_by_state", {})
+    if len(by_state) > 1:  # some forecasts were outside the model's validity
+        for state, q in by_state.items():
+            parts = []
+            for cv in CV_NAMES:
+                last = q[cv][max(q[cv], key=int)]
+                if last.get("p995") is not None:
+                    parts.append(f"{cv} [{last['p005']:+.2f}, {last['p995']:+.2f}] %")
+            lines.append(
+                f"  forecasts {state}: {q['forecasts']:,}; last-step 99 % interval " + ", ".join(parts)
+            )
     for ev in rep["retrain_events"]:
         lines.append(
             f"  retrain job {ev['job_id']} ({ev['cv']}) at {ev['t_s']:.0f} s: "

@@ -38,7 +38,7 @@ def _digest(parts: Iterable[bytes]) -> str:
 STAGE_SOURCES: dict[str, tuple[str, ...]] = {
     "simulate": ("plant", "expert.py", "historian"),
     "prepare": ("prepare", "historian", "signals.py"),
-    "identify": ("twin", "expert.py", "signals.py", "statistics.py"),
+    "identify": ("twin", "expert.py", "signals.py", "statistics.py", "prepare/command.py"),
     "calibrate": ("detector", "online", "scenarios.py", "statistics.py"),
 }
 

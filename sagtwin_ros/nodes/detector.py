@@ -115,6 +115,7 @@ class DetectorNode(ManagedNode):
             "dropped_jobs": 0,
             "errors": 0,
             "sensor_blocked": 0,
+            "outside_validity": 0,
             **dict.fromkeys(c.STAMP_COUNT_KEYS.values(), 0),
         }
         resume = c.resume_point()
@@ -291,7 +292,7 @@ class DetectorNode(ManagedNode):
         """An instant the previous process reported on: into the windows, nothing published."""
         self.last_t = t
         self._apply_outcomes(t)
-        err = np.array([msg.bearing_pressure_pct, msg.motor_power_pct], dtype=float)
+        err = _tested_errors(msg)
         _, req = self.bank.update(0, err, cv_array(msg.measured), mv_array(msg.measured_mv), t)
         if req is not None and not any(stamp_s(ev) > t for ev in self.events.values()):
             self.bank.refused_now(req.cv)  # asked by the previous process; no outcome in the history
@@ -335,7 +336,9 @@ class DetectorNode(ManagedNode):
 
     def _process(self, msg: PredictionError, t: float) -> None:
         self.last_t = t
-        err = np.array([msg.bearing_pressure_pct, msg.motor_power_pct], dtype=float)
+        err = _tested_errors(msg)
+        if msg.validity:
+            self.counts["outside_validity"] += 1
         statuses, req = self.bank.update(0, err, cv_array(msg.measured), mv_array(msg.measured_mv), t)
         self.counts["instants"] += 1
         if not np.isfinite(err).all():
@@ -399,6 +402,14 @@ class DetectorNode(ManagedNode):
             },
         )
         self.diag.publish()
+
+
+def _tested_errors(msg: PredictionError) -> np.ndarray:
+    """The errors of an instant the tests take: NaN (skipped, as a dropout) for an instant outside
+    the model's validity (``validity``: a feed deficit, an upset recovery)."""
+    if msg.validity:
+        return np.full(2, np.nan)
+    return np.array([msg.bearing_pressure_pct, msg.motor_power_pct], dtype=float)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -107,10 +107,21 @@ def forecast_msg(
     lim: np.ndarray,
     version: int,
     mode: str = "closed_loop",
+    validity: str = "",
+    validity_note: str = "",
 ) -> Forecast:
-    """A Forecast made at instant ``t_s``: entry 0 is the measured instant, 1..N the forecast."""
+    """A Forecast made at instant ``t_s``: entry 0 is the measured instant, 1..N the forecast;
+    ``validity`` "" or why the instant is outside the model's validity
+    (:data:`sagtwin_ros.online.VALIDITY`)."""
     n = len(y)
-    m = Forecast(step_s=float(step_s), steps=n, model_version=int(version), mode=str(mode))
+    m = Forecast(
+        step_s=float(step_s),
+        steps=n,
+        model_version=int(version),
+        mode=str(mode),
+        validity=str(validity),
+        validity_note=str(validity_note),
+    )
     m.cv = [cv_msg(y0, t_s)] + [cv_msg(y[i], t_s + (i + 1) * step_s) for i in range(n)]
     m.mv = [mv_msg(u0, t_s)] + [mv_msg(u[i], t_s + (i + 1) * step_s) for i in range(n)]
     m.sp = [sp_msg(sp0, t_s)] + [sp_msg(sp[i], t_s + (i + 1) * step_s) for i in range(n)]

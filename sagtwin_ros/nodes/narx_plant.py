@@ -178,6 +178,7 @@ class NarxPlantNode(ManagedNode):
             "statuses_ignored": 0,
         }
         self.refused_by: dict[str, int] = {}
+        self.outside: dict[str, int] = {}  # forecasts outside the model's validity, per category
         self._sync_lost_at: float | None = None  # instant whose detector report never came
         self._resumed_logged = False
         self.pub_info = self.create_lifecycle_publisher(ModelInfo, c.MODEL_INFO, c.QOS_LATCHED)
@@ -456,8 +457,12 @@ class NarxPlantNode(ManagedNode):
                     inst.lim,
                     step.model_version,
                     self.tracker.forecast_mode,
+                    step.validity,
+                    step.validity_note,
                 )
             )
+            if step.validity:
+                self.outside[step.validity] = self.outside.get(step.validity, 0) + 1
             self.counts["forecasts"] += 1
         e = PredictionError(
             horizon_step=1,
@@ -468,6 +473,7 @@ class NarxPlantNode(ManagedNode):
             measured_mv=mv_msg(inst.u, step.t_s),
             model_version=step.model_version,
             note=step_note(step.note, step.forecast_reason, step.forecast_note),
+            validity=step.validity,
         )
         self.pub_err.publish(set_stamp(e, step.t_s))
 
@@ -509,6 +515,7 @@ class NarxPlantNode(ManagedNode):
             {
                 **self.counts,
                 **{f"no forecast: {k}": v for k, v in sorted(self.refused_by.items())},
+                **{f"outside validity: {k}": v for k, v in sorted(self.outside.items())},
                 "model_version": self.tracker.version,
                 "queue": len(self.queue),
                 "last_instant_s": "" if self.last_t is None else f"{self.last_t:.3f}",

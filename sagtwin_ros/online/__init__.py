@@ -5,6 +5,7 @@ the experiments (scenarios, calibration, soaks) call the same parts. One measure
 flows top to bottom::
 
     samples --instants.InstantBuilder--> instant k --instants.Qualifier--> qualifies?
+    instant k --operating_state.OperatingState--> validity ("" or feed_deficit, upset_recovery)
     instant k --tracker.MillModelTracker--> error of k (horizon 1, error_mode)
                                         \\--> N-step forecast of k+1 .. k+N (Eq. 1)
     error of k --detection.DetectorBank--> M, p-values --(M > M_D)--> RetrainRequest(k)
@@ -48,6 +49,7 @@ from sagtwin_ros.online.instants import (
     instants_from_stream,
     model_instant_s,
 )
+from sagtwin_ros.online.operating_state import VALIDITY, OperatingState, StateVerdict
 from sagtwin_ros.online.prediction_errors import ErrorStream, error_stream, explanatory_values
 from sagtwin_ros.online.retrain import (
     RETRAIN_ALPHA,
@@ -76,6 +78,9 @@ from sagtwin_ros.online.tracker import (
 )
 
 __all__ = [
+    "VALIDITY",
+    "OperatingState",
+    "StateVerdict",
     "DETECTOR_FILE",
     "NO_FORECAST",
     "RETRAIN_ALPHA",

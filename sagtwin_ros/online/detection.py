@@ -8,6 +8,7 @@ exceeds M_D, and resets the detectors when the outcome applies. One hand-shake f
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -255,7 +256,7 @@ class DetectorBank:
             if st.retrain:
                 self._held[cv] = f"M {st.m} > M_D {st.m_d}: {', '.join(st.rejected) or 'tests'} rejected"
             cu = self._update_cusum(cv, e, t_s)
-            if req is None:
+            if req is None and math.isfinite(e):  # never on a skipped instant (its row is no data)
                 req = self._request(cv, k, st, cu)
         return out, req
 
@@ -287,7 +288,8 @@ class DetectorBank:
             if not isinstance(st, dict) or not isinstance(st.get("m"), int) or st["m"] < 0:
                 raise SagtwinError(f"detector state: {cv}: expected a mapping with a counter m >= 0")
             if (st.get("cusum") is None) != (cv not in self.cusums):
-                raise SagtwinError(f"detector state: {cv}: the CUSUM is {'on' if cv in self.cusums else 'off'}")
+                on = "on" if cv in self.cusums else "off"
+                raise SagtwinError(f"detector state: {cv}: the CUSUM is {on} here, not in the state")
             held = st.get("held")
             if held is not None and not isinstance(held, str):
                 raise SagtwinError(f"detector state: {cv}: held must be a reason or null")

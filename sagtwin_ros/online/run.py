@@ -163,6 +163,7 @@ class TrackingResult:
     forecast: np.ndarray  # (K, N, 2), NaN where refused
     version: np.ndarray  # (K,)
     events: list[dict[str, Any]]
+    validity: np.ndarray | None = None  # (K,) str: "" or the VALIDITY category of the instant
 
 
 def event_dict(job: RetrainJob, version: int) -> dict[str, Any]:
@@ -190,7 +191,7 @@ def run_tracking(
     progress: Callable[[int], None] | None = None,
 ) -> TrackingResult:
     """Feed ``instants`` through tracker and detectors in one process (the graph's reference)."""
-    ks, ts, errs, ms, fcs, vers = [], [], [], [], [], []
+    ks, ts, errs, ms, fcs, vers, valid = [], [], [], [], [], [], []
     events: list[dict[str, Any]] = []
     n = tracker.steps
     for i, inst in enumerate(instants):
@@ -204,7 +205,10 @@ def run_tracking(
                 bank.outcome(bool(step.swapped.result.accepted))
         m = np.zeros(2, dtype=np.int64)
         if bank is not None:
-            statuses, req = bank.update(step.k, step.error_pct, step.instant.y, step.instant.u, step.t_s)
+            # an instant outside the model's validity (a feed deficit, an upset recovery) is kept out
+            # of the tests, as a dropout
+            err = step.error_pct if not step.validity else np.full(2, np.nan)
+            statuses, req = bank.update(step.k, err, step.instant.y, step.instant.u, step.t_s)
             m = np.array([s.m for s in statuses])
             if req is not None:
                 job, _ = tracker.schedule(req.cv, req.reason, req.k, req.n_e)
@@ -218,6 +222,7 @@ def run_tracking(
         ms.append(m)
         fcs.append(step.forecast.y if step.forecast is not None else np.full((n, 2), np.nan))
         vers.append(step.model_version)
+        valid.append(step.validity)
         if progress is not None:
             progress(i)
     return TrackingResult(
@@ -228,4 +233,5 @@ def run_tracking(
         np.array(fcs).reshape(-1, n, 2),
         np.array(vers),
         events,
+        np.array(valid, dtype=object),
     )

@@ -16,6 +16,7 @@ import numpy as np
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.online.instants import Instant, Qualifier, model_instant_s
+from sagtwin_ros.online.operating_state import OperatingState, StateVerdict
 from sagtwin_ros.online.retrain import retrain_narx
 from sagtwin_ros.signals import (
     CV_COLS,
@@ -77,6 +78,8 @@ class TrackStep:
     model_version: int
     swapped: RetrainJob | None = None
     forecast_reason: str = ""  # the :data:`NO_FORECAST` category when ``forecast`` is None
+    validity: str = ""  # an :data:`~sagtwin_ros.online.operating_state.VALIDITY` key ("" = valid)
+    validity_note: str = ""
 
 
 def step_note(error_note: str, forecast_reason: str = "", forecast_note: str = "") -> str:
@@ -151,6 +154,9 @@ class MillModelTracker:
         self._next_job = max(1, int(next_job))
         self.restarts = 0
         self.qualifier = Qualifier.of_model(tm, self.instant_s)
+        self.states = OperatingState.of_model(tm, self.instant_s)
+        self._flag = np.zeros(cap, dtype=bool)  # instants outside the model's validity (kept as history)
+        self._verdict = StateVerdict()
         self._valid_run = 0  # qualifying instants since the last one that did not qualify
         self._after = ""  # the cause of the last instant that did not qualify ("" = none yet)
 
@@ -160,17 +166,20 @@ class MillModelTracker:
         """Absolute index the next instant will get."""
         return self.base + self._n
 
-    def _append(self, t_s: float, values: np.ndarray) -> None:
+    def _append(self, t_s: float, values: np.ndarray, flagged: bool = False) -> None:
         if self._n == len(self._t):
             drop = self._n - self.keep
             self._t[: self.keep] = self._t[drop : self._n]
             self._v[: self.keep] = self._v[drop : self._n]
+            self._flag[: self.keep] = self._flag[drop : self._n]
             self._t[self.keep :] = np.nan
             self._v[self.keep :] = np.nan
+            self._flag[self.keep :] = False
             self._n = self.keep
             self.base += drop
         self._t[self._n] = t_s
         self._v[self._n] = values
+        self._flag[self._n] = flagged
         self._n += 1
 
     def segment(self, stop: int | None = None) -> Segment:
@@ -211,10 +220,13 @@ class MillModelTracker:
             return None, f"instant {k} is not in the kept history ({self.base}..{self.next_k - 1})"
         seg = self.segment(k + 1)
         a = max(0, len(seg) - int(n_e))
+        # the instants outside the model's validity (feed deficits, upset recoveries) are no
+        # training data: their rows are NaN in the window, as prepare drops them offline
+        out = self._flag[a : len(seg)]
         window = Segment(
             seg.epoch_s[a:].copy(),
-            seg.y[a:].copy(),
-            seg.u[a:].copy(),
+            np.where(out[:, None], np.nan, seg.y[a:]),
+            np.where(out[:, None], np.nan, seg.u[a:]),
             seg.usp[a:].copy(),
             seg.lim[a:].copy(),
             "tracking",
@@ -309,6 +321,7 @@ class MillModelTracker:
             held = fill_limits(held, self.tm.default_limits)
             values[LIMIT_COLS] = np.where(np.isfinite(values[LIMIT_COLS]), values[LIMIT_COLS], held)
         qualifies, why, cause = self.qualifier.check(inst)
+        self._verdict = self.states.update(inst, qualifies, cause)
         if not qualifies:
             values[MEASURED_COLS] = np.nan  # a non-qualifying instant is not used as history nor as a target
             inst = Instant(inst.t_s, inst.values, inst.n_samples, False, why, inst.running, cause)
@@ -316,7 +329,7 @@ class MillModelTracker:
             self._after = cause
         else:
             self._valid_run += 1
-        self._append(inst.t_s, values)
+        self._append(inst.t_s, values, bool(self._verdict.validity))
         return swapped, inst
 
     def absorb(self, inst: Instant) -> int:
@@ -379,7 +392,10 @@ class MillModelTracker:
                 fc, fc_note, reason = None, "the model produced a non-finite forecast", "model"
         except ForecastRefused as exc:
             reason, fc_note = self._refusal(inst, exc)
-        return TrackStep(k, inst.t_s, inst, err, note, fc, fc_note, self.version, swapped, reason)
+        v = self._verdict
+        return TrackStep(
+            k, inst.t_s, inst, err, note, fc, fc_note, self.version, swapped, reason, v.validity, v.note
+        )
 
     #: The forecast mode of a model without a closed loop (see :meth:`forecast_mode`).
     HOLD_MODE = "plant_only_hold_mv"

@@ -195,7 +195,9 @@ def qualification(directory: str | os.PathLike[str]) -> dict[str, Any] | None:
     """The data criteria a prepared data set was made with, absolute, for the online tracker
     (:class:`sagtwin_ros.online.Qualifier`): ``feed_min_tph``, ``solids_min_pct``,
     ``running_power_min_kw`` (only when the running rule was derived from the power), ``stop_min_s``
-    and ``stop_margin_after_s``. None when the directory holds no such summary (older outputs)."""
+    and ``stop_margin_after_s``, and for :class:`sagtwin_ros.online.OperatingState`
+    ``feed_deficit_fraction`` (absent: not checked), ``feed_deficit_min_s``, ``upset_min_s`` and
+    ``upset_margin_after_s``. None when the directory holds no such summary (older outputs)."""
     path = Path(directory) / "summary.json"
     try:
         summary = json.loads(path.read_text(encoding="utf-8"))
@@ -208,8 +210,9 @@ def qualification(directory: str | os.PathLike[str]) -> dict[str, Any] | None:
         if isinstance(th, dict) and isinstance(th.get("value"), int | float):
             out[key] = float(th["value"])
     cfg = summary.get("config") if isinstance(summary.get("config"), dict) else {}
-    for key in ("stop_min_s", "stop_margin_after_s"):
-        if isinstance(cfg.get(key), int | float):
+    keys = ("stop_min_s", "stop_margin_after_s", "feed_deficit_fraction", "feed_deficit_min_s")
+    for key in (*keys, "upset_min_s", "upset_margin_after_s"):
+        if isinstance(cfg.get(key), int | float) and not isinstance(cfg.get(key), bool):
             out[key] = float(cfg[key])
     return out
 

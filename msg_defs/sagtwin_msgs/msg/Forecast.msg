@@ -12,3 +12,8 @@ uint32 model_version        # version of the model that made the forecast
 string mode                 # "closed_loop" (expert -> regulatory -> mill model, Eq. 1) or
                             # "plant_only_hold_mv" (a mill without setpoints: the mill model with
                             # the MVs held at their last measured values)
+string validity             # "" = the instant is within the model's validity; else why not (the
+                            # forecast is still made, flagged): "feed_deficit" (the feeder cannot
+                            # follow its setpoint: ore starvation, a blocked chute) or
+                            # "upset_recovery" (the hour after an upset); see validity_note
+string validity_note        # one line for people ("" when valid)

@@ -10,3 +10,5 @@ ControlledVariables measured  # the measured CVs of the instant (30-s median), k
 ManipulatedVariables measured_mv  # the measured MVs of the instant (30-s median), t/h / % / rpm
 uint32 model_version          # version of the mill model that made the prediction
 string note                   # why the errors are NaN (refused forecast, dropout); empty if valid
+string validity               # "" = within the model's validity; else the category (see Forecast):
+                              # the detector keeps such an error out of its tests
