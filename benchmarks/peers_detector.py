@@ -75,6 +75,7 @@ GRIDS: dict[str, tuple[str, list[float]]] = {
     ),
 }
 OURS = "sagtwin (4 tests + M)"
+CUSUM = "sagtwin CUSUM (change located)"
 
 
 @dataclass
@@ -87,23 +88,30 @@ class Stream:
     err: list[np.ndarray]
     onset_s: float | None
     ours: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
+    located: dict[str, list[tuple[int, float]]] = field(default_factory=dict)  # the CUSUM's alarms
 
     @property
     def instants(self) -> int:
         return int(sum(len(t) for t in self.t_s))
 
 
-def _from_runs(name: str, runs: list[Any], onset_s: float | None) -> Stream:
+def _from_runs(name: str, runs: list[Any], onset_s: float | None, starts: list[float]) -> Stream:
+    """``starts``: each run's segment start (epoch s; the CUSUM's changes are stamped in epoch s)."""
     ours: dict[str, list[tuple[int, float]]] = {cv: [] for cv in CV_NAMES}
+    located: dict[str, list[tuple[int, float]]] = {cv: [] for cv in CV_NAMES}
     for i, run in enumerate(runs):
         for ev in run.events:
             ours[ev["cv"]].append((i, float(ev["t_s"])))
-    return Stream(name, [r.t_s for r in runs], [r.err for r in runs], onset_s, ours)
+        for c in run.changes:
+            if c["t_s"] is not None:
+                located[c["cv"]].append((i, float(c["t_s"]) - starts[i]))
+    return Stream(name, [r.t_s for r in runs], [r.err for r in runs], onset_s, ours, located)
 
 
 def scenario_streams(model: str, dataset: str, log) -> tuple[list[Stream], dict[str, Any]]:
     """The six scenarios' tracking error streams (retraining off), built as ``run_scenario`` does."""
     from sagtwin_ros.online import DetectorBank, detector_setup, references, track
+    from sagtwin_ros.online.detection import sensor_reference
     from sagtwin_ros.scenarios import SCENARIOS, disturb, physics_segment
     from sagtwin_ros.twin.dataset import load_dataset
     from sagtwin_ros.twin.model_dir import load_model
@@ -124,8 +132,13 @@ def scenario_streams(model: str, dataset: str, log) -> tuple[list[Stream], dict[
             onset = int(len(test) * 0.25)
             seg = disturb(name, test, onset)
         onset_s = float(seg.epoch_s[onset] - seg.epoch_s[0])
-        run = track(tm, seg, DetectorBank(refs, det_cfg, m_d, n_e), retrain=False)
-        streams.append(_from_runs(name, [run], None if name == "nominal" else onset_s))
+        # the bank as sagtwin scenario builds it: the sensor-fault check keeps a broken
+        # transmitter's instants out of our tests (river's detectors see every error)
+        bank = DetectorBank(refs, det_cfg, m_d, n_e, sensor_reference(det_cfg, train))
+        run = track(tm, seg, bank, retrain=False)
+        streams.append(
+            _from_runs(name, [run], None if name == "nominal" else onset_s, [float(seg.epoch_s[0])])
+        )
         log(
             f"  {name}: {len(run.t_s):,} instants, ours {len(run.events)} alarm(s)"
             f" [{time.perf_counter() - t0:.0f} s]"
@@ -227,6 +240,9 @@ def evaluate(streams: list[Stream], tuned: dict[str, dict[str, Any]], log) -> li
         rows.append(
             {"scenario": s.name, "detector": OURS, "setting": "calibrated M_D", **summarise(s, s.ours)}
         )
+        rows.append(
+            {"scenario": s.name, "detector": CUSUM, "setting": "calibrated h", **summarise(s, s.located)}
+        )
     for det, label, per_cv in settings(tuned):
         t0 = time.perf_counter()
         n = 0
@@ -262,7 +278,8 @@ def _params_text(params: dict[str, Any]) -> str:
 def markdown(streams: list[Stream], rows: list[dict[str, Any]], tuned: dict, meta: dict, soak: dict) -> str:
     order = [s.name for s in streams]
     label = {s.name: (s.name if s.name != "soak" else f"soak ({soak['days']:g} d)") for s in streams}
-    dets = [(OURS, "calibrated M_D")] + [(d, lab) for d in GRIDS for lab in ("default", "tuned")]
+    dets = [(OURS, "calibrated M_D"), (CUSUM, "calibrated h")]
+    dets += [(d, lab) for d in GRIDS for lab in ("default", "tuned")]
     by = {(r["scenario"], r["detector"], r["setting"]): r for r in rows}
     m_d = meta["m_d"]
     out = [
@@ -286,7 +303,7 @@ def markdown(streams: list[Stream], rows: list[dict[str, Any]], tuned: dict, met
                 detected += f" ({'pressure' if r['first_cv'] == 'bearing_pressure_kpa' else 'power'})"
             delay = "-" if r["delay_s"] is None else f"{r['delay_s']:.0f}"
             out.append(
-                f"| {label[name]} | {det if det == OURS else f'{det} {lab}'} | {detected} | {delay}"
+                f"| {label[name]} | {det if det in (OURS, CUSUM) else f'{det} {lab}'} | {detected} | {delay}"
                 f" | {r['false_alarms']} |"
             )
     out += [
@@ -341,8 +358,8 @@ def markdown(streams: list[Stream], rows: list[dict[str, Any]], tuned: dict, met
                 cells.append(f"{v['false_alarms']} / {v['after_onset']} / {d}")
             us = "-" if "us_per_update" not in r else f"{r['us_per_update']:.1f}"
             out.append(
-                f"| {label[name]} | {det if det == OURS else f'{det} {lab}'} | {cells[0]} | {cells[1]}"
-                f" | {us} |"
+                f"| {label[name]} | {det if det in (OURS, CUSUM) else f'{det} {lab}'} | {cells[0]}"
+                f" | {cells[1]} | {us} |"
             )
     out.append("")
     out.append(f"[{meta['elapsed_s']:.0f} s]")
@@ -387,7 +404,8 @@ def main(argv: list[str] | None = None) -> int:
         + soak["headline"]
         + f" (with retraining); without: {soak['without_retraining']['retrain_requests']}"
     )
-    streams.append(_from_runs("soak", soak["runs_without_retraining"], None))
+    starts = [float(seg.epoch_s[0]) for seg in soak["segments_data"]]
+    streams.append(_from_runs("soak", soak["runs_without_retraining"], None, starts))
     log("tuning on the nominal test stream")
     tuned = tune(next(s for s in streams if s.name == "nominal"), log)
     log("evaluating")
