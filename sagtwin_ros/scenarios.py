@@ -356,7 +356,8 @@ def run_calibrate(
                 f"sigmas (largest nominal excursion {cal['max_nominal']:.2f}; exponential tail above "
                 f"{cal['u']:.2f}, "
                 f"mean excess {cal['beta']:.2f}: {cal['expected']:.3f} expected false alarms per "
-                f"{cal['horizon']:,} instants)"
+                f"{cal['horizon']:,} instants, 90 % interval {cal['expected_lo']:.2g}.."
+                f"{cal['expected_hi']:.2g})"
             )
     lines.extend(f"  note: {n}" for n in notes)
     lines.append(f"  stored in {meta_p} (the detector settings used: {Path(tm.path) / DETECTOR_FILE})")

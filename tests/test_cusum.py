@@ -68,6 +68,7 @@ def test_calibrated_threshold_meets_its_false_alarm_target_on_fresh_nominal_data
     streams = [nominal(20_000) for _ in range(5)]
     cal = calibrate_cusum(streams, ref, k=0.75, clip=4.0, target=0.1, horizon=100_000)
     assert cal.h >= cal.max_nominal and cal.expected <= 0.1 + 1e-9
+    assert cal.expected_lo <= cal.expected <= cal.expected_hi
     fresh = nominal(300_000)  # three horizons: about 0.3 false alarms expected
     alarms = excursion_maxima(cusum_path(ref.standardise(fresh, 4.0), 0.75))
     assert int((alarms > cal.h).sum()) <= 2

@@ -622,6 +622,24 @@ def test_geometric_tail_recovers_a_known_law():
     assert low is not None and low.m_d == low.threshold
 
 
+def test_the_expected_requests_interval_covers_the_true_rate():
+    """The 90 % interval of the expected false requests (parametric bootstrap of the tail's rate and
+    q) holds the true value of the law in about 90 % of repeated calibrations."""
+    q, n_runs, n_inst, horizon = 0.9, 2000, 100_000, 86_400
+    rng = np.random.default_rng(62)
+    m_d = 60
+    truth = n_runs / n_inst * horizon * q**m_d
+    covered = 0
+    trials = 100
+    for _ in range(trials):
+        tail = run_length_tail(rng.geometric(1.0 - q, n_runs), n_inst, target=0.1, horizon=horizon)
+        assert tail is not None
+        lo, hi = tail.expected_interval(m_d, draws=400)
+        assert lo <= tail.expected_requests(m_d) <= hi
+        covered += lo <= truth <= hi
+    assert 80 <= covered <= 98, covered
+
+
 def test_calibration_extrapolates_to_the_horizon(reference):
     errors, explanatory = make_data(np.random.default_rng(54), 6000, ar=0.8)
     kw = dict(reference=reference, n_e_plus=60)
@@ -632,6 +650,7 @@ def test_calibration_extrapolates_to_the_horizon(reference):
     assert ext.tail is not None and ext.m_d == max(plain.m_d, ext.tail.m_d) > plain.m_d
     assert ext.n_e == ext.m_d + 60
     assert ext.tail.expected <= 0.1 < ext.tail.expected_algorithm1
+    assert ext.tail.expected_lo <= ext.tail.expected <= ext.tail.expected_hi and "90 % interval" in ext.trace
     lines = ext.trace.splitlines()
     assert lines[0].startswith("M_D=31: reached")  # Algorithm 1's loop still shows
     assert f"M_D={plain.m_d}: not reached" in ext.trace and "geometric tail" in ext.trace

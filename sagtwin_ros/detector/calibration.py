@@ -102,6 +102,9 @@ class RunLengthTail:
         Expected requests over ``horizon`` at the final (calibrated) ``M_D``.
     expected_algorithm1 : float
         The same at Algorithm 1's ``M_D``.
+    expected_lo, expected_hi : float
+        90 % interval of ``expected`` (:meth:`expected_interval`: the sampling uncertainty of the
+        tail's rate and of ``q``).
     """
 
     n_runs: int
@@ -114,6 +117,30 @@ class RunLengthTail:
     m_d: int
     expected: float = math.nan
     expected_algorithm1: float = math.nan
+    expected_lo: float = math.nan
+    expected_hi: float = math.nan
+
+    def expected_interval(
+        self, m_d: int, level: float = 0.9, draws: int = 4000, seed: int = 0
+    ) -> tuple[float, float]:
+        """``level`` interval of :meth:`expected_requests` at ``m_d`` by parametric bootstrap: the
+        number of runs longer than ``u`` is Poisson, their excesses geometric with the fitted ``q``;
+        each draw refits ``q`` and the rate as the calibration does (seeded: deterministic)."""
+        if m_d < self.threshold or self.n_exceed == 0:
+            return math.nan, math.nan
+        rng = np.random.default_rng(seed)
+        out = np.empty(draws)
+        per = self.horizon / max(self.n_instants, 1)
+        for i in range(draws):
+            n = int(rng.poisson(self.n_exceed))
+            if n == 0:
+                out[i] = 0.0
+                continue
+            excess = rng.geometric(1.0 - self.q, n) - 1.0 if self.q > 0 else np.zeros(n)
+            q = float(excess.mean() / (1.0 + excess.mean()))
+            out[i] = n * per * q ** (m_d - self.threshold)
+        lo, hi = np.quantile(out, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
+        return float(lo), float(hi)
 
     def expected_requests(self, m_d: int) -> float:
         """Expected requests (runs with ``L >= m_d + 1``) over ``horizon`` instants at ``m_d``."""
@@ -319,7 +346,14 @@ def calibrate(
         else:
             m_d = max(m_d_alg1, tail.m_d)
             expected_alg1 = tail.expected_requests(m_d_alg1)
-            tail = replace(tail, expected=tail.expected_requests(m_d), expected_algorithm1=expected_alg1)
+            lo, hi = tail.expected_interval(m_d)
+            tail = replace(
+                tail,
+                expected=tail.expected_requests(m_d),
+                expected_algorithm1=expected_alg1,
+                expected_lo=lo,
+                expected_hi=hi,
+            )
             trace = trace.rsplit("\n", 1)[0] + (
                 f"\ntail: {tail.n_runs} runs of rejections in {tail.n_instants:,} instants; the "
                 f"{tail.n_exceed} longer than u={tail.threshold} (upper {tail_fraction:.0%}) fit a geometric "
@@ -327,7 +361,8 @@ def calibrate(
                 f"\n  expected requests per {horizon:,} instants: {tail.expected_algorithm1:.3g} at "
                 f"M_D={m_d_alg1} (Algorithm 1); <= {tail.target:g} from M_D={tail.m_d}"
                 f"\n=> M_D = max({m_d_alg1}, {tail.m_d}) = {m_d} ({tail.expected:.3g} expected per "
-                f"{horizon:,} instants); N_E = M_D + N_E^+ = {m_d} + {n_e_plus} = {m_d + n_e_plus}"
+                f"{horizon:,} instants, 90 % interval {tail.expected_lo:.2g}..{tail.expected_hi:.2g}); "
+                f"N_E = M_D + N_E^+ = {m_d} + {n_e_plus} = {m_d + n_e_plus}"
             )
     return CalibrationResult(
         m_d=m_d,

@@ -110,6 +110,8 @@ class CusumCalibration:
     target: float
     horizon: int
     expected: float
+    expected_lo: float = math.nan  #: 90 % interval of ``expected`` (parametric bootstrap)
+    expected_hi: float = math.nan
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -153,6 +155,7 @@ def calibrate_cusum(
         h_tail = u + beta * math.log(rate / target)
     h = max(h_tail, float(m[0]))
     expected = rate * math.exp(-(h - u) / beta) if beta > 0 else 0.0
+    lo, hi = _expected_interval(len(exceed), beta, h - u, horizon / n)
     return CusumCalibration(
         h=float(h),
         k=float(k),
@@ -166,7 +169,26 @@ def calibrate_cusum(
         target=float(target),
         horizon=int(horizon),
         expected=float(expected),
+        expected_lo=lo,
+        expected_hi=hi,
     )
+
+
+def _expected_interval(
+    n_exceed: int, beta: float, over: float, per: float, level: float = 0.9, draws: int = 4000
+) -> tuple[float, float]:
+    """``level`` interval of the expected false alarms ``n per exp(-over / beta)`` by parametric
+    bootstrap (the exceedances Poisson, their excesses exponential; each draw refits ``beta``)."""
+    if n_exceed == 0 or beta <= 0.0:
+        return 0.0, 0.0
+    rng = np.random.default_rng(0)
+    out = np.empty(draws)
+    for i in range(draws):
+        n = int(rng.poisson(n_exceed))
+        b = float(rng.exponential(beta, n).mean()) if n else 0.0
+        out[i] = n * per * math.exp(-over / b) if b > 0 else 0.0
+    lo, hi = np.quantile(out, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
+    return float(lo), float(hi)
 
 
 @dataclass(frozen=True)
