@@ -6,6 +6,7 @@
 #   make mills   the three simulated mills end to end (onboard ... replay, soak)
 #   make chaos   the long chaos run: every node SIGKILLed during days of tracking (runs/chaos)
 #   make soak-graph  30 plant days through the graph and through replay (SOAK_DAYS=30)
+#   make scenarios   every scenario 5 times (delays, retrains) and river's detectors beside ours
 #   make lint | format | clean
 #
 # Set-up is done once and then skipped. Every step leaves a stamp file inside .venv, so deleting
@@ -162,6 +163,17 @@ soak: venv
 	@[ -f runs/default/model/metadata.json ] || { echo "make: no runs/default/model; run 'make run' first" >&2; exit 1; }
 	@mkdir -p runs/soak
 	$(VENV)/bin/sagtwin soak --model runs/default/model --days $(SOAK_DAYS) --seed $(SOAK_SEED) --json runs/soak/soak.json
+
+# Issue 13's tables: every scenario of 'sagtwin scenario' 5 times (data scenarios at 5 onsets, physics
+# scenarios with 5 seeds): detection delays (median / worst), requests, retrains, false ones
+# (runs/scenarios/table.md, about 5 min); then river's detectors beside ours on the same error streams
+# (runs/soak/peers.md, about 4 min). Both on the model of 'make run'.
+.PHONY: scenarios
+scenarios: venv interfaces
+	@[ -f runs/default/model/metadata.json ] || { echo "make: no runs/default/model; run 'make run' first" >&2; exit 1; }
+	$(PY) benchmarks/scenario_table.py --model runs/default/model --dataset runs/default/dataset
+	$(PY) benchmarks/peers_detector.py --model runs/default/model --dataset runs/default/dataset \
+	  --out runs/soak/peers.md --json runs/soak/peers.json
 
 # Issue 10's path on the three simulated mills (config/plants: pilot, large, reference), each exported
 # in its own names and units: onboard -> prepare -> identify -> evaluate -> calibrate -> bag from-csv

@@ -167,6 +167,7 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
         onset_fraction=args.onset,
         config=args.config,
         progress=not args.quiet,
+        seed=args.seed,
     )
     _print_summary(summary, args.json)
     return 0
@@ -704,6 +705,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", dest="json_out", default=None, metavar="FILE", help="write the report JSON here")
     p.add_argument("--plots", default=None, metavar="DIR", help="write the Fig. 3 PNG into this directory")
     p.add_argument("--onset", type=float, default=0.25, help="onset as a fraction of the test set (0.25)")
+    p.add_argument(
+        "--seed", type=int, default=7, help="seed of the fresh simulation of the physics_* scenarios (7)"
+    )
     p.add_argument("--config", default=None, help="detector YAML (default config/detector.yaml)")
     p.add_argument("--print-json", dest="json", action="store_true", help="print the report as JSON")
     _add_mill(p)

@@ -374,8 +374,10 @@ def run_scenario(
     onset_fraction: float = 0.25,
     config: str | os.PathLike[str] | None = None,
     progress: bool = True,
+    seed: int = 7,
 ) -> dict[str, Any]:
-    """``sagtwin scenario NAME``: run one scenario in tracking mode and report detection."""
+    """``sagtwin scenario NAME``: run one scenario in tracking mode and report detection
+    (``seed``: of the fresh simulation of a ``physics_*`` scenario)."""
     if name not in SCENARIOS:
         raise SagtwinError(f"unknown scenario '{name}' (known: {', '.join(SCENARIOS)})")
     if not 0.0 < onset_fraction < 1.0:
@@ -389,7 +391,7 @@ def run_scenario(
     refs = references(tm, train, int(det_cfg.horizon_step), list(det_cfg.explanatory), det_cfg.error_mode)
     if name.startswith("physics_"):
         seg, onset_epoch = physics_segment(
-            name, days=3.0, onset_day=1.5, seed=7, default_limits=tm.default_limits
+            name, days=3.0, onset_day=1.5, seed=int(seed), default_limits=tm.default_limits
         )
         onset = int(np.searchsorted(seg.epoch_s, onset_epoch))
     else:
@@ -447,6 +449,9 @@ def run_scenario(
         "instants": int(len(run.t_s)),
         "m_d": m_d,
         "model_versions": run.model_versions,
+        "retrains_accepted": len(accepted),
+        "seed": int(seed) if name.startswith("physics_") else None,
+        "onset_fraction": None if name.startswith("physics_") else float(onset_fraction),
         "sensor_fault_instants": int(bank.sensor_blocked),
         "sensor_fault_first_s": {k: t - float(seg.epoch_s[onset]) for k, t in bank.sensor_first.items()},
         "elapsed_s": round(time.perf_counter() - t0, 1),
