@@ -168,14 +168,18 @@ def simulation_stream(hours: float, seed: int = 11) -> SampleStream:
     return simulation_run(hours, seed)[0]
 
 
-def simulation_run(hours: float, seed: int = 11) -> tuple[SampleStream, list[tuple[str, float, float]]]:
+def simulation_run(
+    hours: float, seed: int = 11, plant: Any = None
+) -> tuple[SampleStream, list[tuple[str, float, float]]]:
     """:func:`simulation_stream` and the plant's events of the same run: ``(kind, start, end)``,
-    epoch s (stops, starvation, manual periods, outages, stuck sensors, ...)."""
+    epoch s (stops, starvation, manual periods, outages, stuck sensors, ...). ``plant``: a
+    :class:`~sagtwin_ros.plant.PlantSpec` (default the reference mill), e.g. one whose config
+    injects ``sensors.faults``."""
     from sagtwin_ros.plant import load_plant
 
     if not hours > 0:
         raise SagtwinError(f"hours must be > 0 for the simulation source, got {hours}")
-    plant = load_plant()
+    plant = load_plant() if plant is None else plant
     res = plant.simulate(days=hours / 24.0, seed=seed)
     keep = res.logged
     cols = res.columns

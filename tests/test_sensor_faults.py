@@ -158,3 +158,71 @@ def test_the_bank_keeps_a_suspected_fault_out_of_the_tests_and_of_retraining(dat
     assert off.sensor_check is None and bank.sensor_check is not None
     # sensor_faults: false turns the check off
     assert sensor_reference(type(det_cfg)(**{**vars(det_cfg), "sensor_faults": False}), train) is None
+
+
+@pytest.fixture(scope="module")
+def plant_faults(small_model, small_dataset):
+    """Issue 13 item 2: each fault injected in the simulated plant itself (``sensors.faults``, at the
+    5-s samples, before the historian's 30-s medians), tracked in process as the graph does."""
+    from sagtwin_ros.measurements import simulation_run
+    from sagtwin_ros.online import MillModelTracker, instants_from_stream, load_detector_bank, run_tracking
+    from sagtwin_ros.plant import load_plant
+    from sagtwin_ros.scenarios import run_calibrate
+    from sagtwin_ros.twin.model_dir import load_model
+
+    run_calibrate(small_model, small_dataset, progress=False)
+    tm = load_model(small_model)
+    out = {}
+    for sensor, kind, size in (
+        ("bearing_pressure_kpa", "frozen", 0.0),
+        ("motor_power_kw", "spikes", 0.05),
+        ("bearing_pressure_kpa", "noise", 10.0),
+    ):
+        plant = load_plant()
+        plant.cfg["sensors"]["faults"] = [{"sensor": sensor, "kind": kind, "start_h": 20.0, "size": size}]
+        plant.cfg["events"]["stuck_sensor"]["per_day"] = 0.0  # only the injected fault
+        stream, _ = simulation_run(30.0, 11, plant)
+        bank = load_detector_bank(tm, small_dataset)
+        tracker = MillModelTracker(tm, steps=5, error_mode=bank.cfg.error_mode, swap_delay=0)
+        res = run_tracking(tracker, bank, instants_from_stream(stream, 0.0, 30.0))
+        out[(sensor, kind)] = (float(stream.t_s[0]) + 20.0 * 3600.0, bank, res)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("sensor", "kind"),
+    [("bearing_pressure_kpa", "frozen"), ("motor_power_kw", "spikes"), ("bearing_pressure_kpa", "noise")],
+)
+def test_a_fault_injected_in_the_plant_is_flagged_within_30_min_and_never_retrained_on(
+    plant_faults, sensor, kind
+):
+    onset, bank, res = plant_faults[(sensor, kind)]
+    first = {k: t - onset for k, t in bank.sensor_first.items()}
+    assert f"{sensor} {kind}" in first and 0.0 <= first[f"{sensor} {kind}"] <= 1800.0, first
+    # the failed instrument is the first one suspected (the expert's reactions to a noisy reading can
+    # make another signal move more later: the small model's reference is 2.5 quiet days)
+    after = {k: t for k, t in first.items() if t >= 0}
+    assert min(after, key=after.get).split()[0] == sensor, first
+    assert not [e for e in res.events if e["t_end_s"] >= onset], res.events
+
+
+def test_plant_faults_are_checked():
+    from sagtwin_ros.plant import load_plant
+
+    plant = load_plant()
+    plant.cfg["sensors"]["faults"] = [{"sensor": "thermometer", "kind": "frozen", "start_h": 1.0}]
+    with pytest.raises(SagtwinError, match=r"faults\[0\]: needs sensor"):
+        plant.simulate(days=0.05, seed=1)
+    plant.cfg["sensors"]["faults"] = [{"sensor": "feed_tph", "kind": "spikes", "start_h": 0, "burst_s": 0}]
+    with pytest.raises(SagtwinError, match="burst_s"):
+        plant.simulate(days=0.05, seed=1)
+    # the fault changes that instrument only, from its start on
+    base = load_plant().simulate(days=0.2, seed=1)
+    plant.cfg["sensors"]["faults"] = [{"sensor": "feed_tph", "kind": "frozen", "start_h": 2.0}]
+    res = plant.simulate(days=0.2, seed=1)
+    t_h = (res.epoch_s - res.epoch_s[0]) / 3600.0
+    before, after = t_h < 2.0, t_h >= 2.0
+    np.testing.assert_array_equal(res.columns["feed_tph"][before], base.columns["feed_tph"][before])
+    assert np.unique(res.columns["feed_tph"][after]).size == 1  # frozen at its last reading
+    power = "motor_power_kw"
+    np.testing.assert_array_equal(res.columns[power][before], base.columns[power][before])

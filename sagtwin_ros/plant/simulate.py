@@ -163,7 +163,7 @@ def simulate(
     cfg = complete_config(cfg, nom)
     mill = MillModel(p)
     d = dist_mod.generate(cfg, n, dt, rng)
-    sn = sensor_mod.generate(cfg.get("sensors", {}), n, dt, rng)
+    sn = sensor_mod.generate(cfg.get("sensors", {}), n, dt, rng, first=n_warm)
     # Warm-up: nominal ore, no events.
     for arr in (d.running, d.expert_online, d.logged):
         arr[:n_warm] = True
@@ -241,7 +241,8 @@ def simulate(
     online = d.expert_online.tolist()
     avail = d.available_tph.tolist()
     vfault = d.valve_fault.tolist()
-    stuck = [d.stuck[:, j].tolist() for j in range(5)]
+    stuck_all = d.stuck.T | sn.frozen if sn.frozen is not None else d.stuck.T
+    stuck = [stuck_all[j].tolist() for j in range(5)]
     gain = [sn.gain[j].tolist() for j in range(5)]
     noise = [sn.noise[j].tolist() for j in range(5)]
     bp_lim = d.bp_limit_kpa.tolist()
