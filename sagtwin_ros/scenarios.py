@@ -25,10 +25,12 @@ Scenarios (onset at ``onset_fraction`` of the test segment, 0.25 by default):
 ``ore_hardness_10``
     +10 % ore hardness, directly proportional to pressure and power: both CVs are multiplied by
     ``1 + 0.10 r(t)`` with ``r`` ramping from 0 to 1 over one hour from the onset (stockpile blend).
-``physics_liner_wear``, ``physics_ore_hardness`` (beyond the paper)
+``physics_*`` (beyond the paper; :data:`PHYSICS`)
     the simulated mill itself changes and the expert reacts in closed loop: a fresh simulation
-    (events off) in which, from the onset, the ore hardness multiplier rises by 10 % (blended over
-    one hour), or the liner wears 30 times faster than normal (a month of wear per simulated day).
+    (events off, one ore type: the regime steps of the nominal ore are held so that the injected
+    change is the only one; its slow random walks stay) in which, from the onset, the ore hardness
+    rises by 5, 10 or 20 % (blended over one hour, or ramped over two days), the feed turns coarser
+    (rock fraction +20 %), or the liner wears 30 times faster than normal (a month per day).
 """
 
 from __future__ import annotations
@@ -72,6 +74,10 @@ SCENARIOS: tuple[str, ...] = (
     "ore_hardness_10",
     "physics_liner_wear",
     "physics_ore_hardness",
+    "physics_ore_hardness_5",
+    "physics_ore_hardness_20",
+    "physics_ore_hardness_ramp",
+    "physics_coarse_feed",
     "sensor_frozen_pressure",
     "sensor_spikes_power",
     "sensor_noise_pressure",
@@ -80,6 +86,16 @@ SCENARIOS: tuple[str, ...] = (
 changing (``physics_*``, a fresh simulation) and a fault of one transmitter from the onset
 (``sensor_*``: a reading that freezes, a spike train of 12 step scales every 10 instants, white
 noise of twice the signal's high-frequency scale; none of them is a process change)."""
+
+#: physics scenario -> (what changes, relative size, hours the change takes from the onset)
+PHYSICS: dict[str, tuple[str, float, float]] = {
+    "physics_ore_hardness": ("hardness", 0.10, 1.0),
+    "physics_ore_hardness_5": ("hardness", 0.05, 1.0),
+    "physics_ore_hardness_20": ("hardness", 0.20, 1.0),
+    "physics_ore_hardness_ramp": ("hardness", 0.10, 48.0),
+    "physics_coarse_feed": ("rock_fraction", 0.20, 1.0),
+    "physics_liner_wear": ("wear", 29.0, 0.0),  # 30 x the normal wear rate from the onset
+}
 
 #: sensor scenario -> (the CV column whose transmitter fails, the fault)
 SENSOR_SCENARIOS: dict[str, tuple[int, str]] = {
@@ -130,23 +146,32 @@ def physics_segment(
     from sagtwin_ros.plant import load_plant
     from sagtwin_ros.prepare import load_prepare_config, prepare_data
 
+    if name not in PHYSICS:
+        raise SagtwinError(f"unknown physics scenario '{name}' (known: {', '.join(PHYSICS)})")
+    what, size, over_h = PHYSICS[name]
     plant = load_plant()
     cfg = plant.cfg
     for ev in ("trip", "manual", "starvation", "valve_fault", "comm_outage", "stuck_sensor"):
         cfg["events"][ev]["per_day"] = 0.0
     cfg["limits"]["change_per_day"] = 0.0
+    ore = cfg["ore"]
+    for key in ("hardness", "rock_fraction"):  # one ore type: its mean level, no regime steps
+        levels, weights = np.asarray(ore[f"{key}_levels"], float), np.asarray(ore[f"{key}_weights"], float)
+        ore[f"{key}_levels"], ore[f"{key}_weights"] = [float(levels @ weights / weights.sum())], [1.0]
 
     def modify(d: Any, dt: float, n_warm: int) -> None:
         k0 = n_warm + int(onset_day * 86400.0 / dt)
         n = len(d.hardness)
-        ramp = np.clip((np.arange(n) - k0) * dt / 3600.0, 0.0, 1.0)
-        if name == "physics_ore_hardness":
-            d.hardness *= 1.0 + 0.10 * ramp
-        elif name == "physics_liner_wear":
-            extra = np.clip((np.arange(n) - k0) * dt, 0.0, None) * 29.0 / (120.0 * 86400.0)
-            d.wear[:] = np.minimum(d.wear + extra, 1.0)
-        else:
-            raise SagtwinError(f"unknown physics scenario '{name}'")
+        since_s = np.clip((np.arange(n) - k0) * dt, 0.0, None)
+        if what == "wear":
+            life_s = float(cfg["liner"]["life_days"]) * 86400.0
+            d.wear[:] = np.minimum(d.wear + since_s * size / life_s, 1.0)
+            return
+        ramp = np.clip(since_s / (over_h * 3600.0), 0.0, 1.0)
+        arr = d.hardness if what == "hardness" else d.rock_fraction
+        arr *= 1.0 + size * ramp
+        if what == "rock_fraction":
+            np.clip(arr, 0.0, 0.95, out=arr)
 
     res = plant.simulate(days=days + 1.0, seed=seed, modify=modify)
     # events are off, so the whole run is one segment; prepare it as the plant data are prepared
