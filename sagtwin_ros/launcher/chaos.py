@@ -766,6 +766,7 @@ def analyse(
     bag, per_file = _bag_digests(parts)
     missing: dict[str, int] = {}
     volatile_missing: dict[str, int] = {}
+    missing_at: dict[str, list[dict[str, float]]] = {}  # the missing stream messages, by stamp
     extra: dict[str, int] = {}
     down = [
         (k.wall_s, k.wall_s + (k.resume_s if k.resume_s is not None else np.inf))
@@ -795,6 +796,13 @@ def analyse(
         plus = sum((c_bag - c_seen).values())
         if miss:
             (missing if stream else volatile_missing)[topic] = miss
+            if stream:  # which ones: their stamps (s) and when the observer saw them (wall s)
+                gone = c_seen - c_bag
+                missing_at[topic] = [
+                    {"stamp_s": round(st / 1e9, 3), "seen_wall_s": round(w - first_w, 3)}
+                    for w, st, dig in recs
+                    if gone.get(dig, 0) > 0
+                ][:10]
         if plus and stream:
             extra[topic] = plus
     # per kill: the node's losses from its kill to the next kill of anything (by plant time)
@@ -828,6 +836,7 @@ def analyse(
         "unattributed_lost": {n: len(v) for n, v in unattributed.items() if v},
         "duplicates": dups,
         "bag_missing": missing,
+        "bag_missing_at": missing_at,
         "bag_missing_volatile": volatile_missing,
         "volatile_while_recorder_down": down_lost,
         "bag_extra": extra,
@@ -918,7 +927,8 @@ def chaos_text(rep: dict[str, Any]) -> str:
     lines.append(
         "  bag: every stream message published is recorded"
         if not miss
-        else f"  bag: MISSING stream messages {miss}"
+        else f"  bag: MISSING stream messages {miss} (stamp s, seen at wall s after the first: "
+        f"{rep.get('bag_missing_at', {})})"
     )
     if rep["volatile_while_recorder_down"]:
         lines.append(
