@@ -161,6 +161,12 @@ def run_lengths(m: Any) -> np.ndarray:
     return np.append(out, m[-1]) if m[-1] > 0 else out
 
 
+def tail_start(n: int, fraction: float, min_exceed: int) -> int:
+    """Index, in ``n`` values sorted from the largest, of the threshold ``u`` of a peaks-over-threshold
+    fit: the values above it are the upper ``fraction`` of the sample, at least ``min_exceed``."""
+    return min(n - 1, max(int(min_exceed), int(math.ceil(fraction * n))))
+
+
 def run_length_tail(
     lengths: Any,
     n_instants: int,
@@ -188,7 +194,7 @@ def run_length_tail(
     L = np.sort(np.asarray(lengths, dtype=np.int64))[::-1]
     if len(L) < min_exceed + 1 or not (target > 0 and horizon > 0 and 0 < fraction <= 1):
         return None
-    k = min(len(L) - 1, max(int(min_exceed), int(math.ceil(fraction * len(L)))))
+    k = tail_start(len(L), fraction, min_exceed)
     u = int(L[k])
     exceed = L[L > u]
     if len(exceed) < min_exceed:  # ties at u: lower u until enough runs exceed it

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from sagtwin_ros.detector.calibration import tail_start
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.statistics import robust_scale
 
@@ -144,7 +145,7 @@ def calibrate_cusum(
             f"CUSUM calibration: {len(m)} excursions in {n} nominal instants are too few to fit the tail "
             f"(need > {min_exceed}); use more nominal data or set cusum_h in detector.yaml"
         )
-    top = min(len(m) - 1, max(int(min_exceed), int(math.ceil(fraction * len(m)))))
+    top = tail_start(len(m), fraction, min_exceed)
     u = float(m[top])
     exceed = m[m > u]
     beta = float((exceed - u).mean()) if len(exceed) else 0.0

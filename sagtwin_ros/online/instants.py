@@ -279,7 +279,8 @@ class RecentInstants:
         return self.values
 
 
-def _opt_float(x: Any) -> float | None:
+def optional_float(x: Any) -> float | None:
+    """``x`` as a finite float, or None (missing, not a number, NaN, infinite)."""
     try:
         v = float(x)
     except (TypeError, ValueError):
@@ -302,9 +303,9 @@ class Qualifier:
 
     def __init__(self, criteria: dict[str, Any] | None, instant_s: float = 30.0) -> None:
         c = dict(criteria or {})
-        self.feed_min = _opt_float(c.get("feed_min_tph"))
-        self.solids_min = _opt_float(c.get("solids_min_pct"))
-        self.power_min = _opt_float(c.get("running_power_min_kw"))
+        self.feed_min = optional_float(c.get("feed_min_tph"))
+        self.solids_min = optional_float(c.get("solids_min_pct"))
+        self.power_min = optional_float(c.get("running_power_min_kw"))
         self.stop_min = int(math.ceil(float(c.get("stop_min_s") or 0.0) / instant_s))
         self.margin_after = int(math.ceil(float(c.get("stop_margin_after_s") or 0.0) / instant_s))
         self._below = 0  # consecutive instants below a minimum (not running)

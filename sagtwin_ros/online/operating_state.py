@@ -25,7 +25,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from sagtwin_ros.online.instants import Instant
+from sagtwin_ros.online.instants import Instant, optional_float
 
 #: validity category -> (short name, what it means); "" is a forecast within the model's validity
 VALIDITY: dict[str, tuple[str, str]] = {
@@ -51,22 +51,14 @@ class StateVerdict:
     note: str = ""
 
 
-def _opt(value: Any) -> float | None:
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        return None
-    return out if math.isfinite(out) else None
-
-
 class OperatingState:
     """Marks feed deficits and upset recoveries, instant by instant, in time order (``update``)."""
 
     def __init__(self, criteria: dict[str, Any] | None, instant_s: float = 30.0) -> None:
         c = dict(criteria or {})
-        self.fraction = _opt(c.get("feed_deficit_fraction"))
-        upset_min = _opt(c.get("upset_min_s"))
-        margin = _opt(c.get("upset_margin_after_s"))
+        self.fraction = optional_float(c.get("feed_deficit_fraction"))
+        upset_min = optional_float(c.get("upset_min_s"))
+        margin = optional_float(c.get("upset_margin_after_s"))
         self.instant_s = float(instant_s)
         self.upset_min = None if upset_min is None else max(1, math.ceil(upset_min / instant_s))
         self.margin = 0 if margin is None else int(math.ceil(margin / instant_s))
