@@ -767,12 +767,25 @@ def test_crashed_node_respawns_and_sigint_to_launcher_group_stops_all(tmp_path, 
         stderr=subprocess.STDOUT,
         start_new_session=True,
     )
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(launcher.stdout.readline, b"")), daemon=True)
+    reader.start()
+
+    def respawned_pids() -> set[int]:
+        text = b"".join(list(lines)).decode(errors="replace")
+        return {int(p) for p in re.findall(r"\[launch\] respawned crasher \(exec \w+, pid (\d+)\)", text)}
+
+    def crasher_pids() -> set[int]:
+        return {m["pid"] for m in listener.on("/crasher_counter")}
+
     try:
-
-        def crasher_pids() -> set[int]:
-            return {m["pid"] for m in listener.on("/crasher_counter")}
-
-        assert listener.wait_for(lambda: len(crasher_pids()) >= 2, 40), "the crashed node did not come back"
+        # the first crasher lives 1.5 s, which a loaded machine's discovery may not cover: what is
+        # tested is that a process the launcher says it respawned publishes on the topic
+        assert listener.wait_for(lambda: crasher_pids() & respawned_pids(), 60), (
+            "the crashed node did not come back",
+            crasher_pids(),
+            respawned_pids(),
+        )
         # the steady node started with the first crasher, but its discovery by this listener may
         # come later on a loaded machine (one announcement lost: the next comes 3 s later)
         assert listener.wait_for(lambda: listener.on("/counter"), 20), "the steady node never published"
@@ -782,10 +795,12 @@ def test_crashed_node_respawns_and_sigint_to_launcher_group_stops_all(tmp_path, 
         # so that the launcher stops its children instead of leaving them behind
         os.killpg(launcher.pid, signal.SIGINT)
         try:
-            out, _ = launcher.communicate(timeout=30)
+            launcher.wait(timeout=30)
         except subprocess.TimeoutExpired:
             launcher.kill()
-            out, _ = launcher.communicate()
+            launcher.wait()
+        reader.join(timeout=10)
+    out = b"".join(lines)
     text = out.decode()
     assert launcher.returncode == 130, text  # Ctrl-C: interrupted, every node stopped cleanly
     assert "[launch] started steady (exec launch_fixture_node, pid " in text
@@ -904,10 +919,10 @@ if mode == "pipe":
     env.pop(lifeline.ENV_PID)  # the pipe alone
 elif mode == "ppid":
     env[lifeline.ENV_PID] = str(os.getpid())  # the parent-PID watch alone
-preexec = lifeline.parent_death_preexec(os.getpid()) if mode == "pdeathsig" else None
-proc = subprocess.Popen(
-    [sys.executable, "-c", code], env=env, pass_fds=(w,), preexec_fn=preexec, start_new_session=True
-)
+cmd = [sys.executable, "-c", code]
+if mode == "pdeathsig":
+    cmd = lifeline.parent_death_command(cmd, os.getpid())
+proc = subprocess.Popen(cmd, env=env, pass_fds=(w,), start_new_session=True)
 os.close(w)
 print(proc.pid, flush=True)
 time.sleep(120)
@@ -944,6 +959,38 @@ def test_each_lifeline_mechanism_alone_stops_the_child_of_a_killed_parent(mode: 
     if alive:
         os.kill(child, signal.SIGKILL)
     assert not alive, f"{mode}: the child of a SIGKILLed parent is still running"
+
+
+def test_the_parent_death_wrapper_execs_in_place_with_sigint_default_and_refuses_missing_commands() -> None:
+    """The wrapper replaces itself (same PID), undoes an inherited SIG_IGN of SIGINT, keeps the env."""
+    from sagtwin_ros.launcher import lifeline
+
+    probe = (
+        "import os, signal; "
+        "print(os.getpid(), signal.getsignal(signal.SIGINT) is signal.default_int_handler, "
+        "os.environ['PROBE'])"
+    )
+    cmd = lifeline.parent_death_command([sys.executable, "-c", probe], os.getpid())
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PROBE": "kept"},
+        start_new_session=True,
+    )
+    out, _ = proc.communicate(timeout=60)
+    assert out.split() == [str(proc.pid), "True", "kept"]
+    ignored = subprocess.run(
+        ["sh", "-c", 'trap "" INT; exec "$@"', "sh", *cmd], capture_output=True, text=True, timeout=60,
+        env={**os.environ, "PROBE": "x"},
+    )  # fmt: skip
+    assert ignored.stdout.split()[1:] == ["True", "x"], ignored.stderr  # SIGINT ignored by the parent: reset
+    with pytest.raises(FileNotFoundError):
+        lifeline.parent_death_command(["no-such-node-executable"], os.getpid())
+    gone = subprocess.run(
+        cmd[:4] + ["999999999", "15", sys.executable, "python", "-c", "print(1)"], timeout=60
+    )
+    assert gone.returncode == 1  # the parent given is not this process's parent: it would never be signalled
 
 
 def test_lifeline_without_a_launcher_is_inert() -> None:

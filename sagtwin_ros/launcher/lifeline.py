@@ -3,7 +3,7 @@
 A node of a launch must never outlive its launcher (a SIGKILLed launcher used to leave every node
 running and the recorder's ``.active`` bag growing forever). Three mechanisms, each enough alone:
 
-1. ``PR_SET_PDEATHSIG``: the launcher starts every child with :func:`parent_death_preexec`, so
+1. ``PR_SET_PDEATHSIG``: the launcher starts every child through :func:`parent_death_command`, so
    the kernel sends the child SIGTERM when the launcher's process (strictly: the launcher
    *thread* that started it, which is the one supervising it) dies. Works for any executable.
 2. The lifeline pipe: the launcher creates one pipe per child and keeps its read end; the child
@@ -39,17 +39,18 @@ outlives every node, and the checkpoint of a process killed by SIGKILL is the la
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
+import errno
 import json
 import os
 import select
+import shutil
 import signal
 import stat
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 ENV_FD = "SAGTWIN_LAUNCH_FD"  #: file descriptor of the lifeline pipe's write end (child side)
@@ -64,45 +65,31 @@ _PR_SET_PDEATHSIG = 1
 _WATCH_PERIOD_S = 0.5
 
 
-def _load_prctl() -> Any:
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        prctl = libc.prctl
-    except (OSError, AttributeError):
-        return None
-    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
-    prctl.restype = ctypes.c_int
-    return prctl
+#: The wrapper script that sets the death signal and execs the node (see its docstring).
+PARENT_DEATH_SCRIPT = Path(__file__).with_name("parent_death.py")
 
 
-_prctl = _load_prctl()  # resolved once, here, never in a forked child
+def parent_death_command(
+    cmd: Sequence[str], parent_pid: int, sig: int = signal.SIGTERM, path: str | None = None
+) -> list[str]:
+    """``cmd`` wrapped so that the kernel sends ``sig`` to it when ``parent_pid`` dies (Linux).
 
+    The wrapper (:mod:`sagtwin_ros.launcher.parent_death`, run by this interpreter with ``-I -S``)
+    sets ``PR_SET_PDEATHSIG``, exits with status 1 if the parent is already gone, resets SIGINT to
+    its default and execs the command, so the PID :class:`subprocess.Popen` returns is the
+    node's. Where ``prctl`` is not available the lifeline pipe alone stops the children.
 
-def parent_death_preexec(parent_pid: int, sig: int = signal.SIGTERM) -> Callable[[], None]:
-    """A ``preexec_fn`` for :class:`subprocess.Popen` that sets ``PR_SET_PDEATHSIG`` to ``sig``.
-
-    It runs in the forked child before ``exec`` and only calls the already resolved ``prctl`` and
-    ``getppid`` (no import, no lock). If the parent died between the fork and the ``prctl`` (the
-    death signal would then never come) the child exits at once with status 1. Where ``prctl`` is
-    not available (not Linux) the lifeline pipe alone stops the children. It also gives the child
-    the default SIGINT disposition (see the comment inside).
+    The executable is resolved here, on ``path`` (the child's ``PATH``; ``None``: this process's):
+    a command that does not exist raises :class:`FileNotFoundError` in the caller, as
+    :class:`subprocess.Popen` would, instead of a wrapper exiting with status 127.
     """
-    prctl = _prctl
-
-    def preexec() -> None:
-        # A launcher started with SIGINT ignored (``nohup``, ``cmd &`` from a script) would hand that
-        # disposition to its nodes: a SIGINT sent before rclpy installs its handler would then be
-        # lost and the node would run on until SIGTERM. A node always starts with the default.
-        signal.signal(signal.SIGINT, signal.SIG_DFL)
-        if prctl is None:
-            return
-        prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
-        if os.getppid() != parent_pid:
-            os._exit(1)
-
-    return preexec
+    if not cmd:
+        raise ValueError("empty command")
+    executable = shutil.which(cmd[0], path=path) if os.sep not in cmd[0] else cmd[0]
+    if executable is None or not os.access(executable, os.X_OK) or os.path.isdir(executable):
+        raise FileNotFoundError(errno.ENOENT, os.strerror(errno.ENOENT), cmd[0])
+    wrapper = [sys.executable, "-I", "-S", str(PARENT_DEATH_SCRIPT), str(parent_pid), str(int(sig))]
+    return [*wrapper, executable, *cmd]
 
 
 def process_start_ticks(pid: int) -> int | None:

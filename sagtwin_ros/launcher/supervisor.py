@@ -475,15 +475,14 @@ class Supervisor:
         )
         try:
             proc = subprocess.Popen(
-                child.cmd,
+                lifeline.parent_death_command(child.cmd, os.getpid(), path=env.get("PATH")),
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
                 env=env,
                 start_new_session=True,
                 pass_fds=(write_fd,),
-                preexec_fn=lifeline.parent_death_preexec(os.getpid()),
-            )
+            )  # no preexec_fn: Python between fork and exec of this multi-threaded process is unsafe
         except OSError as exc:
             os.close(read_fd)
             self._say(f"{child.label} could not start {child.cmd[0]}: {exc.strerror or exc}")
