@@ -105,6 +105,10 @@ def test_every_node_killed_once_the_run_completes_and_nothing_acknowledged_is_lo
     assert len(rep["recorder_parts"]) == 2, text
     assert rep["recorder_recovered_all_it_had_in_file"], text
     assert rep["bag_missing"] == {}, text
+    # a message a node sent just before its SIGKILL may not have reached the recorder (DDS re-sends
+    # a reliable sample only while its writer lives): reported, and only a few per kill
+    in_flight = sum(len(v) for v in rep["bag_in_flight"].values())
+    assert in_flight <= 2 * len(kills), text
     assert rep["bag_extra"] == {}, text
     # every forecast-less instant has a reason, and forecasts resumed after every stretch
     acc = rep["account"]

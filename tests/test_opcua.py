@@ -121,6 +121,14 @@ def ros():
         ex.add_node(node)
         return node
 
+    def remove(node) -> None:
+        """Stop and destroy one node before the test ends (a closed node's timers still publish)."""
+        nodes.remove(node)
+        getattr(node, "close", lambda: None)()
+        ex.remove_node(node)
+        node.destroy_node()
+
+    add.remove = remove  # type: ignore[attr-defined]
     yield ctx, add
     stop.set()
     th.join(5)
@@ -919,7 +927,9 @@ def test_secrets_stay_out_of_logs_diagnostics_and_errors(ros, sim, state, capfd,
         refused = _bridge(ctx, add, sim, state, password_file=str(state / "wrong_password"))
         assert _wait(lambda: refused.client.state == "refused", 15), refused.client.stats.last_error
         assert _wait(lambda: "refused" in lis.status("dcs_bridge: connection").get("_message", ""), 5)
-        refused.close()
+        # destroyed, not only closed: its 1-s timer would go on publishing "refused" under the same
+        # status name as the next bridge's, and the newest status would be either
+        add.remove(refused)
         bridge = _bridge(ctx, add, sim, state)
         assert _wait(lambda: bridge.client.state == "connected" and len(lis.samples) >= 2, 20)
         assert _wait(lambda: lis.status("dcs_bridge: connection").get("state") == "connected", 5)

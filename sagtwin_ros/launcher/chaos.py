@@ -19,8 +19,9 @@ The account, at the end (:func:`analyse`), from the recorded bag(s) and the obse
 - the process (the source): every sample of the stream published once (``samples_lost``,
   ``samples_duplicated``);
 - the recorder: every message of the streams the observer saw is in the bag (``bag_missing``
-  per topic; ``/clock`` and ``/diagnostics`` are VOLATILE: what they sent while the recorder was
-  down is lost and counted apart), and the recovered part holds at least the messages the killed
+  per topic; those a node sent in its last :data:`IN_FLIGHT_S` before its SIGKILL and the recorder
+  never got are ``bag_in_flight``; ``/clock`` and ``/diagnostics`` are VOLATILE: what they sent
+  while the recorder was down is lost and counted apart), and the recovered part holds at least the messages the killed
   recorder had reported in its file (``messages_in_file``);
 - the launch's exit status, the instant account of :func:`sagtwin_ros.graph_report.instant_account`.
 
@@ -67,6 +68,22 @@ NODE_OUTPUT: dict[str, str] = {
     "process": "process/sample",
     "recorder": "",  # its own status on /diagnostics
 }
+#: which node publishes each stream (a message the node sent just before it was killed may be lost)
+STREAM_PUBLISHER: dict[str, str] = {
+    "process/sample": "process",
+    "limits": "process",
+    "setpoints": "expert",
+    "mv": "regulatory",
+    "forecast": "narx_plant",
+    "prediction_error": "narx_plant",
+    "retrain/events": "narx_plant",
+    "model_info": "narx_plant",
+    "detector/status": "detector",
+}
+#: A stream message its publisher sent at most this long (wall s) before it was SIGKILLed, and that
+#: the recorder never got, was in flight: DDS re-sends a reliable sample only while its writer lives,
+#: and the respawned node resumes after what it had published. Counted apart (``bag_in_flight``).
+IN_FLIGHT_S = 2.0
 #: the per-instant streams of the graph (TRANSIENT_LOCAL: nothing of them may be missing in the bag)
 STREAMS = (
     "process/sample",
@@ -767,6 +784,7 @@ def analyse(
     missing: dict[str, int] = {}
     volatile_missing: dict[str, int] = {}
     missing_at: dict[str, list[dict[str, float]]] = {}  # the missing stream messages, by stamp
+    in_flight: dict[str, list[dict[str, float]]] = {}  # missing, sent just before a kill of the sender
     extra: dict[str, int] = {}
     down = [
         (k.wall_s, k.wall_s + (k.resume_s if k.resume_s is not None else np.inf))
@@ -792,8 +810,26 @@ def analyse(
             ]
         c_seen = Counter(dig for _, _, dig in recs)
         c_bag = bag.get(topic, Counter())
-        miss = sum((c_seen - c_bag).values())
         plus = sum((c_bag - c_seen).values())
+        if stream and c_seen - c_bag:
+            # the messages its publisher sent in its last IN_FLIGHT_S before a SIGKILL: in flight
+            gone = c_seen - c_bag
+            killed_at = [k.wall_s for k in kills if k.done and k.node == STREAM_PUBLISHER.get(rel)]
+            flight = [
+                (w, st, dig)
+                for w, st, dig in recs
+                if gone.get(dig, 0) > 0 and any(0.0 <= kw - w <= IN_FLIGHT_S for kw in killed_at)
+            ]
+            if flight:
+                in_flight[topic] = [
+                    {
+                        "stamp_s": round(st / 1e9, 3),
+                        "before_kill_s": round(min(kw - w for kw in killed_at if kw >= w), 3),
+                    }
+                    for w, st, _ in flight
+                ]
+                c_seen = c_seen - Counter(dig for _, _, dig in flight)
+        miss = sum((c_seen - c_bag).values())
         if miss:
             (missing if stream else volatile_missing)[topic] = miss
             if stream:  # which ones: their stamps (s) and when the observer saw them (wall s)
@@ -837,6 +873,7 @@ def analyse(
         "duplicates": dups,
         "bag_missing": missing,
         "bag_missing_at": missing_at,
+        "bag_in_flight": in_flight,
         "bag_missing_volatile": volatile_missing,
         "volatile_while_recorder_down": down_lost,
         "bag_extra": extra,
@@ -930,6 +967,11 @@ def chaos_text(rep: dict[str, Any]) -> str:
         else f"  bag: MISSING stream messages {miss} (stamp s, seen at wall s after the first: "
         f"{rep.get('bag_missing_at', {})})"
     )
+    if rep.get("bag_in_flight"):
+        lines.append(
+            f"  bag: stream messages sent in the last {IN_FLIGHT_S:g} s before their publisher was "
+            f"SIGKILLed and never delivered to the recorder (in flight): {rep['bag_in_flight']}"
+        )
     if rep["volatile_while_recorder_down"]:
         lines.append(
             "  bag: VOLATILE messages sent while the recorder was down (not recorded, by design): "
