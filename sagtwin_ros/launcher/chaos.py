@@ -21,8 +21,8 @@ The account, at the end (:func:`analyse`), from the recorded bag(s) and the obse
 - the recorder: every message of the streams the observer saw is in the bag (``bag_missing``
   per topic; those a node sent in its last :data:`IN_FLIGHT_S` before its SIGKILL and the recorder
   never got are ``bag_in_flight``; ``/clock`` and ``/diagnostics`` are VOLATILE: what they sent
-  while the recorder was down is lost and counted apart), and the recovered part holds at least the messages the killed
-  recorder had reported in its file (``messages_in_file``);
+  while the recorder was down is lost and counted apart), and the recovered part holds at least
+  the messages the killed recorder had reported in its file (``messages_in_file``);
 - the launch's exit status, the instant account of :func:`sagtwin_ros.graph_report.instant_account`.
 
 What counts as an expected output: a prediction error and two detector statuses per measured
