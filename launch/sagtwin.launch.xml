@@ -48,6 +48,20 @@
   <arg name="onset_fraction" default="0.25" description="scenario onset, fraction of the run"/>
   <arg name="seed" default="11" description="tracking, source simulation: the simulated plant's seed"/>
   <arg name="bag_dir" default="bags" description="where the recorder writes its MCAP"/>
+  <arg name="hold" default="false"
+       description="tracking, process source: start paused (e.g. to connect a viewer first); go on with
+                    ros2 param set /sag/process hold false">
+    <choice value="true"/>
+    <choice value="false"/>
+  </arg>
+  <arg name="foxglove" default="false"
+       description="the recorder also serves every recorded topic live to Foxglove or Lichtblick
+                    (Foxglove WebSocket protocol, ros2msg schemas, CDR)">
+    <choice value="true"/>
+    <choice value="false"/>
+  </arg>
+  <arg name="foxglove_host" default="127.0.0.1" description="address the live view binds to"/>
+  <arg name="foxglove_port" default="8765" description="TCP port of the live view (0: any free port)"/>
   <arg name="model_versions" default="$(var bag_dir)/model_versions/$(var namespace)"
        description="tracking: narx_plant's model version store (every accepted retrain and the live
                     one; a respawned narx_plant reloads the live version); empty = none"/>
@@ -83,6 +97,9 @@
       <param from="$(var params_file)"/>
       <param name="output_dir" value="$(var bag_dir)"/>
       <param name="mode" value="$(var mode)"/>
+      <param name="foxglove" value="$(var foxglove)"/>
+      <param name="foxglove_host" value="$(var foxglove_host)"/>
+      <param name="foxglove_port" value="$(var foxglove_port)"/>
     </node>
 
     <node pkg="sagtwin_ros" exec="expert" name="expert" output="screen"
@@ -168,6 +185,7 @@
       <param name="start_s" value="$(var start_s)"/>
       <param name="end_s" value="$(var end_s)"/>
       <param name="loop" value="$(var loop)"/>
+      <param name="hold" value="$(var hold)"/>
       <param name="salvage" value="$(var salvage)"/>
       <param name="wait_for" value="[narx_plant, detector, expert, regulatory, recorder]"/>
     </node>

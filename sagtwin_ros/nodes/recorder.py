@@ -71,10 +71,12 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
 
+from sagtwin_ros.bag.schema import message_definition
 from sagtwin_ros.bag.schema import type_hash as installed_type_hash
 from sagtwin_ros.bag.writer import DEFAULT_CHUNK_INTERVAL_S, BagWriter, default_bag_name, utc_now
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.launcher import lifeline
+from sagtwin_ros.live_view import DEFAULT_HOST, DEFAULT_PORT, LiveView
 
 DEFAULT_EXCLUDE = r"^/(rosout|parameter_events)$"
 DIAGNOSTICS_PERIOD_S = 1.0
@@ -198,6 +200,10 @@ class RecorderNode(Node):
             f"recording to {self._writer.path} "
             f"(written as {self._writer.active_path.name} until the recorder stops)"
         )
+        self._live: LiveView | None = None
+        self._live_error = ""
+        if p["foxglove"]:
+            self._start_live_view(p["foxglove_host"], p["foxglove_port"])
         self._recovery: threading.Thread | None = None
         self.recovered: dict[str, Any] | None = None
         if self._resume:
@@ -232,6 +238,19 @@ class RecorderNode(Node):
         self.get_logger().warning(f"{text}; recovering the previous part {active}")
         self._recovery = threading.Thread(target=run, name="recover-part", daemon=True)
         self._recovery.start()
+
+    def _start_live_view(self, host: str, port: int) -> None:
+        """Serve the recorded topics to Foxglove (see :mod:`sagtwin_ros.live_view`). A server that
+        cannot start is an ERROR diagnostic, not a stop: the bag matters more than the view."""
+        try:
+            self._live = LiveView(host, port, name=f"sagtwin {self.get_namespace().strip('/') or 'graph'}")
+        except SagtwinError as exc:
+            self._live_error = str(exc)
+            self._log_error(f"{exc}; recording goes on without it")
+            return
+        self.get_logger().info(
+            f"live view: {self._live.url} (Foxglove or Lichtblick: open a Foxglove WebSocket connection)"
+        )
 
     def _checkpoint(self) -> None:
         """After a chunk reached the file: tell the launcher what is safe (call with the lock)."""
@@ -276,6 +295,26 @@ class RecorderNode(Node):
             ),
         ]
         out: dict[str, Any] = {}
+        live = ParameterDescriptor(
+            description="serve the recorded topics over the Foxglove WebSocket protocol (live view)",
+            read_only=True,
+        )
+        out["foxglove"] = self.declare_parameter("foxglove", False, live).value
+        if not isinstance(out["foxglove"], bool):
+            raise SagtwinError(f"parameter foxglove must be true or false, got {out['foxglove']!r}")
+        host = ParameterDescriptor(
+            description="address the live view binds to (127.0.0.1: this host only)", read_only=True
+        )
+        out["foxglove_host"] = self.declare_parameter("foxglove_host", DEFAULT_HOST, host).value
+        if not isinstance(out["foxglove_host"], str) or not out["foxglove_host"]:
+            raise SagtwinError(f"parameter foxglove_host must be an address, got {out['foxglove_host']!r}")
+        port = ParameterDescriptor(
+            description="TCP port of the live view (0: any free port)", read_only=True, dynamic_typing=True
+        )
+        out["foxglove_port"] = self.declare_parameter("foxglove_port", DEFAULT_PORT, port).value
+        fp = out["foxglove_port"]
+        if isinstance(fp, bool) or not isinstance(fp, int) or not 0 <= fp <= 65535:
+            raise SagtwinError(f"parameter foxglove_port must be an integer 0..65535, got {fp!r}")
         for name, default, description in specs:
             numeric = isinstance(default, int | float)
             desc = ParameterDescriptor(description=description, read_only=True, dynamic_typing=numeric)
@@ -327,6 +366,8 @@ class RecorderNode(Node):
                 self._error = str(exc)
                 self._log_error(f"cannot finish the bag: {exc}; recover {self._writer.active_path}")
                 return None
+        if self._live is not None:
+            self._live.close()
         counts = self._writer.counts()
         self._log_info(f"bag finished: {path} ({sum(counts.values())} messages on {len(counts)} topics)")
         if self._recovery is not None:
@@ -392,6 +433,11 @@ class RecorderNode(Node):
         qos = subscription_qos(offered, self._depth)
         self._sub_qos[topic] = qos
         self._publisher_count[topic] = len(infos)
+        if self._live is not None:
+            try:
+                self._live.advertise(topic, type_name, message_definition(type_name))
+            except SagtwinError as exc:
+                self._warn_once(f"live:{topic}", f"live view: not serving {topic}: {exc}")
         self._subs[topic] = self.create_subscription(
             msg_class, topic, self._make_callback(channel_id, topic), qos, raw=True
         )
@@ -437,6 +483,7 @@ class RecorderNode(Node):
         now_ns = time.time_ns
 
         skip_until = self._skip_until.get(topic)
+        live = self._live
 
         def record(data: bytes, info: dict) -> bool:
             received = info.get("received_timestamp") or now_ns()
@@ -461,6 +508,8 @@ class RecorderNode(Node):
                         f"{self._writer.active_path}'"
                     )
                     return False
+            if live is not None:
+                live.log(topic, data, received)  # only queued: the server sends on its own threads
             return True
 
         def on_message(data: bytes, info: dict) -> None:
@@ -533,6 +582,11 @@ class RecorderNode(Node):
                 "topics": str(len(self._subs)),
                 "caught_up": caught_up,
             }
+            if self._live is not None:
+                values["live_view"] = self._live.url
+                values["live_view_forwarded"] = str(self._live.forwarded)
+            elif self._live_error:
+                values["live_view"] = f"off: {self._live_error}"
             if self._resume:
                 values["skipped_already_recorded"] = str(self.skipped)
                 rec = self.recovered
@@ -541,9 +595,11 @@ class RecorderNode(Node):
                 )
             values.update((topic, str(n)) for topic, n in w.counts().items())
         status = DiagnosticStatus(
-            level=DiagnosticStatus.ERROR if self._error else DiagnosticStatus.OK,
+            level=DiagnosticStatus.ERROR
+            if self._error
+            else (DiagnosticStatus.WARN if self._live_error else DiagnosticStatus.OK),
             name=STATUS_NAME,
-            message=self._error or "recording",
+            message=self._error or ("recording; live view off" if self._live_error else "recording"),
             hardware_id=self.get_fully_qualified_name(),
             values=[KeyValue(key=k, value=v) for k, v in values.items()],
         )
