@@ -1,7 +1,7 @@
 # sagtwin_ros: build, test and run without a ROS install (ROS 2 Jazzy from PyPI wheels).
 #
 #   make run     the main job (.venv/bin/sagtwin run $(RUN_ARGS)); ROS_DOMAIN_ID defaults to 42
-#   make test    ruff check, ruff format --check, pytest
+#   make test    ruff check, ruff format --check, pytest (installs Debian's chromium when root)
 #   make bench   every benchmarks/bench_*.py
 #   make mills   the three simulated mills end to end (onboard ... replay, soak)
 #   make chaos   the long chaos run: every node SIGKILLed during days of tracking (runs/chaos)
@@ -64,6 +64,21 @@ ensure_toolchain = missing=""; \
 	  else \
 	    echo "make: error: missing$$missing (needed to build msg_defs); install them, e.g. 'sudo apt-get install cmake g++'" >&2; \
 	    exit 1; \
+	  fi; \
+	fi
+
+# Debian's Chromium runs the HTML report's browser test (tests/test_html_report.py). Installed with
+# apt when root and missing; otherwise that test is skipped, saying so.
+CHROMIUM ?= /usr/bin/chromium
+.PHONY: browser
+browser:
+	@if [ ! -x "$(CHROMIUM)" ]; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "make: installing chromium with apt-get (the HTML report's browser test)"; \
+	    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } \
+	      || echo "make: warning: could not install chromium; the browser test will be skipped" >&2; \
+	  else \
+	    echo "make: note: no $(CHROMIUM) (e.g. 'sudo apt-get install chromium'); the browser test will be skipped"; \
 	  fi; \
 	fi
 
@@ -139,7 +154,7 @@ run: venv interfaces
 # The modules run on TEST_JOBS workers (pytest-xdist), one module per worker at a time: each module
 # has its own ROS domain (tests/conftest.py), so two graphs never meet. TEST_JOBS=0: one process.
 TEST_JOBS ?= 2
-test: venv interfaces
+test: venv interfaces browser
 	$(RUFF) check .
 	$(RUFF) format --check .
 	@rc=0; $(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile tests || rc=$$?; \

@@ -14,11 +14,13 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/config", sorted(glob("config/*.yaml"))),
+        ("share/" + package_name + "/config", sorted(glob("config/*.yaml") + glob("config/*.json"))),
         # the simulated plants: config/plants/<name>/{plant,export,expert}.yaml
         *[("share/" + package_name + "/" + d, sorted(glob(d + "/*.yaml"))) for d in PLANT_DIRS],
         ("share/" + package_name + "/launch", sorted(glob("launch/*"))),
     ],
+    # the HTML report's chart library (uPlot, MIT, vendored: the report must open without a network)
+    package_data={package_name: ["report_assets/*"]},
     install_requires=["setuptools"],
     zip_safe=True,
     maintainer="sagtwin_ros maintainers",

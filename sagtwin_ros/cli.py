@@ -256,6 +256,26 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return int(summary["status"])  # the launch's: 0, 1, 2 (configuration), 3 (no progress), 130
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    from sagtwin_ros.files import check_file_target
+    from sagtwin_ros.graph_report import graph_report
+
+    for out in (args.html, args.json_out):
+        if out is not None:
+            check_file_target(out)
+    rep = graph_report(
+        args.bags if len(args.bags) > 1 else args.bags[0],
+        onset_s=args.onset,
+        json_out=args.json_out,
+        plots=args.plots,
+        html=args.html,
+    )
+    print(rep["text"])
+    if args.html is not None:
+        print(f"  interactive report: {rep['html']}")
+    return 0
+
+
 def _cmd_chaos(args: argparse.Namespace) -> int:
     from sagtwin_ros.launcher.chaos import run_chaos
     from sagtwin_ros.launcher.launch_file import parse_launch_arguments
@@ -792,6 +812,23 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--json", action="store_true", help="print the summary as JSON")
     _add_mill(q)
     q.set_defaults(func=_cmd_bag_from_csv)
+
+    p = sub.add_parser(
+        "report",
+        help="report of a recorded tracking run: text, JSON, plots, a self-contained HTML page",
+        description="Read the twin's topics of a tracking-mode bag (or the parts of one run) and print "
+        "the graph report: instants, forecast and one-step errors, detector, retrains, the instant "
+        "account. --html writes one self-contained file (charts, data and figures inside; opens "
+        "without a network) with interactive trends (zoom, hover), the tables and the plots.",
+    )
+    p.add_argument("bags", nargs="+", metavar="BAG", help="a .mcap bag of a tracking run (or its parts)")
+    p.add_argument("--html", default=None, metavar="OUT.html", help="write the interactive HTML report here")
+    p.add_argument(
+        "--json", dest="json_out", default=None, metavar="OUT.json", help="write the report as JSON"
+    )
+    p.add_argument("--plots", default=None, metavar="DIR", help="write the PNG plots into DIR (and the HTML)")
+    p.add_argument("--onset", type=float, default=None, metavar="EPOCH_S", help="a scenario's onset, epoch s")
+    p.set_defaults(func=_cmd_report)
 
     p = sub.add_parser(
         "dcs-sim",

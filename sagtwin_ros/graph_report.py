@@ -307,8 +307,10 @@ def graph_report(
     onset_s: float | None = None,
     json_out: str | os.PathLike[str] | None = None,
     plots: str | os.PathLike[str] | None = None,
+    html: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
-    """Report of a tracking-mode bag (see the module docstring); ``onset_s`` epoch s or None."""
+    """Report of a tracking-mode bag (see the module docstring); ``onset_s`` epoch s or None.
+    ``html``: also write the self-contained HTML report there (:mod:`sagtwin_ros.html_report`)."""
     d = read_bag(bag)
     e = d["errors"]
     fe = forecast_errors(d["forecasts"], d["measured"], d["instant_s"])
@@ -351,6 +353,12 @@ def graph_report(
     if plots is not None:
         rep["plots"] = _plots(d, fe, rep, Path(plots))
     rep["text"] = report_text(rep)
+    if html is not None:
+        from sagtwin_ros.html_report import write_html_report
+
+        rep["html"] = str(
+            write_html_report(d, rep, html, title=f"sagtwin_ros: tracking run of {Path(d['bags'][0]).name}")
+        )
     return rep
 
 

@@ -104,12 +104,17 @@ def run_graph_tracking(
     bag = parts[0] if len(parts) == 1 else parts
     if code != 0:
         raise SagtwinError(f"the graph run failed (exit status {code}); node logs in {report_dir / 'logs'}")
-    rep = graph_report(bag, onset, report_dir / "graph_report.json", report_dir)
+    rep = graph_report(
+        bag, onset, report_dir / "graph_report.json", report_dir, html=report_dir / "graph_report.html"
+    )
     rep["wall_s"] = round(wall, 1)
     rep["instants_per_s"] = round(rep["instants"] / wall, 1) if wall > 0 else None
     warnings = "".join(f"\n  warning: {n}" for n in notes)
     where = ", ".join(str(p) for p in parts)
-    rep["text"] += f"{warnings}\n  bag {where}; {wall:.1f} s wall incl. start-up, plots in {report_dir}/"
+    rep["text"] += (
+        f"{warnings}\n  bag {where}; {wall:.1f} s wall incl. start-up, plots in {report_dir}/, "
+        f"interactive report {report_dir / 'graph_report.html'}"
+    )
     return rep
 
 

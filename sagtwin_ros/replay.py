@@ -224,6 +224,7 @@ def run_replay(
         onset_s=onset,
         json_out=None if report_dir is None else report_dir / "replay.json",
         plots=report_dir if (report_dir is not None and plots) else None,
+        html=None if report_dir is None else report_dir / "replay.html",
     )
     span_s = float(stream.t_s[-1] - stream.t_s[0]) + stream.period_s
     if loop:  # several passes: the plant time is what was tracked
@@ -237,7 +238,7 @@ def run_replay(
         rep["text"],
     ]
     if report_dir is not None:
-        where = f"  report: {report_dir / 'replay.json'}"
+        where = f"  report: {report_dir / 'replay.json'}, {report_dir / 'replay.html'} (interactive)"
         lines.append(where + (f", plots in {report_dir}" if plots else ""))
     return {
         "bag": str(bag),

@@ -143,6 +143,7 @@ def test_replay_twice_identical_forecasts(bag, model, small_dataset, tmp_path):
         assert "graph run: 240 instants tracked" in res.stdout, res.stdout[-3000:]
         assert (tmp_path / run / "report" / "replay.json").is_file()
         assert (tmp_path / run / "report" / "graph_tracking.png").is_file()
+        assert (tmp_path / run / "report" / "replay.html").stat().st_size > 100_000  # the interactive report
         recorded.append(_recorded(tmp_path / run))
     fa, fb = (_topic_raw(p, "/forecast") for p in recorded)
     assert len(fa) > 100
