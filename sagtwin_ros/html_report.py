@@ -79,6 +79,17 @@ def minmax_downsample(
     return out_x, out_y
 
 
+def trend(
+    title: str, unit: str, x: np.ndarray, ys: np.ndarray, names: list[str], max_points: int = MAX_POINTS
+) -> dict[str, Any]:
+    """One trend of the page: ``x`` epoch s (n,), ``ys`` (n, k) in ``unit``, one name per column."""
+    return {
+        "title": title,
+        "unit": unit,
+        **_series(np.asarray(x, float), np.asarray(ys, float), names, max_points),
+    }
+
+
 def _series(x: np.ndarray, ys: np.ndarray, names: list[str], max_points: int) -> dict[str, Any]:
     xs, yd = minmax_downsample(x, ys, max_points)
     cols = [
@@ -109,30 +120,26 @@ def trends(d: dict[str, Any], max_points: int = MAX_POINTS) -> list[dict[str, An
                 if i is not None and h < len(y):
                     cols[i, c] = y[h, j]
         names = ["measured", "forecast +30 s", f"forecast +{n_steps * dt:.0f} s"]
-        out.append(
-            {
-                "title": CV_LABELS[cv],
-                "unit": CV_LABELS[cv].split(", ")[-1],
-                **_series(t, cols, names, max_points),
-            }
-        )
-    out.append(
-        {
-            "title": "One-step prediction error, % of measured",
-            "unit": "%",
-            **_series(t, e[:, 1:3], ["bearing pressure", "motor power"], max_points),
-        }
-    )
+        out.append(trend(CV_LABELS[cv], CV_LABELS[cv].split(", ")[-1], t, cols, names, max_points))
+    out += error_and_counter_trends(t, e[:, 1:3], d["status"], max_points)
+    return out
+
+
+ERROR_TITLE = "One-step prediction error, % of measured"
+
+
+def error_and_counter_trends(
+    t: np.ndarray, err: np.ndarray, status: dict[str, Any], max_points: int = MAX_POINTS
+) -> list[dict[str, Any]]:
+    """The one-step errors (``t`` epoch s, ``err`` (n, 2) %) and, per CV, M against M_D
+    (``status[cv]``: rows of (epoch s, M, M_D))."""
+    out = [trend(ERROR_TITLE, "%", t, err, ["bearing pressure", "motor power"], max_points)]
     for cv in CV_NAMES:
-        st = np.array(d["status"][cv], dtype=float).reshape(-1, 3)
+        st = np.array(status[cv], dtype=float).reshape(-1, 3)
         if len(st):
-            out.append(
-                {
-                    "title": f"Detector, {CV_LABELS[cv].split(',')[0].lower()}: counter M and threshold M_D",
-                    "unit": "instants",
-                    **_series(st[:, 0], st[:, 1:3], ["M", "M_D"], max_points),
-                }
-            )
+            name = CV_LABELS[cv].split(",")[0].lower()
+            title = f"Detector, {name}: counter M and threshold M_D"
+            out.append(trend(title, "instants", st[:, 0], st[:, 1:3], ["M", "M_D"], max_points))
     return out
 
 
@@ -215,6 +222,63 @@ img { max-width: 100%; border: 1px solid #ddd; margin-bottom: 10px; }
 """
 
 
+def write_html_page(
+    out: str | os.PathLike[str],
+    title: str,
+    note: str = "",
+    trends_: list[dict[str, Any]] | None = None,
+    events: list[dict[str, Any]] | None = None,
+    text: str = "",
+    tables: str = "",
+    figures: list[str] | None = None,
+) -> Path:
+    """Write one self-contained page (atomically): ``trends_`` (:func:`trend`), retrain ``events``
+    (``{"t": epoch s, "accepted": bool}``), a report ``text``, HTML ``tables`` and PNG ``figures``
+    (paths, embedded). Returns the path."""
+    out = Path(out)
+    try:
+        js = (ASSETS / "uPlot.iife.min.js").read_text(encoding="utf-8")
+        css = (ASSETS / "uPlot.min.css").read_text(encoding="utf-8")
+    except OSError as exc:
+        raise SagtwinError(
+            f"html report: the chart library is missing ({exc}); reinstall the package"
+        ) from None
+    data = {"trends": trends_ or [], "events": events or []}
+    imgs = []
+    for p in figures or []:
+        try:
+            b64 = base64.b64encode(Path(p).read_bytes()).decode("ascii")
+        except OSError:
+            continue
+        imgs.append(f'<img alt="{html.escape(Path(p).name)}" src="data:image/png;base64,{b64}">')
+    payload = json.dumps(data, allow_nan=False).replace("</", "<\\/")  # no "</script>" inside
+    help_ = (
+        "Drag across a trend to zoom, double-click to reset; the legend reads the values under the cursor. "
+        "Vertical lines: retrains (green accepted, red refused)."
+        if data["trends"]
+        else ""
+    )
+    page = f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>
+<style>{css}{_STYLE}</style></head>
+<body data-charts="0" data-errors="0">
+<h1>{html.escape(title)}</h1>
+<p class="note">{html.escape(note)} {help_}</p>
+<div id="charts"></div>
+<h2>Report</h2>
+<pre>{html.escape(text)}</pre>
+{tables}
+<h2>Figures</h2>
+{"".join(imgs) or '<p class="note">no figures (made without plots)</p>'}
+<script id="data" type="application/json">{payload}</script>
+<script>{js}</script>
+<script>{_SCRIPT}</script>
+</body></html>
+"""
+    write_text_atomic(out, page)
+    return out
+
+
 def write_html_report(
     d: dict[str, Any],
     rep: dict[str, Any],
@@ -224,51 +288,21 @@ def write_html_report(
 ) -> Path:
     """Write the report of a decoded bag ``d`` and its ``rep`` (:func:`graph_report`) to ``out``
     (atomically: a half-written file never looks complete). Returns the path."""
-    out = Path(out)
-    try:
-        js = (ASSETS / "uPlot.iife.min.js").read_text(encoding="utf-8")
-        css = (ASSETS / "uPlot.min.css").read_text(encoding="utf-8")
-    except OSError as exc:
-        raise SagtwinError(
-            f"html report: the chart library is missing ({exc}); reinstall sagtwin_ros"
-        ) from None
     t0 = float(rep.get("start_s") or 0.0)
     events = [
         {"t": float(ev["t_s"]) + t0, "accepted": bool(ev.get("accepted"))}
         for ev in rep.get("retrain_events", [])
     ]
-    data = {"trends": trends(d, max_points), "events": events}
+    trs = trends(d, max_points)
     dt = float(d["instant_s"]) if math.isfinite(d["instant_s"]) else 30.0
-    figures = []
-    for p in rep.get("plots", []):
-        try:
-            b64 = base64.b64encode(Path(p).read_bytes()).decode("ascii")
-        except OSError:
-            continue
-        figures.append(f'<img alt="{html.escape(Path(p).name)}" src="data:image/png;base64,{b64}">')
-    n_points = sum(len(tr["x"]) for tr in data["trends"])
-    payload = json.dumps(data, allow_nan=False).replace("</", "<\\/")  # no "</script>" inside
-    page = f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>
-<style>{css}{_STYLE}</style></head>
-<body data-charts="0" data-errors="0">
-<h1>{html.escape(title)}</h1>
-<p class="note">{rep.get("instants", 0):,} instants, {rep.get("forecasts", 0):,} forecasts, bag
-{html.escape(str(rep.get("bag", "")))}. Drag across a trend to zoom, double-click to reset; the legend
-reads the values under the cursor. Vertical lines: retrains (green accepted, red refused). Long runs
-are thinned to {max_points:,} points per trend keeping every bucket's minimum and maximum
-({n_points:,} points drawn).</p>
-<div id="charts"></div>
-<h2>Report</h2>
-<pre>{html.escape(str(rep.get("text", "")))}</pre>
-<h2>Forecast errors per horizon (% of measured)</h2>
-{forecast_table(rep, dt)}
-<h2>Figures</h2>
-{"".join(figures) or '<p class="note">no figures (the report was made without plots)</p>'}
-<script id="data" type="application/json">{payload}</script>
-<script>{js}</script>
-<script>{_SCRIPT}</script>
-</body></html>
-"""
-    write_text_atomic(out, page)
-    return out
+    n_points = sum(len(tr["x"]) for tr in trs)
+    note = (
+        f"{rep.get('instants', 0):,} instants, {rep.get('forecasts', 0):,} forecasts, "
+        f"bag {rep.get('bag', '')}. "
+        f"Long runs are thinned to {max_points:,} points per trend keeping every bucket's minimum and "
+        f"maximum ({n_points:,} points drawn)."
+    )
+    tables = f"<h2>Forecast errors per horizon (% of measured)</h2>\n{forecast_table(rep, dt)}"
+    return write_html_page(
+        out, title, note, trs, events, str(rep.get("text", "")), tables, list(rep.get("plots", []))
+    )

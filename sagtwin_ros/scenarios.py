@@ -520,4 +520,23 @@ def run_scenario(
             else f"  {cv}: -"
         )
     report["text"] = "\n".join(lines)
+    if plots is not None:
+        from sagtwin_ros.html_report import error_and_counter_trends, write_html_page
+
+        t = run.t_s + t0_epoch
+        status = {
+            cv: np.column_stack([t, run.m[:, j], np.full(len(t), run.m_d[j])])
+            for j, cv in enumerate(CV_NAMES)
+        }
+        page = write_html_page(
+            Path(plots) / f"scenario_{name}.html",
+            f"sagtwin_ros: scenario {name}",
+            f"{report['instants']:,} instants tracked in process, onset at {onset_s / 3600:.2f} h.",
+            error_and_counter_trends(t, run.err, status),
+            [{"t": float(e["t_s"]) + t0_epoch, "accepted": bool(e.get("accepted"))} for e in events],
+            report["text"],
+            figures=[report["plot"]],
+        )
+        report["html"] = str(page)
+        report["text"] += f"\n  interactive report: {page}"
     return report

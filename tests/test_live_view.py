@@ -22,15 +22,25 @@ from sagtwin_ros import scenarios as sc
 #: "foxglove.websocket.v1"); a client offers both, as the Foxglove app does
 SUBPROTOCOL = "foxglove.sdk.v1"
 OFFERED = [SUBPROTOCOL, "foxglove.websocket.v1"]
+#: what the graph publishes per instant once the source runs (the client must get all of it)
+STREAMS = (
+    "/sag/process/sample",
+    "/sag/setpoints",
+    "/sag/mv",
+    "/sag/forecast",
+    "/sag/prediction_error",
+    "/sag/detector/status",
+    "/clock",
+)
 URL = re.compile(r"live view: (ws://127\.0\.0\.1:\d+)")
 MESSAGE_DATA = 0x01  # binary opcode of a message frame: u8 op, u32 subscription, u64 log time, payload
 
 
 class Client:
-    """A Foxglove WebSocket client on its own thread: subscribes to ``topics`` as they are
-    advertised and keeps every message frame (topic, log time ns, payload)."""
+    """A Foxglove WebSocket client on its own thread: subscribes to ``topics`` (None: every one) as
+    they are advertised and keeps every message frame (topic, log time ns, payload)."""
 
-    def __init__(self, url: str, topics: set[str]) -> None:
+    def __init__(self, url: str, topics: set[str] | None) -> None:
         self.url, self.topics = url, topics
         self.channels: dict[str, dict] = {}
         self.frames: list[tuple[str, int, bytes]] = []
@@ -64,7 +74,7 @@ class Client:
                     new = []
                     for ch in op["channels"]:
                         self.channels[ch["topic"]] = ch
-                        if ch["topic"] in self.topics:
+                        if self.topics is None or ch["topic"] in self.topics:
                             sid = len(subs) + 1
                             subs[sid] = ch["topic"]
                             new.append({"id": sid, "channelId": ch["id"]})
@@ -207,8 +217,8 @@ def test_a_live_tracking_run_is_decoded_topic_by_topic_with_the_values_of_the_ba
     try:
         found = _wait(lambda: URL.search(log.read_text()) and "graph is up" in log.read_text(), 180)
         assert found, log.read_text()[-3000:]
-        client = Client(URL.search(log.read_text()).group(1), set(types))
-        assert _wait(lambda: client.subscribed == set(types), 60), (client.subscribed, client.error)
+        client = Client(URL.search(log.read_text()).group(1), None)  # every topic
+        assert _wait(lambda: client.subscribed >= set(STREAMS), 60), (client.subscribed, client.error)
         time.sleep(0.5)  # the subscriptions reach the server
         _release("/sag/process")
         assert launch.wait(timeout=300) == 0, log.read_text()[-3000:]
@@ -220,7 +230,17 @@ def test_a_live_tracking_run_is_decoded_topic_by_topic_with_the_values_of_the_ba
             client.close()
     assert client.error is None, repr(client.error)
     (bag,) = sorted(bag_dir.glob("*.mcap"))
-    recorded = _bag_raw(bag, set(types))
+    recorded = _bag_raw(bag, client.subscribed)
+    # topic by topic: a stream (published from the release on) exactly, byte for byte; a topic that
+    # also published before the client had subscribed (diagnostics, transitions, latched limits):
+    # the bag's tail
+    assert client.subscribed == set(recorded) and len(recorded) >= 12, sorted(recorded)
+    for topic, want in sorted(recorded.items()):
+        got = [payload for t, _, payload in client.frames if t == topic]
+        if topic in STREAMS:
+            assert got == want, (topic, len(got), len(want))
+        else:
+            assert got == want[len(want) - len(got) :], (topic, len(got), len(want))
     for topic, cls in sorted(types.items()):
         got = [payload for t, _, payload in client.frames if t == topic]
         want = recorded[topic]

@@ -92,6 +92,11 @@ def test_ore_hardness_is_detected_and_retrained(calibrated, small_dataset, tmp_p
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     rep = json.loads(out.read_text())
+    # the interactive page: errors and counters as trends, the retrains on them, the Fig. 3 plot
+    page = (tmp_path / "scenario_ore_hardness_10.html").read_text()
+    data = json.loads(page.split('<script id="data" type="application/json">')[1].split("</script>")[0])
+    assert [len(tr["names"]) for tr in data["trends"]] == [2, 2, 2]
+    assert len(data["events"]) == len(rep["retrain_events"]) and 'src="data:image/png;base64,' in page
     assert set(rep) >= {"scenario", "onset_s", "retrain_events", "first_detection_delay_s", "false_retrains",
                         "errors_before_after_retrain"}  # fmt: skip
     assert rep["false_retrains"] == 0 and rep["false_changes"] == 0

@@ -187,6 +187,8 @@ def test_identify_evaluate_cli_and_model_dir(dataset, small_twin_config, tmp_pat
     assert -1.0 < bp1["p005"] < 0 < bp1["p995"] < 1.0
     for name in ("fig2_closed_loop.png", "fig2_plant_only.png", "baselines.png"):
         assert (tmp_path / "plots" / name).stat().st_size > 10_000
+    page = (tmp_path / "plots" / "evaluate.html").read_text()  # the figures and the summary, one file
+    assert page.count('src="data:image/png;base64,') >= 3 and "closed_loop" in page
     # the model directory loads; a tampered or foreign-version one is a one-line error
     tm = load_model(model)
     assert tm.narx.lags in (4, 6)

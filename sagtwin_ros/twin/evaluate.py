@@ -32,6 +32,7 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -412,6 +413,18 @@ def run_evaluate(
 
         plot_paths = [str(x) for x in write_plots(fcs, test.epoch_s, report, plots, steps)]
     report["text"] = summary_text(report, steps, json_out, plot_paths)
+    if plots is not None:
+        from sagtwin_ros.html_report import write_html_page
+
+        page = write_html_page(
+            Path(plots) / "evaluate.html",
+            "sagtwin_ros: evaluation on the test set",
+            f"Forecasts of steps 1..{steps} from every test instant ({len(test.epoch_s):,} instants).",
+            text=report["text"],
+            figures=plot_paths,
+        )
+        report["html"] = str(page)
+        report["text"] += f"\n  report page: {page}"
     return report
 
 
