@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from polling import wait_until as _wait
 from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
@@ -49,15 +50,6 @@ from sagtwin_ros.twin.model_dir import load_model
 
 BAD = [math.nan, math.inf, -math.inf, 1e308, -1e308, -1.0, 0.0, 5e-324, 2e9]
 INT32_MAX = 2**31 - 1
-
-
-def _wait(cond, timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return bool(cond())
 
 
 def _stamp(msg, sec: int, nanosec: int = 0):

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+from polling import wait_until as _wait
 
 from sagtwin_ros import scenarios as sc
 
@@ -89,15 +90,6 @@ class Client:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=10)
-
-
-def _wait(cond, timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return bool(cond())
 
 
 def test_the_live_view_advertises_ros2msg_schemas_and_forwards_the_cdr_bytes() -> None:
