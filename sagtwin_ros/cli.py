@@ -269,6 +269,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
         json_out=args.json_out,
         plots=args.plots,
         html=args.html,
+        require_instants=True,
     )
     print(rep["text"])
     if args.html is not None:

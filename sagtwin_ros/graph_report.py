@@ -308,11 +308,18 @@ def graph_report(
     json_out: str | os.PathLike[str] | None = None,
     plots: str | os.PathLike[str] | None = None,
     html: str | os.PathLike[str] | None = None,
+    require_instants: bool = False,
 ) -> dict[str, Any]:
     """Report of a tracking-mode bag (see the module docstring); ``onset_s`` epoch s or None.
-    ``html``: also write the self-contained HTML report there (:mod:`sagtwin_ros.html_report`)."""
+    ``html``: also write the self-contained HTML report there (:mod:`sagtwin_ros.html_report`);
+    ``require_instants``: a bag without prediction errors is an error (nothing to report)."""
     d = read_bag(bag)
     e = d["errors"]
+    if require_instants and not len(e):
+        raise SagtwinError(
+            f"{d['bags'][0]}: no prediction errors in it, so no tracking run to report (a measurement bag? "
+            f"run the twin on it: sagtwin replay {d['bags'][0]})"
+        )
     fe = forecast_errors(d["forecasts"], d["measured"], d["instant_s"])
     t0 = float(e[0, 0]) if len(e) else 0.0
     rep: dict[str, Any] = {

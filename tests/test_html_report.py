@@ -111,6 +111,23 @@ def test_the_report_is_one_file_with_its_data_scripts_and_figures_inside(report)
     assert sorted(p.name for p in html.parent.iterdir() if p.suffix not in (".png",)) == ["run.html"]
 
 
+def test_a_bag_without_a_tracking_run_is_a_one_line_error(tmp_path) -> None:
+    sample = Path(__file__).resolve().parents[1] / "bags" / "sample_nominal.mcap"  # measurements only
+    out = tmp_path / "r.html"
+    res = subprocess.run(
+        [sys.executable, "-m", "sagtwin_ros", "report", str(sample), "--html", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert res.stderr.strip().splitlines() == [
+        f"sagtwin: error: {sample}: no prediction errors in it, so no tracking run to report (a measurement "
+        f"bag? run the twin on it: sagtwin replay {sample})"
+    ]
+    assert not out.exists()
+
+
 def test_headless_chromium_renders_every_trend_with_data_and_no_script_error(report, tmp_path) -> None:
     if not (os.path.isfile(CHROMIUM) and os.access(CHROMIUM, os.X_OK)):
         if os.environ.get("CI"):
