@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -223,16 +224,17 @@ def test_a_live_tracking_run_is_decoded_topic_by_topic_with_the_values_of_the_ba
     assert client.error is None, repr(client.error)
     (bag,) = sorted(bag_dir.glob("*.mcap"))
     recorded = _bag_raw(bag, client.subscribed)
-    # topic by topic: a stream (published from the release on) exactly, byte for byte; a topic that
-    # also published before the client had subscribed (diagnostics, transitions, latched limits):
-    # the bag's tail
+    # topic by topic: a stream (one publisher, published from the release on) exactly, byte for byte
+    # and in order; a topic that also publishes before the client subscribed or while the graph stops
+    # (diagnostics, transitions, latched limits): every message the client got is one of the bag's
+    # (the bag is read back in log-time order, which several publishers of a topic need not follow)
     assert client.subscribed == set(recorded) and len(recorded) >= 12, sorted(recorded)
     for topic, want in sorted(recorded.items()):
         got = [payload for t, _, payload in client.frames if t == topic]
         if topic in STREAMS:
             assert got == want, (topic, len(got), len(want))
         else:
-            assert got == want[len(want) - len(got) :], (topic, len(got), len(want))
+            assert not Counter(got) - Counter(want), (topic, len(got), len(want))
     for topic, cls in sorted(types.items()):
         got = [payload for t, _, payload in client.frames if t == topic]
         want = recorded[topic]

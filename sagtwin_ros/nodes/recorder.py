@@ -499,6 +499,8 @@ class RecorderNode(Node):
                     return True
                 try:
                     write(channel_id, received, data, published)
+                    if live is not None:  # under the lock: the view gets the bag's order
+                        live.log(topic, data, received)  # only queued: the server sends on its threads
                     if self._writer.messages_in_file != self._notified:
                         self._checkpoint()
                 except (OSError, SagtwinError) as exc:
@@ -508,8 +510,6 @@ class RecorderNode(Node):
                         f"{self._writer.active_path}'"
                     )
                     return False
-            if live is not None:
-                live.log(topic, data, received)  # only queued: the server sends on its own threads
             return True
 
         def on_message(data: bytes, info: dict) -> None:
