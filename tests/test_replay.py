@@ -25,14 +25,22 @@ HOURS = 2.0
 
 
 def _sagtwin(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "sagtwin_ros", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=dict(os.environ),
-        check=False,
-    )
+    try:
+        return subprocess.run(
+            [sys.executable, "-m", "sagtwin_ros", *args],
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            env=dict(os.environ),
+            check=False,
+        )
+    except subprocess.TimeoutExpired as exc:  # a hang: show where it stopped (the end of its output)
+        out = exc.output.decode(errors="replace") if isinstance(exc.output, bytes) else (exc.output or "")
+        err = exc.stderr.decode(errors="replace") if isinstance(exc.stderr, bytes) else (exc.stderr or "")
+        raise AssertionError(
+            f"sagtwin {args[0]} did not end within {timeout:.0f} s; its output ended with:\n"
+            f"{out[-4000:]}\n--- stderr:\n{err[-2000:]}"
+        ) from None
 
 
 def _one_line_error(res: subprocess.CompletedProcess[str]) -> str:
