@@ -939,6 +939,21 @@ def test_secrets_stay_out_of_logs_diagnostics_and_errors(ros, sim, state, capfd,
             assert secret not in text, f"the password is in the {where}"
 
 
+def test_a_write_at_the_first_instant_of_connected_reaches_the_server(ros, sim, state):
+    """The bridge says "connected" only once its tags are resolved: a write sent the moment the
+    state turns connected is written (CI once saw it fail with KeyError on the tag's node)."""
+    ctx, add = ros
+    bridge = _bridge(ctx, add, sim, state, write_enabled=True)
+    deadline = time.monotonic() + 20
+    while bridge.client.state != "connected" and time.monotonic() < deadline:
+        pass  # spin: the window between "connected" and resolved tags was two round trips
+    res = bridge.client.write("power_limit_advice", 17500.0)
+    assert res.accepted, res.reason
+    assert res.future is not None and res.future.result(timeout=10) == "Good"
+    assert _wait(lambda: sim.read("Advisory.MotorPowerLimit") == pytest.approx(17.5), 10)
+    assert bridge.client.stats.failed_writes == 0
+
+
 def test_advisory_writes_are_rate_limited_per_tag(ros, sim, state, tmp_path):
     """At most one write per tag and period_s: the values in between are dropped (counted on
     /diagnostics) except the newest, which is written when the period ends."""

@@ -503,6 +503,9 @@ class DcsClient:
                 ) from None
             raise
         self._session = True
+        await self._check_server_start(client)
+        await self._resolve_nodes(client)
+        # "connected" only once the tags are resolved: a write accepted before would find no node
         self._connected_mono = time.monotonic()
         self.state = "connected"
         self.stats.connects += 1
@@ -510,8 +513,6 @@ class DcsClient:
             self.stats.reconnects += 1
         self._ever_connected = True
         self._log("info", f"connected to {cfg.endpoint} ({'secure' if use_secure else 'INSECURE'})")
-        await self._check_server_start(client)
-        await self._resolve_nodes(client)
 
     async def _check_server_start(self, client: Any) -> None:
         """A server with another ``ServerStatus.StartTime`` than the last session's restarted: its
@@ -546,15 +547,16 @@ class DcsClient:
     async def _resolve_nodes(self, client: Any) -> None:
         from asyncua import ua
 
-        self._nodeids.clear()
+        nodeids: dict[str, Any] = {}
         for t in self.tag_map.tags.values():
             nid = ua.NodeId.from_string(t.node_id)
             uri = getattr(nid, "NamespaceUri", None)
             if uri:
                 idx = await client.get_namespace_index(uri)
                 nid = ua.NodeId(nid.Identifier, idx, nid.NodeIdType)
-            self._nodeids[t.name] = nid
-        self._tag_by_nodeid = {self._nodeids[t.name]: t for t in self.tag_map.reads}
+            nodeids[t.name] = nid
+        self._nodeids = nodeids
+        self._tag_by_nodeid = {nodeids[t.name]: t for t in self.tag_map.reads}
 
     async def _serve(self) -> None:
         from asyncua import ua
