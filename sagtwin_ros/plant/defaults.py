@@ -64,7 +64,7 @@ EVENT_KINDS: tuple[str, ...] = ("trip", "manual", "starvation", "valve_fault", "
 
 
 #: the sections of ``plant.yaml`` that are mappings (``controller`` is checked by the plant loader)
-SECTIONS = ("mill", "nominal", "dcs", "ore", "liner", "events", "operator", "limits", "sensors")
+SECTIONS = ("mill", "nominal", "critical", "dcs", "ore", "liner", "events", "operator", "limits", "sensors")
 
 
 def complete_config(cfg: Mapping[str, Any], nominal: NominalPoint) -> dict[str, Any]:

@@ -42,12 +42,17 @@ from sagtwin_ros.expert import ExpertSystem
 from sagtwin_ros.historian import write_csv
 from sagtwin_ros.plant import disturbances as dist_mod
 from sagtwin_ros.plant import sensors as sensor_mod
+from sagtwin_ros.plant.critical import CriticalLimits, critical_account, critical_limits, v_pmax
 from sagtwin_ros.plant.dcs import FirstOrderLag, LoadController, LoopConfig, RampLimiter, TransportDelay
 from sagtwin_ros.plant.defaults import complete_config
 from sagtwin_ros.plant.mill import MillModel, nominal_state, params_from_config, water_for_solids
 
 #: The supervisory control of a simulated plant: its expert system or a PI load loop.
 Supervisor = ExpertSystem | LoadController
+#: ``(t_s, row, expert_online, mill_running, operator_limits) -> limits or None``: see :func:`simulate`.
+LimitsHook = Callable[
+    [float, tuple[float, ...], bool, bool, tuple[float, float]], "tuple[float, float] | None"
+]
 
 _NAN = float("nan")
 #: Peak memory per simulated sample, bytes: the disturbance, sensor and historian arrays plus the
@@ -81,10 +86,13 @@ class SimulationResult:
         logged: False for rows lost in a historian communication outage (not written).
         truth: hidden states per row: ``hardness``, ``rock_fraction``, ``liner_wear``,
             ``filling`` (J_T), ``bearing_pressure_kpa``, ``motor_power_kw``, ``feed_tph``,
-            ``water_m3h``, ``speed_rpm``, ``solids_pct`` (true values).
+            ``water_m3h``, ``speed_rpm``, ``solids_pct`` (true values), ``peak_filling`` (J_T of
+            maximum power at the true speed: past it the mill is overloaded).
         expert_states: state index chosen at every controller cycle (-1 hold, -2 offline; a load
             loop: 0 in auto), names in the controller's ``state_names``.
         events: ``(kind, start_epoch_s, end_epoch_s)``.
+        critical: the plant's physical critical limits (``plant.yaml: critical``).
+        dt_s: the sample period, s.
     """
 
     epoch_s: np.ndarray
@@ -93,6 +101,23 @@ class SimulationResult:
     truth: dict[str, np.ndarray]
     expert_states: np.ndarray
     events: list[tuple[str, float, float]]
+    critical: CriticalLimits | None = None
+    dt_s: float = 5.0
+
+    def critical_account(self) -> dict[str, float]:
+        """Critical time and overload episodes of the run (true values, running samples)."""
+        if self.critical is None:
+            raise SagtwinError("this simulation result has no critical limits")
+        t = self.truth
+        return critical_account(
+            self.columns["mill_running"] > 0.5,
+            t["bearing_pressure_kpa"],
+            t["motor_power_kw"],
+            self.critical,
+            self.dt_s,
+            t["filling"],
+            t["peak_filling"],
+        )
 
 
 def _median(buf: list[float], min_count: int) -> float:
@@ -125,6 +150,7 @@ def simulate(
     seed: int,
     progress: bool = False,
     modify: Callable[[dist_mod.Disturbances, float, int], None] | None = None,
+    limits_hook: LimitsHook | None = None,
 ) -> SimulationResult:
     """Run the closed loop for ``days`` days (after a discarded warm-up) and return the historian.
 
@@ -134,6 +160,13 @@ def simulate(
     generated disturbance arrays in place before the run (the physics scenarios change the mill
     itself this way: harder ore or faster liner wear from an onset; sample ``n_warmup`` is the
     first recorded one).
+
+    ``limits_hook(t_s, row, expert_online, mill_running, operator_limits)``, if given, is called
+    after every recorded sample with what the DCS sees (``row``: the 10 values of
+    :data:`sagtwin_ros.signals.FIELDS`, the limits in force included; ``operator_limits``: the
+    operators' y^LIM of that sample, kPa and kW) and returns the y^LIM to put in force from the
+    next sample on, or None for the operators' (a supervisory layer in closed loop with the plant;
+    the historian records the limits in force).
     """
     expert = controller if isinstance(controller, ExpertSystem) else None
     load = controller if isinstance(controller, LoadController) else None
@@ -245,8 +278,9 @@ def simulate(
     stuck = [stuck_all[j].tolist() for j in range(5)]
     gain = [sn.gain[j].tolist() for j in range(5)]
     noise = [sn.noise[j].tolist() for j in range(5)]
-    bp_lim = d.bp_limit_kpa.tolist()
+    bp_lim = d.bp_limit_kpa.tolist()  # the limits in force (the operators' unless a hook advises)
     pw_lim = d.power_limit_kw.tolist()
+    op_bp, op_pw = list(bp_lim), list(pw_lim)  # the operators'
     stop_in = d.stop_in_s.tolist()
 
     out_bp = [0.0] * n
@@ -406,6 +440,14 @@ def simulate(
         tr_water[k] = water
         tr_feed[k] = feed_mill
         tr_speed[k] = speed
+        if limits_hook is not None and k >= n_warm:
+            row = (m_bp, m_pw, m_feed, m_solids, m_speed, feed_sp, solids_sp, speed_sp, bp_lim[k], pw_lim[k])
+            advice = limits_hook(t0 + k * dt, row, online[k], run, (op_bp[k], op_pw[k]))
+            if k + 1 < n:
+                if advice is None:
+                    bp_lim[k + 1], pw_lim[k + 1] = op_bp[k + 1], op_pw[k + 1]
+                else:
+                    bp_lim[k + 1], pw_lim[k + 1] = float(advice[0]), float(advice[1])
 
         # --- mill physics (explicit Euler over one sample) ---------------------------------
         if speed > min_rot:
@@ -432,8 +474,8 @@ def simulate(
         "speed_sp_rpm": f(out_nsp),
         "expert_online": d.expert_online[sl].astype(np.float64),
         "mill_running": running_arr,
-        "bp_limit_kpa": d.bp_limit_kpa[sl].copy(),
-        "power_limit_kw": d.power_limit_kw[sl].copy(),
+        "bp_limit_kpa": f(bp_lim),
+        "power_limit_kw": f(pw_lim),
     }
     tw = f(tr_water)
     tf = f(tr_feed)
@@ -450,6 +492,7 @@ def simulate(
         "water_m3h": tw,
         "speed_rpm": f(tr_speed),
         "solids_pct": solids_true,
+        "peak_filling": np.asarray(v_pmax(p, f(tr_speed)), dtype=np.float64),
     }
     warm_cycles = n_warm // per_cycle
     epoch = start + np.arange(n_rec) * dt
@@ -461,6 +504,8 @@ def simulate(
         truth=truth,
         expert_states=np.array(states[warm_cycles:], dtype=np.int16),
         events=events,
+        critical=critical_limits(cfg, p, nom),
+        dt_s=dt,
     )
 
 

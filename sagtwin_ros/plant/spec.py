@@ -37,8 +37,9 @@ from sagtwin_ros.plant.dcs import LoadController
 
 if TYPE_CHECKING:
     from sagtwin_ros.historian import ExportTagMap
+    from sagtwin_ros.plant.critical import CriticalLimits
     from sagtwin_ros.plant.disturbances import Disturbances
-    from sagtwin_ros.plant.simulate import SimulationResult
+    from sagtwin_ros.plant.simulate import LimitsHook, SimulationResult
 
 #: The plant simulated when none is named: the reference (default) mill.
 DEFAULT_PLANT = "reference"
@@ -87,17 +88,29 @@ class PlantSpec:
             raise SagtwinError(f"{self.directory}: no {EXPORT_FILE} (the plant historian's tag map)")
         return load_export_tag_map(self.export_tags)
 
+    @property
+    def critical(self) -> CriticalLimits:
+        """The plant's physical critical limits (``plant.yaml: critical``, defaults from its mill)."""
+        from sagtwin_ros.plant.critical import critical_limits
+        from sagtwin_ros.plant.mill import params_from_config
+
+        p, n = params_from_config(self.cfg.get("mill"), self.cfg.get("nominal"))
+        return critical_limits(self.cfg, p, n)
+
     def simulate(
         self,
         days: float,
         seed: int,
         progress: bool = False,
         modify: Callable[[Disturbances, float, int], None] | None = None,
+        limits_hook: LimitsHook | None = None,
     ) -> SimulationResult:
         """Run :func:`sagtwin_ros.plant.simulate.simulate` on :attr:`cfg` and :attr:`controller`."""
         from sagtwin_ros.plant.simulate import simulate
 
-        return simulate(self.cfg, self.controller, days, seed, progress=progress, modify=modify)
+        return simulate(
+            self.cfg, self.controller, days, seed, progress=progress, modify=modify, limits_hook=limits_hook
+        )
 
 
 def plants_dir() -> Path:

@@ -59,6 +59,15 @@ nominal:
   fines_fraction: 0.30
   liner_wear: 0.5
 
+# The plant's physical critical limits (sagtwin_ros/plant/critical.py), apart from the expert's
+# adjustable limits y^LIM (its tuning, in `limits` below). Set from the mill's physics and equipment,
+# never from a supervisor's results. Critical time is the share of running time above either.
+critical:
+  # overload: the pressure at the power peak (filling J_T = v_Pmax), 5,854 kPa at the nominal speed
+  # and the calibration liner wear (new liners 6,032, fully worn 5,675: the liner mass moves it)
+  bearing_pressure_kpa: 5850
+  motor_power_kw: 28000           # drive rating, kW (a 28 MW drive: the nominal 24,800 kW is 89 % of it; the power peak at nominal speed is 27,239 kW)
+
 # DCS regulatory layer (velocity-form PI, output saturation and rate limit).
 dcs:
   feed:                          # feeders -> conveyor (transport delay) -> belt scale -> mill

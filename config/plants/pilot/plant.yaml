@@ -74,6 +74,15 @@ nominal:
   fines_fraction: 0.22           # le Roux's X_mf / X_ms = 1.09 / 4.90
   liner_wear: 0.5
 
+# The plant's physical critical limits (sagtwin_ros/plant/critical.py), apart from the expert's
+# adjustable limits y^LIM (its tuning, in `limits` below). Set from the mill's physics and equipment,
+# never from a supervisor's results. Critical time is the share of running time above either.
+critical:
+  # overload: the pressure at the power peak (filling J_T = v_Pmax), 3,608 kPa at the nominal speed
+  # and the calibration liner wear (new liners 3,715, fully worn 3,500: the liner mass moves it)
+  bearing_pressure_kpa: 3610
+  motor_power_kw: 1340           # drive rating, kW (the nominal 1,183 kW is 88 % of it; the fixed-speed mill's power peak is 1,197 kW, so it never reaches it)
+
 # DCS regulatory layer (velocity-form PI, output saturation and rate limit).
 dcs:
   feed:                          # feeder -> conveyor (transport delay) -> belt scale -> mill

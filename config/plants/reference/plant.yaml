@@ -59,6 +59,15 @@ nominal:
   fines_fraction: 0.30
   liner_wear: 0.5
 
+# The plant's physical critical limits (sagtwin_ros/plant/critical.py), apart from the expert's
+# adjustable limits y^LIM (its tuning, in `limits` below). Set from the mill's physics and equipment,
+# never from a supervisor's results. Critical time is the share of running time above either.
+critical:
+  # overload: the pressure at the power peak (filling J_T = v_Pmax), 6,469 kPa at the nominal speed
+  # and the calibration liner wear (new liners 6,666, fully worn 6,271: the liner mass moves it)
+  bearing_pressure_kpa: 6470
+  motor_power_kw: 21000           # drive rating, kW (a 21 MW drive: the nominal 18,500 kW is 88 % of it; the power peak at nominal speed is 20,041 kW, at the top speed of 10.2 rpm up to 22 MW)
+
 # DCS regulatory layer (velocity-form PI, output saturation and rate limit).
 dcs:
   feed:                          # feeder -> conveyor (transport delay) -> belt scale -> mill
