@@ -24,7 +24,7 @@ from sagtwin_ros.online.detection import DetectorBank, RetrainRequest
 from sagtwin_ros.online.instants import Instant
 from sagtwin_ros.online.prediction_errors import error_stream
 from sagtwin_ros.online.retrain import retrain_kwargs, retrain_narx
-from sagtwin_ros.online.tracker import MillModelTracker, RetrainJob
+from sagtwin_ros.online.tracker import MillModelTracker, RetrainJob, TrackStep
 from sagtwin_ros.signals import CV_NAMES
 from sagtwin_ros.twin.dataset import Segment
 
@@ -184,6 +184,36 @@ def event_dict(job: RetrainJob, version: int) -> dict[str, Any]:
     }
 
 
+def track_instant(
+    tracker: MillModelTracker, bank: DetectorBank | None, inst: Instant, retrain: bool = True
+) -> tuple[TrackStep, list[Any], dict[str, Any] | None]:
+    """One instant through the tracker and the detectors (the body of :func:`run_tracking`):
+    ``(step, detector statuses (empty without a bank), the retrain event it applied or None)``.
+    With ``retrain=False`` a retrain request is refused at once (the model stays as it is)."""
+    due = tracker.due(inst.t_s)
+    if due is not None and due.result is None:
+        tracker.train(due)
+    step = tracker.update(inst)
+    event = None
+    if step.swapped is not None:
+        event = event_dict(step.swapped, tracker.version)
+        if bank is not None:
+            bank.outcome(bool(step.swapped.result.accepted))
+    statuses: list[Any] = []
+    if bank is not None:
+        # an instant outside the model's validity (a feed deficit, an upset recovery) is kept out
+        # of the tests, as a dropout
+        err = step.error_pct if not step.validity else np.full(2, np.nan)
+        statuses, req = bank.update(step.k, err, step.instant.y, step.instant.u, step.t_s)
+        if req is not None:
+            job = tracker.schedule(req.cv, req.reason, req.k, req.n_e)[0] if retrain else None
+            if job is None:
+                bank.refused_now(req.cv)
+            elif tracker.swap_delay == 0:
+                tracker.train(job)
+    return step, statuses, event
+
+
 def run_tracking(
     tracker: MillModelTracker,
     bank: DetectorBank | None,
@@ -195,27 +225,10 @@ def run_tracking(
     events: list[dict[str, Any]] = []
     n = tracker.steps
     for i, inst in enumerate(instants):
-        due = tracker.due(inst.t_s)
-        if due is not None and due.result is None:
-            tracker.train(due)
-        step = tracker.update(inst)
-        if step.swapped is not None:
-            events.append(event_dict(step.swapped, tracker.version))
-            if bank is not None:
-                bank.outcome(bool(step.swapped.result.accepted))
-        m = np.zeros(2, dtype=np.int64)
-        if bank is not None:
-            # an instant outside the model's validity (a feed deficit, an upset recovery) is kept out
-            # of the tests, as a dropout
-            err = step.error_pct if not step.validity else np.full(2, np.nan)
-            statuses, req = bank.update(step.k, err, step.instant.y, step.instant.u, step.t_s)
-            m = np.array([s.m for s in statuses])
-            if req is not None:
-                job, _ = tracker.schedule(req.cv, req.reason, req.k, req.n_e)
-                if job is None:
-                    bank.refused_now(req.cv)
-                elif tracker.swap_delay == 0:
-                    tracker.train(job)
+        step, statuses, event = track_instant(tracker, bank, inst)
+        if event is not None:
+            events.append(event)
+        m = np.array([s.m for s in statuses]) if statuses else np.zeros(2, dtype=np.int64)
         ks.append(step.k)
         ts.append(step.t_s)
         errs.append(step.error_pct)
