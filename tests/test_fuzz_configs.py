@@ -1,4 +1,4 @@
-"""Hostile config values, fuzzed (issue 11): the twin, detector, expert rule base, mill
+"""Hostile config values, fuzzed (issue 11): the twin, detector, supervisor, expert rule base, mill
 directory and OPC UA tag-map loaders, each on its shipped file with one key replaced by a
 hypothesis-generated bad value (or removed): the file loads, or a one-line :class:`SagtwinError`
 says which file and which key. Never a traceback. Derandomised and bounded.
@@ -21,6 +21,7 @@ from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.expert import ExpertSystem
 from sagtwin_ros.mill_dir import load_mill
 from sagtwin_ros.opcua.tag_map import load_dcs_tag_map as load_opcua_tag_map
+from sagtwin_ros.supervisor.config import load_supervisor_config
 from sagtwin_ros.twin.identify import twin_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -152,6 +153,14 @@ def test_expert_rule_base() -> None:
 
 def test_opcua_tag_map() -> None:
     _fuzz_loader(CONFIG / "dcs_tags.yaml", load_opcua_tag_map, 60)
+
+
+def test_supervisor_yaml() -> None:
+    def load(p: Path) -> None:
+        cfg = load_supervisor_config(p)
+        assert sum(cfg.blocks) == cfg.horizon_steps and 0.5 <= cfg.level < 1
+
+    _fuzz_loader(CONFIG / "supervisor.yaml", load, 80)
 
 
 def test_mill_directory(tmp_path: Path) -> None:

@@ -1,0 +1,310 @@
+"""``sagtwin supervise``: the supervisor against fixed y^LIM, in closed loop with the simulated mill.
+
+On the same plant, seed and disturbances (:func:`~sagtwin_ros.supervisor.closed_loop.run_policy`):
+
+1. the operators' own y^LIM schedule (today's default);
+2. a sweep of fixed y^LIM, fractions of the critical limits (:data:`SWEEP_FRACTIONS`): their
+   Pareto front of mean throughput against critical time is the *fixed-y^LIM frontier*;
+3. the supervisor (the twin advising through the detectors' trust rules, no retraining unless asked);
+4. optionally the supervisor with a *mismatched* twin: the plant's ore harder by ``mismatch``
+   from the start, the twin identified before the change and never retrained.
+
+The prediction intervals are fitted on the first half of the model's test set and their coverage
+is checked on the second half (reported), then refitted on all of it for the runs. Writes
+``supervise.json`` and, with ``plots``, ``supervise_frontier.png`` and ``supervise_day.png``.
+Units: t/h, t, %, kWh/t, kPa, kW, s.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.supervisor.closed_loop import PolicyRun, policy_metrics, run_policy
+from sagtwin_ros.supervisor.config import SupervisorConfig, load_supervisor_config
+from sagtwin_ros.supervisor.intervals import ForecastIntervals, coverage, forecast_errors
+
+#: The fixed y^LIM of the sweep, as fractions of the critical limits (pressure, power).
+SWEEP_FRACTIONS: tuple[tuple[float, ...], tuple[float, ...]] = (
+    (0.97, 0.98, 0.99, 1.0, 1.005),
+    (0.95, 0.97, 0.98, 0.99, 1.0),
+)
+
+
+def frontier(points: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The Pareto front of ``points`` (dicts with ``critical_time_pct`` and ``mean_tph``): the
+    points no other point beats on both (less or equal critical time and more throughput), in order
+    of critical time."""
+    pts = sorted(points, key=lambda p: (p["critical_time_pct"], -p["mean_tph"]))
+    out: list[dict[str, Any]] = []
+    best = -math.inf
+    for p in pts:
+        if p["mean_tph"] > best:
+            out.append(p)
+            best = p["mean_tph"]
+    return out
+
+
+def best_fixed_at(points: list[dict[str, Any]], critical_time_pct: float) -> dict[str, Any] | None:
+    """The fixed y^LIM with the most throughput among those with at most ``critical_time_pct``."""
+    ok = [p for p in points if p["critical_time_pct"] <= critical_time_pct + 1e-12]
+    return max(ok, key=lambda p: p["mean_tph"]) if ok else None
+
+
+def fit_intervals(
+    tm: Any, test: Any, cfg: SupervisorConfig, stride: int = 2
+) -> tuple[ForecastIntervals, dict[str, Any]]:
+    """Intervals of the supervisor's horizon from the test set's closed-loop forecasts: fitted on the
+    first half, coverage measured on the second, then refitted on all (returned)."""
+    twin = tm.twin(steps=cfg.horizon_steps)
+    fc, meas, err = forecast_errors(twin, test, cfg.horizon_steps, stride=stride)
+    half = len(err) // 2
+    iv = ForecastIntervals(cfg.horizon_steps, cfg.level, window=max(len(err), 100))
+    iv.fit(err[:half])
+    cov = coverage(iv, fc[half:], meas[half:])
+    fit = iv.fit(err)
+    report = {
+        "level": cfg.level,
+        "forecasts": int(np.isfinite(err).all(axis=(1, 2)).sum()),
+        "coverage_held_out": {
+            "pressure": [float(v) for v in cov[:, 0]],
+            "power": [float(v) for v in cov[:, 1]],
+            "min": [float(v) for v in cov.min(axis=0)],
+            "mean": [float(v) for v in cov.mean(axis=0)],
+        },
+        "q_lo_pct": fit.q_lo.tolist(),
+        "q_hi_pct": fit.q_hi.tolist(),
+    }
+    return iv, report
+
+
+def run_supervise(
+    model: str | os.PathLike[str],
+    dataset: str | os.PathLike[str] | None = None,
+    plant: str | os.PathLike[str] | None = None,
+    days: float = 30.0,
+    seed: int = 21,
+    config: str | os.PathLike[str] | None = None,
+    out: str | os.PathLike[str] | None = None,
+    sweep: bool = True,
+    mismatch: float | None = None,
+    detector: bool = True,
+    retrain: bool = False,
+    plots: bool = True,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run the comparison and return its report (``text`` is printable)."""
+    from sagtwin_ros.online.detection import load_detector_bank
+    from sagtwin_ros.plant import load_plant
+    from sagtwin_ros.twin.dataset import load_dataset
+    from sagtwin_ros.twin.model_dir import load_model
+
+    if not math.isfinite(days) or days <= 0:
+        raise SagtwinError(f"--days must be a positive number, got {days}")
+    if mismatch is not None and not (math.isfinite(mismatch) and -0.5 < mismatch < 1.0):
+        raise SagtwinError(f"--mismatch must be a fraction in (-0.5, 1), got {mismatch}")
+    t0 = time.perf_counter()
+
+    def say(msg: str) -> None:
+        if progress:
+            print(f"supervise: {msg}", file=sys.stderr, flush=True)
+
+    tm = load_model(model)
+    if tm.regulatory is None:
+        raise SagtwinError(f"{tm.path}: {tm.closed_loop_reason}; the supervisor needs the closed loop")
+    where = dataset if dataset is not None else tm.metadata.get("training", {}).get("dataset")
+    if not where:
+        raise SagtwinError(f"{tm.path}: the metadata names no data set; pass --dataset DIR")
+    _train, test = load_dataset(where, tm.default_limits)
+    pl = load_plant(plant)
+    cfg = load_supervisor_config(config)
+    if cfg.critical is None:  # the simulated plant's own (plant.yaml: critical)
+        cfg = cfg.with_critical(pl.critical.as_array())
+    crit = cfg.require_critical()
+    say(f"plant {pl.name}: critical limits {crit[0]:.0f} kPa, {crit[1]:.0f} kW; {days:g} days, seed {seed}")
+    say(f"prediction intervals of {cfg.horizon_steps} steps from {len(test):,} test instants")
+    iv, iv_report = fit_intervals(tm, test, cfg)
+    cov = iv_report["coverage_held_out"]
+    say(
+        f"held-out coverage of the {cfg.level:.0%} intervals (min..mean over the steps): pressure "
+        f"{cov['min'][0]:.3f}..{cov['mean'][0]:.3f}, power {cov['min'][1]:.3f}..{cov['mean'][1]:.3f}"
+    )
+    runs: list[PolicyRun] = []
+    say("operator's y^LIM")
+    runs.append(run_policy(pl, days, seed, "operator"))
+    fixed: list[dict[str, Any]] = []
+    if sweep:
+        grid = [(fp * crit[0], fw * crit[1]) for fp in SWEEP_FRACTIONS[0] for fw in SWEEP_FRACTIONS[1]]
+        for i, (bp, pw) in enumerate(grid):
+            say(f"fixed y^LIM {i + 1}/{len(grid)}: {bp:.0f} kPa, {pw:.0f} kW")
+            r = run_policy(pl, days, seed, "fixed", fixed=(bp, pw))
+            m = policy_metrics(r)
+            m["ylim"] = [bp, pw]
+            fixed.append(m)
+            if i == 0:
+                runs.append(r)  # keep one for the plots only
+    bank = load_detector_bank(tm, where) if detector else None
+    say(
+        f"supervisor ({cfg.method}, {cfg.candidates} candidates x {cfg.horizon_steps} steps every "
+        f"{cfg.period_s:g} s)"
+    )
+    sup_run = run_policy(
+        pl,
+        days,
+        seed,
+        "supervisor",
+        tm=tm,
+        cfg=cfg,
+        intervals=iv,
+        bank=bank,
+        retrain=retrain,
+        progress=progress,
+    )
+    runs.append(sup_run)
+    results = {"operator": policy_metrics(runs[0]), "supervisor": policy_metrics(sup_run)}
+    mis_run = None
+    if mismatch is not None:
+        size = float(mismatch)
+
+        def harder(d: Any, dt: float, n_warm: int) -> None:
+            d.hardness[n_warm:] *= 1.0 + size
+
+        say(f"mismatched twin: the ore {size:+.0%} harder from the start, no retrain")
+        op_m = run_policy(pl, days, seed, "operator", modify=harder)
+        bank_m = load_detector_bank(tm, where) if detector else None
+        mis_run = run_policy(
+            pl, days, seed, "supervisor", tm=tm, cfg=cfg, intervals=iv, bank=bank_m, retrain=False,
+            modify=harder, progress=progress,
+        )  # fmt: skip
+        results["operator_mismatch"] = policy_metrics(op_m)
+        results["supervisor_mismatch"] = policy_metrics(mis_run)
+    front = frontier(fixed) if fixed else []
+    s = results["supervisor"]
+    o = results["operator"]
+    verdict: dict[str, Any] = {
+        "throughput_gain_vs_operator_pct": 100.0 * (s["mean_tph"] / o["mean_tph"] - 1.0),
+        "critical_time_vs_operator": [s["critical_time_pct"], o["critical_time_pct"]],
+        "no_more_critical_time_than_operator": s["critical_time_pct"] <= o["critical_time_pct"] + 1e-12,
+    }
+    if fixed:
+        bf = best_fixed_at(fixed, s["critical_time_pct"])
+        verdict["best_fixed_at_same_critical_time"] = bf
+        verdict["above_frontier"] = bf is None or s["mean_tph"] > bf["mean_tph"]
+        verdict["gain_vs_best_fixed_pct"] = (
+            None if bf is None else 100.0 * (s["mean_tph"] / bf["mean_tph"] - 1.0)
+        )
+    if mis_run is not None:
+        verdict["mismatch_critical_time_vs_operator"] = [
+            results["supervisor_mismatch"]["critical_time_pct"],
+            results["operator_mismatch"]["critical_time_pct"],
+        ]
+        verdict["mismatch_no_more_critical_time"] = (
+            results["supervisor_mismatch"]["critical_time_pct"]
+            <= results["operator_mismatch"]["critical_time_pct"] + 1e-12
+        )
+    report: dict[str, Any] = {
+        "model": str(tm.path),
+        "plant": pl.name,
+        "days": days,
+        "seed": seed,
+        "critical_limits": {"bearing_pressure_kpa": float(crit[0]), "motor_power_kw": float(crit[1])},
+        "config": {
+            "period_s": cfg.period_s,
+            "horizon_steps": cfg.horizon_steps,
+            "blocks": list(cfg.blocks),
+            "method": cfg.method,
+            "candidates": cfg.candidates,
+            "level": cfg.level,
+        },  # fmt: skip
+        "intervals": iv_report,
+        "results": results,
+        "fixed": fixed,
+        "frontier": front,
+        "verdict": verdict,
+        "wall_s": time.perf_counter() - t0,
+    }
+    report["text"] = report_text(report)
+    if out is not None:
+        d = Path(out)
+        d.mkdir(parents=True, exist_ok=True)
+        if plots:
+            from sagtwin_ros.supervisor.plots import plot_day, plot_frontier
+
+            plot_frontier(report, d / "supervise_frontier.png")
+            plot_day(runs[0], sup_run, d / "supervise_day.png", day=min(1.0, max(0.0, days - 1.0)))
+        tmp = d / "supervise.json.tmp"
+        tmp.write_text(json.dumps({k: v for k, v in report.items() if k != "text"}, indent=2, default=float))
+        os.replace(tmp, d / "supervise.json")
+    return report
+
+
+def _row(name: str, m: dict[str, Any]) -> str:
+    adv = f"{m['advising_pct']:.1f} %" if "advising_pct" in m else "-"
+    return (
+        f"| {name} | {m['mean_tph']:,.1f} | {m['total_t']:,.0f} | {m['critical_time_pct']:.3f} | "
+        f"{m['overload_episodes']:.0f} / {m['longest_overload_min']:.0f} min | "
+        f"{m['specific_energy_kwh_per_t']:.3f} | "
+        f"{m['ylim_moves']} | {adv} |"
+    )
+
+
+def report_text(rep: dict[str, Any]) -> str:
+    """The report as a Markdown table and a few lines."""
+    r = rep["results"]
+    cl = rep["critical_limits"]
+    lines = [
+        f"supervise: {rep['plant']} plant, {rep['days']:g} days, seed {rep['seed']}; critical limits "
+        f"{cl['bearing_pressure_kpa']:.0f} kPa / {cl['motor_power_kw']:.0f} kW",
+        "",
+        "| policy | mean t/h | total t | critical time % | overloads / longest | kWh/t | y^LIM moves "
+        "| advising |",
+        "|---|---|---|---|---|---|---|---|",
+        _row("operator's y^LIM", r["operator"]),
+    ]
+    for f in rep["frontier"]:
+        lines.append(_row(f"fixed {f['ylim'][0]:.0f} kPa / {f['ylim'][1]:.0f} kW (frontier)", f))
+    lines.append(_row("supervisor", r["supervisor"]))
+    if "supervisor_mismatch" in r:
+        lines.append(_row("operator, ore harder", r["operator_mismatch"]))
+        lines.append(_row("supervisor, mismatched twin", r["supervisor_mismatch"]))
+    v = rep["verdict"]
+    lines.append("")
+    lines.append(
+        f"throughput vs the operator's y^LIM: {v['throughput_gain_vs_operator_pct']:+.2f} % at critical time "
+        f"{v['critical_time_vs_operator'][0]:.3f} % vs {v['critical_time_vs_operator'][1]:.3f} %"
+    )
+    if "above_frontier" in v:
+        bf = v["best_fixed_at_same_critical_time"]
+        what = (
+            "none has as little critical time"
+            if bf is None
+            else (
+                f"best fixed with no more critical time: {bf['ylim'][0]:.0f} kPa / {bf['ylim'][1]:.0f} kW, "
+                f"{bf['mean_tph']:,.1f} t/h ({v['gain_vs_best_fixed_pct']:+.2f} %)"
+            )
+        )
+        lines.append(f"above the fixed-y^LIM frontier: {'yes' if v['above_frontier'] else 'no'} ({what})")
+    s = r["supervisor"]
+    reasons = ", ".join(f"{k} {p:.1f} %" for k, p in s.get("hold_reasons_pct", {}).items()) or "none"
+    lines.append(f"supervisor: advising {s['advising_pct']:.1f} % of the instants; holding for: {reasons}")
+    if "mismatch_no_more_critical_time" in v:
+        a, b = v["mismatch_critical_time_vs_operator"]
+        lines.append(
+            f"mismatched twin: critical time {a:.3f} % vs the operator's {b:.3f} % "
+            f"({'no more' if v['mismatch_no_more_critical_time'] else 'MORE'})"
+        )
+    cov = rep["intervals"]["coverage_held_out"]
+    lines.append(
+        f"prediction intervals ({rep['intervals']['level']:.0%}): held-out coverage pressure "
+        f"{cov['min'][0]:.3f}..{cov['mean'][0]:.3f}, "
+        f"power {cov['min'][1]:.3f}..{cov['mean'][1]:.3f} (min..mean over {len(cov['pressure'])} steps)"
+    )
+    return "\n".join(lines)

@@ -1,0 +1,176 @@
+"""Prediction intervals of the twin's forecasts, per horizon step and CV (split conformal).
+
+The forecast error of step h (``h`` instants ahead) is ``e = 100 (yhat - y) / y`` in percent of
+the measured value (:func:`sagtwin_ros.signals.percent_error`). From the errors of forecasts on
+held-out data, :class:`ForecastIntervals` keeps, per step and CV, the error quantiles
+``q_lo = Q((1 - level) / 2)`` and ``q_hi = Q((1 + level) / 2)``; for a new forecast ``yhat`` the
+outcome ``y = yhat / (1 + e / 100)`` then lies in ``[yhat / (1 + q_hi / 100), yhat / (1 + q_lo /
+100)]`` with probability about ``level`` (split conformal prediction: exchangeable errors, a
+finite-sample quantile rank ``ceil((n + 1) p)``). :func:`coverage` measures it on other data.
+
+:meth:`ForecastIntervals.update` is the streaming form (river's one verb): forecasts issued at
+each instant and the measurement of each instant; it resolves the pending forecasts' errors into a
+sliding window per step, so the intervals follow the twin's recent accuracy.
+
+Units: CVs kPa / kW; errors %.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.signals import percent_error
+
+#: Errors kept per step in the streaming window (one day of 30-s instants).
+WINDOW = 2880
+#: Fewest finite errors per step and CV for a quantile.
+MIN_ERRORS = 100
+
+
+def _conformal_quantile(x: np.ndarray, p: float) -> float:
+    """The split-conformal quantile of ``x`` at probability ``p``: the ``ceil((n + 1) p)``-th
+    smallest value for an upper quantile (``p >= 0.5``), the ``floor((n + 1) p)``-th for a lower one
+    (clipped to the sample; conservative at both ends)."""
+    x = np.sort(x[np.isfinite(x)])
+    n = x.size
+    if n < MIN_ERRORS:
+        raise SagtwinError(f"prediction intervals: {n} finite errors, need at least {MIN_ERRORS}")
+    if p >= 0.5:
+        r = min(n, math.ceil((n + 1) * p))
+    else:
+        r = max(1, math.floor((n + 1) * p))
+    return float(x[r - 1])
+
+
+@dataclass
+class IntervalFit:
+    """Quantiles of the percent errors: ``q_lo``, ``q_hi`` (N, 2) per step and CV, from ``n`` (N, 2)."""
+
+    level: float
+    q_lo: np.ndarray
+    q_hi: np.ndarray
+    n: np.ndarray
+
+
+class ForecastIntervals:
+    """Per-step prediction intervals of N-step CV forecasts.
+
+    Args:
+        steps: the forecast horizon N, instants.
+        level: two-sided coverage (e.g. 0.99).
+        window: errors kept per step by :meth:`update` (the newest).
+    """
+
+    def __init__(self, steps: int, level: float = 0.99, window: int = WINDOW) -> None:
+        if steps < 1 or not 0.5 <= level < 1 or window < MIN_ERRORS:
+            raise SagtwinError(
+                f"prediction intervals: need steps >= 1, 0.5 <= level < 1, window >= {MIN_ERRORS}"
+            )
+        self.steps = int(steps)
+        self.level = float(level)
+        self.window = int(window)
+        self._err: list[deque[np.ndarray]] = [deque(maxlen=self.window) for _ in range(self.steps)]
+        self._pending: deque[tuple[int, np.ndarray]] = deque()  # (first instant, forecast (N, 2))
+        self.fit_: IntervalFit | None = None
+
+    # ------------------------------------------------------------------ batch
+    def fit(self, errors_pct: np.ndarray) -> IntervalFit:
+        """Fit from errors ``(K, N, 2)`` in % (NaN where no forecast or no measurement); replaces
+        the streaming window with the newest ``window`` of them."""
+        e = np.asarray(errors_pct, dtype=float)
+        if e.ndim != 3 or e.shape[1] < self.steps or e.shape[2] != 2:
+            raise SagtwinError(f"prediction intervals: errors must be (K, >= {self.steps}, 2), got {e.shape}")
+        for h in range(self.steps):
+            self._err[h].clear()
+            rows = e[:, h][np.isfinite(e[:, h]).all(axis=1)]
+            self._err[h].extend(rows[-self.window :])
+        return self.refit()
+
+    def refit(self) -> IntervalFit:
+        """Recompute the quantiles from the errors held (after :meth:`fit` or :meth:`update`)."""
+        p_lo, p_hi = (1.0 - self.level) / 2.0, (1.0 + self.level) / 2.0
+        q_lo = np.empty((self.steps, 2))
+        q_hi = np.empty((self.steps, 2))
+        n = np.empty((self.steps, 2), dtype=np.int64)
+        for h in range(self.steps):
+            e = np.array(self._err[h]).reshape(-1, 2)
+            for j in range(2):
+                q_lo[h, j] = _conformal_quantile(e[:, j], p_lo)
+                q_hi[h, j] = _conformal_quantile(e[:, j], p_hi)
+                n[h, j] = int(np.isfinite(e[:, j]).sum())
+        self.fit_ = IntervalFit(self.level, q_lo, q_hi, n)
+        return self.fit_
+
+    # ------------------------------------------------------------------ streaming
+    def update(self, k: int, y_measured: np.ndarray, forecast: np.ndarray | None) -> None:
+        """Instant ``k`` measured ``y_measured`` (2,); ``forecast`` (N, 2) is the forecast of
+        instants ``k + 1 .. k + N`` issued after it (None: none). Call :meth:`refit` to use the
+        new errors."""
+        y = np.asarray(y_measured, dtype=float)
+        while self._pending and self._pending[0][0] + self.steps <= k:
+            self._pending.popleft()  # fully resolved
+        for k0, fc in self._pending:
+            h = k - k0
+            if 0 <= h < self.steps and np.isfinite(y).all():
+                e = percent_error(fc[h], y)
+                if np.isfinite(e).all():
+                    self._err[h].append(e)
+        if forecast is not None:
+            fc = np.asarray(forecast, dtype=float)[: self.steps]
+            if fc.shape == (self.steps, 2) and np.isfinite(fc).all():
+                self._pending.append((k + 1, fc))
+
+    # ------------------------------------------------------------------ use
+    def bounds(self, forecast: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(lower, upper)`` of the outcome for forecasts ``(..., N, 2)`` (kPa, kW)."""
+        if self.fit_ is None:
+            raise SagtwinError("prediction intervals: not fitted")
+        f = np.asarray(forecast, dtype=float)
+        n = f.shape[-2]
+        if n > self.steps:
+            raise SagtwinError(f"prediction intervals: fitted for {self.steps} steps, forecast has {n}")
+        lo = f / (1.0 + self.fit_.q_hi[:n] / 100.0)
+        hi = f / (1.0 + self.fit_.q_lo[:n] / 100.0)
+        return lo, hi
+
+    def upper(self, forecast: np.ndarray) -> np.ndarray:
+        """The upper bound of the outcome for forecasts ``(..., N, 2)``."""
+        return self.bounds(forecast)[1]
+
+
+def coverage(intervals: ForecastIntervals, forecasts: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """Share ``(N, 2)`` of the measured outcomes ``(K, N, 2)`` inside the intervals of the forecasts
+    ``(K, N, 2)`` (pairs with a NaN left out)."""
+    lo, hi = intervals.bounds(forecasts)
+    y = np.asarray(measured, dtype=float)
+    ok = np.isfinite(y) & np.isfinite(lo) & np.isfinite(hi)
+    inside = (y >= lo) & (y <= hi) & ok
+    with np.errstate(invalid="ignore"):
+        return inside.sum(axis=0) / ok.sum(axis=0)
+
+
+def forecast_errors(
+    twin: object, seg: object, steps: int, stride: int = 1
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closed-loop forecasts of ``steps`` instants from every ``stride``-th instant of a segment
+    (y^LIM of the last measured instant held), with the measured outcomes and their % errors:
+    ``(forecasts, measured, errors)``, each ``(K, steps, 2)``; NaN where the twin refused."""
+    from sagtwin_ros.twin.forecast import ForecastRefused
+
+    ks = np.arange(twin.warmup, len(seg) - steps + 1, stride)  # type: ignore[attr-defined]
+    fc = np.full((ks.size, steps, 2), np.nan)
+    meas = np.full((ks.size, steps, 2), np.nan)
+    for i, k in enumerate(ks):
+        meas[i] = seg.y[k : k + steps]  # type: ignore[attr-defined]
+        try:
+            fc[i] = twin.forecast(seg.y, seg.u, seg.usp, seg.lim, int(k), steps).y  # type: ignore[attr-defined]
+        except ForecastRefused:
+            continue
+    with np.errstate(invalid="ignore", divide="ignore"):
+        err = 100.0 * (fc - meas) / meas
+    return fc, meas, err

@@ -1,0 +1,169 @@
+"""The supervisory layer's ROS-free core: the configuration, the searches, the prediction
+intervals and the trust rules (the closed loop: tests/test_supervisor_closed_loop.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sagtwin_ros.config import load_config
+from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.supervisor.config import CONFIG_NAME, supervisor_config
+from sagtwin_ros.supervisor.intervals import ForecastIntervals, coverage
+from sagtwin_ros.supervisor.search import cross_entropy_search, grid_search
+from sagtwin_ros.supervisor.trust import RULES, TrustInputs, hold_reasons
+
+
+# ---------------------------------------------------------------- configuration
+def _cfg(**edit):
+    data = load_config(CONFIG_NAME)
+    for path, value in edit.items():
+        node = data
+        keys = path.split("__")
+        for k in keys[:-1]:
+            node = node[k]
+        node[keys[-1]] = value
+    return data
+
+
+def test_the_shipped_config_loads_and_has_no_mill_scale():
+    cfg = supervisor_config(load_config(CONFIG_NAME))
+    assert cfg.critical is None  # the mill's own: no default
+    with pytest.raises(
+        SagtwinError, match="supervisor.critical: set bearing_pressure_kpa and motor_power_kw"
+    ):
+        cfg.require_critical()
+    assert sum(cfg.blocks) == cfg.horizon_steps
+    c2 = cfg.with_critical(np.array([6470.0, 21000.0]))
+    assert c2.require_critical().tolist() == [6470.0, 21000.0]
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        ({"blocks": [4, 4]}, "supervisor.blocks: the blocks .* must add up to horizon_steps = 20"),
+        ({"period_s": 0}, "supervisor.period_s: must be in \\(0, 86400\\]"),
+        ({"objective__grind": 0.5}, "supervisor.objective: unknown key\\(s\\) grind \\(known: grind_weight"),
+        ({"objective__grind_weight": 2}, "supervisor.objective.grind_weight: must be in \\[0, 1\\]"),
+        ({"objective__constraint_steps": 21}, "constraint_steps: 21 is more than horizon_steps = 20"),
+        (
+            {"critical__bearing_pressure_kpa": 6470},
+            "supervisor.critical: set both limits; missing motor_power_kw",
+        ),
+        (
+            {"bounds__above_fraction": [0.1]},
+            "supervisor.bounds.above_fraction: expected \\[pressure, power\\]",
+        ),
+        ({"max_move_fraction": [0.0, 0.01]}, "supervisor.max_move_fraction: must be > 0"),
+        ({"search__method": "annealing"}, "supervisor.search.method: one of cem, grid"),
+        ({"search__candidates": 8, "search__iterations": 4}, "at least 4 candidates per iteration"),
+        ({"intervals__level": 1.0}, "supervisor.intervals.level: must be in \\[0.5, 1\\)"),
+        ({"trust__max_m_fraction": 0}, "supervisor.trust.max_m_fraction: must be in \\(0, 1\\]"),
+        ({"objective__critical_weight": "high"}, "supervisor.objective.critical_weight: expected"),
+    ],
+)
+def test_config_errors_name_the_key(edit, message):
+    with pytest.raises(SagtwinError, match=message):
+        supervisor_config(_cfg(**edit))
+
+
+# ---------------------------------------------------------------- searches
+def _peaked(center: np.ndarray, width: float):
+    def f(x: np.ndarray) -> np.ndarray:
+        return -np.sum(((x - center) / width) ** 2, axis=1)
+
+    return f
+
+
+def test_cross_entropy_finds_a_better_optimum_than_the_grid_at_the_same_budget():
+    rng = np.random.default_rng(3)
+    lo, hi = -np.ones(4), np.ones(4)
+    wins = 0
+    for _ in range(20):
+        c = rng.uniform(-0.9, 0.9, 4)
+        f = _peaked(c, 0.2)
+        g = grid_search(f, lo, hi, np.zeros(4), 512)
+        ce = cross_entropy_search(f, lo, hi, np.zeros(4), 512, iterations=4, rng=np.random.default_rng(0))
+        assert 490 <= g.evaluations <= 512 and ce.evaluations == 512 and g.calls == 1 and ce.calls == 4
+        assert ce.f >= g.f - 1e-9  # its first round is the grid's neighbourhood, so never much worse
+        wins += ce.f > g.f
+    assert wins >= 18
+
+
+def test_a_search_never_returns_a_point_worse_than_the_hold():
+    lo, hi = -np.ones(2), np.ones(2)
+    x0 = np.array([0.3, -0.2])
+    f = _peaked(x0, 0.01)  # the hold is the optimum, off every grid point
+    for res in (
+        grid_search(f, lo, hi, x0, 64),
+        cross_entropy_search(f, lo, hi, x0, 64, iterations=2),
+    ):
+        assert res.f == res.f0 == 0.0 and np.array_equal(res.x, x0)
+    # infeasible points (-inf, NaN) are never chosen
+    g = grid_search(lambda x: np.where(x[:, 0] > 0, np.nan, -np.abs(x[:, 1])), lo, hi, x0, 64)
+    assert math.isfinite(g.f) and g.x[0] <= 0
+
+
+# ---------------------------------------------------------------- prediction intervals
+def test_conformal_intervals_cover_exchangeable_errors_at_their_level():
+    rng = np.random.default_rng(1)
+    steps = 5
+    scale = np.array([[0.1 * (h + 1), 0.5 * (h + 1)] for h in range(steps)])  # % error grows with h
+    err = rng.standard_t(5, size=(20000, steps, 2)) * scale
+    iv = ForecastIntervals(steps, 0.99, window=10000)
+    iv.fit(err[:10000])
+    # outcomes y and forecasts yhat = y (1 + e / 100) of other draws
+    y = np.broadcast_to(np.array([6000.0, 18000.0]), (10000, steps, 2))
+    fc = y * (1 + err[10000:] / 100)
+    cov = coverage(iv, fc, y)
+    assert cov.shape == (steps, 2)
+    assert (cov > 0.985).all() and (cov < 0.995).all()
+    lo, hi = iv.bounds(fc[:1])
+    assert (lo < fc[:1]).all() and (hi > fc[:1]).all()
+    # the streaming form: the same errors through update give the same quantiles
+    s = ForecastIntervals(steps, 0.99, window=10000)
+    yk = np.array([6000.0, 18000.0])
+    for k in range(10000):
+        # a forecast issued after instant k for k+1..k+steps whose error at step h is err[k, h]
+        s.update(k, yk, yk * (1 + err[k] / 100))
+    s.update(10000, yk, None)
+    s2 = s.refit()
+    ref = ForecastIntervals(steps, 0.99, window=10000)
+    # the errors step h resolved are those of forecasts issued at k <= 10000 - h - 1
+    ref_err = np.full((10000, steps, 2), np.nan)
+    for h in range(steps):
+        ref_err[: 10000 - h, h] = err[: 10000 - h, h]
+    r2 = ref.fit(ref_err)
+    # percent_error of yhat against y recovers err up to rounding
+    assert np.allclose(s2.q_lo, r2.q_lo, atol=1e-9) and np.allclose(s2.q_hi, r2.q_hi, atol=1e-9)
+    with pytest.raises(SagtwinError, match="need at least 100"):
+        ForecastIntervals(2, 0.99).fit(err[:50, :2])
+
+
+# ---------------------------------------------------------------- trust rules (unit level)
+def test_every_trust_rule_has_a_reason_and_fires_alone():
+    cfg = supervisor_config(load_config(CONFIG_NAME)).with_critical(np.array([6470.0, 21000.0]))
+    base = dict(t_s=1000.0, newest_instant_s=970.0, valid_run=100)
+    assert hold_reasons(TrustInputs(**base), cfg) == []
+    cases = {
+        "mill_stopped": {"running": False},
+        "expert_offline": {"expert_online": False},
+        "bad_input": {"instant_valid": False},
+        "stale_input": {"newest_instant_s": 800.0},
+        "warming_up": {"valid_run": 3},
+        "forecast_refused": {"forecast_ok": False, "forecast_note": "NaN in the history"},
+        "outside_validity": {"validity": "feed_deficit"},
+        "sensor_fault": {"sensor_fault": "bearing_pressure_kpa frozen"},
+        "detector": {"m": (40.0, 0.0), "m_d": (73.0, 87.0)},
+        "retrain_pending": {"retrain_pending": True},
+        "model_swapped": {"last_swap_s": 900.0},
+    }
+    for rule, edit in cases.items():
+        got = hold_reasons(TrustInputs(**{**base, **edit}), cfg)
+        assert [r for r, _ in got] == [rule], (rule, got)
+        assert got[0][1]
+    assert set(cases) | {"no_critical_limits"} == set(RULES)
+    no_crit = supervisor_config(load_config(CONFIG_NAME))
+    assert [r for r, _ in hold_reasons(TrustInputs(**base), no_crit)] == ["no_critical_limits"]
