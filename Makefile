@@ -7,6 +7,7 @@
 #   make chaos   the long chaos run: every node SIGKILLed during days of tracking (runs/chaos)
 #   make soak-graph  30 plant days through the graph and through replay (SOAK_DAYS=30)
 #   make scenarios   every scenario 5 times (delays, retrains) and river's detectors beside ours
+#   make supervise   the y^LIM supervisor against fixed y^LIM over 30 simulated days (runs/supervise)
 #   make lint | format | clean
 #
 # Set-up is done once and then skipped. Every step leaves a stamp file inside .venv, so deleting
@@ -189,6 +190,18 @@ scenarios: venv interfaces
 	$(PY) benchmarks/scenario_table.py --model runs/default/model --dataset runs/default/dataset
 	$(PY) benchmarks/peers_detector.py --model runs/default/model --dataset runs/default/dataset \
 	  --out runs/soak/peers.md --json runs/soak/peers.json
+
+# Issue 14's evaluation: SUPERVISE_DAYS simulated days (seed SUPERVISE_SEED, not the default data's
+# seed 1) of the reference mill under the operators' y^LIM, 25 fixed y^LIM (the frontier) and the
+# supervisor, and the same with the ore 10 % harder and the twin never retrained; on the model of
+# 'make run'. Report, frontier and a day's trends in runs/supervise/ (about 1 h for 30 days).
+SUPERVISE_DAYS ?= 30
+SUPERVISE_SEED ?= 21
+.PHONY: supervise
+supervise: venv
+	@[ -f runs/default/model/metadata.json ] || { echo "make: no runs/default/model; run 'make run' first" >&2; exit 1; }
+	$(VENV)/bin/sagtwin supervise --model runs/default/model --dataset runs/default/dataset \
+	  --days $(SUPERVISE_DAYS) --seed $(SUPERVISE_SEED) --mismatch 0.1 --out runs/supervise
 
 # Issue 10's path on the three simulated mills (config/plants: pilot, large, reference), each exported
 # in its own names and units: onboard -> prepare -> identify -> evaluate -> calibrate -> bag from-csv

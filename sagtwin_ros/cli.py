@@ -191,6 +191,28 @@ def _cmd_soak(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_supervise(args: argparse.Namespace) -> int:
+    from sagtwin_ros.supervisor.evaluation import run_supervise
+
+    summary = run_supervise(
+        model=args.model,
+        dataset=args.dataset,
+        plant=args.plant,
+        days=args.days,
+        seed=args.seed,
+        config=args.config,
+        out=args.out,
+        sweep=not args.no_sweep,
+        mismatch=args.mismatch,
+        detector=not args.no_detector,
+        retrain=args.retrain,
+        plots=not args.no_plots,
+        progress=not args.quiet,
+    )
+    _print_summary(summary, args.json)
+    return 0
+
+
 def _cmd_bag_info(args: argparse.Namespace) -> int:
     from sagtwin_ros.bag.info import bag_info, info_text
 
@@ -428,6 +450,11 @@ _MILL_DEFAULTS: dict[str, dict[str, tuple[str, str]]] = {
         "config": ("config", "detector"),
         "prepare_config": ("config", "prepare"),
     },
+    "supervise": {
+        "model": ("product", "model"),
+        "dataset": ("product", "dataset"),
+        "config": ("config", "supervisor"),
+    },
     "from-csv": {"history": ("history", ""), "tags": ("config", "tags")},
     "replay": {"model": ("product", "model"), "dataset": ("product", "dataset")},
     "launch": {"model": ("product", "model"), "dataset": ("product", "dataset")},
@@ -440,6 +467,7 @@ _REQUIRED: dict[str, tuple[str, ...]] = {
     "calibrate": ("model", "dataset"),
     "scenario": ("model", "dataset"),
     "soak": ("model",),
+    "supervise": ("model",),
     "from-csv": ("history",),
 }
 
@@ -762,6 +790,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--print-json", dest="json", action="store_true", help="print the report as JSON")
     _add_mill(p)
     p.set_defaults(func=_cmd_soak)
+
+    p = sub.add_parser(
+        "supervise",
+        parents=[quiet],
+        help="the y^LIM supervisor in closed loop with the simulated mill, against fixed y^LIM",
+        description="Simulate DAYS days of a plant (--plant, default the reference mill, its events and "
+        "ore regimes on) under the operators' y^LIM, a sweep of fixed y^LIM (the frontier of throughput "
+        "against critical time) and the supervisor advising y^LIM through the twin "
+        "(config/supervisor.yaml); with --mismatch F also both with the ore F harder and the twin "
+        "never retrained. Reports mean t/h, tonnes, critical time, overload episodes, kWh/t, y^LIM moves "
+        "and the supervisor's time advising and holding, with a frontier plot and a day of trends.",
+    )
+    p.add_argument("--model", default=None, help="model directory (calibrated, with its closed loop)")
+    p.add_argument("--dataset", default=None, help="its data set (default: the one in its metadata)")
+    p.add_argument(
+        "--plant", default=None, help="simulated plant: a name under config/plants or a directory (reference)"
+    )
+    p.add_argument(
+        "--days", type=_positive_float, default=30.0, help="simulated days per policy (default 30)"
+    )
+    p.add_argument("--seed", type=int, default=21, help="random seed (default 21; the default data use 1)")
+    p.add_argument("--config", default=None, help="supervisor YAML (default config/supervisor.yaml)")
+    p.add_argument("--out", default=None, metavar="DIR", help="write supervise.json and the PNGs here")
+    p.add_argument("--no-sweep", action="store_true", help="skip the fixed-y^LIM sweep (no frontier)")
+    p.add_argument(
+        "--mismatch", type=float, default=None, metavar="F",
+        help="also run with the ore F harder (e.g. 0.1) and the twin never retrained",
+    )  # fmt: skip
+    p.add_argument("--no-detector", action="store_true", help="run the supervisor without the detectors")
+    p.add_argument("--retrain", action="store_true", help="let detector requests retrain the mill model")
+    p.add_argument("--no-plots", action="store_true", help="do not write the PNGs")
+    p.add_argument("--print-json", dest="json", action="store_true", help="print the report as JSON")
+    _add_mill(p)
+    p.set_defaults(func=_cmd_supervise)
 
     p = sub.add_parser(
         "bag",
