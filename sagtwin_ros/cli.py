@@ -399,6 +399,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         graph_hours=args.graph_hours,
         bag_dir=args.bag_dir,
+        supervise_days=args.supervise_days,
     )
     _print_summary(summary, args.json)
     return 0
@@ -810,7 +811,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--days", type=_positive_float, default=30.0, help="simulated days per policy (default 30)"
     )
-    p.add_argument("--seed", type=int, default=21, help="random seed (default 21; the default data use 1)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default 21; the default data use 1)")
     p.add_argument("--config", default=None, help="supervisor YAML (default config/supervisor.yaml)")
     p.add_argument("--out", default=None, metavar="DIR", help="write supervise.json and the PNGs here")
     p.add_argument("--no-sweep", action="store_true", help="skip the fixed-y^LIM sweep (no frontier)")
@@ -1109,6 +1110,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="plant hours the ROS graph tracks (default 30)",
     )
     p.add_argument("--bag-dir", default="bags", help="where the graph run's MCAP goes (default bags/)")
+    p.add_argument(
+        "--supervise-days", type=_positive_float, default=2.0,
+        help="simulated days of the y^LIM supervisor's comparison (default 2; make supervise runs 30)",
+    )  # fmt: skip
     p.set_defaults(func=_cmd_run)
     return parser
 

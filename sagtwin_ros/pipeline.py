@@ -125,13 +125,16 @@ def run_main_job(
     progress: bool = True,
     graph_hours: float = 30.0,
     bag_dir: str | os.PathLike[str] = "bags",
+    supervise_days: float = 2.0,
 ) -> dict[str, Any]:
     """Simulate (or reuse) the historian, prepare, identify (or reuse) the twin, evaluate it,
-    calibrate the detectors, run the hardness scenario, then the ROS graph in tracking mode."""
+    calibrate the detectors, run the hardness scenario, a short comparison of the y^LIM supervisor
+    (``supervise_days`` simulated days), then the ROS graph in tracking mode."""
     from sagtwin_ros.plant import load_plant
     from sagtwin_ros.plant.simulate import run_simulate
     from sagtwin_ros.prepare import run_prepare
     from sagtwin_ros.scenarios import run_calibrate, run_scenario
+    from sagtwin_ros.supervisor.evaluation import run_supervise
     from sagtwin_ros.twin.evaluate import run_evaluate
     from sagtwin_ros.twin.identify import run_identify
 
@@ -156,7 +159,7 @@ def run_main_job(
             *_sources("simulate"),
         ]
     )
-    say(f"[1/7] simulate {days:g} days (seed {seed}) -> {history}")
+    say(f"[1/8] simulate {days:g} days (seed {seed}) -> {history}")
     sim, sim_cached = _cached(
         "simulate",
         sim_key,
@@ -172,7 +175,7 @@ def run_main_job(
 
     prep_cfg = default_config_path("prepare.yaml").read_bytes()
     prep_key = _digest([sim_key.encode(), prep_cfg, *_sources("prepare")])
-    say(f"[2/7] prepare -> {dataset}")
+    say(f"[2/8] prepare -> {dataset}")
     prep, prep_cached = _cached(
         "prepare",
         prep_key,
@@ -185,7 +188,7 @@ def run_main_job(
     model = work / "model"
     twin_cfg = default_config_path("twin.yaml").read_bytes()
     id_key = _digest([prep_key.encode(), twin_cfg, expert_cfg, *_sources("identify")])
-    say(f"[3/7] identify the twin -> {model}")
+    say(f"[3/8] identify the twin -> {model}")
     ident, id_cached = _cached(
         "identify",
         id_key,
@@ -196,12 +199,12 @@ def run_main_job(
     say("      reused the cached models" if id_cached else "      done")
     report_json = work / "evaluation.json"
     plots = work / "plots"
-    say(f"[4/7] evaluate on the test set -> {report_json}, {plots}/")
+    say(f"[4/8] evaluate on the test set -> {report_json}, {plots}/")
     ev = run_evaluate(model=model, dataset=dataset, json_out=report_json, plots=plots, progress=progress)
 
     det_cfg = default_config_path("detector.yaml").read_bytes()
     cal_key = _digest([id_key.encode(), det_cfg, *_sources("calibrate")])
-    say("[5/7] calibrate the detectors (Algorithm 1)")
+    say("[5/8] calibrate the detectors (Algorithm 1)")
     cal, cal_cached = _cached(
         "calibrate",
         cal_key,
@@ -210,7 +213,7 @@ def run_main_job(
         lambda: run_calibrate(model=model, dataset=dataset, progress=progress),
     )
     say("      reused the cached calibration" if cal_cached else "      done")
-    say("[6/7] scenario ore_hardness_10: detection and retraining")
+    say("[6/8] scenario ore_hardness_10: detection and retraining")
     scen = run_scenario(
         "ore_hardness_10",
         model=model,
@@ -220,7 +223,11 @@ def run_main_job(
         progress=progress,
     )
 
-    say(f"[7/7] the ROS 2 graph tracking the ore_hardness_10 scenario ({graph_hours:g} h) -> {bag_dir}/")
+    sup_dir = work / "supervise"
+    say(f"[7/8] the y^LIM supervisor against fixed y^LIM, {supervise_days:g} simulated days -> {sup_dir}/")
+    sup = run_supervise(model=model, dataset=dataset, days=supervise_days, out=sup_dir, progress=progress)
+
+    say(f"[8/8] the ROS 2 graph tracking the ore_hardness_10 scenario ({graph_hours:g} h) -> {bag_dir}/")
     graph = run_graph_tracking(
         model, dataset, bag_dir, "ore_hardness_10", graph_hours, work / "graph", progress=progress
     )
@@ -242,6 +249,8 @@ def run_main_job(
         "",
         scen.get("text", ""),
         "",
+        sup.get("text", ""),
+        "",
         graph.get("text", ""),
         "",
         f"work directory: {work}  ({elapsed:.1f} s{reused})",
@@ -255,6 +264,7 @@ def run_main_job(
         "calibration": {k: v for k, v in cal.items() if k != "text"},
         "scenario_ore_hardness_10": {k: v for k, v in scen.items() if k != "text"},
         "graph": {k: v for k, v in graph.items() if k != "text"},
+        "supervise": {k: v for k, v in sup.items() if k != "text"},
         "cached": {"simulate": sim_cached, "prepare": prep_cached, "identify": id_cached},
         "elapsed_s": round(elapsed, 2),
         "text": "\n".join(lines),

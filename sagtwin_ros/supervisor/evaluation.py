@@ -32,6 +32,8 @@ from sagtwin_ros.supervisor.closed_loop import PolicyRun, policy_metrics, run_po
 from sagtwin_ros.supervisor.config import SupervisorConfig, load_supervisor_config
 from sagtwin_ros.supervisor.intervals import ForecastIntervals, coverage, forecast_errors
 
+#: The seed of the plant's disturbances in the comparison (the default data are seed 1's).
+SUPERVISE_SEED = 21
 #: The fixed y^LIM of the sweep, as fractions of the critical limits (pressure, power).
 SWEEP_FRACTIONS: tuple[tuple[float, ...], tuple[float, ...]] = (
     (0.97, 0.98, 0.99, 1.0, 1.005),
@@ -91,7 +93,7 @@ def run_supervise(
     dataset: str | os.PathLike[str] | None = None,
     plant: str | os.PathLike[str] | None = None,
     days: float = 30.0,
-    seed: int = 21,
+    seed: int | None = None,
     config: str | os.PathLike[str] | None = None,
     out: str | os.PathLike[str] | None = None,
     sweep: bool = True,
@@ -101,7 +103,8 @@ def run_supervise(
     plots: bool = True,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Run the comparison and return its report (``text`` is printable)."""
+    """Run the comparison and return its report (``text`` is printable); ``seed`` default
+    :data:`SUPERVISE_SEED`."""
     from sagtwin_ros.online.detection import load_detector_bank
     from sagtwin_ros.plant import load_plant
     from sagtwin_ros.twin.dataset import load_dataset
@@ -111,6 +114,7 @@ def run_supervise(
         raise SagtwinError(f"--days must be a positive number, got {days}")
     if mismatch is not None and not (math.isfinite(mismatch) and -0.5 < mismatch < 1.0):
         raise SagtwinError(f"--mismatch must be a fraction in (-0.5, 1), got {mismatch}")
+    seed = SUPERVISE_SEED if seed is None else int(seed)
     t0 = time.perf_counter()
 
     def say(msg: str) -> None:
