@@ -160,7 +160,12 @@ def test_a_decision_scores_candidates_exactly_as_single_forecasts(model, small_d
     traj = obj.trajectories(obj.limits_of(moves))
     for i in range(len(moves)):
         single = twin.forecast(test.y, test.u, test.usp, test.lim, k, cfg.horizon_steps, limits=traj[i])
-        tonnes = single.u[:, 0].sum() * twin.dt_s / 3600.0
+        dt_h = twin.dt_s / 3600.0
+        w = cfg.grind_weight
+        # half the predicted feed, half what the predicted energy grinds at the history's kWh/t
+        e = np.median(test.y[k - twin.history : k, 1]) / np.median(test.u[k - twin.history : k, 0])
+        tonnes = (1 - w) * single.u[:, 0].sum() * dt_h + w * single.y[:, 1].sum() * dt_h / e
+        assert obj.specific_energy == pytest.approx(e, rel=1e-12)
         assert sc["tonnes"][i] == pytest.approx(tonnes, rel=1e-12)
         assert np.allclose(sc["upper_max"][i], single.y.max(axis=0), rtol=1e-12)
     # the hold is no move, and the candidates' y^LIM stay in the bounds
