@@ -167,3 +167,18 @@ def test_every_trust_rule_has_a_reason_and_fires_alone():
     assert set(cases) | {"no_critical_limits"} == set(RULES)
     no_crit = supervisor_config(load_config(CONFIG_NAME))
     assert [r for r, _ in hold_reasons(TrustInputs(**base), no_crit)] == ["no_critical_limits"]
+
+
+def test_supervise_refuses_bad_arguments_before_any_work(tmp_path):
+    from sagtwin_ros.supervisor.evaluation import run_supervise
+
+    f = tmp_path / "a_file"
+    f.write_text("x")
+    for kwargs, message in (
+        ({"out": f}, "exists and is not a directory"),
+        ({"days": 0.0}, "--days must be a positive number"),
+        ({"mismatch": 2.0}, "--mismatch must be a fraction"),
+        ({}, "no such model directory"),
+    ):
+        with pytest.raises(SagtwinError, match=message):
+            run_supervise(model=tmp_path / "no_model", progress=False, **kwargs)

@@ -115,6 +115,8 @@ def run_supervise(
     if mismatch is not None and not (math.isfinite(mismatch) and -0.5 < mismatch < 1.0):
         raise SagtwinError(f"--mismatch must be a fraction in (-0.5, 1), got {mismatch}")
     seed = SUPERVISE_SEED if seed is None else int(seed)
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        raise SagtwinError(f"--out {out}: exists and is not a directory")  # before an hour of work
     t0 = time.perf_counter()
 
     def say(msg: str) -> None:
