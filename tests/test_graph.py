@@ -218,7 +218,7 @@ def _wait_for(log: Path, needle: str, timeout_s: float) -> str:
 def test_sigkill_of_the_launcher_stops_every_node_and_the_bag_is_finished(model, tmp_path):
     """Issue 11: SIGKILL of `sagtwin launch` left 5 node processes running and the bag unfinished."""
     from sagtwin_ros.launcher.cleanup import clean_previous_launches
-    from sagtwin_ros.launcher.lifeline import process_start_ticks, same_process
+    from sagtwin_ros.launcher.lifeline import DEFAULT_GRACE_S, process_start_ticks, same_process
 
     model_dir, dataset = model
     bag_dir = tmp_path / "bags"
@@ -239,7 +239,9 @@ def test_sigkill_of_the_launcher_stops_every_node_and_the_bag_is_finished(model,
     finally:
         launcher.kill()  # SIGKILL of the launcher
         launcher.wait(timeout=10)
-    deadline = time.monotonic() + 15
+    # a node stops itself cleanly when its launcher is gone and exits hard after the lifeline's
+    # grace (DEFAULT_GRACE_S, 20 s): under load the clean stop can take longer than 15 s (CI saw it)
+    deadline = time.monotonic() + DEFAULT_GRACE_S + 10.0
     while any(same_process(p, t) for p, t in ticks.items()) and time.monotonic() < deadline:
         time.sleep(0.1)
     left = [p for p, t in ticks.items() if same_process(p, t)]
