@@ -41,7 +41,7 @@ def main() -> None:
     tm = load_model(args.model)
     _, test = load_dataset(args.dataset, tm.default_limits)
     cfg = load_supervisor_config().with_critical(load_plant().critical.as_array())
-    iv, _ = fit_intervals(tm, test, cfg, stride=8)
+    iv, _ = fit_intervals(tm, test, cfg)
     twin = tm.twin(steps=cfg.horizon_steps)
     ok = [
         k

@@ -30,7 +30,7 @@ import numpy as np
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.supervisor.closed_loop import PolicyRun, policy_metrics, run_policy
 from sagtwin_ros.supervisor.config import SupervisorConfig, load_supervisor_config
-from sagtwin_ros.supervisor.intervals import ForecastIntervals, coverage, forecast_errors
+from sagtwin_ros.supervisor.intervals import ForecastIntervals, coverage
 
 #: The seed of the plant's disturbances in the comparison (the default data are seed 1's).
 SUPERVISE_SEED = 21
@@ -61,13 +61,14 @@ def best_fixed_at(points: list[dict[str, Any]], critical_time_pct: float) -> dic
     return max(ok, key=lambda p: p["mean_tph"]) if ok else None
 
 
-def fit_intervals(
-    tm: Any, test: Any, cfg: SupervisorConfig, stride: int = 2
-) -> tuple[ForecastIntervals, dict[str, Any]]:
-    """Intervals of the supervisor's horizon from the test set's closed-loop forecasts: fitted on the
-    first half, coverage measured on the second, then refitted on all (returned)."""
-    twin = tm.twin(steps=cfg.horizon_steps)
-    fc, meas, err = forecast_errors(twin, test, cfg.horizon_steps, stride=stride)
+def fit_intervals(tm: Any, test: Any, cfg: SupervisorConfig) -> tuple[ForecastIntervals, dict[str, Any]]:
+    """Intervals of the supervisor's horizon from the test set's closed-loop forecasts (batched,
+    :func:`sagtwin_ros.twin.evaluate.run_forecasts`, as ``sagtwin evaluate`` makes them): fitted on
+    the first half, coverage measured on the second, then refitted on all (returned)."""
+    from sagtwin_ros.twin.evaluate import run_forecasts
+
+    cv, _ = run_forecasts(tm.twin(steps=cfg.horizon_steps), test, cfg.horizon_steps, "closed_loop")
+    fc, meas, err = cv.pred, cv.truth, cv.errors_pct()
     half = len(err) // 2
     iv = ForecastIntervals(cfg.horizon_steps, cfg.level, window=max(len(err), 100))
     iv.fit(err[:half])

@@ -152,25 +152,3 @@ def coverage(intervals: ForecastIntervals, forecasts: np.ndarray, measured: np.n
     inside = (y >= lo) & (y <= hi) & ok
     with np.errstate(invalid="ignore"):
         return inside.sum(axis=0) / ok.sum(axis=0)
-
-
-def forecast_errors(
-    twin: object, seg: object, steps: int, stride: int = 1
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Closed-loop forecasts of ``steps`` instants from every ``stride``-th instant of a segment
-    (y^LIM of the last measured instant held), with the measured outcomes and their % errors:
-    ``(forecasts, measured, errors)``, each ``(K, steps, 2)``; NaN where the twin refused."""
-    from sagtwin_ros.twin.forecast import ForecastRefused
-
-    ks = np.arange(twin.warmup, len(seg) - steps + 1, stride)  # type: ignore[attr-defined]
-    fc = np.full((ks.size, steps, 2), np.nan)
-    meas = np.full((ks.size, steps, 2), np.nan)
-    for i, k in enumerate(ks):
-        meas[i] = seg.y[k : k + steps]  # type: ignore[attr-defined]
-        try:
-            fc[i] = twin.forecast(seg.y, seg.u, seg.usp, seg.lim, int(k), steps).y  # type: ignore[attr-defined]
-        except ForecastRefused:
-            continue
-    with np.errstate(invalid="ignore", divide="ignore"):
-        err = 100.0 * (fc - meas) / meas
-    return fc, meas, err
