@@ -20,7 +20,12 @@ critical:                 # the mill's critical limits, kPa and kW: above them t
 
 bounds:                   # the y^LIM the supervisor may advise, relative to the operator's y^LIM in force
   below_fraction: [0.02, 0.03]    # [pressure, power]: at most this fraction below the operator's
-  above_fraction: [0.03, 0.06]    # at most this fraction above it (and never above the critical limit)
+  above_fraction: [0.03, 0.06]    # at most this fraction above it, and never above the ceiling:
+  headroom_quantile: 0.9999       # the expert lets a CV overshoot its y^LIM: the advice stays below each
+                                  # critical limit by this quantile of CV - y^LIM over the training data
+                                  # (kPa, kW; 0 = no headroom)
+  within_envelope: true           # and within the training data's p99.5 of each CV: the twin is not asked
+                                  # about limits the mill never ran at (supervisor/ceiling.py)
 max_move_fraction: [0.004, 0.008] # the largest y^LIM move per decision (and between blocks), fraction
                                   # of the operator's y^LIM, [pressure, power]
 

@@ -140,6 +140,48 @@ def test_conformal_intervals_cover_exchangeable_errors_at_their_level():
     assert np.allclose(s2.q_lo, r2.q_lo, atol=1e-9) and np.allclose(s2.q_hi, r2.q_hi, atol=1e-9)
     with pytest.raises(SagtwinError, match="need at least 100"):
         ForecastIntervals(2, 0.99).fit(err[:50, :2])
+    # stored with the model (sagtwin calibrate) and read back by narx_plant: the same bounds
+    back = ForecastIntervals.from_dict(iv.to_dict())
+    np.testing.assert_array_equal(back.bounds(fc[:3])[0], iv.bounds(fc[:3])[0])
+    np.testing.assert_array_equal(back.bounds(fc[:3])[1], iv.bounds(fc[:3])[1])
+    bad = iv.to_dict() | {"q_lo_pct": iv.to_dict()["q_hi_pct"], "q_hi_pct": iv.to_dict()["q_lo_pct"]}
+    with pytest.raises(SagtwinError, match="intervals: the quantiles must be finite, q_lo <= q_hi"):
+        ForecastIntervals.from_dict(bad, "metadata.json: intervals")
+    with pytest.raises(SagtwinError, match="not stored prediction intervals"):
+        ForecastIntervals.from_dict({"level": 0.99}, "x")
+
+
+# ---------------------------------------------------------------- the advice's ceiling
+def test_the_ceiling_keeps_the_experts_overshoot_below_critical_and_stays_in_the_data():
+    from types import SimpleNamespace
+
+    from sagtwin_ros.supervisor.ceiling import advice_ceiling, expert_overshoot
+
+    rng = np.random.default_rng(3)
+    n = 20000
+    lim = np.column_stack([np.full(n, 6300.0), np.full(n, 20000.0)])
+    # the expert holds each CV near its limit: overshoots of up to 60 kPa / 400 kW, uniform
+    y = lim + np.column_stack([rng.uniform(-300, 60, n), rng.uniform(-2000, 400, n)])
+    over = expert_overshoot(y, lim, 0.999)
+    assert 59.0 < over[0] <= 60.0 and 395.0 < over[1] <= 400.0
+    assert (expert_overshoot(y - 1000.0, lim, 0.999) == 0).all()  # never below the limit: no headroom
+    train = SimpleNamespace(y=y, lim=lim)
+    crit = np.array([6470.0, 21000.0])
+    c, rep = advice_ceiling(crit, 0.999, False, train)
+    np.testing.assert_allclose(c, crit - over)
+    assert rep["binding"] == ["headroom", "headroom"]
+
+    class Env:  # the training envelope's p99.5 below critical - headroom for pressure only
+        def limits(self, names):
+            return np.zeros(2), np.array([6350.0, 20900.0])
+
+    c, rep = advice_ceiling(crit, 0.999, True, train, Env())
+    assert c[0] == 6350.0 and c[1] == pytest.approx(crit[1] - over[1])
+    assert rep["binding"] == ["envelope", "headroom"]
+    with pytest.raises(SagtwinError, match="within_envelope"):
+        advice_ceiling(crit, 0.999, True, train, None)
+    with pytest.raises(SagtwinError, match="headroom_quantile: 0"):
+        expert_overshoot(y[:50], lim[:50], 0.999)
 
 
 # ---------------------------------------------------------------- trust rules (unit level)

@@ -76,6 +76,19 @@ class SupervisorConfig:
     max_input_age_s: float
     min_valid_instants: int
     envelope_margin: float
+    headroom_quantile: float = 0.9999
+    within_envelope: bool = True
+    ceiling: np.ndarray | None = None  # [kPa, kW]: the highest advisable y^LIM (supervisor.ceiling)
+
+    def with_ceiling(self, ceiling: np.ndarray) -> SupervisorConfig:
+        """A copy with the advice's ceiling ``[kPa, kW]`` set
+        (:func:`sagtwin_ros.supervisor.ceiling.advice_ceiling`)."""
+        c = np.asarray(ceiling, dtype=float)
+        if c.shape != (2,) or not np.isfinite(c).all() or (c <= 0).any():
+            raise SagtwinError(
+                f"supervisor: the advice's ceiling must be two positive numbers, got {ceiling!r}"
+            )
+        return replace(self, ceiling=c)
 
     def with_critical(self, critical: np.ndarray | None) -> SupervisorConfig:
         """A copy with the critical limits ``[kPa, kW]`` set (None: keep the file's)."""
@@ -103,7 +116,7 @@ _KEYS: dict[str, tuple[str, ...]] = {
     "": ("period_s", "horizon_steps", "blocks", "critical", "bounds", "max_move_fraction", "objective",
          "search", "intervals", "trust"),
     "critical": CV_NAMES,
-    "bounds": ("below_fraction", "above_fraction"),
+    "bounds": ("below_fraction", "above_fraction", "headroom_quantile", "within_envelope"),
     "objective": ("grind_weight", "critical_weight", "margin_fraction", "constraint_steps", "move_weight"),
     "search": ("method", "candidates", "iterations", "elite_fraction", "seed"),
     "intervals": ("level",),
@@ -152,6 +165,8 @@ def supervisor_config(data: Mapping[str, Any]) -> SupervisorConfig:
     wb = f"{_W}.bounds"
     below = _pair(require(b, "below_fraction", list, wb), f"{wb}.below_fraction", 0.0, 0.5)
     above = _pair(require(b, "above_fraction", list, wb), f"{wb}.above_fraction", 0.0, 0.5)
+    hq = _num(b, "headroom_quantile", wb, 0.0, 1.0)
+    within = require(b, "within_envelope", bool, wb)
     move = _pair(require(data, "max_move_fraction", list, _W), f"{_W}.max_move_fraction", 0.0, 0.5)
     if (move <= 0).any():
         raise SagtwinError(f"{_W}.max_move_fraction: must be > 0, got {move.tolist()}")
@@ -194,7 +209,7 @@ def supervisor_config(data: Mapping[str, Any]) -> SupervisorConfig:
     env = _num(t, "envelope_margin", wt, 0.0, math.inf)
     return SupervisorConfig(
         period, n_s, blocks, critical, below, above, move, gw, cw, mf, cs, mw, method, cand, iters, elite,
-        seed, level, mmf, swap, age, mvi, env,
+        seed, level, mmf, swap, age, mvi, env, hq, within,
     )  # fmt: skip
 
 

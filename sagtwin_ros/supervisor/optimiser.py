@@ -3,9 +3,9 @@
 At a decision instant k, from the twin's state exactly as in tracking (the measured history up to
 k - 1), a candidate is one y^LIM per block of the horizon (move blocking, ``blocks`` instants each;
 block b's y^LIM within ``max_move`` of block b - 1's, the first within it of the y^LIM in force,
-all within the operator's bounds). The twin's closed loop (expert -> regulatory -> NARX) runs
-every candidate over the horizon N_S in one batched call (:meth:`DigitalTwin.rollout`), and each
-is scored by, in tonnes::
+all within the operator's bounds and under the ceiling of :mod:`~sagtwin_ros.supervisor.ceiling`).
+The twin's closed loop (expert -> regulatory -> NARX) runs every candidate over the horizon N_S in
+one batched call (:meth:`DigitalTwin.rollout`), and each is scored by, in tonnes::
 
     f = sum_i ((1 - w_g) F_i + w_g P_i / e) dt / 3600                  predicted throughput
         - w_c T_1 sum_i<=C sum_j 100 max(0, ub_ij / ((1 - margin) c_j) - 1)  upper bounds above critical
@@ -100,7 +100,8 @@ class LimitObjective:
         self.dt_h = float(twin.dt_s or 30.0) / 3600.0
         self.move = cfg.max_move_fraction * self.operator
         self.lo = np.maximum(self.operator * (1.0 - cfg.below_fraction), 0.0)
-        self.hi = np.minimum(self.operator * (1.0 + cfg.above_fraction), self.critical)
+        top = self.critical if cfg.ceiling is None else np.minimum(cfg.ceiling, self.critical)
+        self.hi = np.minimum(self.operator * (1.0 + cfg.above_fraction), top)
         self.lo = np.minimum(self.lo, self.hi)
         self.specific_energy = specific_energy_of(start)
         self.unit_t = math.nan  # tonnes of one instant at the hold's feed (set by the first call)
