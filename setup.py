@@ -42,6 +42,7 @@ setup(
             "process = sagtwin_ros.nodes.entry:process",
             "recorder = sagtwin_ros.nodes.entry:recorder",
             "dcs_bridge = sagtwin_ros.nodes.entry:dcs_bridge",
+            "supervisor = sagtwin_ros.nodes.entry:supervisor",
         ],
     },
 )

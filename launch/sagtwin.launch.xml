@@ -7,7 +7,8 @@
   tracking   : process (the simulated mill, a bag replay with source:=bag bag:=FILE, or replace it
                by a DCS bridge) ->
                expert, regulatory, narx_plant (forecast + prediction errors) -> detector ->
-               retrain service of narx_plant. Ends when the process has published its span (a
+               retrain service of narx_plant; with supervisor:=true the supervisor node advises y^LIM
+               (supervisor/advice, advisory/limits). Ends when the process has published its span (a
                crash of the process respawns it; its clean exit ends the launch).
   simulation : expert -> regulatory -> narx_plant -> expert, on their own topics, from instant
                start_index of the test set, for `hours` of plant time. Ends with narx_plant.
@@ -86,8 +87,22 @@
        description="sagtwin launch: s (wall) without progress of the process node (samples
                     published) before the launch ends with exit 3; 0 = off. At least 4 sample
                     periods / rate are always allowed"/>
+  <arg name="supervisor" default="false"
+       description="tracking: start the supervisor node (y^LIM advised through the twin on
+                    supervisor/advice and advisory/limits; the DCS bridge writes them only through its
+                    whitelist and write_enabled)">
+    <choice value="true"/>
+    <choice value="false"/>
+  </arg>
+  <arg name="supervisor_plant" default="reference"
+       description="supervisor: the simulated plant whose critical limits it takes when
+                    config/supervisor.yaml sets none ('' for a real mill: set them there)"/>
   <arg name="params_file" default="$(find-pkg-share sagtwin_ros)/config/nodes.yaml"
        description="ROS parameters of the nodes"/>
+
+  <let name="process_wait_for" value="[narx_plant, detector, expert, regulatory, recorder]"/>
+  <let name="process_wait_for" value="[narx_plant, detector, expert, regulatory, recorder, supervisor]"
+       if="$(var supervisor)"/>
 
   <group>
     <push-ros-namespace namespace="$(var namespace)"/>
@@ -162,6 +177,17 @@
       <param name="use_sim_time" value="true"/>
     </node>
 
+    <node pkg="sagtwin_ros" exec="supervisor" name="supervisor" output="screen"
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)"
+          if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var supervisor)' == 'true'&quot;)">
+      <param from="$(var params_file)"/>
+      <param name="model_dir" value="$(var model_dir)"/>
+      <param name="dataset" value="$(var dataset)"/>
+      <param name="versions_dir" value="$(var model_versions)"/>
+      <param name="plant" value="$(var supervisor_plant)"/>
+      <param name="use_sim_time" value="true"/>
+    </node>
+
     <node pkg="sagtwin_ros" exec="dcs_bridge" name="dcs_bridge" output="screen" respawn="true"
           respawn_delay="2.0"
           if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var measurements)' == 'dcs_bridge'&quot;)">
@@ -187,7 +213,8 @@
       <param name="loop" value="$(var loop)"/>
       <param name="hold" value="$(var hold)"/>
       <param name="salvage" value="$(var salvage)"/>
-      <param name="wait_for" value="[narx_plant, detector, expert, regulatory, recorder]"/>
+      <param name="wait_for" value="$(var process_wait_for)"/>
+      <param name="ack_supervisor" value="$(var supervisor)"/>
     </node>
   </group>
 </launch>

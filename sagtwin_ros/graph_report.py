@@ -68,6 +68,8 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
     step_s: list[float] = []
     faults: dict[str, float] = {}  # "<signal> <kind>" -> the first instant it was suspected, s
     faulted: set[float] = set()  # instants with a suspected sensor fault
+    advice: list[dict[str, Any]] = []  # the supervisor's, per instant
+    bounds: list[tuple[float, np.ndarray, np.ndarray, float]] = []  # forecast intervals (t, lo, hi, level)
     try:
         with _reader(ps) as reader:
             for conn in reader.connections:
@@ -106,6 +108,19 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
                             "model_version": int(m.model_version),
                         }
                     )
+                elif topic.endswith("/supervisor/advice"):
+                    m = reader.deserialize(raw, conn.msgtype)
+                    advice.append(
+                        {
+                            "t_s": _t(m),
+                            "limits": [m.limits.bearing_pressure_limit_kpa, m.limits.motor_power_limit_kw],
+                            "advising": bool(m.advising),
+                            "hold_rule": str(m.hold_rule),
+                            "decided": bool(m.decided),
+                            "gain_tph": float(m.predicted_gain_tph),
+                            "model_version": int(m.model_version),
+                        }
+                    )
                 elif topic.endswith("/process/sample"):
                     samples.append(_t(reader.deserialize(raw, conn.msgtype)))
                 elif topic == "/diagnostics":
@@ -122,6 +137,10 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
                     m = reader.deserialize(raw, conn.msgtype)
                     y = np.array([[c.bearing_pressure_kpa, c.motor_power_kw] for c in m.cv[1:]], dtype=float)
                     forecasts.append((_t(m), y))
+                    if getattr(m, "cv_upper", None):  # (bags of older versions: no intervals)
+                        lo = [[c.bearing_pressure_kpa, c.motor_power_kw] for c in m.cv_lower[1:]]
+                        hi = [[c.bearing_pressure_kpa, c.motor_power_kw] for c in m.cv_upper[1:]]
+                        bounds.append((_t(m), np.array(lo), np.array(hi), float(m.interval_level)))
                     validity.append(str(getattr(m, "validity", "") or ""))
                     if len(step_s) < 10:
                         step_s.append(float(m.step_s))
@@ -148,6 +167,8 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
         "stamps": {k: np.sort(np.array(v)) for k, v in stamps.items()},
         "instant_s": _instant_period(step_s, e[order, 0]),
         "sensor_faults": {"instants": len(faulted), "first_s": dict(sorted(faults.items()))},
+        "advice": sorted(advice, key=lambda a: a["t_s"]),
+        "forecast_intervals": sorted(bounds, key=lambda b: b[0]),
         "bags": [str(q) for q in ps],
     }
 

@@ -248,6 +248,31 @@ def held_text(info: dict[str, Any]) -> str:
     return ""
 
 
+def _store_intervals(tm: Any, test: Any, meta: dict[str, Any]) -> str:
+    """The prediction intervals of the model's forecast (its N steps, closed loop, the level of
+    config/supervisor.yaml) from the test set into ``meta["intervals"]``; the report's line."""
+    from sagtwin_ros.supervisor.config import load_supervisor_config
+    from sagtwin_ros.supervisor.intervals import fit_on_test
+
+    meta.pop("intervals", None)
+    if tm.regulatory is None:
+        return f"  no prediction intervals: {tm.closed_loop_reason} (they are the closed loop's)"
+    steps = int(tm.metadata["twin"]["steps"])
+    level = load_supervisor_config().level
+    try:
+        iv, rep = fit_on_test(tm, test, steps, level)
+    except SagtwinError as exc:
+        return f"  no prediction intervals: {exc}"
+    cov = rep["coverage_held_out"]
+    meta["intervals"] = iv.to_dict() | {"mode": "closed_loop", "fitted_on": test.source}
+    meta["intervals"]["coverage_held_out"] = cov
+    return (
+        f"  {level:.0%} prediction intervals of the {steps}-step forecast: held-out coverage pressure "
+        f"{min(cov['pressure']):.3f}..{max(cov['pressure']):.3f}, power {min(cov['power']):.3f}.."
+        f"{max(cov['power']):.3f}"
+    )
+
+
 def run_calibrate(
     model: str | os.PathLike[str],
     dataset: str | os.PathLike[str],
@@ -360,6 +385,7 @@ def run_calibrate(
         "test_instants": len(test),
         "nominal": nominal_info,
     }
+    intervals_line = _store_intervals(tm, test, meta)
     # the settings the thresholds were calibrated with travel with the model (nodes, replay, soak)
     cfg_src = Path(config) if config is not None else default_config_path("detector.yaml")
     write_text_atomic(Path(tm.path) / DETECTOR_FILE, cfg_src.read_text(encoding="utf-8"))
@@ -385,6 +411,7 @@ def run_calibrate(
                 f"{cal['expected_hi']:.2g})"
             )
     lines.extend(f"  note: {n}" for n in notes)
+    lines.append(intervals_line)
     lines.append(f"  stored in {meta_p} (the detector settings used: {Path(tm.path) / DETECTOR_FILE})")
     out["text"] = "\n".join(lines)
     return out

@@ -17,6 +17,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/DetectorStatus.msg"
   "msg/ModelInfo.msg"
   "msg/RetrainEvent.msg"
+  "msg/SupervisorAdvice.msg"
   "srv/Retrain.srv"
   DEPENDENCIES std_msgs builtin_interfaces
 )

@@ -22,6 +22,7 @@ NODES: dict[str, str] = {
     "process": "sagtwin_ros.nodes.process:ProcessNode",
     "recorder": "sagtwin_ros.nodes.recorder:RecorderNode",
     "dcs_bridge": "sagtwin_ros.nodes.dcs_bridge:DcsBridgeNode",
+    "supervisor": "sagtwin_ros.nodes.supervisor:SupervisorNode",
 }
 
 #: executables whose nodes are managed (lifecycle) nodes (:mod:`sagtwin_ros.nodes.managed`): the
@@ -32,6 +33,7 @@ MANAGED: frozenset[str] = frozenset(
         "regulatory",
         "narx_plant",
         "detector",
+        "supervisor",
         "process",
         "expert_simulation",
         "regulatory_simulation",

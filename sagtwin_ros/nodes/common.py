@@ -50,7 +50,8 @@ PREDICTION_ERROR = "prediction_error"  #: PredictionError, one-step errors (trac
 DETECTOR_STATUS = "detector/status"  #: DetectorStatus, one per CV per instant
 RETRAIN_EVENTS = "retrain/events"  #: RetrainEvent, outcome of every retrain job
 MODEL_INFO = "model_info"  #: ModelInfo of the live NARX (latched)
-ADVISORY_LIMITS = "advisory/limits"  #: Limits suggested to the operators (future optimiser)
+ADVISORY_LIMITS = "advisory/limits"  #: Limits the supervisor advises (latched; the DCS bridge's)
+SUPERVISOR_ADVICE = "supervisor/advice"  #: SupervisorAdvice, the supervisor's advice per instant
 RETRAIN_SERVICE = "retrain"  #: Retrain service of narx_plant
 CLOCK = "/clock"
 DIAGNOSTICS = "/diagnostics"
@@ -131,6 +132,7 @@ CONTRACT: dict[str, tuple[str, str]] = {
     RETRAIN_EVENTS: ("sagtwin_msgs/msg/RetrainEvent", "stream"),
     MODEL_INFO: ("sagtwin_msgs/msg/ModelInfo", "latched"),
     ADVISORY_LIMITS: ("sagtwin_msgs/msg/Limits", "latched"),
+    SUPERVISOR_ADVICE: ("sagtwin_msgs/msg/SupervisorAdvice", "stream"),
     CLOCK: ("rosgraph_msgs/msg/Clock", "clock"),
     DIAGNOSTICS: ("diagnostic_msgs/msg/DiagnosticArray", "diagnostics"),
 }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -109,10 +110,12 @@ def forecast_msg(
     mode: str = "closed_loop",
     validity: str = "",
     validity_note: str = "",
+    intervals: Any = None,
 ) -> Forecast:
     """A Forecast made at instant ``t_s``: entry 0 is the measured instant, 1..N the forecast;
     ``validity`` "" or why the instant is outside the model's validity
-    (:data:`sagtwin_ros.online.VALIDITY`)."""
+    (:data:`sagtwin_ros.online.VALIDITY`); ``intervals`` (a fitted
+    :class:`~sagtwin_ros.supervisor.intervals.ForecastIntervals`, None: none) give the bounds."""
     n = len(y)
     m = Forecast(
         step_s=float(step_s),
@@ -126,6 +129,12 @@ def forecast_msg(
     m.mv = [mv_msg(u0, t_s)] + [mv_msg(u[i], t_s + (i + 1) * step_s) for i in range(n)]
     m.sp = [sp_msg(sp0, t_s)] + [sp_msg(sp[i], t_s + (i + 1) * step_s) for i in range(n)]
     m.limits = limits_msg(lim, t_s)
+    m.interval_level = math.nan
+    if intervals is not None:
+        lo, hi = intervals.bounds(np.asarray(y, dtype=float))
+        m.cv_lower = [cv_msg(y0, t_s)] + [cv_msg(lo[i], t_s + (i + 1) * step_s) for i in range(n)]
+        m.cv_upper = [cv_msg(y0, t_s)] + [cv_msg(hi[i], t_s + (i + 1) * step_s) for i in range(n)]
+        m.interval_level = float(intervals.level)
     return set_stamp(m, t_s)
 
 

@@ -120,6 +120,28 @@ class NarxPlantNode(ManagedNode):
             read_only=True,
         )
 
+    def _intervals(self, steps: int) -> Any:
+        """The forecast's prediction intervals stored by ``sagtwin calibrate`` (None: none, said)."""
+        from sagtwin_ros.supervisor.intervals import ForecastIntervals
+
+        stored = self.tm.metadata.get("intervals")
+        why = ""
+        if self.tracker.forecast_mode != "closed_loop":
+            why = f"the forecast is {self.tracker.forecast_mode} (the intervals are the closed loop's)"
+        elif stored is None:
+            why = "none stored with the model (run sagtwin calibrate)"
+        else:
+            try:
+                iv = ForecastIntervals.from_dict(stored, f"{self.tm.path}/metadata.json: intervals")
+            except SagtwinError as exc:
+                why = str(exc)
+            else:
+                if iv.steps >= steps:
+                    return iv
+                why = f"stored for {iv.steps} steps, the forecast has {steps}"
+        self.diag.report("forecast", c.WARN, f"forecasts without prediction intervals: {why}")
+        return None
+
     def configure(self) -> None:
         """The model (the live version of the store on a respawn), the tracker and the publishers."""
         from sagtwin_ros.online import model_detector_config
@@ -158,6 +180,7 @@ class NarxPlantNode(ManagedNode):
             version=version,
             next_job=int(resume.get("next_job", 1) or 1),
         )
+        self.intervals = self._intervals(twin.steps)
         self.queue: deque[Instant] = deque()
         self.status_seen: dict[str, float] = {cv: -math.inf for cv in CV_NAMES}
         self.requests_expected: set[float] = set()
@@ -459,6 +482,7 @@ class NarxPlantNode(ManagedNode):
                     self.tracker.forecast_mode,
                     step.validity,
                     step.validity_note,
+                    self.intervals,
                 )
             )
             if step.validity:

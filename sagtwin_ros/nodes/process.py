@@ -113,6 +113,13 @@ class ProcessNode(ManagedNode):
                 self, "max_in_flight", 20, "instants ahead of the acknowledged one (rate 0)"
             ),
             "wait_for": c.declare(self, "wait_for", [""], "node names that must be up before the start"),
+            "ack_supervisor": c.declare(
+                self,
+                "ack_supervisor",
+                False,
+                "rate 0: an instant counts as acknowledged once the supervisor's advice on it came too",
+                read_only=True,
+            ),
             "hold": c.declare(self, "hold", False, "pause the source (settable at run time)"),
             "settle_s": c.declare(self, "settle_s", 1.0, "extra wait after the graph is up, s (wall)"),
             "start_timeout_s": c.declare(self, "start_timeout_s", 60.0, "give up waiting for wait_for, s"),
@@ -203,6 +210,12 @@ class ProcessNode(ManagedNode):
         p = self.params
         # the acknowledgements: only the newest counts; latched, so a respawned process gets it
         self.create_subscription(PredictionError, c.PREDICTION_ERROR, self._on_ack, c.QOS_LATCHED)
+        self._advised_t = -math.inf if p["ack_supervisor"] else math.inf
+        self._errors_t = -math.inf
+        if p["ack_supervisor"]:
+            from sagtwin_msgs.msg import SupervisorAdvice
+
+            self.create_subscription(SupervisorAdvice, c.SUPERVISOR_ADVICE, self._on_advice, c.QOS_LATCHED)
         self.peers = c.PeerWatchdog(self, ["narx_plant"], float(p["peer_timeout_s"]), diag=self.diag)
         self._created = time.monotonic()
         self.ready = c.GraphReady(self, p["wait_for"], p["start_timeout_s"])
@@ -224,9 +237,25 @@ class ProcessNode(ManagedNode):
         self.diag.report("resume", c.WARN, text)
 
     # ---- acknowledgements (flow control at rate 0) ------------------------------------------
+    def _on_advice(self, msg: Any) -> None:
+        """The supervisor's advice on an instant (``ack_supervisor``): an instant is acknowledged
+        once both its prediction error and its advice have come."""
+        self._advised_t = max(self._advised_t, stamp_s(msg))
+        t = min(self._errors_t, self._advised_t)
+        if t > self.acked_t:
+            self._acknowledge(t)
+
     def _on_ack(self, msg: PredictionError) -> None:
-        t = stamp_s(msg)
         self.peers.heard("narx_plant")
+        t = stamp_s(msg)
+        self._errors_t = max(self._errors_t, t)
+        if math.isfinite(self._advised_t):  # ack_supervisor: the older of the two
+            t = min(t, self._advised_t)
+            if t <= self.acked_t:
+                return  # waiting for the supervisor
+        self._acknowledge(t)
+
+    def _acknowledge(self, t: float) -> None:
         s = self.stream
         j = min(self.i, len(s) - 1)  # the next sample to publish (a respawn's may be out already)
         newest = float(s.t_s[j]) + self._pass * self._shift_s

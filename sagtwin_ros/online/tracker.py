@@ -190,6 +190,13 @@ class MillModelTracker:
             self._t[:n], v[:, CV_COLS], v[:, MV_COLS], v[:, SP_COLS], v[:, LIMIT_COLS], "tracking", ""
         )
 
+    def use_model(self, narx: Any, version: int) -> None:
+        """Put ``narx`` (version ``version``) in service from the next instant: a tracker that
+        follows another's retrains (the ``supervisor`` node follows narx_plant's)."""
+        self.narx = narx
+        self.version = int(version)
+        self.twin = self.tm.twin(plant=narx, n_e=self._n_e, steps=self.steps)
+
     # ---- retraining ------------------------------------------------------------------------------
     def index_of(self, t_s: float) -> int | None:
         """Absolute index of the kept instant at time ``t_s`` (epoch s), or None."""

@@ -29,19 +29,10 @@ from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.online.instants import InstantBuilder
 from sagtwin_ros.online.run import track_instant
 from sagtwin_ros.online.tracker import MillModelTracker
-from sagtwin_ros.signals import CV_NAMES, MV_NAMES
 from sagtwin_ros.supervisor.config import SupervisorConfig
 from sagtwin_ros.supervisor.intervals import ForecastIntervals
 from sagtwin_ros.supervisor.optimiser import Advice, LimitSupervisor
-from sagtwin_ros.supervisor.trust import TrustInputs
-
-#: Reasons the tracker gives for no forecast (NO_FORECAST categories) -> the trust rule that holds.
-_RULE_OF_CAUSE = {
-    "mill_stopped": "mill_stopped",
-    "restart_transient": "mill_stopped",
-    "expert_offline": "expert_offline",
-    "no_data": "bad_input",
-}
+from sagtwin_ros.supervisor.tracking import DetectorView, InstantSupervisor
 
 
 @dataclass
@@ -83,11 +74,10 @@ class SupervisedPlant:
         self.sup = supervisor
         self.bank = bank
         self.retrain = retrain
-        self.tracker = MillModelTracker(tm, steps=5, swap_delay=0)
+        self.tracker = MillModelTracker(tm, steps=1, swap_delay=0)  # its forecasts: only their verdicts
         self.builder = InstantBuilder(self.tracker.instant_s, sample_s)
+        self.core = InstantSupervisor(tm, supervisor, self.tracker.instant_s)
         self.limits: tuple[float, float] | None = None  # the advice in force (None: the operators')
-        self.valid_run = 0
-        self.last_swap_s = math.nan
         self.log_t: list[float] = []
         self.log_adv: list[bool] = []
         self.log_rule: list[str] = []  # the hold rule of each instant ("" while advising)
@@ -97,7 +87,6 @@ class SupervisedPlant:
         self.rules: Counter = Counter()
         self.retrains: list[dict[str, Any]] = []
         self.last: Advice | None = None
-        self._env_names = [*CV_NAMES, *MV_NAMES]
 
     def __call__(
         self, t_s: float, row: tuple[float, ...], online: bool, running: bool, operator: tuple[float, float]
@@ -113,51 +102,16 @@ class SupervisedPlant:
         if event is not None:
             self.retrains.append(event)
             if event["accepted"]:
-                self.last_swap_s = t_next
-        ok = step.forecast is not None or step.forecast_reason == "warming_up"  # its own rule holds
-        self.valid_run = self.valid_run + 1 if ok else 0
-        validity = step.validity
-        env = self.tm.envelope
-        if not validity and env is not None and np.isfinite(inst.values[:5]).all():
-            out = env.outside(inst.values[:5], self._env_names, self.sup.cfg.envelope_margin)
-            if out.any():
-                names = [n for n, o in zip(self._env_names, out, strict=True) if o]
-                validity = f"outside the training envelope ({', '.join(names)})"
-        rule = _RULE_OF_CAUSE.get(step.forecast_reason, "")
-        if not np.isfinite(inst.values[:5]).all():  # a dropout is bad input, whatever else it looks like
-            rule = "bad_input"
-        m = tuple(float(s.m) for s in statuses) if statuses else (math.nan, math.nan)
-        m_d = tuple(float(s.m_d) for s in statuses) if statuses else (math.nan, math.nan)
-        sensor = ""
-        if self.bank is not None and self.bank.sensor_faults:
-            sensor = ", ".join(f"{f.signal} {f.kind}" for f in self.bank.sensor_faults)
-        pending = bool(statuses) and any(getattr(s, "retrain_pending", False) for s in statuses)
-        trust = TrustInputs(
-            t_s=t_next,
-            newest_instant_s=inst.t_s,
-            running=rule != "mill_stopped",
-            expert_online=rule != "expert_offline",
-            instant_valid=rule != "bad_input",
-            valid_run=self.valid_run,
-            forecast_ok=ok or bool(rule),
-            forecast_note=step.forecast_note,
-            validity=validity,
-            sensor_fault=sensor,
-            m=m,  # type: ignore[arg-type]
-            m_d=m_d,  # type: ignore[arg-type]
-            retrain_pending=pending,
-            last_swap_s=self.last_swap_s,
-        )
-        seg = self.tracker.segment()
-        k = len(seg)
-        adv = self.sup.update(t_next, seg.y, seg.u, seg.usp, k, operator, trust)
+                self.core.follow(self.tracker.narx, self.tracker.version, t_next)
+        view = DetectorView.of_bank(statuses, self.bank)
+        adv = self.core.update(step, self.tracker.segment(), operator, view)
         self.last = adv
         self.limits = (float(adv.limits[0]), float(adv.limits[1])) if adv.advising else None
         self.log_t.append(t_next)
         self.log_adv.append(adv.advising)
         self.log_rule.append("" if adv.advising else adv.hold_rule)
         self.log_rules.append(tuple(adv.hold_rules))
-        self.log_validity.append(validity)
+        self.log_validity.append(self.core.validity)
         self.log_gain.append(adv.gain_tph if adv.decided else math.nan)
         if not adv.advising:
             self.rules[adv.hold_rule] += 1

@@ -25,12 +25,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.supervisor.ceiling import advice_ceiling
 from sagtwin_ros.supervisor.closed_loop import PolicyRun, policy_metrics, run_policy
 from sagtwin_ros.supervisor.config import SupervisorConfig, load_supervisor_config
-from sagtwin_ros.supervisor.intervals import ForecastIntervals, coverage
+from sagtwin_ros.supervisor.intervals import ForecastIntervals, fit_on_test
 
 #: The seed of the plant's disturbances in the comparison (the default data are seed 1's).
 SUPERVISE_SEED = 21
@@ -62,31 +61,25 @@ def best_fixed_at(points: list[dict[str, Any]], critical_time_pct: float) -> dic
 
 
 def fit_intervals(tm: Any, test: Any, cfg: SupervisorConfig) -> tuple[ForecastIntervals, dict[str, Any]]:
-    """Intervals of the supervisor's horizon from the test set's closed-loop forecasts (batched,
-    :func:`sagtwin_ros.twin.evaluate.run_forecasts`, as ``sagtwin evaluate`` makes them): fitted on
-    the first half, coverage measured on the second, then refitted on all (returned)."""
-    from sagtwin_ros.twin.evaluate import run_forecasts
+    """Intervals of the supervisor's horizon from the test set's closed-loop forecasts
+    (:func:`~sagtwin_ros.supervisor.intervals.fit_on_test`)."""
+    return fit_on_test(tm, test, cfg.horizon_steps, cfg.level, "closed_loop")
 
-    cv, _ = run_forecasts(tm.twin(steps=cfg.horizon_steps), test, cfg.horizon_steps, "closed_loop")
-    fc, meas, err = cv.pred, cv.truth, cv.errors_pct()
-    half = len(err) // 2
-    iv = ForecastIntervals(cfg.horizon_steps, cfg.level, window=max(len(err), 100))
-    iv.fit(err[:half])
-    cov = coverage(iv, fc[half:], meas[half:])
-    fit = iv.fit(err)
-    report = {
-        "level": cfg.level,
-        "forecasts": int(np.isfinite(err).all(axis=(1, 2)).sum()),
-        "coverage_held_out": {
-            "pressure": [float(v) for v in cov[:, 0]],
-            "power": [float(v) for v in cov[:, 1]],
-            "min": [float(v) for v in cov.min(axis=0)],
-            "mean": [float(v) for v in cov.mean(axis=0)],
-        },
-        "q_lo_pct": fit.q_lo.tolist(),
-        "q_hi_pct": fit.q_hi.tolist(),
-    }
-    return iv, report
+
+def calibrate_supervisor(
+    tm: Any, train: Any, test: Any, cfg: SupervisorConfig
+) -> tuple[SupervisorConfig, ForecastIntervals, dict[str, Any], dict[str, Any]]:
+    """What the supervisor learns from the model's data before it advises (``sagtwin supervise``
+    and the ``supervisor`` node alike): the advice's ceiling from the training set
+    (:func:`~sagtwin_ros.supervisor.ceiling.advice_ceiling`) and the prediction intervals from the
+    test set (:func:`fit_intervals`). Returns ``(cfg with the ceiling, intervals, ceiling report,
+    intervals report)``; ``cfg`` must have its critical limits."""
+    ceiling, ceiling_report = advice_ceiling(
+        cfg.require_critical(), cfg.headroom_quantile, cfg.within_envelope, train, tm.envelope
+    )
+    cfg = cfg.with_ceiling(ceiling)
+    iv, iv_report = fit_intervals(tm, test, cfg)
+    return cfg, iv, ceiling_report, iv_report
 
 
 def run_supervise(
@@ -138,7 +131,13 @@ def run_supervise(
     crit = cfg.require_critical()
     say(f"plant {pl.name}: critical limits {crit[0]:.0f} kPa, {crit[1]:.0f} kW; {days:g} days, seed {seed}")
     say(f"prediction intervals of {cfg.horizon_steps} steps from {len(test):,} test instants")
-    iv, iv_report = fit_intervals(tm, test, cfg)
+    cfg, iv, ceiling_report, iv_report = calibrate_supervisor(tm, _train, test, cfg)
+    ceiling = cfg.ceiling
+    say(
+        f"advice ceiling {ceiling[0]:.0f} kPa ({ceiling_report['binding'][0]}), {ceiling[1]:.0f} kW "
+        f"({ceiling_report['binding'][1]}): the expert's overshoot {ceiling_report['headroom'][0]:.0f} kPa, "
+        f"{ceiling_report['headroom'][1]:.0f} kW below critical, within the training data"
+    )
     cov = iv_report["coverage_held_out"]
     say(
         f"held-out coverage of the {cfg.level:.0%} intervals (min..mean over the steps): pressure "
@@ -232,6 +231,7 @@ def run_supervise(
             "level": cfg.level,
         },  # fmt: skip
         "intervals": iv_report,
+        "ceiling": ceiling_report,
         "results": results,
         "fixed": fixed,
         "frontier": front,
@@ -307,6 +307,13 @@ def report_text(rep: dict[str, Any]) -> str:
         lines.append(
             f"mismatched twin: critical time {a:.3f} % vs the operator's {b:.3f} % "
             f"({'no more' if v['mismatch_no_more_critical_time'] else 'MORE'})"
+        )
+    if "ceiling" in rep:
+        c = rep["ceiling"]
+        lines.append(
+            f"advice ceiling: {c['ceiling'][0]:.0f} kPa ({c['binding'][0]}), {c['ceiling'][1]:.0f} kW "
+            f"({c['binding'][1]}); the expert's overshoot of its y^LIM (q{100 * c['headroom_quantile']:g} of "
+            f"the training data) {c['headroom'][0]:.0f} kPa, {c['headroom'][1]:.0f} kW"
         )
     cov = rep["intervals"]["coverage_held_out"]
     lines.append(

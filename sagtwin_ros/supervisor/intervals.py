@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -141,6 +143,70 @@ class ForecastIntervals:
     def upper(self, forecast: np.ndarray) -> np.ndarray:
         """The upper bound of the outcome for forecasts ``(..., N, 2)``."""
         return self.bounds(forecast)[1]
+
+    # ------------------------------------------------------------------ storage
+    def to_dict(self) -> dict[str, Any]:
+        """The fitted quantiles, JSON-safe (``metadata.json: intervals``)."""
+        if self.fit_ is None:
+            raise SagtwinError("prediction intervals: not fitted")
+        return {
+            "level": self.level,
+            "steps": self.steps,
+            "q_lo_pct": self.fit_.q_lo.tolist(),
+            "q_hi_pct": self.fit_.q_hi.tolist(),
+            "n": self.fit_.n.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Any, where: str = "intervals") -> ForecastIntervals:
+        """Rebuild fitted intervals from :meth:`to_dict` (no error window: :meth:`update` starts
+        afresh); a one-line SagtwinError naming ``where`` on bad content."""
+        try:
+            if not isinstance(d, Mapping):
+                raise TypeError("not a mapping")
+            steps, level = int(d["steps"]), float(d["level"])
+            q_lo, q_hi = np.array(d["q_lo_pct"], dtype=float), np.array(d["q_hi_pct"], dtype=float)
+            n = np.array(d["n"], dtype=np.int64)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SagtwinError(f"{where}: not stored prediction intervals ({exc})") from None
+        if q_lo.shape != (steps, 2) or q_hi.shape != (steps, 2) or not np.isfinite(q_lo).all():
+            raise SagtwinError(f"{where}: the quantiles must be ({steps}, 2) finite numbers")
+        if not np.isfinite(q_hi).all() or (q_lo > q_hi).any() or (q_lo <= -100).any():
+            raise SagtwinError(f"{where}: the quantiles must be finite, q_lo <= q_hi and above -100 %")
+        iv = cls(steps, level)
+        iv.fit_ = IntervalFit(level, q_lo, q_hi, n.reshape(steps, 2))
+        return iv
+
+
+def fit_on_test(
+    tm: Any, test: Any, steps: int, level: float, mode: str = "closed_loop"
+) -> tuple[ForecastIntervals, dict[str, Any]]:
+    """Intervals of ``steps``-step forecasts from the test set's forecasts of ``mode`` (batched,
+    :func:`sagtwin_ros.twin.evaluate.run_forecasts`, as ``sagtwin evaluate`` makes them): fitted
+    on the first half, coverage measured on the second, then refitted on all (returned with the
+    report: level, forecasts, held-out coverage per step, quantiles)."""
+    from sagtwin_ros.twin.evaluate import run_forecasts
+
+    cv, _ = run_forecasts(tm.twin(steps=steps), test, steps, mode)
+    fc, meas, err = cv.pred, cv.truth, cv.errors_pct()
+    half = len(err) // 2
+    iv = ForecastIntervals(steps, level, window=max(len(err), MIN_ERRORS))
+    iv.fit(err[:half])
+    cov = coverage(iv, fc[half:], meas[half:])
+    fit = iv.fit(err)
+    report = {
+        "level": level,
+        "forecasts": int(np.isfinite(err).all(axis=(1, 2)).sum()),
+        "coverage_held_out": {
+            "pressure": [float(v) for v in cov[:, 0]],
+            "power": [float(v) for v in cov[:, 1]],
+            "min": [float(v) for v in cov.min(axis=0)],
+            "mean": [float(v) for v in cov.mean(axis=0)],
+        },
+        "q_lo_pct": fit.q_lo.tolist(),
+        "q_hi_pct": fit.q_hi.tolist(),
+    }
+    return iv, report
 
 
 def coverage(intervals: ForecastIntervals, forecasts: np.ndarray, measured: np.ndarray) -> np.ndarray:

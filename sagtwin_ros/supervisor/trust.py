@@ -40,7 +40,9 @@ class TrustInputs:
 
     ``m``, ``m_d``: the detector's counter and threshold per CV (NaN: no detector);
     ``last_swap_s``: when the mill model was last swapped (NaN: never); ``validity``: the
-    forecast's validity category ("" = valid); ``sensor_fault``: the suspected fault ("" = none).
+    forecast's validity category ("" = valid); ``sensor_fault``: the suspected fault ("" = none);
+    ``detector_note``, ``model_note``: why the detectors' statuses of the instant or the mill model
+    in service are unknown ("" = known; the ``supervisor`` node's inputs).
     """
 
     t_s: float
@@ -57,6 +59,8 @@ class TrustInputs:
     m_d: tuple[float, float] = (math.nan, math.nan)
     retrain_pending: bool = False
     last_swap_s: float = math.nan
+    detector_note: str = ""  # why the detectors' word on the instant is missing ("" = it is not)
+    model_note: str = ""  # why the mill model in service is not known ("" = it is)
     notes: list[str] = field(default_factory=list)
 
 
@@ -98,6 +102,8 @@ def hold_reasons(s: TrustInputs, cfg: SupervisorConfig) -> list[tuple[str, str]]
             out.append(
                 ("detector", f"detector M = {m:.0f} > {cfg.max_m_fraction:g} x M_D = {m_d:.0f} ({name})")
             )
+    if s.detector_note:
+        out.append(("detector", f"no word from the detector: {s.detector_note}"))
     if s.retrain_pending:
         out.append(("retrain_pending", RULES["retrain_pending"]))
     since = s.t_s - s.last_swap_s
@@ -109,4 +115,6 @@ def hold_reasons(s: TrustInputs, cfg: SupervisorConfig) -> list[tuple[str, str]]
                 f"{cfg.hold_after_swap_s:g})",
             )
         )
+    if s.model_note:
+        out.append(("model_swapped", s.model_note))
     return out

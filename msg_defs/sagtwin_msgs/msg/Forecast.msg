@@ -17,3 +17,9 @@ string validity             # "" = the instant is within the model's validity; e
                             # follow its setpoint: ore starvation, a blocked chute) or
                             # "upset_recovery" (the hour after an upset); see validity_note
 string validity_note        # one line for people ("" when valid)
+ControlledVariables[] cv_lower  # the prediction interval of each step, i = 0..N (i = 0: the measured
+ControlledVariables[] cv_upper  # instant itself); empty when the model stores no intervals (a model
+                                # not calibrated, or a plant-only one): see interval_level
+float64 interval_level          # two-sided coverage of [cv_lower, cv_upper] (0.99: about 99 % of the
+                                # outcomes inside; calibrated on the test set by sagtwin calibrate);
+                                # NaN = no intervals
