@@ -39,7 +39,14 @@ STAGE_SOURCES: dict[str, tuple[str, ...]] = {
     "simulate": ("plant", "expert.py", "historian"),
     "prepare": ("prepare", "historian", "signals.py"),
     "identify": ("twin", "expert.py", "signals.py", "statistics.py", "prepare/command.py"),
-    "calibrate": ("detector", "online", "scenarios.py", "statistics.py"),
+    "calibrate": (
+        "detector",
+        "online",
+        "scenarios.py",
+        "statistics.py",
+        "supervisor/intervals.py",
+        "supervisor/config.py",
+    ),
 }
 
 
@@ -203,7 +210,8 @@ def run_main_job(
     ev = run_evaluate(model=model, dataset=dataset, json_out=report_json, plots=plots, progress=progress)
 
     det_cfg = default_config_path("detector.yaml").read_bytes()
-    cal_key = _digest([id_key.encode(), det_cfg, *_sources("calibrate")])
+    sup_cfg = default_config_path("supervisor.yaml").read_bytes()  # the forecast intervals' level
+    cal_key = _digest([id_key.encode(), det_cfg, sup_cfg, *_sources("calibrate")])
     say("[5/8] calibrate the detectors (Algorithm 1)")
     cal, cal_cached = _cached(
         "calibrate",

@@ -126,3 +126,87 @@ def test_every_forecast_carries_the_intervals_calibrate_stored(model, tmp_path):
         np.testing.assert_allclose(lo, want_lo, rtol=1e-12)
         np.testing.assert_allclose(hi, want_hi, rtol=1e-12)
         assert (lo < y).all() and (y < hi).all()
+
+
+def test_the_node_holds_when_the_detector_is_silent_or_the_model_unknown(small_model, small_dataset):
+    """In one process over real DDS: samples but no detector statuses -> after detector_timeout_s
+    every advice holds with the rule `detector`; an accepted retrain with no version store -> the
+    rule `model_swapped`, with the reason. Never a NaN or an out-of-bounds y^LIM."""
+    import threading
+    import time
+
+    import rclpy
+    from polling import wait_until
+    from rclpy.context import Context
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from sagtwin_msgs.msg import DetectorStatus, RetrainEvent, SupervisorAdvice
+    from sagtwin_ros.nodes import common as c
+    from sagtwin_ros.nodes.managed import bring_up
+    from sagtwin_ros.nodes.messages import sample_msg, set_stamp
+    from sagtwin_ros.nodes.supervisor import SupervisorNode
+
+    tm = load_model(small_model)
+    _, test = load_dataset(small_dataset, tm.default_limits)
+    d = np.diff(test.epoch_s)
+    edges = np.concatenate([[0], np.flatnonzero(np.abs(d - 30.0) > 1e-6) + 1, [len(test)]])
+    i0 = int(edges[int(np.argmax(np.diff(edges)))])
+    seg = test.slice(i0, i0 + 200)  # the longest gap-free stretch
+    v = np.column_stack([seg.y, seg.u, seg.usp, seg.lim])
+    ctx = Context()
+    rclpy.init(context=ctx)
+    ex = MultiThreadedExecutor(num_threads=2, context=ctx)
+    node = SupervisorNode(
+        context=ctx,
+        namespace="/sup_fz",
+        parameter_overrides=[
+            Parameter("model_dir", value=str(small_model)),
+            Parameter("dataset", value=str(small_dataset)),
+            Parameter("plant", value="reference"),
+            Parameter("detector_timeout_s", value=0.2),
+            Parameter("sample_period_s", value=30.0),
+        ],
+    )
+    bring_up(node)
+    peer = rclpy.create_node("sup_fz_peer", context=ctx, namespace="/sup_fz")
+    got: list[SupervisorAdvice] = []
+    peer.create_subscription(SupervisorAdvice, c.SUPERVISOR_ADVICE, got.append, c.QOS_STREAM)
+    pub = peer.create_publisher(type(sample_msg(0.0, v[0])), c.SAMPLE, c.sample_qos())
+    pub_st = peer.create_publisher(DetectorStatus, c.DETECTOR_STATUS, c.QOS_STREAM)
+    pub_ev = peer.create_publisher(RetrainEvent, c.RETRAIN_EVENTS, c.QOS_STREAM)
+    ex.add_node(node)
+    ex.add_node(peer)
+    stop = threading.Event()
+    th = threading.Thread(target=lambda: [ex.spin_once(timeout_sec=0.02) for _ in iter(stop.is_set, True)])
+    th.start()
+    try:
+        assert wait_until(lambda: pub.get_subscription_count() >= 1, 30)
+        # hostile statuses: an unknown CV, a stamp far in the past (ignored; no crash, no match)
+        pub_st.publish(set_stamp(DetectorStatus(cv="no_such_cv", m=5, m_d=3), float(seg.epoch_s[5])))
+        pub_st.publish(set_stamp(DetectorStatus(cv="bearing_pressure_kpa"), 1.0))
+        for k in range(150):
+            pub.publish(sample_msg(float(seg.epoch_s[k]), v[k]))
+            time.sleep(0.005)
+        assert wait_until(lambda: len(got) >= 150, 120), len(got)
+        assert all("detector" in a.hold_rules for a in got[:150])  # beside warming up etc.
+        assert any("no word from the detector" in r for r in node.sup.advice.all_reasons)
+        ev = set_stamp(RetrainEvent(job_id=1, accepted=True, model_version=2), float(seg.epoch_s[150]))
+        pub_ev.publish(ev)
+        assert wait_until(lambda: node.core.model_note != "", 30)
+        for k in range(150, 200):
+            pub.publish(sample_msg(float(seg.epoch_s[k]), v[k]))
+        assert wait_until(lambda: len(got) >= 200, 120), len(got)
+        last = got[-1]
+        assert "model_swapped" in list(last.hold_rules) and "versions_dir" in node.core.model_note
+        for a in got:
+            lim = [a.limits.bearing_pressure_limit_kpa, a.limits.motor_power_limit_kw]
+            op = [a.operator_limits.bearing_pressure_limit_kpa, a.operator_limits.motor_power_limit_kw]
+            assert np.isfinite(lim).all() and not a.advising and lim == op
+    finally:
+        stop.set()
+        th.join(10)
+        node.destroy_node()
+        peer.destroy_node()
+        ex.shutdown()
+        rclpy.try_shutdown(context=ctx)
