@@ -22,6 +22,11 @@ numbers. Statuses that do not come within ``detector_timeout_s`` (wall) make it 
 ``detector``). An accepted retrain (RetrainEvent) makes it load the live version of
 ``versions_dir`` (the model version store narx_plant writes) and hold for
 ``trust.hold_after_swap_s``; without a store it holds until restarted, and says why.
+
+Respawn: the node tells the launcher the stamp of the last instant it published advice on (its
+checkpoint). A respawned process rebuilds its history from the samples the source keeps, decides
+the instants up to the checkpoint again without publishing them (nor waiting for their detector
+statuses) and publishes from the next one: no instant's advice twice, none missing.
 """
 
 from __future__ import annotations
@@ -129,7 +134,12 @@ class SupervisorNode(ManagedNode):
         self.statuses: dict[float, dict[str, DetectorStatus]] = {}
         self.last_advice: SupervisorAdvice | None = None
         self._published_limits: tuple[float, float] | None = None
-        self.counts = {"instants": 0, "advising": 0, "holding": 0, "decisions": 0, "swaps_followed": 0}
+        self.counts = {
+            "instants": 0, "advising": 0, "holding": 0, "decisions": 0, "swaps_followed": 0, "absorbed": 0,
+        }  # fmt: skip
+        # a respawned process rebuilds its state from the samples' history and publishes the advice
+        # of the instants after the last one the dead process published (its checkpoint)
+        self.resume_t = c.resumed_after(self, self.diag, "advice")
         self.rules: dict[str, int] = {}
         self.pub = self.create_lifecycle_publisher(SupervisorAdvice, c.SUPERVISOR_ADVICE, c.QOS_STREAM)
         self.pub_limits = self.create_lifecycle_publisher(Limits, c.ADVISORY_LIMITS, c.QOS_LATCHED)
@@ -200,6 +210,7 @@ class SupervisorNode(ManagedNode):
         from sagtwin_ros.supervisor.tracking import DetectorView
 
         got = self.statuses.get(round(t_s, 3), {})
+        replay = self.resume_t is not None and t_s <= self.resume_t + 1e-6
         if all(cv in got for cv in CV_NAMES):
             s = [got[cv] for cv in CV_NAMES]
             faults = ", ".join(f for m in s for f in m.sensor_faults)
@@ -209,7 +220,7 @@ class SupervisorNode(ManagedNode):
                 any(m.retrain_pending for m in s),
                 faults,
             )
-        if not self.wait_for_detector:
+        if not self.wait_for_detector or replay:  # (a replayed instant's statuses may be gone)
             return DetectorView()
         if waited_s < float(self.detector_timeout_s):
             return None  # wait
@@ -254,12 +265,17 @@ class SupervisorNode(ManagedNode):
             model_version=int(self.core.version),
         )
         set_stamp(msg, step.t_s)
-        self.pub.publish(msg)
         self.last_advice = msg
         lim = (round(float(adv.limits[0]), 6), round(float(adv.limits[1]), 6))
+        if self.resume_t is not None and step.t_s <= self.resume_t + 1e-6:
+            self.counts["absorbed"] += 1  # published by the process that died
+            self._published_limits = lim
+            return
+        self.pub.publish(msg)
         if lim != self._published_limits:
             self.pub_limits.publish(limits_msg(adv.limits, adv.t_s))
             self._published_limits = lim
+        c.checkpoint(t_s=step.t_s)
 
     def _diag_tick(self) -> None:
         a = self.last_advice
