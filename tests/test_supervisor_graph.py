@@ -3,7 +3,8 @@
 A tracking run launched with ``supervisor:=true`` must give, instant by instant, the advice the
 in-process core gives on the same instants (:class:`InstantSupervisor` beside the tracker and the
 detectors, as ``sagtwin supervise`` runs it): the same y^LIM to 1e-9, the same advising/holding
-and the same hold rule, one advice per instant and nothing lost.
+and the same hold rule, one advice per instant and nothing lost; and its forecasts carry the
+intervals ``sagtwin calibrate`` stored.
 """
 
 from __future__ import annotations
@@ -100,6 +101,19 @@ def test_the_supervisor_node_gives_the_in_process_advice(model, tmp_path):
     assert moved, "no decision of the supervisor moved y^LIM"
     # advisory/limits: latched, published when the advice changes (a DCS bridge writes it)
     assert 2 <= d["counts"]["/sag/advisory/limits"] <= len(adv)
+    # every forecast carries the prediction intervals `sagtwin calibrate` fitted on the test set and
+    # stored in the model, around the forecast
+    meta = json.loads((Path(model_dir) / "metadata.json").read_text())
+    iv = ForecastIntervals.from_dict(meta["intervals"])
+    assert min(meta["intervals"]["coverage_held_out"]["pressure"]) > 0.95
+    fcs, bounds = d["forecasts"], d["forecast_intervals"]
+    assert len(fcs) == len(bounds) >= 200
+    for (t, y), (tb, lo, hi, level) in zip(fcs, bounds, strict=True):
+        assert t == tb and level == iv.level == 0.99
+        want_lo, want_hi = iv.bounds(y)
+        np.testing.assert_allclose(lo, want_lo, rtol=1e-12)
+        np.testing.assert_allclose(hi, want_hi, rtol=1e-12)
+        assert (lo < y).all() and (y < hi).all()
 
 
 def test_a_killed_supervisor_is_respawned_and_no_advice_is_lost_or_doubled(model, tmp_path):
@@ -110,7 +124,7 @@ def test_a_killed_supervisor_is_respawned_and_no_advice_is_lost_or_doubled(model
     model_dir, dataset = model
     cmd = [
         sys.executable, "-m", "sagtwin_ros", "launch", "--model", str(model_dir), "--dataset", str(dataset),
-        "--bag-dir", str(tmp_path / "bags"), "--hours", "3", "--rate", "300", "supervisor:=true",
+        "--bag-dir", str(tmp_path / "bags"), "--hours", "2", "--rate", "300", "supervisor:=true",
     ]  # fmt: skip
     env = os.environ.copy()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
@@ -141,32 +155,6 @@ def test_a_killed_supervisor_is_respawned_and_no_advice_is_lost_or_doubled(model
     stamps = [a["t_s"] for a in d["advice"]]
     assert len(stamps) == len(set(stamps)) == d["counts"]["/sag/process/sample"]  # none twice, none lost
     assert d["node_starts"]["supervisor"] == 2
-
-
-def test_every_forecast_carries_the_intervals_calibrate_stored(model, tmp_path):
-    """The forecast message's prediction intervals are the ones `sagtwin calibrate` fitted on the
-    test set (stored in the model), around the forecast: lower <= forecast <= upper."""
-    model_dir, dataset = model
-    bag_dir = tmp_path / "bags"
-    cmd = [
-        sys.executable, "-m", "sagtwin_ros", "launch", "--model", str(model_dir), "--dataset", str(dataset),
-        "--bag-dir", str(bag_dir), "--mode", "tracking", "--hours", "1.5",
-    ]  # fmt: skip
-    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=os.environ.copy())
-    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
-    (bag,) = sorted(bag_dir.glob("*.mcap"))
-    d = read_bag(bag)
-    meta = json.loads((Path(model_dir) / "metadata.json").read_text())
-    iv = ForecastIntervals.from_dict(meta["intervals"])
-    assert min(meta["intervals"]["coverage_held_out"]["pressure"]) > 0.95
-    fcs, bounds = d["forecasts"], d["forecast_intervals"]
-    assert len(fcs) == len(bounds) >= 40
-    for (t, y), (tb, lo, hi, level) in zip(fcs, bounds, strict=True):
-        assert t == tb and level == iv.level == 0.99
-        want_lo, want_hi = iv.bounds(y)
-        np.testing.assert_allclose(lo, want_lo, rtol=1e-12)
-        np.testing.assert_allclose(hi, want_hi, rtol=1e-12)
-        assert (lo < y).all() and (y < hi).all()
 
 
 def test_the_node_holds_when_the_detector_is_silent_or_the_model_unknown(small_model, small_dataset):
