@@ -25,7 +25,7 @@ import numpy as np
 def main() -> None:
     from sagtwin_ros.plant import load_plant
     from sagtwin_ros.supervisor.config import load_supervisor_config
-    from sagtwin_ros.supervisor.evaluation import fit_intervals
+    from sagtwin_ros.supervisor.intervals import fit_on_test
     from sagtwin_ros.supervisor.optimiser import LimitObjective
     from sagtwin_ros.supervisor.search import cross_entropy_search, grid_search
     from sagtwin_ros.twin.dataset import load_dataset
@@ -41,7 +41,7 @@ def main() -> None:
     tm = load_model(args.model)
     _, test = load_dataset(args.dataset, tm.default_limits)
     cfg = load_supervisor_config().with_critical(load_plant().critical.as_array())
-    iv, _ = fit_intervals(tm, test, cfg)
+    iv, _ = fit_on_test(tm, test, cfg.horizon_steps, cfg.level)
     twin = tm.twin(steps=cfg.horizon_steps)
     ok = [
         k

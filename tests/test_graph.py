@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from polling import launch_and_kill
 
 from sagtwin_ros import scenarios as sc
 from sagtwin_ros.graph_report import read_bag
@@ -154,33 +155,8 @@ def test_a_crashed_node_is_reported_and_respawned(model, tmp_path):
         sys.executable, "-m", "sagtwin_ros", "launch", "--model", str(model_dir), "--dataset", str(dataset),
         "--bag-dir", str(tmp_path / "bags"), "--hours", "4", "--rate", "400", "respawn:=true",
     ]  # fmt: skip
-    proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ.copy()
-    )
-    lines: list[str] = []
-    pid = None
-    killed_at = None
-    try:
-        assert proc.stdout is not None
-        t0 = time.monotonic()
-        for line in proc.stdout:
-            lines.append(line)
-            m = re.search(r"started sag/expert \(exec expert, pid (\d+)\)", line)
-            if m and pid is None:
-                pid = int(m.group(1))
-            if pid and killed_at is None and "graph is up: publishing" in line:
-                time.sleep(1.0)
-                os.kill(pid, signal.SIGKILL)  # a process this test's launcher started
-                killed_at = time.monotonic()
-            if time.monotonic() - t0 > 200:
-                break
-        proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            proc.wait(timeout=30)
-    text = "".join(lines)
-    assert killed_at is not None, text[-2000:]
+    text, killed = launch_and_kill(cmd, "expert", 1.0, limit_s=200)
+    assert killed, text[-2000:]
     assert re.search(r"sag/expert .*(signal|SIGKILL|-9)", text), text[-3000:]
     assert "respawn" in text.lower()
     assert re.search(r"respawned sag/expert \(exec expert, pid (\d+)\)", text), text[-3000:]

@@ -118,39 +118,16 @@ def test_the_supervisor_node_gives_the_in_process_advice(model, tmp_path):
 
 def test_a_killed_supervisor_is_respawned_and_no_advice_is_lost_or_doubled(model, tmp_path):
     import re
-    import signal
-    import time
+
+    from polling import launch_and_kill
 
     model_dir, dataset = model
     cmd = [
         sys.executable, "-m", "sagtwin_ros", "launch", "--model", str(model_dir), "--dataset", str(dataset),
         "--bag-dir", str(tmp_path / "bags"), "--hours", "2", "--rate", "300", "supervisor:=true",
     ]  # fmt: skip
-    env = os.environ.copy()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-    lines: list[str] = []
-    pid = killed = None
-    try:
-        assert proc.stdout is not None
-        t0 = time.monotonic()
-        for line in proc.stdout:
-            lines.append(line)
-            m = re.search(r"started sag/supervisor \(exec supervisor, pid (\d+)\)", line)
-            if m and pid is None:
-                pid = int(m.group(1))
-            if pid and killed is None and "graph is up: publishing" in line:
-                time.sleep(8.0)  # past the warm-up: the supervisor has published advice
-                os.kill(pid, signal.SIGKILL)  # a process this test's launcher started
-                killed = time.monotonic()
-            if time.monotonic() - t0 > 300:
-                break
-        proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            proc.wait(timeout=30)
-    text = "".join(lines)
-    assert killed is not None and re.search(r"respawned sag/supervisor", text), text[-3000:]
+    text, killed = launch_and_kill(cmd, "supervisor", 8.0)  # past the warm-up: advice published
+    assert killed and re.search(r"respawned sag/supervisor", text), text[-3000:]
     d = read_bag(next((tmp_path / "bags").glob("*.mcap")))
     stamps = [a["t_s"] for a in d["advice"]]
     assert len(stamps) == len(set(stamps)) == d["counts"]["/sag/process/sample"]  # none twice, none lost

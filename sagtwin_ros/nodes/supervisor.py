@@ -45,6 +45,7 @@ from sagtwin_ros.nodes.inputs import LimitsInput, SampleInput
 from sagtwin_ros.nodes.managed import ManagedNode
 from sagtwin_ros.nodes.messages import limits_msg, set_stamp, stamp_s
 from sagtwin_ros.signals import CV_NAMES
+from sagtwin_ros.supervisor.tracking import DetectorView
 
 
 class SupervisorNode(ManagedNode):
@@ -206,9 +207,7 @@ class SupervisorNode(ManagedNode):
         self.diag.report("models", c.OK, f"following mill model version {live.version} from {t:.0f} s")
 
     # ---- decisions -----------------------------------------------------------------------------
-    def _detector_view(self, t_s: float, waited_s: float) -> Any:
-        from sagtwin_ros.supervisor.tracking import DetectorView
-
+    def _detector_view(self, t_s: float, waited_s: float) -> DetectorView | None:
         got = self.statuses.get(round(t_s, 3), {})
         replay = self.resume_t is not None and t_s <= self.resume_t + 1e-6
         if all(cv in got for cv in CV_NAMES):

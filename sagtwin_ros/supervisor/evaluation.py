@@ -60,25 +60,20 @@ def best_fixed_at(points: list[dict[str, Any]], critical_time_pct: float) -> dic
     return max(ok, key=lambda p: p["mean_tph"]) if ok else None
 
 
-def fit_intervals(tm: Any, test: Any, cfg: SupervisorConfig) -> tuple[ForecastIntervals, dict[str, Any]]:
-    """Intervals of the supervisor's horizon from the test set's closed-loop forecasts
-    (:func:`~sagtwin_ros.supervisor.intervals.fit_on_test`)."""
-    return fit_on_test(tm, test, cfg.horizon_steps, cfg.level, "closed_loop")
-
-
 def calibrate_supervisor(
     tm: Any, train: Any, test: Any, cfg: SupervisorConfig
 ) -> tuple[SupervisorConfig, ForecastIntervals, dict[str, Any], dict[str, Any]]:
     """What the supervisor learns from the model's data before it advises (``sagtwin supervise``
     and the ``supervisor`` node alike): the advice's ceiling from the training set
     (:func:`~sagtwin_ros.supervisor.ceiling.advice_ceiling`) and the prediction intervals from the
-    test set (:func:`fit_intervals`). Returns ``(cfg with the ceiling, intervals, ceiling report,
+    test set (:func:`~sagtwin_ros.supervisor.intervals.fit_on_test`, closed loop).
+    Returns ``(cfg with the ceiling, intervals, ceiling report,
     intervals report)``; ``cfg`` must have its critical limits."""
     ceiling, ceiling_report = advice_ceiling(
         cfg.require_critical(), cfg.headroom_quantile, cfg.within_envelope, train, tm.envelope
     )
     cfg = cfg.with_ceiling(ceiling)
-    iv, iv_report = fit_intervals(tm, test, cfg)
+    iv, iv_report = fit_on_test(tm, test, cfg.horizon_steps, cfg.level)
     return cfg, iv, ceiling_report, iv_report
 
 
