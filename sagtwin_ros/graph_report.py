@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -114,6 +115,10 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
                         {
                             "t_s": _t(m),
                             "limits": [m.limits.bearing_pressure_limit_kpa, m.limits.motor_power_limit_kw],
+                            "operator_limits": [
+                                m.operator_limits.bearing_pressure_limit_kpa,
+                                m.operator_limits.motor_power_limit_kw,
+                            ],
                             "advising": bool(m.advising),
                             "hold_rule": str(m.hold_rule),
                             "decided": bool(m.decided),
@@ -367,6 +372,8 @@ def graph_report(
         "account": instant_account(d),
         "forecast_errors_by_state": forecast_errors_by_state(fe, d["forecast_validity"]),
     }
+    if d["advice"]:
+        rep["supervisor"] = advice_summary(d["advice"])
     acc = [ev for ev in rep["retrain_events"] if ev["accepted"]]
     if acc and len(e):
         ta = acc[0]["t_s"] + t0
@@ -388,6 +395,26 @@ def graph_report(
             write_html_report(d, rep, html, title=f"sagtwin_ros: tracking run of {Path(d['bags'][0]).name}")
         )
     return rep
+
+
+def advice_summary(advice: list[dict[str, Any]]) -> dict[str, Any]:
+    """The supervisor's advice of a run (:func:`read_bag`'s ``advice``): instants advised, the shares
+    advising and holding (per first rule, %), y^LIM moves and the advised y^LIM's range [kPa, kW]."""
+    from sagtwin_ros.supervisor.trust import hold_shares  # the supervisor package loads torch: only here
+
+    lim = np.array([a["limits"] for a in advice], dtype=float).reshape(-1, 2)
+    on = np.array([a["advising"] for a in advice], dtype=bool)
+    rules = Counter(a["hold_rule"] for a in advice if not a["advising"])
+    moves = int((np.abs(np.diff(lim, axis=0)) > 1e-9).any(axis=1).sum()) if len(lim) > 1 else 0
+    adv = lim[on]
+    return {
+        "instants": len(advice),
+        **hold_shares(len(advice), int(on.sum()), rules),
+        "decisions": sum(bool(a["decided"]) for a in advice),
+        "ylim_moves": moves,
+        "advised_kpa": [float(adv[:, 0].min()), float(adv[:, 0].max())] if len(adv) else None,
+        "advised_kw": [float(adv[:, 1].min()), float(adv[:, 1].max())] if len(adv) else None,
+    }
 
 
 def report_text(rep: dict[str, Any]) -> str:
@@ -431,6 +458,19 @@ def report_text(rep: dict[str, Any]) -> str:
                 f"  {cv} one-step error before -> after the first retrain: mean {b['mean']:+.3f} -> "
                 f"{a['mean']:+.3f} %, std {b['std']:.3f} -> {a['std']:.3f} %"
             )
+    sup = rep.get("supervisor")
+    if sup:
+        held = ", ".join(f"{k} {p:.1f} %" for k, p in sup["hold_reasons_pct"].items()) or "none"
+        span = (
+            f"; advised y^LIM {sup['advised_kpa'][0]:,.0f}-{sup['advised_kpa'][1]:,.0f} kPa, "
+            f"{sup['advised_kw'][0]:,.0f}-{sup['advised_kw'][1]:,.0f} kW"
+            if sup["advised_kpa"]
+            else ""
+        )
+        lines.append(
+            f"  supervisor: {sup['instants']:,} advices, advising {sup['advising_pct']:.1f} %, holding for: "
+            f"{held}; {sup['ylim_moves']:,} y^LIM moves{span}"
+        )
     lines += account_text(rep.get("account"))
     if rep.get("respawns"):
         lines.append("  respawned: " + ", ".join(f"{k} {v}x" for k, v in rep["respawns"].items()))

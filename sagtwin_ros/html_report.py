@@ -122,6 +122,23 @@ def trends(d: dict[str, Any], max_points: int = MAX_POINTS) -> list[dict[str, An
         names = ["measured", "forecast +30 s", f"forecast +{n_steps * dt:.0f} s"]
         out.append(trend(CV_LABELS[cv], CV_LABELS[cv].split(", ")[-1], t, cols, names, max_points))
     out += error_and_counter_trends(t, e[:, 1:3], d["status"], max_points)
+    return out + advice_trends(d.get("advice", []), max_points)
+
+
+def advice_trends(advice: list[dict[str, Any]], max_points: int = MAX_POINTS) -> list[dict[str, Any]]:
+    """Per CV, the y^LIM the supervisor put in force after each instant (its advice, or the
+    operator's while it holds) and the operator's (``advice``: :func:`graph_report.read_bag`'s)."""
+    if not advice:
+        return []
+    t = np.array([a["t_s"] for a in advice], dtype=float)
+    lim = np.array([a["limits"] for a in advice], dtype=float)
+    op = np.array([a["operator_limits"] for a in advice], dtype=float)
+    names = ["put in force (advised, or the operator's while holding)", "operator's"]
+    out = []
+    for j, cv in enumerate(CV_NAMES):
+        name, unit = CV_LABELS[cv].split(", ")
+        title = f"Supervisor, {name.lower()}: y^LIM"
+        out.append(trend(title, unit, t, np.column_stack([lim[:, j], op[:, j]]), names, max_points))
     return out
 
 

@@ -284,6 +284,7 @@ def test_the_foxglove_layout_names_topics_and_fields_the_graph_publishes() -> No
             c.PREDICTION_ERROR: "sagtwin_msgs/msg/PredictionError",
             c.DETECTOR_STATUS: "sagtwin_msgs/msg/DetectorStatus",
             c.RETRAIN_EVENTS: "sagtwin_msgs/msg/RetrainEvent",
+            c.SUPERVISOR_ADVICE: "sagtwin_msgs/msg/SupervisorAdvice",
         }.items()
     } | {c.DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray"}
 
@@ -323,6 +324,14 @@ def test_the_foxglove_layout_names_topics_and_fields_the_graph_publishes() -> No
                 if "/" in ftype:
                     cls = msg_class(ftype.replace("/", "/msg/", 1) if "/msg/" not in ftype else ftype)
                 else:
-                    assert ftype in ("double", "uint32", "float", "int32", "boolean", "uint8"), (path, ftype)
+                    assert ftype in ("double", "uint32", "float", "int32", "boolean", "uint8", "string"), (
+                        path,
+                        ftype,
+                    )
             n_paths += 1
-    assert n_paths >= 15
+    assert n_paths >= 19
+    assert any(
+        "/supervisor/advice" in p["value"]
+        for cfg in layout["configById"].values()
+        for p in cfg.get("paths", [])
+    )

@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from sagtwin_ros import scenarios as sc
-from sagtwin_ros.graph_report import read_bag
+from sagtwin_ros.graph_report import graph_report, read_bag
+from sagtwin_ros.html_report import trends
 from sagtwin_ros.measurements import dataset_stream
 from sagtwin_ros.online import MillModelTracker, instants_from_stream, load_detector_bank
 from sagtwin_ros.online.run import track_instant
@@ -114,6 +115,19 @@ def test_the_supervisor_node_gives_the_in_process_advice(model, tmp_path):
         np.testing.assert_allclose(lo, want_lo, rtol=1e-12)
         np.testing.assert_allclose(hi, want_hi, rtol=1e-12)
         assert (lo < y).all() and (y < hi).all()
+    # the report of the bag (text, JSON, HTML trends) sums the advice up
+    rep = graph_report(bag)
+    sup = rep["supervisor"]
+    assert sup["instants"] == n and sup["advising_pct"] == pytest.approx(100.0 * len(advising) / n)
+    n_warm = sum(a["hold_rule"] == "warming_up" for a in adv)
+    assert sup["hold_reasons_pct"]["warming_up"] == pytest.approx(100.0 * n_warm / n)
+    lim = np.array([a["limits"] for a in advising])
+    assert sup["advised_kpa"] == [lim[:, 0].min(), lim[:, 0].max()]
+    assert "supervisor: " in rep["text"] and f"advising {sup['advising_pct']:.1f} %" in rep["text"]
+    trs = [tr for tr in trends(d) if tr["title"].startswith("Supervisor")]
+    assert [tr["unit"] for tr in trs] == ["kPa", "kW"]
+    np.testing.assert_allclose(trs[0]["y"][0], [a["limits"][0] for a in adv])  # 360 < the thinning's 4,000
+    np.testing.assert_allclose(trs[1]["y"][1], [a["operator_limits"][1] for a in adv])
 
 
 def test_a_killed_supervisor_is_respawned_and_no_advice_is_lost_or_doubled(model, tmp_path):

@@ -33,6 +33,7 @@ from sagtwin_ros.supervisor.config import SupervisorConfig
 from sagtwin_ros.supervisor.intervals import ForecastIntervals
 from sagtwin_ros.supervisor.optimiser import Advice, LimitSupervisor
 from sagtwin_ros.supervisor.tracking import DetectorView, InstantSupervisor
+from sagtwin_ros.supervisor.trust import hold_shares
 
 
 @dataclass
@@ -202,10 +203,7 @@ def policy_metrics(run: PolicyRun) -> dict[str, Any]:
         "wall_s": run.wall_s,
     }
     if run.policy == "supervisor":
-        n = max(1, len(run.advising))
-        out["advising_pct"] = 100.0 * float(run.advising.sum()) / n
-        out["holding_pct"] = 100.0 - out["advising_pct"]
-        out["hold_reasons_pct"] = {k: 100.0 * v / n for k, v in run.hold_rules.most_common()}
+        out |= hold_shares(len(run.advising), int(run.advising.sum()), run.hold_rules)
         out["decisions"] = run.decisions
         out["retrains"] = len(run.retrains)
         g = run.gain_tph[np.isfinite(run.gain_tph)]

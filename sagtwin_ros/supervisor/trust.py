@@ -10,7 +10,9 @@ the ``supervisor`` node from its topics); :func:`hold_reasons` applies the rules
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 from sagtwin_ros.signals import CV_NAMES
 from sagtwin_ros.supervisor.config import SupervisorConfig
@@ -118,3 +120,17 @@ def hold_reasons(s: TrustInputs, cfg: SupervisorConfig) -> list[tuple[str, str]]
     if s.model_note:
         out.append(("model_swapped", s.model_note))
     return out
+
+
+def hold_shares(n_instants: int, n_advising: int, first_rules: Mapping[str, int]) -> dict[str, Any]:
+    """Shares of ``n_instants`` advice, in % of them: advising, holding, and holding per first rule
+    (``first_rules``: rule -> instants it was the first to fire), the commonest rule first."""
+    n = max(1, int(n_instants))
+    advising = 100.0 * int(n_advising) / n
+    return {
+        "advising_pct": advising,
+        "holding_pct": 100.0 - advising,
+        "hold_reasons_pct": {
+            k: 100.0 * v / n for k, v in sorted(first_rules.items(), key=lambda kv: (-kv[1], kv[0]))
+        },
+    }
