@@ -153,12 +153,15 @@ class InstantBuilder:
     def _close(self) -> Instant:
         assert self._window is not None
         m = np.vstack(self._rows)
-        with np.errstate(all="ignore"):
-            import warnings
+        if not np.isnan(m).any():  # the common case; nanmedian of a small array costs 10x more
+            med = np.median(m, axis=0)
+        else:
+            with np.errstate(all="ignore"):
+                import warnings
 
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                med = np.nanmedian(m, axis=0)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    med = np.nanmedian(m, axis=0)
         expected = max(1, int(round(self.instant_s / self.period_s))) if self.period_s > 0 else 1
         need = max(1, math.ceil(self.min_fraction * expected))
         counts = np.isfinite(m).sum(axis=0)
