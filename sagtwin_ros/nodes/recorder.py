@@ -51,6 +51,7 @@ Run: ``python -m sagtwin_ros.nodes.recorder --ros-args -p output_dir:=bags -p mo
 from __future__ import annotations
 
 import importlib
+import math
 import re
 import signal
 import sys
@@ -210,6 +211,12 @@ class RecorderNode(Node):
             self._start_recovery(Path(str(self._resume.get("active", ""))))
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._discover_due = -math.inf  # monotonic s of the next discovery pass
+        self._discovery_periods = (
+            p["discovery_period_s"],
+            max(p["discovery_period_s"], p["discovery_max_period_s"]),
+        )
+        self._discover_gap = p["discovery_period_s"]
         self._discovery_timer = self.create_timer(p["discovery_period_s"], self._discover, clock=steady)
         self._diag_timer = self.create_timer(DIAGNOSTICS_PERIOD_S, self._on_diag_timer, clock=steady)
         self._discover()
@@ -277,6 +284,12 @@ class RecorderNode(Node):
             ("include_regex", "", "record topics matching this Python regex (re.search); empty: all"),
             ("exclude_regex", DEFAULT_EXCLUDE, "do not record topics matching this Python regex (re.search)"),
             ("discovery_period_s", 0.2, "period of the topic discovery, s (> 0)"),
+            (
+                "discovery_max_period_s",
+                2.0,
+                "the discovery's period doubles while it finds nothing new, up to this, s (>= "
+                "discovery_period_s; a graph query costs with the graph's size: a fleet sets more)",
+            ),
             (
                 "queue_depth",
                 4000,
@@ -392,8 +405,14 @@ class RecorderNode(Node):
             self.get_logger().warning(text)
 
     def _discover(self) -> None:
+        """One discovery pass, when due: every ``discovery_period_s`` while topics or publishers
+        appear, then at a period doubling up to ``discovery_max_period_s`` while nothing changes."""
         if self._closed:
             return
+        now = time.monotonic()
+        if now < self._discover_due:
+            return
+        seen = (len(self._subs), len(self._ignored), sum(self._publisher_count.values()))
         for topic, types in self.get_topic_names_and_types():
             if topic in self._ignored:
                 continue
@@ -408,6 +427,10 @@ class RecorderNode(Node):
                     f"types:{topic}", f"topic {topic} has several types {types}: recording {types[0]}"
                 )
             self._subscribe(topic, types[0])
+        changed = seen != (len(self._subs), len(self._ignored), sum(self._publisher_count.values()))
+        base, top = self._discovery_periods
+        self._discover_gap = base if changed else min(top, 2.0 * self._discover_gap)
+        self._discover_due = now + self._discover_gap - 0.5 * base  # on the timer tick at the gap
 
     def _subscribe(self, topic: str, type_name: str) -> None:
         infos = [i for i in self.get_publishers_info_by_topic(topic) if i.topic_type == type_name]
