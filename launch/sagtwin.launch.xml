@@ -46,6 +46,8 @@
   <arg name="salvage" default="false" description="source bag: read what can be read of a damaged MCAP"/>
   <arg name="hours" default="24.0" description="plant hours to run"/>
   <arg name="rate" default="0.0" description="x real time (0 = as fast as the graph takes it)"/>
+  <arg name="backfill_hours" default="0.0"
+       description="with a rate: plant hours the source publishes first as fast as the graph takes them (the twin's warm-up)"/>
   <arg name="onset_fraction" default="0.25" description="scenario onset, fraction of the run"/>
   <arg name="seed" default="11" description="tracking, source simulation: the simulated plant's seed"/>
   <arg name="bag_dir" default="bags" description="where the recorder writes its MCAP"/>
@@ -203,6 +205,7 @@
       <param name="scenario" value="$(var scenario)"/>
       <param name="hours" value="$(var hours)"/>
       <param name="rate" value="$(var rate)"/>
+      <param name="backfill_hours" value="$(var backfill_hours)"/>
       <param name="onset_fraction" value="$(var onset_fraction)"/>
       <param name="seed" value="$(var seed)"/>
       <param name="bag" value="$(var bag)"/>

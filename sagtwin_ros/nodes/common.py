@@ -305,6 +305,21 @@ def wall_timer(node: Node, period_s: float, callback: Callable[[], None]) -> Any
     return node.create_timer(period_s, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
 
+def poll_timer(node: Node, default_s: float, callback: Callable[[], None], what: str) -> Any:
+    """The node's polling timer (:func:`wall_timer`) with the period of its parameter
+    ``poll_period_s`` (default ``default_s``, s): how often ``what`` is checked besides the message
+    callbacks. Every tick wakes the executor, whose cost grows with the entities it serves: a
+    fleet of mills composed in one process sets a longer period."""
+    from sagtwin_ros.errors import SagtwinError
+
+    period = declare(
+        node, "poll_period_s", float(default_s), f"how often {what} is checked, s (wall; > 0)", read_only=True
+    )
+    if not period > 0:
+        raise SagtwinError(f"parameter poll_period_s must be > 0 s, got {period!r}")
+    return wall_timer(node, period, callback)
+
+
 # ---------------------------------------------------------------------------------- main()
 def _node_name(factory: Callable[..., Node], args: Sequence[str] | None) -> str:
     """The name a node will have (``-r __node:=NAME`` or its module's name), for early errors."""

@@ -148,7 +148,7 @@ class DetectorNode(ManagedNode):
             on_restart=self._restarted,
             on_status=c.guarded(self, self.diag, "input", self._peer_status),
         )
-        c.wall_timer(self, 0.01, c.guarded(self, self.diag, "detectors", self._drain))
+        c.poll_timer(self, 0.01, c.guarded(self, self.diag, "detectors", self._drain), "the held errors")
         c.wall_timer(self, 1.0, self._diag_tick)
 
     def _on_error(self, msg: PredictionError) -> None:

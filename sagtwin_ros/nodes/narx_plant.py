@@ -235,7 +235,7 @@ class NarxPlantNode(ManagedNode):
         self.create_service(Retrain, c.RETRAIN_SERVICE, self._on_retrain)
         # with detector_sync, instants wait (queued, up to 60 s) until the detector is configured
         self.det_ready = c.GraphReady(self, ["detector"] if self.detector_sync else [], 60.0)
-        c.wall_timer(self, 0.005, c.guarded(self, self.diag, "tracking", self._drain))
+        c.poll_timer(self, 0.005, c.guarded(self, self.diag, "tracking", self._drain), "the held instants")
         self._publish_info("loaded")
         c.wall_timer(self, 1.0, self._diag_tick)
 

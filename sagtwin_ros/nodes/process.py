@@ -25,6 +25,11 @@ alone it waits for them itself (:class:`~sagtwin_ros.nodes.common.GraphReady`). 
 ``settle_s`` after that and finishes (``finished``; exit status 0) after the last sample has been
 acknowledged or ``drain_timeout_s`` has passed.
 
+Backfill: with a ``rate``, the first ``backfill_hours`` of plant time are published as at rate 0
+(as fast as the graph takes them, flow-controlled), then the pacing at ``rate`` begins from there:
+a live start after the historian's last hours, so the twin's 1-h warm-up is behind it when real
+time begins.
+
 Hold: the parameter ``hold`` (bool, settable at run time: ``ros2 param set /sag/process hold
 true``) pauses the source, as a pause of ``ros2 bag play``: no sample is published while it is
 true, and at a ``rate`` the pacing resumes where it stopped (the held time is not made up in a
@@ -109,6 +114,13 @@ class ProcessNode(ManagedNode):
             ),
             "seed": c.declare(self, "seed", 11, "seed of the simulation source", read_only=True),
             "rate": c.declare(self, "rate", 0.0, "x real time; 0 = as fast as the graph takes it"),
+            "backfill_hours": c.declare(
+                self,
+                "backfill_hours",
+                0.0,
+                "with a rate: plant hours published first as fast as the graph takes them, h",
+                read_only=True,
+            ),
             "max_in_flight": c.declare(
                 self, "max_in_flight", 20, "instants ahead of the acknowledged one (rate 0)"
             ),
@@ -193,6 +205,7 @@ class ProcessNode(ManagedNode):
         self.in_flight = InFlight(int(p["max_in_flight"]), self.instant_s)
         self._acks: deque[tuple[float, float]] = deque()  # (wall, acked stamp) over the last minute
         self.flow_control = True
+        self._backfill_end = -float("inf")  # plant s: published as at rate 0 until then
         self._unacked_from: tuple[float, float] | None = None  # (wall, stamp) where flow control stopped
         self.resumed_at: float | None = None
         resume = c.resume_point()
@@ -219,7 +232,7 @@ class ProcessNode(ManagedNode):
         self.peers = c.PeerWatchdog(self, ["narx_plant"], float(p["peer_timeout_s"]), diag=self.diag)
         self._created = time.monotonic()
         self.ready = c.GraphReady(self, p["wait_for"], p["start_timeout_s"])
-        c.wall_timer(self, 0.002, self._tick)
+        c.poll_timer(self, 0.002, self._tick, "the next sample due")
         c.wall_timer(self, 1.0, self._diag_tick)
 
     def _resume(self, resume: dict[str, Any]) -> None:
@@ -361,11 +374,19 @@ class ProcessNode(ManagedNode):
         budget = 200
         if self._flow_t0 is None and self.i < n:
             self._flow_t0 = float(s.t_s[self.i]) + self._pass * self._shift_s
-        if rate <= 0:
+            self._backfill_end = self._flow_t0 + 3600.0 * max(0.0, float(self.params["backfill_hours"]))
+        backfill = rate > 0 and self._backfill_end > self._flow_t0
+        if rate <= 0 or backfill:
             self._check_peer()
         while self.i < n and budget > 0:
             t = float(s.t_s[self.i]) + self._pass * self._shift_s
-            if rate > 0:
+            if backfill and t >= self._backfill_end:  # the backfill is in: real pacing from here
+                self.get_logger().info(
+                    f"backfill of {self.params['backfill_hours']:g} h done: x{rate:g} from here"
+                )
+                self._started_wall, self._flow_t0, self._backfill_end = now, t, t
+                backfill = False
+            if rate > 0 and not backfill:
                 due = self._started_wall + (t - self._flow_t0) / rate
                 if now < due:
                     break

@@ -166,7 +166,7 @@ class SupervisorNode(ManagedNode):
             RetrainEvent, c.RETRAIN_EVENTS, c.guarded(self, self.diag, "input", self._on_event), c.QOS_STREAM
         )
         self.input.subscribe()
-        c.wall_timer(self, 0.05, c.guarded(self, self.diag, "advice", self._drain))
+        c.poll_timer(self, 0.05, c.guarded(self, self.diag, "advice", self._drain), "the held instants")
         c.wall_timer(self, 1.0, self._diag_tick)
 
     # ---- inputs --------------------------------------------------------------------------------
