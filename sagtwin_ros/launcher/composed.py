@@ -87,6 +87,12 @@ class ComposedLaunch:
         :attr:`events`. ``pid`` is this process's PID.
     out:
         Where ``[launch]`` lines go (default ``sys.stdout``).
+    threads:
+        Executor threads (default: one per node, at least 2); a node's callbacks never overlap
+        whatever the count (its default callback group is mutually exclusive).
+    end_when_all_sources:
+        A ``shutdown_on_exit`` node that finishes ends the launch only once every such node has
+        finished (a fleet: one source per mill), not at the first.
     """
 
     def __init__(
@@ -99,8 +105,12 @@ class ComposedLaunch:
         out: TextIO | None = None,
         linger_s: float = 1.0,
         stall_timeout_s: float = 0.0,
+        threads: int | None = None,
+        end_when_all_sources: bool = False,
     ) -> None:
         self.specs = list(specs)
+        self.threads = threads
+        self.end_when_all_sources = bool(end_when_all_sources)
         self.poll_s = poll_s
         self.linger_s = float(linger_s)
         self.on_event = on_event
@@ -216,7 +226,8 @@ class ComposedLaunch:
                 self._say(f"started {self._labels[i]} (exec {spec.executable}, composed in pid {pid})")
                 self._emit(SupervisorEvent("started", self._labels[i], pid=pid))
             self._bring_up(nodes)
-            executor = MultiThreadedExecutor(num_threads=max(2, len(nodes)), context=ctx)
+            n_threads = self.threads if self.threads is not None else max(2, len(nodes))
+            executor = MultiThreadedExecutor(num_threads=max(1, min(n_threads, len(nodes))), context=ctx)
             for node in nodes.values():
                 executor.add_node(node)
             status = self._spin(executor, nodes, pid)
@@ -274,6 +285,7 @@ class ComposedLaunch:
                     ) from None
 
     def _spin(self, executor: Any, nodes: dict[int, Any], pid: int) -> int:
+        next_check = 0.0  # monotonic s: the nodes' finished flags and the stall are checked every poll_s
         while not (self._stop.is_set() or self._signalled):
             try:
                 executor.spin_once(timeout_sec=self.poll_s)
@@ -284,6 +296,10 @@ class ComposedLaunch:
                 )
                 self.shutdown("callback exception")
                 return 1
+            now = time.monotonic()
+            if now < next_check:
+                continue
+            next_check = now + self.poll_s
             for i, node in list(nodes.items()):
                 if i in self._retired or not getattr(node, "finished", False):
                     continue
@@ -292,7 +308,15 @@ class ComposedLaunch:
                 executor.remove_node(node)
                 self._retired.add(i)
                 self._emit(SupervisorEvent("exited", label, pid=pid, code=0))
-                if spec.shutdown_on_exit:
+                sources = [j for j, sp in enumerate(self.specs) if sp.shutdown_on_exit and j in nodes]
+                if (
+                    spec.shutdown_on_exit
+                    and self.end_when_all_sources
+                    and not self._retired.issuperset(sources)
+                ):
+                    left = len(set(sources) - self._retired)
+                    self._say(f"{label} finished; on_exit=shutdown: {left} source(s) still running")
+                elif spec.shutdown_on_exit:
                     self._say(f"{label} finished; on_exit=shutdown: stopping the launch")
                     # linger as a separate process does (common.spin_node): the other nodes handle
                     # and the recorder gets the last messages before the teardown
