@@ -8,6 +8,7 @@
 #   make soak-graph  30 plant days through the graph and through replay (SOAK_DAYS=30)
 #   make scenarios   every scenario 5 times (delays, retrains) and river's detectors beside ours
 #   make supervise   the y^LIM supervisor against fixed y^LIM over 30 simulated days (runs/supervise)
+#   make fleet-scale fleets of 10 .. 200 simulated mills at real time: latency, memory, CPU per mill
 #   make lint | format | clean
 #
 # Set-up is done once and then skipped. Every step leaves a stamp file inside .venv, so deleting
@@ -241,6 +242,18 @@ SOAK_ARGS ?=
 soak-graph: venv interfaces
 	@if [ -e runs/soak-graph ]; then mv runs/soak-graph runs/soak-graph.$$(date +%Y%m%dT%H%M%S); fi
 	nice -n 10 $(PY) -m sagtwin_ros graph-soak --days $(SOAK_DAYS) --out runs/soak-graph $(SOAK_ARGS)
+
+# Issue 15's scale run: fleets of FLEET_MILLS simulated mills (sagtwin launch --fleet), each mill's
+# warm-up as fast as the graph takes it, then FLEET_LIVE_HOURS at real time: instant latency (p50,
+# p99, max), lost instants, RSS and CPU per mill (benchmarks/fleet_scale.py; about 1 h).
+FLEET_MILLS ?= 10 50 100 200
+FLEET_LIVE_HOURS ?= 0.15
+.PHONY: fleet-scale
+fleet-scale: venv interfaces
+	@[ -f runs/default/model/metadata.json ] || { echo "make: no runs/default/model; run 'make run' first" >&2; exit 1; }
+	@mkdir -p runs/fleet
+	$(PY) benchmarks/fleet_scale.py --mills $(FLEET_MILLS) --live-hours $(FLEET_LIVE_HOURS) \
+	  --out runs/fleet/fleet_scale.json
 
 lint: venv
 	$(RUFF) check .

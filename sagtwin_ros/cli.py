@@ -386,6 +386,16 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     elif args.rate is not None:
         launch_args["rate"] = repr(float(args.rate))
     launch_args.update(parse_launch_arguments(args.launch_args))  # explicit NAME:=VALUE win
+    if args.fleet is not None:
+        from sagtwin_ros.launcher.fleet import run_fleet
+
+        if launch_args or args.composed or args.log_dir:
+            given = ", ".join(sorted(launch_args)) or ("--composed" if args.composed else "--log-dir")
+            raise SagtwinError(
+                f"launch --fleet: {given}: set them per mill or under 'defaults' in the fleet file "
+                "(a fleet's nodes are always composed)"
+            )
+        return run_fleet(args.fleet, args.launch_file)
     return run_launch(args.launch_file, launch_args, composed=args.composed, log_dir=args.log_dir)
 
 
@@ -944,6 +954,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", default=None, help="data set directory (default runs/default/dataset)")
     p.add_argument("--bag-dir", default=None, help="where the MCAP is written (default bags/)")
     p.add_argument("--composed", action="store_true", help="all nodes in this one process, one executor")
+    p.add_argument(
+        "--fleet",
+        default=None,
+        metavar="FILE",
+        help="several mills, each under its namespace, shared over a few processes (a fleet YAML: "
+        "config/fleet.yaml)",
+    )
     p.add_argument("--launch-file", default=None, help="launch file (default launch/sagtwin.launch.xml)")
     p.add_argument("--log-dir", default=None, help="also write each node's output to DIR/<name>.log")
     p.add_argument("launch_args", nargs="*", metavar="NAME:=VALUE", help="more launch arguments")

@@ -128,7 +128,7 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
                     )
                 elif topic.endswith("/process/sample"):
                     samples.append(_t(reader.deserialize(raw, conn.msgtype)))
-                elif topic == "/diagnostics":
+                elif topic == "/diagnostics" or topic.endswith("/diagnostics"):  # a fleet's: per mill
                     # the start status of every node (nodes.common.announce_start): its respawns
                     for st in reader.deserialize(raw, conn.msgtype).status:
                         node, _, task = st.name.partition(": ")

@@ -125,3 +125,24 @@ def small_model(small_dataset, small_twin_config, tmp_path_factory: pytest.TempP
     out = tmp_path_factory.mktemp("model") / "model"
     run_identify(dataset=small_dataset, out=out, config_path=small_twin_config, progress=False)
     return out
+
+
+#: M_D pinned for the graph tests: the calibrated value depends on the model's exact weights (CPU
+#: kind, torch build) and on this short data set may exceed the hardness window; a graph must equal
+#: the in-process run whatever M_D is, and a fixed one makes the retrain-and-swap path always run.
+PINNED_M_D = {"bearing_pressure_kpa": 45, "motor_power_kw": 90}
+
+
+@pytest.fixture(scope="module")
+def graph_model(small_model, small_dataset):
+    """``(model dir, data set)``: the small model calibrated, its M_D pinned to :data:`PINNED_M_D`."""
+    import json
+
+    from sagtwin_ros import scenarios as sc
+
+    sc.run_calibrate(small_model, small_dataset, progress=False)
+    meta_p = Path(small_model) / "metadata.json"
+    meta = json.loads(meta_p.read_text())
+    meta["detector"]["m_d"] = dict(PINNED_M_D)
+    meta_p.write_text(json.dumps(meta, indent=2, sort_keys=True))
+    return small_model, small_dataset

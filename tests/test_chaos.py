@@ -15,11 +15,9 @@ every node killed twice, the plant going on while a node is down).
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 
-from sagtwin_ros import scenarios as sc
 from sagtwin_ros.launcher.chaos import NODE_OUTPUT, run_chaos
 
 CHAOS_HOURS = 6.0  # 720 instants: the hardness step at 25 % asks for a retrain in narx_plant's slot
@@ -29,17 +27,11 @@ CHAOS_SEED = 1  # kills: process, expert, narx_plant (waits for the retrain requ
 #: a killed node that makes up what it missed from its peers' history loses none; the bound allows
 #: for the instants of a restart under load (the figures of a run are in docs/reliability.md)
 MAX_LOST_PER_KILL = 3
-PINNED_M_D = {"bearing_pressure_kpa": 45, "motor_power_kw": 90}  # as tests/test_graph.py: a retrain
 
 
 @pytest.fixture(scope="module")
-def model(small_model, small_dataset):
-    sc.run_calibrate(small_model, small_dataset, progress=False)
-    meta_p = Path(small_model) / "metadata.json"
-    meta = json.loads(meta_p.read_text())
-    meta["detector"]["m_d"] = dict(PINNED_M_D)
-    meta_p.write_text(json.dumps(meta, indent=2, sort_keys=True))
-    return small_model, small_dataset
+def model(graph_model):
+    return graph_model  # conftest: calibrated, M_D pinned
 
 
 def test_every_node_killed_once_the_run_completes_and_nothing_acknowledged_is_lost(model, tmp_path):

@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 from polling import launch_and_kill
 
-from sagtwin_ros import scenarios as sc
 from sagtwin_ros.graph_report import read_bag
 from sagtwin_ros.measurements import dataset_stream
 from sagtwin_ros.online import (
@@ -39,22 +38,9 @@ TRACK_HOURS = 6.0  # 720 instants, >= 500 with a forecast after the 120-instant 
 SIM_HOURS = 5.0  # 600 closed-loop steps
 
 
-#: M_D pinned for this module: the calibrated value depends on the model's exact weights (CPU kind,
-#: torch build) and on this short data set may exceed the hardness window; the graph must equal the
-#: in-process run whatever M_D is, and a fixed one makes the retrain-and-swap path always run.
-PINNED_M_D = {"bearing_pressure_kpa": 45, "motor_power_kw": 90}
-
-
 @pytest.fixture(scope="module")
-def model(small_model, small_dataset):
-    import json
-
-    sc.run_calibrate(small_model, small_dataset, progress=False)
-    meta_p = Path(small_model) / "metadata.json"
-    meta = json.loads(meta_p.read_text())
-    meta["detector"]["m_d"] = dict(PINNED_M_D)
-    meta_p.write_text(json.dumps(meta, indent=2, sort_keys=True))
-    return small_model, small_dataset
+def model(graph_model):
+    return graph_model  # conftest: calibrated, M_D pinned
 
 
 def _launch(tmp: Path, model, *args: str, timeout: float = 240.0) -> tuple[Path, str]:

@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sagtwin_ros import scenarios as sc
 from sagtwin_ros.graph_report import graph_report, read_bag
 from sagtwin_ros.html_report import trends
 from sagtwin_ros.measurements import dataset_stream
@@ -37,14 +36,8 @@ HOURS = 3.0  # 360 instants: the warm-up (120), then advice
 
 
 @pytest.fixture(scope="module")
-def model(small_model, small_dataset):
-    sc.run_calibrate(small_model, small_dataset, progress=False)
-    meta_p = Path(small_model) / "metadata.json"
-    meta = json.loads(meta_p.read_text())
-    # as tests/test_graph.py: M_D pinned (the calibrated one depends on the CPU's arithmetic)
-    meta["detector"]["m_d"] = {"bearing_pressure_kpa": 45, "motor_power_kw": 90}
-    meta_p.write_text(json.dumps(meta, indent=2, sort_keys=True))
-    return small_model, small_dataset
+def model(graph_model):
+    return graph_model  # conftest: calibrated, M_D pinned
 
 
 def _reference(model_dir: Path, dataset: Path, hours: float) -> tuple[list, list]:

@@ -10,7 +10,9 @@
   a SIGKILL of the launcher) and carries the nodes' ``ready``/progress messages;
 - :mod:`~sagtwin_ros.launcher.cleanup` keeps the record of a launch's processes and cleans up
   after a launch that was killed (leftover nodes, unfinished bags);
-- :mod:`~sagtwin_ros.launcher.composed` runs all nodes in one process on one executor.
+- :mod:`~sagtwin_ros.launcher.composed` runs all nodes in one process on one executor;
+- :mod:`~sagtwin_ros.launcher.fleet` runs a fleet of mills (``--fleet FILE``), each under its
+  namespace, their nodes composed in a few processes.
 
 :func:`run_launch` ties them together. Launch arguments that the launcher itself reads when the
 file declares them (:data:`SUPERVISION_ARGUMENTS`): ``respawn_max_delay``, ``respawn_reset_after``,
