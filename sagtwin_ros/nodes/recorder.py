@@ -51,7 +51,6 @@ Run: ``python -m sagtwin_ros.nodes.recorder --ros-args -p output_dir:=bags -p mo
 from __future__ import annotations
 
 import importlib
-import math
 import re
 import signal
 import sys
@@ -211,7 +210,6 @@ class RecorderNode(Node):
             self._start_recovery(Path(str(self._resume.get("active", ""))))
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._discover_due = -math.inf  # monotonic s of the next discovery pass
         self._discovery_periods = (
             p["discovery_period_s"],
             max(p["discovery_period_s"], p["discovery_max_period_s"]),
@@ -405,12 +403,9 @@ class RecorderNode(Node):
             self.get_logger().warning(text)
 
     def _discover(self) -> None:
-        """One discovery pass, when due: every ``discovery_period_s`` while topics or publishers
-        appear, then at a period doubling up to ``discovery_max_period_s`` while nothing changes."""
+        """One discovery pass: every ``discovery_period_s`` while topics or publishers appear, then
+        at a period doubling up to ``discovery_max_period_s`` while nothing changes."""
         if self._closed:
-            return
-        now = time.monotonic()
-        if now < self._discover_due:
             return
         seen = (len(self._subs), len(self._ignored), sum(self._publisher_count.values()))
         for topic, types in self.get_topic_names_and_types():
@@ -429,8 +424,10 @@ class RecorderNode(Node):
             self._subscribe(topic, types[0])
         changed = seen != (len(self._subs), len(self._ignored), sum(self._publisher_count.values()))
         base, top = self._discovery_periods
-        self._discover_gap = base if changed else min(top, 2.0 * self._discover_gap)
-        self._discover_due = now + self._discover_gap - 0.5 * base  # on the timer tick at the gap
+        gap = base if changed else min(top, 2.0 * self._discover_gap)
+        if gap != self._discover_gap:  # the timer itself slows down: an idle tick wakes the executor
+            self._discover_gap = gap
+            self._discovery_timer.timer_period_ns = int(gap * 1e9)
 
     def _subscribe(self, topic: str, type_name: str) -> None:
         infos = [i for i in self.get_publishers_info_by_topic(topic) if i.topic_type == type_name]
