@@ -88,7 +88,7 @@ class ComposedLaunch:
     out:
         Where ``[launch]`` lines go (default ``sys.stdout``).
     threads:
-        Executor threads (default: one per node, at least 2); a node's callbacks never overlap
+        Executor threads (default: one per node; at least 2); a node's callbacks never overlap
         whatever the count (its default callback group is mutually exclusive).
     end_when_all_sources:
         A ``shutdown_on_exit`` node that finishes ends the launch only once every such node has
@@ -227,7 +227,7 @@ class ComposedLaunch:
                 self._emit(SupervisorEvent("started", self._labels[i], pid=pid))
             self._bring_up(nodes)
             n_threads = self.threads if self.threads is not None else max(2, len(nodes))
-            executor = MultiThreadedExecutor(num_threads=max(1, min(n_threads, len(nodes))), context=ctx)
+            executor = MultiThreadedExecutor(num_threads=max(2, min(n_threads, len(nodes))), context=ctx)
             for node in nodes.values():
                 executor.add_node(node)
             status = self._spin(executor, nodes, pid)
