@@ -44,6 +44,11 @@ def test_a_fleet_file_expands_replicas_and_resolves_paths(tmp_path):
         str(Path("bags").resolve() / n) for n in ("a", "sim00", "sim01", "sim02")
     }
     assert [m.namespace for m in fleet.group(0)] == ["a", "sim01"] and fleet.processes == 2
+    # a seed under defaults counts up per replica too
+    g = load_fleet(
+        _write(tmp_path / "g.yaml", "defaults: {seed: 3}\nmills: [{namespace: 'm{i}', replicas: 2}]\n")
+    )
+    assert [m.args["seed"] for m in g.mills] == ["3", "4"]
 
 
 @pytest.mark.parametrize(

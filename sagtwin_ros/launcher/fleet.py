@@ -156,8 +156,11 @@ def load_fleet(path: str | os.PathLike[str], launch_file: str | os.PathLike[str]
                     f"{at}.namespace: {ns!r} is not a ROS namespace (letters, digits, _ and /)"
                 )
             args = {**base, **own, "namespace": ns}
-            if replicas > 1 and "seed" in own:
-                args["seed"] = str(int(own["seed"]) + i)
+            if replicas > 1 and "seed" in args:  # the entry's seed, or the defaults': + i each
+                try:
+                    args["seed"] = str(int(args["seed"]) + i)
+                except ValueError:
+                    raise SagtwinError(f"{at}.seed: expected a whole number, got {args['seed']!r}") from None
             args["bag_dir"] = str(
                 Path(args.get("bag_dir", str(Path("bags").resolve()))) / ns.replace("/", "_")
             )
