@@ -286,6 +286,7 @@ class ComposedLaunch:
 
     def _spin(self, executor: Any, nodes: dict[int, Any], pid: int) -> int:
         next_check = 0.0  # monotonic s: the nodes' finished flags and the stall are checked every poll_s
+        sources = {j for j, sp in enumerate(self.specs) if sp.shutdown_on_exit and j in nodes}
         while not (self._stop.is_set() or self._signalled):
             try:
                 executor.spin_once(timeout_sec=self.poll_s)
@@ -308,13 +309,12 @@ class ComposedLaunch:
                 executor.remove_node(node)
                 self._retired.add(i)
                 self._emit(SupervisorEvent("exited", label, pid=pid, code=0))
-                sources = [j for j, sp in enumerate(self.specs) if sp.shutdown_on_exit and j in nodes]
                 if (
                     spec.shutdown_on_exit
                     and self.end_when_all_sources
                     and not self._retired.issuperset(sources)
                 ):
-                    left = len(set(sources) - self._retired)
+                    left = len(sources - self._retired)
                     self._say(f"{label} finished; on_exit=shutdown: {left} source(s) still running")
                 elif spec.shutdown_on_exit:
                     self._say(f"{label} finished; on_exit=shutdown: stopping the launch")

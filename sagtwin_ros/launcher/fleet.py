@@ -180,13 +180,16 @@ def load_fleet(path: str | os.PathLike[str], launch_file: str | os.PathLike[str]
     return Fleet(mills, min(int(processes), len(mills)), int(threads), str(p), lf)
 
 
-def mill_specs(mill: Mill, launch_file: Path, env: Mapping[str, str] | None = None) -> list[NodeSpec]:
-    """The nodes of one mill: the launch file's with the mill's arguments, its ``/clock`` and
-    ``/diagnostics`` under its namespace and its recorder on its namespace's topics only."""
+def mill_specs(
+    mill: Mill, launch_file: Path, env: Mapping[str, str] | None = None
+) -> tuple[list[NodeSpec], dict[str, str]]:
+    """The nodes of one mill (the launch file's with the mill's arguments, its ``/clock`` and
+    ``/diagnostics`` under its namespace and its recorder on its namespace's topics only) and the
+    launch configurations' values."""
     from sagtwin_ros.launcher.bringup import managed_specs
     from sagtwin_ros.launcher.launch_file import parse_launch
 
-    specs, _ = parse_launch(launch_file, mill.args, env=env)
+    specs, values = parse_launch(launch_file, mill.args, env=env)
     ns = "/" + mill.namespace
     out = []
     for spec in managed_specs(specs):
@@ -200,7 +203,7 @@ def mill_specs(mill: Mill, launch_file: Path, env: Mapping[str, str] | None = No
             params.setdefault("poll_period_s", POLL_PERIOD_S)
         remaps = [*spec.remaps, ("/clock", f"{ns}/clock"), ("/diagnostics", f"{ns}/diagnostics")]
         out.append(replace(spec, params=params, remaps=remaps))
-    return out
+    return out, values
 
 
 def run_group(
@@ -210,19 +213,18 @@ def run_group(
     from sagtwin_ros.launcher import supervision_settings
     from sagtwin_ros.launcher.cleanup import clean_previous_launches
     from sagtwin_ros.launcher.composed import ComposedLaunch
-    from sagtwin_ros.launcher.launch_file import parse_launch
 
     assert fleet.launch_file is not None
     stream = out if out is not None else sys.stdout
     specs: list[NodeSpec] = []
     stall = 0.0
     for mill in fleet.group(k):
-        _, values = parse_launch(fleet.launch_file, mill.args, env=env)
+        mill_nodes, values = mill_specs(mill, fleet.launch_file, env)
         stall = max(stall, supervision_settings(values)["stall_timeout_s"])
         bag_dir = Path(mill.args["bag_dir"])
         bag_dir.mkdir(parents=True, exist_ok=True)
         clean_previous_launches(bag_dir, lambda t: stream.write(f"[fleet {k}] {t}\n"), env=env)
-        specs += mill_specs(mill, fleet.launch_file, env)
+        specs += mill_nodes
     stream.write(
         f"[fleet {k}] {len(fleet.group(k))} mill(s), {len(specs)} node(s) composed in pid {os.getpid()}\n"
     )
