@@ -31,7 +31,7 @@ from sagtwin_msgs.msg import (
     Setpoints,
 )
 from sagtwin_ros.bag import BagWriter, bag_info, default_bag_name, info_text, message_definition, recover
-from sagtwin_ros.bag.recover import scan_records
+from sagtwin_ros.bag.recover import newest_published, scan_records
 from sagtwin_ros.bag.schema import SEPARATOR, msg_dependencies, type_hash
 from sagtwin_ros.bag.writer import active_path, normalize_qos_profiles, qos_profiles_yaml
 from sagtwin_ros.errors import SagtwinError
@@ -381,6 +381,40 @@ def test_recover_stops_at_a_damaged_chunk(tmp_path: Path):
     assert [m.bearing_pressure_kpa for _t, _s, m in _read(Path(result["output"]))] == [
         5000.0 + i for i in expected
     ]
+
+
+def test_newest_published_reads_what_reached_the_file_after_a_checkpoint(tmp_path: Path):
+    """A writer's checkpoint (file size, channels, newest publish times) then more chunks, one of a
+    new channel, then a cut-short chunk: from the checkpoint's offset the scan finds exactly the
+    newest publish time per topic of the complete chunks after it (what a crash keeps)."""
+    path = tmp_path / "run.mcap"
+    w = BagWriter(path, chunk_size=2048, chunk_interval_s=3600.0)
+    w.add_topic("/cv", CV_TYPE, RELIABLE, type_hash(CV_TYPE))
+    i = 0
+    while w.messages_in_file == 0:
+        w.write("/cv", T0_NS + i, serialize_message(_cv(i)), publish_time_ns=T0_NS + 10 * i)
+        i += 1
+    checkpoint = (w.bytes_in_file, w.channel_topics(), dict(w.published_in_file))
+    w.add_topic("/lim", LIM_TYPE, LATCHED, type_hash(LIM_TYPE))
+    for _ in range(400):  # several more chunks, each topic's publish times rising
+        w.write("/cv", T0_NS + i, serialize_message(_cv(i)), publish_time_ns=T0_NS + 10 * i)
+        w.write("/lim", T0_NS + i, serialize_message(Limits()), publish_time_ns=T0_NS + 10 * i + 3)
+        i += 1
+    in_file, size, n_in_file = dict(w.published_in_file), w.bytes_in_file, w.messages_in_file
+    w.write("/cv", T0_NS + i, serialize_message(_cv(i)), publish_time_ns=T0_NS + 10 * i)  # open chunk
+    w.abort()
+    active = w.active_path
+    data = active.read_bytes()
+    active.write_bytes(data[: size + 40])  # a crash inside the next record
+    start, channels, at_checkpoint = checkpoint
+    assert in_file["/cv"] > at_checkpoint["/cv"] and "/lim" not in at_checkpoint
+    assert newest_published(active, start, channels) == in_file
+    # from the magic on (no checkpoint offset): the same; without the channel map from the offset:
+    # only the topics whose channel record comes after it
+    assert newest_published(active) == in_file
+    assert newest_published(active, start) == {"/lim": in_file["/lim"]}
+    assert newest_published(active, size) == {} == newest_published(tmp_path / "missing.mcap.active")
+    assert recover(active)["messages"] == n_in_file
 
 
 def test_recover_finished_file_and_bad_input(tmp_path: Path):

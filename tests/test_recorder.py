@@ -302,3 +302,54 @@ def test_a_respawned_recorder_is_caught_up_only_with_every_publishers_history(
         recorder.destroy_node()
     bag = read_bag(tmp_path / "dead_part2.mcap")
     assert [m.bearing_pressure_limit_kpa for m in bag[LIM_TOPIC]] == [2.0]  # the latched one (depth 1)
+
+
+def test_a_respawned_recorder_does_not_record_again_what_the_dead_part_holds_past_its_checkpoint(
+    graph: Graph, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    """CI run of d0e8d66 (chaos): a message recorded twice, once in the recovered part and once in
+    the new one. The dead recorder had written a chunk the launcher's last checkpoint did not
+    cover (killed between the chunk and its checkpoint line, or the line not read yet). The
+    respawned recorder reads the dead part past the checkpoint's offset and skips those too."""
+    import json
+
+    from sagtwin_ros.launcher import lifeline
+    from sagtwin_ros.nodes.recorder import RecorderNode
+
+    graph.lim.publish(Limits(bearing_pressure_limit_kpa=7.0))  # latched: both recorders get it
+    args = ["--ros-args", "-p", f"output_dir:={tmp_path}", "-p", f"include_regex:=^{NS}/"]
+    dead = RecorderNode(context=graph.context, cli_args=[*args, "-p", "bag_name:=dead"])
+    graph.executor.add_node(dead)
+    try:
+        start, channels = dead._writer.bytes_in_file, dead._writer.channel_topics()
+        graph.spin_until(lambda: dead.recorded_counts().get(LIM_TOPIC) == 1, 20.0, "the latched limits")
+        graph.spin_until(lambda: dead._writer.messages_in_file >= 1, 20.0, "a chunk in the file")
+        dead._error = "killed"  # as a crash: the file stays .active, unfinished
+    finally:
+        graph.executor.remove_node(dead)
+        dead.destroy_node()
+    active = tmp_path / "dead.mcap.active"
+    assert active.exists() and not (tmp_path / "dead.mcap").exists()
+    # the last checkpoint the launcher got: from before that chunk (the limits not in it)
+    checkpoint = {
+        "active": str(active),
+        "final": str(tmp_path / "dead.mcap"),
+        "in_file": {},
+        "file_bytes": start,
+        "channels": {str(k): v for k, v in channels.items()},
+    }
+    monkeypatch.setenv(lifeline.ENV_START, "2")
+    monkeypatch.setenv(lifeline.ENV_CHECKPOINT, json.dumps(checkpoint))
+    recorder = RecorderNode(context=graph.context, cli_args=args)
+    graph.executor.add_node(recorder)
+    try:
+        graph.spin_until(lambda: recorder.skipped == 1, 20.0, "the latched limits, skipped")
+        graph.spin_until(lambda: recorder.caught_up() == "yes", 20.0, "caught up")
+        graph.lim.publish(Limits(bearing_pressure_limit_kpa=8.0))  # a new one is recorded
+        graph.spin_until(lambda: recorder.recorded_counts().get(LIM_TOPIC) == 1, 20.0, "the new limits")
+    finally:
+        graph.executor.remove_node(recorder)
+        recorder.destroy_node()
+    first = read_bag(tmp_path / "dead.mcap")[LIM_TOPIC]
+    second = read_bag(tmp_path / "dead_part2.mcap")[LIM_TOPIC]
+    assert [m.bearing_pressure_limit_kpa for m in first + second] == [7.0, 8.0]

@@ -51,8 +51,9 @@ class _Limited:
         return data
 
 
-def scan_records(f: IO[bytes], size: int) -> tuple[int, bool, int]:
-    """Walk the record headers of an MCAP file after its magic.
+def scan_records(f: IO[bytes], size: int, start: int = len(MCAP_MAGIC)) -> tuple[int, bool, int]:
+    """Walk the record headers of an MCAP file from byte ``start`` (a record's start; default: after
+    the magic).
 
     Returns
     -------
@@ -61,7 +62,7 @@ def scan_records(f: IO[bytes], size: int) -> tuple[int, bool, int]:
         finished file, else the end of the last complete record); ``finished``: a ``DataEnd``
         record was found; ``chunks``: complete Chunk records before ``end``.
     """
-    pos = len(MCAP_MAGIC)
+    pos = start
     chunks = 0
     while pos + 9 <= size:
         f.seek(pos)
@@ -232,4 +233,47 @@ def _copy(records: Any, writer: BagWriter) -> dict[str, Any]:
     return stats
 
 
-__all__ = ["recover", "default_output", "scan_records"]
+def newest_published(
+    path: str | Path, start: int = len(MCAP_MAGIC), channels: dict[int, str] | None = None
+) -> dict[str, int]:
+    """Per topic, the newest publish time (ns) of the messages in the complete chunks of ``path``
+    from byte ``start`` on: what :func:`recover` would recover of them.
+
+    ``start`` must be a record's start (e.g. the file size a writer had after a chunk);
+    ``channels`` (channel id -> topic) names the channels registered before ``start`` (a channel's
+    record is in the chunk of its first message). A missing or unreadable file gives ``{}``.
+    Reading stops at the first damaged chunk, as :func:`recover` does.
+    """
+    topics = dict(channels or {})
+    newest: dict[str, int] = {}
+
+    def handle(record: Any) -> None:
+        if isinstance(record, Channel):
+            topics[record.id] = record.topic
+        elif isinstance(record, Message):
+            topic = topics.get(record.channel_id)
+            if topic is not None and record.publish_time > newest.get(topic, -1):
+                newest[topic] = record.publish_time
+
+    try:
+        with Path(path).open("rb") as f:
+            size = f.seek(0, 2)
+            end, _, _ = scan_records(f, size, start)
+            f.seek(start)
+            reader = StreamReader(_Limited(f, end - start), skip_magic=True, emit_chunks=True)  # type: ignore[arg-type]
+            for record in reader.records:
+                if isinstance(record, Chunk):
+                    try:
+                        inner = breakup_chunk(record, validate_crc=True)
+                    except Exception:  # noqa: BLE001 - a damaged chunk ends what recover() keeps
+                        break
+                    for rec in inner:
+                        handle(rec)
+                else:
+                    handle(record)
+    except (OSError, EndOfFile, McapError, ValueError, struct.error, UnicodeDecodeError):
+        pass
+    return newest
+
+
+__all__ = ["recover", "default_output", "scan_records", "newest_published"]

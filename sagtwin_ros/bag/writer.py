@@ -390,6 +390,8 @@ class BagWriter:
         self.published_in_file: dict[str, int] = {}
         """Per topic, the latest publish time (ns) of the messages already in the file."""
         self._published_open: dict[str, int] = {}  # the same for the messages of the open chunk
+        self.bytes_in_file = 0
+        """Size of the file after its last write, bytes: a record's start, where the next one goes."""
         self.closed = False
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -543,6 +545,7 @@ class BagWriter:
         # the file now, and the open chunk (if any) is empty.
         self._chunk_open_since = None
         self.messages_in_file = self.message_count
+        self.bytes_in_file = self._file.tell()
         for topic, pub in self._published_open.items():
             if pub > self.published_in_file.get(topic, -1):
                 self.published_in_file[topic] = pub
@@ -588,6 +591,10 @@ class BagWriter:
         for ch in self._channels.values():
             out[ch.topic] = out.get(ch.topic, 0) + ch.count
         return out
+
+    def channel_topics(self) -> dict[int, str]:
+        """Channel id -> topic of every registered channel."""
+        return {cid: ch.topic for cid, ch in self._channels.items()}
 
     @property
     def topics(self) -> list[str]:

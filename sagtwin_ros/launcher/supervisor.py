@@ -509,9 +509,12 @@ class Supervisor:
             threading.Thread(target=self._pump, args=(child, proc.stdout, echo_stdout, False), daemon=True),
             threading.Thread(target=self._pump, args=(child, proc.stderr, True, True), daemon=True),
         ]
+        # joined with the output pumps when the child exits: its last checkpoint goes to the next one
+        child.threads.append(
+            threading.Thread(target=self._status_pump, args=(child, proc, read_fd), daemon=True)
+        )
         for t in child.threads:
             t.start()
-        threading.Thread(target=self._status_pump, args=(child, proc, read_fd), daemon=True).start()
         verb = "started" if kind == "started" else "respawned"
         self._say(f"{verb} {child.label} (exec {child.spec.executable}, pid {proc.pid})")
         self._emit(SupervisorEvent(kind, child.label, pid=proc.pid))

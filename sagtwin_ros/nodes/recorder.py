@@ -31,9 +31,11 @@ the background; the ``.active`` input is kept, as always) and records into a new
 ``<bag stem>_part<N>.mcap``. The streams of the graph are TRANSIENT_LOCAL (the publishers keep
 their last messages), so the new part gets again what the lost chunk and the time the recorder was
 down held; it skips the messages the recovered part already has (publish time not after the
-checkpoint's for that topic). Nothing the recorder had acknowledged (in the file) is lost, and
-of the streams nothing published while it was down either, as long as the publishers' history
-covers it; the VOLATILE topics (``/diagnostics``, ``/clock``) of that time are lost.
+newest of that topic in the dead part: the checkpoint's, or a later chunk's read from the file, as
+a checkpoint may not have reached the launcher before the kill). Nothing the recorder had
+acknowledged (in the file) is lost, and of the streams nothing published while it was down
+either, as long as the publishers' history covers it; the VOLATILE topics (``/diagnostics``,
+``/clock``) of that time are lost.
 
 Caught up: a respawned recorder reports ``caught_up`` ``yes`` on ``/diagnostics`` only once it has
 what the publishers keep: the previous part is recovered, and every topic of the dead part has a
@@ -51,6 +53,7 @@ Run: ``python -m sagtwin_ros.nodes.recorder --ros-args -p output_dir:=bags -p mo
 from __future__ import annotations
 
 import importlib
+import json
 import re
 import signal
 import sys
@@ -71,6 +74,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
 
+from sagtwin_ros.bag.recover import MCAP_MAGIC, newest_published
 from sagtwin_ros.bag.schema import message_definition
 from sagtwin_ros.bag.schema import type_hash as installed_type_hash
 from sagtwin_ros.bag.writer import DEFAULT_CHUNK_INTERVAL_S, BagWriter, default_bag_name, utc_now
@@ -88,6 +92,9 @@ DRAIN_MAX = 1000
 """Most messages a callback takes from its queue beyond the one it was called with."""
 STATUS_NAME = "recorder: bag"
 CATCH_UP_QUIET_S = 1.0
+CHECKPOINT_MAX_BYTES = 3500
+"""A checkpoint longer than this (JSON, bytes) goes without the file size and channels: a lifeline
+line must fit in ``PIPE_BUF`` (4 KiB)."""
 """A respawned recorder: a topic's history burst is over after this long without a message, s."""
 CATCH_UP_EMPTY_S = 5.0
 """A respawned recorder: a matched topic with nothing at all after this long has an empty history, s."""
@@ -178,7 +185,7 @@ class RecorderNode(Node):
             stem = re.sub(r"_part\d+$", "", stem)
             name = f"{stem}_part{info['start']}.mcap"
             out_dir = first.parent
-            self._skip_until = {str(k): int(v) for k, v in self._resume["in_file"].items()}
+            self._skip_until = self._in_dead_part(self._resume)
         self._lock = threading.Lock()
         self._notified = -1
         self._writer = BagWriter(
@@ -258,16 +265,42 @@ class RecorderNode(Node):
         )
 
     def _checkpoint(self) -> None:
-        """After a chunk reached the file: tell the launcher what is safe (call with the lock)."""
+        """After a chunk reached the file: tell the launcher what is safe (call with the lock).
+
+        With the file's size and channels, so that a respawned recorder reads what reached the file
+        after the last checkpoint the launcher got (see :meth:`_in_dead_part`)."""
         w = self._writer
         if w.messages_in_file == self._notified or w.closed:
             return
         self._notified = w.messages_in_file
-        lifeline.checkpoint(
-            active=str(w.active_path.resolve()),
-            final=str(w.path.resolve()),
-            in_file=dict(w.published_in_file),
-        )
+        fields: dict[str, Any] = {
+            "active": str(w.active_path.resolve()),
+            "final": str(w.path.resolve()),
+            "in_file": dict(w.published_in_file),
+        }
+        with_scan_start = {**fields, "file_bytes": w.bytes_in_file, "channels": w.channel_topics()}
+        if len(json.dumps(with_scan_start, separators=(",", ":"))) < CHECKPOINT_MAX_BYTES:
+            fields = with_scan_start  # else the respawned recorder reads the dead part from its start
+        lifeline.checkpoint(**fields)
+
+    def _in_dead_part(self, resume: dict[str, Any]) -> dict[str, int]:
+        """Per topic, the newest publish time (ns) in the dead recorder's file: its last checkpoint's,
+        and what reached the file after it (a chunk written just before the kill, a checkpoint the
+        launcher did not get), read from the file: the messages the new part must not record again."""
+        skip = {str(k): int(v) for k, v in resume["in_file"].items()}
+        try:
+            start = int(resume["file_bytes"])
+            channels = {int(k): str(v) for k, v in dict(resume["channels"]).items()}
+        except (KeyError, TypeError, ValueError):
+            start, channels = 0, {}
+        later = newest_published(Path(str(resume.get("active", ""))), max(start, len(MCAP_MAGIC)), channels)
+        newer = {t: v for t, v in later.items() if v > skip.get(t, -1)}
+        if newer:
+            self.get_logger().info(
+                f"the previous part holds newer messages than its last checkpoint on {len(newer)} topic(s)"
+                " (not recorded again)"
+            )
+        return {**skip, **newer}
 
     def _declare_parameters(self) -> dict[str, Any]:
         """Declare the (read-only) parameters and return their checked values.
