@@ -7,7 +7,7 @@ instant per mill every 30 s). Measured, per fleet size, from each mill's bag and
 
 - instant latency in the steady state (every mill live, none backfilling beside it; sample
   published -> prediction error received by the mill's recorder,
-  :func:`sagtwin_ros.launcher.graph_soak.instant_latency`): p50, p99, max, ms;
+  :func:`sagtwin_ros.bag.timing.instant_latency`): p50, p99, max, ms;
 - instants lost (a sample with no prediction error) and duplicated, per mill;
 - RSS of the fleet's processes (the largest sampled, summed over the processes) and per mill;
 - CPU seconds of the fleet's processes per mill (whole run) and, in the steady state, the cores
@@ -32,7 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sagtwin_ros.launcher.graph_soak import instant_latency, process_tree, read_times, rss_kb
+from sagtwin_ros.bag.timing import instant_latency, read_times
+from sagtwin_ros.launcher.graph_soak import process_tree, rss_kb
 
 ROOT = Path(__file__).resolve().parents[1]
 TICK_S = os.sysconf("SC_CLK_TCK")

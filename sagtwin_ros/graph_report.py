@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from sagtwin_ros.bag.timing import late_instants
 from sagtwin_ros.errors import SagtwinError, printable
 from sagtwin_ros.files import write_json_atomic
 from sagtwin_ros.online import NO_FORECAST, note_forecast_reason
@@ -64,6 +65,7 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
     validity: list[str] = []  # per forecast: "" or why it is outside the model's validity
     counts: dict[str, int] = {}
     samples: list[float] = []
+    logged: dict[str, list[tuple[float, int]]] = {"sample": [], "error": []}  # (stamp s, log time ns)
     starts: dict[str, int] = {}
     stamps: dict[str, list[float]] = {"mv": [], "setpoints": []}
     step_s: list[float] = []
@@ -75,11 +77,12 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
         with _reader(ps) as reader:
             for conn in reader.connections:
                 counts[conn.topic] = counts.get(conn.topic, 0) + conn.msgcount
-            for conn, _, raw in reader.messages():
+            for conn, log_ns, raw in reader.messages():
                 topic = conn.topic
                 if topic.endswith("/prediction_error"):
                     m = reader.deserialize(raw, conn.msgtype)
                     t = _t(m)
+                    logged["error"].append((t, int(log_ns)))
                     errs.append((t, m.bearing_pressure_pct, m.motor_power_pct, int(m.model_version)))
                     notes.append(str(m.note))
                     meas[round(t, 3)] = (m.measured.bearing_pressure_kpa, m.measured.motor_power_kw)
@@ -128,6 +131,7 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
                     )
                 elif topic.endswith("/process/sample"):
                     samples.append(_t(reader.deserialize(raw, conn.msgtype)))
+                    logged["sample"].append((samples[-1], int(log_ns)))
                 elif topic == "/diagnostics" or topic.endswith("/diagnostics"):  # a fleet's: per mill
                     # the start status of every node (nodes.common.announce_start): its respawns
                     for st in reader.deserialize(raw, conn.msgtype).status:
@@ -168,6 +172,7 @@ def read_bag(path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dic
         "forecast_validity": [validity[i] for i in fc_order],
         "counts": counts,
         "sample_t": np.sort(np.array(samples)),
+        "recorded_times": _recorded_times(logged),
         "node_starts": starts,
         "stamps": {k: np.sort(np.array(v)) for k, v in stamps.items()},
         "instant_s": _instant_period(step_s, e[order, 0]),
@@ -328,6 +333,15 @@ def instant_account(d: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _recorded_times(logged: dict[str, list[tuple[float, int]]]) -> dict[str, np.ndarray]:
+    """The samples' and errors' stamps and log times (when the recorder got them), in the keys of
+    :func:`sagtwin_ros.bag.timing.read_times` (the log time of a sample in place of its publish time:
+    both ends then on the recorder's clock)."""
+    s = np.array(sorted(logged["sample"]), dtype=float).reshape(-1, 2)
+    e = np.array(sorted(logged["error"]), dtype=float).reshape(-1, 2)
+    return {"sample_t": s[:, 0], "sample_pub_ns": s[:, 1], "pe_t": e[:, 0], "pe_log_ns": e[:, 1]}
+
+
 def graph_report(
     bag: str | os.PathLike[str] | list[str | os.PathLike[str]],
     onset_s: float | None = None,
@@ -370,6 +384,7 @@ def graph_report(
             "first_s": {k: v - t0 for k, v in d["sensor_faults"]["first_s"].items()},
         },
         "account": instant_account(d),
+        "late": late_instants(d["recorded_times"], d["instant_s"]) if len(e) else None,
         "forecast_errors_by_state": forecast_errors_by_state(fe, d["forecast_validity"]),
     }
     if d["advice"]:
@@ -472,6 +487,7 @@ def report_text(rep: dict[str, Any]) -> str:
             f"{held}; {sup['ylim_moves']:,} y^LIM moves{span}"
         )
     lines += account_text(rep.get("account"))
+    lines += late_text(rep.get("late"), rep.get("start_s", 0.0))
     if rep.get("respawns"):
         lines.append("  respawned: " + ", ".join(f"{k} {v}x" for k, v in rep["respawns"].items()))
     sf = rep.get("sensor_faults") or {}
@@ -482,6 +498,24 @@ def report_text(rep: dict[str, Any]) -> str:
         )
     lines.append("  topics: " + ", ".join(f"{k} {v}" for k, v in rep["topics"].items()))
     return "\n".join(lines)
+
+
+def late_text(late: dict[str, Any] | None, t0: float) -> list[str]:
+    """The report's lines on the instants tracked late (:func:`~sagtwin_ros.bag.timing.late_instants`):
+    none when every prediction error came within the deadline."""
+    if not late or not late["late"]:
+        return []
+    stretches = late["stretches"]
+    where = ", ".join(
+        f"{(a - t0) / 3600:.2f}-{(b - t0) / 3600:.2f} h ({n:,}, up to {w:,.1f} s)"
+        for a, b, n, w in stretches[:5]
+    )
+    more = f" and {len(stretches) - 5} more" if len(stretches) > 5 else ""
+    return [
+        f"  tracked late (prediction error recorded more than {late['deadline_s']:g} s, one instant of "
+        f"the run's pace, after its sample: not in time for a live user): {late['late']:,} of "
+        f"{late['instants']:,} instants, in {len(stretches)} stretch(es): {where}{more}"
+    ]
 
 
 def account_text(acc: dict[str, Any] | None) -> list[str]:

@@ -138,7 +138,7 @@ def test_each_mill_of_a_fleet_is_its_own_run_alone(graph_model, tmp_path):
 
 def test_a_backfill_is_published_as_fast_as_the_graph_takes_it_then_paced(graph_model, tmp_path):
     """``backfill_hours``: the first hour (the twin's warm-up) as at rate 0, then x20 real time."""
-    from sagtwin_ros.launcher.graph_soak import read_times
+    from sagtwin_ros.bag.timing import read_times
 
     small_model, small_dataset = graph_model
     r = _sagtwin(

@@ -16,6 +16,7 @@ import shutil
 import numpy as np
 import pytest
 
+from sagtwin_ros.bag.timing import instant_latency
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.launcher import graph_soak as gs
 
@@ -275,6 +276,26 @@ def test_latency_counts_from_the_sample_that_closed_the_instant():
     closing = np.array([25.0, 60.0, 85.0])
     pe_log = 1e9 * (1000.0 + closing / 10.0 + 0.2)
     times = {"sample_t": st, "sample_pub_ns": pub, "pe_t": pe_t, "pe_log_ns": pe_log}
-    t, lat = gs.instant_latency(times, 30.0)
+    t, lat = instant_latency(times, 30.0)
     assert t.tolist() == [0.0, 30.0, 60.0]
     assert lat == pytest.approx([200.0, 200.0, 200.0])
+
+
+def test_late_instants_are_the_ones_past_one_instant_of_the_runs_pace():
+    """At x20 one 30-s instant lasts 1.5 s of wall time: errors held back by a link fault (40 s
+    late) count as late, in one stretch; the others (0.05 s) do not. A given deadline wins."""
+    from sagtwin_ros.bag.timing import late_instants
+
+    st = np.arange(0.0, 3000.0, 5.0)
+    pub = 1e9 * (1000.0 + st / 20.0)
+    pe_t = np.arange(0.0, 2970.0, 30.0)  # 99 instants, each closed by its 25-s sample
+    lat = np.full(len(pe_t), 0.05)
+    lat[40:52] = 40.0 - np.arange(12) * 1.5  # held: all came together when the link returned
+    pe_log = 1e9 * (1000.0 + (pe_t + 25.0) / 20.0 + lat)
+    times = {"sample_t": st, "sample_pub_ns": pub, "pe_t": pe_t, "pe_log_ns": pe_log}
+    late = late_instants(times, 30.0)
+    assert late["deadline_s"] == pytest.approx(1.5)
+    assert late["late"] == 12 and late["instants"] == 99
+    assert late["stretches"] == [[1200.0, 1530.0, 12, pytest.approx(40.0)]]
+    assert late["worst_s"] == pytest.approx(40.0)
+    assert late_instants(times, 30.0, deadline_s=60.0)["late"] == 0

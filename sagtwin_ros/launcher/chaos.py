@@ -33,7 +33,7 @@ The report is ``<out>/chaos.json`` (written atomically) with a text summary.
 
 Why one module of this size: a chaos run is one experiment (the kill plan, the observer of the
 graph's topics, the run, the analysis of what was lost and the report); its parts are used only by
-the graph soak (:func:`expected_outputs`, :func:`stamp_ns`).
+the graph soak (:func:`expected_outputs`, :func:`~sagtwin_ros.bag.timing.stamp_ns`).
 """
 
 from __future__ import annotations
@@ -43,7 +43,6 @@ import math
 import os
 import re
 import signal
-import struct
 import subprocess
 import sys
 import threading
@@ -56,6 +55,7 @@ from typing import Any
 
 import numpy as np
 
+from sagtwin_ros.bag.timing import stamp_ns
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.launcher.lifeline import process_start_ticks, same_process
 
@@ -152,14 +152,6 @@ def plan_kills(
 
 
 # ------------------------------------------------------------------------------------ observer
-def stamp_ns(data: bytes) -> int:
-    """The header stamp of a serialized message starting with std_msgs/Header or Time (CDR)."""
-    if len(data) < 12:
-        return 0
-    sec, nsec = struct.unpack_from("<iI", data, 4)
-    return sec * 1_000_000_000 + nsec
-
-
 class Observer:
     """An rclpy node in a thread that records every message of the graph's topics (``ns``)."""
 

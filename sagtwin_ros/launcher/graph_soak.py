@@ -20,7 +20,7 @@ Each run is measured the same way (:func:`measure_run`):
 - **latency** per instant: from the recorder's receive time of the instant's prediction error to
   the publish (source) time of the sample that closed the instant's window (its last sample when
   the source's period allows no other, else the first sample of a later window: see
-  :func:`instant_latency`), ms. At full speed this is
+  :func:`~sagtwin_ros.bag.timing.instant_latency`), ms. At full speed this is
   the pipeline's latency with the process node's flow control (at most ``max_in_flight`` instants
   ahead of the acknowledged one), not the latency of a real-time run; what must hold is that it
   stays flat. p50/p99 per simulated day (per hour for runs shorter than two days), their Theil-Sen
@@ -60,6 +60,7 @@ from typing import Any
 
 import numpy as np
 
+from sagtwin_ros.bag.timing import instant_latency, read_times
 from sagtwin_ros.errors import SagtwinError
 
 DAY_S = 86_400.0
@@ -210,65 +211,6 @@ def _cmdline(pid: int) -> str:
             return f.read().replace(b"\0", b" ").decode("utf-8", "replace")
     except OSError:
         return ""
-
-
-# ------------------------------------------------------------------------------ the bag's times
-def _stamp_s(data: bytes) -> float:
-    from sagtwin_ros.launcher.chaos import stamp_ns
-
-    return stamp_ns(data) / 1e9
-
-
-def read_times(parts: Sequence[Path]) -> dict[str, Any]:
-    """One pass over every message of the bag's parts (mcap): the count per topic, and for the
-    samples (stamp s, publish ns) and the prediction errors (stamp s, receive ns), each sorted by
-    stamp. Raises SagtwinError when a part cannot be read to its end."""
-    from mcap.reader import make_reader
-
-    counts: dict[str, int] = {}
-    smp: list[tuple[float, int]] = []
-    pe: list[tuple[float, int]] = []
-    for p in parts:
-        try:
-            with open(p, "rb") as f:
-                for _, channel, msg in make_reader(f).iter_messages():
-                    topic = channel.topic
-                    counts[topic] = counts.get(topic, 0) + 1
-                    if topic.endswith("/process/sample"):
-                        smp.append((_stamp_s(msg.data), int(msg.publish_time)))
-                    elif topic.endswith("/prediction_error"):
-                        pe.append((_stamp_s(msg.data), int(msg.log_time)))
-        except Exception as exc:  # noqa: BLE001 - mcap raises many types for a bad file
-            raise SagtwinError(f"{p}: cannot read the bag to its end ({exc})") from None
-    s = np.array(sorted(smp), dtype=float).reshape(-1, 2)
-    e = np.array(sorted(pe), dtype=float).reshape(-1, 2)
-    return {
-        "counts": counts,
-        "sample_t": s[:, 0],
-        "sample_pub_ns": s[:, 1],
-        "pe_t": e[:, 0],
-        "pe_log_ns": e[:, 1],
-    }
-
-
-def instant_latency(times: dict[str, Any], instant_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per instant with a prediction error and a closing sample: (instant stamp s, latency ms)
-    from the publish time of the sample that closed the instant's window to the error's receive
-    time. As :class:`~sagtwin_ros.online.InstantBuilder` closes it: its last sample when that is
-    the last one the source's period allows (stamp + period >= the window's end), else the first
-    sample of a later window."""
-    st, pub = times["sample_t"], times["sample_pub_ns"]
-    t, log = times["pe_t"], times["pe_log_ns"]
-    end = t + instant_s - 1e-6
-    nxt = np.searchsorted(st, end, side="left")  # the first sample of a later window
-    last = nxt - 1  # the window's last sample, if it has one
-    period = float(np.median(np.diff(st))) if len(st) > 1 else instant_s
-    has_last = last >= 0
-    own = np.where(has_last, st[np.maximum(last, 0)], -np.inf)
-    early = has_last & (own >= t - 1e-6) & (own + period >= end)
-    idx = np.where(early, last, nxt)
-    ok = idx < len(st)
-    return t[ok], (log[ok] - pub[idx[ok]]) / 1e6
 
 
 # ------------------------------------------------------------------------------ analysis
