@@ -13,6 +13,8 @@
   simulation : expert -> regulatory -> narx_plant -> expert, on their own topics, from instant
                start_index of the test set, for `hours` of plant time. Ends with narx_plant.
   Every run is recorded by the recorder to bag_dir/sagtwin_<start UTC>_<mode>.mcap.
+  role:=edge / role:=compute split the graph over two hosts (the source and the recorder / the
+  twin's nodes), which find each other over DDS; see the README ("Two hosts").
 
   The arguments marked "sagtwin launch" are read by the project's launcher only (ros2 launch
   respawns with the fixed respawn_delay and has no stall watchdog); see the README.
@@ -99,9 +101,22 @@
   <arg name="supervisor_plant" default="reference"
        description="supervisor: the simulated plant whose critical limits it takes when
                     config/supervisor.yaml sets none ('' for a real mill: set them there)"/>
+  <arg name="role" default="all"
+       description="the part of the graph this launch runs, for a graph split across hosts over DDS:
+                    all; edge (the source: process or dcs_bridge, and the recorder) or compute (expert,
+                    regulatory, narx_plant, detector, supervisor). The edge's source starts once the
+                    compute nodes are active (their lifecycle services, over DDS)">
+    <choice value="all"/>
+    <choice value="edge"/>
+    <choice value="compute"/>
+  </arg>
   <arg name="params_file" default="$(find-pkg-share sagtwin_ros)/config/nodes.yaml"
        description="ROS parameters of the nodes"/>
 
+  <!-- split across hosts, a node waits for the other launch's managed nodes only (the recorder is
+       a plain node: the streams are TRANSIENT_LOCAL, so it gets their history when it matches) -->
+  <let name="simulation_wait_for" value="[regulatory, narx_plant, recorder]"/>
+  <let name="simulation_wait_for" value="[regulatory, narx_plant]" if="$(not-equals $(var role) all)"/>
   <let name="process_wait_for" value="[narx_plant, detector, expert, regulatory, recorder]"/>
   <let name="process_wait_for" value="[narx_plant, detector, expert, regulatory, recorder, supervisor]"
        if="$(var supervisor)"/>
@@ -110,7 +125,7 @@
     <push-ros-namespace namespace="$(var namespace)"/>
 
     <node pkg="sagtwin_ros" exec="recorder" name="recorder" output="screen"
-          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)">
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(not-equals $(var role) compute)">
       <param from="$(var params_file)"/>
       <param name="output_dir" value="$(var bag_dir)"/>
       <param name="mode" value="$(var mode)"/>
@@ -120,31 +135,31 @@
     </node>
 
     <node pkg="sagtwin_ros" exec="expert" name="expert" output="screen"
-          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(equals $(var mode) tracking)">
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var role)' != 'edge'&quot;)">
       <param from="$(var params_file)"/>
       <param name="model_dir" value="$(var model_dir)"/>
       <param name="use_sim_time" value="true"/>
     </node>
 
     <node pkg="sagtwin_ros" exec="expert_simulation" name="expert" output="screen"
-          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(equals $(var mode) simulation)">
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(eval &quot;'$(var mode)' == 'simulation' and '$(var role)' != 'edge'&quot;)">
       <param from="$(var params_file)"/>
       <param name="model_dir" value="$(var model_dir)"/>
       <param name="dataset" value="$(var dataset)"/>
       <param name="hours" value="$(var hours)"/>
-      <param name="wait_for" value="[regulatory, narx_plant, recorder]"/>
+      <param name="wait_for" value="$(var simulation_wait_for)"/>
       <param name="use_sim_time" value="true"/>
     </node>
 
     <node pkg="sagtwin_ros" exec="regulatory" name="regulatory" output="screen"
-          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(equals $(var mode) tracking)">
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var role)' != 'edge'&quot;)">
       <param from="$(var params_file)"/>
       <param name="model_dir" value="$(var model_dir)"/>
       <param name="use_sim_time" value="true"/>
     </node>
 
     <node pkg="sagtwin_ros" exec="regulatory_simulation" name="regulatory" output="screen"
-          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(equals $(var mode) simulation)">
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(eval &quot;'$(var mode)' == 'simulation' and '$(var role)' != 'edge'&quot;)">
       <param from="$(var params_file)"/>
       <param name="model_dir" value="$(var model_dir)"/>
       <param name="dataset" value="$(var dataset)"/>
@@ -153,7 +168,7 @@
     </node>
 
     <node pkg="sagtwin_ros" exec="narx_plant" name="narx_plant" output="screen"
-          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(equals $(var mode) tracking)">
+          respawn="$(var respawn)" respawn_delay="$(var respawn_delay)" if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var role)' != 'edge'&quot;)">
       <param from="$(var params_file)"/>
       <param name="model_dir" value="$(var model_dir)"/>
       <param name="versions_dir" value="$(var model_versions)"/>
@@ -162,7 +177,7 @@
     </node>
 
     <node pkg="sagtwin_ros" exec="narx_plant_simulation" name="narx_plant" output="screen" on_exit="shutdown"
-          if="$(equals $(var mode) simulation)">
+          if="$(eval &quot;'$(var mode)' == 'simulation' and '$(var role)' != 'edge'&quot;)">
       <param from="$(var params_file)"/>
       <param name="model_dir" value="$(var model_dir)"/>
       <param name="dataset" value="$(var dataset)"/>
@@ -172,7 +187,7 @@
 
     <node pkg="sagtwin_ros" exec="detector" name="detector" output="screen"
           respawn="$(var respawn)" respawn_delay="$(var respawn_delay)"
-          if="$(equals $(var mode) tracking)">
+          if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var role)' != 'edge'&quot;)">
       <param from="$(var params_file)"/>
       <param name="model_dir" value="$(var model_dir)"/>
       <param name="dataset" value="$(var dataset)"/>
@@ -181,7 +196,7 @@
 
     <node pkg="sagtwin_ros" exec="supervisor" name="supervisor" output="screen"
           respawn="$(var respawn)" respawn_delay="$(var respawn_delay)"
-          if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var supervisor)' == 'true'&quot;)">
+          if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var supervisor)' == 'true' and '$(var role)' != 'edge'&quot;)">
       <param from="$(var params_file)"/>
       <param name="model_dir" value="$(var model_dir)"/>
       <param name="dataset" value="$(var dataset)"/>
@@ -192,13 +207,13 @@
 
     <node pkg="sagtwin_ros" exec="dcs_bridge" name="dcs_bridge" output="screen" respawn="true"
           respawn_delay="2.0"
-          if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var measurements)' == 'dcs_bridge'&quot;)">
+          if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var measurements)' == 'dcs_bridge' and '$(var role)' != 'compute'&quot;)">
       <param from="$(var dcs_params)"/>
     </node>
 
     <node pkg="sagtwin_ros" exec="process" name="process" output="screen" on_exit="shutdown"
           respawn="$(var respawn)" respawn_delay="$(var respawn_delay)"
-          if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var measurements)' == 'process'&quot;)">
+          if="$(eval &quot;'$(var mode)' == 'tracking' and '$(var measurements)' == 'process' and '$(var role)' != 'compute'&quot;)">
       <param from="$(var params_file)"/>
       <param name="source" value="$(var source)"/>
       <param name="dataset" value="$(var dataset)"/>

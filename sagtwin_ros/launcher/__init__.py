@@ -181,7 +181,13 @@ def run_launch(
         from sagtwin_ros.launcher.bringup import LifecycleManager
         from sagtwin_ros.launcher.supervisor import Supervisor, unique_labels
 
-        manager = LifecycleManager(specs, unique_labels(specs), env if env is not None else os.environ, say)
+        manager = LifecycleManager(
+            specs,
+            unique_labels(specs),
+            env if env is not None else os.environ,
+            say,
+            remote_wait=values.get("role", "all") != "all",
+        )
         supervisor = Supervisor(
             specs,
             env=env,

@@ -12,6 +12,12 @@ The managed executables (:data:`sagtwin_ros.nodes.MANAGED`) get ``autostart:=fal
    already listens: no diagnostics handshake is needed;
 3. a respawned node goes through the same steps; the nodes around it stay active.
 
+A launch split across hosts (the launch file's ``role`` argument: ``edge`` or ``compute``) has
+nodes whose ``wait_for`` names nodes of the other host's launch. With ``remote_wait`` those count
+as active once their own lifecycle service (``<namespace>/<name>/get_state``, over DDS) says
+``active``, so the edge's source still starts last, into a graph that listens on the other host.
+Without it (one launch, the whole graph) a name no node of the launch has is ignored.
+
 A configure that fails on a user mistake makes the node's process exit with status 2 (its
 :func:`~sagtwin_ros.nodes.common.spin_node`), which the supervisor reports as a configuration
 error and does not respawn.
@@ -64,6 +70,10 @@ def _names(value: Any) -> list[str]:
     return [str(v).strip() for v in (value or []) if str(v).strip()]
 
 
+def _qualified(namespace: str, name: str) -> str:
+    return (namespace.rstrip("/") or "") + "/" + name
+
+
 def activation_order(specs: Sequence[NodeSpec]) -> list[int]:
     """Indices of ``specs`` in an order where every node comes after the nodes its ``wait_for``
     names (in its namespace); nodes without one keep their file order. A cycle or a name no node
@@ -104,13 +114,26 @@ class BringUp:
     :meth:`done`.
     """
 
-    def __init__(self, specs: Sequence[NodeSpec], labels: Sequence[str]) -> None:
+    def __init__(self, specs: Sequence[NodeSpec], labels: Sequence[str], remote_wait: bool = False) -> None:
         self.nodes = {
             label: _Node(label, s, is_managed(s), _names(s.params.get("wait_for")))
             for s, label in zip(specs, labels, strict=True)
         }
         self._by_name = {(n.spec.namespace, n.spec.label): n for n in self.nodes.values()}
         self._lock = threading.Lock()
+        self.remote: dict[str, bool] = {}
+        """Fully qualified name -> active, of the awaited nodes of another launch (``remote_wait``)."""
+        if remote_wait:
+            for n in self.nodes.values():
+                for name in n.wait_for:
+                    if (n.spec.namespace, name) not in self._by_name:
+                        self.remote[_qualified(n.spec.namespace, name)] = False
+
+    def remote_state(self, name: str, active: bool) -> None:
+        """The lifecycle state of an awaited node of another launch, as its service answered."""
+        with self._lock:
+            if name in self.remote:
+                self.remote[name] = active
 
     def on_event(self, kind: str, label: str, pid: int | None = None) -> None:
         with self._lock:
@@ -137,9 +160,17 @@ class BringUp:
     def _deps_active(self, n: _Node) -> bool:
         for name in n.wait_for:
             dep = self._by_name.get((n.spec.namespace, name))
-            if dep is not None and dep is not n and dep.state != "active":
+            if dep is None:
+                if not self.remote.get(_qualified(n.spec.namespace, name), True):
+                    return False
+            elif dep is not n and dep.state != "active":
                 return False
         return True
+
+    def remote_waited(self) -> list[str]:
+        """The awaited nodes of another launch not active yet (fully qualified names)."""
+        with self._lock:
+            return sorted(name for name, active in self.remote.items() if not active)
 
     def requests(self) -> list[tuple[str, str, str]]:
         """The transitions to request now (each node is marked as in transition)."""
@@ -183,8 +214,9 @@ class LifecycleManager:
         labels: Sequence[str],
         env: Mapping[str, str],
         say: Callable[[str], None],
+        remote_wait: bool = False,
     ) -> None:
-        self.bringup = BringUp(specs, labels)
+        self.bringup = BringUp(specs, labels, remote_wait)
         self.env = dict(env)
         self.say = say
         self._stop = threading.Event()
@@ -238,8 +270,32 @@ class LifecycleManager:
             return clients[(name, service)]
 
         pending: list[_Request] = []
+        # awaited node of another launch -> its get_state calls in flight and when the last was sent
+        # (a first answer over a link may take seconds: the calls are kept, not replaced)
+        asked: dict[str, tuple[list[Any], float]] = {}
+        said_waiting = 0.0
         try:
             while not self._stop.is_set():
+                for name in self.bringup.remote_waited():
+                    futs, at = asked.get(name, ([], 0.0))
+                    answers = [f.result() for f in futs if f.done() and f.exception() is None]
+                    if answers:
+                        futs = []
+                        ok = any(a.current_state.label == "active" for a in answers)
+                        self.bringup.remote_state(name, ok)
+                        if ok:
+                            self.say(f"lifecycle: {name} (another launch) is active")
+                            self._wake.set()
+                    if time.monotonic() - at > REMOTE_POLL_S:
+                        get = client(GetState, name, "get_state")
+                        if get.service_is_ready():
+                            futs = [*futs[-REMOTE_CALLS_KEPT + 1 :], get.call_async(GetState.Request())]
+                            at = time.monotonic()
+                    asked[name] = (futs, at)
+                waited = self.bringup.remote_waited()
+                if waited and time.monotonic() - said_waiting > REMOTE_SAY_S:
+                    said_waiting = time.monotonic()
+                    self.say(f"lifecycle: waiting for {', '.join(waited)} (another launch)")
                 pending += [_Request(lab, name, tr) for lab, name, tr in self.bringup.requests()]
                 still = []
                 for r in pending:
@@ -269,6 +325,10 @@ class LifecycleManager:
             node.destroy_node()
             ctx.try_shutdown()
 
+
+REMOTE_POLL_S = 0.5  #: s between two questions to an awaited node of another launch
+REMOTE_CALLS_KEPT = 20  #: its unanswered questions kept (the older ones are dropped)
+REMOTE_SAY_S = 10.0  #: s between two "waiting for" lines
 
 #: the state a node reaches by each transition, and where it starts from
 _GOAL = {CONFIGURE: "inactive", ACTIVATE: "active"}

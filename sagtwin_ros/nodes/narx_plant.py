@@ -104,6 +104,7 @@ class NarxPlantNode(ManagedNode):
             self, "detector_sync_timeout_s", 30.0, "give up waiting for it, s (wall)"
         )
         self.stale_s = c.declare(self, "stale_timeout_s", 120.0, "no sample for this long is stale, s (wall)")
+        self._stale = False
         self.versions_dir = c.declare(
             self,
             "versions_dir",
@@ -531,7 +532,14 @@ class NarxPlantNode(ManagedNode):
         self.pub_info.publish(m)
 
     def _diag_tick(self) -> None:
-        stale = time.monotonic() - self.input.last_wall > self.stale_s
+        quiet_s = time.monotonic() - self.input.last_wall
+        stale = quiet_s > self.stale_s
+        if stale != self._stale:  # said once per change: the operator sees when and for how long
+            self._stale = stale
+            if stale:
+                self.get_logger().warning(f"tracking STALE: no sample for more than {self.stale_s:g} s")
+            else:
+                self.get_logger().info("tracking: samples again after the STALE period")
         self.diag.set(
             "tracking",
             c.STALE if stale else c.OK,
