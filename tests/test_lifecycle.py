@@ -118,6 +118,37 @@ def test_bring_up_configures_at_once_and_activates_in_dependency_order():
     assert b.state("expert") == "gone"
 
 
+def test_an_edge_launch_activates_its_source_once_the_other_launchs_nodes_are_active():
+    """role:=edge: the source's wait_for names nodes of the compute host's launch. With
+    ``remote_wait`` they are awaited by their own lifecycle state (the manager asks their
+    get_state over DDS); without it (one launch) a name no node of the launch has is ignored."""
+    edge = managed_specs([GRAPH[0], GRAPH[1]])  # recorder and process
+    labels = [s.label for s in edge]
+    for remote_wait, want in (
+        (False, []),
+        (True, ["/sag/detector", "/sag/expert", "/sag/narx_plant", "/sag/regulatory"]),
+    ):
+        b = BringUp(edge, labels, remote_wait=remote_wait)
+        assert b.remote_waited() == want
+        for lab in labels:
+            b.on_event("started", lab, pid=1)
+        _up(b, "process")
+        assert b.requests() == [("process", "/sag/process", CONFIGURE)]
+        b.done("process", CONFIGURE, True)
+        b.on_status("recorder", {"ready": True, "node": "recorder"})
+        if not remote_wait:
+            assert b.requests() == [("process", "/sag/process", ACTIVATE)]
+            continue
+        for name in want[:-1]:
+            b.remote_state(name, True)
+            assert b.requests() == []  # one of them still not active
+        b.remote_state(want[-1], False)  # answered: inactive (still configuring)
+        assert b.requests() == [] and b.remote_waited() == want[-1:]
+        b.remote_state(want[-1], True)
+        assert b.remote_waited() == []
+        assert b.requests() == [("process", "/sag/process", ACTIVATE)]
+
+
 class _Peer:
     """A client node calling a node's lifecycle services, as ``ros2 lifecycle`` does."""
 
