@@ -9,6 +9,7 @@
 #   make scenarios   every scenario 5 times (delays, retrains) and river's detectors beside ours
 #   make supervise   the y^LIM supervisor against fixed y^LIM over 30 simulated days (runs/supervise)
 #   make fleet-scale fleets of 10 .. 200 simulated mills at real time: latency, memory, CPU per mill
+#   make two-hosts-traffic  DDS traffic of one mill between an edge and a compute network namespace
 #   make lint | format | clean
 #
 # Set-up is done once and then skipped. Every step leaves a stamp file inside .venv, so deleting
@@ -254,6 +255,12 @@ fleet-scale: venv interfaces
 	@mkdir -p runs/fleet
 	$(PY) benchmarks/fleet_scale.py --mills $(FLEET_MILLS) --live-hours $(FLEET_LIVE_HOURS) \
 	  --out runs/fleet/fleet_scale.json
+
+# DDS traffic per mill over a real link (two network namespaces, root): bytes and packets both ways
+.PHONY: two-hosts-traffic
+two-hosts-traffic: venv interfaces
+	@[ -f runs/default/model/metadata.json ] || { echo "make: no runs/default/model; run 'make run' first" >&2; exit 1; }
+	$(PY) benchmarks/two_hosts_traffic.py
 
 lint: venv
 	$(RUFF) check .

@@ -6,7 +6,9 @@
 - tracking mode: instants per second with N = 5 (forecast + one-step errors + detector in sync),
   target >= 50 instants/s;
 - the same work in one process (closed_loop.run_hops, tracking.run_tracking) as the baseline: the
-  ratio is graph / in-process.
+  ratio is graph / in-process;
+- a raw rclpy round trip between two processes (``raw_round_trip.py``, the graph's message and
+  QoS, nothing else in the processes) in the same run: each hop's p50 over the raw one-way p50.
 
 Run: ``.venv/bin/python benchmarks/bench_graph.py [--model M --dataset D --sim-hours H --track-hours H]``
 (uses its own ROS_DOMAIN_ID; the graph is started with ``sagtwin launch`` like a user would).
@@ -121,9 +123,19 @@ def main() -> int:
     )
     for name, graph, base, target in rows:
         print(f"| {name} | {graph:.0f} | {base:.0f} | {graph / base:.3f} | {target} |")
-    print(f"hop expert -> regulatory (setpoints -> mv): {_pct(hop_reg)}")
-    print(f"hop regulatory -> narx_plant (mv -> cv): {_pct(hop_narx)}")
-    print(f"hop narx_plant -> expert (cv -> next setpoints): {_pct(hop_exp)}")
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from raw_round_trip import one_way_ms
+
+    raw = one_way_ms(2000, env)
+    raw_p50 = float(np.percentile(raw, 50))
+    print(f"raw rclpy one way (half round trip, two processes): {_pct(list(raw * 1e6))}")
+    for name, hop in (
+        ("expert -> regulatory (setpoints -> mv)", hop_reg),
+        ("regulatory -> narx_plant (mv -> cv)", hop_narx),
+        ("narx_plant -> expert (cv -> next setpoints)", hop_exp),
+    ):
+        ratio = float(np.percentile(np.array(hop) / 1e6, 50)) / raw_p50
+        print(f"hop {name}: {_pct(hop)}; p50 {ratio:.1f}x the raw one way (target <= 3)")
     print(f"tracking sample -> prediction error (narx_plant, incl. detector sync): {_pct(lat)}")
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     return 0

@@ -21,8 +21,8 @@ import pytest
 from sagtwin_ros.launcher.chaos import NODE_OUTPUT, run_chaos
 
 CHAOS_HOURS = 6.0  # 720 instants: the hardness step at 25 % asks for a retrain in narx_plant's slot
-#: x real time: 6 h in 2 min of publishing (plus the held time of the kills)
-CHAOS_RATE = 180.0
+#: x real time: 6 h in 80 s of publishing (plus the held time of the kills)
+CHAOS_RATE = 270.0
 CHAOS_SEED = 1  # kills: process, expert, narx_plant (waits for the retrain request), regulatory, ...
 #: a killed node that makes up what it missed from its peers' history loses none; the bound allows
 #: for the instants of a restart under load (the figures of a run are in docs/reliability.md)

@@ -1,9 +1,10 @@
 """The graph split across two hosts over DDS (``role:=edge`` / ``role:=compute``), on this machine:
 two network namespaces joined by a veth pair (tests/netns.py), real processes, real DDS over UDP.
 
-- The split run equals the single-host run exactly (the graph is deterministic).
-- A link fault (the veth down for a minute, then up): compute reports STALE, the edge recorder
-  loses nothing, tracking resumes after the link returns, and the report says what was missed.
+One split run at x20 real time, through a link fault (the veth down for a minute, then up):
+compute reports STALE, the edge recorder loses nothing, tracking resumes after the link returns,
+the report says what was missed, and the run equals the single-host run exactly (the graph is
+deterministic: what it computes depends on the stamps, not on when messages arrive).
 
 The namespaces are created and deleted by the tests, with addresses inside them only; without the
 rights to create them (not root) the tests skip and say why. CI runs as root.
@@ -27,7 +28,6 @@ from netns import Hosts, cannot_make_hosts, delete_hosts, make_hosts
 
 from sagtwin_ros.graph_report import graph_report, read_bag
 
-HOURS = 1.5  # 180 instants: the 120-instant warm-up, then forecasts
 SAGTWIN = [sys.executable, "-m", "sagtwin_ros"]
 
 
@@ -109,47 +109,11 @@ def _bag(bag_dir: Path) -> list[Path]:
     return bags
 
 
-def test_the_graph_split_over_two_hosts_equals_the_single_host_run(graph_model, hosts, tmp_path):
-    model, dataset = graph_model
-    run = [f"--hours={HOURS}", "--max", "--scenario", "ore_hardness_10"]
-    alone = subprocess.run(
-        [*SAGTWIN, "launch", *_args(model, dataset, tmp_path / "alone", *run)],
-        capture_output=True,
-        text=True,
-        timeout=400,
-    )
-    assert alone.returncode == 0, alone.stdout[-3000:] + alone.stderr[-3000:]
-    compute = Launch(hosts, "compute", _args(model, dataset, tmp_path / "compute", *run))
-    edge = None
-    try:
-        edge = Launch(hosts, "edge", _args(model, dataset, tmp_path / "edge", *run))
-        code = edge.wait(400.0)
-        assert code == 0, edge.text()[-4000:] + "\n--- compute\n" + compute.text()[-3000:]
-    finally:
-        if edge is not None:
-            edge.stop()  # (already ended, unless the wait failed)
-        compute_code = compute.stop()
-    assert compute_code in (0, 130), compute.text()[-3000:]
-    # the edge's source waited for the compute nodes, over the link
-    assert "(another launch) is active" in edge.text()
-    assert not list((tmp_path / "compute").glob("*.mcap"))  # compute records nothing: the edge does
-    ref, got = read_bag(_bag(tmp_path / "alone")), read_bag(_bag(tmp_path / "edge"))
-    n = got["counts"]["/sag/prediction_error"]
-    assert n == HOURS * 120 and got["counts"]["/sag/detector/status"] == 2 * n
-    np.testing.assert_array_equal(got["errors"], ref["errors"])
-    assert len(got["forecasts"]) == len(ref["forecasts"]) >= 50
-    for (t1, y1), (t2, y2) in zip(got["forecasts"], ref["forecasts"], strict=True):
-        assert t1 == t2
-        np.testing.assert_array_equal(y1, y2)
-    for cv in ("bearing_pressure_kpa", "motor_power_kw"):
-        assert got["status"][cv] == ref["status"][cv]
-
-
 LIVE_HOURS = 0.6  # at x20 real time after a 1-h backfill: 108 s of wall time
 OUTAGE_S = 60.0
 
 
-def test_a_link_fault_between_edge_and_compute_loses_nothing_and_tracking_resumes(
+def test_a_split_run_through_a_link_fault_loses_nothing_and_equals_the_single_host_run(
     graph_model, hosts, tmp_path
 ):
     model, dataset = graph_model
@@ -181,8 +145,26 @@ def test_a_link_fault_between_edge_and_compute_loses_nothing_and_tracking_resume
         if edge is not None:
             edge.stop()
         compute.stop()
+    # the edge's source waited for the compute nodes, over the link; compute records nothing
+    assert "(another launch) is active" in edge.text()
+    assert not list((tmp_path / "compute").glob("*.mcap"))
     bags = _bag(tmp_path / "edge")
     d = read_bag(bags)
+    # the same mill on one host, at full speed: the split run through the fault is the same run
+    alone = subprocess.run(
+        [*SAGTWIN, "launch", *_args(model, dataset, tmp_path / "alone", f"--hours={hours}", "--max",
+                                    "--source", "simulation")],
+        capture_output=True, text=True, timeout=400,
+    )  # fmt: skip
+    assert alone.returncode == 0, alone.stdout[-3000:] + alone.stderr[-3000:]
+    ref = read_bag(_bag(tmp_path / "alone"))
+    np.testing.assert_array_equal(d["errors"], ref["errors"])
+    assert len(d["forecasts"]) == len(ref["forecasts"])
+    for (t1, y1), (t2, y2) in zip(d["forecasts"], ref["forecasts"], strict=True):
+        assert t1 == t2
+        np.testing.assert_array_equal(y1, y2)
+    for cv in ("bearing_pressure_kpa", "motor_power_kw"):
+        assert d["status"][cv] == ref["status"][cv]
     # the edge recorder lost nothing: every sample the source published, every instant tracked
     samples = d["counts"]["/sag/process/sample"]
     assert samples == hours * 720, samples

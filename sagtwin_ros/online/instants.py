@@ -155,13 +155,11 @@ class InstantBuilder:
         m = np.vstack(self._rows)
         if not np.isnan(m).any():  # the common case; nanmedian of a small array costs 10x more
             med = np.median(m, axis=0)
-        else:
-            with np.errstate(all="ignore"):
-                import warnings
-
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", RuntimeWarning)
-                    med = np.nanmedian(m, axis=0)
+        else:  # NaN only where a column has no value at all (nanmedian would warn there)
+            med = np.full(m.shape[1], np.nan)
+            some = ~np.isnan(m).all(axis=0)
+            if some.any():
+                med[some] = np.nanmedian(m[:, some], axis=0)
         expected = max(1, int(round(self.instant_s / self.period_s))) if self.period_s > 0 else 1
         need = max(1, math.ceil(self.min_fraction * expected))
         counts = np.isfinite(m).sum(axis=0)
