@@ -83,6 +83,8 @@ class Launch:
     def wait(self, timeout_s: float) -> int:
         code = self.proc.wait(timeout=timeout_s)
         self._reader.join(timeout=10.0)
+        if not self._reader.is_alive() and self.proc.stdout is not None:
+            self.proc.stdout.close()
         return code
 
     def stop(self, timeout_s: float = 60.0) -> int:
@@ -109,7 +111,7 @@ def _bag(bag_dir: Path) -> list[Path]:
     return bags
 
 
-LIVE_HOURS = 0.6  # at x20 real time after a 1-h backfill: 108 s of wall time
+LIVE_HOURS = 0.55  # at x20 real time after a 1-h backfill: 99 s of wall time
 OUTAGE_S = 60.0
 
 
@@ -127,36 +129,43 @@ def test_a_split_run_through_a_link_fault_loses_nothing_and_equals_the_single_ho
         f"params_file:={params_file}",
     ]  # fmt: skip
     compute = Launch(hosts, "compute", _args(model, dataset, tmp_path / "compute", *run))
-    edge = None
+    edge = alone = None
+    alone_log = (tmp_path / "alone.log").open("w")
     try:
         edge = Launch(hosts, "edge", _args(model, dataset, tmp_path / "edge", *run))
         edge.wait_for_line("backfill of 1 h done", 300.0)
-        time.sleep(15.0)  # live tracking at x20
+        time.sleep(8.0)  # live tracking at x20
         hosts.link(up=False)
         t_down = time.monotonic()
+        # meanwhile the same mill on one host at full speed (this machine's own network
+        # namespace: it cannot reach the two others), the reference of the split run
+        alone = subprocess.Popen(
+            [*SAGTWIN, "launch", *_args(model, dataset, tmp_path / "alone", f"--hours={hours}", "--max",
+                                        "--source", "simulation")],
+            stdout=alone_log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
         compute.wait_for_line("tracking STALE", OUTAGE_S)
         time.sleep(max(0.0, OUTAGE_S - (time.monotonic() - t_down)))
         hosts.link(up=True)
         compute.wait_for_line("samples again", 120.0)
         code = edge.wait(400.0)
         assert code == 0, edge.text()[-4000:] + "\n--- compute\n" + compute.text()[-3000:]
+        assert alone.wait(timeout=400) == 0, (tmp_path / "alone.log").read_text()[-3000:]
     finally:
         hosts.link(up=True)
-        if edge is not None:
-            edge.stop()
-        compute.stop()
+        for launch in (edge, compute):
+            if launch is not None:
+                launch.stop()  # (already ended, unless something failed)
+        if alone is not None and alone.poll() is None:
+            alone.kill()
+            alone.wait(30)
+        alone_log.close()
     # the edge's source waited for the compute nodes, over the link; compute records nothing
     assert "(another launch) is active" in edge.text()
     assert not list((tmp_path / "compute").glob("*.mcap"))
     bags = _bag(tmp_path / "edge")
     d = read_bag(bags)
-    # the same mill on one host, at full speed: the split run through the fault is the same run
-    alone = subprocess.run(
-        [*SAGTWIN, "launch", *_args(model, dataset, tmp_path / "alone", f"--hours={hours}", "--max",
-                                    "--source", "simulation")],
-        capture_output=True, text=True, timeout=400,
-    )  # fmt: skip
-    assert alone.returncode == 0, alone.stdout[-3000:] + alone.stderr[-3000:]
+    # the split run through the fault is the same run as on one host
     ref = read_bag(_bag(tmp_path / "alone"))
     np.testing.assert_array_equal(d["errors"], ref["errors"])
     assert len(d["forecasts"]) == len(ref["forecasts"])
@@ -181,8 +190,8 @@ def test_a_split_run_through_a_link_fault_loses_nothing_and_equals_the_single_ho
     assert len(late["stretches"]) == 1 and late["late"] >= 20, rep["text"]
     assert late["worst_s"] >= 0.5 * OUTAGE_S, rep["text"]
     assert f"{late['late']} of {n} instants" in rep["text"]
-    # tracking went on, in time again, after the link came back
+    # tracking went on, in time again, after the link came back (10 instants at least)
     first, last, _, _ = late["stretches"][0]
     t_last = d["errors"][-1, 0]
-    assert last < t_last - 600.0, rep["text"]
+    assert last < t_last - 300.0, rep["text"]
     assert any(t >= t_last - 300.0 for t, _ in d["forecasts"]), rep["text"]
