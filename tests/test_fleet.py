@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from same_run import assert_same_run
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.graph_report import read_bag
@@ -127,13 +128,7 @@ def test_each_mill_of_a_fleet_is_its_own_run_alone(graph_model, tmp_path):
         assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
         ref = read_bag(sorted(alone.glob("*.mcap"))[0])
         got = runs[ns]
-        np.testing.assert_array_equal(got["errors"], ref["errors"])
-        assert len(got["forecasts"]) == len(ref["forecasts"])
-        for (t1, y1), (t2, y2) in zip(got["forecasts"], ref["forecasts"], strict=True):
-            assert t1 == t2
-            np.testing.assert_array_equal(y1, y2)
-        for cv in ("bearing_pressure_kpa", "motor_power_kw"):
-            assert got["status"][cv] == ref["status"][cv]
+        assert_same_run(got, ref)
 
 
 def test_a_backfill_is_published_as_fast_as_the_graph_takes_it_then_paced(graph_model, tmp_path):

@@ -21,10 +21,10 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
 import pytest
 import yaml
 from netns import Hosts, cannot_make_hosts, delete_hosts, make_hosts
+from same_run import assert_same_run
 
 from sagtwin_ros.graph_report import graph_report, read_bag
 
@@ -167,13 +167,7 @@ def test_a_split_run_through_a_link_fault_loses_nothing_and_equals_the_single_ho
     d = read_bag(bags)
     # the split run through the fault is the same run as on one host
     ref = read_bag(_bag(tmp_path / "alone"))
-    np.testing.assert_array_equal(d["errors"], ref["errors"])
-    assert len(d["forecasts"]) == len(ref["forecasts"])
-    for (t1, y1), (t2, y2) in zip(d["forecasts"], ref["forecasts"], strict=True):
-        assert t1 == t2
-        np.testing.assert_array_equal(y1, y2)
-    for cv in ("bearing_pressure_kpa", "motor_power_kw"):
-        assert d["status"][cv] == ref["status"][cv]
+    assert_same_run(d, ref)
     # the edge recorder lost nothing: every sample the source published, every instant tracked
     samples = d["counts"]["/sag/process/sample"]
     assert samples == hours * 720, samples

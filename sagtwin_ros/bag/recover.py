@@ -22,6 +22,7 @@ The input is never modified or deleted.
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
@@ -212,14 +213,23 @@ def _copy(records: Any, writer: BagWriter) -> dict[str, Any]:
                 record.name, record.media_type, record.data, record.log_time, record.create_time
             )
 
+    _walk(records, handle, stats)
+    stats["topics"] = counts
+    return stats
+
+
+def _walk(records: Any, handle: Callable[[Any], None], stats: dict[str, Any]) -> None:
+    """Hand every record of a stream to ``handle``, a chunk's records one by one; stop at the first
+    damaged chunk or unreadable record (what is kept is a prefix). Counts ``stats["chunks"]`` and
+    sets ``stats["stop_reason"]`` when it stops early."""
     try:
         for record in records:
             if isinstance(record, Chunk):
                 try:
                     inner = breakup_chunk(record, validate_crc=True)
-                except Exception as exc:  # zstd/lz4/CRC/struct errors of a damaged chunk
+                except Exception as exc:  # noqa: BLE001 - zstd/lz4/CRC/struct errors of a damaged chunk
                     stats["stop_reason"] = f"damaged chunk after {stats['chunks']} good chunks: {exc}"
-                    break
+                    return
                 stats["chunks"] += 1
                 for rec in inner:
                     handle(rec)
@@ -229,8 +239,6 @@ def _copy(records: Any, writer: BagWriter) -> dict[str, Any]:
         pass  # the end of the readable part
     except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
         stats["stop_reason"] = f"unreadable record after {stats['chunks']} good chunks: {exc}"
-    stats["topics"] = counts
-    return stats
 
 
 def newest_published(
@@ -261,17 +269,8 @@ def newest_published(
             end, _, _ = scan_records(f, size, start)
             f.seek(start)
             reader = StreamReader(_Limited(f, end - start), skip_magic=True, emit_chunks=True)  # type: ignore[arg-type]
-            for record in reader.records:
-                if isinstance(record, Chunk):
-                    try:
-                        inner = breakup_chunk(record, validate_crc=True)
-                    except Exception:  # noqa: BLE001 - a damaged chunk ends what recover() keeps
-                        break
-                    for rec in inner:
-                        handle(rec)
-                else:
-                    handle(record)
-    except (OSError, EndOfFile, McapError, ValueError, struct.error, UnicodeDecodeError):
+            _walk(reader.records, handle, {"chunks": 0, "stop_reason": ""})
+    except OSError:
         pass
     return newest
 

@@ -532,8 +532,7 @@ class NarxPlantNode(ManagedNode):
         self.pub_info.publish(m)
 
     def _diag_tick(self) -> None:
-        quiet_s = time.monotonic() - self.input.last_wall
-        stale = quiet_s > self.stale_s
+        stale = time.monotonic() - self.input.last_wall > self.stale_s
         if stale != self._stale:  # said once per change: the operator sees when and for how long
             self._stale = stale
             if stale:
