@@ -71,7 +71,7 @@ def _names(value: Any) -> list[str]:
 
 
 def _qualified(namespace: str, name: str) -> str:
-    return (namespace.rstrip("/") or "") + "/" + name
+    return namespace.rstrip("/") + "/" + name
 
 
 def activation_order(specs: Sequence[NodeSpec]) -> list[int]:

@@ -92,12 +92,12 @@ DRAIN_MAX = 1000
 """Most messages a callback takes from its queue beyond the one it was called with."""
 STATUS_NAME = "recorder: bag"
 CATCH_UP_QUIET_S = 1.0
-CHECKPOINT_MAX_BYTES = 3500
-"""A checkpoint longer than this (JSON, bytes) goes without the file size and channels: a lifeline
-line must fit in ``PIPE_BUF`` (4 KiB)."""
 """A respawned recorder: a topic's history burst is over after this long without a message, s."""
 CATCH_UP_EMPTY_S = 5.0
 """A respawned recorder: a matched topic with nothing at all after this long has an empty history, s."""
+CHECKPOINT_MAX_BYTES = 3500
+"""A checkpoint longer than this (JSON, bytes) goes without the file size and channels: a lifeline
+line must fit in ``PIPE_BUF`` (4 KiB)."""
 
 
 def qos_to_dict(qos: QoSProfile) -> dict[str, Any]:
