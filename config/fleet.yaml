@@ -5,7 +5,9 @@
 # are the launch arguments of `sagtwin launch` (see `sagtwin launch --help`); paths are relative
 # to this file. Numbers that are doubles (hours, rate) are written with a decimal point.
 processes: 2        # OS processes the mills are shared over (default: the CPU count)
-threads: 8          # executor threads per process
+executor: events    # events (rclpy's C++ EventsExecutor: a wake-up's cost does not grow with the
+                    # mills of the process) or multi_threaded (rclpy's Python executor on `threads`)
+threads: 8          # multi_threaded: executor threads per process
 defaults:
   model_dir: ../runs/default/model
   dataset: ../runs/default/dataset

@@ -389,14 +389,24 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     if args.fleet is not None:
         from sagtwin_ros.launcher.fleet import run_fleet
 
-        if launch_args or args.composed or args.log_dir:
-            given = ", ".join(sorted(launch_args)) or ("--composed" if args.composed else "--log-dir")
+        if launch_args or args.composed or args.log_dir or args.executor:
+            given = ", ".join(sorted(launch_args)) or (
+                "--composed" if args.composed else "--log-dir" if args.log_dir else "--executor"
+            )
             raise SagtwinError(
                 f"launch --fleet: {given}: set them per mill or under 'defaults' in the fleet file "
                 "(a fleet's nodes are always composed)"
             )
         return run_fleet(args.fleet, args.launch_file)
-    return run_launch(args.launch_file, launch_args, composed=args.composed, log_dir=args.log_dir)
+    if args.executor and not args.composed:
+        raise SagtwinError("launch --executor: only with --composed (separate processes spin their own)")
+    return run_launch(
+        args.launch_file,
+        launch_args,
+        composed=args.composed,
+        log_dir=args.log_dir,
+        executor=args.executor or "multi_threaded",
+    )
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -954,6 +964,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", default=None, help="data set directory (default runs/default/dataset)")
     p.add_argument("--bag-dir", default=None, help="where the MCAP is written (default bags/)")
     p.add_argument("--composed", action="store_true", help="all nodes in this one process, one executor")
+    from sagtwin_ros.launcher.composed import EXECUTORS
+
+    p.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default=None,
+        help="--composed: rclpy's Python multi_threaded executor (the default) or its C++ events executor",
+    )
     p.add_argument(
         "--fleet",
         default=None,

@@ -64,6 +64,8 @@ def test_a_fleet_file_expands_replicas_and_resolves_paths(tmp_path):
         ("mills: [{namespace: a, replicas: 0}]\n", "replicas: expected a whole number"),
         ("mills: [{namespace: a, hours: [1]}]\n", "mills[0].hours: expected a number"),
         ("processes: 0\nmills: [{namespace: a}]\n", "processes: expected a whole number >= 1"),
+        ("executor: threads\nmills: [{namespace: a}]\n", "executor: expected one of multi_threaded, events"),
+        ("node_services: none\nmills: [{namespace: a}]\n", "node_services: expected one of full, lean"),
         ("- a\n", "expected a YAML mapping"),
     ],
 )

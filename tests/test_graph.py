@@ -154,11 +154,12 @@ def test_a_crashed_node_is_reported_and_respawned(model, tmp_path):
     assert d["node_starts"]["expert"] == 2 and d["node_starts"]["narx_plant"] == 1
 
 
-def test_composed_graph_runs_in_one_process(model, tmp_path):
-    bag, log = _launch(tmp_path, model, "--composed", "--hours", "2")
+@pytest.mark.parametrize("executor", ["multi_threaded", "events"])
+def test_composed_graph_runs_in_one_process(model, tmp_path, executor):
+    bag, log = _launch(tmp_path, model, "--composed", "--executor", executor, "--hours", "2")
     d = read_bag(bag)
     assert d["counts"]["/sag/prediction_error"] == d["counts"]["/sag/process/sample"] == 240
-    assert "composed in one process" in log
+    assert f"composed in one process ({executor} executor)" in log
 
 
 def _pids(text: str) -> set[int]:

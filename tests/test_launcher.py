@@ -857,6 +857,41 @@ def test_composed_one_process_until_shutdown_node_finishes(tmp_path, listener_fa
     assert "omega finished; on_exit=shutdown" in out.text
 
 
+@pytest.mark.parametrize("node_services", ["full", "lean"])
+def test_composed_on_the_events_executor_with_or_without_node_services(
+    tmp_path, listener_factory, node_services
+) -> None:
+    """A fleet's processes: rclpy's C++ events executor; ``lean``: no parameter or type-description
+    services on the nodes (the parameters still reach them from the launch)."""
+    from sagtwin_ros.launcher.composed import ComposedLaunch
+
+    write(tmp_path, "p.yaml", PARAMS_YAML)
+    specs = parse_launch_file(write(tmp_path, "composed.launch.xml", COMPOSED_LAUNCH), {"finish": "0.0"})
+    listener = listener_factory(["/mill/counter", "/omega_counter"])
+    launch = ComposedLaunch(
+        specs, registry=REGISTRY, out=Lines(), executor="events", node_services=node_services
+    )
+    services: list[str] = []
+
+    def look_then_stop() -> None:
+        if listener.wait_for(lambda: listener.on("/mill/counter") and listener.on("/omega_counter"), 20):
+            listener.wait_for(lambda: False, 1.0)  # discovery of the services
+            services.extend(n for n, _ in listener.node.get_service_names_and_types())
+        launch.shutdown("test done")
+
+    thread = threading.Thread(target=look_then_stop, daemon=True)
+    thread.start()
+    assert launch.run(install_signal_handlers=False) == 0
+    thread.join(10)
+    alpha = listener.on("/mill/counter")
+    assert alpha and alpha[-1]["label"] == "from-file" and alpha[-1]["ints"] == [4, 5, 6]
+    ours = {n for n in services if n.startswith(("/mill/alpha/", "/omega/"))}
+    if node_services == "full":
+        assert {"/mill/alpha/get_parameters", "/omega/get_type_description"} <= ours, services
+    else:
+        assert not ours, ours
+
+
 def test_composed_stall_watchdog(tmp_path) -> None:
     path = write(
         tmp_path,

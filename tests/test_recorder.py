@@ -247,6 +247,15 @@ def test_composed_in_process_node_api(graph: Graph, tmp_path: Path):
             graph.cv.publish(ControlledVariables(bearing_pressure_kpa=float(i)))
         graph.spin_until(lambda: recorder.recorded_counts().get(CV_TOPIC) == 100, 15.0, "100 recorded CVs")
         assert "/diagnostics" not in recorder.recorded_counts()  # excluded by include_regex
+        # a publisher that comes later with a QoS the (reliable) recording cannot match: warned once
+        late = graph.node.create_publisher(ControlledVariables, CV_TOPIC, CLOCK_QOS)  # best effort
+        graph.spin_until(
+            lambda: any(k.startswith(f"qos:{CV_TOPIC}:") for k in recorder._warned), 10.0, "a warning"
+        )
+        assert [k for k in recorder._warned if k.startswith("qos:")] == [
+            f"qos:{CV_TOPIC}://recorder_test_{PID}"
+        ]
+        graph.node.destroy_publisher(late)
     finally:
         graph.executor.remove_node(recorder)
         recorder.destroy_node()
@@ -254,6 +263,54 @@ def test_composed_in_process_node_api(graph: Graph, tmp_path: Path):
     assert [m.bearing_pressure_kpa for m in read_bag(tmp_path / "composed.mcap")[CV_TOPIC]] == [
         float(i) for i in range(100)
     ]
+
+
+def test_without_message_info_the_recorder_runs_on_the_events_executor(graph: Graph, tmp_path: Path):
+    """``message_info:=false`` (a fleet on rclpy's EventsExecutor, which cannot pass a message's
+    info): every message recorded in order, its publish time the time the recorder took it."""
+    from rclpy.experimental import EventsExecutor
+
+    from sagtwin_ros.nodes.recorder import RecorderNode
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    args = [
+        "--ros-args",
+        "-p",
+        f"output_dir:={tmp_path}",
+        "-p",
+        "bag_name:=events",
+        "-p",
+        "message_info:=false",
+    ]
+    recorder = RecorderNode(context=ctx, cli_args=[*args, "-p", f"include_regex:=^{NS}/"])
+    events = EventsExecutor(context=ctx)
+    events.add_node(recorder)
+
+    def spin_until(cond: Callable[[], bool], what: str) -> None:
+        deadline = time.monotonic() + 20.0
+        while not cond():
+            assert time.monotonic() < deadline, f"timed out waiting for {what}"
+            graph.executor.spin_once(timeout_sec=0.01)
+            events.spin_once(timeout_sec=0.01)
+
+    try:
+        spin_until(lambda: graph.cv.get_subscription_count() > 0, "the recorder to subscribe")
+        t0 = time.time_ns()
+        for i in range(300):
+            graph.cv.publish(ControlledVariables(bearing_pressure_kpa=float(i)))
+        spin_until(lambda: recorder.recorded_counts().get(CV_TOPIC) == 300, "300 recorded CVs")
+    finally:
+        events.remove_node(recorder)
+        recorder.destroy_node()
+        events.shutdown()
+        rclpy.shutdown(context=ctx)
+    assert [m.bearing_pressure_kpa for m in read_bag(tmp_path / "events.mcap")[CV_TOPIC]] == [
+        float(i) for i in range(300)
+    ]
+    with open(tmp_path / "events.mcap", "rb") as f:
+        times = [(m.log_time, m.publish_time) for _, _, m in make_reader(f).iter_messages(topics=[CV_TOPIC])]
+    assert all(log == pub >= t0 for log, pub in times)
 
 
 def test_a_respawned_recorder_is_caught_up_only_with_every_publishers_history(

@@ -112,6 +112,7 @@ def run_launch(
     install_signal_handlers: bool = True,
     run_dir: str | os.PathLike[str] | None = None,
     clean_previous: bool = True,
+    executor: str = "multi_threaded",
 ) -> int:
     """Parse a launch file and run its nodes; return the launch's exit status.
 
@@ -127,6 +128,9 @@ def run_launch(
         ``name -> value`` for the file's ``<arg>``s (like ``ros2 launch f.xml name:=value``).
     composed:
         All nodes in this process on one executor instead of one process per node.
+    executor:
+        ``composed``: its executor, ``multi_threaded`` or ``events``
+        (:class:`~sagtwin_ros.launcher.composed.ComposedLaunch`).
     log_dir:
         Separate processes only: also write each node's output to ``<log_dir>/<name>.log``.
     registry:
@@ -157,7 +161,7 @@ def run_launch(
     if run_dir is None and values.get("bag_dir"):
         run_dir = Path(values["bag_dir"]).expanduser().resolve()
     stream = out if out is not None else sys.stdout
-    mode = "composed in one process" if composed else "one process per node"
+    mode = f"composed in one process ({executor} executor)" if composed else "one process per node"
     stream.write(f"[launch] {path}: {len(specs)} node(s), {mode}\n")
     stream.flush()
     if not specs:
@@ -175,7 +179,7 @@ def run_launch(
         from sagtwin_ros.launcher.composed import ComposedLaunch
 
         status = ComposedLaunch(
-            specs, registry=registry, out=out, stall_timeout_s=settings["stall_timeout_s"]
+            specs, registry=registry, out=out, stall_timeout_s=settings["stall_timeout_s"], executor=executor
         ).run(install_signal_handlers=install_signal_handlers)
     else:
         from sagtwin_ros.launcher.bringup import LifecycleManager

@@ -6,12 +6,26 @@ Each node class is looked up in the node registry (``exec -> "module:Class"``, i
 its own name, namespace, parameters and remappings exactly as it would as a separate process,
 and the process's own command line reaches none of them.
 
-Executor: a :class:`rclpy.executors.MultiThreadedExecutor` with one thread per node (at least 2).
-Every node keeps its default mutually exclusive callback group, so a node's callbacks run one at
-a time, exactly as in its own single-threaded process, while a long callback of one node (a
-forecast, a retraining step) does not stall the others' timers and subscriptions as it would on a
+Executor (``executor``): ``multi_threaded`` (the default) is a
+:class:`rclpy.executors.MultiThreadedExecutor` with one thread per node (at least 2). Every node
+keeps its default mutually exclusive callback group, so a node's callbacks run one at a time,
+exactly as in its own single-threaded process, while a long callback of one node (a forecast, a
+retraining step) does not stall the others' timers and subscriptions as it would on a
 single-threaded executor. Numerical code (numpy, torch) releases the GIL, so the threads do
-overlap on a multi-core machine.
+overlap on a multi-core machine. Its cost per wake-up grows with the entities of the process
+(rclpy rebuilds the wait set from every node's subscriptions, timers and services in Python each
+time). ``events`` is rclpy's C++ ``EventsExecutor`` (``rclpy.experimental``): one thread, woken
+per event with no wait set to rebuild, so its cost per message does not grow with the process's
+entities; that suits a process of many small nodes (a fleet: every callback is short, and a
+retraining runs on its own thread either way).
+
+Node services (``node_services``): ``full`` (the default) gives every node the services it has
+alone: parameters (``ros2 param``), lifecycle (``ros2 lifecycle``) and type description, six to
+twelve services a node, two DDS endpoints each. ``lean`` creates none of them: the managed nodes
+are configured and activated in this process (as always here), their parameters come from the
+launch, and ``ros2 param`` / ``ros2 lifecycle`` do not reach them. Creating a service costs in
+proportion to the endpoints the process already has, so a process of many nodes (a fleet) starts
+in a fraction of the time with ``lean``.
 
 Ending: SIGINT/SIGTERM (or :meth:`ComposedLaunch.shutdown`) stops the launch cleanly: the
 executor is shut down, every node closed (its ``close()`` method, if it has one, as its own
@@ -42,11 +56,20 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import replace
 from typing import Any, TextIO
 
 from sagtwin_ros.errors import SagtwinError
 from sagtwin_ros.launcher.launch_file import NodeSpec
 from sagtwin_ros.launcher.supervisor import SupervisorEvent, registry_entry, unique_labels
+
+#: the executors a composed process can spin on (see the module docstring)
+EXECUTORS = ("multi_threaded", "events")
+#: the ROS services of each composed node: ``full`` (as alone: parameter, lifecycle and
+#: type-description services) or ``lean`` (none; see the module docstring)
+NODE_SERVICES = ("full", "lean")
+#: rclpy's parameter that starts a node's type-description service
+TYPE_DESCRIPTION_PARAM = "start_type_description_service"
 
 
 def load_node_class(spec: NodeSpec, registry: Mapping[str, str] | None = None) -> type:
@@ -88,8 +111,14 @@ class ComposedLaunch:
     out:
         Where ``[launch]`` lines go (default ``sys.stdout``).
     threads:
-        Executor threads (default: one per node; at least 2); a node's callbacks never overlap
-        whatever the count (its default callback group is mutually exclusive).
+        ``multi_threaded``: executor threads (default: one per node; at least 2); a node's
+        callbacks never overlap whatever the count (its default callback group is mutually
+        exclusive).
+    executor:
+        ``multi_threaded`` or ``events`` (see the module docstring; under ``events`` a recorder
+        takes its messages without their info: ``message_info`` false).
+    node_services:
+        ``full`` or ``lean`` (see the module docstring).
     end_when_all_sources:
         A ``shutdown_on_exit`` node that finishes ends the launch only once every such node has
         finished (a fleet: one source per mill), not at the first.
@@ -107,9 +136,27 @@ class ComposedLaunch:
         stall_timeout_s: float = 0.0,
         threads: int | None = None,
         end_when_all_sources: bool = False,
+        executor: str = "multi_threaded",
+        node_services: str = "full",
     ) -> None:
+        for key, value, known in (
+            ("executor", executor, EXECUTORS),
+            ("node_services", node_services, NODE_SERVICES),
+        ):
+            if value not in known:
+                raise SagtwinError(f"{key} must be one of {', '.join(known)}, got {value!r}")
+        if node_services == "lean":
+            specs = [replace(sp, params={**sp.params, TYPE_DESCRIPTION_PARAM: False}) for sp in specs]
+        if executor == "events":  # rclpy's EventsExecutor cannot hand a message's info to a callback
+            no_info = {"message_info": False}
+            specs = [
+                replace(sp, params={**sp.params, **no_info}) if sp.executable == "recorder" else sp
+                for sp in specs
+            ]
         self.specs = list(specs)
         self.threads = threads
+        self.executor = executor
+        self.node_services = node_services
         self.end_when_all_sources = bool(end_when_all_sources)
         self.poll_s = poll_s
         self.linger_s = float(linger_s)
@@ -189,6 +236,7 @@ class ComposedLaunch:
         import rclpy
         from rclpy.context import Context
         from rclpy.executors import MultiThreadedExecutor
+        from rclpy.lifecycle import LifecycleNode
         from rclpy.signals import SignalHandlerOptions
 
         from sagtwin_ros.launcher import lifeline
@@ -204,7 +252,7 @@ class ComposedLaunch:
         ctx = Context()
         rclpy.init(args=["sagtwin-launch"], context=ctx, signal_handler_options=SignalHandlerOptions.NO)
         nodes: dict[int, Any] = {}  # index -> node
-        executor: MultiThreadedExecutor | None = None
+        executor: Any = None
         status = 0
         try:
             if install_signal_handlers and threading.current_thread() is threading.main_thread():
@@ -213,8 +261,13 @@ class ComposedLaunch:
             if any(spec.respawn for spec in self.specs):
                 self._say("composed: respawn is ignored (all nodes share one process)")
             for i, (spec, cls) in enumerate(zip(self.specs, self._classes)):
+                lean: dict[str, bool] = {}
+                if self.node_services == "lean":
+                    lean["start_parameter_services"] = False
+                    if issubclass(cls, LifecycleNode):
+                        lean["enable_communication_interface"] = False
                 try:
-                    nodes[i] = cls(context=ctx, cli_args=spec.ros_args(), use_global_arguments=False)
+                    nodes[i] = cls(context=ctx, cli_args=spec.ros_args(), use_global_arguments=False, **lean)
                 except SagtwinError as exc:
                     raise SagtwinError(f"node {self._labels[i]}: {exc}") from None
                 except Exception as exc:  # noqa: BLE001 - report which node failed, on one line
@@ -226,8 +279,13 @@ class ComposedLaunch:
                 self._say(f"started {self._labels[i]} (exec {spec.executable}, composed in pid {pid})")
                 self._emit(SupervisorEvent("started", self._labels[i], pid=pid))
             self._bring_up(nodes)
-            n_threads = self.threads if self.threads is not None else max(2, len(nodes))
-            executor = MultiThreadedExecutor(num_threads=max(2, min(n_threads, len(nodes))), context=ctx)
+            if self.executor == "events":
+                from rclpy.experimental import EventsExecutor
+
+                executor = EventsExecutor(context=ctx)
+            else:
+                n_threads = self.threads if self.threads is not None else max(2, len(nodes))
+                executor = MultiThreadedExecutor(num_threads=max(2, min(n_threads, len(nodes))), context=ctx)
             for node in nodes.values():
                 executor.add_node(node)
             status = self._spin(executor, nodes, pid)

@@ -3,6 +3,8 @@
 ``sagtwin launch --fleet FILE`` reads a fleet file (YAML, :func:`load_fleet`)::
 
     processes: 2        # OS processes the mills are shared over (default: the CPU count)
+    executor: events    # events (default; rclpy's C++ EventsExecutor) or multi_threaded
+    node_services: lean # lean (default: no parameter/lifecycle services on the nodes) or full
     threads: 8          # multi_threaded: threads per process (default 8; a node's callbacks never overlap)
     defaults:           # launch arguments of every mill (the NAME:=VALUE of sagtwin launch)
       hours: 24.0
@@ -27,8 +29,12 @@ namespace only (``include_regex``), so N recorders cost N, not N squared.
 
 Sharing: the mills are dealt round-robin to ``processes`` OS processes; each process composes
 every node of its mills on one executor (:class:`~sagtwin_ros.launcher.composed.ComposedLaunch`:
-configure, then activate per mill with the source last; ``threads`` threads), so a mill costs its
-nodes' state, not six Python processes with torch each. A process ends when the source of each of
+configure, then activate per mill with the source last), so a mill costs its nodes' state, not
+six Python processes with torch each. ``executor`` (default ``events``: rclpy's C++ events
+executor, whose cost per message does not grow with the mills of the process) and
+``node_services`` (default ``lean``: no parameter, lifecycle or type-description services, whose
+creation costs with the endpoints of the process) are those of ``ComposedLaunch``; a mill's
+recorder shares the graph queries of its process (``graph_cache_s``). A process ends when the source of each of
 its mills has finished; the fleet ends when every process has.
 Nothing here imports ROS; :func:`run_fleet` starts the processes.
 """
@@ -48,6 +54,7 @@ from typing import Any, TextIO
 
 from sagtwin_ros.config import load_yaml
 from sagtwin_ros.errors import SagtwinError, printable
+from sagtwin_ros.launcher.composed import EXECUTORS, NODE_SERVICES
 from sagtwin_ros.launcher.launch_file import NodeSpec, list_launch_arguments
 
 #: launch arguments that are paths (made absolute, relative to the fleet file)
@@ -56,9 +63,17 @@ PATH_ARGUMENTS = ("model_dir", "dataset", "bag_dir", "params_file", "bag", "dcs_
 MILL_KEYS = ("namespace", "replicas")
 #: s, the recorders' slowest topic discovery in a fleet (a discovery's cost grows with the fleet)
 RECORDER_DISCOVERY_MAX_S = 10.0
+#: s, how long the recorders of a fleet's process share one graph query (``graph_cache_s``)
+RECORDER_GRAPH_CACHE_S = 1.0
 #: s, the polling period of the nodes that poll (``poll_period_s``; alone: 2-50 ms), in a fleet
 POLL_PERIOD_S = 0.5
 POLLING_NODES = ("process", "narx_plant", "detector", "supervisor")
+#: keys of a fleet file
+FLEET_KEYS = ("processes", "executor", "threads", "node_services", "defaults", "mills")
+#: the executor of a fleet's processes (``executor``)
+DEFAULT_EXECUTOR = "events"
+#: the services of a fleet's nodes (``node_services``)
+DEFAULT_NODE_SERVICES = "lean"
 _NS_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*$")
 
 
@@ -79,6 +94,8 @@ class Fleet:
     threads: int
     source: str = ""
     launch_file: Path | None = field(default=None, compare=False)
+    executor: str = DEFAULT_EXECUTOR
+    node_services: str = DEFAULT_NODE_SERVICES
 
     def group(self, k: int) -> list[Mill]:
         """The mills of process ``k`` (round-robin, so replicas spread evenly)."""
@@ -105,11 +122,9 @@ def load_fleet(path: str | os.PathLike[str], launch_file: str | os.PathLike[str]
     lf = Path(launch_file).expanduser().resolve() if launch_file is not None else default_launch_file()
     data = load_yaml(p)
     where = str(p)
-    unknown = sorted(set(data) - {"processes", "threads", "defaults", "mills"})
+    unknown = sorted(set(data) - set(FLEET_KEYS))
     if unknown:
-        raise SagtwinError(
-            f"{where}: unknown key(s) {', '.join(unknown)} (known: processes, threads, defaults, mills)"
-        )
+        raise SagtwinError(f"{where}: unknown key(s) {', '.join(unknown)} (known: {', '.join(FLEET_KEYS)})")
     declared = {a.name for a in list_launch_arguments(lf)}
 
     def launch_args(entry: Mapping[str, Any], at: str) -> dict[str, str]:
@@ -177,7 +192,15 @@ def load_fleet(path: str | os.PathLike[str], launch_file: str | os.PathLike[str]
     for key, value in (("processes", processes), ("threads", threads)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise SagtwinError(f"{where}.{key}: expected a whole number >= 1, got {value!r}")
-    return Fleet(mills, min(int(processes), len(mills)), int(threads), str(p), lf)
+    chosen = {}
+    for key, default, known in (
+        ("executor", DEFAULT_EXECUTOR, EXECUTORS),
+        ("node_services", DEFAULT_NODE_SERVICES, NODE_SERVICES),
+    ):
+        chosen[key] = data.get(key, default)
+        if chosen[key] not in known:
+            raise SagtwinError(f"{where}.{key}: expected one of {', '.join(known)}, got {chosen[key]!r}")
+    return Fleet(mills, min(int(processes), len(mills)), int(threads), str(p), lf, **chosen)
 
 
 def mill_specs(
@@ -198,6 +221,7 @@ def mill_specs(
             params["include_regex"] = f"^{re.escape(ns)}/"
             # every recorder's graph query walks the whole fleet's topics: less often once settled
             params.setdefault("discovery_max_period_s", RECORDER_DISCOVERY_MAX_S)
+            params.setdefault("graph_cache_s", RECORDER_GRAPH_CACHE_S)  # one graph query for all
         elif spec.executable in POLLING_NODES:
             # every poll wakes the process's executor, whose cost grows with the mills it serves
             params.setdefault("poll_period_s", POLL_PERIOD_S)
@@ -235,6 +259,8 @@ def run_group(
         stall_timeout_s=stall,
         threads=fleet.threads,
         end_when_all_sources=True,
+        executor=fleet.executor,
+        node_services=fleet.node_services,
     ).run()
 
 
@@ -249,9 +275,10 @@ def run_fleet(
     well). SIGINT/SIGTERM are passed on to every process, which stops its mills cleanly."""
     fleet = load_fleet(path, launch_file)
     stream = out if out is not None else sys.stdout
+    spin = f"{fleet.threads} executor thread(s)" if fleet.executor == "multi_threaded" else "events executor"
     stream.write(
-        f"[fleet] {fleet.source}: {len(fleet.mills)} mill(s) in {fleet.processes} process(es), "
-        f"{fleet.threads} executor thread(s) each\n"
+        f"[fleet] {fleet.source}: {len(fleet.mills)} mill(s) in {fleet.processes} process(es), {spin} each, "
+        f"{fleet.node_services} node services\n"
     )
     stream.flush()
     if fleet.processes == 1:

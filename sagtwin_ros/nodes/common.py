@@ -568,6 +568,7 @@ class GraphReady:
         self.timeout_s = float(timeout_s)
         self._t0 = time.monotonic()
         self._node = node
+        self._matched: set[tuple[str, frozenset[str]]] = set()
         if getattr(node, "autostart", True) is False:
             self.seen = set(self.want)  # the manager activated this node after them
         else:
@@ -578,10 +579,18 @@ class GraphReady:
             self.seen.add(st.name.split(":", 1)[0].strip())
 
     def subscribed(self, publisher: Any, names: Iterable[str]) -> bool:
-        """The nodes ``names`` (of those awaited) subscribe to ``publisher``'s topic."""
+        """The nodes ``names`` (of those awaited) subscribe to ``publisher``'s topic.
+
+        Once true for a topic and names, true from then on without asking again: a graph query
+        walks every endpoint of the DDS graph (in a fleet, thousands), and what comes after the
+        start is the peers' and the streams' business (watchdogs, durable history)."""
         want = {n for n in names if n} & self.want
+        key = (publisher.topic_name, frozenset(want))
+        if key in self._matched:
+            return True
         have = {i.node_name for i in self._node.get_subscriptions_info_by_topic(publisher.topic_name)}
         if want <= have:
+            self._matched.add(key)
             return True
         if time.monotonic() - self._t0 > self.timeout_s:
             self._node.get_logger().error(

@@ -10,9 +10,15 @@ a QoS compatible with all publishers at subscription time:
   volatile;
 - keep last ``queue_depth`` (1000).
 
+A publisher that appears later with a QoS the subscription cannot match is reported once (a
+warning naming it), on the subscription's incompatible-QoS event. The recorders of one process
+can share one graph query (``graph_cache_s``; a fleet sets it).
+
 Each channel stores the publishers' offered QoS profiles and the RIHS01 type hash. A message's
 log time is its receive time (the middleware's reception timestamp, system clock, ns since the
-epoch) and its publish time the publisher's source timestamp when the middleware gives one.
+epoch) and its publish time the publisher's source timestamp when the middleware gives one
+(``message_info`` true, the default; false under rclpy's EventsExecutor, which cannot hand it
+over: then both are the time the recorder took the message).
 
 The bag is ``<output_dir>/<bag_name>`` (default ``sagtwin_<UTC start>_<mode>.mcap``), written as
 ``<bag>.active`` until the node stops (see :mod:`sagtwin_ros.bag.writer`); after a crash,
@@ -67,6 +73,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -139,6 +146,39 @@ def _message_class(type_name: str) -> Any:
         raise SagtwinError(f"the Python module of {type_name} is not installed") from None
 
 
+#: float parameters that may be 0
+ZERO_ALLOWED = ("graph_cache_s",)
+
+
+class GraphSnapshot:
+    """The DDS graph's topics (names and types) as one recorder of a process last asked for them,
+    shared by the process's recorders for ``max_age_s``.
+
+    A graph query walks every endpoint of the graph, and every recorder of a fleet's process asks
+    for the same graph: one query a period instead of one per recorder."""
+
+    _lock = threading.Lock()
+    _by_context: dict[int, GraphSnapshot] = {}
+
+    def __init__(self, node: Node) -> None:
+        self.taken = time.monotonic()
+        self.topics = node.get_topic_names_and_types()
+
+    @classmethod
+    def of(cls, node: Node, max_age_s: float) -> GraphSnapshot:
+        """A snapshot no older than ``max_age_s`` (s) of ``node``'s context's graph (a new one if
+        ``max_age_s`` is 0)."""
+        key = id(node.context)
+        with cls._lock:
+            snap = cls._by_context.get(key)
+            if max_age_s > 0 and snap is not None and time.monotonic() - snap.taken < max_age_s:
+                return snap
+            snap = cls(node)
+            if max_age_s > 0:
+                cls._by_context[key] = snap
+            return snap
+
+
 class RecorderNode(Node):
     """Records the selected topics into one MCAP bag (see the module docstring).
 
@@ -164,6 +204,8 @@ class RecorderNode(Node):
         except re.error as exc:
             raise SagtwinError(f"bad include_regex/exclude_regex: {exc}") from None
         self._depth = p["queue_depth"]
+        self._message_info = p["message_info"]
+        self._graph_cache_s = p["graph_cache_s"]
         name = p["bag_name"] or default_bag_name(p["mode"], utc_now())
         if not name.endswith(".mcap"):
             name += ".mcap"
@@ -200,7 +242,6 @@ class RecorderNode(Node):
         )
         self._closed = False
         self._sub_qos: dict[str, QoSProfile] = {}
-        self._publisher_count: dict[str, int] = {}
         self._ignored: set[str] = set()
         self._warned: set[str] = set()
         self.get_logger().info(
@@ -322,6 +363,12 @@ class RecorderNode(Node):
                 "discovery_period_s; a graph query costs with the graph's size: a fleet sets more)",
             ),
             (
+                "graph_cache_s",
+                0.0,
+                "the recorders of one process share one graph query (the topics) for this long, s "
+                "(>= 0; 0: each queries itself; a fleet sets it: a query walks every endpoint of the graph)",
+            ),
+            (
                 "queue_depth",
                 4000,
                 "subscription queue depth (keep last), messages (>= 1; at least the publishers' "
@@ -339,6 +386,15 @@ class RecorderNode(Node):
             ),
         ]
         out: dict[str, Any] = {}
+        info = ParameterDescriptor(
+            description="take each message with its DDS info (publish_time = the publisher's source "
+            "timestamp); false under an executor that cannot hand it over (rclpy's EventsExecutor: a "
+            "fleet): publish_time = log_time, when the recorder took the message",
+            read_only=True,
+        )
+        out["message_info"] = self.declare_parameter("message_info", True, info).value
+        if not isinstance(out["message_info"], bool):
+            raise SagtwinError(f"parameter message_info must be true or false, got {out['message_info']!r}")
         live = ParameterDescriptor(
             description="serve the recorded topics over the Foxglove WebSocket protocol (live view)",
             read_only=True,
@@ -367,8 +423,11 @@ class RecorderNode(Node):
                 if not isinstance(value, str):
                     raise SagtwinError(f"parameter {name} must be a string, got {value!r}")
             elif isinstance(default, float):
-                if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-                    raise SagtwinError(f"parameter {name} must be a number > 0, got {value!r}")
+                zero_ok = name in ZERO_ALLOWED
+                number = not isinstance(value, bool) and isinstance(value, int | float)
+                if not number or not (value >= 0 if zero_ok else value > 0):
+                    bound = ">= 0" if zero_ok else "> 0"
+                    raise SagtwinError(f"parameter {name} must be a number {bound}, got {value!r}")
                 value = float(value)
             elif isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise SagtwinError(f"parameter {name} must be an integer >= 1, got {value!r}")
@@ -436,16 +495,13 @@ class RecorderNode(Node):
             self.get_logger().warning(text)
 
     def _discover(self) -> None:
-        """One discovery pass: every ``discovery_period_s`` while topics or publishers appear, then
+        """One discovery pass: every ``discovery_period_s`` while topics appear, then
         at a period doubling up to ``discovery_max_period_s`` while nothing changes."""
         if self._closed:
             return
-        seen = (len(self._subs), len(self._ignored), sum(self._publisher_count.values()))
-        for topic, types in self.get_topic_names_and_types():
-            if topic in self._ignored:
-                continue
-            if topic in self._subs:
-                self._check_new_publishers(topic)
+        seen = (len(self._subs), len(self._ignored))
+        for topic, types in GraphSnapshot.of(self, self._graph_cache_s).topics:
+            if topic in self._ignored or topic in self._subs:
                 continue
             if not self._selected(topic):
                 self._ignored.add(topic)
@@ -455,7 +511,7 @@ class RecorderNode(Node):
                     f"types:{topic}", f"topic {topic} has several types {types}: recording {types[0]}"
                 )
             self._subscribe(topic, types[0])
-        changed = seen != (len(self._subs), len(self._ignored), sum(self._publisher_count.values()))
+        changed = seen != (len(self._subs), len(self._ignored))
         base, top = self._discovery_periods
         gap = base if changed else min(top, 2.0 * self._discover_gap)
         if gap != self._discover_gap:  # the timer itself slows down: an idle tick wakes the executor
@@ -485,26 +541,24 @@ class RecorderNode(Node):
             return
         qos = subscription_qos(offered, self._depth)
         self._sub_qos[topic] = qos
-        self._publisher_count[topic] = len(infos)
         if self._live is not None:
             try:
                 self._live.advertise(topic, type_name, message_definition(type_name))
             except SagtwinError as exc:
                 self._warn_once(f"live:{topic}", f"live view: not serving {topic}: {exc}")
+        # a publisher that appears later with a QoS the subscription cannot match: DDS tells
+        events = SubscriptionEventCallbacks(incompatible_qos=lambda _e, t=topic: self._check_publishers(t))
         self._subs[topic] = self.create_subscription(
-            msg_class, topic, self._make_callback(channel_id, topic), qos, raw=True
+            msg_class, topic, self._make_callback(channel_id, topic), qos, raw=True, event_callbacks=events
         )
         self.get_logger().info(
             f"recording {topic} [{type_name}] ({qos.reliability.name.lower()}, "
             f"{qos.durability.name.lower()}, {len(infos)} publisher(s))"
         )
 
-    def _check_new_publishers(self, topic: str) -> None:
-        """Warn once if a publisher that appeared later cannot match the subscription's QoS."""
-        count = self.count_publishers(topic)
-        if count == self._publisher_count.get(topic):
-            return
-        self._publisher_count[topic] = count
+    def _check_publishers(self, topic: str) -> None:
+        """Warn once per publisher of ``topic`` whose QoS the recording subscription cannot match
+        (called on the subscription's incompatible-QoS event: a publisher appeared later)."""
         qos = self._sub_qos[topic]
         for info in self.get_publishers_info_by_topic(topic):
             q = info.qos_profile
@@ -524,12 +578,13 @@ class RecorderNode(Node):
 
     # -- data path ---------------------------------------------------------------------------
 
-    def _make_callback(self, channel_id: int, topic: str) -> Callable[[bytes, dict], None]:
+    def _make_callback(self, channel_id: int, topic: str) -> Callable[..., None]:
         """The raw callback of one topic: append the bytes to the bag, then drain the queue.
 
         The executor hands over one message per wait; taking the messages already queued
         (up to ``DRAIN_MAX``) in the same callback saves a wait-set round trip per message, so a
-        burst of thousands of messages does not overflow the subscription queue.
+        burst of thousands of messages does not overflow the subscription queue. With
+        ``message_info`` false the callback takes the message alone (log and publish time: now).
         """
         write = self._writer.write_channel
         lock = self._lock
@@ -568,6 +623,14 @@ class RecorderNode(Node):
         def on_message(data: bytes, info: dict) -> None:
             if not record(data, info):
                 return
+            drain()
+
+        def on_message_alone(data: bytes) -> None:
+            # (no drain: taking more here would give them info the first lacked; an executor that
+            # cannot pass info wakes per message at a cost independent of the process's entities)
+            record(data, {})
+
+        def drain() -> None:
             sub = self._subs.get(topic)
             if sub is None:
                 return
@@ -580,7 +643,7 @@ class RecorderNode(Node):
             except InvalidHandle:  # destroyed meanwhile
                 pass
 
-        return on_message
+        return on_message if self._message_info else on_message_alone
 
     def last_taken(self) -> float:
         """:func:`time.monotonic` of the last message taken (the node's start if none yet), s."""
