@@ -246,9 +246,9 @@ soak-graph: venv interfaces
 
 # Issue 15's scale run: fleets of FLEET_MILLS simulated mills (sagtwin launch --fleet), each mill's
 # warm-up as fast as the graph takes it, then FLEET_LIVE_HOURS at real time: instant latency (p50,
-# p99, max), lost instants, RSS and CPU per mill (benchmarks/fleet_scale.py; about 1 h).
-FLEET_MILLS ?= 10 50 100 200
-FLEET_LIVE_HOURS ?= 0.15
+# p99, max), lost instants, RSS and CPU per mill (benchmarks/fleet_scale.py; about 40 min).
+FLEET_MILLS ?= 50 200
+FLEET_LIVE_HOURS ?= 0.3
 .PHONY: fleet-scale
 fleet-scale: venv interfaces
 	@[ -f runs/default/model/metadata.json ] || { echo "make: no runs/default/model; run 'make run' first" >&2; exit 1; }

@@ -2,7 +2,8 @@
 
 - simulation mode: closed-loop steps per second (each step = expert -> regulatory -> narx_plant
   hops over DDS), target >= 300 steps/s; per-hop latency p50/p99 from the recorder's receive
-  times (setpoints(t) -> mv(t) -> cv(t) -> setpoints(t + 30 s));
+  times (setpoints(t) -> mv(t) -> cv(t) -> setpoints(t + 30 s)); for the graph of one process per
+  node and for the graph composed in one process on the events executor (:data:`GRAPHS`);
 - tracking mode: instants per second with N = 5 (forecast + one-step errors + detector in sync),
   target >= 50 instants/s;
 - the same work in one process (closed_loop.run_hops, tracking.run_tracking) as the baseline: the
@@ -50,6 +51,26 @@ def _log_times(bag: Path, topics: tuple[str, ...]) -> dict[str, dict[float, int]
     return out
 
 
+#: the graphs whose simulation-mode hops are measured: one process per node (as ``sagtwin launch``),
+#: and every node composed in one process on rclpy's C++ events executor (as a fleet's processes)
+GRAPHS = (("one process per node", []), ("composed, events executor", ["--composed", "--executor", "events"]))
+
+
+def _simulation(extra: list[str], hours: float, common: list[str], env: dict[str, str]) -> tuple[float, dict]:
+    """Closed-loop steps/s and the three hops' latencies (ns) of a simulation-mode launch."""
+    bag = _launch(["--mode", "simulation", "--hours", str(hours), *common, *extra], env)
+    lt = _log_times(bag, ("/sag/setpoints", "/sag/mv", "/sag/cv"))
+    stamps = sorted(lt["/sag/cv"])
+    span = (lt["/sag/cv"][stamps[-1]] - lt["/sag/setpoints"][stamps[0]]) / 1e9
+    sp, mv, cv = lt["/sag/setpoints"], lt["/sag/mv"], lt["/sag/cv"]
+    hops = {
+        "expert -> regulatory (setpoints -> mv)": [mv[t] - sp[t] for t in stamps],
+        "regulatory -> narx_plant (mv -> cv)": [cv[t] - mv[t] for t in stamps],
+        "narx_plant -> expert (cv -> next setpoints)": [sp[t + 30] - cv[t] for t in stamps if t + 30 in sp],
+    }
+    return len(stamps) / span, hops
+
+
 def _pct(v: list[float]) -> str:
     a = np.array(v) / 1e6
     return f"p50 {np.percentile(a, 50):.3f} ms, p99 {np.percentile(a, 99):.3f} ms"
@@ -91,16 +112,8 @@ def main() -> int:
     t0 = time.perf_counter()
     run_hops(twin, st, n_sim)
     base_sim = n_sim / (time.perf_counter() - t0)
-    bag = _launch(["--mode", "simulation", "--hours", str(a.sim_hours), *common], env)
-    lt = _log_times(bag, ("/sag/setpoints", "/sag/mv", "/sag/cv"))
-    stamps = sorted(lt["/sag/cv"])
-    span = (lt["/sag/cv"][stamps[-1]] - lt["/sag/setpoints"][stamps[0]]) / 1e9
-    sim_rate = len(stamps) / span
-    hop_reg = [lt["/sag/mv"][t] - lt["/sag/setpoints"][t] for t in stamps]
-    hop_narx = [lt["/sag/cv"][t] - lt["/sag/mv"][t] for t in stamps]
-    hop_exp = [
-        lt["/sag/setpoints"][t + 30.0] - lt["/sag/cv"][t] for t in stamps if t + 30.0 in lt["/sag/setpoints"]
-    ]
+    sims = {name: _simulation(extra, a.sim_hours, common, env) for name, extra in GRAPHS}
+    sim_rate = sims[GRAPHS[0][0]][0]
 
     # ---- tracking mode
     bank = load_detector_bank(tm, a.dataset)
@@ -129,13 +142,11 @@ def main() -> int:
     raw = one_way_ms(2000, env)
     raw_p50 = float(np.percentile(raw, 50))
     print(f"raw rclpy one way (half round trip, two processes): {_pct(list(raw * 1e6))}")
-    for name, hop in (
-        ("expert -> regulatory (setpoints -> mv)", hop_reg),
-        ("regulatory -> narx_plant (mv -> cv)", hop_narx),
-        ("narx_plant -> expert (cv -> next setpoints)", hop_exp),
-    ):
-        ratio = float(np.percentile(np.array(hop) / 1e6, 50)) / raw_p50
-        print(f"hop {name}: {_pct(hop)}; p50 {ratio:.1f}x the raw one way (target <= 3)")
+    for graph, (rate, hops) in sims.items():
+        print(f"{graph}: {rate:.0f} closed-loop steps/s")
+        for name, hop in hops.items():
+            ratio = float(np.percentile(np.array(hop) / 1e6, 50)) / raw_p50
+            print(f"  hop {name}: {_pct(hop)}; p50 {ratio:.1f}x the raw one way (target <= 3)")
     print(f"tracking sample -> prediction error (narx_plant, incl. detector sync): {_pct(lat)}")
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     return 0

@@ -7,13 +7,15 @@ instant per mill every 30 s). Measured, per fleet size, from each mill's bag and
 
 - instant latency in the steady state (every mill live, none backfilling beside it; sample
   published -> prediction error received by the mill's recorder,
-  :func:`sagtwin_ros.bag.timing.instant_latency`): p50, p99, max, ms;
+  :func:`sagtwin_ros.bag.timing.instant_latency`): p50, p99, max, ms. On the ``events`` executor
+  the recorder cannot have a message's source timestamp (``message_info`` false), so "published"
+  is when the recorder took the sample, in parallel with narx_plant;
 - instants lost (a sample with no prediction error) and duplicated, per mill;
 - RSS of the fleet's processes (the largest sampled, summed over the processes) and per mill;
 - CPU seconds of the fleet's processes per mill (whole run) and, in the steady state, the cores
   busy and the CPU ms per instant.
 
-Run: ``.venv/bin/python benchmarks/fleet_scale.py --mills 10 50 100 200`` (``make fleet-scale``, about 1 h).
+Run: ``.venv/bin/python benchmarks/fleet_scale.py --mills 50 200`` (``make fleet-scale``, about 40 min).
 It uses its own ROS_DOMAIN_ID and a temporary directory; the table goes to stdout and, with
 ``--out FILE``, to a JSON file.
 """
@@ -33,6 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from sagtwin_ros.bag.timing import instant_latency, read_times
+from sagtwin_ros.launcher.composed import EXECUTORS
+from sagtwin_ros.launcher.fleet import DEFAULT_EXECUTOR
 from sagtwin_ros.launcher.graph_soak import process_tree, rss_kb
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,7 +56,7 @@ def run_fleet_size(n: int, a: argparse.Namespace, work: Path) -> dict:
     bags = work / f"bags_{n}"
     fleet = work / f"fleet_{n}.yaml"
     fleet.write_text(
-        f"processes: {a.processes}\nthreads: {a.threads}\n"
+        f"processes: {a.processes}\nexecutor: {a.executor}\nthreads: {a.threads}\n"
         f"defaults: {{model_dir: {a.model}, dataset: {a.dataset}, bag_dir: {bags}, "
         f"hours: {a.backfill_hours + a.live_hours!r}, rate: {a.rate!r}, "
         f"backfill_hours: {a.backfill_hours!r}, "
@@ -144,12 +148,13 @@ def run_fleet_size(n: int, a: argparse.Namespace, work: Path) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--mills", type=int, nargs="+", default=[10, 50, 100, 200])
+    ap.add_argument("--mills", type=int, nargs="+", default=[50, 200])
     ap.add_argument("--processes", type=int, default=2)
-    ap.add_argument("--threads", type=int, default=8, help="executor threads per process")
+    ap.add_argument("--executor", choices=EXECUTORS, default=DEFAULT_EXECUTOR, help="the fleet's executor")
+    ap.add_argument("--threads", type=int, default=8, help="multi_threaded: executor threads per process")
     ap.add_argument("--rate", type=float, default=1.0, help="x real time after the backfill")
     ap.add_argument("--backfill-hours", type=float, default=1.05)
-    ap.add_argument("--live-hours", type=float, default=0.15, help="plant hours at --rate (0.15 = 9 min)")
+    ap.add_argument("--live-hours", type=float, default=0.3, help="plant hours at --rate (0.3 = 18 min)")
     ap.add_argument("--model", default=str(ROOT / "runs/default/model"))
     ap.add_argument("--dataset", default=str(ROOT / "runs/default/dataset"))
     ap.add_argument("--domain", type=int, default=91)
@@ -163,9 +168,9 @@ def main() -> int:
             rows.append(r)
             lat = r["latency_ms"]
             print(
-                f"{n:4d} mills, {a.processes} processes: exit {r['exit']}, {r['live_instants']:,} live "
-                f"instants at x{a.rate:g}, latency p50 {lat['p50']} / p99 {lat['p99']} / max {lat['max']} "
-                f"ms, lost {r['lost']}, "
+                f"{n:4d} mills, {a.processes} processes ({a.executor}): exit {r['exit']}, "
+                f"{r['live_instants']:,} live instants at x{a.rate:g}, "
+                f"latency p50 {lat['p50']} / p99 {lat['p99']} / max {lat['max']} ms, lost {r['lost']}, "
                 f"duplicated {r['duplicated']}; RSS {r['rss_mb']:,.0f} MB ({r['rss_mb_per_mill']} MB/mill); "
                 f"CPU {r['cpu_s']:,.0f} s ({r['cpu_s_per_mill']} s/mill), steady state "
                 f"{r['steady_cpu_cores']} cores over {r['steady_wall_s']} s "
