@@ -52,6 +52,26 @@ def _cpu_s(pid: int) -> float | None:
         return None
 
 
+#: the namespace of ``--retrain``'s mill
+RETRAIN_MILL = "retrain"
+
+
+def _retrain_events(parts: list[Path]) -> list[tuple[float, float, bool]]:
+    """(log time s, training wall time s, accepted) of every retrain event in a mill's bag."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    out = []
+    for p in parts:
+        with open(p, "rb") as f:
+            for _, channel, msg, ros in make_reader(
+                f, decoder_factories=[DecoderFactory()]
+            ).iter_decoded_messages():
+                if channel.topic.endswith("/retrain/events"):
+                    out.append((msg.log_time / 1e9, float(ros.train_s), bool(ros.accepted)))
+    return out
+
+
 def run_fleet_size(n: int, a: argparse.Namespace, work: Path) -> dict:
     bags = work / f"bags_{n}"
     fleet = work / f"fleet_{n}.yaml"
@@ -61,8 +81,16 @@ def run_fleet_size(n: int, a: argparse.Namespace, work: Path) -> dict:
         f"hours: {a.backfill_hours + a.live_hours!r}, rate: {a.rate!r}, "
         f"backfill_hours: {a.backfill_hours!r}, "
         "respawn: false}\n"
-        f"mills:\n  - {{namespace: 'mill{{i:03d}}', replicas: {n}, source: simulation, seed: 100}}\n"
+        f"mills:\n  - {{namespace: 'mill{{i:03d}}', replicas: {n - int(a.retrain)}, "
+        "source: simulation, seed: 100}\n"
     )
+    if a.retrain:  # a mill whose ore gets 10 % harder as real time begins: detected, retrained live
+        onset = a.backfill_hours / (a.backfill_hours + a.live_hours)
+        with fleet.open("a") as f:
+            f.write(
+                f"  - {{namespace: {RETRAIN_MILL}, source: dataset, scenario: ore_hardness_10, "
+                f"onset_fraction: {onset!r}}}\n"
+            )
     env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(a.domain)}
     log = open(work / f"fleet_{n}.log", "w")
     t0 = time.monotonic()
@@ -97,7 +125,10 @@ def run_fleet_size(n: int, a: argparse.Namespace, work: Path) -> dict:
     wall = time.monotonic() - t0
     log.close()
     per_mill, lost, dup, instants = [], 0, 0, 0
+    retrains: list[tuple[float, float, bool]] = []  # (event log time s, train_s, accepted)
     for d in sorted(bags.iterdir()):
+        if d.name == RETRAIN_MILL:
+            retrains = _retrain_events(sorted(d.glob("*.mcap")))
         parts = sorted(d.glob("*.mcap"))
         if not parts:
             lost += 1
@@ -109,7 +140,8 @@ def run_fleet_size(n: int, a: argparse.Namespace, work: Path) -> dict:
         # the wall time each instant's closing sample was published at: its error's log time - latency
         log_s = dict(zip(times["pe_t"], times["pe_log_ns"] / 1e9, strict=True))
         closed = np.array([log_s[x] for x in t]) - ms / 1e3
-        per_mill.append((float(pub[live][0]) if live.any() else np.inf, closed, ms))
+        if d.name != RETRAIN_MILL:  # the others' latencies: does a retrain stall them?
+            per_mill.append((float(pub[live][0]) if live.any() else np.inf, closed, ms))
         n_inst = len(np.unique(np.floor(st / 30.0)))
         instants += n_inst
         pe = times["pe_t"]
@@ -143,6 +175,37 @@ def run_fleet_size(n: int, a: argparse.Namespace, work: Path) -> dict:
         "steady_wall_s": round(live_s, 1),
         "steady_cpu_cores": round(cpu_live / live_s, 3) if live_s > 0 else None,
         "steady_cpu_ms_per_instant": round(1e3 * cpu_live / max(1, ms.size), 1),
+        "retrain": _retrain_effect(retrains, per_mill, a.rate, cut, end) if a.retrain else None,
+    }
+
+
+def _stats(ms: np.ndarray) -> dict:
+    q = {"p50": 0.5, "p99": 0.99, "max": 1.0}
+    return {
+        "n": int(ms.size),
+        **{k: (round(float(np.quantile(ms, v)), 1) if ms.size else None) for k, v in q.items()},
+    }
+
+
+def _retrain_effect(
+    retrains: list[tuple[float, float, bool]], per_mill: list, rate: float, cut: float, end: float
+) -> dict:
+    """The other mills' instant latencies (ms) in the steady state (``cut``..``end``, wall s) while
+    the retrain mill trained (from each event's time back over its training time and the swap
+    delay: 4 instants) and the rest of the steady state."""
+    closed = np.concatenate([m[1] for m in per_mill])
+    ms = np.concatenate([m[2] for m in per_mill])
+    steady = (closed >= cut) & (closed <= end)
+    closed, ms = closed[steady], ms[steady]
+    during = np.zeros(closed.size, dtype=bool)
+    for log_s, train_s, _ in retrains:
+        during |= (closed >= log_s - train_s - 4 * 30.0 / max(rate, 1e-9)) & (closed <= log_s)
+    return {
+        "events": len(retrains),
+        "accepted": sum(ok for *_, ok in retrains),
+        "train_s": [round(t, 3) for _, t, _ in retrains],
+        "others_during": _stats(ms[during]),
+        "others_otherwise": _stats(ms[~during]),
     }
 
 
@@ -160,6 +223,12 @@ def main() -> int:
     ap.add_argument("--domain", type=int, default=91)
     ap.add_argument("--timeout", type=float, default=7200.0)
     ap.add_argument("--out", default=None)
+    ap.add_argument(
+        "--retrain",
+        action="store_true",
+        help=f"one of the mills ({RETRAIN_MILL!r}) gets 10 %% harder ore as real time begins: it is "
+        "retrained live, and the others' latencies while it trains are reported apart",
+    )
     a = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="fleet_scale_") as tmp:
@@ -177,6 +246,8 @@ def main() -> int:
                 f"({r['steady_cpu_ms_per_instant']} ms/instant); wall {r['wall_s']:,.0f} s",
                 flush=True,
             )
+            if r["retrain"] is not None:
+                print(f"      retrain mill: {json.dumps(r['retrain'])}", flush=True)
     if a.out:
         Path(a.out).write_text(json.dumps({"args": vars(a), "rows": rows}, indent=1))
     return 0 if all(r["exit"] == 0 for r in rows) else 1

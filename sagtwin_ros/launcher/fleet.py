@@ -34,8 +34,8 @@ six Python processes with torch each. ``executor`` (default ``events``: rclpy's 
 executor, whose cost per message does not grow with the mills of the process) and
 ``node_services`` (default ``lean``: no parameter, lifecycle or type-description services, whose
 creation costs with the endpoints of the process) are those of ``ComposedLaunch``; a mill's
-recorder shares the graph queries of its process (``graph_cache_s``). A process ends when the source of each of
-its mills has finished; the fleet ends when every process has.
+recorder shares the graph queries of its process (``graph_cache_s``). A process ends when the
+source of each of its mills has finished; the fleet ends when every process has.
 Nothing here imports ROS; :func:`run_fleet` starts the processes.
 """
 
