@@ -64,11 +64,9 @@ def _retrain_events(parts: list[Path]) -> list[tuple[float, float, bool]]:
     out = []
     for p in parts:
         with open(p, "rb") as f:
-            for _, channel, msg, ros in make_reader(
-                f, decoder_factories=[DecoderFactory()]
-            ).iter_decoded_messages():
-                if channel.topic.endswith("/retrain/events"):
-                    out.append((msg.log_time / 1e9, float(ros.train_s), bool(ros.accepted)))
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _, _, msg, ros in reader.iter_decoded_messages(topics=[f"/{RETRAIN_MILL}/retrain/events"]):
+                out.append((msg.log_time / 1e9, float(ros.train_s), bool(ros.accepted)))
     return out
 
 
@@ -164,10 +162,7 @@ def run_fleet_size(n: int, a: argparse.Namespace, work: Path) -> dict:
         "live_instants": int(ms.size),
         "lost": lost,
         "duplicated": dup,
-        "latency_ms": {
-            q: (round(float(np.quantile(ms, v)), 1) if ms.size else None)
-            for q, v in (("p50", 0.5), ("p99", 0.99), ("max", 1.0))
-        },
+        "latency_ms": _quantiles(ms),
         "rss_mb": round(rss_mb, 1),
         "rss_mb_per_mill": round(rss_mb / n, 1),
         "cpu_s": round(cpu_s, 1),
@@ -179,12 +174,14 @@ def run_fleet_size(n: int, a: argparse.Namespace, work: Path) -> dict:
     }
 
 
-def _stats(ms: np.ndarray) -> dict:
+def _quantiles(ms: np.ndarray) -> dict:
+    """p50, p99 and max of latencies (ms), to 0.1 ms; None for none."""
     q = {"p50": 0.5, "p99": 0.99, "max": 1.0}
-    return {
-        "n": int(ms.size),
-        **{k: (round(float(np.quantile(ms, v)), 1) if ms.size else None) for k, v in q.items()},
-    }
+    return {k: (round(float(np.quantile(ms, v)), 1) if ms.size else None) for k, v in q.items()}
+
+
+def _stats(ms: np.ndarray) -> dict:
+    return {"n": int(ms.size), **_quantiles(ms)}
 
 
 def _retrain_effect(

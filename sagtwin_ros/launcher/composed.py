@@ -145,15 +145,14 @@ class ComposedLaunch:
         ):
             if value not in known:
                 raise SagtwinError(f"{key} must be one of {', '.join(known)}, got {value!r}")
-        if node_services == "lean":
-            specs = [replace(sp, params={**sp.params, TYPE_DESCRIPTION_PARAM: False}) for sp in specs]
-        if executor == "events":  # rclpy's EventsExecutor cannot hand a message's info to a callback
-            no_info = {"message_info": False}
-            specs = [
-                replace(sp, params={**sp.params, **no_info}) if sp.executable == "recorder" else sp
-                for sp in specs
-            ]
-        self.specs = list(specs)
+
+        def overrides(sp: NodeSpec) -> dict[str, bool]:
+            out = {TYPE_DESCRIPTION_PARAM: False} if node_services == "lean" else {}
+            if executor == "events" and sp.executable == "recorder":
+                out["message_info"] = False  # rclpy's EventsExecutor cannot hand a message's info over
+            return out
+
+        self.specs = [replace(sp, params={**sp.params, **o}) if (o := overrides(sp)) else sp for sp in specs]
         self.threads = threads
         self.executor = executor
         self.node_services = node_services
