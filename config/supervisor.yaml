@@ -21,11 +21,14 @@ critical:                 # the mill's critical limits, kPa and kW: above them t
 bounds:                   # the y^LIM the supervisor may advise, relative to the operator's y^LIM in force
   below_fraction: [0.02, 0.03]    # [pressure, power]: at most this fraction below the operator's
   above_fraction: [0.03, 0.06]    # at most this fraction above it, and never above the ceiling:
-  headroom_quantile: 0.9999       # the expert lets a CV overshoot its y^LIM: the advice stays below each
+  headroom_quantile: 1.0          # the expert lets a CV overshoot its y^LIM: the advice stays below each
                                   # critical limit by this quantile of CV - y^LIM over the training data
-                                  # (kPa, kW; 0 = no headroom)
-  within_envelope: true           # and within the training data's p99.5 of each CV: the twin is not asked
-                                  # about limits the mill never ran at (supervisor/ceiling.py)
+                                  # (kPa, kW; 1 = the largest overshoot seen; 0 = no headroom)
+  within_envelope: [true, false]  # [pressure, power] (or one bool for both): and within the training data's
+                                  # p99.5 of the CV, so the twin is not asked about limits the mill never
+                                  # ran at: the pressure, whose overload point moves with the liner wear the
+                                  # twin does not see; not the power, whose critical limit is the drive's
+                                  # fixed rating (supervisor/ceiling.py)
 max_move_fraction: [0.004, 0.008] # the largest y^LIM move per decision (and between blocks), fraction
                                   # of the operator's y^LIM, [pressure, power]
 
@@ -60,3 +63,7 @@ trust:                    # when any rule fires the supervisor holds the operato
   min_valid_instants: 20  # valid instants in a row needed after a stop, an outage or a bad input
   envelope_margin: 1.0    # the measured CVs and MVs outside the training data's p0.5..p99.5 widened by
                           # this many robust spreads (1.4826 MAD) -> hold (as `sagtwin evaluate` flags them)
+  hand_back: ramp         # how a hold gives the operator's y^LIM back: "at_once" (in force from the next
+                          # sample) or "ramp" (while holding, a limit rises towards the operator's by at most
+                          # max_move_fraction per instant, whether the advice left it below theirs or they
+                          # raised theirs; it comes down to theirs at once: never above the operator's)

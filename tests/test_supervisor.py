@@ -62,6 +62,8 @@ def test_the_shipped_config_loads_and_has_no_mill_scale():
         ({"intervals__level": 1.0}, "supervisor.intervals.level: must be in \\[0.5, 1\\)"),
         ({"trust__max_m_fraction": 0}, "supervisor.trust.max_m_fraction: must be in \\(0, 1\\]"),
         ({"objective__critical_weight": "high"}, "supervisor.objective.critical_weight: expected"),
+        ({"bounds__within_envelope": [True]}, "supervisor.bounds.within_envelope: expected true/false or"),
+        ({"trust__hand_back": "slowly"}, "supervisor.trust.hand_back: one of at_once, ramp, got 'slowly'"),
     ],
 )
 def test_config_errors_name_the_key(edit, message):
@@ -178,6 +180,15 @@ def test_the_ceiling_keeps_the_experts_overshoot_below_critical_and_stays_in_the
     c, rep = advice_ceiling(crit, 0.999, True, train, Env())
     assert c[0] == 6350.0 and c[1] == pytest.approx(crit[1] - over[1])
     assert rep["binding"] == ["envelope", "headroom"]
+    # per CV: inside the data for the pressure only (the shipped setting)
+    c, rep = advice_ceiling(crit, 0.999, [True, False], train, Env())
+    assert c[0] == 6350.0 and c[1] == pytest.approx(crit[1] - over[1])
+    c, rep = advice_ceiling(crit, 0.999, [False, True], train, Env())
+    assert c[0] == pytest.approx(crit[0] - over[0]) and c[1] == pytest.approx(crit[1] - over[1])
+    assert rep["within_envelope"] == [False, True] and rep["binding"] == ["headroom", "headroom"]
+    # the largest overshoot (quantile 1): the ceiling keeps every training overshoot below critical
+    c1, _ = advice_ceiling(crit, 1.0, False, train)
+    assert ((y - lim).max(axis=0) + c1 <= crit + 1e-9).all()
     with pytest.raises(SagtwinError, match="within_envelope"):
         advice_ceiling(crit, 0.999, True, train, None)
     with pytest.raises(SagtwinError, match="headroom_quantile: 0"):

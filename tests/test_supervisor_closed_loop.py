@@ -1,6 +1,7 @@
 """The supervisor in closed loop with the simulated mill (real plant, real twin, real detectors):
 every safety rule fires on real data at the event that should fire it, the advice is never NaN or
-out of bounds, the operator's y^LIM is in force whenever it holds, and the batched decision equals
+out of bounds, the operator's y^LIM is in force whenever it holds (once a limit the advice left below it has
+ramped back up), and the batched decision equals
 the single forecasts it is built from."""
 
 from __future__ import annotations
@@ -138,11 +139,19 @@ def test_the_advice_is_finite_within_bounds_and_the_operators_when_holding(run):
     assert not np.array_equal(lim, op), "the supervisor never advised"
     held = np.flatnonzero(~np.array(h.log_adv))
     assert held.size
-    # at every instant the supervisor held, the next sample runs the operator's y^LIM
+    # at every instant the supervisor held, the next sample runs the operator's y^LIM or, while the
+    # hand-back ramps a limit the advice left below it up again, a lower one
     t = np.array(h.log_t)[held]
     k = np.searchsorted(sim.epoch_s, t)  # the first sample of the next instant
-    k = k[k < len(lim)]
-    assert np.allclose(lim[k], op[k])
+    keep = k < len(lim)
+    k, held = k[keep], held[keep]
+    assert (lim[k] <= op[k] + 1e-6).all()
+    # once a hold has lasted as long as the ramp from the lowest advice takes, it is the operator's
+    ramp = int(np.ceil((cfg.below_fraction / cfg.max_move_fraction).max())) + 1
+    adv = np.array(h.log_adv)
+    settled = [i for i, j in enumerate(held) if j >= ramp and not adv[j - ramp : j + 1].any()]
+    assert len(settled) > 100
+    assert np.allclose(lim[k[settled]], op[k[settled]])
 
 
 def test_a_decision_scores_candidates_exactly_as_single_forecasts(model, small_dataset):
@@ -186,4 +195,39 @@ def test_a_twin_without_a_closed_loop_never_advises(model, small_dataset):
         TrustInputs(t_s=float(test.epoch_s[k]), newest_instant_s=float(test.epoch_s[k - 1]), valid_run=100),
     )  # fmt: skip
     assert not adv.advising and adv.hold_rule == "forecast_refused" and "no closed loop" in adv.reason
+    assert np.array_equal(adv.limits, op)
+
+
+def test_a_ramped_hand_back_never_raises_a_limit_at_once_nor_holds_above_the_operators(model, small_dataset):
+    from dataclasses import replace
+
+    from sagtwin_ros.supervisor.optimiser import Advice
+
+    tm = load_model(model)
+    cfg = replace(_test_cfg(), hand_back="ramp")
+    _, test = load_dataset(small_dataset, tm.default_limits)
+    sup = LimitSupervisor(tm.twin(steps=cfg.horizon_steps), cfg)
+    k = 200
+    op = np.asarray(test.lim[k - 1], dtype=float)
+    # the advice in force left the pressure limit 3 % below the operator's, the power limit 2 % above
+    sup.advice = Advice(0.0, op * np.array([0.97, 1.02]), True, "advised")
+    stopped = TrustInputs(
+        t_s=float(test.epoch_s[k]), newest_instant_s=float(test.epoch_s[k - 1]), running=False
+    )
+    step = cfg.max_move_fraction * op
+    seen = []
+    for _ in range(12):
+        adv = sup.update(float(test.epoch_s[k]), test.y, test.u, test.usp, k, op, stopped)
+        assert not adv.advising and adv.hold_rule == "mill_stopped"
+        seen.append(adv.limits.copy())
+    seen = np.array(seen)
+    assert seen[0, 1] == op[1]  # above the operator's: down at once
+    assert seen[0, 0] == pytest.approx(op[0] * 0.97 + step[0], rel=1e-12)  # below: up one move
+    assert (np.diff(seen[:, 0]) <= step[0] + 1e-9).all() and (seen <= op + 1e-9).all()
+    n = int(math.ceil(0.03 * op[0] / step[0]))
+    assert seen[n - 1, 0] == op[0] and seen[n - 2, 0] < op[0]  # the operator's limit reached in n instants
+    # at once (the shipped default): the operator's y^LIM from the first hold
+    sup2 = LimitSupervisor(tm.twin(steps=cfg.horizon_steps), replace(cfg, hand_back="at_once"))
+    sup2.advice = Advice(0.0, op * np.array([0.97, 1.02]), True, "advised")
+    adv = sup2.update(float(test.epoch_s[k]), test.y, test.u, test.usp, k, op, stopped)
     assert np.array_equal(adv.limits, op)

@@ -107,7 +107,8 @@ class SupervisedPlant:
         view = DetectorView.of_bank(statuses, self.bank)
         adv = self.core.update(step, self.tracker.segment(), operator, view)
         self.last = adv
-        self.limits = (float(adv.limits[0]), float(adv.limits[1])) if adv.advising else None
+        in_force = adv.advising or not np.array_equal(adv.limits, operator)  # a hand-back ramp
+        self.limits = (float(adv.limits[0]), float(adv.limits[1])) if in_force else None
         self.log_t.append(t_next)
         self.log_adv.append(adv.advising)
         self.log_rule.append("" if adv.advising else adv.hold_rule)

@@ -23,6 +23,11 @@ from sagtwin_ros.signals import CV_NAMES
 
 CONFIG_NAME = "supervisor.yaml"
 SEARCH_METHODS: tuple[str, ...] = ("cem", "grid")
+#: How a hold hands the operator's y^LIM back: "at_once" (in force from the next sample) or "ramp"
+#: (while holding, a limit below the operator's rises by at most ``max_move_fraction`` of theirs per
+#: instant, whether the advice left it there or the operator raised theirs; one above theirs comes
+#: down at once, so a held y^LIM is never above the operator's).
+HAND_BACKS: tuple[str, ...] = ("at_once", "ramp")
 _W = "supervisor"
 
 
@@ -77,8 +82,9 @@ class SupervisorConfig:
     min_valid_instants: int
     envelope_margin: float
     headroom_quantile: float = 0.9999
-    within_envelope: bool = True
+    within_envelope: tuple[bool, bool] = (True, False)  # per CV: the ceiling inside the data's p99.5
     ceiling: np.ndarray | None = None  # [kPa, kW]: the highest advisable y^LIM (supervisor.ceiling)
+    hand_back: str = "at_once"  # how a hold hands the operator's y^LIM back (HAND_BACKS)
 
     def with_ceiling(self, ceiling: np.ndarray) -> SupervisorConfig:
         """A copy with the advice's ceiling ``[kPa, kW]`` set
@@ -121,7 +127,7 @@ _KEYS: dict[str, tuple[str, ...]] = {
     "search": ("method", "candidates", "iterations", "elite_fraction", "seed"),
     "intervals": ("level",),
     "trust": ("max_m_fraction", "hold_after_swap_s", "max_input_age_s", "min_valid_instants",
-              "envelope_margin"),
+              "envelope_margin", "hand_back"),
 }  # fmt: skip
 
 
@@ -166,7 +172,15 @@ def supervisor_config(data: Mapping[str, Any]) -> SupervisorConfig:
     below = _pair(require(b, "below_fraction", list, wb), f"{wb}.below_fraction", 0.0, 0.5)
     above = _pair(require(b, "above_fraction", list, wb), f"{wb}.above_fraction", 0.0, 0.5)
     hq = _num(b, "headroom_quantile", wb, 0.0, 1.0)
-    within = require(b, "within_envelope", bool, wb)
+    within_raw = require(b, "within_envelope", (bool, list), wb)
+    if isinstance(within_raw, bool):
+        within = (within_raw, within_raw)
+    elif len(within_raw) == 2 and all(isinstance(v, bool) for v in within_raw):
+        within = (within_raw[0], within_raw[1])
+    else:
+        raise SagtwinError(
+            f"{wb}.within_envelope: expected true/false or [pressure, power], got {within_raw!r}"
+        )
     move = _pair(require(data, "max_move_fraction", list, _W), f"{_W}.max_move_fraction", 0.0, 0.5)
     if (move <= 0).any():
         raise SagtwinError(f"{_W}.max_move_fraction: must be > 0, got {move.tolist()}")
@@ -207,9 +221,12 @@ def supervisor_config(data: Mapping[str, Any]) -> SupervisorConfig:
     age = _num(t, "max_input_age_s", wt, 0.0, math.inf, lo_open=True)
     mvi = _int(require(t, "min_valid_instants", int, wt), f"{wt}.min_valid_instants", 0)
     env = _num(t, "envelope_margin", wt, 0.0, math.inf)
+    hand_back = require(t, "hand_back", str, wt)
+    if hand_back not in HAND_BACKS:
+        raise SagtwinError(f"{wt}.hand_back: one of {', '.join(HAND_BACKS)}, got {hand_back!r}")
     return SupervisorConfig(
         period, n_s, blocks, critical, below, above, move, gw, cw, mf, cs, mw, method, cand, iters, elite,
-        seed, level, mmf, swap, age, mvi, env, hq, within,
+        seed, level, mmf, swap, age, mvi, env, hq, within, hand_back=hand_back,
     )  # fmt: skip
 
 

@@ -131,7 +131,12 @@ def run_supervise(
     say(
         f"advice ceiling {ceiling[0]:.0f} kPa ({ceiling_report['binding'][0]}), {ceiling[1]:.0f} kW "
         f"({ceiling_report['binding'][1]}): the expert's overshoot {ceiling_report['headroom'][0]:.0f} kPa, "
-        f"{ceiling_report['headroom'][1]:.0f} kW below critical, within the training data"
+        f"{ceiling_report['headroom'][1]:.0f} kW below critical"
+        + "".join(
+            f", {n} within the training data"
+            for n, w in zip(("pressure", "power"), ceiling_report["within_envelope"], strict=True)
+            if w
+        )
     )
     cov = iv_report["coverage_held_out"]
     say(

@@ -23,7 +23,10 @@ the next decision starts again from the measured state (receding horizon).
 :class:`LimitSupervisor` keeps the state (the y^LIM it advises, the time of the last decision):
 :meth:`LimitSupervisor.update` is its one verb, called at every instant; between decisions it
 keeps its advice, and any safety rule (:mod:`~sagtwin_ros.supervisor.trust`) makes it hold the
-operator's y^LIM at once. The advice is never NaN and never outside the bounds.
+operator's y^LIM: at once, or with ``trust.hand_back: ramp`` (the shipped setting) a held limit
+never rises by more than one largest move per instant (the expert refills a mill that the advice
+left fuller or emptier from where it is, not with a step of its limit) and never stands above the
+operator's. The advice is never NaN and never outside the bounds.
 
 Units: y^LIM and CVs kPa / kW, feed t/h, tonnes t, times s.
 """
@@ -218,9 +221,13 @@ class LimitSupervisor:
 
     def _hold(self, t_s: float, operator: np.ndarray, reasons: list[tuple[str, str]]) -> Advice:
         rule, why = reasons[0]
+        op = np.asarray(operator, dtype=float)
+        lim = op.copy()
+        if self.cfg.hand_back == "ramp" and self.advice is not None:  # never raised at once
+            lim = np.minimum(op, self.advice.limits + self.cfg.max_move_fraction * op)
         adv = Advice(
             t_s,
-            np.asarray(operator, dtype=float).copy(),
+            lim,
             False,
             why,
             rule,
@@ -256,7 +263,7 @@ class LimitSupervisor:
         if reasons:
             return self._hold(t_s, op, reasons)
         prev = self.advice
-        in_force = prev.limits if prev is not None and prev.advising else op
+        in_force = prev.limits if prev is not None and (prev.advising or self.cfg.hand_back == "ramp") else op
         if prev is not None and prev.advising and t_s - self._last_decision_s < self.cfg.period_s - 1e-6:
             kept = Advice(
                 t_s, prev.limits.copy(), True, prev.reason, gain_tph=prev.gain_tph, upper_max=prev.upper_max
