@@ -154,8 +154,10 @@ def test_a_crashed_node_is_reported_and_respawned(model, tmp_path):
     assert d["node_starts"]["expert"] == 2 and d["node_starts"]["narx_plant"] == 1
 
 
-@pytest.mark.parametrize("executor", ["multi_threaded", "events"])
-def test_composed_graph_runs_in_one_process(model, tmp_path, executor):
+def test_composed_graph_runs_in_one_process(model, tmp_path):
+    # the default executor; the events executor is what fleets run (tests/test_fleet.py: each mill
+    # equals its run alone) and has its own launcher tests (tests/test_launcher.py)
+    executor = "multi_threaded"
     bag, log = _launch(tmp_path, model, "--composed", "--executor", executor, "--hours", "2")
     d = read_bag(bag)
     assert d["counts"]["/sag/prediction_error"] == d["counts"]["/sag/process/sample"] == 240
