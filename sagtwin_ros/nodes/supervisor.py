@@ -12,9 +12,10 @@ in-process closed loop runs (``sagtwin supervise``):
   y^LIM are each instant's logged ones, or the latched ``limits`` topic with
   ``operator_limits:=topic``), ``detector/status`` and
   ``retrain/events``; publishes ``supervisor/advice`` (SupervisorAdvice, one per instant) and
-  ``advisory/limits`` (Limits, latched: the advice while advising, the operator's while holding;
-  published when it changes; what ``dcs_bridge`` writes to the DCS through its whitelist and
-  ``write_enabled``), and ``/diagnostics`` (``supervisor: advice``: advising or holding and why).
+  ``advisory/limits`` (Limits, latched: the advice while advising, the operator's while holding
+  or the hand-back's ramp up to them; published when it changes; what ``dcs_bridge`` writes to
+  the DCS through its whitelist and ``write_enabled``), and ``/diagnostics`` (``supervisor:
+  advice``: advising or holding and why).
 
 Determinism: the advice after instant k is decided only once the detector's two statuses of k
 have arrived (matched by stamp, ``wait_for_detector``), so a graph run gives the in-process
