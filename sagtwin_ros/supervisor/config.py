@@ -81,10 +81,10 @@ class SupervisorConfig:
     max_input_age_s: float
     min_valid_instants: int
     envelope_margin: float
-    headroom_quantile: float = 0.9999
+    headroom_quantile: float = 1.0
     within_envelope: tuple[bool, bool] = (True, False)  # per CV: the ceiling inside the data's p99.5
     ceiling: np.ndarray | None = None  # [kPa, kW]: the highest advisable y^LIM (supervisor.ceiling)
-    hand_back: str = "at_once"  # how a hold hands the operator's y^LIM back (HAND_BACKS)
+    hand_back: str = "ramp"  # how a hold hands the operator's y^LIM back (HAND_BACKS)
 
     def with_ceiling(self, ceiling: np.ndarray) -> SupervisorConfig:
         """A copy with the advice's ceiling ``[kPa, kW]`` set
