@@ -143,23 +143,35 @@ def test_from_csv_counts(small_dataset, tmp_path):
 
 
 # ------------------------------------------------------------------------------------- replay
-def test_replay_twice_identical_forecasts(bag, model, small_dataset, tmp_path):
-    recorded = []
-    for run in ("a", "b"):
-        res = _replay(bag, model, small_dataset, tmp_path / run)
-        assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-        assert "graph run: 240 instants tracked" in res.stdout, res.stdout[-3000:]
-        assert (tmp_path / run / "report" / "replay.json").is_file()
-        assert (tmp_path / run / "report" / "graph_tracking.png").is_file()
-        assert (tmp_path / run / "report" / "replay.html").stat().st_size > 100_000  # the interactive report
-        recorded.append(_recorded(tmp_path / run))
-    fa, fb = (_topic_raw(p, "/forecast") for p in recorded)
-    assert len(fa) > 100
-    assert fa == fb  # same stamps, byte-identical forecasts
-    ea, eb = (_topic_raw(p, "/prediction_error") for p in recorded)
-    assert len(ea) == 240 and ea == eb
-    # the replayed samples are the bag's samples
-    ra = bag_stream(recorded[0])
+def test_a_replay_is_deterministic_and_a_salvaged_prefix_replays_the_same(
+    bag, model, small_dataset, tmp_path
+):
+    """The whole bag, then its first 60 % cut short (a truncated file) replayed with --salvage: the
+    second run's forecasts and prediction errors are the first run's, byte for byte (same stamps),
+    as far as the salvaged samples go; the replayed samples are the bag's."""
+    res = _replay(bag, model, small_dataset, tmp_path / "a")
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "graph run: 240 instants tracked" in res.stdout, res.stdout[-3000:]
+    assert (tmp_path / "a" / "report" / "replay.json").is_file()
+    assert (tmp_path / "a" / "report" / "graph_tracking.png").is_file()
+    assert (tmp_path / "a" / "report" / "replay.html").stat().st_size > 100_000  # the interactive report
+    whole = _recorded(tmp_path / "a")
+    cut = tmp_path / "cut.mcap"
+    data = bag.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    n = len(bag_stream(cut, salvage=True))
+    res = _replay(cut, model, small_dataset, tmp_path / "b", "--salvage")
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "salvaged" in res.stdout and "dropped" in res.stdout
+    assert f"graph run: {n} instants tracked" in res.stdout
+    prefix = _recorded(tmp_path / "b")
+    fa, fb = (_topic_raw(p, "/forecast") for p in (whole, prefix))
+    assert len(fa) > 100 and len(fb) > 20
+    assert fb == fa[: len(fb)]  # same stamps, byte-identical forecasts
+    ea, eb = (_topic_raw(p, "/prediction_error") for p in (whole, prefix))
+    assert len(ea) == 240 and len(eb) == n and eb == ea[:n]
+    # the replayed samples are the bag's
+    ra = bag_stream(whole)
     src = bag_stream(bag)
     assert np.array_equal(ra.t_s, src.t_s)
     assert np.array_equal(ra.values, src.values, equal_nan=True)
@@ -217,10 +229,7 @@ def test_truncated_mcap_error_and_salvage(bag, model, small_dataset, tmp_path):
     s = bag_stream(cut, salvage=True)
     assert 0 < len(s) < 240
     assert any("dropped" in n for n in s.notes)
-    res = _replay(cut, model, small_dataset, tmp_path, "--salvage")
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    assert "salvaged" in res.stdout and "dropped" in res.stdout
-    assert f"graph run: {len(s)} instants tracked" in res.stdout
+    # (its replay with --salvage: test_a_replay_is_deterministic_and_a_salvaged_prefix_replays_the_same)
     # a damaged chunk inside a finished file: a clear error, and the good prefix with --salvage
     chunks, pos = [], 8
     while pos + 9 <= len(data):
