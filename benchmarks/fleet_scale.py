@@ -125,9 +125,9 @@ def run_fleet_size(n: int, a: argparse.Namespace, work: Path) -> dict:
     per_mill, lost, dup, instants = [], 0, 0, 0
     retrains: list[tuple[float, float, bool]] = []  # (event log time s, train_s, accepted)
     for d in sorted(bags.iterdir()):
-        if d.name == RETRAIN_MILL:
-            retrains = _retrain_events(sorted(d.glob("*.mcap")))
         parts = sorted(d.glob("*.mcap"))
+        if d.name == RETRAIN_MILL:
+            retrains = _retrain_events(parts)
         if not parts:
             lost += 1
             continue
