@@ -7,7 +7,7 @@
 #   make chaos   the long chaos run: every node SIGKILLed during days of tracking (runs/chaos)
 #   make soak-graph  30 plant days through the graph and through replay (SOAK_DAYS=30)
 #   make scenarios   every scenario 5 times (delays, retrains) and river's detectors beside ours
-#   make supervise   the y^LIM supervisor against fixed y^LIM over 30 simulated days (runs/supervise)
+#   make supervise   the y^LIM supervisor against fixed y^LIM, 30 simulated days x 3 seeds (runs/supervise)
 #   make fleet-scale fleets of 10 .. 200 simulated mills at real time: latency, memory, CPU per mill
 #   make two-hosts-traffic  DDS traffic of one mill between an edge and a compute network namespace
 #   make lint | format | clean
@@ -193,17 +193,31 @@ scenarios: venv interfaces
 	$(PY) benchmarks/peers_detector.py --model runs/default/model --dataset runs/default/dataset \
 	  --out runs/soak/peers.md --json runs/soak/peers.json
 
-# Issue 14's evaluation: SUPERVISE_DAYS simulated days (seed SUPERVISE_SEED, not the default data's
-# seed 1) of the reference mill under the operators' y^LIM, 25 fixed y^LIM (the frontier) and the
-# supervisor, and the same with the ore 10 % harder and the twin never retrained; on the model of
-# 'make run'. Report, frontier and a day's trends in runs/supervise/ (about 1 h for 30 days).
+# Issue 14's evaluation: SUPERVISE_DAYS simulated days of the reference mill on each seed of
+# SUPERVISE_SEEDS (not the default data's seed 1) under the operators' y^LIM, 25 fixed y^LIM (the
+# frontier) and the supervisor, and the same with the ore 10 % harder and the twin never retrained;
+# on the model of 'make run'. Each seed's report, frontier and day of trends in
+# runs/supervise/seed_N/ (SUPERVISE_JOBS seeds at a time, about 35-70 min per seed for 30 days),
+# then all seeds pooled into one report and frontier in runs/supervise/. A seed whose report is
+# newer than the model and config/supervisor.yaml is not run again (rm -r runs/supervise to redo).
 SUPERVISE_DAYS ?= 30
-SUPERVISE_SEED ?= 21
+SUPERVISE_SEEDS ?= 21 22 23
+SUPERVISE_JOBS ?= $(shell nproc 2>/dev/null || echo 2)
+SUPERVISE_RUNS := $(foreach s,$(SUPERVISE_SEEDS),runs/supervise/seed_$(s)/supervise.json)
 .PHONY: supervise
 supervise: venv
 	@[ -f runs/default/model/metadata.json ] || { echo "make: no runs/default/model; run 'make run' first" >&2; exit 1; }
+	@$(MAKE) --no-print-directory -j$(SUPERVISE_JOBS) $(SUPERVISE_RUNS)
+	@if [ $(words $(SUPERVISE_SEEDS)) -gt 1 ]; then \
+	  $(VENV)/bin/sagtwin supervise --pool $(patsubst %/supervise.json,%,$(SUPERVISE_RUNS)) --out runs/supervise; \
+	else cat $(SUPERVISE_RUNS) >/dev/null && echo "make: one seed: its report is $(SUPERVISE_RUNS)"; fi
+
+runs/supervise/seed_%/supervise.json: runs/default/model/metadata.json config/supervisor.yaml
+	@mkdir -p runs/supervise
 	$(VENV)/bin/sagtwin supervise --model runs/default/model --dataset runs/default/dataset \
-	  --days $(SUPERVISE_DAYS) --seed $(SUPERVISE_SEED) --mismatch 0.1 --out runs/supervise
+	  --days $(SUPERVISE_DAYS) --seed $* --mismatch 0.1 --out runs/supervise/seed_$* > runs/supervise/seed_$*.log 2>&1 \
+	  || { tail -5 runs/supervise/seed_$*.log >&2; exit 1; }
+	@echo "make: seed $* done: runs/supervise/seed_$*/ (log runs/supervise/seed_$*.log)"
 
 # Issue 10's path on the three simulated mills (config/plants: pilot, large, reference), each exported
 # in its own names and units: onboard -> prepare -> identify -> evaluate -> calibrate -> bag from-csv

@@ -192,8 +192,11 @@ def _cmd_soak(args: argparse.Namespace) -> int:
 
 
 def _cmd_supervise(args: argparse.Namespace) -> int:
-    from sagtwin_ros.supervisor.evaluation import run_supervise
+    from sagtwin_ros.supervisor.evaluation import run_pool, run_supervise
 
+    if args.pool:
+        _print_summary(run_pool(args.pool, out=args.out, plots=not args.no_plots), args.json)
+        return 0
     summary = run_supervise(
         model=args.model,
         dataset=args.dataset,
@@ -526,7 +529,8 @@ def _apply_mill(args: argparse.Namespace) -> None:
                 value = mill.product(role)
             if value is not None:
                 setattr(args, attr, str(value))
-    for attr in _REQUIRED.get(command or "", ()):
+    pooling = command == "supervise" and getattr(args, "pool", None)
+    for attr in () if pooling else _REQUIRED.get(command or "", ()):
         if getattr(args, attr, None) is None:
             opt = (
                 "HISTORY.csv"
@@ -835,6 +839,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="supervisor YAML (default config/supervisor.yaml)")
     p.add_argument("--out", default=None, metavar="DIR", help="write supervise.json and the PNGs here")
     p.add_argument("--no-sweep", action="store_true", help="skip the fixed-y^LIM sweep (no frontier)")
+    p.add_argument(
+        "--pool", nargs="+", default=None, metavar="DIR",
+        help="run nothing: pool the supervise.json of runs that differ in their seed only (their --out "
+        "directories) into one report over all their days, with the frontier on the pooled numbers",
+    )  # fmt: skip
     p.add_argument(
         "--mismatch", type=float, default=None, metavar="F",
         help="also run with the ore F harder (e.g. 0.1) and the twin never retrained",

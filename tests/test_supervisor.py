@@ -235,3 +235,92 @@ def test_supervise_refuses_bad_arguments_before_any_work(tmp_path):
     ):
         with pytest.raises(SagtwinError, match=message):
             run_supervise(model=tmp_path / "no_model", progress=False, **kwargs)
+
+
+# ---------------------------------------------------------------- pooling seeds
+def test_pooled_seeds_are_judged_as_one_long_run_and_mixed_runs_are_refused(tmp_path, capsys):
+    import json
+    import re
+
+    from sagtwin_ros.cli import main
+    from sagtwin_ros.plant import load_plant
+    from sagtwin_ros.supervisor.closed_loop import policy_metrics, run_policy
+    from sagtwin_ros.supervisor.evaluation import frontier, pool_metrics, run_pool, verdict_of
+    from sagtwin_ros.supervisor.trust import hold_shares
+
+    plant = load_plant()
+    crit = plant.critical
+    days, seeds, grid = 0.25, (5, 6), ((6300.0, 20500.0), (6470.0, 21000.0))
+    sims, reports = {}, []
+    limits = {"bearing_pressure_kpa": crit.bearing_pressure_kpa, "motor_power_kw": crit.motor_power_kw}
+    ceiling = {"ceiling": [6400.0, 20580.0], "binding": ["envelope", "headroom"], "headroom_quantile": 1.0}
+    ceiling["headroom"] = [56.0, 420.0]
+    cov = {"min": [0.99, 0.99], "mean": [0.99, 0.99], "pressure": [0.99]}
+    intervals = {"level": 0.99, "coverage_held_out": cov}
+    for seed in seeds:
+        op = run_policy(plant, days, seed, "operator")
+        fx = [run_policy(plant, days, seed, "fixed", fixed=ylim) for ylim in grid]
+        sims[seed] = [op.sim, *(r.sim for r in fx)]
+        fixed = [policy_metrics(r) | {"ylim": list(y)} for r, y in zip(fx, grid, strict=True)]
+        # the "supervisor" of this report is the second fixed y^LIM with the advice shares of
+        # n_instants, n_advising and first hold rules as a supervisor run counts them
+        shares = (
+            hold_shares(720, 600, {"warming_up": 120})
+            if seed == 5
+            else hold_shares(720, 360, {"warming_up": 120, "detector": 240})
+        )
+        results = {"operator": policy_metrics(op), "supervisor": fixed[1] | shares}
+        rep = {
+            "model": "m", "plant": plant.name, "days": days, "seed": seed, "mismatch": None,
+            "detector": True, "retrain": False, "critical_limits": limits, "config": {"period_s": 30.0},
+            "ceiling": ceiling, "intervals": intervals, "results": results, "fixed": fixed,
+            "frontier": frontier(fixed), "verdict": verdict_of(results, fixed),
+        }  # fmt: skip
+        (tmp_path / f"s{seed}").mkdir()
+        (tmp_path / f"s{seed}" / "supervise.json").write_text(json.dumps(rep, default=float))
+        reports.append(rep)
+    pooled = run_pool([tmp_path / f"s{s}" for s in seeds], out=tmp_path / "pooled", plots=False)
+    # the pooled operator is the two runs end to end: shares of the running samples of both
+    run = np.concatenate([sims[s][0].columns["mill_running"] > 0.5 for s in seeds])
+    bp = np.concatenate([sims[s][0].truth["bearing_pressure_kpa"] for s in seeds])
+    pw = np.concatenate([sims[s][0].truth["motor_power_kw"] for s in seeds])
+    feed = np.concatenate([sims[s][0].truth["feed_tph"] for s in seeds])
+    over = run & ((bp > crit.bearing_pressure_kpa) | (pw > crit.motor_power_kw))
+    op = pooled["results"]["operator"]
+    assert op["runs"] == 2 and op["days"] == pytest.approx(2 * days, rel=1e-3)
+    assert op["critical_time_pct"] == pytest.approx(100.0 * over.sum() / run.sum(), rel=1e-12)
+    assert op["mean_tph"] == pytest.approx(feed[run].mean(), rel=1e-12)
+    assert op["specific_energy_kwh_per_t"] == pytest.approx(pw[run].sum() / feed[run].sum(), rel=1e-12)
+    assert op["total_t"] == pytest.approx(sum(r["results"]["operator"]["total_t"] for r in reports))
+    # each fixed y^LIM pooled over the seeds, the frontier and the verdict on the pooled numbers
+    assert [f["ylim"] for f in pooled["fixed"]] == [list(y) for y in grid]
+    assert pooled["fixed"][0] == {**pool_metrics([r["fixed"][0] for r in reports]), "ylim": list(grid[0])}
+    assert pooled["verdict"] == verdict_of(pooled["results"], pooled["fixed"])
+    assert pooled["verdict"]["throughput_gain_vs_operator_pct"] == pytest.approx(
+        100.0 * (pooled["results"]["supervisor"]["mean_tph"] / op["mean_tph"] - 1.0)
+    )
+    sup = pooled["results"]["supervisor"]  # equal days: the mean of the two runs' shares
+    assert sup["advising_pct"] == pytest.approx(100.0 * (600 + 360) / 1440)
+    assert sup["hold_reasons_pct"] == pytest.approx(
+        {"detector": 100.0 * 240 / 1440, "warming_up": 100.0 * 240 / 1440}
+    )
+    saved = json.loads((tmp_path / "pooled" / "supervise.json").read_text())
+    assert saved["seeds"] == list(seeds) and saved["days_pooled"] == pytest.approx(2 * days)
+    assert "seeds 5, 6 pooled (0.5 days)" in pooled["text"]
+    assert all(f"seed {s}: supervisor" in pooled["text"] for s in seeds)
+    # runs that differ in more than their seed, a seed twice, a broken file: one line each, status 1
+    other = dict(reports[1], days=0.5)
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "supervise.json").write_text(json.dumps(other, default=float))
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "supervise.json").write_text('{"seed": 1, "resu')
+    for dirs, message in (
+        (["s5", "other"], r"its days \(0.5\) differs from"),
+        (["s5", "s5"], r"seed\(s\) \[5\] given twice"),
+        (["s5", "broken"], "not a supervise report"),
+        (["s5", "nowhere"], "no such report"),
+        (["s5"], "at least two seeds"),
+    ):
+        assert main(["supervise", "--pool", *(str(tmp_path / d) for d in dirs)]) == 2
+        err = capsys.readouterr().err
+        assert re.search(message, err) and len(err.strip().splitlines()) == 1, (dirs, err)

@@ -60,6 +60,32 @@ def best_fixed_at(points: list[dict[str, Any]], critical_time_pct: float) -> dic
     return max(ok, key=lambda p: p["mean_tph"]) if ok else None
 
 
+def verdict_of(results: dict[str, dict[str, Any]], fixed: list[dict[str, Any]]) -> dict[str, Any]:
+    """The comparison's verdict: the supervisor's throughput gain and critical time against the
+    operators' y^LIM, against the best fixed y^LIM of ``fixed`` with no more critical time (the
+    frontier), and, when ``results`` has them, the mismatched twin's critical time against the
+    operators' on the same harder ore."""
+    s, o = results["supervisor"], results["operator"]
+    verdict: dict[str, Any] = {
+        "throughput_gain_vs_operator_pct": 100.0 * (s["mean_tph"] / o["mean_tph"] - 1.0),
+        "critical_time_vs_operator": [s["critical_time_pct"], o["critical_time_pct"]],
+        "no_more_critical_time_than_operator": s["critical_time_pct"] <= o["critical_time_pct"] + 1e-12,
+    }
+    if fixed:
+        bf = best_fixed_at(fixed, s["critical_time_pct"])
+        verdict["best_fixed_at_same_critical_time"] = bf
+        verdict["above_frontier"] = bf is None or s["mean_tph"] > bf["mean_tph"]
+        verdict["gain_vs_best_fixed_pct"] = (
+            None if bf is None else 100.0 * (s["mean_tph"] / bf["mean_tph"] - 1.0)
+        )
+    if "supervisor_mismatch" in results:
+        a = results["supervisor_mismatch"]["critical_time_pct"]
+        b = results["operator_mismatch"]["critical_time_pct"]
+        verdict["mismatch_critical_time_vs_operator"] = [a, b]
+        verdict["mismatch_no_more_critical_time"] = a <= b + 1e-12
+    return verdict
+
+
 def calibrate_supervisor(
     tm: Any, train: Any, test: Any, cfg: SupervisorConfig
 ) -> tuple[SupervisorConfig, ForecastIntervals, dict[str, Any], dict[str, Any]]:
@@ -176,7 +202,6 @@ def run_supervise(
     )
     runs.append(sup_run)
     results = {"operator": policy_metrics(runs[0]), "supervisor": policy_metrics(sup_run)}
-    mis_run = None
     if mismatch is not None:
         size = float(mismatch)
 
@@ -192,35 +217,14 @@ def run_supervise(
         )  # fmt: skip
         results["operator_mismatch"] = policy_metrics(op_m)
         results["supervisor_mismatch"] = policy_metrics(mis_run)
-    front = frontier(fixed) if fixed else []
-    s = results["supervisor"]
-    o = results["operator"]
-    verdict: dict[str, Any] = {
-        "throughput_gain_vs_operator_pct": 100.0 * (s["mean_tph"] / o["mean_tph"] - 1.0),
-        "critical_time_vs_operator": [s["critical_time_pct"], o["critical_time_pct"]],
-        "no_more_critical_time_than_operator": s["critical_time_pct"] <= o["critical_time_pct"] + 1e-12,
-    }
-    if fixed:
-        bf = best_fixed_at(fixed, s["critical_time_pct"])
-        verdict["best_fixed_at_same_critical_time"] = bf
-        verdict["above_frontier"] = bf is None or s["mean_tph"] > bf["mean_tph"]
-        verdict["gain_vs_best_fixed_pct"] = (
-            None if bf is None else 100.0 * (s["mean_tph"] / bf["mean_tph"] - 1.0)
-        )
-    if mis_run is not None:
-        verdict["mismatch_critical_time_vs_operator"] = [
-            results["supervisor_mismatch"]["critical_time_pct"],
-            results["operator_mismatch"]["critical_time_pct"],
-        ]
-        verdict["mismatch_no_more_critical_time"] = (
-            results["supervisor_mismatch"]["critical_time_pct"]
-            <= results["operator_mismatch"]["critical_time_pct"] + 1e-12
-        )
     report: dict[str, Any] = {
         "model": str(tm.path),
         "plant": pl.name,
         "days": days,
         "seed": seed,
+        "mismatch": mismatch,
+        "detector": detector,
+        "retrain": retrain,
         "critical_limits": {"bearing_pressure_kpa": float(crit[0]), "motor_power_kw": float(crit[1])},
         "config": {
             "period_s": cfg.period_s,
@@ -234,8 +238,8 @@ def run_supervise(
         "ceiling": ceiling_report,
         "results": results,
         "fixed": fixed,
-        "frontier": front,
-        "verdict": verdict,
+        "frontier": frontier(fixed) if fixed else [],
+        "verdict": verdict_of(results, fixed),
         "wall_s": time.perf_counter() - t0,
     }
     report["text"] = report_text(report)
@@ -253,6 +257,157 @@ def run_supervise(
     return report
 
 
+#: What the runs pooled by :func:`pool_reports` must share (the model, the plant, the length, the
+#: supervisor's settings and what it learnt from the model's data): only their seeds differ.
+POOL_SAME: tuple[str, ...] = ("model", "plant", "days", "critical_limits", "config", "ceiling")
+#: Compared as well when a report has them (reports written before 2026-12-25 do not).
+POOL_SAME_IF_GIVEN: tuple[str, ...] = ("mismatch", "detector", "retrain")
+
+
+def pool_metrics(ms: list[dict[str, Any]]) -> dict[str, Any]:
+    """One policy's numbers over several runs (seeds) as if they were one long run: time shares and
+    the mean throughput weighted by each run's running hours, tonnes, episodes and y^LIM moves summed,
+    the longest episode the longest of all, kWh/t from the summed energy over the summed tonnes, and
+    the supervisor's advising and holding shares weighted by each run's days (its instants)."""
+    if not ms:
+        raise SagtwinError("pool_metrics: no runs to pool")
+    run_h = [float(m["running_h"]) for m in ms]
+    h = sum(run_h)
+
+    def by_running(key: str) -> float:
+        return sum(float(m[key]) * w for m, w in zip(ms, run_h, strict=True)) / h
+
+    running_t = [float(m["mean_tph"]) * w for m, w in zip(ms, run_h, strict=True)]
+    energy = sum(float(m["specific_energy_kwh_per_t"]) * t for m, t in zip(ms, running_t, strict=True))
+    out: dict[str, Any] = {
+        "policy": ms[0]["policy"],
+        "label": ms[0]["label"],
+        "runs": len(ms),
+        "days": sum(float(m["days"]) for m in ms),
+        "running_h": h,
+        "mean_tph": sum(running_t) / h,
+        "total_t": sum(float(m["total_t"]) for m in ms),
+        "specific_energy_kwh_per_t": energy / sum(running_t),
+        "ylim_moves": sum(int(m["ylim_moves"]) for m in ms),
+        "overload_episodes": sum(float(m["overload_episodes"]) for m in ms),
+        "longest_overload_min": max(float(m["longest_overload_min"]) for m in ms),
+        "wall_s": sum(float(m.get("wall_s", 0.0)) for m in ms),
+    }
+    for key in ("critical_time_pct", "pressure_above_pct", "power_above_pct"):
+        out[key] = by_running(key)
+    for key in ("mean_ylim_kpa", "mean_ylim_kw"):
+        out[key] = by_running(key)
+    if "advising_pct" in ms[0]:
+        days = [float(m["days"]) for m in ms]
+        d = sum(days)
+        out["advising_pct"] = sum(float(m["advising_pct"]) * w for m, w in zip(ms, days, strict=True)) / d
+        out["holding_pct"] = 100.0 - out["advising_pct"]
+        rules: dict[str, float] = {}
+        for m, w in zip(ms, days, strict=True):
+            for k, v in m.get("hold_reasons_pct", {}).items():
+                rules[k] = rules.get(k, 0.0) + float(v) * w / d
+        out["hold_reasons_pct"] = dict(sorted(rules.items(), key=lambda kv: (-kv[1], kv[0])))
+        out["decisions"] = sum(int(m.get("decisions", 0)) for m in ms)
+        out["retrains"] = sum(int(m.get("retrains", 0)) for m in ms)
+    return out
+
+
+def load_report(where: str | os.PathLike[str]) -> dict[str, Any]:
+    """The report a ``sagtwin supervise --out DIR`` run wrote (``DIR`` or ``DIR/supervise.json``)."""
+    path = Path(where)
+    if path.is_dir():
+        path = path / "supervise.json"
+    try:
+        rep = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SagtwinError(f"{path}: no such report; run 'sagtwin supervise --out DIR' first") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SagtwinError(f"{path}: not a supervise report ({exc})") from None
+    if not isinstance(rep, dict) or not {"seed", "results", "fixed", *POOL_SAME} <= set(rep):
+        raise SagtwinError(
+            f"{path}: not a supervise report of this version (it lacks the keys pooling needs); run "
+            "'sagtwin supervise' again"
+        )
+    rep["source"] = str(path)
+    return rep
+
+
+def pool_reports(reports: list[dict[str, Any]]) -> dict[str, Any]:
+    """One report from the runs of several seeds (:func:`load_report`): every policy pooled
+    (:func:`pool_metrics`), each fixed y^LIM of the sweep pooled over the seeds, then the frontier
+    and the verdict on the pooled numbers, so that the supervisor is judged on all the days at once
+    and not on the luck of one seed. The runs must differ in their seed only (:data:`POOL_SAME`)."""
+    if len(reports) < 2:
+        raise SagtwinError("--pool needs the reports of at least two seeds")
+    first = reports[0]
+    for rep in reports[1:]:
+        for key in (*POOL_SAME, *POOL_SAME_IF_GIVEN):
+            if rep.get(key) != first.get(key):
+                raise SagtwinError(
+                    f"{rep['source']}: its {key} ({rep.get(key)!r}) differs from {first['source']}'s "
+                    f"({first.get(key)!r}); pool runs that differ in their seed only"
+                )
+    seeds = [rep["seed"] for rep in reports]
+    if len(set(seeds)) != len(seeds):
+        raise SagtwinError(f"--pool: seed(s) {sorted({s for s in seeds if seeds.count(s) > 1})} given twice")
+    results = {
+        k: pool_metrics([rep["results"][k] for rep in reports])
+        for k in first["results"]
+        if all(k in rep["results"] for rep in reports)
+    }
+    fixed: list[dict[str, Any]] = []
+    grids = [[tuple(f["ylim"]) for f in rep["fixed"]] for rep in reports]
+    if all(g and g == grids[0] for g in grids):
+        for i, ylim in enumerate(grids[0]):
+            m = pool_metrics([rep["fixed"][i] for rep in reports])
+            m["ylim"] = list(ylim)
+            fixed.append(m)
+    per_seed = [
+        {
+            "seed": rep["seed"],
+            "source": rep["source"],
+            **{k: {f: rep["results"][k][f] for f in ("mean_tph", "critical_time_pct")} for k in results},
+            "verdict": rep["verdict"],
+        }
+        for rep in reports
+    ]
+    keep = (*POOL_SAME, *POOL_SAME_IF_GIVEN, "intervals")
+    pooled: dict[str, Any] = {k: first[k] for k in keep if k in first}
+    pooled |= {
+        "seed": ", ".join(str(s) for s in seeds),
+        "seeds": seeds,
+        "days_pooled": sum(float(rep["days"]) for rep in reports),
+        "results": results,
+        "fixed": fixed,
+        "frontier": frontier(fixed) if fixed else [],
+        "verdict": verdict_of(results, fixed),
+        "per_seed": per_seed,
+    }
+    pooled["text"] = report_text(pooled)
+    return pooled
+
+
+def run_pool(
+    reports: list[str | os.PathLike[str]], out: str | os.PathLike[str] | None = None, plots: bool = True
+) -> dict[str, Any]:
+    """``sagtwin supervise --pool DIR...``: pool the reports, write ``supervise.json`` (and the
+    frontier PNG) to ``out``."""
+    pooled = pool_reports([load_report(r) for r in reports])
+    if out is not None:
+        d = Path(out)
+        if d.exists() and not d.is_dir():
+            raise SagtwinError(f"--out {out}: exists and is not a directory")
+        d.mkdir(parents=True, exist_ok=True)
+        if plots and pooled["fixed"]:
+            from sagtwin_ros.supervisor.plots import plot_frontier
+
+            plot_frontier(pooled, d / "supervise_frontier.png")
+        tmp = d / "supervise.json.tmp"
+        tmp.write_text(json.dumps({k: v for k, v in pooled.items() if k != "text"}, indent=2, default=float))
+        os.replace(tmp, d / "supervise.json")
+    return pooled
+
+
 def _row(name: str, m: dict[str, Any]) -> str:
     adv = f"{m['advising_pct']:.1f} %" if "advising_pct" in m else "-"
     return (
@@ -267,8 +422,13 @@ def report_text(rep: dict[str, Any]) -> str:
     """The report as a Markdown table and a few lines."""
     r = rep["results"]
     cl = rep["critical_limits"]
+    which = (
+        f"{rep['days']:g} days x seeds {rep['seed']} pooled ({rep['days_pooled']:g} days)"
+        if "seeds" in rep
+        else f"{rep['days']:g} days, seed {rep['seed']}"
+    )
     lines = [
-        f"supervise: {rep['plant']} plant, {rep['days']:g} days, seed {rep['seed']}; critical limits "
+        f"supervise: {rep['plant']} plant, {which}; critical limits "
         f"{cl['bearing_pressure_kpa']:.0f} kPa / {cl['motor_power_kw']:.0f} kW",
         "",
         "| policy | mean t/h | total t | critical time % | overloads / longest | kWh/t | y^LIM moves "
@@ -315,6 +475,19 @@ def report_text(rep: dict[str, Any]) -> str:
             f"({c['binding'][1]}); the expert's overshoot of its y^LIM (q{100 * c['headroom_quantile']:g} of "
             f"the training data) {c['headroom'][0]:.0f} kPa, {c['headroom'][1]:.0f} kW"
         )
+    for ps in rep.get("per_seed", []):
+        gain = ps["verdict"]["throughput_gain_vs_operator_pct"]
+        line = (
+            f"seed {ps['seed']}: supervisor {ps['supervisor']['mean_tph']:,.1f} t/h ({gain:+.2f} %) at "
+            f"{ps['supervisor']['critical_time_pct']:.3f} % critical time, operator's "
+            f"{ps['operator']['critical_time_pct']:.3f} %"
+        )
+        if "supervisor_mismatch" in ps:
+            line += (
+                f"; mismatched {ps['supervisor_mismatch']['critical_time_pct']:.3f} % vs "
+                f"{ps['operator_mismatch']['critical_time_pct']:.3f} %"
+            )
+        lines.append(line)
     cov = rep["intervals"]["coverage_held_out"]
     lines.append(
         f"prediction intervals ({rep['intervals']['level']:.0%}): held-out coverage pressure "
