@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from polling import launch_and_kill
 
 from sagtwin_ros.graph_report import read_bag
 from sagtwin_ros.measurements import dataset_stream
@@ -133,25 +132,6 @@ def test_simulation_graph_reproduces_the_free_run(model, tmp_path):
         assert np.abs(v - arr).max() <= 1e-9, topic
         t = np.array([s for s, _ in got[topic]])
         np.testing.assert_allclose(t - st.t0_s, np.arange(n) * 30.0, atol=1e-5)
-
-
-def test_a_crashed_node_is_reported_and_respawned(model, tmp_path):
-    model_dir, dataset = model
-    cmd = [
-        sys.executable, "-m", "sagtwin_ros", "launch", "--model", str(model_dir), "--dataset", str(dataset),
-        "--bag-dir", str(tmp_path / "bags"), "--hours", "4", "--rate", "400", "respawn:=true",
-    ]  # fmt: skip
-    text, killed = launch_and_kill(cmd, "expert", 1.0, limit_s=200)
-    assert killed, text[-2000:]
-    assert re.search(r"sag/expert .*(signal|SIGKILL|-9)", text), text[-3000:]
-    assert "respawn" in text.lower()
-    assert re.search(r"respawned sag/expert \(exec expert, pid (\d+)\)", text), text[-3000:]
-    d = read_bag(next((tmp_path / "bags").glob("*.mcap")))
-    assert d["counts"]["/sag/setpoints"] > 0
-    assert d["counts"]["/sag/prediction_error"] == d["counts"]["/sag/process/sample"]  # tracking went on
-    # the respawn is counted: by the launcher's summary, and in the bag by the node's start status
-    assert re.search(r"summary: 1 respawn\(s\);.* sag/expert \S+ \(1 respawn\)", text), text[-3000:]
-    assert d["node_starts"]["expert"] == 2 and d["node_starts"]["narx_plant"] == 1
 
 
 def test_composed_graph_runs_in_one_process(model, tmp_path):

@@ -134,11 +134,18 @@ def test_a_killed_supervisor_is_respawned_and_no_advice_is_lost_or_doubled(model
         "--bag-dir", str(tmp_path / "bags"), "--hours", "2", "--rate", "300", "supervisor:=true",
     ]  # fmt: skip
     text, killed = launch_and_kill(cmd, "supervisor", 8.0)  # past the warm-up: advice published
-    assert killed and re.search(r"respawned sag/supervisor", text), text[-3000:]
+    assert killed, text[-2000:]
+    # the launcher says which node died and how, and that it respawned it (a new pid)
+    assert re.search(r"sag/supervisor .*(signal|SIGKILL|-9)", text), text[-3000:]
+    assert re.search(r"respawned sag/supervisor \(exec supervisor, pid (\d+)\)", text), text[-3000:]
     d = read_bag(next((tmp_path / "bags").glob("*.mcap")))
     stamps = [a["t_s"] for a in d["advice"]]
     assert len(stamps) == len(set(stamps)) == d["counts"]["/sag/process/sample"]  # none twice, none lost
-    assert d["node_starts"]["supervisor"] == 2
+    assert d["counts"]["/sag/setpoints"] > 0
+    assert d["counts"]["/sag/prediction_error"] == d["counts"]["/sag/process/sample"]  # tracking went on
+    # the respawn is counted: by the launcher's summary, and in the bag by the node's start status
+    assert re.search(r"summary: 1 respawn\(s\);.* sag/supervisor \S+ \(1 respawn\)", text), text[-3000:]
+    assert d["node_starts"]["supervisor"] == 2 and d["node_starts"]["narx_plant"] == 1
 
 
 def test_the_node_holds_when_the_detector_is_silent_or_the_model_unknown(small_model, small_dataset):
