@@ -279,7 +279,8 @@ def test_pooled_seeds_are_judged_as_one_long_run_and_mixed_runs_are_refused(tmp_
         (tmp_path / f"s{seed}").mkdir()
         (tmp_path / f"s{seed}" / "supervise.json").write_text(json.dumps(rep, default=float))
         reports.append(rep)
-    pooled = run_pool([tmp_path / f"s{s}" for s in seeds], out=tmp_path / "pooled", plots=False)
+    pooled = run_pool([tmp_path / f"s{s}" for s in seeds], out=tmp_path / "pooled", plots=True)
+    assert (tmp_path / "pooled" / "supervise_frontier.png").stat().st_size > 10_000
     # the pooled operator is the two runs end to end: shares of the running samples of both
     run = np.concatenate([sims[s][0].columns["mill_running"] > 0.5 for s in seeds])
     bp = np.concatenate([sims[s][0].truth["bearing_pressure_kpa"] for s in seeds])

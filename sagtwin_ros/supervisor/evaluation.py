@@ -408,6 +408,13 @@ def run_pool(
     return pooled
 
 
+def runs_label(rep: dict[str, Any]) -> str:
+    """What a report covers: ``30 days, seed 21`` or ``30 days x seeds 21, 22 pooled (60 days)``."""
+    if "seeds" in rep:
+        return f"{rep['days']:g} days x seeds {rep['seed']} pooled ({rep['days_pooled']:g} days)"
+    return f"{rep['days']:g} days, seed {rep['seed']}"
+
+
 def _row(name: str, m: dict[str, Any]) -> str:
     adv = f"{m['advising_pct']:.1f} %" if "advising_pct" in m else "-"
     return (
@@ -422,13 +429,8 @@ def report_text(rep: dict[str, Any]) -> str:
     """The report as a Markdown table and a few lines."""
     r = rep["results"]
     cl = rep["critical_limits"]
-    which = (
-        f"{rep['days']:g} days x seeds {rep['seed']} pooled ({rep['days_pooled']:g} days)"
-        if "seeds" in rep
-        else f"{rep['days']:g} days, seed {rep['seed']}"
-    )
     lines = [
-        f"supervise: {rep['plant']} plant, {which}; critical limits "
+        f"supervise: {rep['plant']} plant, {runs_label(rep)}; critical limits "
         f"{cl['bearing_pressure_kpa']:.0f} kPa / {cl['motor_power_kw']:.0f} kW",
         "",
         "| policy | mean t/h | total t | critical time % | overloads / longest | kWh/t | y^LIM moves "

@@ -51,7 +51,9 @@ def plot_frontier(report: dict[str, Any], path: Path) -> Path:
     ax.set_xscale("symlog", linthresh=0.01)
     ax.set_xlabel("critical time [% of running time] (symlog)")
     ax.set_ylabel("mean throughput [t/h]")
-    ax.set_title(f"{report['plant']} plant, {report['days']:g} days, seed {report['seed']}")
+    from sagtwin_ros.supervisor.evaluation import runs_label
+
+    ax.set_title(f"{report['plant']} plant, {runs_label(report)}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
