@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from sagtwin_ros.errors import SagtwinError
+from sagtwin_ros.files import write_json_atomic
 from sagtwin_ros.supervisor.ceiling import advice_ceiling
 from sagtwin_ros.supervisor.closed_loop import PolicyRun, policy_metrics, run_policy
 from sagtwin_ros.supervisor.config import SupervisorConfig, load_supervisor_config
@@ -103,6 +104,16 @@ def calibrate_supervisor(
     return cfg, iv, ceiling_report, iv_report
 
 
+def _check_out(out: str | os.PathLike[str] | None) -> None:
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        raise SagtwinError(f"--out {out}: exists and is not a directory")
+
+
+def _save_report(report: dict[str, Any], d: Path) -> None:
+    """``d/supervise.json``: the report without its text, written atomically."""
+    write_json_atomic(d / "supervise.json", {k: v for k, v in report.items() if k != "text"})
+
+
 def run_supervise(
     model: str | os.PathLike[str],
     dataset: str | os.PathLike[str] | None = None,
@@ -130,8 +141,7 @@ def run_supervise(
     if mismatch is not None and not (math.isfinite(mismatch) and -0.5 < mismatch < 1.0):
         raise SagtwinError(f"--mismatch must be a fraction in (-0.5, 1), got {mismatch}")
     seed = SUPERVISE_SEED if seed is None else int(seed)
-    if out is not None and Path(out).exists() and not Path(out).is_dir():
-        raise SagtwinError(f"--out {out}: exists and is not a directory")  # before an hour of work
+    _check_out(out)  # before an hour of work
     t0 = time.perf_counter()
 
     def say(msg: str) -> None:
@@ -251,9 +261,7 @@ def run_supervise(
 
             plot_frontier(report, d / "supervise_frontier.png")
             plot_day(runs[0], sup_run, d / "supervise_day.png", day=min(1.0, max(0.0, days - 1.0)))
-        tmp = d / "supervise.json.tmp"
-        tmp.write_text(json.dumps({k: v for k, v in report.items() if k != "text"}, indent=2, default=float))
-        os.replace(tmp, d / "supervise.json")
+        _save_report(report, d)
     return report
 
 
@@ -272,10 +280,10 @@ def pool_metrics(ms: list[dict[str, Any]]) -> dict[str, Any]:
     if not ms:
         raise SagtwinError("pool_metrics: no runs to pool")
     run_h = [float(m["running_h"]) for m in ms]
-    h = sum(run_h)
+    days = [float(m["days"]) for m in ms]
 
-    def by_running(key: str) -> float:
-        return sum(float(m[key]) * w for m, w in zip(ms, run_h, strict=True)) / h
+    def mean(values: list[float], weights: list[float]) -> float:
+        return sum(v * w for v, w in zip(values, weights, strict=True)) / sum(weights)
 
     running_t = [float(m["mean_tph"]) * w for m, w in zip(ms, run_h, strict=True)]
     energy = sum(float(m["specific_energy_kwh_per_t"]) * t for m, t in zip(ms, running_t, strict=True))
@@ -283,9 +291,9 @@ def pool_metrics(ms: list[dict[str, Any]]) -> dict[str, Any]:
         "policy": ms[0]["policy"],
         "label": ms[0]["label"],
         "runs": len(ms),
-        "days": sum(float(m["days"]) for m in ms),
-        "running_h": h,
-        "mean_tph": sum(running_t) / h,
+        "days": sum(days),
+        "running_h": sum(run_h),
+        "mean_tph": sum(running_t) / sum(run_h),
         "total_t": sum(float(m["total_t"]) for m in ms),
         "specific_energy_kwh_per_t": energy / sum(running_t),
         "ylim_moves": sum(int(m["ylim_moves"]) for m in ms),
@@ -293,19 +301,19 @@ def pool_metrics(ms: list[dict[str, Any]]) -> dict[str, Any]:
         "longest_overload_min": max(float(m["longest_overload_min"]) for m in ms),
         "wall_s": sum(float(m.get("wall_s", 0.0)) for m in ms),
     }
-    for key in ("critical_time_pct", "pressure_above_pct", "power_above_pct"):
-        out[key] = by_running(key)
-    for key in ("mean_ylim_kpa", "mean_ylim_kw"):
-        out[key] = by_running(key)
+    for key in (
+        "critical_time_pct",
+        "pressure_above_pct",
+        "power_above_pct",
+        "mean_ylim_kpa",
+        "mean_ylim_kw",
+    ):
+        out[key] = mean([float(m[key]) for m in ms], run_h)
     if "advising_pct" in ms[0]:
-        days = [float(m["days"]) for m in ms]
-        d = sum(days)
-        out["advising_pct"] = sum(float(m["advising_pct"]) * w for m, w in zip(ms, days, strict=True)) / d
+        out["advising_pct"] = mean([float(m["advising_pct"]) for m in ms], days)
         out["holding_pct"] = 100.0 - out["advising_pct"]
-        rules: dict[str, float] = {}
-        for m, w in zip(ms, days, strict=True):
-            for k, v in m.get("hold_reasons_pct", {}).items():
-                rules[k] = rules.get(k, 0.0) + float(v) * w / d
+        names = sorted({k for m in ms for k in m.get("hold_reasons_pct", {})})
+        rules = {k: mean([float(m.get("hold_reasons_pct", {}).get(k, 0.0)) for m in ms], days) for k in names}
         out["hold_reasons_pct"] = dict(sorted(rules.items(), key=lambda kv: (-kv[1], kv[0])))
         out["decisions"] = sum(int(m.get("decisions", 0)) for m in ms)
         out["retrains"] = sum(int(m.get("retrains", 0)) for m in ms)
@@ -392,19 +400,16 @@ def run_pool(
 ) -> dict[str, Any]:
     """``sagtwin supervise --pool DIR...``: pool the reports, write ``supervise.json`` (and the
     frontier PNG) to ``out``."""
+    _check_out(out)
     pooled = pool_reports([load_report(r) for r in reports])
     if out is not None:
         d = Path(out)
-        if d.exists() and not d.is_dir():
-            raise SagtwinError(f"--out {out}: exists and is not a directory")
         d.mkdir(parents=True, exist_ok=True)
         if plots and pooled["fixed"]:
             from sagtwin_ros.supervisor.plots import plot_frontier
 
             plot_frontier(pooled, d / "supervise_frontier.png")
-        tmp = d / "supervise.json.tmp"
-        tmp.write_text(json.dumps({k: v for k, v in pooled.items() if k != "text"}, indent=2, default=float))
-        os.replace(tmp, d / "supervise.json")
+        _save_report(pooled, d)
     return pooled
 
 

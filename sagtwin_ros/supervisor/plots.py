@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from sagtwin_ros.supervisor.evaluation import runs_label
 from sagtwin_ros.twin.plots import pyplot, save_png
 
 
@@ -51,8 +52,6 @@ def plot_frontier(report: dict[str, Any], path: Path) -> Path:
     ax.set_xscale("symlog", linthresh=0.01)
     ax.set_xlabel("critical time [% of running time] (symlog)")
     ax.set_ylabel("mean throughput [t/h]")
-    from sagtwin_ros.supervisor.evaluation import runs_label
-
     ax.set_title(f"{report['plant']} plant, {runs_label(report)}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
