@@ -799,7 +799,9 @@ def test_an_untrusted_client_certificate_is_refused_until_trusted(sim, state):
         assert got == [] and client.stats.connects == 0
         rejected = sim.trust_list.rejected_dir / f"{thumbprint(mine.read_bytes())[:16]}.der"
         assert rejected.read_bytes() == mine.read_bytes()
-        out = _raw_session(sim.endpoint, sim.server_cert, "SignAndEncrypt", pki=pki)
+        # (5 s per step, as above: the bridge retries beside it, and 1 s for the hello was too
+        # short once on a loaded 2-core machine)
+        out = _raw_session(sim.endpoint, sim.server_cert, "SignAndEncrypt", pki=pki, timeout=5.0)
         assert out["create"] == "BadCertificateUntrusted" and _refused(out), out
         shutil.copy(rejected, sim.trust_list.directory / "stranger.der")  # the administrator trusts it
         assert _wait(lambda: client.state == "connected" and len(got) >= 1, 20), client.stats.last_error
