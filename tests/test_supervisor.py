@@ -313,10 +313,20 @@ def test_pooled_seeds_are_judged_as_one_long_run_and_mixed_runs_are_refused(tmp_
     other = dict(reports[1], days=0.5)
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "supervise.json").write_text(json.dumps(other, default=float))
+    (tmp_path / "mism").mkdir()
+    mism = dict(reports[1], mismatch=0.1)
+    (tmp_path / "mism" / "supervise.json").write_text(json.dumps(mism, default=float))
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "supervise.json").write_text('{"seed": 1, "resu')
+    # a report written before the mismatch / detector / retrain keys existed pools with a newer one
+    old = {k: v for k, v in reports[1].items() if k not in ("mismatch", "detector", "retrain")}
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "supervise.json").write_text(json.dumps(old, default=float))
+    assert main(["supervise", "--pool", str(tmp_path / "s5"), str(tmp_path / "old")]) == 0
+    assert "seeds 5, 6 pooled" in capsys.readouterr().out
     for dirs, message in (
         (["s5", "other"], r"its days \(0.5\) differs from"),
+        (["s5", "mism"], r"its mismatch \(0.1\) differs from"),
         (["s5", "s5"], r"seed\(s\) \[5\] given twice"),
         (["s5", "broken"], "not a supervise report"),
         (["s5", "nowhere"], "no such report"),

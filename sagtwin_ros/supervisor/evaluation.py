@@ -349,7 +349,8 @@ def pool_reports(reports: list[dict[str, Any]]) -> dict[str, Any]:
         raise SagtwinError("--pool needs the reports of at least two seeds")
     first = reports[0]
     for rep in reports[1:]:
-        for key in (*POOL_SAME, *POOL_SAME_IF_GIVEN):
+        given = [k for k in POOL_SAME_IF_GIVEN if k in rep and k in first]  # older reports lack them
+        for key in (*POOL_SAME, *given):
             if rep.get(key) != first.get(key):
                 raise SagtwinError(
                     f"{rep['source']}: its {key} ({rep.get(key)!r}) differs from {first['source']}'s "
