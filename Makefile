@@ -7,7 +7,7 @@
 #   make chaos   the long chaos run: every node SIGKILLed during days of tracking (runs/chaos)
 #   make soak-graph  30 plant days through the graph and through replay (SOAK_DAYS=30)
 #   make scenarios   every scenario 5 times (delays, retrains) and river's detectors beside ours
-#   make supervise   the y^LIM supervisor against fixed y^LIM, 30 simulated days x 2 seeds (runs/supervise)
+#   make supervise   the y^LIM supervisor against fixed y^LIM, 30 simulated days x 4 seeds (runs/supervise)
 #   make fleet-scale fleets of 10 .. 200 simulated mills at real time: latency, memory, CPU per mill
 #   make two-hosts-traffic  DDS traffic of one mill between an edge and a compute network namespace
 #   make lint | format | clean
@@ -201,7 +201,7 @@ scenarios: venv interfaces
 # then all seeds pooled into one report and frontier in runs/supervise/. A seed whose report is
 # newer than the model and config/supervisor.yaml is not run again (rm -r runs/supervise to redo).
 SUPERVISE_DAYS ?= 30
-SUPERVISE_SEEDS ?= 21 22
+SUPERVISE_SEEDS ?= 21 22 23 24
 SUPERVISE_JOBS ?= $(shell nproc 2>/dev/null || echo 2)
 SUPERVISE_RUNS := $(foreach s,$(SUPERVISE_SEEDS),runs/supervise/seed_$(s)/supervise.json)
 .PHONY: supervise
