@@ -28,14 +28,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from sagtwin_ros.errors import SagtwinError  # noqa: E402
 from sagtwin_ros.scenarios import PHYSICS, physics_segment  # noqa: E402
 from sagtwin_ros.signals import CV_NAMES  # noqa: E402
+from sagtwin_ros.statistics import error_summary  # noqa: E402
 from sagtwin_ros.twin.evaluate import run_forecasts  # noqa: E402
 from sagtwin_ros.twin.model_dir import load_model  # noqa: E402
 
@@ -49,13 +48,6 @@ def forecast_errors(tm: Any, name: str, seed: int, days: float, steps: int, onse
     cv, _ = run_forecasts(tm.twin(steps=steps), seg, steps, mode)
     t = seg.epoch_s[cv.ks]
     return cv.errors_pct(), t, onset
-
-
-def band(e: np.ndarray) -> tuple[float, float, float, float]:
-    """Mean, p0.5, p99.5 and RMSE of the finite errors, %."""
-    x = e[np.isfinite(e)]
-    q = np.quantile(x, [0.005, 0.995])
-    return float(x.mean()), float(q[0]), float(q[1]), float(np.sqrt((x**2).mean()))
 
 
 def main() -> int:
@@ -100,12 +92,13 @@ def main() -> int:
                 keep, keep_nom = t >= t_from, t_nom >= t_from
                 for h in hs:
                     for j, cv in enumerate(CV_NAMES):
-                        m, lo, hi, rmse = band(e[keep, h, j])
-                        mn, lon, hin, rmse_n = band(e_nom[keep_nom, h, j])
+                        a = error_summary(e[keep, h, j])
+                        b = error_summary(e_nom[keep_nom, h, j])
                         rows.append(
-                            {"scenario": name, "seed": seed, "step": h + 1, "cv": cv, "mean": m, "p0_5": lo,
-                             "p99_5": hi, "rmse": rmse, "nominal_mean": mn, "nominal_p0_5": lon,
-                             "nominal_p99_5": hin, "nominal_rmse": rmse_n}
+                            {"scenario": name, "seed": seed, "step": h + 1, "cv": cv,
+                             "mean": a["mean"], "p0_5": a["p005"], "p99_5": a["p995"], "rmse": a["rmse"],
+                             "nominal_mean": b["mean"], "nominal_p0_5": b["p005"], "nominal_p99_5": b["p995"],
+                             "nominal_rmse": b["rmse"]}
                         )  # fmt: skip
         since = (
             f"day {args.from_day:g}" if args.from_day is not None else f"{args.settle_h:g} h after the onset"
