@@ -252,6 +252,11 @@ def test_pooled_seeds_are_judged_as_one_long_run_and_mixed_runs_are_refused(tmp_
     crit = plant.critical
     days, seeds, grid = 0.25, (5, 6), ((6300.0, 20500.0), (6470.0, 21000.0))
     sims, reports = {}, []
+
+    def save(name: str, rep: dict) -> None:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "supervise.json").write_text(json.dumps(rep, default=float))
+
     limits = {"bearing_pressure_kpa": crit.bearing_pressure_kpa, "motor_power_kw": crit.motor_power_kw}
     ceiling = {"ceiling": [6400.0, 20580.0], "binding": ["envelope", "headroom"], "headroom_quantile": 1.0}
     ceiling["headroom"] = [56.0, 420.0]
@@ -276,8 +281,7 @@ def test_pooled_seeds_are_judged_as_one_long_run_and_mixed_runs_are_refused(tmp_
             "ceiling": ceiling, "intervals": intervals, "results": results, "fixed": fixed,
             "frontier": frontier(fixed), "verdict": verdict_of(results, fixed),
         }  # fmt: skip
-        (tmp_path / f"s{seed}").mkdir()
-        (tmp_path / f"s{seed}" / "supervise.json").write_text(json.dumps(rep, default=float))
+        save(f"s{seed}", rep)
         reports.append(rep)
     pooled = run_pool([tmp_path / f"s{s}" for s in seeds], out=tmp_path / "pooled", plots=True)
     assert (tmp_path / "pooled" / "supervise_frontier.png").stat().st_size > 10_000
@@ -311,17 +315,12 @@ def test_pooled_seeds_are_judged_as_one_long_run_and_mixed_runs_are_refused(tmp_
     assert all(f"seed {s}: supervisor" in pooled["text"] for s in seeds)
     # runs that differ in more than their seed, a seed twice, a broken file: one line each, status 1
     other = dict(reports[1], days=0.5)
-    (tmp_path / "other").mkdir()
-    (tmp_path / "other" / "supervise.json").write_text(json.dumps(other, default=float))
-    (tmp_path / "mism").mkdir()
-    mism = dict(reports[1], mismatch=0.1)
-    (tmp_path / "mism" / "supervise.json").write_text(json.dumps(mism, default=float))
+    save("other", other)
+    save("mism", dict(reports[1], mismatch=0.1))
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "supervise.json").write_text('{"seed": 1, "resu')
     # a report written before the mismatch / detector / retrain keys existed pools with a newer one
-    old = {k: v for k, v in reports[1].items() if k not in ("mismatch", "detector", "retrain")}
-    (tmp_path / "old").mkdir()
-    (tmp_path / "old" / "supervise.json").write_text(json.dumps(old, default=float))
+    save("old", {k: v for k, v in reports[1].items() if k not in ("mismatch", "detector", "retrain")})
     assert main(["supervise", "--pool", str(tmp_path / "s5"), str(tmp_path / "old")]) == 0
     assert "seeds 5, 6 pooled" in capsys.readouterr().out
     for dirs, message in (
